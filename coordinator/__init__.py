@@ -1,0 +1,1 @@
+"""The coordinator: the evolution engine and the farm around it."""

@@ -1,0 +1,1 @@
+"""legfarm: what coordinator and worker share (genomes, tasks, wire formats, config, CLI)."""

@@ -1,0 +1,46 @@
+"""The ``farm`` command line: thin commands that parse, load the config and call a ``run`` function."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from farm.config import ConfigError, FarmConfig, load_config
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="legfarm: evolve walking-robot leg movements.")
+
+
+@app.callback()
+def _root() -> None:
+    """legfarm: evolve walking-robot leg movements in PyBullet, on one machine or many."""
+
+
+def _config(path: Path | None) -> FarmConfig:
+    if path is None:
+        return FarmConfig()
+    try:
+        return load_config(path)
+    except ConfigError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+
+@app.command()
+def evaluate(
+    config: Path = typer.Option(None, "--config", "-c", help="run configuration (TOML)"),
+    genomes: int = typer.Option(5, "--genomes", "-n", min=1, help="how many random genomes"),
+    length: int = typer.Option(20, "--length", min=0, help="genes per random genome"),
+    seed: int | None = typer.Option(None, "--seed", help="overrides the seed of the config's run table"),
+) -> None:
+    """Evaluate random genomes on the leg and print their fitness."""
+    from farm.evaluate_random import run
+
+    cfg = _config(config)
+    if seed is not None:
+        cfg = cfg.with_seed(seed)
+    run(cfg, genomes, length, echo=typer.echo)
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()

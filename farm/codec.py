@@ -1,0 +1,75 @@
+"""Compact, versioned msgpack encoding of genomes (they travel on the bus).
+
+Layout: a msgpack map ``{"v": 1, "kind": "instructions" | "spline", "joints": <int16 LE bytes>,
+"values": <float64 LE bytes, row-major>}``. Raw little-endian arrays keep a gene at 2 + 8k bytes and
+make decoding a zero-copy ``frombuffer``; float64 keeps the encoding lossless, so encode-then-decode is
+the identity bit for bit.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from farm.genome import COLUMNS, GeneBounds, Genome, GenomeError, GenomeKind, validate
+
+GENOME_VERSION = 1
+_JOINT_DTYPE = np.dtype("<i2")
+_VALUE_DTYPE = np.dtype("<f8")
+
+
+def genome_to_dict(genome: Genome) -> dict[str, Any]:
+    if len(genome) and (genome.joints.min() < -(2**15) or genome.joints.max() >= 2**15):
+        raise GenomeError("joint index does not fit the wire format's int16")
+    return {
+        "v": GENOME_VERSION,
+        "kind": genome.kind.value,
+        "joints": genome.joints.astype(_JOINT_DTYPE).tobytes(),
+        "values": np.ascontiguousarray(genome.values, dtype=_VALUE_DTYPE).tobytes(),
+    }
+
+
+def genome_from_dict(obj: object, bounds: GeneBounds | None = None) -> Genome:
+    """Decode and, if ``bounds`` is given, validate. Raises :class:`GenomeError` on anything malformed."""
+    if not isinstance(obj, dict):
+        raise GenomeError(f"genome must be a map, got {type(obj).__name__}")
+    version = obj.get("v")
+    if version != GENOME_VERSION:
+        raise GenomeError(f"genome version = {version!r} is not supported; this build reads version {GENOME_VERSION}")
+    try:
+        kind = GenomeKind(obj.get("kind"))
+    except ValueError:
+        allowed = ", ".join(k.value for k in GenomeKind)
+        raise GenomeError(f"genome kind = {obj.get('kind')!r} is unknown; allowed: {allowed}") from None
+    joints_raw, values_raw = obj.get("joints"), obj.get("values")
+    if not isinstance(joints_raw, bytes) or not isinstance(values_raw, bytes):
+        raise GenomeError("genome fields 'joints' and 'values' must be byte strings")
+    k = len(COLUMNS[kind])
+    if len(joints_raw) % _JOINT_DTYPE.itemsize:
+        raise GenomeError(f"genome 'joints' has {len(joints_raw)} bytes, not a multiple of {_JOINT_DTYPE.itemsize}")
+    n = len(joints_raw) // _JOINT_DTYPE.itemsize
+    if bounds is not None and n > bounds.max_genes:
+        # Checked before allocating anything for the values: a hostile length costs nothing.
+        raise GenomeError(f"genome has {n} genes, more than the allowed maximum of {bounds.max_genes}")
+    if len(values_raw) != n * k * _VALUE_DTYPE.itemsize:
+        raise GenomeError(
+            f"genome 'values' has {len(values_raw)} bytes; {n} {kind.value} genes need {n * k * _VALUE_DTYPE.itemsize}"
+        )
+    joints = np.frombuffer(joints_raw, dtype=_JOINT_DTYPE).astype(np.int64)
+    values = np.frombuffer(values_raw, dtype=_VALUE_DTYPE).reshape(n, k)
+    genome = Genome.from_arrays(kind, joints, values)
+    return validate(genome, bounds) if bounds is not None else genome
+
+
+def encode_genome(genome: Genome) -> bytes:
+    return msgpack.packb(genome_to_dict(genome), use_bin_type=True)
+
+
+def decode_genome(data: bytes, bounds: GeneBounds | None = None) -> Genome:
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:
+        raise GenomeError(f"genome is not valid msgpack: {exc}") from None
+    return genome_from_dict(obj, bounds)

@@ -1,0 +1,181 @@
+"""Decode a genome into "force on joint j at time t" (seed paper, sections 3.1 and 4.1, eq. 3 and 4).
+
+Both representations compile to a *force table*: one row per integration step k (time ``k * dt``),
+one column per joint, holding the torque that acts during that step (zero-order hold, because PyBullet
+applies a torque for exactly one step).
+
+B-spline curves. A joint's control points, sorted by time, get the paper's two fixed zero points at
+``t = 0`` and ``t = t_end``. The points are 2-D, (time, value), and the curve is the uniform B-spline of
+eq. (3) drawn through *both* coordinates: ``C(u) = sum_i P_i b_i(u)``. Because control times are sorted,
+the time coordinate is monotone in ``u``, so the force at time ``t`` is the value where ``C_x(u) = t``;
+the curve is C2 in ``t`` wherever ``dC_x/du > 0``, also when control points are unevenly spaced (a curve
+parameterised per control interval would be only C0 in time). Eq. (4) as printed has two typos; we use
+the standard basis ``b2 = -u^3/2 + u^2/2 + u/2 + 1/6`` and ``b3 = u^3/6`` (see docs/genomes.md).
+
+With four or more points the curve is cubic, its ends clamped by anti-reflected phantom points
+``2 P_0 - P_1``, which make it start at ``P_0`` with zero curvature. As the paper says, fewer points give
+lower order: three points a quadratic (ends doubled), two points (no genes) the straight line between the
+fixed zeros, i.e. no force.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from farm.genome import Genome, GenomeKind
+
+FloatArray = npt.NDArray[np.float64]
+
+# Rows: powers u^0..u^p; columns: control points. C(u) = [1, u, .., u^p] @ BASIS[p] @ P.
+BASIS: dict[int, FloatArray] = {
+    1: np.array([[1.0, 0.0], [-1.0, 1.0]]),
+    2: np.array([[1.0, 1.0, 0.0], [-2.0, 2.0, 0.0], [1.0, -2.0, 1.0]]) / 2.0,
+    3: np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]) / 6.0,
+}
+
+
+_LOOKUP_U = np.linspace(0.0, 1.0, 65)
+
+
+def _horner(coef: FloatArray, u: FloatArray) -> FloatArray:
+    """Evaluate polynomials with power-basis coefficients ``coef[..., p]`` at ``u`` (broadcast)."""
+    out = coef[..., -1] * u
+    for p in range(coef.shape[-1] - 2, 0, -1):
+        out = (out + coef[..., p]) * u
+    return out + coef[..., 0]
+
+
+def cubic_weights(u: float) -> tuple[float, float, float, float]:
+    """The uniform cubic B-spline weights b0..b3 of eq. (4), with the printed typos corrected."""
+    return (
+        -(u**3) / 6 + u**2 / 2 - u / 2 + 1 / 6,
+        u**3 / 2 - u**2 + 2 / 3,
+        -(u**3) / 2 + u**2 / 2 + u / 2 + 1 / 6,
+        u**3 / 6,
+    )
+
+
+@dataclass(frozen=True)
+class BSplineCurve:
+    """One joint's force curve: uniform B-spline segments over 2-D control points (time, value)."""
+
+    degree: int
+    control: FloatArray  # extended control polygon incl. phantoms, shape (m, 2)
+    coef_t: FloatArray  # power-basis coefficients of the time coordinate, shape (segments, degree + 1)
+    coef_v: FloatArray  # same for the value coordinate
+    t_end: float
+
+    @classmethod
+    def through(cls, times: npt.ArrayLike, values: npt.ArrayLike, t_end: float) -> BSplineCurve:
+        """The curve for a joint's control points (any order), plus the fixed zeros at 0 and t_end."""
+        t = np.asarray(times, dtype=np.float64)
+        v = np.asarray(values, dtype=np.float64)
+        order = np.lexsort((v, t))  # by time, ties by value: the genes' list order must not matter
+        pts = np.vstack([[0.0, 0.0], np.column_stack([t[order], v[order]]), [t_end, 0.0]])
+        n = len(pts)
+        degree = min(3, n - 1)
+        if degree == 3:
+            ext = np.vstack([2 * pts[0] - pts[1], pts, 2 * pts[-1] - pts[-2]])
+        elif degree == 2:
+            ext = np.vstack([pts[0], pts, pts[-1]])
+        else:
+            ext = pts
+        segments = len(ext) - degree
+        windows = np.stack([ext[s : s + degree + 1] for s in range(segments)])  # (segments, degree+1, 2)
+        coef = np.einsum("pk,skd->spd", BASIS[degree], windows)  # (segments, degree+1, 2)
+        return cls(degree, ext, np.ascontiguousarray(coef[:, :, 0]), np.ascontiguousarray(coef[:, :, 1]), t_end)
+
+    @property
+    def segment_starts(self) -> FloatArray:
+        return self.coef_t[:, 0]
+
+    def parameter(self, t: npt.ArrayLike) -> tuple[npt.NDArray[np.intp], FloatArray]:
+        """Segment index and local parameter u in [0, 1] with C_x(u) = t, for each time in ``t``."""
+        t = np.asarray(t, dtype=np.float64)
+        segments = len(self.coef_t)
+        # A monotone lookup table of C_x gives a start within 1e-4 of the root; Newton steps, kept inside
+        # the table's bracket, then converge to rounding in two or three steps (C_x is a cubic that can be
+        # far from linear when control times are uneven, which defeats plain Newton from a linear guess).
+        grid = _LOOKUP_U
+        xs = _horner(self.coef_t[:, None, :], grid[None, :]).ravel()
+        ss = (np.arange(segments)[:, None] + grid[None, :]).ravel()
+        # The left-most root: where control points share a time the curve is vertical there, and its
+        # value at that time is the one it arrives with (so the fixed zero at t = 0 always holds).
+        i = np.clip(np.searchsorted(xs, t, side="left"), 1, len(xs) - 1)
+        x_lo, x_hi = xs[i - 1], xs[i]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.where(x_hi > x_lo, np.clip((t - x_lo) / (x_hi - x_lo), 0.0, 1.0), 0.0)
+        s = ss[i - 1] + frac * (ss[i] - ss[i - 1])
+        seg = np.minimum(s.astype(np.intp), segments - 1)
+        u = s - seg
+        if self.degree == 1:
+            return seg, np.clip(u, 0.0, 1.0)
+        lo = np.clip(ss[i - 1] - seg, 0.0, 1.0)
+        hi = np.clip(ss[i] - seg, 0.0, 1.0)
+        c = self.coef_t[seg]
+        dc = c[:, 1:] * np.arange(1, self.degree + 1)
+        for _ in range(40):
+            f = _horner(c, u) - t
+            if not np.any(np.abs(f) > 1e-12):
+                break
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = np.clip(u - f / _horner(dc, u), lo, hi)
+            u = np.where(np.isfinite(u), u, 0.5 * (lo + hi))
+        return seg, u
+
+    def __call__(self, t: npt.ArrayLike) -> FloatArray:
+        t = np.asarray(t, dtype=np.float64)
+        seg, u = self.parameter(t)
+        # At t_end the fixed zero holds even if a gene sits at t_end too (the curve is vertical there).
+        return np.where(t >= self.t_end, 0.0, _horner(self.coef_v[seg], u))
+
+    def derivatives(self, seg: int, u: float) -> tuple[float, float, float, float, float]:
+        """(value, dv/du, d2v/du2, df/dt, d2f/dt2) on segment ``seg`` at parameter ``u`` (for tests)."""
+        cv, ct = self.coef_v[seg], self.coef_t[seg]
+        pw = np.arange(self.degree + 1)
+        v = float(np.sum(cv * u**pw))
+        vu = float(np.sum(cv[1:] * pw[1:] * u ** (pw[1:] - 1)))
+        tu = float(np.sum(ct[1:] * pw[1:] * u ** (pw[1:] - 1)))
+        if self.degree >= 2:
+            vuu = float(np.sum(cv[2:] * pw[2:] * (pw[2:] - 1) * u ** (pw[2:] - 2)))
+            tuu = float(np.sum(ct[2:] * pw[2:] * (pw[2:] - 1) * u ** (pw[2:] - 2)))
+        else:
+            vuu = tuu = 0.0
+        ft = vu / tu
+        ftt = (vuu * tu - vu * tuu) / tu**3
+        return v, vu, vuu, ft, ftt
+
+
+def step_times(dt: float, n_steps: int) -> FloatArray:
+    return np.arange(n_steps, dtype=np.float64) * dt
+
+
+def force_table(genome: Genome, dt: float, n_steps: int, t_end: float, max_force: tuple[float, ...]) -> FloatArray:
+    """Torque per step and joint, shape (n_steps, n_joints), saturated at each joint's ``max_force``.
+
+    Instructions act on the steps whose start time lies in ``[start, start + duration)``; overlapping
+    instructions on one joint add up. The sum is then clipped to the actuator's limit, as a real motor
+    saturates. The result does not depend on the order of the genes.
+    """
+    n_joints = len(max_force)
+    times = step_times(dt, n_steps)
+    table = np.zeros((n_steps, n_joints))
+    if genome.kind is GenomeKind.INSTRUCTIONS:
+        if len(genome):
+            v = genome.values
+            order = np.lexsort((v[:, 2], v[:, 1], v[:, 0], genome.joints))
+            first = np.searchsorted(times, v[order, 0], side="left")
+            last = np.searchsorted(times, v[order, 0] + v[order, 1], side="left")
+            for j, k0, k1, f in zip(genome.joints[order], first, last, v[order, 2], strict=True):
+                table[k0:k1, j] += f
+    else:
+        for j in range(n_joints):
+            mine = genome.joints == j
+            if np.any(mine):
+                curve = BSplineCurve.through(genome.values[mine, 0], genome.values[mine, 1], t_end)
+                table[:, j] = curve(times)
+    limit = np.asarray(max_force, dtype=np.float64)
+    return np.clip(table, -limit, limit)

@@ -1,0 +1,194 @@
+"""Genome types shared by coordinator and worker (seed paper, section 3.1 and the B-spline section).
+
+Both representations are a variable-length table of *genes*, one row per gene:
+
+- ``instructions`` (paper Fig. 2): a gene is an ``Instruction(joint, start, duration, force)``;
+- ``spline``: a gene is a ``ControlPoint(joint, time, value)`` of one joint's force curve.
+
+A genome stores the integer joint column and the real columns as separate read-only numpy arrays, so
+that validation, variation and encoding work on whole columns. Genomes are data, never code: anything
+that arrives from the network goes through :func:`validate` before it is simulated.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+
+DEFAULT_MAX_GENES = 10_000
+
+
+class GenomeKind(StrEnum):
+    INSTRUCTIONS = "instructions"
+    SPLINE = "spline"
+
+
+COLUMNS: dict[GenomeKind, tuple[str, ...]] = {
+    GenomeKind.INSTRUCTIONS: ("start", "duration", "force"),
+    GenomeKind.SPLINE: ("time", "value"),
+}
+GENE_NAME: dict[GenomeKind, str] = {GenomeKind.INSTRUCTIONS: "instruction", GenomeKind.SPLINE: "control point"}
+
+
+class Instruction(NamedTuple):
+    joint: int
+    start: float
+    duration: float
+    force: float
+
+
+class ControlPoint(NamedTuple):
+    joint: int
+    time: float
+    value: float
+
+
+class GenomeError(ValueError):
+    """A genome that breaks the contract; the message names the field and the allowed range."""
+
+
+@dataclass(frozen=True)
+class GeneBounds:
+    """The valid range of every gene column, per joint (force limits differ between joints)."""
+
+    n_joints: int
+    t_end: float
+    max_force: tuple[float, ...]
+    max_genes: int = DEFAULT_MAX_GENES
+
+    def __post_init__(self) -> None:
+        if len(self.max_force) != self.n_joints:
+            raise ValueError(f"max_force has {len(self.max_force)} entries, expected n_joints={self.n_joints}")
+
+    def column_range(self, kind: GenomeKind, joint: int, column: int) -> tuple[float, float]:
+        name = COLUMNS[kind][column]
+        if name in ("force", "value"):
+            return -self.max_force[joint], self.max_force[joint]
+        return 0.0, self.t_end
+
+    def lower_upper(self, kind: GenomeKind) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Arrays of shape (n_joints, n_columns) with each column's lower and upper bound."""
+        k = len(COLUMNS[kind])
+        lo = np.empty((self.n_joints, k))
+        hi = np.empty((self.n_joints, k))
+        for j in range(self.n_joints):
+            for c in range(k):
+                lo[j, c], hi[j, c] = self.column_range(kind, j, c)
+        return lo, hi
+
+
+def _frozen(a: npt.ArrayLike, dtype: type) -> npt.NDArray:
+    out = np.array(a, dtype=dtype)
+    out.flags.writeable = False
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class Genome:
+    """A variable-length gene table. Row order carries no meaning (genes act by their time)."""
+
+    kind: GenomeKind
+    joints: npt.NDArray[np.int64]
+    values: npt.NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        k = len(COLUMNS[self.kind])
+        if self.joints.ndim != 1 or self.values.shape != (self.joints.shape[0], k):
+            raise GenomeError(
+                f"{self.kind} genome: joints shape {self.joints.shape} and values shape "
+                f"{self.values.shape} do not match (expected (n,) and (n, {k}))"
+            )
+
+    @classmethod
+    def from_arrays(cls, kind: GenomeKind, joints: npt.ArrayLike, values: npt.ArrayLike) -> Genome:
+        k = len(COLUMNS[GenomeKind(kind)])
+        vals = np.asarray(values, dtype=np.float64).reshape(-1, k)
+        return cls(GenomeKind(kind), _frozen(joints, np.int64).reshape(-1), _frozen(vals, np.float64))
+
+    def __len__(self) -> int:
+        return int(self.joints.shape[0])
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Genome):
+            return NotImplemented
+        return (
+            self.kind == other.kind
+            and np.array_equal(self.joints, other.joints)
+            # bitwise, so that -0.0 != 0.0 and a NaN equals itself: equality means "same bytes"
+            and self.values.tobytes() == other.values.tobytes()
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.kind, self.joints.tobytes(), self.values.tobytes()))
+
+    def genes(self) -> Iterator[Instruction] | Iterator[ControlPoint]:
+        gene = Instruction if self.kind is GenomeKind.INSTRUCTIONS else ControlPoint
+        return (gene(int(j), *map(float, row)) for j, row in zip(self.joints, self.values, strict=True))
+
+    def __repr__(self) -> str:
+        return f"Genome({self.kind.value}, {len(self)} {GENE_NAME[self.kind]}s)"
+
+
+def instruction_genome(instructions: Iterable[Instruction | tuple[int, float, float, float]]) -> Genome:
+    rows = [tuple(i) for i in instructions]
+    return Genome.from_arrays(
+        GenomeKind.INSTRUCTIONS, [r[0] for r in rows], np.array([r[1:] for r in rows], dtype=float).reshape(-1, 3)
+    )
+
+
+def spline_genome(points: Iterable[ControlPoint | tuple[int, float, float]]) -> Genome:
+    rows = [tuple(p) for p in points]
+    return Genome.from_arrays(
+        GenomeKind.SPLINE, [r[0] for r in rows], np.array([r[1:] for r in rows], dtype=float).reshape(-1, 2)
+    )
+
+
+def validate(genome: Genome, bounds: GeneBounds) -> Genome:
+    """Return ``genome`` unchanged if every gene is in range, else raise :class:`GenomeError`.
+
+    The error names the first offending gene, its field, the value and the allowed range.
+    """
+    what = GENE_NAME[genome.kind]
+    n = len(genome)
+    if n > bounds.max_genes:
+        raise GenomeError(f"genome has {n} {what}s, more than the allowed maximum of {bounds.max_genes}")
+    if n == 0:
+        return genome
+    bad_joint = np.flatnonzero((genome.joints < 0) | (genome.joints >= bounds.n_joints))
+    if bad_joint.size:
+        i = int(bad_joint[0])
+        raise GenomeError(
+            f"{what} {i}: joint = {int(genome.joints[i])} is unknown; allowed joints are integers in "
+            f"[0, {bounds.n_joints - 1}]"
+        )
+    lo, hi = bounds.lower_upper(genome.kind)
+    vals = genome.values
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(vals) & (vals >= lo[genome.joints]) & (vals <= hi[genome.joints])
+    if not ok.all():
+        i, c = (int(x) for x in np.argwhere(~ok)[0])
+        j = int(genome.joints[i])
+        low, high = bounds.column_range(genome.kind, j, c)
+        field = COLUMNS[genome.kind][c]
+        raise GenomeError(f"{what} {i}: {field} = {float(vals[i, c])!r} is outside [{low:g}, {high:g}] (joint {j})")
+    return genome
+
+
+def random_genes(
+    kind: GenomeKind, bounds: GeneBounds, n: int, rng: np.random.Generator
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """``n`` wholly random genes: joint uniform over the joints, every element uniform in its range."""
+    joints = rng.integers(0, bounds.n_joints, size=n)
+    lo, hi = bounds.lower_upper(kind)
+    values = rng.uniform(lo[joints], hi[joints])
+    return joints.astype(np.int64), values
+
+
+def random_genome(kind: GenomeKind, bounds: GeneBounds, n: int, rng: np.random.Generator) -> Genome:
+    joints, values = random_genes(kind, bounds, n, rng)
+    return Genome.from_arrays(kind, joints, values)

@@ -1,0 +1,94 @@
+"""``evaluate(task, genome) -> EvalResult``: the fitness of eq. (2) with premature termination (4.1).
+
+A pure function of its arguments. The PyBullet client it uses is cached per process and reset to the
+same saved state before each run, which changes the speed, never the result.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+
+import numpy as np
+
+from farm.forces import force_table
+from farm.genome import Genome, validate
+from farm.task import EvalResult, EvalTask, ExitPenalty, FloatArray, LegSpec, Trajectory
+from sim.leg import LegWorld
+from sim.trajectory import ideal_path
+
+_WORLDS: OrderedDict[tuple[LegSpec, float, float], LegWorld] = OrderedDict()
+_MAX_WORLDS = 4
+
+
+def world_for(task: EvalTask) -> LegWorld:
+    key = (task.leg, task.sim.dt, task.sim.gravity)
+    world = _WORLDS.get(key)
+    if world is None:
+        world = LegWorld(task.leg, task.sim)
+        _WORLDS[key] = world
+        if len(_WORLDS) > _MAX_WORLDS:
+            _WORLDS.popitem(last=False)[1].close()
+    else:
+        _WORLDS.move_to_end(key)
+    return world
+
+
+def _ideal_for(world: LegWorld, task: EvalTask) -> tuple[FloatArray, FloatArray, list[list[float]]]:
+    """Times after each step, x_s at those times, and x_s as Python rows for the loop (cached)."""
+    key = (task.trajectory, task.sim.n_steps)
+    hit = world.ideal_cache.get(key)
+    if hit is None:
+        if len(world.ideal_cache) > 16:
+            world.ideal_cache.clear()
+        times_after = (np.arange(task.sim.n_steps) + 1) * task.sim.dt
+        ideal = ideal_path(task.trajectory, world.rest_tcp, times_after)
+        hit = world.ideal_cache[key] = (times_after, ideal, ideal.tolist())
+    return hit
+
+
+def evaluate(task: EvalTask, genome: Genome, *, record: bool = True, check: bool = True) -> EvalResult:
+    """Simulate ``genome`` on the task's leg for ``t_end`` seconds and score it (lower is better).
+
+    ``check=False`` ignores the fitness channel (a complete evaluation, used for the honest best);
+    ``record=False`` skips building the trajectory. Raises :class:`~farm.genome.GenomeError` for an
+    invalid genome.
+    """
+    t0 = time.perf_counter()
+    validate(genome, task.bounds)
+    sim = task.sim
+    n = sim.n_steps
+    world = world_for(task)
+    torques = force_table(genome, sim.dt, n, sim.t_end, task.leg.max_force)
+    times_after, ideal, ideal_rows = _ideal_for(world, task)
+    channel_on = check and task.channel.enabled
+    out = world.run(
+        torques.tolist(), ideal_rows, task.channel_check_steps if channel_on else 0, task.channel.width
+    )
+    errors = np.sum((out.positions - ideal[: out.steps]) ** 2, axis=1)
+    error_so_far = float(np.sum(errors))
+    fitness = error_so_far
+    if out.left_at is not None:
+        per_step = errors[-1] if task.channel.penalty is ExitPenalty.HOLD else task.channel.width**2
+        fitness = error_so_far + (n - out.steps) * float(per_step)
+    trajectory = None
+    if record:
+        idx = np.arange(sim.record_every - 1, out.steps, sim.record_every)
+        if idx.size == 0 or idx[-1] != out.steps - 1:
+            idx = np.append(idx, out.steps - 1)
+        trajectory = Trajectory(
+            t=times_after[idx],
+            tcp=out.positions[idx],
+            joint_angles=world.joint_angles(out.positions[idx], out.orientations[idx]),
+            torques=torques[idx],
+        )
+    terminated = out.left_at is not None
+    return EvalResult(
+        fitness=fitness,
+        steps=out.steps,
+        terminated=terminated,
+        terminated_at=float(times_after[out.steps - 1]) if terminated else None,
+        wall_time=time.perf_counter() - t0,
+        trajectory=trajectory,
+        error_so_far=error_so_far,
+    )

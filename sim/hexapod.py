@@ -1,0 +1,101 @@
+"""The 18-DOF hexapod on a ground plane: six fuzzy copies of the leg (seed paper, section 2.1)."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+from sim._pybullet import connect_direct, disconnect, pb
+
+from farm.task import HexapodSpec, SimSettings
+from sim.leg import disable_velocity_motors, load_urdf_text
+from sim.urdf import LegGeometry, leg_links
+
+FloatArray = npt.NDArray[np.float64]
+
+# Three legs a side, coxae pointing outwards (+x on the right, -x on the left).
+_MOUNTS_Y = (0.14, 0.0, -0.14)
+
+
+def fuzzy_legs(spec: HexapodSpec) -> list[LegGeometry]:
+    """The six leg copies of the robot ``spec.robot_seed``; each dimension within +-tolerance."""
+    rng = np.random.default_rng(spec.robot_seed)
+    nominal = LegGeometry.nominal(spec.leg)
+    fields = ("coxa_length", "femur_length", "tibia_length", "coxa_mass", "femur_mass", "tibia_mass")
+    legs = []
+    for _ in range(6):
+        factors = rng.uniform(1 - spec.tolerance, 1 + spec.tolerance, size=len(fields))
+        varied = {f: getattr(nominal, f) * float(k) for f, k in zip(fields, factors, strict=True)}
+        legs.append(LegGeometry(radius=nominal.radius, **varied))
+    return legs
+
+
+def hexapod_urdf(spec: HexapodSpec) -> str:
+    bx, by, bz = spec.body_size
+    ixx = spec.body_mass * (by**2 + bz**2) / 12
+    iyy = spec.body_mass * (bx**2 + bz**2) / 12
+    izz = spec.body_mass * (bx**2 + by**2) / 12
+    geom = f'<geometry><box size="{bx!r} {by!r} {bz!r}"/></geometry>'
+    body = (
+        f'<link name="body"><inertial><origin xyz="0 0 0"/><mass value="{spec.body_mass!r}"/>'
+        f'<inertia ixx="{ixx!r}" iyy="{iyy!r}" izz="{izz!r}" ixy="0" ixz="0" iyz="0"/></inertial>'
+        f"<visual>{geom}</visual><collision>{geom}</collision></link>"
+    )
+    legs = []
+    for i, geometry in enumerate(fuzzy_legs(spec)):
+        side = 1.0 if i < 3 else -1.0
+        mount = f"{side * bx / 2!r} {_MOUNTS_Y[i % 3]!r} 0"
+        yaw = 0.0 if side > 0 else float(np.pi)
+        legs.append(leg_links(f"leg{i}_", "body", mount, yaw, geometry, spec.leg))
+    return f'<?xml version="1.0"?><robot name="hexapod">{body}{"".join(legs)}</robot>'
+
+
+class HexapodWorld:
+    """The hexapod standing on a plane in its own PyBullet DIRECT client."""
+
+    def __init__(self, spec: HexapodSpec, sim: SimSettings) -> None:
+        self.spec = spec
+        self.client = connect_direct()
+        pb.setGravity(0, 0, sim.gravity, physicsClientId=self.client)
+        pb.setTimeStep(sim.dt, physicsClientId=self.client)
+        plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=self.client)
+        self.ground = pb.createMultiBody(0, plane, physicsClientId=self.client)
+        legs = fuzzy_legs(spec)
+        standing = max(g.femur_length + g.tibia_length for g in legs) + spec.leg.radius
+        self.body = load_urdf_text(self.client, hexapod_urdf(spec), basePosition=[0, 0, standing + 0.005])
+        names = [pb.getJointInfo(self.body, j, physicsClientId=self.client) for j in range(pb.getNumJoints(self.body, physicsClientId=self.client))]
+        self.joints = [int(info[0]) for info in names if info[2] == pb.JOINT_REVOLUTE]
+        self.feet = [int(info[0]) for info in names if info[1].decode().endswith("tcp_fixed")]
+        disable_velocity_motors(self.client, self.body, self.joints)
+        self.state = pb.saveState(physicsClientId=self.client)
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joints)
+
+    def close(self) -> None:
+        disconnect(self.client)
+
+    def reset(self) -> None:
+        pb.restoreState(self.state, physicsClientId=self.client)
+
+    def joint_angles(self) -> FloatArray:
+        states = pb.getJointStates(self.body, self.joints, physicsClientId=self.client)
+        return np.array([s[0] for s in states])
+
+    def joint_velocities(self) -> FloatArray:
+        states = pb.getJointStates(self.body, self.joints, physicsClientId=self.client)
+        return np.array([s[1] for s in states])
+
+    def step(self, torques: npt.ArrayLike) -> None:
+        pb.setJointMotorControlArray(
+            self.body, self.joints, pb.TORQUE_CONTROL, forces=list(map(float, np.asarray(torques))),
+            physicsClientId=self.client,
+        )
+        pb.stepSimulation(physicsClientId=self.client)
+
+    def body_position(self) -> FloatArray:
+        return np.array(pb.getBasePositionAndOrientation(self.body, physicsClientId=self.client)[0])
+
+    def foot_positions(self) -> FloatArray:
+        states = pb.getLinkStates(self.body, self.feet, computeForwardKinematics=1, physicsClientId=self.client)
+        return np.array([s[4] for s in states])

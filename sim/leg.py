@@ -1,0 +1,130 @@
+"""The 3-DOF leg in PyBullet and the evaluation loop (seed paper, sections 2.1, 3.1.3 and 4.1)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from sim._pybullet import connect_direct, disconnect, pb
+
+from farm.task import LegSpec, SimSettings
+from sim.urdf import leg_urdf
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def load_urdf_text(client: int, urdf: str, **kwargs: object) -> int:
+    fd, path = tempfile.mkstemp(suffix=".urdf", prefix="legfarm-")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(urdf)
+        flags = pb.URDF_USE_INERTIA_FROM_FILE
+        return int(pb.loadURDF(path, flags=flags, physicsClientId=client, **kwargs))  # type: ignore[arg-type]
+    finally:
+        os.unlink(path)
+
+
+def disable_velocity_motors(client: int, body: int, joints: list[int]) -> None:
+    # PyBullet drives every revolute joint with a velocity motor by default; torque control needs it off.
+    pb.setJointMotorControlArray(body, joints, pb.VELOCITY_CONTROL, forces=[0.0] * len(joints), physicsClientId=client)
+
+
+@dataclass
+class RunOutcome:
+    """Raw output of one simulated run, before scoring."""
+
+    steps: int  # steps simulated
+    left_at: int | None  # step index at which the TCP left the channel
+    positions: FloatArray  # (steps, 3) TCP after each step
+    orientations: FloatArray  # (steps, 4) TCP link quaternion (x, y, z, w) after each step
+
+
+class LegWorld:
+    """One PyBullet DIRECT client holding the leg; reset to the same saved state before every run.
+
+    Restoring a saved state (about 1 us) instead of rebuilding the world (about 1.6 ms) keeps the
+    overhead per evaluation small; the determinism tests check that it leaves no trace between runs.
+    """
+
+    def __init__(self, spec: LegSpec, sim: SimSettings) -> None:
+        self.spec = spec
+        self.client = connect_direct()
+        pb.setGravity(0, 0, sim.gravity, physicsClientId=self.client)
+        pb.setTimeStep(sim.dt, physicsClientId=self.client)
+        self.body = load_urdf_text(
+            self.client, leg_urdf(spec), basePosition=[0, 0, spec.mount_height], useFixedBase=True
+        )
+        self.joints = [0, 1, 2]
+        self.tcp_link = 3
+        disable_velocity_motors(self.client, self.body, self.joints)
+        self.state = pb.saveState(physicsClientId=self.client)
+        # x_s(t) per (trajectory, steps), filled by sim.evaluate: it depends on this world's rest TCP.
+        self.ideal_cache: dict[tuple[object, int], tuple[FloatArray, FloatArray, list[list[float]]]] = {}
+        self.rest_tcp = np.array(
+            pb.getLinkState(self.body, self.tcp_link, computeForwardKinematics=1, physicsClientId=self.client)[4]
+        )
+
+    def close(self) -> None:
+        disconnect(self.client)
+
+    def run(self, torques: list[list[float]], ideal: list[list[float]], check_every: int, width: float) -> RunOutcome:
+        """Simulate ``len(torques)`` steps; stop after the first checked step whose TCP is farther than
+        ``width`` from ``ideal`` (``check_every`` 0 disables the channel)."""
+        pb.restoreState(self.state, physicsClientId=self.client)
+        cid, body, joints, tcp = self.client, self.body, self.joints, self.tcp_link
+        set_torques, step, link_state, torque_mode = (
+            pb.setJointMotorControlArray,
+            pb.stepSimulation,
+            pb.getLinkState,
+            pb.TORQUE_CONTROL,
+        )
+        n = len(torques)
+        w2 = width * width
+        next_check = check_every - 1 if check_every > 0 else n
+        positions: list[tuple[float, float, float]] = []
+        orientations: list[tuple[float, float, float, float]] = []
+        left_at = None
+        for k in range(n):
+            set_torques(body, joints, torque_mode, forces=torques[k], physicsClientId=cid)
+            step(physicsClientId=cid)
+            # computeForwardKinematics: without it the link state is the one from before this step.
+            ls = link_state(body, tcp, 0, 1, physicsClientId=cid)
+            pos = ls[4]
+            positions.append(pos)
+            orientations.append(ls[5])
+            if k == next_check:
+                next_check += check_every
+                x = ideal[k]
+                if (pos[0] - x[0]) ** 2 + (pos[1] - x[1]) ** 2 + (pos[2] - x[2]) ** 2 > w2:
+                    left_at = k
+                    break
+        steps = len(positions)
+        return RunOutcome(steps, left_at, np.array(positions), np.array(orientations))
+
+    def joint_angles(self, positions: FloatArray, orientations: FloatArray) -> FloatArray:
+        """Joint angles recovered from the TCP pose, shape (n, 3).
+
+        Reading the joint states each step costs as much again as reading the TCP, so the angles are
+        derived afterwards from the TCP link's pose, which the loop reads anyway: its orientation is
+        Rz(yaw) Ry(knee - pitch), and the knee position (TCP minus the tibia) fixes the pitch.
+        """
+        g = self.spec
+        x, y, z, w = orientations.T
+        # Rotation matrix columns 1 and 2 of the unit quaternions.
+        r01 = 2 * (x * y - z * w)
+        r11 = 1 - 2 * (x * x + z * z)
+        r02 = 2 * (x * z + y * w)
+        r12 = 2 * (y * z - x * w)
+        r22 = 1 - 2 * (x * x + y * y)
+        yaw = np.arctan2(-r01, r11)
+        c0, s0 = np.cos(yaw), np.sin(yaw)
+        phi = np.arctan2(c0 * r02 + s0 * r12, r22)
+        knee_pos = positions + g.tibia_length * np.column_stack([r02, r12, r22])
+        hip = np.column_stack([g.coxa_length * c0, g.coxa_length * s0, np.full_like(c0, g.mount_height)])
+        d = knee_pos - hip
+        dx = c0 * d[:, 0] + s0 * d[:, 1]
+        pitch = np.arctan2(dx, -d[:, 2])
+        return np.column_stack([yaw, pitch, phi + pitch])

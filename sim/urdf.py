@@ -1,0 +1,102 @@
+"""URDF text for the leg and the hexapod, generated from their specs (so that fuzzy copies are cheap)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from farm.task import LegSpec
+
+
+@dataclass(frozen=True)
+class LegGeometry:
+    """The dimensions one physical copy of the leg was built with (nominal, or varied by tolerance)."""
+
+    coxa_length: float
+    femur_length: float
+    tibia_length: float
+    coxa_mass: float
+    femur_mass: float
+    tibia_mass: float
+    radius: float
+
+    @classmethod
+    def nominal(cls, spec: LegSpec) -> LegGeometry:
+        return cls(
+            spec.coxa_length,
+            spec.femur_length,
+            spec.tibia_length,
+            spec.coxa_mass,
+            spec.femur_mass,
+            spec.tibia_mass,
+            spec.radius,
+        )
+
+
+def _inertial(mass: float, radius: float, length: float, xyz: str, rpy: str = "0 0 0") -> str:
+    # Solid cylinder along its local z: the capsules are thin, the caps change little.
+    ixx = mass * (3 * radius**2 + length**2) / 12
+    izz = mass * radius**2 / 2
+    return (
+        f'<inertial><origin xyz="{xyz}" rpy="{rpy}"/><mass value="{mass!r}"/>'
+        f'<inertia ixx="{ixx!r}" iyy="{ixx!r}" izz="{izz!r}" ixy="0" ixz="0" iyz="0"/></inertial>'
+    )
+
+
+def _capsule(radius: float, length: float, xyz: str, rpy: str = "0 0 0") -> str:
+    geom = f'<geometry><capsule radius="{radius!r}" length="{length!r}"/></geometry>'
+    origin = f'<origin xyz="{xyz}" rpy="{rpy}"/>'
+    return f"<visual>{origin}{geom}</visual><collision>{origin}{geom}</collision>"
+
+
+def leg_links(prefix: str, parent: str, mount_xyz: str, mount_yaw: float, g: LegGeometry, spec: LegSpec) -> str:
+    """Links and joints of one leg, attached to ``parent`` at ``mount_xyz`` turned by ``mount_yaw``."""
+    lo, hi, eff = spec.joint_lower, spec.joint_upper, spec.max_force
+    damping = spec.joint_damping
+    half_pi = 1.5707963267948966
+    coxa = (
+        f'<link name="{prefix}coxa">{_inertial(g.coxa_mass, g.radius, g.coxa_length, f"{g.coxa_length / 2!r} 0 0", f"0 {half_pi!r} 0")}'
+        f'{_capsule(g.radius, g.coxa_length, f"{g.coxa_length / 2!r} 0 0", f"0 {half_pi!r} 0")}</link>'
+    )
+    femur = (
+        f'<link name="{prefix}femur">{_inertial(g.femur_mass, g.radius, g.femur_length, f"0 0 {-g.femur_length / 2!r}")}'
+        f'{_capsule(g.radius, g.femur_length, f"0 0 {-g.femur_length / 2!r}")}</link>'
+    )
+    tibia = (
+        f'<link name="{prefix}tibia">{_inertial(g.tibia_mass, g.radius * 0.8, g.tibia_length, f"0 0 {-g.tibia_length / 2!r}")}'
+        f'{_capsule(g.radius * 0.8, g.tibia_length, f"0 0 {-g.tibia_length / 2!r}")}</link>'
+    )
+    foot = (
+        f'<link name="{prefix}tcp"><inertial><origin xyz="0 0 0"/><mass value="0.001"/>'
+        '<inertia ixx="1e-7" iyy="1e-7" izz="1e-7" ixy="0" ixz="0" iyz="0"/></inertial></link>'
+    )
+
+    def joint(name: str, i: int, par: str, child: str, xyz: str, axis: str, rpy: str = "0 0 0") -> str:
+        return (
+            f'<joint name="{prefix}{name}" type="revolute"><parent link="{par}"/><child link="{child}"/>'
+            f'<origin xyz="{xyz}" rpy="{rpy}"/><axis xyz="{axis}"/>'
+            f'<limit lower="{lo[i]!r}" upper="{hi[i]!r}" effort="{eff[i]!r}" velocity="100"/>'
+            f'<dynamics damping="{damping!r}" friction="0"/></joint>'
+        )
+
+    return "".join(
+        [
+            coxa,
+            femur,
+            tibia,
+            foot,
+            joint("hip_yaw", 0, parent, f"{prefix}coxa", mount_xyz, "0 0 1", f"0 0 {mount_yaw!r}"),
+            joint("hip_pitch", 1, f"{prefix}coxa", f"{prefix}femur", f"{g.coxa_length!r} 0 0", "0 -1 0"),
+            joint("knee", 2, f"{prefix}femur", f"{prefix}tibia", f"0 0 {-g.femur_length!r}", "0 1 0"),
+            f'<joint name="{prefix}tcp_fixed" type="fixed"><parent link="{prefix}tibia"/>'
+            f'<child link="{prefix}tcp"/><origin xyz="0 0 {-g.tibia_length!r}"/></joint>',
+        ]
+    )
+
+
+def leg_urdf(spec: LegSpec) -> str:
+    mount = (
+        '<link name="mount"><inertial><origin xyz="0 0 0"/><mass value="1"/>'
+        '<inertia ixx="1e-3" iyy="1e-3" izz="1e-3" ixy="0" ixz="0" iyz="0"/></inertial></link>'
+    )
+    legs = leg_links("", "mount", "0 0 0", 0.0, LegGeometry.nominal(spec), spec)
+    return f'<?xml version="1.0"?><robot name="leg">{mount}{legs}</robot>'

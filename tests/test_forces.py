@@ -1,0 +1,117 @@
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from farm.forces import BASIS, BSplineCurve, cubic_weights, force_table
+from farm.genome import instruction_genome, spline_genome
+
+DT, N, T_END = 0.01, 300, 3.0
+MAX = (3.0, 3.0, 3.0)
+
+
+@given(st.floats(0.0, 1.0))
+def test_cubic_weights_sum_to_one_and_match_basis_matrix(u):
+    w = cubic_weights(u)
+    assert sum(w) == pytest.approx(1.0, abs=1e-12)
+    assert np.allclose(np.array([1, u, u**2, u**3]) @ BASIS[3], w, atol=1e-12)
+
+
+def test_corrected_basis_joins_where_the_printed_one_jumps():
+    # End of one segment and start of the next must give the same weights (shifted by one point).
+    end, start = cubic_weights(1.0), cubic_weights(0.0)
+    assert np.allclose(end[1:], start[:3]) and end[0] == pytest.approx(0.0)
+
+    def printed(u):  # eq. (4) exactly as printed in the paper
+        return (-(u**3) / 6 + u**2 / 2 - u / 2 + 1 / 6, u**3 / 2 - u**2 + 2 / 3, -(u**3) / 6 + u**2 / 2 + u / 2 + 1 / 6, -(u**3) / 6)
+
+    assert np.allclose(printed(1.0), (0, 1 / 6, 1, -1 / 6))
+    assert not np.allclose(printed(1.0)[1:], printed(0.0)[:3])
+
+
+def test_values_match_the_basis_computed_by_hand():
+    # Points (0,0) (1,2) (2,-1) (3,0): the curve's segment 1 uses the extended polygon points 1..4.
+    c = BSplineCurve.through([1.0, 2.0], [2.0, -1.0], 3.0)
+    assert c.degree == 3
+    ext = np.array([[-1.0, -2.0], [0.0, 0.0], [1.0, 2.0], [2.0, -1.0], [3.0, 0.0], [4.0, 1.0]])
+    assert np.allclose(c.control, ext)
+    u = 0.3
+    w = cubic_weights(u)
+    by_hand = sum(wi * p for wi, p in zip(w, ext[1:5], strict=True))
+    seg, uu = c.parameter([by_hand[0]])
+    assert seg[0] == 1 and uu[0] == pytest.approx(u, abs=1e-12)
+    assert c([by_hand[0]])[0] == pytest.approx(by_hand[1], abs=1e-12)
+
+
+control_sets = st.lists(
+    st.tuples(st.floats(0.0, 3.0), st.floats(-3.0, 3.0)), min_size=0, max_size=12
+)
+
+
+@given(control_sets)
+def test_boundaries_are_zero_and_time_is_inverted(points):
+    t, v = (np.array([p[i] for p in points]) for i in (0, 1))
+    c = BSplineCurve.through(t, v, T_END)
+    assert c([0.0, T_END]) == pytest.approx([0.0, 0.0], abs=1e-9)
+    ts = np.linspace(0, T_END, 97)
+    seg, u = c.parameter(ts)
+    x = np.array([np.polyval(c.coef_t[s][::-1], uu) for s, uu in zip(seg, u, strict=True)])
+    assert np.allclose(x, ts, atol=1e-9)
+
+
+@given(st.lists(st.tuples(st.floats(0.05, 2.95), st.floats(-3.0, 3.0)), min_size=2, max_size=10, unique_by=lambda p: round(p[0], 2)))
+def test_curve_and_two_derivatives_are_continuous_at_segment_joins(points):
+    c = BSplineCurve.through([p[0] for p in points], [p[1] for p in points], T_END)
+    assert c.degree == 3
+    for s in range(len(c.coef_t) - 1):
+        left = c.derivatives(s, 1.0)
+        right = c.derivatives(s + 1, 0.0)
+        # value, dv/du, d2v/du2 (the spline parameter) and df/dt, d2f/dt2 (time)
+        assert np.allclose(left[:3], right[:3], rtol=1e-9, atol=1e-9)
+        assert np.allclose(left[3:], right[3:], rtol=1e-6, atol=1e-6)
+
+
+def test_few_points_fall_back_to_lower_order():
+    assert BSplineCurve.through([], [], T_END).degree == 1
+    assert np.all(BSplineCurve.through([], [], T_END)(np.linspace(0, 3, 11)) == 0)
+    quad = BSplineCurve.through([1.5], [2.0], T_END)
+    assert quad.degree == 2
+    # Quadratic with doubled ends: the middle of the curve is the average of the middle weights.
+    assert quad([1.5])[0] == pytest.approx(2.0 * 0.75, abs=1e-9)
+    assert BSplineCurve.through([1.0, 2.0], [1.0, 1.0], T_END).degree == 3
+
+
+def test_spline_force_table_ignores_gene_order_and_saturates():
+    pts = [(0, 0.5, 2.9), (0, 1.0, 3.0), (1, 2.0, -1.0), (0, 1.0, -3.0)]
+    a = force_table(spline_genome(pts), DT, N, T_END, MAX)
+    b = force_table(spline_genome(pts[::-1]), DT, N, T_END, MAX)
+    assert a.tobytes() == b.tobytes()
+    assert np.all(a[:, 2] == 0) and a[0, 0] == 0.0
+    limited = force_table(spline_genome([(0, 1.0, 3.0), (0, 1.1, 3.0)]), DT, N, T_END, (1.0, 1.0, 1.0))
+    assert limited.max() == 1.0
+
+
+def test_instructions_act_in_their_window_and_overlaps_add():
+    g = instruction_genome([(0, 0.1, 0.2, 1.0), (0, 0.2, 0.2, 0.5), (2, 2.99, 1.0, -1.0)])
+    table = force_table(g, DT, N, T_END, MAX)
+    times = np.arange(N) * DT
+    assert table.shape == (N, 3)
+    assert np.all(table[(times < 0.1 - 1e-9), 0] == 0)
+    assert table[15, 0] == 1.0  # t = 0.15: first only
+    assert table[25, 0] == 1.5  # t = 0.25: both overlap and add
+    assert table[35, 0] == 0.5
+    assert table[45, 0] == 0.0
+    assert table[-1, 2] == -1.0 and np.all(table[:, 1] == 0)
+
+
+def test_instruction_sum_saturates_at_max_force():
+    g = instruction_genome([(1, 0.0, 1.0, 2.0), (1, 0.0, 1.0, 2.0)])
+    assert force_table(g, DT, N, T_END, MAX)[0, 1] == 3.0
+
+
+def test_instruction_table_does_not_depend_on_order():
+    rng = np.random.default_rng(3)
+    genes = [(int(rng.integers(3)), rng.uniform(0, 3), rng.uniform(0, 1), rng.uniform(-1, 1)) for _ in range(50)]
+    a = force_table(instruction_genome(genes), DT, N, T_END, MAX)
+    b = force_table(instruction_genome(genes[::-1]), DT, N, T_END, MAX)
+    assert a.tobytes() == b.tobytes()
