@@ -3,12 +3,21 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
 from farm.config import ConfigError, FarmConfig, load_config
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="legfarm: evolve walking-robot leg movements.")
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, help="legfarm: evolve walking-robot leg movements."
+)
+
+
+ConfigOption = Annotated[Path | None, typer.Option("--config", "-c", help="run configuration (TOML)")]
+SeedOption = Annotated[
+    int | None, typer.Option("--seed", help="overrides the seed of the config's run table")
+]
 
 
 @app.callback()
@@ -28,10 +37,10 @@ def _config(path: Path | None) -> FarmConfig:
 
 @app.command()
 def evaluate(
-    config: Path = typer.Option(None, "--config", "-c", help="run configuration (TOML)"),
-    genomes: int = typer.Option(5, "--genomes", "-n", min=1, help="how many random genomes"),
-    length: int = typer.Option(20, "--length", min=0, help="genes per random genome"),
-    seed: int | None = typer.Option(None, "--seed", help="overrides the seed of the config's run table"),
+    config: ConfigOption = None,
+    genomes: Annotated[int, typer.Option("--genomes", "-n", min=1, help="how many random genomes")] = 5,
+    length: Annotated[int, typer.Option("--length", min=0, help="genes per random genome")] = 20,
+    seed: SeedOption = None,
 ) -> None:
     """Evaluate random genomes on the leg and print their fitness."""
     from farm.evaluate_random import run

@@ -37,9 +37,11 @@ def genome_from_dict(obj: object, bounds: GeneBounds | None = None) -> Genome:
         raise GenomeError(f"genome must be a map, got {type(obj).__name__}")
     version = obj.get("v")
     if version != GENOME_VERSION:
-        raise GenomeError(f"genome version = {version!r} is not supported; this build reads version {GENOME_VERSION}")
+        raise GenomeError(
+            f"genome version = {version!r} is not supported; this build reads version {GENOME_VERSION}"
+        )
     try:
-        kind = GenomeKind(obj.get("kind"))
+        kind = GenomeKind(str(obj.get("kind")))
     except ValueError:
         allowed = ", ".join(k.value for k in GenomeKind)
         raise GenomeError(f"genome kind = {obj.get('kind')!r} is unknown; allowed: {allowed}") from None
@@ -48,15 +50,16 @@ def genome_from_dict(obj: object, bounds: GeneBounds | None = None) -> Genome:
         raise GenomeError("genome fields 'joints' and 'values' must be byte strings")
     k = len(COLUMNS[kind])
     if len(joints_raw) % _JOINT_DTYPE.itemsize:
-        raise GenomeError(f"genome 'joints' has {len(joints_raw)} bytes, not a multiple of {_JOINT_DTYPE.itemsize}")
+        raise GenomeError(
+            f"genome 'joints' has {len(joints_raw)} bytes, not a multiple of {_JOINT_DTYPE.itemsize}"
+        )
     n = len(joints_raw) // _JOINT_DTYPE.itemsize
     if bounds is not None and n > bounds.max_genes:
         # Checked before allocating anything for the values: a hostile length costs nothing.
         raise GenomeError(f"genome has {n} genes, more than the allowed maximum of {bounds.max_genes}")
     if len(values_raw) != n * k * _VALUE_DTYPE.itemsize:
-        raise GenomeError(
-            f"genome 'values' has {len(values_raw)} bytes; {n} {kind.value} genes need {n * k * _VALUE_DTYPE.itemsize}"
-        )
+        need = n * k * _VALUE_DTYPE.itemsize
+        raise GenomeError(f"genome 'values' has {len(values_raw)} bytes; {n} {kind.value} genes need {need}")
     joints = np.frombuffer(joints_raw, dtype=_JOINT_DTYPE).astype(np.int64)
     values = np.frombuffer(values_raw, dtype=_VALUE_DTYPE).reshape(n, k)
     genome = Genome.from_arrays(kind, joints, values)

@@ -61,9 +61,18 @@ RANGES: dict[str, dict[str, Range]] = {
         "joint_lower": (-math.pi, math.pi, True, True),
         "joint_upper": (-math.pi, math.pi, True, True),
     },
-    "trajectory": {"delay": NON_NEGATIVE, "accel": NON_NEGATIVE, "cruise": NON_NEGATIVE, "decel": NON_NEGATIVE},
+    "trajectory": {
+        "delay": NON_NEGATIVE,
+        "accel": NON_NEGATIVE,
+        "cruise": NON_NEGATIVE,
+        "decel": NON_NEGATIVE,
+    },
     "channel": {"width": POSITIVE, "check_interval": NON_NEGATIVE},
-    "sim": {"dt": (0.0, 0.1, False, True), "t_end": (0.0, 600.0, False, True), "record_every": (1, None, True, True)},
+    "sim": {
+        "dt": (0.0, 0.1, False, True),
+        "t_end": (0.0, 600.0, False, True),
+        "record_every": (1, None, True, True),
+    },
     "genome": {"max_genes": (1, 10_000_000, True, True)},
 }
 
@@ -109,7 +118,7 @@ class _Loader:
                 self.fail(section, key, f"{value!r} must be a string")
             return value
         if isinstance(hint, type) and issubclass(hint, Enum):
-            allowed = [m.value for m in hint]  # type: ignore[var-annotated]
+            allowed = [m.value for m in hint]
             if value not in allowed:
                 self.fail(section, key, f"{value!r} is not one of {', '.join(map(repr, allowed))}")
             return hint(value)
@@ -165,7 +174,9 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
     ld = _Loader(source)
     unknown = sorted(set(data) - set(SECTIONS))
     if unknown:
-        raise ConfigError(f"{source}: [{unknown[0]}]: unknown section; known sections are {', '.join(SECTIONS)}")
+        raise ConfigError(
+            f"{source}: [{unknown[0]}]: unknown section; known sections are {', '.join(SECTIONS)}"
+        )
     run = ld.build(RunSettings, data.get("run", {}), "run")
     leg = ld.build(LegSpec, data.get("leg", {}), "leg")
     for i, (lo, hi) in enumerate(zip(leg.joint_lower, leg.joint_upper, strict=True)):

@@ -33,7 +33,8 @@ FloatArray = npt.NDArray[np.float64]
 BASIS: dict[int, FloatArray] = {
     1: np.array([[1.0, 0.0], [-1.0, 1.0]]),
     2: np.array([[1.0, 1.0, 0.0], [-2.0, 2.0, 0.0], [1.0, -2.0, 1.0]]) / 2.0,
-    3: np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]) / 6.0,
+    3: np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]])
+    / 6.0,
 }
 
 
@@ -86,7 +87,9 @@ class BSplineCurve:
         segments = len(ext) - degree
         windows = np.stack([ext[s : s + degree + 1] for s in range(segments)])  # (segments, degree+1, 2)
         coef = np.einsum("pk,skd->spd", BASIS[degree], windows)  # (segments, degree+1, 2)
-        return cls(degree, ext, np.ascontiguousarray(coef[:, :, 0]), np.ascontiguousarray(coef[:, :, 1]), t_end)
+        return cls(
+            degree, ext, np.ascontiguousarray(coef[:, :, 0]), np.ascontiguousarray(coef[:, :, 1]), t_end
+        )
 
     @property
     def segment_starts(self) -> FloatArray:
@@ -129,8 +132,8 @@ class BSplineCurve:
     def __call__(self, t: npt.ArrayLike) -> FloatArray:
         t = np.asarray(t, dtype=np.float64)
         seg, u = self.parameter(t)
-        # At t_end the fixed zero holds even if a gene sits at t_end too (the curve is vertical there).
-        return np.where(t >= self.t_end, 0.0, _horner(self.coef_v[seg], u))
+        # The fixed zeros hold exactly, also when a gene shares their time (the curve is vertical there).
+        return np.where((t <= 0.0) | (t >= self.t_end), 0.0, _horner(self.coef_v[seg], u))
 
     def derivatives(self, seg: int, u: float) -> tuple[float, float, float, float, float]:
         """(value, dv/du, d2v/du2, df/dt, d2f/dt2) on segment ``seg`` at parameter ``u`` (for tests)."""
@@ -153,7 +156,9 @@ def step_times(dt: float, n_steps: int) -> FloatArray:
     return np.arange(n_steps, dtype=np.float64) * dt
 
 
-def force_table(genome: Genome, dt: float, n_steps: int, t_end: float, max_force: tuple[float, ...]) -> FloatArray:
+def force_table(
+    genome: Genome, dt: float, n_steps: int, t_end: float, max_force: tuple[float, ...]
+) -> FloatArray:
     """Torque per step and joint, shape (n_steps, n_joints), saturated at each joint's ``max_force``.
 
     Instructions act on the steps whose start time lies in ``[start, start + duration)``; overlapping

@@ -32,7 +32,10 @@ COLUMNS: dict[GenomeKind, tuple[str, ...]] = {
     GenomeKind.INSTRUCTIONS: ("start", "duration", "force"),
     GenomeKind.SPLINE: ("time", "value"),
 }
-GENE_NAME: dict[GenomeKind, str] = {GenomeKind.INSTRUCTIONS: "instruction", GenomeKind.SPLINE: "control point"}
+GENE_NAME: dict[GenomeKind, str] = {
+    GenomeKind.INSTRUCTIONS: "instruction",
+    GenomeKind.SPLINE: "control point",
+}
 
 
 class Instruction(NamedTuple):
@@ -63,7 +66,9 @@ class GeneBounds:
 
     def __post_init__(self) -> None:
         if len(self.max_force) != self.n_joints:
-            raise ValueError(f"max_force has {len(self.max_force)} entries, expected n_joints={self.n_joints}")
+            raise ValueError(
+                f"max_force has {len(self.max_force)} entries, expected n_joints={self.n_joints}"
+            )
 
     def column_range(self, kind: GenomeKind, joint: int, column: int) -> tuple[float, float]:
         name = COLUMNS[kind][column]
@@ -83,7 +88,7 @@ class GeneBounds:
 
 
 def _frozen(a: npt.ArrayLike, dtype: type) -> npt.NDArray:
-    out = np.array(a, dtype=dtype)
+    out: npt.NDArray = np.array(a, dtype=dtype)
     out.flags.writeable = False
     return out
 
@@ -126,7 +131,7 @@ class Genome:
     def __hash__(self) -> int:
         return hash((self.kind, self.joints.tobytes(), self.values.tobytes()))
 
-    def genes(self) -> Iterator[Instruction] | Iterator[ControlPoint]:
+    def genes(self) -> Iterator[Instruction | ControlPoint]:
         gene = Instruction if self.kind is GenomeKind.INSTRUCTIONS else ControlPoint
         return (gene(int(j), *map(float, row)) for j, row in zip(self.joints, self.values, strict=True))
 
@@ -137,7 +142,9 @@ class Genome:
 def instruction_genome(instructions: Iterable[Instruction | tuple[int, float, float, float]]) -> Genome:
     rows = [tuple(i) for i in instructions]
     return Genome.from_arrays(
-        GenomeKind.INSTRUCTIONS, [r[0] for r in rows], np.array([r[1:] for r in rows], dtype=float).reshape(-1, 3)
+        GenomeKind.INSTRUCTIONS,
+        [r[0] for r in rows],
+        np.array([r[1:] for r in rows], dtype=float).reshape(-1, 3),
     )
 
 
@@ -175,7 +182,9 @@ def validate(genome: Genome, bounds: GeneBounds) -> Genome:
         j = int(genome.joints[i])
         low, high = bounds.column_range(genome.kind, j, c)
         field = COLUMNS[genome.kind][c]
-        raise GenomeError(f"{what} {i}: {field} = {float(vals[i, c])!r} is outside [{low:g}, {high:g}] (joint {j})")
+        raise GenomeError(
+            f"{what} {i}: {field} = {float(vals[i, c])!r} is outside [{low:g}, {high:g}] (joint {j})"
+        )
     return genome
 
 

@@ -37,14 +37,13 @@ def world_for(task: EvalTask) -> LegWorld:
 def _ideal_for(world: LegWorld, task: EvalTask) -> tuple[FloatArray, FloatArray, list[list[float]]]:
     """Times after each step, x_s at those times, and x_s as Python rows for the loop (cached)."""
     key = (task.trajectory, task.sim.n_steps)
-    hit = world.ideal_cache.get(key)
-    if hit is None:
+    if key not in world.ideal_cache:
         if len(world.ideal_cache) > 16:
             world.ideal_cache.clear()
-        times_after = (np.arange(task.sim.n_steps) + 1) * task.sim.dt
+        times_after = np.arange(1, task.sim.n_steps + 1, dtype=np.float64) * task.sim.dt
         ideal = ideal_path(task.trajectory, world.rest_tcp, times_after)
-        hit = world.ideal_cache[key] = (times_after, ideal, ideal.tolist())
-    return hit
+        world.ideal_cache[key] = (times_after, ideal, ideal.tolist())
+    return world.ideal_cache[key]
 
 
 def evaluate(task: EvalTask, genome: Genome, *, record: bool = True, check: bool = True) -> EvalResult:

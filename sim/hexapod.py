@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-from sim._pybullet import connect_direct, disconnect, pb
 
 from farm.task import HexapodSpec, SimSettings
+from sim._pybullet import connect_direct, disconnect, pb
 from sim.leg import disable_velocity_motors, load_urdf_text
 from sim.urdf import LegGeometry, leg_links
 
@@ -62,7 +62,10 @@ class HexapodWorld:
         legs = fuzzy_legs(spec)
         standing = max(g.femur_length + g.tibia_length for g in legs) + spec.leg.radius
         self.body = load_urdf_text(self.client, hexapod_urdf(spec), basePosition=[0, 0, standing + 0.005])
-        names = [pb.getJointInfo(self.body, j, physicsClientId=self.client) for j in range(pb.getNumJoints(self.body, physicsClientId=self.client))]
+        names = [
+            pb.getJointInfo(self.body, j, physicsClientId=self.client)
+            for j in range(pb.getNumJoints(self.body, physicsClientId=self.client))
+        ]
         self.joints = [int(info[0]) for info in names if info[2] == pb.JOINT_REVOLUTE]
         self.feet = [int(info[0]) for info in names if info[1].decode().endswith("tcp_fixed")]
         disable_velocity_motors(self.client, self.body, self.joints)
@@ -88,7 +91,10 @@ class HexapodWorld:
 
     def step(self, torques: npt.ArrayLike) -> None:
         pb.setJointMotorControlArray(
-            self.body, self.joints, pb.TORQUE_CONTROL, forces=list(map(float, np.asarray(torques))),
+            self.body,
+            self.joints,
+            pb.TORQUE_CONTROL,
+            forces=list(map(float, np.asarray(torques))),
             physicsClientId=self.client,
         )
         pb.stepSimulation(physicsClientId=self.client)
@@ -97,5 +103,7 @@ class HexapodWorld:
         return np.array(pb.getBasePositionAndOrientation(self.body, physicsClientId=self.client)[0])
 
     def foot_positions(self) -> FloatArray:
-        states = pb.getLinkStates(self.body, self.feet, computeForwardKinematics=1, physicsClientId=self.client)
+        states = pb.getLinkStates(
+            self.body, self.feet, computeForwardKinematics=1, physicsClientId=self.client
+        )
         return np.array([s[4] for s in states])

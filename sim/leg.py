@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import gc
 import os
 import tempfile
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 import numpy.typing as npt
-from sim._pybullet import connect_direct, disconnect, pb
 
 from farm.task import LegSpec, SimSettings
+from sim._pybullet import connect_direct, disconnect, pb
 from sim.urdf import leg_urdf
 
 FloatArray = npt.NDArray[np.float64]
@@ -22,14 +24,16 @@ def load_urdf_text(client: int, urdf: str, **kwargs: object) -> int:
         with os.fdopen(fd, "w") as f:
             f.write(urdf)
         flags = pb.URDF_USE_INERTIA_FROM_FILE
-        return int(pb.loadURDF(path, flags=flags, physicsClientId=client, **kwargs))  # type: ignore[arg-type]
+        return int(pb.loadURDF(path, flags=flags, physicsClientId=client, **kwargs))
     finally:
         os.unlink(path)
 
 
 def disable_velocity_motors(client: int, body: int, joints: list[int]) -> None:
     # PyBullet drives every revolute joint with a velocity motor by default; torque control needs it off.
-    pb.setJointMotorControlArray(body, joints, pb.VELOCITY_CONTROL, forces=[0.0] * len(joints), physicsClientId=client)
+    pb.setJointMotorControlArray(
+        body, joints, pb.VELOCITY_CONTROL, forces=[0.0] * len(joints), physicsClientId=client
+    )
 
 
 @dataclass
@@ -64,13 +68,17 @@ class LegWorld:
         # x_s(t) per (trajectory, steps), filled by sim.evaluate: it depends on this world's rest TCP.
         self.ideal_cache: dict[tuple[object, int], tuple[FloatArray, FloatArray, list[list[float]]]] = {}
         self.rest_tcp = np.array(
-            pb.getLinkState(self.body, self.tcp_link, computeForwardKinematics=1, physicsClientId=self.client)[4]
+            pb.getLinkState(
+                self.body, self.tcp_link, computeForwardKinematics=1, physicsClientId=self.client
+            )[4]
         )
 
     def close(self) -> None:
         disconnect(self.client)
 
-    def run(self, torques: list[list[float]], ideal: list[list[float]], check_every: int, width: float) -> RunOutcome:
+    def run(
+        self, torques: list[list[float]], ideal: list[list[float]], check_every: int, width: float
+    ) -> RunOutcome:
         """Simulate ``len(torques)`` steps; stop after the first checked step whose TCP is farther than
         ``width`` from ``ideal`` (``check_every`` 0 disables the channel)."""
         pb.restoreState(self.state, physicsClientId=self.client)
@@ -84,25 +92,35 @@ class LegWorld:
         n = len(torques)
         w2 = width * width
         next_check = check_every - 1 if check_every > 0 else n
-        positions: list[tuple[float, float, float]] = []
-        orientations: list[tuple[float, float, float, float]] = []
+        states: list[tuple] = []
+        keep = states.append
         left_at = None
-        for k in range(n):
-            set_torques(body, joints, torque_mode, forces=torques[k], physicsClientId=cid)
-            step(physicsClientId=cid)
-            # computeForwardKinematics: without it the link state is the one from before this step.
-            ls = link_state(body, tcp, 0, 1, physicsClientId=cid)
-            pos = ls[4]
-            positions.append(pos)
-            orientations.append(ls[5])
-            if k == next_check:
-                next_check += check_every
-                x = ideal[k]
-                if (pos[0] - x[0]) ** 2 + (pos[1] - x[1]) ** 2 + (pos[2] - x[2]) ** 2 > w2:
-                    left_at = k
-                    break
-        steps = len(positions)
-        return RunOutcome(steps, left_at, np.array(positions), np.array(orientations))
+        # The loop keeps thousands of small tuples alive; the cyclic GC would rescan them again and
+        # again (they cannot form cycles), which cost about 0.5 us a step.
+        gc_was_enabled = gc.isenabled()
+        gc.disable()
+        try:
+            for k in range(n):
+                set_torques(body, joints, torque_mode, forces=torques[k], physicsClientId=cid)
+                step(physicsClientId=cid)
+                # computeForwardKinematics: without it the link state is the one from before this step.
+                ls = link_state(body, tcp, 0, 1, physicsClientId=cid)
+                keep(ls)
+                if k == next_check:
+                    next_check += check_every
+                    x = ideal[k]
+                    pos = ls[4]
+                    if (pos[0] - x[0]) ** 2 + (pos[1] - x[1]) ** 2 + (pos[2] - x[2]) ** 2 > w2:
+                        left_at = k
+                        break
+        finally:
+            if gc_was_enabled:
+                gc.enable()
+        steps = len(states)
+        # fromiter over a flat chain is twice as fast as np.array on a list of tuples
+        positions = np.fromiter(chain.from_iterable([s[4] for s in states]), np.float64, 3 * steps)
+        orientations = np.fromiter(chain.from_iterable([s[5] for s in states]), np.float64, 4 * steps)
+        return RunOutcome(steps, left_at, positions.reshape(steps, 3), orientations.reshape(steps, 4))
 
     def joint_angles(self, positions: FloatArray, orientations: FloatArray) -> FloatArray:
         """Joint angles recovered from the TCP pose, shape (n, 3).

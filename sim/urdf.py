@@ -48,23 +48,21 @@ def _capsule(radius: float, length: float, xyz: str, rpy: str = "0 0 0") -> str:
     return f"<visual>{origin}{geom}</visual><collision>{origin}{geom}</collision>"
 
 
-def leg_links(prefix: str, parent: str, mount_xyz: str, mount_yaw: float, g: LegGeometry, spec: LegSpec) -> str:
+def leg_links(
+    prefix: str, parent: str, mount_xyz: str, mount_yaw: float, g: LegGeometry, spec: LegSpec
+) -> str:
     """Links and joints of one leg, attached to ``parent`` at ``mount_xyz`` turned by ``mount_yaw``."""
     lo, hi, eff = spec.joint_lower, spec.joint_upper, spec.max_force
     damping = spec.joint_damping
-    half_pi = 1.5707963267948966
-    coxa = (
-        f'<link name="{prefix}coxa">{_inertial(g.coxa_mass, g.radius, g.coxa_length, f"{g.coxa_length / 2!r} 0 0", f"0 {half_pi!r} 0")}'
-        f'{_capsule(g.radius, g.coxa_length, f"{g.coxa_length / 2!r} 0 0", f"0 {half_pi!r} 0")}</link>'
-    )
-    femur = (
-        f'<link name="{prefix}femur">{_inertial(g.femur_mass, g.radius, g.femur_length, f"0 0 {-g.femur_length / 2!r}")}'
-        f'{_capsule(g.radius, g.femur_length, f"0 0 {-g.femur_length / 2!r}")}</link>'
-    )
-    tibia = (
-        f'<link name="{prefix}tibia">{_inertial(g.tibia_mass, g.radius * 0.8, g.tibia_length, f"0 0 {-g.tibia_length / 2!r}")}'
-        f'{_capsule(g.radius * 0.8, g.tibia_length, f"0 0 {-g.tibia_length / 2!r}")}</link>'
-    )
+    along_x = f"0 {1.5707963267948966!r} 0"  # capsules lie along their z axis; the coxa points along x
+
+    def link(name: str, mass: float, radius: float, length: float, centre: str, rpy: str = "0 0 0") -> str:
+        body = _inertial(mass, radius, length, centre, rpy) + _capsule(radius, length, centre, rpy)
+        return f'<link name="{prefix}{name}">{body}</link>'
+
+    coxa = link("coxa", g.coxa_mass, g.radius, g.coxa_length, f"{g.coxa_length / 2!r} 0 0", along_x)
+    femur = link("femur", g.femur_mass, g.radius, g.femur_length, f"0 0 {-g.femur_length / 2!r}")
+    tibia = link("tibia", g.tibia_mass, g.radius * 0.8, g.tibia_length, f"0 0 {-g.tibia_length / 2!r}")
     foot = (
         f'<link name="{prefix}tcp"><inertial><origin xyz="0 0 0"/><mass value="0.001"/>'
         '<inertia ixx="1e-7" iyy="1e-7" izz="1e-7" ixy="0" ixz="0" iyz="0"/></inertial></link>'

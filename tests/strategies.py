@@ -11,7 +11,9 @@ BOUNDS = GeneBounds(n_joints=3, t_end=3.0, max_force=(3.0, 2.0, 1.5), max_genes=
 
 
 @st.composite
-def genomes(draw: st.DrawFn, kind: GenomeKind | None = None, bounds: GeneBounds = BOUNDS, max_len: int = 30) -> Genome:
+def genomes(
+    draw: st.DrawFn, kind: GenomeKind | None = None, bounds: GeneBounds = BOUNDS, max_len: int = 30
+) -> Genome:
     kind = kind if kind is not None else draw(st.sampled_from(list(GenomeKind)))
     n = draw(st.integers(0, max_len))
     joints = draw(st.lists(st.integers(0, bounds.n_joints - 1), min_size=n, max_size=n))
@@ -24,4 +26,6 @@ def genomes(draw: st.DrawFn, kind: GenomeKind | None = None, bounds: GeneBounds 
                 for c in range(len(COLUMNS[kind]))
             ]
         )
-    return Genome.from_arrays(kind, np.array(joints, dtype=np.int64), np.array(rows, dtype=float).reshape(n, len(COLUMNS[kind])))
+    return Genome.from_arrays(
+        kind, np.array(joints, dtype=np.int64), np.array(rows, dtype=float).reshape(n, len(COLUMNS[kind]))
+    )

@@ -23,7 +23,12 @@ def test_corrected_basis_joins_where_the_printed_one_jumps():
     assert np.allclose(end[1:], start[:3]) and end[0] == pytest.approx(0.0)
 
     def printed(u):  # eq. (4) exactly as printed in the paper
-        return (-(u**3) / 6 + u**2 / 2 - u / 2 + 1 / 6, u**3 / 2 - u**2 + 2 / 3, -(u**3) / 6 + u**2 / 2 + u / 2 + 1 / 6, -(u**3) / 6)
+        return (
+            -(u**3) / 6 + u**2 / 2 - u / 2 + 1 / 6,
+            u**3 / 2 - u**2 + 2 / 3,
+            -(u**3) / 6 + u**2 / 2 + u / 2 + 1 / 6,
+            -(u**3) / 6,
+        )
 
     assert np.allclose(printed(1.0), (0, 1 / 6, 1, -1 / 6))
     assert not np.allclose(printed(1.0)[1:], printed(0.0)[:3])
@@ -43,9 +48,7 @@ def test_values_match_the_basis_computed_by_hand():
     assert c([by_hand[0]])[0] == pytest.approx(by_hand[1], abs=1e-12)
 
 
-control_sets = st.lists(
-    st.tuples(st.floats(0.0, 3.0), st.floats(-3.0, 3.0)), min_size=0, max_size=12
-)
+control_sets = st.lists(st.tuples(st.floats(0.0, 3.0), st.floats(-3.0, 3.0)), min_size=0, max_size=12)
 
 
 @given(control_sets)
@@ -59,7 +62,14 @@ def test_boundaries_are_zero_and_time_is_inverted(points):
     assert np.allclose(x, ts, atol=1e-9)
 
 
-@given(st.lists(st.tuples(st.floats(0.05, 2.95), st.floats(-3.0, 3.0)), min_size=2, max_size=10, unique_by=lambda p: round(p[0], 2)))
+@given(
+    st.lists(
+        st.tuples(st.floats(0.05, 2.95), st.floats(-3.0, 3.0)),
+        min_size=2,
+        max_size=10,
+        unique_by=lambda p: round(p[0], 2),
+    )
+)
 def test_curve_and_two_derivatives_are_continuous_at_segment_joins(points):
     c = BSplineCurve.through([p[0] for p in points], [p[1] for p in points], T_END)
     assert c.degree == 3
@@ -111,7 +121,9 @@ def test_instruction_sum_saturates_at_max_force():
 
 def test_instruction_table_does_not_depend_on_order():
     rng = np.random.default_rng(3)
-    genes = [(int(rng.integers(3)), rng.uniform(0, 3), rng.uniform(0, 1), rng.uniform(-1, 1)) for _ in range(50)]
+    genes = [
+        (int(rng.integers(3)), rng.uniform(0, 3), rng.uniform(0, 1), rng.uniform(-1, 1)) for _ in range(50)
+    ]
     a = force_table(instruction_genome(genes), DT, N, T_END, MAX)
     b = force_table(instruction_genome(genes[::-1]), DT, N, T_END, MAX)
     assert a.tobytes() == b.tobytes()

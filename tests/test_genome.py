@@ -39,7 +39,9 @@ def test_valid_genomes_pass_unchanged():
     ],
 )
 def test_invalid_instruction_genomes_name_field_and_range(genes, message):
-    with pytest.raises(GenomeError, match="^" + message.replace("[", r"\[").replace("(", r"\(").replace(")", r"\)")):
+    with pytest.raises(
+        GenomeError, match="^" + message.replace("[", r"\[").replace("(", r"\(").replace(")", r"\)")
+    ):
         validate(instruction_genome(genes), BOUNDS)
 
 

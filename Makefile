@@ -1,0 +1,36 @@
+# legfarm: `make demo` and `make test` set everything up from nothing (a .venv in this folder).
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: help demo test soak lint bench clean
+
+help:  ## list the targets
+	@grep -E '^[a-z]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+demo: $(STAMP)  ## a short real run on this machine
+	$(BIN)/farm evaluate --config configs/leg.toml --genomes 8
+
+test: $(STAMP)  ## the test suite (soak tests excluded)
+	$(BIN)/python -m pytest -q
+
+soak: $(STAMP)  ## the long soak tests only
+	$(BIN)/python -m pytest -q -m soak
+
+lint: $(STAMP)  ## ruff and mypy
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy
+
+bench: $(STAMP)  ## the benchmarks (prints tables; see docs/benchmarks.md)
+	$(BIN)/python benchmarks/sim.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,163 @@
+"""Simulation speed on one core, and how premature termination reorders genomes.
+
+    python benchmarks/sim.py [--repeats 5] [--genomes 300]
+
+Table 1: microseconds per integration step for a 3 s leg run at 240 Hz, side by side in this run:
+bare ``stepSimulation``; the minimal torque loop (set three torques, step, read the TCP); a complete
+``evaluate`` (fitness and trajectory included) of an instruction and of a B-spline genome; and
+evaluations per second with the fitness channel on, for random genomes. Ratios are to the minimal loop.
+
+Table 2: Spearman rank correlation between complete and terminated fitness, for random genomes and for
+good ones (the inverse-dynamics reference controller with noise), under both exit penalties.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+# This file is named like the ``sim`` package; keep its folder off the import path.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
+
+import numpy as np  # noqa: E402
+
+from farm.forces import force_table  # noqa: E402
+from farm.genome import GenomeKind, instruction_genome, random_genome  # noqa: E402
+from farm.task import ChannelSpec, EvalTask, ExitPenalty  # noqa: E402
+from sim import evaluate, world_for  # noqa: E402
+from sim._pybullet import pb  # noqa: E402
+from sim.reference import inverse_dynamics_genome  # noqa: E402
+
+
+def best_of(fn, repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def speed_table(task: EvalTask, repeats: int) -> None:
+    world = world_for(task)
+    n = task.sim.n_steps
+    cid, body, joints, tcp = world.client, world.body, world.joints, world.tcp_link
+    rng = np.random.default_rng(0)
+    instr = random_genome(GenomeKind.INSTRUCTIONS, task.bounds, 30, rng)
+    spline = random_genome(GenomeKind.SPLINE, task.bounds, 30, rng)
+    # The floors drive the leg with the instruction genome's own torques: the physics (joint limits
+    # reached or not) then costs the same in every row, and the ratios measure only our overhead.
+    rows = force_table(instr, task.sim.dt, n, task.sim.t_end, task.leg.max_force).tolist()
+    complete = dataclasses.replace(task, channel=ChannelSpec(enabled=False))
+
+    def bare() -> None:
+        pb.restoreState(world.state, physicsClientId=cid)
+        for _ in range(n):
+            pb.stepSimulation(physicsClientId=cid)
+
+    def minimal() -> None:
+        pb.restoreState(world.state, physicsClientId=cid)
+        for k in range(n):
+            pb.setJointMotorControlArray(body, joints, pb.TORQUE_CONTROL, forces=rows[k], physicsClientId=cid)
+            pb.stepSimulation(physicsClientId=cid)
+            pb.getLinkState(body, tcp, 0, 1, physicsClientId=cid)
+
+    randoms = [random_genome(GenomeKind.INSTRUCTIONS, task.bounds, 30, rng) for _ in range(200)]
+    cases = {
+        "bare stepSimulation": bare,
+        "minimal torque loop": minimal,
+        "evaluate, instructions, complete": lambda: evaluate(complete, instr),
+        "evaluate, B-spline, complete (*)": lambda: evaluate(complete, spline),
+    }
+    # Interleave the cases in every round so that machine noise hits them alike.
+    times = {name: float("inf") for name in cases}
+    for _ in range(repeats):
+        for name, fn in cases.items():
+            times[name] = min(times[name], best_of(fn, 3))
+    base = times["minimal torque loop"]
+    print(f"\nTable 1: one core, {n} steps of {task.sim.dt * 1e3:.3f} ms, best of {repeats}x3")
+    print(f"| {'case':<34} | {'us/step':>8} | {'x minimal':>9} | {'evals/s':>8} |")
+    print(f"|{'-' * 36}|{'-' * 10}|{'-' * 11}|{'-' * 10}|")
+    for name, t in times.items():
+        print(f"| {name:<34} | {t / n * 1e6:>8.2f} | {t / base:>9.3f} | {1 / t:>8.1f} |")
+    print("(*) its own torques, so its physics differs from the floors' as well as its overhead")
+    t0 = time.perf_counter()
+    steps = sum(evaluate(task, g, record=True).steps for g in randoms)
+    elapsed = time.perf_counter() - t0
+    print(
+        f"| {'evaluate, channel on, 200 random':<34} | {elapsed / steps * 1e6:>8.2f} | {'':>9} | "
+        f"{len(randoms) / elapsed:>8.1f} |  (mean {steps / len(randoms):.0f} steps, "
+        f"{n * len(randoms) / steps:.1f}x fewer than complete)"
+    )
+
+
+def ranks(x: np.ndarray) -> np.ndarray:
+    order = np.argsort(x, kind="stable")
+    r = np.empty(len(x))
+    r[order] = np.arange(len(x))
+    # average the ranks of ties (many terminated genomes share a score)
+    _, inverse = np.unique(x, return_inverse=True)
+    sums = np.bincount(inverse, weights=r)
+    counts = np.bincount(inverse)
+    return (sums / counts)[inverse]
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.corrcoef(ranks(a), ranks(b))[0, 1])
+
+
+def correlation_table(task: EvalTask, count: int) -> None:
+    rng = np.random.default_rng(1)
+    complete_task = dataclasses.replace(task, channel=ChannelSpec(enabled=False))
+    reference = inverse_dynamics_genome(task)
+    families = {
+        "random": [
+            random_genome(GenomeKind.INSTRUCTIONS, task.bounds, int(rng.integers(5, 60)), rng)
+            for _ in range(count)
+        ],
+        "good": [],
+    }
+    for _ in range(count):
+        noise = rng.normal(0.0, rng.uniform(0.01, 0.6), size=len(reference))
+        v = reference.values.copy()
+        lim = np.asarray(task.leg.max_force)[reference.joints]
+        v[:, 2] = np.clip(v[:, 2] + noise, -lim, lim)
+        families["good"].append(instruction_genome(zip(reference.joints, *v.T, strict=True)))
+    print(
+        f"\nTable 2: rank correlation complete vs terminated fitness, channel {task.channel.width} m, "
+        f"checked every {task.channel_check_steps} step(s)"
+    )
+    print(f"| {'genomes':<8} | {'n':>4} | {'terminated':>10} | {'rho hold':>8} | {'rho channel':>11} |")
+    print(f"|{'-' * 10}|{'-' * 6}|{'-' * 12}|{'-' * 10}|{'-' * 13}|")
+    for name, genomes in families.items():
+        full = np.array([evaluate(complete_task, g, record=False).fitness for g in genomes])
+        rho = {}
+        term = 0
+        for penalty in ExitPenalty:
+            t = dataclasses.replace(task, channel=dataclasses.replace(task.channel, penalty=penalty))
+            results = [evaluate(t, g, record=False) for g in genomes]
+            term = sum(r.terminated for r in results)
+            rho[penalty] = spearman(full, np.array([r.fitness for r in results]))
+        hold, chan = rho[ExitPenalty.HOLD], rho[ExitPenalty.CHANNEL]
+        share = term / len(genomes)
+        print(f"| {name:<8} | {len(genomes):>4} | {share:>10.0%} | {hold:>8.3f} | {chan:>11.3f} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--genomes", type=int, default=300, help="genomes per family in table 2")
+    ap.add_argument("--width", type=float, default=None, help="channel width for table 2 (default: config)")
+    args = ap.parse_args()
+    task = EvalTask()
+    speed_table(task, args.repeats)
+    if args.width is not None:
+        task = dataclasses.replace(task, channel=dataclasses.replace(task.channel, width=args.width))
+    correlation_table(task, args.genomes)
+
+
+if __name__ == "__main__":
+    main()
