@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)  ## a short real run on this machine
-	$(BIN)/farm evaluate --config configs/leg.toml --genomes 8
+	$(BIN)/farm coordinator --config configs/demo.toml --inprocess
 
 test: $(STAMP)  ## the test suite (soak tests excluded)
 	$(BIN)/python -m pytest -q
@@ -31,6 +31,7 @@ lint: $(STAMP)  ## ruff and mypy
 
 bench: $(STAMP)  ## the benchmarks (prints tables; see docs/benchmarks.md)
 	$(BIN)/python benchmarks/sim.py
+	$(BIN)/python benchmarks/engine.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -51,5 +51,26 @@ def evaluate(
     run(cfg, genomes, length, echo=typer.echo)
 
 
+@app.command()
+def coordinator(
+    config: Annotated[Path, typer.Option("--config", "-c", help="run configuration (TOML)")],
+    seed: SeedOption = None,
+    inprocess: Annotated[
+        bool, typer.Option("--inprocess", help="evaluate in this process, sequentially")
+    ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="only the summary")] = False,
+) -> None:
+    """Run an evolution. For now only --inprocess: the Zenoh farm is the next issue."""
+    cfg = _config(config)
+    if seed is not None:
+        cfg = cfg.with_seed(seed)
+    if not inprocess:
+        typer.echo("error: distributed evaluation over Zenoh is not built yet; use --inprocess", err=True)
+        raise typer.Exit(2)
+    from farm.run_inprocess import run
+
+    run(cfg, echo=typer.echo, quiet=quiet)
+
+
 def main() -> None:  # pragma: no cover - console entry point
     app()

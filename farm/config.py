@@ -32,9 +32,45 @@ class RunSettings:
 
 
 @dataclass(frozen=True)
+class EngineConfig:
+    """The GP run of Table 1 and section 4 (see docs/algorithm.md for the exact semantics)."""
+
+    population: int = 600
+    queue_fraction: float = 0.8  # result queue capacity, as a fraction of the population (section 4)
+    tournament_size: int = 4
+    init_length_min: int = 5  # genes of a random initial genome, uniform in [min, max]
+    init_length_max: int = 40
+    p_micro_mutation: float = 0.45
+    p_macro_mutation: float = 0.45
+    p_micro_crossover: float = 0.3
+    p_macro_crossover: float = 0.3
+    p_homologous_crossover: float = 0.3
+    mutation_sigma: float = 1.0
+    adaptive_rates: bool = False
+    rate_min: float = 0.05
+    rate_max: float = 0.95
+    rate_memory: float = 0.02  # weight of one offspring's outcome in an operator's success average
+    adaptive_channel: bool = False
+    target_terminated: float = 0.5  # wanted fraction of prematurely terminated evaluations
+    channel_min: float = 0.01
+    channel_max: float = 1.0
+    channel_step: float = 0.05  # relative change of the width per adaptation
+    channel_window: int = 50  # evaluations between adaptations
+    max_tournaments: int = 10_000
+    max_evaluations: int = 0  # 0: no limit
+    max_wall_time: float = 0.0  # seconds; 0: no limit
+    target_fitness: float = -1.0  # stop once the honest best is at or below; negative: no target
+
+    @property
+    def queue_capacity(self) -> int:
+        return max(self.tournament_size, round(self.queue_fraction * self.population))
+
+
+@dataclass(frozen=True)
 class FarmConfig:
     run: RunSettings = field(default_factory=RunSettings)
     task: EvalTask = field(default_factory=EvalTask)
+    engine: EngineConfig = field(default_factory=EngineConfig)
     source: str = "<defaults>"
 
     def with_seed(self, seed: int) -> FarmConfig:
@@ -74,6 +110,30 @@ RANGES: dict[str, dict[str, Range]] = {
         "record_every": (1, None, True, True),
     },
     "genome": {"max_genes": (1, 10_000_000, True, True)},
+    "engine": {
+        "population": (4, 10_000_000, True, True),
+        "queue_fraction": (0.0, 1.0, False, True),
+        "tournament_size": (3, 1000, True, True),
+        "init_length_min": (0, None, True, True),
+        "init_length_max": (0, None, True, True),
+        "p_micro_mutation": (0.0, 1.0, True, True),
+        "p_macro_mutation": (0.0, 1.0, True, True),
+        "p_micro_crossover": (0.0, 1.0, True, True),
+        "p_macro_crossover": (0.0, 1.0, True, True),
+        "p_homologous_crossover": (0.0, 1.0, True, True),
+        "mutation_sigma": NON_NEGATIVE,
+        "rate_min": (0.0, 1.0, True, True),
+        "rate_max": (0.0, 1.0, True, True),
+        "rate_memory": (0.0, 1.0, False, True),
+        "target_terminated": (0.0, 1.0, True, True),
+        "channel_min": POSITIVE,
+        "channel_max": POSITIVE,
+        "channel_step": (0.0, 1.0, False, False),
+        "channel_window": (1, None, True, True),
+        "max_tournaments": (1, None, True, True),
+        "max_evaluations": (0, None, True, True),
+        "max_wall_time": NON_NEGATIVE,
+    },
 }
 
 
@@ -167,7 +227,7 @@ def load_config(path: str | Path) -> FarmConfig:
     return config_from_dict(data, str(path))
 
 
-SECTIONS = ("run", "leg", "trajectory", "channel", "sim", "genome")
+SECTIONS = ("run", "leg", "trajectory", "channel", "sim", "genome", "engine")
 
 
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig:
@@ -195,4 +255,21 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
         ld.fail("genome", unknown_genome[0], "unknown key; known keys are max_genes")
     max_genes = ld.coerce("genome", "max_genes", genome.get("max_genes", EvalTask().max_genes), int)
     task = EvalTask(leg=leg, trajectory=trajectory, channel=channel, sim=sim, max_genes=max_genes)
-    return FarmConfig(run=run, task=task, source=source)
+    engine = ld.build(EngineConfig, data.get("engine", {}), "engine")
+    if engine.init_length_min > engine.init_length_max:
+        ld.fail(
+            "engine",
+            "init_length_min",
+            f"{engine.init_length_min} exceeds init_length_max {engine.init_length_max}",
+        )
+    if engine.init_length_max > max_genes:
+        ld.fail(
+            "engine", "init_length_max", f"{engine.init_length_max} exceeds [genome] max_genes {max_genes}"
+        )
+    if engine.rate_min > engine.rate_max:
+        ld.fail("engine", "rate_min", f"{engine.rate_min} exceeds rate_max {engine.rate_max}")
+    if not engine.channel_min <= channel.width <= engine.channel_max:
+        ld.fail("channel", "width", f"{channel.width} must lie in [engine] channel_min..channel_max")
+    if engine.queue_capacity > engine.population:
+        ld.fail("engine", "queue_fraction", "the result queue cannot hold more than the population")
+    return FarmConfig(run=run, task=task, engine=engine, source=source)
