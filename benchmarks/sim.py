@@ -113,6 +113,9 @@ def correlation_table(task: EvalTask, count: int) -> None:
     rng = np.random.default_rng(1)
     complete_task = dataclasses.replace(task, channel=ChannelSpec(enabled=False))
     reference = inverse_dynamics_genome(task)
+    idle = evaluate(complete_task, instruction_genome([]), record=False).fitness
+    good = evaluate(complete_task, reference, record=False).fitness
+    print(f"\nReference controller: complete fitness {good:.3f}; a leg that does nothing: {idle:.3f}")
     families = {
         "random": [
             random_genome(GenomeKind.INSTRUCTIONS, task.bounds, int(rng.integers(5, 60)), rng)

@@ -123,13 +123,7 @@ class Engine:
         self.ranges = Ranges.of(kind, bounds)
         self.rng = np.random.default_rng(seed)
         self.channel_width = channel_width
-        self.rates = {
-            "micro_mutation": cfg.p_micro_mutation,
-            "macro_mutation": cfg.p_macro_mutation,
-            "micro_crossover": cfg.p_micro_crossover,
-            "macro_crossover": cfg.p_macro_crossover,
-            "homologous_crossover": cfg.p_homologous_crossover,
-        }
+        self.rates: dict[str, float] = {name: getattr(cfg, f"p_{name}") for name in OPERATORS}
         self._base_rates = dict(self.rates)
         self._success = dict.fromkeys(OPERATORS, 0.2)
         self.stats = Stats()
@@ -260,6 +254,11 @@ class Engine:
         else:
             self._pending.append(req)
 
+    def _fitness(self, ident: int) -> float:
+        fitness = self.individuals[ident].fitness
+        assert fitness is not None, "only evaluated individuals are in the queue"
+        return fitness
+
     def _queue_add(self, ident: int) -> None:
         self._queue_pos[ident] = len(self.queue)
         self.queue.append(ident)
@@ -276,15 +275,14 @@ class Engine:
             self.queue[i] for i in self._distinct_picks(len(self.queue), self.cfg.tournament_size)
         ]
         # Ties broken by individual id, so the order never depends on dict or queue layout.
-        ranked = sorted(participants, key=lambda i: (self.individuals[i].fitness, i))
+        ranked = sorted(participants, key=lambda i: (self._fitness(i), i))
         mother, father = self.individuals[ranked[0]], self.individuals[ranked[1]]
         worst = (ranked[-1], ranked[-2])
         for ident in worst:
             self._queue_remove(ident)
             del self.individuals[ident]
         (a, b), (ops_a, ops_b) = self._vary(mother.genome, father.genome)
-        assert mother.fitness is not None and father.fitness is not None
-        pf = min(mother.fitness, father.fitness)
+        pf = min(self._fitness(mother.ident), self._fitness(father.ident))
         parents = (mother.ident, father.ident)
         ca = self._spawn(a, parents, ops_a, pf)
         cb = self._spawn(b, parents, ops_b, pf)
@@ -343,7 +341,7 @@ class Engine:
         was_leader = ind.fitness == self._leader
         ind.fitness, ind.terminated = fitness, False
         if was_leader:
-            self._leader = min(self.individuals[i].fitness or 0.0 for i in self.queue)
+            self._leader = min(self._fitness(i) for i in self.queue)
 
     def _learn_operators(self, ind: Individual) -> None:
         if not self.cfg.adaptive_rates or not ind.operators:

@@ -24,7 +24,6 @@ class RunSummary:
     evaluations: int
     tournaments: int
     best_fitness: float
-    initial_best: float  # best complete-or-estimated fitness among the initial population
     terminated_fraction: float
     wall_time: float
     engine: Engine
@@ -46,22 +45,18 @@ def run_inprocess(
     if listener is not None:
         engine.subscribe(listener)
     t0 = time.perf_counter()
-    initial = []
     while not engine.done(time.perf_counter() - t0):
         batch = engine.ask(16)
         if not batch:
             break  # nothing left to evaluate: every individual was lost
         for req in batch:
             result = evaluate(task_for(cfg.task, req), req)
-            if req.individual < cfg.engine.population and not req.complete:
-                initial.append(result.fitness)
             engine.tell(req.eval_id, result.fitness, result.terminated)
     st = engine.stats
     return RunSummary(
         evaluations=st.evaluations,
         tournaments=st.tournaments,
         best_fitness=st.best_fitness,
-        initial_best=min(initial) if initial else float("inf"),
         terminated_fraction=st.terminated / max(1, st.evaluations - st.reevaluations),
         wall_time=time.perf_counter() - t0,
         engine=engine,

@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-import types
 import typing
 from dataclasses import dataclass, field
 from enum import Enum
@@ -191,8 +190,6 @@ class _Loader:
             if len(value) != len(args):
                 self.fail(section, key, f"{value!r} must have {len(args)} entries")
             return tuple(self.coerce(section, key, v, a) for v, a in zip(value, args, strict=True))
-        if origin in (types.UnionType, typing.Union):
-            return value
         raise TypeError(f"config field type {hint!r} not handled")  # a programming error, not bad input
 
     def check_range(self, section: str, key: str, value: float) -> float:

@@ -34,7 +34,7 @@ def world_for(task: EvalTask) -> LegWorld:
     return world
 
 
-def _ideal_for(world: LegWorld, task: EvalTask) -> tuple[FloatArray, FloatArray, list[list[float]]]:
+def ideal_for(world: LegWorld, task: EvalTask) -> tuple[FloatArray, FloatArray, list[list[float]]]:
     """Times after each step, x_s at those times, and x_s as Python rows for the loop (cached)."""
     key = (task.trajectory, task.sim.n_steps)
     if key not in world.ideal_cache:
@@ -59,7 +59,7 @@ def evaluate(task: EvalTask, genome: Genome, *, record: bool = True, check: bool
     n = sim.n_steps
     world = world_for(task)
     torques = force_table(genome, sim.dt, n, sim.t_end, task.leg.max_force)
-    times_after, ideal, ideal_rows = _ideal_for(world, task)
+    times_after, ideal, ideal_rows = ideal_for(world, task)
     channel_on = check and task.channel.enabled
     out = world.run(
         torques.tolist(), ideal_rows, task.channel_check_steps if channel_on else 0, task.channel.width

@@ -62,12 +62,12 @@ class HexapodWorld:
         legs = fuzzy_legs(spec)
         standing = max(g.femur_length + g.tibia_length for g in legs) + spec.leg.radius
         self.body = load_urdf_text(self.client, hexapod_urdf(spec), basePosition=[0, 0, standing + 0.005])
-        names = [
+        infos = [
             pb.getJointInfo(self.body, j, physicsClientId=self.client)
             for j in range(pb.getNumJoints(self.body, physicsClientId=self.client))
         ]
-        self.joints = [int(info[0]) for info in names if info[2] == pb.JOINT_REVOLUTE]
-        self.feet = [int(info[0]) for info in names if info[1].decode().endswith("tcp_fixed")]
+        self.joints = [int(info[0]) for info in infos if info[2] == pb.JOINT_REVOLUTE]
+        self.feet = [int(info[0]) for info in infos if info[1].decode().endswith("tcp_fixed")]
         disable_velocity_motors(self.client, self.body, self.joints)
         self.state = pb.saveState(physicsClientId=self.client)
 

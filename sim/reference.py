@@ -11,7 +11,7 @@ import numpy as np
 from farm.genome import Genome, instruction_genome
 from farm.task import EvalTask
 from sim._pybullet import pb
-from sim.evaluate import _ideal_for, world_for
+from sim.evaluate import ideal_for, world_for
 
 
 def inverse_dynamics_genome(task: EvalTask, interval: float = 0.05) -> Genome:
@@ -20,7 +20,7 @@ def inverse_dynamics_genome(task: EvalTask, interval: float = 0.05) -> Genome:
     world = world_for(task)
     cid, body = world.client, world.body
     dt = task.sim.dt
-    _, ideal, _ = _ideal_for(world, task)
+    _, ideal, _ = ideal_for(world, task)
     pb.restoreState(world.state, physicsClientId=cid)
     q = []
     lower, upper = list(task.leg.joint_lower), list(task.leg.joint_upper)

@@ -44,37 +44,28 @@ def test_tournaments_start_only_when_the_queue_is_full():
 
 def test_selection_replaces_the_two_worst_of_each_tournament_and_keeps_invariants():
     eng = make()
-    events = []
-    eng.subscribe(events.append)
+    tournaments = []
+    eng.subscribe(lambda e: tournaments.append(e) if isinstance(e, TournamentDone) else None)
+    told = {}  # individual -> fitness it was told with (fake results are never terminated)
     rng = np.random.default_rng(0)
     inflight = []
     while not eng.done():
         inflight += eng.ask(5)
         rng.shuffle(inflight)  # results in any order
         r = inflight.pop()
-        before = {i: eng.individuals[i].fitness for i in eng.queue}
-        eng.tell(r.eval_id, fake_fitness(r.genome))
+        told[r.individual] = fake_fitness(r.genome)
+        eng.tell(r.eval_id, told[r.individual])
         assert len(eng.queue) <= SMALL.queue_capacity
         assert len(eng.individuals) == SMALL.population  # constant
-        assert len(set(eng.queue)) == len(eng.queue)
-        queued, flying = (
-            set(eng.queue),
-            {q.individual for q in eng.outstanding() + list(eng._pending) if not q.complete},
-        )
-        assert not queued & flying  # no individual in two places
+        queued = set(eng.queue)
+        flying = {q.individual for q in [*eng.outstanding(), *eng._pending]}
+        assert len(queued) == len(eng.queue) and not queued & flying  # no individual in two places
         assert queued | flying == set(eng.individuals)
-        for ev in (e for e in events if isinstance(e, TournamentDone)):
-            fit = {
-                **before,
-                r.individual: eng.individuals.get(r.individual) and eng.individuals[r.individual].fitness,
-            }
-            ranked = sorted(
-                ev.participants, key=lambda i: (fit.get(i) if fit.get(i) is not None else np.inf, i)
-            )
-            assert set(ev.replaced) == set(ranked[-2:]) and set(ev.parents) == set(ranked[:2])
-            assert not set(ev.replaced) & set(eng.individuals)
-        events.clear()
-    assert eng.stats.tournaments == SMALL.max_tournaments
+    assert eng.stats.tournaments == SMALL.max_tournaments == len(tournaments)
+    for ev in tournaments:
+        ranked = sorted(ev.participants, key=lambda i: (told[i], i))
+        assert set(ev.parents) == set(ranked[:2]) and set(ev.replaced) == set(ranked[2:])
+        assert not set(ev.replaced) & set(eng.individuals)
 
 
 def test_duplicate_and_unknown_results_are_refused_and_counted():
