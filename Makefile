@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)  ## a short real run on this machine
-	$(BIN)/farm coordinator --config configs/demo.toml --inprocess
+	$(BIN)/farm coordinator --config configs/demo.toml --local-workers 2
 
 test: $(STAMP)  ## the test suite (soak tests excluded)
 	$(BIN)/python -m pytest -q

@@ -230,6 +230,10 @@ class Engine:
     def outstanding(self) -> list[EvalRequest]:
         return list(self._outstanding.values())
 
+    def request(self, eval_id: int) -> EvalRequest | None:
+        """The asked request ``eval_id`` while it waits for its result, else None."""
+        return self._outstanding.get(eval_id)
+
     # -- internals -----------------------------------------------------------------------------------
     def _spawn(
         self,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -10,13 +9,6 @@ from dataclasses import dataclass
 from coordinator.engine import Engine, EvalRequest, Event
 from farm.config import FarmConfig
 from farm.task import EvalResult, EvalTask
-
-
-def task_for(base: EvalTask, req: EvalRequest) -> EvalTask:
-    """The task of one request: the base task with the channel width in force for it."""
-    if req.channel_width == base.channel.width:
-        return base
-    return dataclasses.replace(base, channel=dataclasses.replace(base.channel, width=req.channel_width))
 
 
 @dataclass(frozen=True)
@@ -50,7 +42,7 @@ def run_inprocess(
         if not batch:
             break  # nothing left to evaluate: every individual was lost
         for req in batch:
-            result = evaluate(task_for(cfg.task, req), req)
+            result = evaluate(cfg.task.with_channel_width(req.channel_width), req)
             engine.tell(req.eval_id, result.fitness, result.terminated)
     st = engine.stats
     return RunSummary(

@@ -66,10 +66,23 @@ class EngineConfig:
 
 
 @dataclass(frozen=True)
+class FarmSettings:
+    """How the coordinator runs the farm over Zenoh (docs/protocol.md)."""
+
+    prefix: str = "farm"
+    long_poll: float = 1.0  # s an idle worker's request may be held until work appears
+    min_deadline: float = 2.0  # s; an evaluation not back within its deadline goes to another worker
+    deadline_factor: float = 20.0  # deadline = max(min_deadline, factor x mean evaluation time)
+    max_attempts: int = 5  # dispatches of one evaluation before it is given up as lost
+    worker_lease_ms: int = 3000  # lease local workers announce: a silent one is dropped after this
+
+
+@dataclass(frozen=True)
 class FarmConfig:
     run: RunSettings = field(default_factory=RunSettings)
     task: EvalTask = field(default_factory=EvalTask)
     engine: EngineConfig = field(default_factory=EngineConfig)
+    farm: FarmSettings = field(default_factory=FarmSettings)
     source: str = "<defaults>"
 
     def with_seed(self, seed: int) -> FarmConfig:
@@ -132,6 +145,13 @@ RANGES: dict[str, dict[str, Range]] = {
         "max_tournaments": (1, None, True, True),
         "max_evaluations": (0, None, True, True),
         "max_wall_time": NON_NEGATIVE,
+    },
+    "farm": {
+        "long_poll": (0.0, 60.0, False, True),
+        "min_deadline": (0.0, None, False, True),
+        "deadline_factor": (1.0, None, True, True),
+        "max_attempts": (1, 1000, True, True),
+        "worker_lease_ms": (500, 600_000, True, True),
     },
 }
 
@@ -224,7 +244,7 @@ def load_config(path: str | Path) -> FarmConfig:
     return config_from_dict(data, str(path))
 
 
-SECTIONS = ("run", "leg", "trajectory", "channel", "sim", "genome", "engine")
+SECTIONS = ("run", "leg", "trajectory", "channel", "sim", "genome", "engine", "farm")
 
 
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig:
@@ -269,4 +289,7 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
         ld.fail("channel", "width", f"{channel.width} must lie in [engine] channel_min..channel_max")
     if engine.queue_capacity > engine.population:
         ld.fail("engine", "queue_fraction", "the result queue cannot hold more than the population")
-    return FarmConfig(run=run, task=task, engine=engine, source=source)
+    farm = ld.build(FarmSettings, data.get("farm", {}), "farm")
+    if not farm.prefix or any(c in farm.prefix for c in "*$?#") or farm.prefix.strip("/") != farm.prefix:
+        ld.fail("farm", "prefix", f"{farm.prefix!r} must be a Zenoh key without wildcards or edge slashes")
+    return FarmConfig(run=run, task=task, engine=engine, farm=farm, source=source)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
 from typing import Any
 
@@ -114,6 +114,12 @@ class EvalTask:
         if self.channel.check_interval <= 0:
             return 1
         return max(1, round(self.channel.check_interval / self.sim.dt))
+
+    def with_channel_width(self, width: float) -> EvalTask:
+        """This task with another channel width (the engine's adaptive channel travels per request)."""
+        if width == self.channel.width:
+            return self
+        return replace(self, channel=replace(self.channel, width=width))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -1,0 +1,336 @@
+"""The coordinator side of the farm: the engine driven by workers over Zenoh (seed paper, section 4).
+
+Zenoh callbacks only enqueue; one thread (the caller of :meth:`Coordinator.run`) owns the engine and
+does everything else: it answers work queries, keeps idle workers' queries waiting (long poll) until
+work appears, re-dispatches the evaluations of workers that left or missed their deadline, and keeps
+the first result of every evaluation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import statistics
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import zenoh
+
+from coordinator.engine import Engine, EvalRequest, Told
+from farm.bus import Keys
+from farm.config import FarmConfig
+from farm.ratelimit import RateLimitedLog
+from farm.wire import (
+    WireError,
+    WireResult,
+    WireTask,
+    WorkReply,
+    decode_work_request,
+    encode_error,
+    encode_task_reply,
+    encode_work_reply,
+)
+
+log = logging.getLogger("farm.coordinator")
+
+
+@dataclass
+class Dispatch:
+    eval_id: int
+    attempt: int
+    worker: str
+    sent: float
+    expired: bool = False  # already put back for re-dispatch
+
+
+@dataclass
+class HeldQuery:
+    query: zenoh.Query
+    worker: str
+    want: int
+    until: float
+
+
+@dataclass
+class FarmStats:
+    started: float = 0.0
+    dispatched: int = 0
+    redispatched: int = 0
+    duplicates: int = 0
+    unknown_results: int = 0
+    rejected: int = 0  # tasks a worker refused (their genome failed its validation)
+    bad_messages: int = 0
+    lost_workers: int = 0
+    deadline_misses: int = 0
+    workers_seen: set[str] = field(default_factory=set)
+    workers_alive: set[str] = field(default_factory=set)
+    per_worker: Counter[str] = field(default_factory=Counter)
+    eval_wall: float = 0.0  # running mean of the workers' evaluation time, seconds
+
+
+@dataclass(frozen=True)
+class FarmSummary:
+    run: str
+    evaluations: int
+    tournaments: int
+    best_fitness: float
+    wall_time: float
+    stats: FarmStats
+    engine: Engine
+
+
+class Coordinator:
+    def __init__(
+        self,
+        cfg: FarmConfig,
+        session: zenoh.Session,
+        run_id: str,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.cfg = cfg
+        self.session = session
+        self.run_id = run_id
+        self.keys = Keys(cfg.farm.prefix)
+        self.clock = clock
+        self.engine = Engine(
+            cfg.engine, cfg.run.genome, cfg.task.bounds, cfg.task.channel.width, cfg.run.seed
+        )
+        self.task_dict = cfg.task.to_dict()
+        self.task_hash = cfg.task.content_hash()
+        self.stats = FarmStats()
+        self.bad = RateLimitedLog(log)
+        self._events: queue.SimpleQueue[tuple[str, object]] = queue.SimpleQueue()
+        self._inflight: dict[int, Dispatch] = {}
+        self._attempts: Counter[int] = Counter()
+        self._redispatch: deque[int] = deque()
+        self._held: deque[HeldQuery] = deque()
+        self._declared: list[object] = []
+        self._listeners: list[Callable[[str, object], None]] = []
+
+    def subscribe(self, listener: Callable[[str, object], None]) -> None:
+        """``listener(kind, payload)`` for farm events: dispatched, result, redispatched, worker."""
+        self._listeners.append(listener)
+
+    def _emit(self, kind: str, payload: object) -> None:
+        for listener in self._listeners:
+            listener(kind, payload)
+
+    # -- Zenoh side: callbacks only enqueue -----------------------------------------------------------
+    def open(self) -> None:
+        put = self._events.put
+        keys = self.keys
+        self._declared = [
+            self.session.declare_queryable(keys.work(self.run_id), lambda q: put(("work", q)), complete=True),
+            self.session.declare_queryable(keys.task(self.run_id), lambda q: put(("task", q)), complete=True),
+            self.session.liveliness().declare_subscriber(
+                keys.workers, lambda s: put(("worker", s)), history=True
+            ),
+            self.session.liveliness().declare_token(keys.coordinator(self.run_id)),
+        ]
+
+    def close(self) -> None:
+        for held in self._held:
+            self._reply(held.query, WorkReply(self.run_id, self.task_hash, (), True))
+        self._held.clear()
+        for d in reversed(self._declared):
+            with contextlib.suppress(zenoh.ZError):
+                d.undeclare()  # type: ignore[attr-defined]
+        self._declared = []
+
+    # -- the loop -----------------------------------------------------------------------------------
+    def run(self, on_tick: Callable[[Coordinator], None] | None = None, tick: float = 0.25) -> FarmSummary:
+        """Serve workers until the engine is done; ``on_tick`` is called every ``tick`` seconds."""
+        self.open()
+        start = self.stats.started = self.clock()
+        next_tick = start
+        next_sweep = start
+        try:
+            while not self.engine.done(self.clock() - start):
+                wait = min(0.05, max(0.0, next_sweep - self.clock()))
+                if self._held:
+                    wait = min(wait, max(0.0, self._held[0].until - self.clock()))
+                try:
+                    self._handle(*self._events.get(timeout=wait))
+                    for _ in range(256):  # drain a burst before the housekeeping below
+                        self._handle(*self._events.get_nowait())
+                except queue.Empty:
+                    pass
+                now = self.clock()
+                self._serve_held(now)
+                if now >= next_sweep:
+                    self._sweep_deadlines(now)
+                    next_sweep = now + 0.1
+                if on_tick is not None and now >= next_tick:
+                    on_tick(self)
+                    next_tick = now + tick
+        finally:
+            self.close()
+        if on_tick is not None:
+            on_tick(self)
+        st = self.engine.stats
+        return FarmSummary(
+            self.run_id,
+            st.evaluations,
+            st.tournaments,
+            st.best_fitness,
+            self.clock() - start,
+            self.stats,
+            self.engine,
+        )
+
+    def _handle(self, kind: str, item: object) -> None:
+        if kind == "work":
+            self._on_work(item)  # type: ignore[arg-type]
+        elif kind == "task":
+            q: zenoh.Query = item  # type: ignore[assignment]
+            with q:
+                q.reply(q.key_expr, encode_task_reply(self.run_id, self.task_hash, self.task_dict))
+        elif kind == "worker":
+            self._on_worker(item)  # type: ignore[arg-type]
+
+    def _on_worker(self, sample: zenoh.Sample) -> None:
+        worker = self.keys.worker_of(str(sample.key_expr))
+        if sample.kind == zenoh.SampleKind.PUT:
+            if worker not in self.stats.workers_alive:
+                log.info("worker %s joined", worker)
+            self.stats.workers_alive.add(worker)
+            self.stats.workers_seen.add(worker)
+            self._emit("worker", (worker, True))
+            return
+        self.stats.workers_alive.discard(worker)
+        mine = [d for d in self._inflight.values() if d.worker == worker and not d.expired]
+        if mine:
+            self.stats.lost_workers += 1
+            log.warning(
+                "worker %s left with %d evaluations in flight; re-dispatching them", worker, len(mine)
+            )
+        else:
+            log.info("worker %s left", worker)
+        for d in mine:
+            self._put_back(d, "worker left")
+        self._emit("worker", (worker, False))
+
+    def _on_work(self, q: zenoh.Query) -> None:
+        payload = q.payload.to_bytes() if q.payload is not None else b""
+        try:
+            req = decode_work_request(payload)
+            if req.run != self.run_id:
+                raise WireError(
+                    f"work request names run {req.run!r}; this coordinator serves {self.run_id!r}"
+                )
+        except WireError as exc:
+            self.stats.bad_messages += 1
+            self.bad.warning("bad-work", "dropped a bad work request: %s", exc)
+            with q:
+                q.reply_err(encode_error(str(exc)))
+            return
+        now = self.clock()
+        for r in req.results:
+            self._on_result(req.worker, r, now)
+        if self.engine.done(now - self.stats.started):
+            self._reply(q, WorkReply(self.run_id, self.task_hash, (), True))
+            return
+        tasks = self._take(req.worker, req.want, now)
+        if tasks or req.buffered > 0 or req.want == 0:
+            self._reply(q, WorkReply(self.run_id, self.task_hash, tasks, False))
+        else:
+            self._held.append(HeldQuery(q, req.worker, req.want, now + self.cfg.farm.long_poll))
+
+    def _on_result(self, worker: str, r: WireResult, now: float) -> None:
+        self.stats.per_worker[worker] += 1
+        d = self._inflight.get(r.eval_id)
+        if r.error is not None:
+            self.stats.rejected += 1
+            self.bad.warning("rejected", "worker %s refused evaluation %d: %s", worker, r.eval_id, r.error)
+            if d is not None and d.attempt == r.attempt and not d.expired:
+                self._put_back(d, "refused")
+            return
+        told = self.engine.tell(r.eval_id, r.fitness, r.terminated)
+        if told is Told.ACCEPTED:
+            self._inflight.pop(r.eval_id, None)
+            self._attempts.pop(r.eval_id, None)
+            n = self.engine.stats.evaluations
+            self.stats.eval_wall += (r.wall_time - self.stats.eval_wall) / min(n, 100)
+        elif told is Told.DUPLICATE:
+            self.stats.duplicates += 1
+        else:
+            self.stats.unknown_results += 1
+            self.bad.warning(
+                "unknown", "dropped a result for unknown evaluation %d from %s", r.eval_id, worker
+            )
+        self._emit("result", (worker, r, told, now))
+
+    def _take(self, worker: str, want: int, now: float) -> tuple[WireTask, ...]:
+        reqs: list[EvalRequest] = []
+        while self._redispatch and len(reqs) < want:
+            req = self.engine.request(self._redispatch.popleft())
+            if req is not None:  # else its result arrived in the meantime
+                reqs.append(req)
+        if len(reqs) < want:
+            reqs.extend(self.engine.ask(want - len(reqs)))
+        tasks = []
+        for req in reqs:
+            attempt = self._attempts[req.eval_id]
+            self._attempts[req.eval_id] += 1
+            self._inflight[req.eval_id] = Dispatch(req.eval_id, attempt, worker, now)
+            self.stats.dispatched += 1
+            tasks.append(
+                WireTask(req.eval_id, attempt, req.channel_width, req.complete, req.seed, req.genome)
+            )
+            self._emit("dispatched", (worker, req, attempt, now))
+        return tuple(tasks)
+
+    def _put_back(self, d: Dispatch, reason: str) -> None:
+        d.expired = True
+        if self._attempts[d.eval_id] >= self.cfg.farm.max_attempts:
+            log.warning(
+                "evaluation %d given up after %d attempts (%s)", d.eval_id, self._attempts[d.eval_id], reason
+            )
+            self.engine.abandon(d.eval_id)
+            self._inflight.pop(d.eval_id, None)
+            return
+        self.stats.redispatched += 1
+        self._redispatch.append(d.eval_id)
+        self._emit("redispatched", (d.eval_id, d.worker, reason))
+
+    def deadline(self) -> float:
+        return max(self.cfg.farm.min_deadline, self.cfg.farm.deadline_factor * self.stats.eval_wall)
+
+    def _sweep_deadlines(self, now: float) -> None:
+        limit = now - self.deadline()
+        late = [d for d in self._inflight.values() if d.sent < limit and not d.expired]
+        for d in late:
+            self.stats.deadline_misses += 1
+            self._put_back(d, "deadline")
+        if late:
+            log.warning(
+                "%d evaluations missed their deadline of %.1f s; re-dispatched", len(late), self.deadline()
+            )
+
+    def _serve_held(self, now: float) -> None:
+        while self._held:
+            held = self._held[0]
+            tasks = self._take(held.worker, held.want, now)
+            if not tasks and held.until > now:
+                return
+            self._held.popleft()
+            self._reply(held.query, WorkReply(self.run_id, self.task_hash, tasks, False))
+
+    def _reply(self, q: zenoh.Query, reply: WorkReply) -> None:
+        try:
+            with q:
+                q.reply(q.key_expr, encode_work_reply(reply))
+        except zenoh.ZError as exc:  # the worker's query timed out meanwhile: its tasks come back by deadline
+            log.debug("reply failed: %s", exc)
+
+    # -- views for progress displays ------------------------------------------------------------------
+    @property
+    def in_flight(self) -> int:
+        return sum(1 for d in self._inflight.values() if not d.expired)
+
+    def median_fitness(self) -> float:
+        fits = [f for i in self.engine.queue if (f := self.engine.individuals[i].fitness) is not None]
+        return statistics.median(fits) if fits else float("nan")

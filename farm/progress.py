@@ -1,0 +1,72 @@
+"""What the coordinator shows while it runs: a live panel on a terminal, lines otherwise."""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+
+from coordinator.farm import Coordinator
+
+
+class Progress:
+    def __init__(self, quiet: bool = False, echo: Callable[[str], None] = print, line_every: float = 5.0):
+        self.quiet = quiet
+        self.echo = echo
+        self.line_every = line_every
+        self.live: Live | None = None
+        self._last_line = 0.0
+        self._last = (0.0, 0)
+        self.rate = 0.0
+        if not quiet and sys.stdout.isatty():
+            self.live = Live(console=Console(), refresh_per_second=4, transient=False)
+            self.live.start()
+
+    def stop(self) -> None:
+        if self.live is not None:
+            self.live.stop()
+
+    def __call__(self, c: Coordinator) -> None:
+        if self.quiet:
+            return
+        now = time.monotonic()
+        evaluations = c.engine.stats.evaluations
+        t, n = self._last
+        if now - t >= 1.0:
+            self.rate = (evaluations - n) / (now - t) if t else 0.0
+            self._last = (now, evaluations)
+        if self.live is not None:
+            self.live.update(self.panel(c))
+        elif now - self._last_line >= self.line_every:
+            self._last_line = now
+            self.echo(self.line(c))
+
+    def rows(self, c: Coordinator) -> list[tuple[str, str]]:
+        st, fs = c.engine.stats, c.stats
+        told = max(1, st.evaluations - st.reevaluations)
+        return [
+            ("run", c.run_id),
+            ("tournaments", f"{st.tournaments} / {c.cfg.engine.max_tournaments}"),
+            ("evaluations", f"{st.evaluations}  ({self.rate:.0f}/s)"),
+            ("best fitness", f"{st.best_fitness:.6f}"),
+            ("median fitness", f"{c.median_fitness():.6f}"),
+            ("workers alive", str(len(fs.workers_alive))),
+            ("in flight", str(c.in_flight)),
+            ("re-dispatched", str(fs.redispatched)),
+            ("duplicates", str(fs.duplicates)),
+            ("terminated early", f"{st.terminated / told:.0%}"),
+            ("bad messages", str(fs.bad_messages)),
+        ]
+
+    def panel(self, c: Coordinator) -> Table:
+        table = Table(title="legfarm coordinator", show_header=False)
+        for k, v in self.rows(c):
+            table.add_row(k, v)
+        return table
+
+    def line(self, c: Coordinator) -> str:
+        return "  ".join(f"{k} {v}" for k, v in self.rows(c)[1:])

@@ -1,0 +1,91 @@
+"""``farm coordinator``: a run over Zenoh, optionally with local worker processes."""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import zenoh
+
+from coordinator.farm import Coordinator, FarmSummary
+from farm.bus import listening_endpoints, new_run_id, session_config
+from farm.config import FarmConfig
+from farm.progress import Progress
+
+log = logging.getLogger("farm.coordinator")
+
+
+def local_endpoint(endpoints: list[str]) -> str:
+    """The endpoint a worker on this host should connect to."""
+    tcp = [e for e in endpoints if e.startswith("tcp/")]
+    for e in tcp:
+        if "127.0.0.1" in e:
+            return e
+    if not tcp:
+        raise RuntimeError(f"the coordinator listens on no tcp endpoint ({endpoints}); give --listen tcp/...")
+    return tcp[0]
+
+
+def start_local_workers(cfg: FarmConfig, n: int, endpoint: str, run_id: str) -> list[subprocess.Popen[bytes]]:
+    cmd = [
+        sys.executable, "-m", "farm", "worker", "--connect", endpoint, "--run", run_id,
+        "--prefix", cfg.farm.prefix, "--lease-ms", str(cfg.farm.worker_lease_ms), "--procs", "1", "--quiet",
+    ]  # fmt: skip
+    # stdout is not theirs to write on (the coordinator's panel is there); warnings go to stderr
+    return [subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL) for _ in range(n)]
+
+
+def stop_workers(procs: list[subprocess.Popen[bytes]]) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def run(
+    cfg: FarmConfig,
+    listen: list[str],
+    connect: list[str],
+    zenoh_config: Path | None,
+    local_workers: int,
+    quiet: bool,
+    echo: Callable[[str], None] = print,
+) -> FarmSummary:
+    if local_workers and not listen and zenoh_config is None:
+        listen = ["tcp/127.0.0.1:0"]
+    session = zenoh.open(session_config("router", listen, connect, zenoh_config))
+    workers: list[subprocess.Popen[bytes]] = []
+    progress = Progress(quiet=quiet, echo=echo)
+    try:
+        run_id = new_run_id()
+        endpoints = listening_endpoints(session)
+        e = cfg.engine
+        echo(
+            f"run {run_id}: population {e.population}, queue {e.queue_capacity}, up to {e.max_tournaments} "
+            f"tournaments ({cfg.source}); listening on {', '.join(endpoints) or '(nothing)'}"
+        )
+        coordinator = Coordinator(cfg, session, run_id)
+        if local_workers:
+            workers = start_local_workers(cfg, local_workers, local_endpoint(endpoints), run_id)
+        summary = coordinator.run(on_tick=progress)
+    finally:
+        progress.stop()
+        stop_workers(workers)
+        session.close()
+    st, fs = summary.engine.stats, summary.stats
+    echo(
+        f"done: {st.evaluations} evaluations, {st.tournaments} tournaments in {summary.wall_time:.1f} s "
+        f"({st.evaluations / max(summary.wall_time, 1e-9):.0f}/s) by {len(fs.workers_seen)} workers; "
+        f"re-dispatched {fs.redispatched}, duplicates {fs.duplicates}, lost {st.lost}, "
+        f"bad messages {fs.bad_messages}"
+    )
+    echo(f"best fitness {st.best_fitness:.6f} (complete evaluation)")
+    return summary

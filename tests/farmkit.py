@@ -1,0 +1,106 @@
+"""Real Zenoh peers on loopback for the farm tests: a coordinator in a thread, workers as processes."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from coordinator.farm import Coordinator, FarmSummary
+from farm.bus import listening_endpoints, new_run_id, session_config
+from farm.config import FarmConfig, load_config
+from farm.run_farm import local_endpoint
+
+ROOT = Path(__file__).parent.parent
+
+
+def small_config(tournaments: int = 250, **farm: float) -> FarmConfig:
+    cfg = load_config(ROOT / "configs" / "smoke.toml")
+    return dataclasses.replace(
+        cfg,
+        engine=dataclasses.replace(cfg.engine, max_tournaments=tournaments),
+        farm=dataclasses.replace(cfg.farm, **farm),
+    )
+
+
+def wait_until(predicate, timeout: float = 30.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class RunningCoordinator:
+    def __init__(self, cfg: FarmConfig, listen: str = "tcp/127.0.0.1:0") -> None:
+        self.session = zenoh.open(session_config("router", [listen]))
+        self.endpoint = local_endpoint(listening_endpoints(self.session))
+        self.coordinator = Coordinator(cfg, self.session, new_run_id())
+        self.summary: FarmSummary | None = None
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        try:
+            self.summary = self.coordinator.run()
+        except BaseException as exc:  # surfaced by finish()
+            self.error = exc
+
+    def start(self) -> RunningCoordinator:
+        self.thread.start()
+        return self
+
+    @property
+    def evaluations(self) -> int:
+        return self.coordinator.engine.stats.evaluations
+
+    def finish(self, timeout: float = 120.0) -> FarmSummary:
+        self.thread.join(timeout)
+        assert not self.thread.is_alive(), "the run did not complete"
+        if self.error is not None:
+            raise self.error
+        assert self.summary is not None
+        return self.summary
+
+    def close(self) -> None:
+        self.session.close()
+
+
+class WorkerProcess:
+    def __init__(self, endpoint: str, log: Path, *extra: str) -> None:
+        self.log = log
+        with log.open("w") as stderr:  # the child keeps its own copy of the descriptor
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "farm", "worker", "--connect", endpoint, "--procs", "1", *extra],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=stderr,
+            )
+
+    def signal(self, sig: int) -> None:
+        os.kill(self.proc.pid, sig)
+
+    def stop(self) -> str:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.log.read_text()

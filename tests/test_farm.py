@@ -1,0 +1,239 @@
+"""The farm over real Zenoh sessions on loopback: a coordinator (router) and worker processes."""
+
+import contextlib
+import signal
+import time
+
+import msgpack
+import pytest
+import zenoh
+from farmkit import RunningCoordinator, WorkerProcess, free_port, small_config, wait_until
+
+from coordinator.engine import Told
+from farm.bus import Keys, session_config
+from farm.codec import genome_to_dict
+from farm.genome import instruction_genome
+from farm.wire import PROTOCOL_VERSION, WireTask, WorkReply, encode_work_reply
+
+
+@pytest.fixture
+def workers(tmp_path):
+    started = []
+
+    def start(endpoint, *extra):
+        w = WorkerProcess(endpoint, tmp_path / f"worker{len(started)}.log", *extra)
+        started.append(w)
+        return w
+
+    yield start
+    for w in started:
+        if w.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                w.signal(signal.SIGCONT)
+        w.stop()
+
+
+def check_complete(run, summary, cfg):
+    st = summary.engine.stats
+    assert st.tournaments == cfg.engine.max_tournaments
+    assert summary.evaluations == st.evaluations > 2 * cfg.engine.max_tournaments
+    assert summary.best_fitness < float("inf")
+
+
+def test_two_workers_complete_a_run_sharing_the_work(workers):
+    cfg = small_config(250)
+    run = RunningCoordinator(cfg).start()
+    try:
+        a, b = workers(run.endpoint), workers(run.endpoint)
+        summary = run.finish()
+        check_complete(run, summary, cfg)
+        fs = summary.stats
+        assert len(fs.workers_seen) == 2
+        assert all(n > 50 for n in fs.per_worker.values()), fs.per_worker
+        assert fs.duplicates == fs.redispatched == fs.bad_messages == 0
+        # each genome went to exactly one worker: nothing was sent twice, some were still out at the end
+        assert fs.dispatched == summary.evaluations + run.coordinator.in_flight
+    finally:
+        run.close()
+    for w in (a, b):
+        assert "Traceback" not in w.stop()
+
+
+def test_sigkill_of_a_worker_mid_run_redispatches_its_evaluations(workers):
+    cfg = small_config(300)
+    run = RunningCoordinator(cfg).start()
+    try:
+        victim = workers(run.endpoint)
+        workers(run.endpoint)
+        wait_until(lambda: len(run.coordinator.stats.workers_alive) == 2, what="two workers")
+        wait_until(lambda: run.evaluations > 100, what="a hundred evaluations")
+        victim.signal(signal.SIGKILL)
+        summary = run.finish()
+        check_complete(run, summary, cfg)
+        assert summary.stats.lost_workers == 1
+        assert summary.stats.redispatched >= 1
+        assert summary.engine.stats.lost == 0  # re-dispatched, not lost
+    finally:
+        run.close()
+
+
+def test_a_stopped_worker_misses_its_deadline_and_its_late_results_are_dropped(workers):
+    cfg = small_config(300, min_deadline=0.5, deadline_factor=1.0)
+    run = RunningCoordinator(cfg).start()
+    try:
+        # a long lease, so that only the deadline can notice the stopped worker
+        sleeper = workers(run.endpoint, "--lease-ms", "20000")
+        wait_until(lambda: run.evaluations > 40, what="evaluations")
+        workers(run.endpoint)
+        sleeper.signal(signal.SIGSTOP)
+        wait_until(lambda: run.coordinator.stats.deadline_misses >= 1, what="a missed deadline")
+        time.sleep(0.5)
+        sleeper.signal(signal.SIGCONT)
+        wait_until(
+            lambda: run.coordinator.stats.duplicates >= 1 or not run.thread.is_alive(), what="late results"
+        )
+        summary = run.finish()
+        check_complete(run, summary, cfg)
+        assert summary.stats.duplicates >= 1
+        assert summary.stats.redispatched >= 1
+    finally:
+        run.close()
+
+
+def test_a_worker_started_mid_run_gets_work(workers):
+    cfg = small_config(300)
+    run = RunningCoordinator(cfg).start()
+    try:
+        first = workers(run.endpoint)
+        wait_until(lambda: run.evaluations > 80, what="evaluations by the first worker")
+        workers(run.endpoint)
+        summary = run.finish()
+        check_complete(run, summary, cfg)
+        assert len(summary.stats.per_worker) == 2 and min(summary.stats.per_worker.values()) > 10
+    finally:
+        run.close()
+    assert first.proc.poll() is None  # still serving, ready for the next run
+
+
+def test_a_worker_started_before_the_coordinator_picks_the_run_up(workers):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    early = workers(endpoint)
+    time.sleep(1.5)  # it is waiting for a router that is not there yet
+    cfg = small_config(150)
+    run = RunningCoordinator(cfg, listen=endpoint).start()
+    try:
+        summary = run.finish()
+        check_complete(run, summary, cfg)
+        assert summary.stats.workers_seen and sum(summary.stats.per_worker.values()) == summary.evaluations
+    finally:
+        run.close()
+    assert "no coordinator reachable yet" in early.stop()
+
+
+BAD_REQUESTS = [
+    b"\xc1 not msgpack",
+    msgpack.packb([1, 2, 3]),
+    msgpack.packb({"v": 99, "run": "x"}),
+    msgpack.packb(
+        {"v": PROTOCOL_VERSION, "run": "another-run", "worker": "w", "want": 1, "buffered": 0, "results": []}
+    ),
+    msgpack.packb({"v": PROTOCOL_VERSION, "worker": "w", "want": 1, "buffered": 0, "results": []}),
+    msgpack.packb(
+        {"v": PROTOCOL_VERSION, "run": None, "worker": "w", "want": "many", "buffered": 0, "results": []}
+    ),
+]
+
+
+def test_bad_messages_to_a_running_coordinator_are_dropped_and_counted(workers):
+    cfg = small_config(250)
+    run = RunningCoordinator(cfg).start()
+    rogue = zenoh.open(session_config("client", connect=[run.endpoint]))
+    try:
+        workers(run.endpoint)
+        wait_until(lambda: run.evaluations > 20, what="evaluations")
+        work = Keys().work(run.coordinator.run_id)
+        errors = []
+        for payload in BAD_REQUESTS:
+            for reply in rogue.get(work, payload=payload, timeout=5.0):
+                errors.append(reply.err is not None)
+        # results for evaluations nobody asked for, with the right run id: counted as unknown
+        unknown = {
+            "v": PROTOCOL_VERSION,
+            "run": run.coordinator.run_id,
+            "worker": "rogue",
+            "want": 0,
+            "buffered": 1,
+            "results": [[10**9, 0, 1.0, False, 10, 0.1, None]],
+        }
+        list(rogue.get(work, payload=msgpack.packb(unknown), timeout=5.0))
+        summary = run.finish()
+        check_complete(run, summary, cfg)
+        assert errors == [True] * len(BAD_REQUESTS)  # each got an error reply naming the problem
+        assert summary.stats.bad_messages == len(BAD_REQUESTS)
+        assert summary.stats.unknown_results == 1
+    finally:
+        rogue.close()
+        run.close()
+
+
+def test_a_worker_survives_a_coordinator_that_sends_garbage(workers, tmp_path):
+    """A newer run whose coordinator answers with garbage, then with a genome that fails validation:
+    the worker drops what it cannot use, counts it, and goes on serving the real run."""
+    cfg = small_config(200)
+    run = RunningCoordinator(cfg).start()
+    fake = zenoh.open(session_config("client", connect=[run.endpoint]))
+    keys = Keys()
+    fake_run = "29991231T000000-bogus"  # sorts after every real run: the worker tries it first
+    answers = [b"\xc1 garbage", msgpack.packb({"v": 99})]
+    bad_genome = instruction_genome([(7, 0.0, 1.0, 1.0)])  # joint 7 does not exist
+    good_task_hash = cfg.task.content_hash()
+    answers.append(
+        encode_work_reply(
+            WorkReply(fake_run, good_task_hash, (WireTask(1, 0, 0.1, False, 0, bad_genome),), False)
+        )
+    )
+    asked = []
+
+    def on_work(q):
+        asked.append(q)
+        with q:
+            q.reply(q.key_expr, answers[min(len(asked), len(answers)) - 1])
+
+    def on_task(q):
+        from farm.wire import encode_task_reply
+
+        with q:
+            q.reply(q.key_expr, encode_task_reply(fake_run, good_task_hash, cfg.task.to_dict()))
+
+    decls = [
+        fake.declare_queryable(keys.work(fake_run), on_work, complete=True),
+        fake.declare_queryable(keys.task(fake_run), on_task, complete=True),
+        fake.liveliness().declare_token(keys.coordinator(fake_run)),
+    ]
+    try:
+        w = workers(run.endpoint)
+        summary = run.finish()
+        check_complete(run, summary, cfg)
+        # it comes back to the fake run after each back-off, and survives every answer
+        wait_until(lambda: len(asked) >= 3, what="three tries of the fake run")
+        log = w.stop()
+        assert "dropped a bad work reply" in log and "refused evaluation 1" in log
+        assert "Traceback" not in log
+    finally:
+        for d in decls:
+            d.undeclare()
+        fake.close()
+        run.close()
+
+
+def test_engine_refuses_a_second_result_for_one_evaluation():
+    # the farm relies on this: first result wins
+    from coordinator.engine import Engine
+    from farm.config import EngineConfig
+    from farm.genome import GeneBounds, GenomeKind
+
+    eng = Engine(EngineConfig(population=10), GenomeKind.INSTRUCTIONS, GeneBounds(3, 3.0, (3.0,) * 3), 0.1, 0)
+    r = eng.ask(1)[0]
+    assert eng.tell(r.eval_id, 1.0) is Told.ACCEPTED and eng.tell(r.eval_id, 2.0) is Told.DUPLICATE
+    assert genome_to_dict(r.genome)["v"] == 1

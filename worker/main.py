@@ -1,0 +1,124 @@
+"""``farm worker``: open a session (retrying until a coordinator's router answers) and serve."""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from farm.bus import Keys, new_worker_id, session_config
+from worker.worker import Worker, fixed_time, simulate
+
+log = logging.getLogger("farm.worker")
+
+
+@dataclass(frozen=True)
+class WorkerOptions:
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    zenoh_config: Path | None = None
+    prefix: str = "farm"
+    procs: int = 1
+    slots: int = 1  # evaluation threads per process: only for --fake-eval-time (the GIL serialises physics)
+    run: str | None = None
+    fake_eval_time: float | None = None
+    lease_ms: int = 3000
+
+
+def open_session(opts: WorkerOptions, stop: threading.Event) -> zenoh.Session | None:
+    """A client session; a client cannot open before a router answers, so retry until one does."""
+    waited = False
+    while not stop.is_set():
+        cfg = session_config("client", opts.listen, opts.connect, opts.zenoh_config, opts.lease_ms)
+        try:
+            return zenoh.open(cfg)
+        except zenoh.ZError as exc:
+            if not waited:
+                log.warning("no coordinator reachable yet (%s); retrying every second", exc)
+                waited = True
+            stop.wait(1.0)
+    return None
+
+
+def serve(opts: WorkerOptions, stop: threading.Event) -> None:
+    """Serve in this process until ``stop`` is set: ``opts.slots`` workers on one session."""
+    session = open_session(opts, stop)
+    if session is None:
+        return
+    try:
+        evaluator = fixed_time(opts.fake_eval_time) if opts.fake_eval_time is not None else simulate
+        keys = Keys(opts.prefix)
+        workers = [Worker(session, keys, new_worker_id(), opts.run, evaluator) for _ in range(opts.slots)]
+        threads = [threading.Thread(target=w.serve, args=(stop,), daemon=True) for w in workers[1:]]
+        for t in threads:
+            t.start()
+        log.info("worker %s ready (%d slot(s))", workers[0].worker_id, opts.slots)
+        workers[0].serve(stop)
+        for t in threads:
+            t.join(timeout=5)
+        done = sum(w.stats.evaluations for w in workers)
+        bad = sum(w.stats.bad_messages for w in workers)
+        refused = sum(w.stats.refused for w in workers)
+        log.info(
+            "worker stopping: %d evaluations, %d bad messages dropped, %d tasks refused", done, bad, refused
+        )
+    finally:
+        session.close()
+
+
+def _child(opts: WorkerOptions, parent: int) -> None:
+    stop = _stop_on_signals()
+    # a worker whose parent died (SIGKILL of `farm worker --procs N`) must not live on
+    threading.Thread(target=_watch_parent, args=(parent, stop), daemon=True).start()
+    serve(opts, stop)
+
+
+def _watch_parent(parent: int, stop: threading.Event) -> None:
+    while not stop.is_set():
+        if os.getppid() != parent:
+            stop.set()
+        time.sleep(0.5)
+
+
+def _stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+
+    def handler(signum: int, frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    return stop
+
+
+def run(opts: WorkerOptions) -> None:
+    if opts.procs <= 1:
+        serve(opts, _stop_on_signals())
+        return
+    # spawn, never fork: a process forked after a Zenoh session exists hangs in zenoh.open
+    ctx = mp.get_context("spawn")
+    single = WorkerOptions(**{**opts.__dict__, "procs": 1})
+    children = [
+        ctx.Process(target=_child, args=(single, os.getpid()), daemon=False) for _ in range(opts.procs)
+    ]
+    for c in children:
+        c.start()
+    stop = _stop_on_signals()
+    try:
+        while not stop.is_set() and any(c.is_alive() for c in children):
+            stop.wait(0.5)
+    finally:
+        for c in children:
+            if c.is_alive():
+                c.terminate()
+        for c in children:
+            c.join(timeout=10)
+            if c.is_alive():
+                c.kill()

@@ -1,0 +1,277 @@
+"""A stateless worker: finds a run on the bus, pulls tasks, simulates them, sends results back.
+
+It needs nothing but what arrives on the bus: the run's task description (fetched once by content
+hash and cached) and genomes. Results ride on the next work query, which also asks for more tasks, so
+one round trip carries both; the query is sent while the previous task is still being simulated, so
+the CPU does not wait for the network.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from farm.bus import Keys
+from farm.ratelimit import RateLimitedLog
+from farm.task import EvalTask
+from farm.wire import (
+    WireError,
+    WireResult,
+    WireTask,
+    WorkRequest,
+    decode_error,
+    decode_task_reply,
+    decode_work_reply,
+    encode_work_request,
+)
+
+log = logging.getLogger("farm.worker")
+
+Evaluator = Callable[[EvalTask, WireTask], WireResult]
+
+
+def simulate(task: EvalTask, t: WireTask) -> WireResult:
+    """The real evaluation: PyBullet, with the channel width that travelled with the task."""
+    from sim import evaluate
+
+    r = evaluate(task.with_channel_width(t.channel_width), t.genome, record=False, check=not t.complete)
+    return WireResult(t.eval_id, t.attempt, r.fitness, r.terminated, r.steps, r.wall_time)
+
+
+def fixed_time(seconds: float) -> Evaluator:
+    """A stand-in evaluation taking ``seconds`` (benchmarks of the farm itself, not of the physics)."""
+
+    def run(task: EvalTask, t: WireTask) -> WireResult:
+        t0 = time.perf_counter()
+        if seconds > 0:
+            time.sleep(seconds)
+        return WireResult(t.eval_id, t.attempt, float(len(t.genome)), False, 0, time.perf_counter() - t0)
+
+    return run
+
+
+@dataclass
+class WorkerStats:
+    evaluations: int = 0
+    refused: int = 0
+    bad_messages: int = 0
+    runs: list[str] = field(default_factory=list)
+
+
+class Worker:
+    """One evaluation slot with its own worker id (and liveliness token) on a shared session."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        worker_id: str,
+        run_filter: str | None = None,
+        evaluator: Evaluator = simulate,
+        request_timeout: float = 10.0,
+    ) -> None:
+        self.session = session
+        self.keys = keys
+        self.worker_id = worker_id
+        self.run_filter = run_filter
+        self.evaluator = evaluator
+        self.request_timeout = request_timeout
+        self.stats = WorkerStats()
+        self.bad = RateLimitedLog(log)
+        self._runs: set[str] = set()
+        self._finished: set[str] = set()
+        self._backoff: dict[str, float] = {}
+        self._strikes: dict[str, int] = {}
+        self._runs_changed = threading.Event()
+        self._lock = threading.Lock()
+        self._tasks: dict[str, EvalTask] = {}  # task hash -> description
+        self._eval_time = 0.005  # running mean, seconds; sizes the prefetch
+        self._rtt = 0.001
+
+    # -- discovery ----------------------------------------------------------------------------------
+    def _on_coordinator(self, sample: zenoh.Sample) -> None:
+        run = self.keys.run_of(str(sample.key_expr))
+        if run is None or (self.run_filter is not None and run != self.run_filter):
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._runs.add(run)
+            else:
+                self._runs.discard(run)
+        self._runs_changed.set()
+
+    def _pick_run(self) -> str | None:
+        now = time.monotonic()
+        with self._lock:
+            live = [r for r in self._runs if r not in self._finished and self._backoff.get(r, 0.0) <= now]
+        return max(live) if live else None  # run ids sort by start time: the newest run wins
+
+    def _run_alive(self, run: str) -> bool:
+        with self._lock:
+            return run in self._runs and run not in self._finished
+
+    def _penalise(self, run: str) -> None:
+        """Leave a misbehaving run alone for a while (0.5 s, doubling up to 30 s), so that a coordinator
+        sending garbage cannot capture the worker; other runs are served meanwhile."""
+        with self._lock:
+            strikes = self._strikes.get(run, 0)
+            self._strikes[run] = strikes + 1
+            self._backoff[run] = time.monotonic() + min(30.0, 0.5 * 2**strikes)
+
+    # -- serving ------------------------------------------------------------------------------------
+    def serve(self, stop: threading.Event) -> None:
+        token = self.session.liveliness().declare_token(self.keys.worker(self.worker_id))
+        sub = self.session.liveliness().declare_subscriber(
+            self.keys.coordinators, self._on_coordinator, history=True
+        )
+        try:
+            while not stop.is_set():
+                run = self._pick_run()
+                if run is None:
+                    self._runs_changed.wait(0.2)
+                    self._runs_changed.clear()
+                    continue
+                log.info("worker %s serves run %s", self.worker_id, run)
+                self.stats.runs.append(run)
+                self._serve_run(run, stop)
+        finally:
+            sub.undeclare()
+            token.undeclare()
+
+    def _task_for(self, run: str, task_hash: str) -> EvalTask | None:
+        if task_hash in self._tasks:
+            return self._tasks[task_hash]
+        for reply in self.session.get(self.keys.task(run), timeout=self.request_timeout):
+            if reply.ok is None:
+                continue
+            try:
+                _, got_hash, d = decode_task_reply(reply.ok.payload.to_bytes())
+                task = EvalTask.from_dict(d)
+            except (WireError, KeyError, TypeError, ValueError) as exc:
+                self.stats.bad_messages += 1
+                self.bad.warning(
+                    "bad-task", "run %s sent a task description that cannot be used: %s", run, exc
+                )
+                continue
+            if task.content_hash() != got_hash:
+                self.stats.bad_messages += 1
+                self.bad.warning("bad-hash", "run %s: task description does not match its hash", run)
+                continue
+            self._tasks[got_hash] = task
+            return task
+        return None
+
+    def _serve_run(self, run: str, stop: threading.Event) -> None:
+        buffer: deque[WireTask] = deque()
+        results: list[WireResult] = []
+        in_transit: list[WireResult] = []
+        pending = None  # the outstanding work query's reply handler
+        sent_at = 0.0
+        task: EvalTask | None = None
+        task_hash: str | None = None
+        while not stop.is_set() and self._run_alive(run):
+            if pending is None and len(buffer) <= self._low_water():
+                want = max(1, self._prefetch() - len(buffer))
+                msg = WorkRequest(run, self.worker_id, want, len(buffer), tuple(results))
+                in_transit, results = results, []
+                sent_at = time.perf_counter()
+                pending = self.session.get(
+                    self.keys.work(run), payload=encode_work_request(msg), timeout=self.request_timeout
+                )
+            if buffer and task is not None:
+                t = buffer.popleft()
+                results.append(self._evaluate(task, t))
+                reply = _poll(pending)
+            else:
+                reply = _wait(pending)
+            if reply is _NOTHING_YET:
+                continue
+            pending = None
+            if reply is None:  # no answer: the coordinator is gone or slow; resend later
+                results = in_transit + results
+                time.sleep(0.05)
+                continue
+            self._rtt += (time.perf_counter() - sent_at - self._rtt) * 0.2
+            if reply.err is not None:
+                message = decode_error(reply.err.payload.to_bytes())
+                self.stats.bad_messages += 1
+                self.bad.warning("refused", "run %s refused our request: %s", run, message)
+                results = in_transit + results
+                self._penalise(run)
+                return
+            try:
+                work, refused = decode_work_reply(reply.ok.payload.to_bytes(), task.bounds if task else None)
+                if work.run != run:
+                    raise WireError(f"work reply names run {work.run!r}, we asked {run!r}")
+            except WireError as exc:
+                self.stats.bad_messages += 1
+                self.bad.warning("bad-reply", "dropped a bad work reply from run %s: %s", run, exc)
+                results = in_transit + results
+                self._penalise(run)
+                return
+            if work.done:
+                log.info("run %s is done", run)
+                with self._lock:
+                    self._finished.add(run)
+                return
+            if work.task_hash != task_hash:
+                task = self._task_for(run, work.task_hash)
+                if task is None:
+                    self._penalise(run)
+                    return
+                task_hash = work.task_hash
+                # genomes were validated against no bounds before the task was known: check them now
+                work, refused = decode_work_reply(reply.ok.payload.to_bytes(), task.bounds)
+            for eval_id, attempt, reason in refused:
+                self.stats.refused += 1
+                self.bad.warning("bad-genome", "refused evaluation %d: %s", eval_id, reason)
+                results.append(WireResult(eval_id, attempt, math.inf, False, 0, 0.0, reason))
+            buffer.extend(work.tasks)
+
+    def _evaluate(self, task: EvalTask, t: WireTask) -> WireResult:
+        try:
+            r = self.evaluator(task, t)
+        except Exception as exc:  # a crash of one simulation must not take the worker down
+            log.exception("evaluation %d failed", t.eval_id)
+            return WireResult(t.eval_id, t.attempt, math.inf, False, 0, 0.0, f"evaluation failed: {exc}")
+        self.stats.evaluations += 1
+        self._eval_time += (r.wall_time - self._eval_time) * 0.1
+        return r
+
+    def _prefetch(self) -> int:
+        """Tasks to hold: enough to cover a round trip with local work, at least two."""
+        return int(min(64, max(2, math.ceil(2 * self._rtt / max(self._eval_time, 1e-5)) + 1)))
+
+    def _low_water(self) -> int:
+        return max(1, self._prefetch() // 2)
+
+
+_NOTHING_YET = object()
+
+
+def _poll(pending: Any) -> Any:
+    """The reply if it is there, None if the query ended without one, _NOTHING_YET otherwise."""
+    if pending is None:
+        return _NOTHING_YET
+    try:
+        reply = pending.try_recv()
+    except zenoh.ZError:
+        return None  # closed without a reply (timeout or no queryable)
+    return _NOTHING_YET if reply is None else reply
+
+
+def _wait(pending: Any) -> Any:
+    if pending is None:
+        return _NOTHING_YET
+    try:
+        return pending.recv()
+    except zenoh.ZError:
+        return None
