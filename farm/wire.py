@@ -220,9 +220,11 @@ def encode_error(message: str) -> bytes:
     return _pack({"error": message})
 
 
-def decode_error(data: bytes) -> str:
+def decode_error(data: bytes) -> str | None:
+    """The farm's error text, or None if the error did not come from a farm peer (Zenoh's own
+    errors, such as a query timeout, are plain text)."""
     try:
         obj = _unpack(data, "error reply")
-    except WireError as exc:
-        return str(exc)
+    except WireError:
+        return None
     return str(obj.get("error"))

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import zenoh
 
@@ -175,40 +175,53 @@ class Worker:
         in_transit: list[WireResult] = []
         pending = None  # the outstanding work query's reply handler
         sent_at = 0.0
+        sent_buffered = 0
         task: EvalTask | None = None
         task_hash: str | None = None
         while not stop.is_set() and self._run_alive(run):
             if pending is None and len(buffer) <= self._low_water():
                 want = max(1, self._prefetch() - len(buffer))
-                msg = WorkRequest(run, self.worker_id, want, len(buffer), tuple(results))
+                sent_buffered = len(buffer)
+                msg = WorkRequest(run, self.worker_id, want, sent_buffered, tuple(results))
                 in_transit, results = results, []
                 sent_at = time.perf_counter()
-                pending = self.session.get(
-                    self.keys.work(run), payload=encode_work_request(msg), timeout=self.request_timeout
+                pending = _PendingQuery()
+                self.session.get(
+                    self.keys.work(run),
+                    zenoh.handlers.Callback(pending.on_reply, pending.on_drop, indirect=False),
+                    payload=encode_work_request(msg),
+                    timeout=self.request_timeout,
                 )
             if buffer and task is not None:
                 t = buffer.popleft()
                 results.append(self._evaluate(task, t))
-                reply = _poll(pending)
+                got = pending.poll() if pending is not None else None
             else:
-                reply = _wait(pending)
-            if reply is _NOTHING_YET:
+                got = pending.wait() if pending is not None else None
+            if got is None:
                 continue
             pending = None
+            reply, arrived = got
             if reply is None:  # no answer: the coordinator is gone or slow; resend later
                 results = in_transit + results
                 time.sleep(0.05)
                 continue
-            self._rtt += (time.perf_counter() - sent_at - self._rtt) * 0.2
+            if sent_buffered:  # a request from an idle worker may be held (long poll): not a round trip
+                self._rtt += (arrived - sent_at - self._rtt) * 0.2
             if reply.err is not None:
                 message = decode_error(reply.err.payload.to_bytes())
+                if message is None:  # Zenoh's own error (a timeout): as if there was no answer
+                    log.info("run %s did not answer: %s", run, reply.err.payload.to_bytes()[:100])
+                    results = in_transit + results
+                    continue
                 self.stats.bad_messages += 1
                 self.bad.warning("refused", "run %s refused our request: %s", run, message)
                 results = in_transit + results
                 self._penalise(run)
                 return
+            payload = reply.ok.payload.to_bytes() if reply.ok is not None else b""
             try:
-                work, refused = decode_work_reply(reply.ok.payload.to_bytes(), task.bounds if task else None)
+                work, refused = decode_work_reply(payload, task.bounds if task else None)
                 if work.run != run:
                     raise WireError(f"work reply names run {work.run!r}, we asked {run!r}")
             except WireError as exc:
@@ -229,7 +242,7 @@ class Worker:
                     return
                 task_hash = work.task_hash
                 # genomes were validated against no bounds before the task was known: check them now
-                work, refused = decode_work_reply(reply.ok.payload.to_bytes(), task.bounds)
+                work, refused = decode_work_reply(payload, task.bounds)
             for eval_id, attempt, reason in refused:
                 self.stats.refused += 1
                 self.bad.warning("bad-genome", "refused evaluation %d: %s", eval_id, reason)
@@ -246,32 +259,40 @@ class Worker:
         self._eval_time += (r.wall_time - self._eval_time) * 0.1
         return r
 
+    def _pipelined(self) -> bool:
+        # Asking ahead hides the round trip but holds a task that another, idle worker could run:
+        # worth it only while the round trip is a noticeable part of an evaluation.
+        return self._rtt > 0.02 * self._eval_time
+
     def _prefetch(self) -> int:
-        """Tasks to hold: enough to cover a round trip with local work, at least two."""
+        """Tasks to hold: enough to cover a round trip with local work (2 to 64), or just one."""
+        if not self._pipelined():
+            return 1
         return int(min(64, max(2, math.ceil(2 * self._rtt / max(self._eval_time, 1e-5)) + 1)))
 
     def _low_water(self) -> int:
-        return max(1, self._prefetch() // 2)
+        """Ask again when the buffer is down to this; 0 waits until the last task is done."""
+        return max(1, self._prefetch() // 2) if self._pipelined() else 0
 
 
-_NOTHING_YET = object()
+class _PendingQuery:
+    """The reply to one work query, taken from Zenoh's thread with its arrival time (the loop may be
+    busy simulating when it arrives, and the round-trip estimate must not include that)."""
 
+    def __init__(self) -> None:
+        self._box: queue.SimpleQueue[tuple[zenoh.Reply | None, float]] = queue.SimpleQueue()
 
-def _poll(pending: Any) -> Any:
-    """The reply if it is there, None if the query ended without one, _NOTHING_YET otherwise."""
-    if pending is None:
-        return _NOTHING_YET
-    try:
-        reply = pending.try_recv()
-    except zenoh.ZError:
-        return None  # closed without a reply (timeout or no queryable)
-    return _NOTHING_YET if reply is None else reply
+    def on_reply(self, reply: zenoh.Reply) -> None:
+        self._box.put((reply, time.perf_counter()))
 
+    def on_drop(self) -> None:  # the query is over; after a reply this marker is never read
+        self._box.put((None, time.perf_counter()))
 
-def _wait(pending: Any) -> Any:
-    if pending is None:
-        return _NOTHING_YET
-    try:
-        return pending.recv()
-    except zenoh.ZError:
-        return None
+    def poll(self) -> tuple[zenoh.Reply | None, float] | None:
+        try:
+            return self._box.get_nowait()
+        except queue.Empty:
+            return None
+
+    def wait(self) -> tuple[zenoh.Reply | None, float]:
+        return self._box.get()

@@ -1,0 +1,159 @@
+"""The farm's throughput, side by side in one run.
+
+    python benchmarks/farm.py [--quick]
+
+1. Efficiency: evaluations per second of the farm with W local worker processes (real PyBullet,
+   channel off so every evaluation is a complete 3 s run) against multiprocessing.Pool(W).imap_unordered
+   over the very same genomes, in steady state (the first evaluations, while processes start, are
+   not counted on either side).
+2. Coordinator capacity: workers whose evaluation returns at once; evaluations per second.
+3. Projection to many workers: simulated workers whose evaluation sleeps 50 ms (several worker slots
+   per process); speed-up against one such worker.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import multiprocessing as mp
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
+
+import zenoh  # noqa: E402
+
+from coordinator.farm import Coordinator  # noqa: E402
+from farm.bus import listening_endpoints, new_run_id, session_config  # noqa: E402
+from farm.config import FarmConfig  # noqa: E402
+from farm.genome import Genome  # noqa: E402
+from farm.run_farm import local_endpoint, stop_workers  # noqa: E402
+from farm.task import ChannelSpec, EvalTask  # noqa: E402
+
+
+def config(population: int, evaluations: int, channel: bool = False) -> FarmConfig:
+    base = FarmConfig()
+    task = base.task if channel else dataclasses.replace(base.task, channel=ChannelSpec(enabled=False))
+    engine = dataclasses.replace(
+        base.engine, population=population, max_tournaments=10**9, max_evaluations=evaluations,
+        init_length_min=5, init_length_max=30,
+    )  # fmt: skip
+    return dataclasses.replace(base, task=task, engine=engine)
+
+
+def farm_rate(cfg: FarmConfig, procs: int, worker_args: list[str], skip: int) -> tuple[float, list[Genome]]:
+    """Evaluations per second between evaluation ``skip`` and the end, and the genomes evaluated."""
+    session = zenoh.open(session_config("router", ["tcp/127.0.0.1:0"]))
+    run_id = new_run_id()
+    endpoint = local_endpoint(listening_endpoints(session))
+    cmd = [
+        sys.executable,
+        "-m",
+        "farm",
+        "worker",
+        "--connect",
+        endpoint,
+        "--run",
+        run_id,
+        "--procs",
+        "1",
+        "--quiet",
+    ]
+    workers = [
+        subprocess.Popen([*cmd, *worker_args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        for _ in range(procs)
+    ]
+    marks: dict[str, float] = {}
+    genomes: list[Genome] = []
+    coordinator = Coordinator(cfg, session, run_id)
+
+    def on_event(kind: str, payload: object) -> None:
+        if kind == "dispatched":
+            genomes.append(payload[1].genome)  # type: ignore[index]
+        elif kind == "result" and coordinator.engine.stats.evaluations == skip:
+            marks["start"] = time.perf_counter()
+
+    coordinator.subscribe(on_event)
+    try:
+        summary = coordinator.run()
+        end = time.perf_counter()
+    finally:
+        stop_workers(workers)
+        session.close()
+    return (summary.evaluations - skip) / (end - marks["start"]), genomes
+
+
+_TASK: EvalTask | None = None
+
+
+def _pool_init(task: EvalTask) -> None:
+    global _TASK
+    _TASK = task
+    from sim import world_for
+
+    world_for(task)
+
+
+def _pool_eval(genome: Genome) -> float:
+    from sim import evaluate
+
+    assert _TASK is not None
+    return evaluate(_TASK, genome, record=False).fitness
+
+
+def pool_rate(task: EvalTask, genomes: list[Genome], procs: int, skip: int) -> float:
+    with mp.get_context("spawn").Pool(procs, initializer=_pool_init, initargs=(task,)) as pool:
+        start = 0.0
+        for i, _ in enumerate(pool.imap_unordered(_pool_eval, genomes, chunksize=1)):
+            if i + 1 == skip:
+                start = time.perf_counter()
+        return (len(genomes) - skip) / (time.perf_counter() - start)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    q = args.quick
+    w = args.workers
+
+    n = 300 if q else 2000
+    cfg = config(population=100, evaluations=n)
+    farm, genomes = farm_rate(cfg, w, [], skip=n // 10)
+    genomes = genomes[:n]
+    pool = pool_rate(cfg.task, genomes, w, skip=n // 10)
+    print(f"\n1. Efficiency, {w} worker processes, {n} complete leg evaluations")
+    print("| runner | evals/s | farm / pool |")
+    print("|---|---|---|")
+    print(f"| multiprocessing.Pool imap_unordered | {pool:.1f} | |")
+    print(f"| farm over Zenoh | {farm:.1f} | {farm / pool:.1%} |")
+
+    n = 5000 if q else 40000
+    print(f"\n2. Coordinator capacity, no-op evaluations, {n} evaluations")
+    print("| worker processes | evals/s |")
+    print("|---|---|")
+    for procs in (1, 2):
+        rate, _ = farm_rate(
+            config(population=4000, evaluations=n), procs, ["--fake-eval-time", "0"], skip=n // 10
+        )
+        print(f"| {procs} | {rate:.0f} |")
+
+    print("\n3. Projection: simulated workers of 50 ms an evaluation")
+    print("| workers | processes x slots | evals/s | speed-up |")
+    print("|---|---|---|---|")
+    base = None
+    for workers, procs in ((1, 1), (50, 5)) if q else ((1, 1), (50, 5), (500, 10)):
+        slots = workers // procs
+        n = max(100, workers * 20 * (2 if q else 8))  # 2 or 8 s of work at full speed
+        # the engine keeps population - queue (20 %) evaluations in flight: enough for every worker
+        cfg = config(population=max(200, 10 * workers), evaluations=n)
+        rate, _ = farm_rate(cfg, procs, ["--fake-eval-time", "0.05", "--slots", str(slots)], skip=n // 5)
+        base = base or rate
+        print(f"| {workers} | {procs} x {slots} | {rate:.1f} | {rate / base:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
