@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: help demo test soak lint bench clean
+.PHONY: help demo test soak lint bench bench-smoke clean
 
 help:  ## list the targets
 	@grep -E '^[a-z]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
@@ -32,6 +32,12 @@ lint: $(STAMP)  ## ruff and mypy
 bench: $(STAMP)  ## the benchmarks (prints tables; see docs/benchmarks.md)
 	$(BIN)/python benchmarks/sim.py
 	$(BIN)/python benchmarks/engine.py
+	$(BIN)/python benchmarks/farm.py
+
+bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep running)
+	$(BIN)/python benchmarks/sim.py --repeats 1 --genomes 20
+	$(BIN)/python benchmarks/engine.py --tournaments 500
+	$(BIN)/python benchmarks/farm.py --quick
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -10,13 +10,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import time
+from pathlib import Path
 
-import numpy as np
+# benchmarks/ holds files named like the packages (sim.py, farm.py); keep it off the import path
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
 
-from coordinator.engine import Engine
-from farm.config import FarmConfig
-from farm.genome import GenomeKind
+import numpy as np  # noqa: E402
+
+from coordinator.engine import Engine  # noqa: E402
+from farm.config import FarmConfig  # noqa: E402
+from farm.genome import GenomeKind  # noqa: E402
 
 
 def run(kind: GenomeKind, tournaments: int, adaptive: bool) -> tuple[float, int]:

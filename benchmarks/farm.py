@@ -122,14 +122,20 @@ def main() -> None:
 
     n = 300 if q else 2000
     cfg = config(population=100, evaluations=n)
-    farm, genomes = farm_rate(cfg, w, [], skip=n // 10)
-    genomes = genomes[:n]
-    pool = pool_rate(cfg.task, genomes, w, skip=n // 10)
-    print(f"\n1. Efficiency, {w} worker processes, {n} complete leg evaluations")
-    print("| runner | evals/s | farm / pool |")
+    # alternate farm, pool, farm, pool so that drifts of the shared machine hit both alike
+    farms, pools = [], []
+    genomes: list[Genome] = []
+    for _ in range(2):
+        rate, got = farm_rate(cfg, w, [], skip=n // 10)
+        farms.append(rate)
+        genomes = genomes or got[:n]
+        pools.append(pool_rate(cfg.task, genomes, w, skip=n // 10))
+    farm, pool = sum(farms) / 2, sum(pools) / 2
+    print(f"\n1. Efficiency, {w} worker processes, {n} complete leg evaluations, mean of 2 alternating runs")
+    print("| runner | evals/s (runs) | farm / pool |")
     print("|---|---|---|")
-    print(f"| multiprocessing.Pool imap_unordered | {pool:.1f} | |")
-    print(f"| farm over Zenoh | {farm:.1f} | {farm / pool:.1%} |")
+    print(f"| multiprocessing.Pool imap_unordered | {pool:.1f} ({pools[0]:.0f}, {pools[1]:.0f}) | |")
+    print(f"| farm over Zenoh | {farm:.1f} ({farms[0]:.0f}, {farms[1]:.0f}) | {farm / pool:.1%} |")
 
     n = 5000 if q else 40000
     print(f"\n2. Coordinator capacity, no-op evaluations, {n} evaluations")

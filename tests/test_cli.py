@@ -38,3 +38,35 @@ def test_farm_command_runs_as_a_subprocess():
     )
     assert out.returncode == 0, out.stderr
     assert "best fitness" in out.stdout
+
+
+def test_coordinator_with_local_workers_runs_a_whole_evolution(tmp_path):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(
+        (ROOT / "configs/smoke.toml").read_text().replace("max_tournaments = 1000", "max_tournaments = 200")
+    )
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "farm",
+            "coordinator",
+            "--config",
+            str(cfg),
+            "--local-workers",
+            "2",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert out.returncode == 0, out.stderr
+    assert re.search(r"done: \d+ evaluations, 200 tournaments .* by 2 workers", out.stdout), out.stdout
+    assert re.search(r"best fitness \d+\.\d+ \(complete evaluation\)", out.stdout)
+    assert "Traceback" not in out.stderr
+
+
+def test_worker_refuses_slots_without_fake_evaluation():
+    result = CliRunner().invoke(app, ["worker", "--slots", "4"])
+    assert result.exit_code == 2 and "--slots needs --fake-eval-time" in result.output
