@@ -47,8 +47,10 @@ def free_port() -> int:
 
 
 class RunningCoordinator:
-    def __init__(self, cfg: FarmConfig, listen: str = "tcp/127.0.0.1:0") -> None:
-        self.session = zenoh.open(session_config("router", [listen]))
+    def __init__(
+        self, cfg: FarmConfig, listen: str = "tcp/127.0.0.1:0", zenoh_config: Path | None = None
+    ) -> None:
+        self.session = zenoh.open(session_config("router", [listen], config_file=zenoh_config))
         self.endpoint = local_endpoint(listening_endpoints(self.session))
         self.coordinator = Coordinator(cfg, self.session, new_run_id())
         self.summary: FarmSummary | None = None
