@@ -11,12 +11,16 @@ from dataclasses import dataclass
 from typing import Any
 
 import msgpack
+import numpy as np
+import numpy.typing as npt
 
 from farm.codec import genome_from_dict, genome_to_dict
 from farm.genome import GeneBounds, Genome, GenomeError
+from farm.task import Trajectory
 
 PROTOCOL_VERSION = 1
 MAX_BATCH = 1024  # tasks or results in one message
+MAX_SAMPLES = 1_000_000  # samples in one trajectory
 
 
 class WireError(ValueError):
@@ -33,6 +37,25 @@ class WireTask:
     genome: Genome
 
 
+@dataclass(frozen=True, eq=False)
+class WireTrajectory:
+    """A recorded trajectory as float32 columns: time (n,), TCP (n, 3), joint angles and torques
+    (n, n_joints). float32 halves the bytes; the fitness itself is computed in float64."""
+
+    t: npt.NDArray[np.float32]
+    tcp: npt.NDArray[np.float32]
+    joint_angles: npt.NDArray[np.float32]
+    torques: npt.NDArray[np.float32]
+
+    @classmethod
+    def of(cls, tr: Trajectory) -> WireTrajectory:
+        f4 = np.float32
+        return cls(tr.t.astype(f4), tr.tcp.astype(f4), tr.joint_angles.astype(f4), tr.torques.astype(f4))
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+
 @dataclass(frozen=True)
 class WireResult:
     eval_id: int
@@ -42,6 +65,7 @@ class WireResult:
     steps: int
     wall_time: float
     error: str | None = None  # the worker refused the task (e.g. its genome failed validation)
+    trajectory: WireTrajectory | None = None
 
 
 @dataclass(frozen=True)
@@ -59,6 +83,7 @@ class WorkReply:
     task_hash: str
     tasks: tuple[WireTask, ...]
     done: bool  # the run is over: drop anything buffered
+    trajectories: bool = False  # send each evaluation's trajectory back with its result
 
 
 def _pack(obj: dict[str, Any]) -> bytes:
@@ -107,14 +132,50 @@ def _batch(obj: dict[str, Any], key: str, what: str) -> list[Any]:
 
 
 # -- results and work requests (worker -> coordinator) ----------------------------------------------
+_F4 = np.dtype("<f4")
+
+
+def trajectory_to_dict(tr: WireTrajectory) -> dict[str, Any]:
+    return {
+        "n_joints": int(tr.joint_angles.shape[1]),
+        "t": tr.t.astype(_F4).tobytes(),
+        "tcp": tr.tcp.astype(_F4).tobytes(),
+        "q": tr.joint_angles.astype(_F4).tobytes(),
+        "tau": tr.torques.astype(_F4).tobytes(),
+    }
+
+
+def trajectory_from_dict(obj: Any, what: str) -> WireTrajectory:
+    if not isinstance(obj, dict):
+        raise WireError(f"{what}: trajectory must be a map")
+    n_joints = _int(obj.get("n_joints"), "n_joints", what, 1, 64)
+    cols = {}
+    for key in ("t", "tcp", "q", "tau"):
+        raw = obj.get(key)
+        if not isinstance(raw, bytes) or len(raw) % 4:
+            raise WireError(f"{what}: trajectory '{key}' must be float32 bytes")
+        cols[key] = np.frombuffer(raw, dtype=_F4)
+    n = len(cols["t"])
+    if n > MAX_SAMPLES:
+        raise WireError(f"{what}: trajectory has {n} samples, more than {MAX_SAMPLES}")
+    shapes = {"tcp": 3, "q": n_joints, "tau": n_joints}
+    for key, width in shapes.items():
+        if len(cols[key]) != n * width:
+            raise WireError(f"{what}: trajectory '{key}' has {len(cols[key])} values, expected {n} x {width}")
+    return WireTrajectory(
+        cols["t"], cols["tcp"].reshape(n, 3), cols["q"].reshape(n, n_joints), cols["tau"].reshape(n, n_joints)
+    )
+
+
 def result_to_list(r: WireResult) -> list[Any]:
-    return [r.eval_id, r.attempt, r.fitness, r.terminated, r.steps, r.wall_time, r.error]
+    traj = trajectory_to_dict(r.trajectory) if r.trajectory is not None else None
+    return [r.eval_id, r.attempt, r.fitness, r.terminated, r.steps, r.wall_time, r.error, traj]
 
 
 def result_from_list(item: Any, what: str = "result") -> WireResult:
-    if not isinstance(item, list) or len(item) != 7:
-        raise WireError(f"{what}: expected a list of 7 fields")
-    eval_id, attempt, fitness, terminated, steps, wall, error = item
+    if not isinstance(item, list) or len(item) != 8:
+        raise WireError(f"{what}: expected a list of 8 fields")
+    eval_id, attempt, fitness, terminated, steps, wall, error, traj = item
     if not isinstance(terminated, bool):
         raise WireError(f"{what}: terminated = {terminated!r} is not a boolean")
     if error is not None and not isinstance(error, str):
@@ -127,6 +188,7 @@ def result_from_list(item: Any, what: str = "result") -> WireResult:
         _int(steps, "steps", what),
         _real(wall, "wall time", what),
         error[:500] if error else None,
+        trajectory_from_dict(traj, what) if traj is not None else None,
     )
 
 
@@ -164,6 +226,7 @@ def encode_work_reply(reply: WorkReply) -> bytes:
             "run": reply.run,
             "task": reply.task_hash,
             "done": reply.done,
+            "trajectories": reply.trajectories,
             "tasks": [
                 [t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, genome_to_dict(t.genome)]
                 for t in reply.tasks
@@ -182,6 +245,7 @@ def decode_work_reply(
     run = _field(obj, "run", str, what)
     task_hash = _field(obj, "task", str, what)
     done = _field(obj, "done", bool, what)
+    trajectories = _field(obj, "trajectories", bool, what)
     tasks: list[WireTask] = []
     refused: list[tuple[int, int, str]] = []
     for i, item in enumerate(_batch(obj, "tasks", what)):
@@ -202,7 +266,7 @@ def decode_work_reply(
             refused.append((eval_id, attempt, f"genome: {exc}"))
             continue
         tasks.append(WireTask(eval_id, attempt, width, item[3], seed, genome))
-    return WorkReply(run, task_hash, tuple(tasks), done), refused
+    return WorkReply(run, task_hash, tuple(tasks), done, trajectories), refused
 
 
 # -- the task description, fetched once per run by content hash ------------------------------------

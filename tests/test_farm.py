@@ -164,7 +164,7 @@ def test_bad_messages_to_a_running_coordinator_are_dropped_and_counted(workers):
             "worker": "rogue",
             "want": 0,
             "buffered": 1,
-            "results": [[10**9, 0, 1.0, False, 10, 0.1, None]],
+            "results": [[10**9, 0, 1.0, False, 10, 0.1, None, None]],
         }
         list(rogue.get(work, payload=msgpack.packb(unknown), timeout=5.0))
         summary = run.finish()

@@ -26,6 +26,7 @@ from farm.wire import (
     WireError,
     WireResult,
     WireTask,
+    WireTrajectory,
     WorkRequest,
     decode_error,
     decode_task_reply,
@@ -35,21 +36,23 @@ from farm.wire import (
 
 log = logging.getLogger("farm.worker")
 
-Evaluator = Callable[[EvalTask, WireTask], WireResult]
+Evaluator = Callable[[EvalTask, WireTask, bool], WireResult]
 
 
-def simulate(task: EvalTask, t: WireTask) -> WireResult:
-    """The real evaluation: PyBullet, with the channel width that travelled with the task."""
+def simulate(task: EvalTask, t: WireTask, record: bool) -> WireResult:
+    """The real evaluation: PyBullet, with the channel width that travelled with the task; with
+    ``record`` the trajectory comes back too."""
     from sim import evaluate
 
-    r = evaluate(task.with_channel_width(t.channel_width), t.genome, record=False, check=not t.complete)
-    return WireResult(t.eval_id, t.attempt, r.fitness, r.terminated, r.steps, r.wall_time)
+    r = evaluate(task.with_channel_width(t.channel_width), t.genome, record=record, check=not t.complete)
+    traj = WireTrajectory.of(r.trajectory) if r.trajectory is not None else None
+    return WireResult(t.eval_id, t.attempt, r.fitness, r.terminated, r.steps, r.wall_time, None, traj)
 
 
 def fixed_time(seconds: float) -> Evaluator:
     """A stand-in evaluation taking ``seconds`` (benchmarks of the farm itself, not of the physics)."""
 
-    def run(task: EvalTask, t: WireTask) -> WireResult:
+    def run(task: EvalTask, t: WireTask, record: bool) -> WireResult:
         t0 = time.perf_counter()
         if seconds > 0:
             time.sleep(seconds)
@@ -178,6 +181,7 @@ class Worker:
         sent_buffered = 0
         task: EvalTask | None = None
         task_hash: str | None = None
+        record = False
         while not stop.is_set() and self._run_alive(run):
             if pending is None and len(buffer) <= self._low_water():
                 want = max(1, self._prefetch() - len(buffer))
@@ -194,7 +198,7 @@ class Worker:
                 )
             if buffer and task is not None:
                 t = buffer.popleft()
-                results.append(self._evaluate(task, t))
+                results.append(self._evaluate(task, t, record))
                 got = pending.poll() if pending is not None else None
             else:
                 got = pending.wait() if pending is not None else None
@@ -247,11 +251,12 @@ class Worker:
                 self.stats.refused += 1
                 self.bad.warning("bad-genome", "refused evaluation %d: %s", eval_id, reason)
                 results.append(WireResult(eval_id, attempt, math.inf, False, 0, 0.0, reason))
+            record = work.trajectories
             buffer.extend(work.tasks)
 
-    def _evaluate(self, task: EvalTask, t: WireTask) -> WireResult:
+    def _evaluate(self, task: EvalTask, t: WireTask, record: bool) -> WireResult:
         try:
-            r = self.evaluator(task, t)
+            r = self.evaluator(task, t, record)
         except Exception as exc:  # a crash of one simulation must not take the worker down
             log.exception("evaluation %d failed", t.eval_id)
             return WireResult(t.eval_id, t.attempt, math.inf, False, 0, 0.0, f"evaluation failed: {exc}")

@@ -1,0 +1,120 @@
+"""The farm's messages: roundtrips and clear refusals (pure logic; the bus tests are in test_farm)."""
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from strategies import BOUNDS, genomes
+
+from farm.wire import (
+    MAX_BATCH,
+    PROTOCOL_VERSION,
+    WireError,
+    WireResult,
+    WireTask,
+    WireTrajectory,
+    WorkReply,
+    WorkRequest,
+    decode_work_reply,
+    decode_work_request,
+    encode_work_reply,
+    encode_work_request,
+)
+
+
+def trajectory(n, j=3):
+    rng = np.random.default_rng(n)
+    f4 = np.float32
+    return WireTrajectory(
+        rng.random(n).astype(f4),
+        rng.random((n, 3)).astype(f4),
+        rng.random((n, j)).astype(f4),
+        rng.random((n, j)).astype(f4),
+    )
+
+
+@given(st.lists(genomes(), max_size=5), st.booleans(), st.booleans())
+def test_work_reply_roundtrip(gs, done, trajectories):
+    tasks = tuple(WireTask(i, i % 3, 0.05 + i, bool(i % 2), 2**62 + i, g) for i, g in enumerate(gs))
+    reply = WorkReply("run-1", "abc", tasks, done, trajectories)
+    back, refused = decode_work_reply(encode_work_reply(reply), BOUNDS)
+    assert refused == [] and back.run == "run-1" and back.done is done and back.trajectories is trajectories
+    assert [(t.eval_id, t.attempt, t.channel_width, t.complete, t.seed) for t in back.tasks] == [
+        (t.eval_id, t.attempt, t.channel_width, t.complete, t.seed) for t in tasks
+    ]
+    assert all(a.genome == b.genome for a, b in zip(back.tasks, tasks, strict=True))
+
+
+def test_work_request_roundtrip_with_trajectories():
+    results = (
+        WireResult(1, 0, 0.5, True, 98, 0.001),
+        WireResult(2, 1, 1.5, False, 720, 0.004, None, trajectory(720)),
+        WireResult(3, 0, float("inf"), False, 0, 0.0, "genome: joint 7"),
+    )
+    back = decode_work_request(encode_work_request(WorkRequest("r", "w", 3, 1, results)))
+    assert back.results[0] == results[0] and back.results[2] == results[2]
+    tr = back.results[1].trajectory
+    assert tr is not None and len(tr) == 720
+    assert np.array_equal(tr.tcp, results[1].trajectory.tcp) and tr.torques.shape == (720, 3)
+
+
+def _request(**changes):
+    d = {"v": PROTOCOL_VERSION, "run": "r", "worker": "w", "want": 1, "buffered": 0, "results": []}
+    d.update(changes)
+    return msgpack.packb(d)
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        (b"\x93\x01", "not valid msgpack"),
+        (msgpack.packb("hello"), "expected a map, got str"),
+        (_request(v=2), "protocol version 2, this build speaks 1"),
+        (_request(want=-1), r"want = -1 is not an integer in \[0, 1024\]"),
+        (_request(want=True), "want = True is not an integer"),
+        (_request(results=[[1, 2]]), "result 0: expected a list of 8 fields"),
+        (_request(results=[[1, 0, "x", False, 1, 0.1, None, None]]), "fitness = 'x' is not a number"),
+        (
+            _request(results=[[1, 0, float("nan"), False, 1, 0.1, None, None]]),
+            "fitness = nan is not a number",
+        ),
+        (_request(results=[[1, 0, 1.0, 0, 1, 0.1, None, None]]), "terminated = 0 is not a boolean"),
+        (_request(results=[[-5, 0, 1.0, False, 1, 0.1, None, None]]), "eval id = -5 is not an integer"),
+        (
+            _request(results=[[1, 0, 1.0, False, 1, 0.1, None, {"n_joints": 3, "t": b"\0" * 4}]]),
+            "'tcp' must be",
+        ),
+        (_request(results=[[1, 0, 1.0, False, 1, 0.1, None, None]] * (MAX_BATCH + 1)), "more than 1024"),
+        (_request(worker=5), "'worker' has type int"),
+    ],
+)
+def test_bad_work_requests_are_refused_with_the_reason(data, message):
+    with pytest.raises(WireError, match=message):
+        decode_work_request(data)
+
+
+def test_bad_trajectory_shapes_are_refused():
+    tr = trajectory(10)
+    d = {
+        "n_joints": 3,
+        "t": tr.t.tobytes(),
+        "tcp": tr.tcp.tobytes(),
+        "q": tr.joint_angles.tobytes(),
+        "tau": b"\0" * 8,
+    }
+    with pytest.raises(WireError, match=r"'tau' has 2 values, expected 10 x 3"):
+        decode_work_request(_request(results=[[1, 0, 1.0, False, 1, 0.1, None, d]]))
+
+
+def test_a_bad_genome_refuses_only_its_task():
+    from farm.genome import instruction_genome
+
+    good = instruction_genome([(0, 0.0, 1.0, 1.0)])
+    bad = instruction_genome([(9, 0.0, 1.0, 1.0)])
+    data = encode_work_reply(
+        WorkReply("r", "h", (WireTask(1, 0, 0.1, False, 0, bad), WireTask(2, 0, 0.1, False, 0, good)), False)
+    )
+    reply, refused = decode_work_reply(data, BOUNDS)
+    assert [t.eval_id for t in reply.tasks] == [2]
+    assert refused[0][:2] == (1, 0) and "joint = 9 is unknown" in refused[0][2]
