@@ -77,6 +77,7 @@ class TournamentDone:
 
 @dataclass(frozen=True)
 class NewBest:
+    eval_id: int  # the (complete) evaluation that gave this fitness
     individual: int
     genome: Genome
     fitness: float  # from a complete evaluation
@@ -176,7 +177,7 @@ class Engine:
         self._emit(Evaluated(req, fitness, terminated))
         if req.complete:
             self.stats.reevaluations += 1
-            self._offer_best(req.individual, req.genome, fitness)
+            self._offer_best(req.eval_id, req.individual, req.genome, fitness)
             self._correct_estimate(req.individual, fitness)
             return Told.ACCEPTED
         ind = self.individuals.get(req.individual)
@@ -195,7 +196,7 @@ class Engine:
                 # confirmed by a complete run before it can be reported.
                 self._request(ind.ident, ind.genome, complete=True, front=True)
         if not terminated:
-            self._offer_best(ind.ident, ind.genome, fitness)
+            self._offer_best(req.eval_id, ind.ident, ind.genome, fitness)
         while len(self.queue) >= self.cfg.queue_capacity and not self.done():
             self._tournament()
         return Told.ACCEPTED
@@ -329,12 +330,12 @@ class Engine:
             children.append(child)
         return (children[0], children[1]), (tuple(ops_a), tuple(ops_b))
 
-    def _offer_best(self, ident: int, genome: Genome, fitness: float) -> None:
+    def _offer_best(self, eval_id: int, ident: int, genome: Genome, fitness: float) -> None:
         if fitness < self.stats.best_fitness:
             st = self.stats
             st.best_fitness, st.best_individual, st.best_genome = fitness, ident, genome
             st.history.append((st.evaluations, fitness))
-            self._emit(NewBest(ident, genome, fitness, st.evaluations))
+            self._emit(NewBest(eval_id, ident, genome, fitness, st.evaluations))
 
     def _correct_estimate(self, ident: int, fitness: float) -> None:
         """A complete re-evaluation replaces the individual's estimate in the queue too: a leader that

@@ -109,6 +109,7 @@ class Coordinator:
         self._held: deque[HeldQuery] = deque()
         self._declared: list[object] = []
         self._listeners: list[Callable[[str, object], None]] = []
+        self.want_trajectories = False  # ask workers to send trajectories back (a recorder listens)
 
     def subscribe(self, listener: Callable[[str, object], None]) -> None:
         """``listener(kind, payload)`` for farm events: dispatched, result, redispatched, worker."""
@@ -235,7 +236,7 @@ class Coordinator:
             return
         tasks = self._take(req.worker, req.want, now)
         if tasks or req.buffered > 0 or req.want == 0:
-            self._reply(q, WorkReply(self.run_id, self.task_hash, tasks, False))
+            self._reply(q, WorkReply(self.run_id, self.task_hash, tasks, False, self.want_trajectories))
         else:
             self._held.append(HeldQuery(q, req.worker, req.want, now + self.cfg.farm.long_poll))
 
@@ -291,6 +292,7 @@ class Coordinator:
             )
             self.engine.abandon(d.eval_id)
             self._inflight.pop(d.eval_id, None)
+            self._emit("lost", (d.eval_id, d.worker, reason))
             return
         self.stats.redispatched += 1
         self._redispatch.append(d.eval_id)
@@ -317,7 +319,9 @@ class Coordinator:
             if not tasks and held.until > now:
                 return
             self._held.popleft()
-            self._reply(held.query, WorkReply(self.run_id, self.task_hash, tasks, False))
+            self._reply(
+                held.query, WorkReply(self.run_id, self.task_hash, tasks, False, self.want_trajectories)
+            )
 
     def _reply(self, q: zenoh.Query, reply: WorkReply) -> None:
         try:

@@ -78,6 +78,10 @@ def coordinator(
     inprocess: Annotated[
         bool, typer.Option("--inprocess", help="evaluate in this process, sequentially")
     ] = False,
+    output: Annotated[
+        Path | None, typer.Option("--output", "-o", help="the run's MCAP file ({name}, {run})")
+    ] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing output file")] = False,
     quiet: Quiet = False,
 ) -> None:
     """Run an evolution: hand genomes to workers over Zenoh (or --inprocess) and report the best."""
@@ -95,7 +99,20 @@ def coordinator(
     from farm.run_farm import run as run_farm
 
     try:
-        run_farm(cfg, listen or [], connect or [], zenoh_config, local_workers, quiet, echo=typer.echo)
+        run_farm(
+            cfg,
+            listen or [],
+            connect or [],
+            zenoh_config,
+            local_workers,
+            quiet,
+            typer.echo,
+            output,
+            overwrite,
+        )
+    except FileExistsError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
     except zenoh.ZError as exc:
         typer.echo(f"error: zenoh: {exc}", err=True)
         raise typer.Exit(1) from None
@@ -122,6 +139,9 @@ def worker(
     slots: Annotated[
         int, typer.Option("--slots", hidden=True, min=1, help="benchmarks: workers per process")
     ] = 1,
+    exit_after_run: Annotated[
+        bool, typer.Option("--exit-after-run", help="stop when the first run served ends")
+    ] = False,
     quiet: Quiet = False,
 ) -> None:
     """Serve evaluations to coordinators on the bus until stopped (Ctrl-C)."""
@@ -142,5 +162,112 @@ def worker(
         run=run,
         fake_eval_time=fake_eval_time,
         lease_ms=lease_ms,
+        exit_after_run=exit_after_run,
     )
     run_worker(opts)
+
+
+RunFile = Annotated[Path, typer.Argument(help="a run's MCAP file", exists=True, dir_okay=False)]
+
+
+@app.command()
+def inspect(
+    path: RunFile, as_json: Annotated[bool, typer.Option("--json", help="one JSON object")] = False
+) -> None:
+    """Summarise a recorded run: evaluations, best, terminated fraction, workers, losses."""
+    import json
+
+    from farm.runlog import load_run, summary
+
+    info = summary(load_run(path))
+    if as_json:
+        typer.echo(json.dumps(info))
+        return
+    if not info["complete_file"]:
+        typer.echo(
+            f"note: the file is incomplete ({info['problem']}); `farm log recover` writes an indexed copy"
+        )
+    genome = info.pop("best_genome")
+    per_worker = info.pop("evaluations_per_worker")
+    width = max(map(len, info))
+    for key, value in info.items():
+        typer.echo(f"{key:<{width}}  {value}")
+    for worker, n in sorted(per_worker.items()):
+        typer.echo(f"{'':<{width}}  {worker}: {n} evaluations")
+    if genome is not None:
+        typer.echo(f"best genome ({genome['kind']}, {len(genome['joints'])} genes):")
+        for j, row in zip(genome["joints"], genome["values"], strict=True):
+            typer.echo(f"  joint {j}: " + ", ".join(f"{v:.6g}" for v in row))
+
+
+@app.command()
+def report(
+    path: RunFile,
+    out: Annotated[Path, typer.Option("--out", "-o", help="folder for the PNGs and index.md")] = Path(
+        "report"
+    ),
+) -> None:
+    """Write PNG plots of a run (convergence, termination, throughput, best trajectory and forces)."""
+    from farm.report import write_report
+
+    for p in write_report(path, out):
+        typer.echo(str(p))
+
+
+@app.command()
+def replay(
+    path: RunFile,
+    best: Annotated[bool, typer.Option("--best", help="the best complete evaluation (default)")] = False,
+    eval_id: Annotated[int | None, typer.Option("--eval", help="this evaluation id")] = None,
+    gif: Annotated[Path | None, typer.Option("--gif", help="write an animated GIF here (headless)")] = None,
+    gui: Annotated[
+        bool, typer.Option("--gui", help="show it in PyBullet's window (needs a display)")
+    ] = False,
+) -> None:
+    """Re-simulate a recorded genome, check that its fitness matches the log, and show it moving."""
+    from farm.replay import ReplayError, render_gif, show_gui
+    from farm.replay import replay as run_replay
+
+    if best and eval_id is not None:
+        typer.echo("error: give --best or --eval, not both", err=True)
+        raise typer.Exit(2)
+    try:
+        r, task, genome = run_replay(path, eval_id)
+    except ReplayError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    verdict = "matches" if r.exact else "DIFFERS from"
+    typer.echo(
+        f"evaluation {r.eval_id}: re-simulated fitness {r.reproduced!r} {verdict} the recorded {r.recorded!r}"
+    )
+    if gui:
+        if not os.environ.get("DISPLAY"):
+            typer.echo("error: --gui needs a display (DISPLAY is not set); use --gif", err=True)
+            raise typer.Exit(2)
+        show_gui(task, genome)
+    out = gif if gif is not None else (None if gui else path.with_suffix(f".eval{r.eval_id}.gif"))
+    if out is not None:
+        frames = render_gif(task, genome, out)
+        typer.echo(f"wrote {out} ({frames} frames)")
+    if not r.exact:
+        raise typer.Exit(1)
+
+
+log_app = typer.Typer(no_args_is_help=True, help="Maintenance of run files.")
+app.add_typer(log_app, name="log")
+
+
+@log_app.command("recover")
+def log_recover(
+    broken: RunFile,
+    fixed: Annotated[Path, typer.Argument(help="where to write the complete, indexed copy")],
+) -> None:
+    """Write a complete, indexed MCAP file from what is readable in a damaged or unfinished one."""
+    from farm.runlog import recover
+
+    if fixed.exists():
+        typer.echo(f"error: {fixed} exists; choose another name", err=True)
+        raise typer.Exit(2)
+    r = recover(broken, fixed)
+    state = "was complete" if r.was_complete else f"was incomplete ({r.problem})"
+    typer.echo(f"{broken} {state}: wrote {r.messages} messages and {r.metadata} metadata records to {fixed}")

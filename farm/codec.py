@@ -66,6 +66,27 @@ def genome_from_dict(obj: object, bounds: GeneBounds | None = None) -> Genome:
     return validate(genome, bounds) if bounds is not None else genome
 
 
+def genome_to_json(genome: Genome) -> dict[str, Any]:
+    """The readable form used in the MCAP log: {kind, joints: [...], values: [[...], ...]} (lossless:
+    JSON numbers are written with Python's shortest round-trip repr)."""
+    return {"kind": genome.kind.value, "joints": genome.joints.tolist(), "values": genome.values.tolist()}
+
+
+def genome_from_json(obj: Any, bounds: GeneBounds | None = None) -> Genome:
+    if (
+        not isinstance(obj, dict)
+        or not isinstance(obj.get("joints"), list)
+        or not isinstance(obj.get("values"), list)
+    ):
+        raise GenomeError("genome must be a map with 'kind', 'joints' and 'values' lists")
+    try:
+        kind = GenomeKind(str(obj.get("kind")))
+        genome = Genome.from_arrays(kind, obj["joints"], obj["values"])
+    except (ValueError, TypeError) as exc:
+        raise GenomeError(f"genome cannot be read: {exc}") from None
+    return validate(genome, bounds) if bounds is not None else genome
+
+
 def encode_genome(genome: Genome) -> bytes:
     return msgpack.packb(genome_to_dict(genome), use_bin_type=True)
 

@@ -78,11 +78,23 @@ class FarmSettings:
 
 
 @dataclass(frozen=True)
+class RecordSettings:
+    """The run's MCAP file (docs/recording.md)."""
+
+    output: str = ""  # path; "{name}" and "{run}" are filled in; empty: no file unless --output
+    trajectories: bool = True  # every evaluation's trajectory, not only the evaluation record
+    flush_every: int = 200  # evaluations between flushes (what a killed coordinator can lose)
+    flush_seconds: float = 2.0
+    overwrite: bool = False
+
+
+@dataclass(frozen=True)
 class FarmConfig:
     run: RunSettings = field(default_factory=RunSettings)
     task: EvalTask = field(default_factory=EvalTask)
     engine: EngineConfig = field(default_factory=EngineConfig)
     farm: FarmSettings = field(default_factory=FarmSettings)
+    record: RecordSettings = field(default_factory=RecordSettings)
     source: str = "<defaults>"
 
     def with_seed(self, seed: int) -> FarmConfig:
@@ -153,6 +165,7 @@ RANGES: dict[str, dict[str, Range]] = {
         "max_attempts": (1, 1000, True, True),
         "worker_lease_ms": (500, 600_000, True, True),
     },
+    "record": {"flush_every": (1, None, True, True), "flush_seconds": (0.0, None, False, True)},
 }
 
 
@@ -244,7 +257,7 @@ def load_config(path: str | Path) -> FarmConfig:
     return config_from_dict(data, str(path))
 
 
-SECTIONS = ("run", "leg", "trajectory", "channel", "sim", "genome", "engine", "farm")
+SECTIONS = ("run", "leg", "trajectory", "channel", "sim", "genome", "engine", "farm", "record")
 
 
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig:
@@ -292,4 +305,9 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
     farm = ld.build(FarmSettings, data.get("farm", {}), "farm")
     if not farm.prefix or any(c in farm.prefix for c in "*$?#") or farm.prefix.strip("/") != farm.prefix:
         ld.fail("farm", "prefix", f"{farm.prefix!r} must be a Zenoh key without wildcards or edge slashes")
-    return FarmConfig(run=run, task=task, engine=engine, farm=farm, source=source)
+    record = ld.build(RecordSettings, data.get("record", {}), "record")
+    try:
+        record.output.format(name="x", run="x")
+    except (KeyError, IndexError, ValueError) as exc:
+        ld.fail("record", "output", f"{record.output!r} may only use {{name}} and {{run}} ({exc})")
+    return FarmConfig(run=run, task=task, engine=engine, farm=farm, record=record, source=source)

@@ -11,6 +11,7 @@ from pathlib import Path
 import zenoh
 
 from coordinator.farm import Coordinator, FarmSummary
+from coordinator.recorder import Recorder
 from farm.bus import listening_endpoints, new_run_id, session_config
 from farm.config import FarmConfig
 from farm.progress import Progress
@@ -32,7 +33,8 @@ def local_endpoint(endpoints: list[str]) -> str:
 def start_local_workers(cfg: FarmConfig, n: int, endpoint: str, run_id: str) -> list[subprocess.Popen[bytes]]:
     cmd = [
         sys.executable, "-m", "farm", "worker", "--connect", endpoint, "--run", run_id,
-        "--prefix", cfg.farm.prefix, "--lease-ms", str(cfg.farm.worker_lease_ms), "--procs", "1", "--quiet",
+        "--prefix", cfg.farm.prefix, "--lease-ms", str(cfg.farm.worker_lease_ms), "--procs", "1",
+        "--exit-after-run", "--quiet",
     ]  # fmt: skip
     # stdout is not theirs to write on (the coordinator's panel is there); warnings go to stderr
     return [subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL) for _ in range(n)]
@@ -50,6 +52,11 @@ def stop_workers(procs: list[subprocess.Popen[bytes]]) -> None:
             p.wait()
 
 
+def output_path(cfg: FarmConfig, output: Path | None, run_id: str) -> Path | None:
+    template = str(output) if output is not None else cfg.record.output
+    return Path(template.format(name=cfg.run.name, run=run_id)) if template else None
+
+
 def run(
     cfg: FarmConfig,
     listen: list[str],
@@ -58,14 +65,28 @@ def run(
     local_workers: int,
     quiet: bool,
     echo: Callable[[str], None] = print,
+    output: Path | None = None,
+    overwrite: bool = False,
 ) -> FarmSummary:
     if local_workers and not listen and zenoh_config is None:
         listen = ["tcp/127.0.0.1:0"]
+    run_id = new_run_id()
+    path = output_path(cfg, output, run_id)
+    recorder = None
+    if path is not None:
+        recorder = Recorder(
+            path,
+            cfg,
+            run_id,
+            overwrite or cfg.record.overwrite,
+            cfg.record.flush_every,
+            cfg.record.flush_seconds,
+        )
     session = zenoh.open(session_config("router", listen, connect, zenoh_config))
     workers: list[subprocess.Popen[bytes]] = []
     progress = Progress(quiet=quiet, echo=echo)
+    summary = None
     try:
-        run_id = new_run_id()
         endpoints = listening_endpoints(session)
         e = cfg.engine
         echo(
@@ -73,13 +94,21 @@ def run(
             f"tournaments ({cfg.source}); listening on {', '.join(endpoints) or '(nothing)'}"
         )
         coordinator = Coordinator(cfg, session, run_id)
+        on_tick: Callable[[Coordinator], None] = progress
+        if recorder is not None:
+            attach(recorder, coordinator, cfg)
+            on_tick = _both(progress, recorder.tick)
+            echo(f"recording to {path}")
         if local_workers:
             workers = start_local_workers(cfg, local_workers, local_endpoint(endpoints), run_id)
-        summary = coordinator.run(on_tick=progress)
+        summary = coordinator.run(on_tick=on_tick)
     finally:
         progress.stop()
         stop_workers(workers)
         session.close()
+        if recorder is not None:
+            logging.getLogger("farm").removeHandler(recorder.log_handler)
+            recorder.close(summary_metadata(summary) if summary is not None else None)
     st, fs = summary.engine.stats, summary.stats
     echo(
         f"done: {st.evaluations} evaluations, {st.tournaments} tournaments in {summary.wall_time:.1f} s "
@@ -88,4 +117,40 @@ def run(
         f"bad messages {fs.bad_messages}"
     )
     echo(f"best fitness {st.best_fitness:.6f} (complete evaluation)")
+    if recorder is not None:
+        size = path.stat().st_size if path is not None else 0
+        echo(f"recorded {recorder.evaluations} evaluations, {recorder.trajectories} trajectories to {path} "
+             f"({size / 1e6:.1f} MB)")  # fmt: skip
     return summary
+
+
+def attach(recorder: Recorder, coordinator: Coordinator, cfg: FarmConfig) -> None:
+    coordinator.engine.subscribe(recorder.on_engine)
+    coordinator.subscribe(recorder.on_farm)
+    coordinator.want_trajectories = cfg.record.trajectories
+    logging.getLogger("farm").addHandler(recorder.log_handler)
+
+
+def _both(
+    a: Callable[[Coordinator], None], b: Callable[[Coordinator], None]
+) -> Callable[[Coordinator], None]:
+    def tick(c: Coordinator) -> None:
+        a(c)
+        b(c)
+
+    return tick
+
+
+def summary_metadata(summary: FarmSummary) -> dict[str, str]:
+    st, fs = summary.engine.stats, summary.stats
+    return {
+        "evaluations": str(st.evaluations),
+        "tournaments": str(st.tournaments),
+        "best_fitness": repr(st.best_fitness),
+        "wall_time": repr(summary.wall_time),
+        "workers": str(len(fs.workers_seen)),
+        "redispatched": str(fs.redispatched),
+        "duplicates": str(fs.duplicates),
+        "lost": str(st.lost),
+        "bad_messages": str(fs.bad_messages),
+    }

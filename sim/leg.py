@@ -53,9 +53,9 @@ class LegWorld:
     overhead per evaluation small; the determinism tests check that it leaves no trace between runs.
     """
 
-    def __init__(self, spec: LegSpec, sim: SimSettings) -> None:
+    def __init__(self, spec: LegSpec, sim: SimSettings, client: int | None = None) -> None:
         self.spec = spec
-        self.client = connect_direct()
+        self.client = connect_direct() if client is None else client
         pb.setGravity(0, 0, sim.gravity, physicsClientId=self.client)
         pb.setTimeStep(sim.dt, physicsClientId=self.client)
         self.body = load_urdf_text(

@@ -30,6 +30,7 @@ class WorkerOptions:
     run: str | None = None
     fake_eval_time: float | None = None
     lease_ms: int = 3000
+    exit_after_run: bool = False
 
 
 def open_session(opts: WorkerOptions, stop: threading.Event) -> zenoh.Session | None:
@@ -55,7 +56,10 @@ def serve(opts: WorkerOptions, stop: threading.Event) -> None:
     try:
         evaluator = fixed_time(opts.fake_eval_time) if opts.fake_eval_time is not None else simulate
         keys = Keys(opts.prefix)
-        workers = [Worker(session, keys, new_worker_id(), opts.run, evaluator) for _ in range(opts.slots)]
+        workers = [
+            Worker(session, keys, new_worker_id(), opts.run, evaluator, exit_after_run=opts.exit_after_run)
+            for _ in range(opts.slots)
+        ]
         threads = [threading.Thread(target=w.serve, args=(stop,), daemon=True) for w in workers[1:]]
         for t in threads:
             t.start()

@@ -80,6 +80,7 @@ class Worker:
         run_filter: str | None = None,
         evaluator: Evaluator = simulate,
         request_timeout: float = 10.0,
+        exit_after_run: bool = False,
     ) -> None:
         self.session = session
         self.keys = keys
@@ -87,6 +88,7 @@ class Worker:
         self.run_filter = run_filter
         self.evaluator = evaluator
         self.request_timeout = request_timeout
+        self.exit_after_run = exit_after_run  # local workers of one coordinator end with its run
         self.stats = WorkerStats()
         self.bad = RateLimitedLog(log)
         self._runs: set[str] = set()
@@ -145,6 +147,8 @@ class Worker:
                 log.info("worker %s serves run %s", self.worker_id, run)
                 self.stats.runs.append(run)
                 self._serve_run(run, stop)
+                if self.exit_after_run and not self._run_alive(run):
+                    return
         finally:
             sub.undeclare()
             token.undeclare()

@@ -1,0 +1,356 @@
+"""Records a run to one MCAP file: a listener on the engine's and the farm's events (docs/recording.md).
+
+The algorithm never calls it. Everything goes through one writer in the coordinator's thread, flushed
+every ``flush_every`` evaluations or ``flush_seconds``, so a killed coordinator loses at most that.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import platform
+import socket
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any, ClassVar
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from coordinator.engine import (
+    ChannelAdapted,
+    Event,
+    NewBest,
+    RatesAdapted,
+    TournamentDone,
+)
+from coordinator.engine import (
+    Evaluated as EngineEvaluated,
+)
+from farm.codec import genome_to_json
+from farm.config import FarmConfig
+from farm.genome import Genome
+from farm.mcap_schemas import (
+    FORMAT_VERSION,
+    PROFILE,
+    TOPICS,
+    encode_trajectory,
+    schema_data,
+    schema_encoding,
+)
+from farm.task import LegSpec
+from farm.wire import WireResult, WireTrajectory
+from sim.trajectory import ideal_path
+
+REPLAY_GAP = 0.5  # s of timeline between two replayed evaluations
+REPLAY_RATE = 60.0  # Hz of the replayed transforms (the simulation runs at 240)
+
+
+def _finite(x: float) -> float:
+    # JSON has no inf; a refused or lost fitness is recorded as the largest double
+    return x if math.isfinite(x) else sys.float_info.max
+
+
+def _ns(t: float) -> int:
+    return int(t * 1e9)
+
+
+@dataclass
+class _Dispatch:
+    individual: int
+    genome: Genome
+    channel_width: float
+    complete: bool
+    sent: float
+
+
+class Recorder:
+    def __init__(
+        self,
+        path: Path,
+        cfg: FarmConfig,
+        run_id: str,
+        overwrite: bool = False,
+        flush_every: int = 200,
+        flush_seconds: float = 2.0,
+        clock: Any = time.time,
+    ) -> None:
+        if path.exists() and not overwrite:
+            raise FileExistsError(f"{path} exists; choose another --output or pass --overwrite")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.cfg = cfg
+        self.run_id = run_id
+        self.flush_every = flush_every
+        self.flush_seconds = flush_seconds
+        self.clock = clock
+        self._file: IO[bytes] = path.open("wb")
+        self.writer = Writer(self._file, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        self.writer.start(profile=PROFILE, library="legfarm")
+        self._channels: dict[str, int] = {}
+        for topic, (schema, encoding) in TOPICS.items():
+            sid = self.writer.register_schema(schema, schema_encoding(encoding), schema_data(schema))
+            self._channels[topic] = self.writer.register_channel(topic, encoding, sid)
+        self._dispatched: dict[int, _Dispatch] = {}
+        self._replay_wanted: set[int] = set()
+        self._replay_free = 0.0  # wall time at which the replay timeline is free again
+        self._since_flush = 0
+        self._last_flush = clock()
+        self._last_stats = 0.0
+        self.evaluations = 0
+        self.trajectories = 0
+        self._write_metadata()
+        self.log_handler = _McapLogHandler(self)
+
+    # -- lifecycle -----------------------------------------------------------------------------------
+    def _write_metadata(self) -> None:
+        import numpy
+        import pybullet
+        import zenoh
+
+        cfg = self.cfg
+        versions = {
+            "legfarm_format": FORMAT_VERSION,
+            "python": platform.python_version(),
+            "numpy": numpy.__version__,
+            "pybullet": str(getattr(pybullet, "__version__", "unknown")),
+            "zenoh": str(getattr(zenoh, "__version__", "unknown")),
+        }
+        self.writer.add_metadata(
+            "run",
+            {
+                "run_id": self.run_id,
+                "name": cfg.run.name,
+                "seed": str(cfg.run.seed),
+                "genome": cfg.run.genome.value,
+                "source": cfg.source,
+                "host": socket.gethostname(),
+                "pid": str(os.getpid()),
+                "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.clock())),
+                **versions,
+            },
+        )
+        self.writer.add_metadata(
+            "config",
+            {
+                "task": json.dumps(cfg.task.to_dict()),
+                "engine": json.dumps(cfg.engine.__dict__),
+                "farm": json.dumps(cfg.farm.__dict__),
+                "task_hash": cfg.task.content_hash(),
+            },
+        )
+
+    def close(self, summary: dict[str, str] | None = None) -> None:
+        if summary:
+            self.writer.add_metadata("summary", summary)
+        self.writer.finish()
+        self._file.close()
+
+    def _write(self, topic: str, payload: bytes, log_time: float, publish_time: float | None = None) -> None:
+        t = _ns(log_time)
+        pub = _ns(publish_time) if publish_time is not None else t
+        self.writer.add_message(self._channels[topic], log_time=t, data=payload, publish_time=pub)
+
+    def _json(self, topic: str, obj: dict[str, Any], log_time: float) -> None:
+        self._write(topic, json.dumps(obj, separators=(",", ":")).encode(), log_time)
+
+    def _maybe_flush(self) -> None:
+        self._since_flush += 1
+        now = self.clock()
+        if self._since_flush >= self.flush_every or now - self._last_flush >= self.flush_seconds:
+            self.flush()
+
+    def flush(self) -> None:
+        self.writer.flush()
+        self._file.flush()
+        self._since_flush = 0
+        self._last_flush = self.clock()
+
+    # -- listeners -----------------------------------------------------------------------------------
+    def on_engine(self, event: Event) -> None:
+        now = self.clock()
+        if isinstance(event, TournamentDone):
+            self._json(
+                "/tournament",
+                {
+                    "number": event.number,
+                    "participants": list(event.participants),
+                    "parents": list(event.parents),
+                    "replaced": list(event.replaced),
+                    "offspring": list(event.offspring),
+                },
+                now,
+            )
+        elif isinstance(event, NewBest):
+            self._json(
+                "/best",
+                {
+                    "eval_id": event.eval_id,
+                    "individual": event.individual,
+                    "fitness": event.fitness,
+                    "evaluations": event.evaluations,
+                    "genome": genome_to_json(event.genome),
+                },
+                now,
+            )
+            self._replay_wanted.add(event.eval_id)
+        elif isinstance(event, ChannelAdapted | RatesAdapted | EngineEvaluated):
+            pass  # in /population and /evaluation
+
+    def on_farm(self, kind: str, payload: Any) -> None:
+        now = self.clock()
+        if kind == "dispatched":
+            worker, req, _attempt, _ = payload
+            if req.eval_id not in self._dispatched:  # keep the first dispatch time
+                self._dispatched[req.eval_id] = _Dispatch(
+                    req.individual, req.genome, req.channel_width, req.complete, now
+                )
+        elif kind == "result":
+            worker, r, told, _ = payload
+            if told.value == "accepted":
+                self._evaluation(worker, r, now)
+            elif r.error is None:
+                self._event(told.value, r.eval_id, worker, "a second result for this evaluation", now)
+            else:
+                self._event("unknown", r.eval_id, worker, r.error, now)
+        elif kind == "redispatched":
+            eval_id, worker, reason = payload
+            self._event("redispatched", eval_id, worker, reason, now)
+        elif kind == "lost":
+            eval_id, worker, reason = payload
+            self._event("lost", eval_id, worker, reason, now)
+            self._dispatched.pop(eval_id, None)
+        elif kind == "worker":
+            worker, joined = payload
+            self._event("worker_joined" if joined else "worker_left", None, worker, "", now)
+
+    def _event(self, kind: str, eval_id: int | None, worker: str, reason: str, now: float) -> None:
+        self._json("/farm/event", {"kind": kind, "eval_id": eval_id, "worker": worker, "reason": reason}, now)
+
+    def _evaluation(self, worker: str, r: WireResult, now: float) -> None:
+        d = self._dispatched.pop(r.eval_id, None)
+        if d is None:
+            return
+        dt = self.cfg.task.sim.dt
+        self._json(
+            "/evaluation",
+            {
+                "eval_id": r.eval_id,
+                "individual": d.individual,
+                "attempt": r.attempt,
+                "worker": worker,
+                "fitness": _finite(r.fitness),
+                "complete": d.complete,
+                "terminated": r.terminated,
+                "terminated_at": r.steps * dt if r.terminated else None,
+                "steps": r.steps,
+                "channel_width": d.channel_width,
+                "wall_time": r.wall_time,
+                "dispatched_at": d.sent,
+                "received_at": now,
+                "genes": len(d.genome),
+                "genome": genome_to_json(d.genome),
+            },
+            now,
+        )
+        self.evaluations += 1
+        tr = r.trajectory
+        if tr is not None:
+            self._write(
+                "/trajectory", encode_trajectory(r.eval_id, tr.t, tr.tcp, tr.joint_angles, tr.torques), now
+            )
+            self.trajectories += 1
+            if r.eval_id in self._replay_wanted:
+                self._replay_wanted.discard(r.eval_id)
+                self.replay(r.eval_id, r.fitness, tr, now)
+        self._maybe_flush()
+
+    def tick(self, c: Any) -> None:
+        """Periodic population statistics (``c`` is the Coordinator); at most once a second."""
+        now = self.clock()
+        if now - self._last_stats < 1.0:
+            return
+        self._last_stats = now
+        eng = c.engine
+        fits = [f for i in eng.queue if (f := eng.individuals[i].fitness) is not None]
+        lengths = [len(ind.genome) for ind in eng.individuals.values()]
+        st = eng.stats
+        self._json(
+            "/population",
+            {
+                "evaluations": st.evaluations,
+                "tournaments": st.tournaments,
+                "best": _finite(st.best_fitness),
+                "best_estimate": _finite(min(fits)) if fits else sys.float_info.max,
+                "median": _finite(statistics.median(fits)) if fits else sys.float_info.max,
+                "worst": _finite(max(fits)) if fits else sys.float_info.max,
+                "length_mean": float(np.mean(lengths)) if lengths else 0.0,
+                "length_min": min(lengths, default=0),
+                "length_max": max(lengths, default=0),
+                "terminated_fraction": st.terminated / max(1, st.evaluations - st.reevaluations),
+                "channel_width": eng.channel_width,
+                "rates": dict(eng.rates),
+                "workers": len(c.stats.workers_alive),
+                "in_flight": c.in_flight,
+            },
+            now,
+        )
+
+    # -- 3D replay ------------------------------------------------------------------------------------
+    def replay(self, eval_id: int, fitness: float, tr: WireTrajectory, now: float) -> None:
+        """The leg moving along its recorded trajectory, in its own window of the timeline: it starts
+        when the evaluation came in, or after the previous replay, whichever is later."""
+        start = max(now, self._replay_free)
+        self._replay_free = start + float(tr.t[-1]) + REPLAY_GAP
+        leg = self.cfg.task.leg
+        from coordinator.replay_scene import frame_transforms, scene_update
+
+        ideal = ideal_path(self.cfg.task.trajectory, rest_tcp(leg), tr.t.astype(np.float64))
+        self._write("/replay/scene", scene_update(leg, tr, ideal, eval_id, fitness, start), start, now)
+        step = max(
+            1, round(1.0 / (REPLAY_RATE * float(self.cfg.task.sim.dt * self.cfg.task.sim.record_every)))
+        )
+        for k in range(0, len(tr), step):
+            t = start + float(tr.t[k])
+            self._write("/replay/tf", frame_transforms(leg, tr.joint_angles[k], t), t, now)
+
+
+def rest_tcp(leg: LegSpec) -> np.ndarray:
+    return np.array([leg.coxa_length, 0.0, leg.mount_height - leg.femur_length - leg.tibia_length])
+
+
+class _McapLogHandler(logging.Handler):
+    """Log records to ``/log`` as foxglove.Log, so the viewer's Log panel shows them."""
+
+    LEVELS: ClassVar[dict[int, int]] = {
+        logging.DEBUG: 1,
+        logging.INFO: 2,
+        logging.WARNING: 3,
+        logging.ERROR: 4,
+        logging.CRITICAL: 5,
+    }
+
+    def __init__(self, recorder: Recorder) -> None:
+        super().__init__(logging.INFO)
+        self.recorder = recorder
+
+    def emit(self, record: logging.LogRecord) -> None:
+        from foxglove_schemas_protobuf.Log_pb2 import Log
+
+        try:
+            msg = Log(
+                level=self.LEVELS.get(record.levelno, 0),  # type: ignore[arg-type]
+                message=record.getMessage(),
+                name=record.name,
+                file=record.pathname,
+                line=record.lineno,
+            )
+            msg.timestamp.FromNanoseconds(_ns(record.created))
+            self.recorder._write("/log", msg.SerializeToString(), record.created)
+        except Exception:  # logging must never take the run down
+            self.handleError(record)

@@ -1,0 +1,262 @@
+"""Channels and schemas of a run's MCAP file (docs/recording.md), shared by the recorder and readers.
+
+Encodings the viewers show: json with a jsonschema for the small records, protobuf for trajectories
+(packed float32 columns, encoded by hand: 30 us a trajectory instead of 200 with the protobuf
+library) and for the Foxglove types (``foxglove.FrameTransforms``, ``foxglove.SceneUpdate``,
+``foxglove.Log``).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from google.protobuf import descriptor_pb2
+from google.protobuf.descriptor import FileDescriptor
+
+PROFILE = "legfarm"
+FORMAT_VERSION = "1"
+
+_NUMBER = {"type": "number"}
+_INT = {"type": "integer"}
+_STR = {"type": "string"}
+_BOOL = {"type": "boolean"}
+
+
+def _nullable(schema: dict[str, Any]) -> dict[str, Any]:
+    return {"anyOf": [schema, {"type": "null"}]}
+
+
+def _object(title: str, properties: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "type": "object",
+        "properties": properties,
+        "required": sorted(properties),
+        "additionalProperties": False,
+    }
+
+
+GENOME = {
+    "type": "object",
+    "properties": {
+        "kind": {"enum": ["instructions", "spline"]},
+        "joints": {"type": "array", "items": _INT},
+        "values": {"type": "array", "items": {"type": "array", "items": _NUMBER}},
+    },
+    "required": ["kind", "joints", "values"],
+    "additionalProperties": False,
+}
+
+JSON_SCHEMAS: dict[str, dict[str, Any]] = {
+    "legfarm.Evaluation": _object(
+        "legfarm.Evaluation",
+        {
+            "eval_id": _INT,
+            "individual": _INT,
+            "attempt": _INT,
+            "worker": _STR,
+            "fitness": _NUMBER,
+            "complete": _BOOL,
+            "terminated": _BOOL,
+            "terminated_at": _nullable(_NUMBER),
+            "steps": _INT,
+            "channel_width": _NUMBER,
+            "wall_time": _NUMBER,
+            "dispatched_at": _NUMBER,
+            "received_at": _NUMBER,
+            "genes": _INT,
+            "genome": GENOME,
+        },
+    ),
+    "legfarm.Tournament": _object(
+        "legfarm.Tournament",
+        {
+            "number": _INT,
+            "participants": {"type": "array", "items": _INT},
+            "parents": {"type": "array", "items": _INT},
+            "replaced": {"type": "array", "items": _INT},
+            "offspring": {"type": "array", "items": _INT},
+        },
+    ),
+    "legfarm.Population": _object(
+        "legfarm.Population",
+        {
+            "evaluations": _INT,
+            "tournaments": _INT,
+            "best": _NUMBER,
+            "best_estimate": _NUMBER,
+            "median": _NUMBER,
+            "worst": _NUMBER,
+            "length_mean": _NUMBER,
+            "length_min": _INT,
+            "length_max": _INT,
+            "terminated_fraction": _NUMBER,
+            "channel_width": _NUMBER,
+            "rates": {"type": "object", "additionalProperties": _NUMBER},
+            "workers": _INT,
+            "in_flight": _INT,
+        },
+    ),
+    "legfarm.Best": _object(
+        "legfarm.Best",
+        {"eval_id": _INT, "individual": _INT, "fitness": _NUMBER, "evaluations": _INT, "genome": GENOME},
+    ),
+    "legfarm.FarmEvent": _object(
+        "legfarm.FarmEvent",
+        {
+            "kind": {
+                "enum": ["duplicate", "unknown", "redispatched", "lost", "worker_joined", "worker_left"]
+            },
+            "eval_id": _nullable(_INT),
+            "worker": _STR,
+            "reason": _STR,
+        },
+    ),
+}
+
+# topic -> (schema name, encoding)
+TOPICS: dict[str, tuple[str, str]] = {
+    "/evaluation": ("legfarm.Evaluation", "json"),
+    "/trajectory": ("legfarm.Trajectory", "protobuf"),
+    "/tournament": ("legfarm.Tournament", "json"),
+    "/population": ("legfarm.Population", "json"),
+    "/best": ("legfarm.Best", "json"),
+    "/farm/event": ("legfarm.FarmEvent", "json"),
+    "/log": ("foxglove.Log", "protobuf"),
+    "/replay/tf": ("foxglove.FrameTransforms", "protobuf"),
+    "/replay/scene": ("foxglove.SceneUpdate", "protobuf"),
+}
+
+# legfarm.Trajectory: one message per evaluation, float32 columns (Plot panel: /trajectory.tcp_z[:]).
+TRAJECTORY_FIELDS = ("t", "tcp_x", "tcp_y", "tcp_z", "q0", "q1", "q2", "tau0", "tau1", "tau2")
+
+
+def trajectory_file_descriptor() -> descriptor_pb2.FileDescriptorProto:
+    fd = descriptor_pb2.FileDescriptorProto(
+        name="legfarm/trajectory.proto", package="legfarm", syntax="proto3"
+    )
+    msg = fd.message_type.add(name="Trajectory")
+    msg.field.add(name="eval_id", number=1, type=descriptor_pb2.FieldDescriptorProto.TYPE_UINT64)
+    for i, name in enumerate(TRAJECTORY_FIELDS, start=2):
+        msg.field.add(
+            name=name,
+            number=i,
+            type=descriptor_pb2.FieldDescriptorProto.TYPE_FLOAT,
+            label=descriptor_pb2.FieldDescriptorProto.LABEL_REPEATED,
+        )
+    return fd
+
+
+def file_descriptor_set(*files: FileDescriptor | descriptor_pb2.FileDescriptorProto) -> bytes:
+    """A FileDescriptorSet with the files and everything they import (what MCAP protobuf wants)."""
+    out = descriptor_pb2.FileDescriptorSet()
+    seen: set[str] = set()
+
+    def add(f: FileDescriptor | descriptor_pb2.FileDescriptorProto) -> None:
+        if isinstance(f, descriptor_pb2.FileDescriptorProto):
+            proto = f
+        else:
+            for dep in f.dependencies:
+                add(dep)
+            proto = descriptor_pb2.FileDescriptorProto()
+            f.CopyToProto(proto)
+        if proto.name not in seen:
+            seen.add(proto.name)
+            out.file.append(proto)
+
+    for f in files:
+        add(f)
+    return out.SerializeToString()
+
+
+def schema_data(name: str) -> bytes:
+    if name in JSON_SCHEMAS:
+        return json.dumps(JSON_SCHEMAS[name]).encode()
+    if name == "legfarm.Trajectory":
+        return file_descriptor_set(trajectory_file_descriptor())
+    from foxglove_schemas_protobuf import FrameTransforms_pb2, Log_pb2, SceneUpdate_pb2
+
+    module = {
+        "foxglove.Log": Log_pb2,
+        "foxglove.FrameTransforms": FrameTransforms_pb2,
+        "foxglove.SceneUpdate": SceneUpdate_pb2,
+    }
+    return file_descriptor_set(module[name].DESCRIPTOR)
+
+
+def schema_encoding(message_encoding: str) -> str:
+    return "jsonschema" if message_encoding == "json" else "protobuf"
+
+
+# -- legfarm.Trajectory by hand -----------------------------------------------------------------------
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(byte | 0x80)
+        else:
+            out.append(byte)
+            return bytes(out)
+
+
+def encode_trajectory(
+    eval_id: int, t: npt.ArrayLike, tcp: npt.ArrayLike, joint_angles: npt.ArrayLike, torques: npt.ArrayLike
+) -> bytes:
+    """The protobuf bytes of legfarm.Trajectory; byte-identical to the protobuf library's output."""
+    tcp_a = np.asarray(tcp, dtype="<f4")
+    q = np.asarray(joint_angles, dtype="<f4")
+    tau = np.asarray(torques, dtype="<f4")
+    cols = [np.asarray(t, dtype="<f4"), tcp_a[:, 0], tcp_a[:, 1], tcp_a[:, 2]]
+    cols += [q[:, j] for j in range(3)] + [tau[:, j] for j in range(3)]
+    parts = [b"\x08" + _varint(eval_id)] if eval_id else []
+    for number, col in enumerate(cols, start=2):
+        if len(col):
+            raw = np.ascontiguousarray(col).tobytes()
+            parts.append(_varint(number << 3 | 2) + _varint(len(raw)) + raw)
+    return b"".join(parts)
+
+
+def decode_trajectory(data: bytes) -> tuple[int, dict[str, npt.NDArray[np.float32]]]:
+    """Inverse of :func:`encode_trajectory` (zero-copy columns); tolerant of field order."""
+    eval_id = 0
+    cols: dict[str, npt.NDArray[np.float32]] = {
+        name: np.zeros(0, dtype=np.float32) for name in TRAJECTORY_FIELDS
+    }
+    view = memoryview(data)
+    i = 0
+    while i < len(view):
+        key, i = _read_varint(view, i)
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            value, i = _read_varint(view, i)
+            if number == 1:
+                eval_id = value
+        elif wire == 2:
+            length, i = _read_varint(view, i)
+            if 2 <= number < 2 + len(TRAJECTORY_FIELDS):
+                cols[TRAJECTORY_FIELDS[number - 2]] = np.frombuffer(view[i : i + length], dtype="<f4")
+            i += length
+        elif wire == 5:
+            i += 4
+        elif wire == 1:
+            i += 8
+        else:
+            raise ValueError(f"legfarm.Trajectory: unexpected wire type {wire}")
+    return eval_id, cols
+
+
+def _read_varint(view: memoryview, i: int) -> tuple[int, int]:
+    shift = result = 0
+    while True:
+        byte = view[i]
+        i += 1
+        result |= (byte & 0x7F) << shift
+        if not byte & 0x80:
+            return result, i
+        shift += 7

@@ -1,0 +1,137 @@
+"""``farm replay RUN.mcap``: re-simulate a recorded genome, check its fitness, and show it moving."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from farm.codec import genome_from_json
+from farm.forces import force_table
+from farm.genome import Genome
+from farm.runlog import iter_messages, metadata
+from farm.task import EvalResult, EvalTask
+
+
+class ReplayError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Replayed:
+    eval_id: int
+    recorded: float
+    reproduced: float
+    complete: bool
+    result: EvalResult
+
+    @property
+    def exact(self) -> bool:
+        return self.recorded == self.reproduced or (math.isinf(self.recorded) and math.isinf(self.reproduced))
+
+
+def find_evaluation(path: str | Path, eval_id: int | None) -> dict[str, Any]:
+    """The /evaluation record of ``eval_id``, or of the best complete evaluation when None."""
+    import json
+
+    best: dict[str, Any] | None = None
+    for _, _, data in iter_messages(path, ["/evaluation"]):
+        rec = json.loads(data)
+        if eval_id is not None and rec["eval_id"] == eval_id:
+            return rec
+        is_complete = rec["complete"] or not rec["terminated"]
+        if eval_id is None and is_complete and (best is None or rec["fitness"] < best["fitness"]):
+            best = rec
+    if eval_id is not None:
+        raise ReplayError(f"{path}: no evaluation {eval_id} is recorded")
+    if best is None:
+        raise ReplayError(f"{path}: no complete evaluation is recorded")
+    return best
+
+
+def load_task(path: str | Path) -> EvalTask:
+    import json
+
+    text = metadata(path).get("config", {}).get("task")
+    if not text:
+        raise ReplayError(f"{path}: the file has no task description (metadata 'config')")
+    return EvalTask.from_dict(json.loads(text))
+
+
+def replay(path: str | Path, eval_id: int | None = None) -> tuple[Replayed, EvalTask, Genome]:
+    from sim import evaluate
+
+    rec = find_evaluation(path, eval_id)
+    task = load_task(path)
+    genome = genome_from_json(rec["genome"], task.bounds)
+    run_task = task.with_channel_width(rec["channel_width"])
+    result = evaluate(run_task, genome, record=True, check=not rec["complete"])
+    return Replayed(rec["eval_id"], rec["fitness"], result.fitness, rec["complete"], result), run_task, genome
+
+
+def render_gif(
+    task: EvalTask, genome: Genome, out: Path, fps: int = 20, size: tuple[int, int] = (320, 240)
+) -> int:
+    """Frames from PyBullet's own (CPU) renderer, written as an animated GIF; returns the frame count."""
+    from PIL import Image
+
+    from sim._pybullet import pb
+    from sim.leg import LegWorld
+
+    world = LegWorld(task.leg, task.sim)  # its own client: the target marker stays out of evaluations
+    cid = world.client
+    sim = task.sim
+    torques = force_table(genome, sim.dt, sim.n_steps, sim.t_end, task.leg.max_force).tolist()
+    target = (np.asarray(world.rest_tcp) + np.asarray(task.trajectory.target_offset)).tolist()
+    marker = pb.createMultiBody(
+        baseVisualShapeIndex=pb.createVisualShape(
+            pb.GEOM_SPHERE, radius=0.015, rgbaColor=[0.9, 0.2, 0.2, 1], physicsClientId=cid
+        ),
+        basePosition=target,
+        physicsClientId=cid,
+    )
+    view = pb.computeViewMatrixFromYawPitchRoll(
+        cameraTargetPosition=[0.1, 0.0, 0.7], distance=0.9, yaw=50, pitch=-15, roll=0, upAxisIndex=2
+    )
+    proj = pb.computeProjectionMatrixFOV(fov=50, aspect=size[0] / size[1], nearVal=0.05, farVal=5.0)
+    every = max(1, round(1 / (fps * sim.dt)))
+    frames = []
+    try:
+        for k, row in enumerate(torques):
+            pb.setJointMotorControlArray(
+                world.body, world.joints, pb.TORQUE_CONTROL, forces=row, physicsClientId=cid
+            )
+            pb.stepSimulation(physicsClientId=cid)
+            if k % every == 0:
+                w, h, rgba, _, _ = pb.getCameraImage(
+                    size[0], size[1], view, proj, renderer=pb.ER_TINY_RENDERER, physicsClientId=cid
+                )
+                frames.append(Image.fromarray(np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3]))
+    finally:
+        pb.removeBody(marker, physicsClientId=cid)
+        world.close()
+    frames[0].save(out, save_all=True, append_images=frames[1:], duration=round(1000 / fps), loop=0)
+    return len(frames)
+
+
+def show_gui(task: EvalTask, genome: Genome) -> None:
+    """Play the genome in PyBullet's window, in real time."""
+    from sim._pybullet import pb
+    from sim.leg import LegWorld
+
+    client = pb.connect(pb.GUI)
+    try:
+        world = LegWorld(task.leg, task.sim, client=client)
+        sim = task.sim
+        for row in force_table(genome, sim.dt, sim.n_steps, sim.t_end, task.leg.max_force).tolist():
+            pb.setJointMotorControlArray(
+                world.body, world.joints, pb.TORQUE_CONTROL, forces=row, physicsClientId=client
+            )
+            pb.stepSimulation(physicsClientId=client)
+            time.sleep(sim.dt)
+    finally:
+        pb.disconnect(client)

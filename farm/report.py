@@ -1,0 +1,134 @@
+"""``farm report RUN.mcap -o DIR``: PNG plots of a run and an index.md that shows them together."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from farm.codec import genome_from_json
+from farm.forces import force_table
+from farm.runlog import load_run, summary
+from farm.task import EvalTask
+
+
+def _rolling(x: np.ndarray, window: int) -> np.ndarray:
+    if len(x) == 0:
+        return x
+    window = max(1, min(window, len(x)))
+    c = np.cumsum(np.insert(x.astype(float), 0, 0.0))
+    out = (c[window:] - c[:-window]) / window
+    return np.concatenate([np.full(window - 1, np.nan), out])
+
+
+def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run = load_run(path)
+    best = run.best
+    if best is not None:
+        run = load_run(path, trajectories=[best["eval_id"]])
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ev = run.evaluations
+    n = np.arange(1, len(run) + 1)
+    written: list[Path] = []
+
+    def save(fig: Any, name: str) -> None:
+        p = out / name
+        fig.tight_layout()
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        written.append(p)
+
+    # Convergence, as the paper's Fig. 4 and Fig. 6 right
+    fig, ax = plt.subplots(figsize=(7, 4))
+    stats = [p for p in run.population if p["median"] < 1e300]  # before the queue holds anything
+    if stats:
+        ax.plot([p["evaluations"] for p in stats], [p["median"] for p in stats], label="median of the queue")
+    if run.bests:
+        be = [b["evaluations"] for b in run.bests] + [len(run)]
+        bf = [b["fitness"] for b in run.bests] + [run.bests[-1]["fitness"]]
+        ax.step(be, bf, where="post", label="best (complete evaluation)")
+    ax.set_yscale("log")
+    ax.set_xlabel("evaluations")
+    ax.set_ylabel("fitness (lower is better)")
+    ax.set_title("Convergence")
+    ax.legend()
+    save(fig, "convergence.png")
+
+    # Premature termination and simulated steps over the run (section 4.1)
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    estimates = ~ev["complete"]
+    a1.plot(n[estimates], _rolling(ev["terminated"][estimates], 200), color="tab:red")
+    a1.set_ylabel("terminated early\n(rolling 200)")
+    a1.set_ylim(0, 1)
+    a2.plot(n, ev["steps"], ",", alpha=0.4)
+    a2.plot(n, _rolling(ev["steps"], 200), color="k", label="rolling mean")
+    a2.set_ylabel("steps simulated")
+    a2.set_xlabel("evaluations")
+    a2.legend()
+    save(fig, "termination.png")
+
+    # Worker throughput over time
+    fig, ax = plt.subplots(figsize=(7, 4))
+    t0 = ev["dispatched_at"].min() if len(run) else 0.0
+    workers = np.array(run.workers)
+    edges = np.arange(0.0, max(1.0, ev["received_at"].max() - t0) + 1.0, 1.0) if len(run) else np.arange(2.0)
+    for w in sorted(set(run.workers)):
+        counts, _ = np.histogram(ev["received_at"][workers == w] - t0, bins=edges)
+        ax.plot(edges[:-1], counts, label=w)
+    ax.set_xlabel("seconds into the run")
+    ax.set_ylabel("evaluations per second")
+    ax.set_title("Worker throughput")
+    if len(set(run.workers)) <= 12:
+        ax.legend(fontsize="small")
+    save(fig, "throughput.png")
+
+    task_dict = run.task()
+    task = EvalTask.from_dict(task_dict) if task_dict else EvalTask()
+    if best is not None and best["eval_id"] in run.trajectories:
+        from coordinator.recorder import rest_tcp
+        from sim.trajectory import ideal_path
+
+        tr = run.trajectories[best["eval_id"]]
+        t = tr["t"].astype(float)
+        ideal = ideal_path(task.trajectory, rest_tcp(task.leg), t)
+        fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
+        for i, (a, name) in enumerate(zip(axes, ("x", "y", "z"), strict=True)):
+            a.plot(t, ideal[:, i], "--", color="tab:green", label="ideal x_s(t)")
+            a.plot(t, tr[f"tcp_{name}"], color="tab:orange", label="TCP")
+            a.set_ylabel(f"{name} (m)")
+        axes[0].legend()
+        axes[0].set_title(f"Best trajectory (evaluation {best['eval_id']}, fitness {best['fitness']:.4f})")
+        axes[-1].set_xlabel("time (s)")
+        save(fig, "best_trajectory.png")
+
+    if best is not None:
+        genome = genome_from_json(best["genome"], task.bounds)
+        sim = task.sim
+        table = force_table(genome, sim.dt, sim.n_steps, sim.t_end, task.leg.max_force)
+        fig, ax = plt.subplots(figsize=(7, 4))
+        times = np.arange(sim.n_steps) * sim.dt
+        for j, name in enumerate(task.leg.joint_names):
+            ax.plot(times, table[:, j], label=name)
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("torque (N m)")
+        ax.set_title(f"Force curves of the best individual ({genome.kind.value}, {len(genome)} genes)")
+        ax.legend()
+        save(fig, "forces.png")
+
+    info = summary(run)
+    lines = [f"# Run {info['run_id']} ({info['name']})", "", "| | |", "|---|---|"]
+    for key in ("evaluations", "tournaments", "best_fitness", "terminated_fraction", "workers", "lost",
+                "redispatched", "duplicates", "duration"):  # fmt: skip
+        lines.append(f"| {key} | {info[key]} |")
+    lines.append("")
+    lines += [f"![{p.stem}]({p.name})" for p in written]
+    index = out / "index.md"
+    index.write_text("\n".join(lines) + "\n")
+    return [*written, index]

@@ -1,0 +1,246 @@
+"""Reading a run's MCAP file: tolerant of files a killed coordinator left, loaders for notebooks.
+
+>>> run = load_run("runs/demo.mcap")            # doctest: +SKIP
+>>> run.evaluations["fitness"].min(), len(run)  # numpy arrays, one entry per evaluation
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from mcap.exceptions import McapError
+from mcap.reader import breakup_chunk, make_reader
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from farm.mcap_schemas import decode_trajectory
+
+
+@dataclass
+class Scan:
+    """Everything readable in a file, in file order, with CRCs checked."""
+
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    messages: list[Message] = field(default_factory=list)
+    metadata: list[Metadata] = field(default_factory=list)
+    complete: bool = False  # the file ended with its footer
+    problem: str | None = None  # why reading stopped early
+
+
+def scan(path: str | Path) -> Scan:
+    """Read records in order until the end or the first damaged one; chunks are decoded whole or not
+    at all (a half-written chunk of a killed writer is dropped)."""
+    out = Scan()
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, emit_chunks=True, validate_crcs=True).records:
+                records = breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else [record]
+                for r in records:
+                    if isinstance(r, Schema):
+                        out.schemas[r.id] = r
+                    elif isinstance(r, Channel):
+                        out.channels[r.id] = r
+                    elif isinstance(r, Message):
+                        out.messages.append(r)
+                    elif isinstance(r, Metadata):
+                        out.metadata.append(r)
+                    elif isinstance(r, Footer | DataEnd):
+                        out.complete = out.complete or isinstance(r, Footer)
+        except (McapError, EOFError, ValueError, OSError, KeyError) as exc:
+            out.problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    return out
+
+
+@dataclass
+class RecoverReport:
+    messages: int
+    metadata: int
+    was_complete: bool
+    problem: str | None
+
+
+def recover(broken: str | Path, fixed: str | Path) -> RecoverReport:
+    """Write a complete, indexed copy of everything readable in ``broken``."""
+    s = scan(broken)
+    with open(fixed, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="legfarm", library="legfarm recover")
+        schema_ids = {sid: w.register_schema(sc.name, sc.encoding, sc.data) for sid, sc in s.schemas.items()}
+        channel_ids = {
+            cid: w.register_channel(
+                ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0), ch.metadata
+            )
+            for cid, ch in s.channels.items()
+        }
+        kept = 0
+        for m in s.messages:
+            if m.channel_id in channel_ids:
+                w.add_message(channel_ids[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+                kept += 1
+        for md in s.metadata:
+            w.add_metadata(md.name, md.metadata)
+        w.finish()
+    return RecoverReport(kept, len(s.metadata), s.complete, s.problem)
+
+
+def iter_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
+    """(topic, log_time, data) of every message (in file order), from a complete or a broken file."""
+    wanted = set(topics) if topics is not None else None
+    s = scan(path)
+    for m in s.messages:
+        ch = s.channels.get(m.channel_id)
+        if ch is not None and (wanted is None or ch.topic in wanted):
+            yield ch.topic, m.log_time, m.data
+
+
+def metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    try:
+        with open(path, "rb") as f:
+            return {m.name: dict(m.metadata) for m in make_reader(f, validate_crcs=True).iter_metadata()}
+    except McapError:
+        return {m.name: dict(m.metadata) for m in scan(path).metadata}
+
+
+EVAL_FIELDS: dict[str, Any] = {
+    "eval_id": np.int64,
+    "individual": np.int64,
+    "attempt": np.int64,
+    "fitness": np.float64,
+    "complete": bool,
+    "terminated": bool,
+    "steps": np.int64,
+    "channel_width": np.float64,
+    "wall_time": np.float64,
+    "dispatched_at": np.float64,
+    "received_at": np.float64,
+    "genes": np.int64,
+}
+
+
+@dataclass
+class RunLog:
+    """A run as arrays. ``evaluations[name]`` has one entry per evaluation, in arrival order."""
+
+    path: Path
+    metadata: dict[str, dict[str, str]]
+    evaluations: dict[str, npt.NDArray[Any]]
+    workers: list[str]
+    genomes: list[dict[str, Any]]
+    tournaments: int
+    population: list[dict[str, Any]]
+    bests: list[dict[str, Any]]
+    events: Counter[str]
+    trajectories: dict[int, dict[str, npt.NDArray[np.float32]]]
+    trajectory_count: int
+    complete_file: bool
+    problem: str | None
+    first_time: float
+    last_time: float
+
+    def __len__(self) -> int:
+        return len(self.evaluations["eval_id"])
+
+    def task(self) -> dict[str, Any] | None:
+        text = self.metadata.get("config", {}).get("task")
+        return json.loads(text) if text else None
+
+    @property
+    def best(self) -> dict[str, Any] | None:
+        return min(self.bests, key=lambda b: b["fitness"]) if self.bests else None
+
+
+def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> RunLog:
+    """Load a run: evaluation records as numpy arrays; ``trajectories`` True loads every trajectory,
+    an iterable of eval ids loads those (a dict of float32 columns per evaluation)."""
+    path = Path(path)
+    s = scan(path)
+    topic_of = {cid: ch.topic for cid, ch in s.channels.items()}
+    wanted = None if trajectories is True else (set(trajectories) if trajectories else set())
+    rows: list[dict[str, Any]] = []
+    population: list[dict[str, Any]] = []
+    bests: list[dict[str, Any]] = []
+    events: Counter[str] = Counter()
+    trajs: dict[int, dict[str, npt.NDArray[np.float32]]] = {}
+    tournaments = traj_count = 0
+    times = [m.log_time for m in s.messages]
+    for m in s.messages:
+        topic = topic_of.get(m.channel_id)
+        if topic == "/evaluation":
+            rows.append(json.loads(m.data))
+        elif topic == "/trajectory":
+            traj_count += 1
+            if wanted is None or wanted:
+                eval_id, cols = decode_trajectory(m.data)
+                if wanted is None or eval_id in wanted:
+                    trajs[eval_id] = cols
+        elif topic == "/tournament":
+            tournaments += 1
+        elif topic == "/population":
+            population.append(json.loads(m.data))
+        elif topic == "/best":
+            bests.append(json.loads(m.data))
+        elif topic == "/farm/event":
+            events[json.loads(m.data)["kind"]] += 1
+    evaluations = {
+        name: np.array([r[name] for r in rows], dtype=dtype) for name, dtype in EVAL_FIELDS.items()
+    }
+    meta = {md.name: dict(md.metadata) for md in s.metadata}
+    return RunLog(
+        path=path,
+        metadata=meta,
+        evaluations=evaluations,
+        workers=[r["worker"] for r in rows],
+        genomes=[r["genome"] for r in rows],
+        tournaments=tournaments,
+        population=population,
+        bests=bests,
+        events=events,
+        trajectories=trajs,
+        trajectory_count=traj_count,
+        complete_file=s.complete,
+        problem=s.problem,
+        first_time=min(times) / 1e9 if times else 0.0,
+        last_time=max(times) / 1e9 if times else 0.0,
+    )
+
+
+def summary(run: RunLog) -> dict[str, Any]:
+    """What ``farm inspect`` prints."""
+    ev = run.evaluations
+    estimates = ~ev["complete"]
+    best = run.best
+    meta_run = run.metadata.get("run", {})
+    return {
+        "file": str(run.path),
+        "complete_file": run.complete_file,
+        "problem": run.problem,
+        "run_id": meta_run.get("run_id"),
+        "name": meta_run.get("name"),
+        "seed": meta_run.get("seed"),
+        "genome_kind": meta_run.get("genome"),
+        "config_source": meta_run.get("source"),
+        "evaluations": len(run),
+        "trajectories": run.trajectory_count,
+        "tournaments": run.tournaments,
+        "complete_reevaluations": int(ev["complete"].sum()),
+        "best_fitness": best["fitness"] if best else None,
+        "best_eval_id": best["eval_id"] if best else None,
+        "best_genome": best["genome"] if best else None,
+        "terminated_fraction": float(ev["terminated"][estimates].mean()) if estimates.any() else 0.0,
+        "workers": len(set(run.workers)),
+        "evaluations_per_worker": dict(Counter(run.workers)),
+        "lost": run.events["lost"],
+        "redispatched": run.events["redispatched"],
+        "duplicates": run.events["duplicate"],
+        # the replays of best individuals sit on the timeline after the run: time it by its evaluations
+        "duration": float(ev["received_at"].max() - ev["dispatched_at"].min()) if len(run) else 0.0,
+    }

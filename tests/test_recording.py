@@ -1,0 +1,232 @@
+"""The run's MCAP file, from real farm runs: complete, valid against its schemas, crash-safe, usable."""
+
+import itertools
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+
+import jsonschema
+import numpy as np
+import pytest
+from farmkit import ROOT, RunningCoordinator, WorkerProcess, small_config, wait_until
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from coordinator.recorder import Recorder
+from farm.mcap_schemas import JSON_SCHEMAS, TOPICS, decode_trajectory, encode_trajectory, schema_data
+from farm.run_farm import attach
+from farm.runlog import load_run, recover, scan
+
+
+@pytest.fixture(scope="module")
+def recorded_run(tmp_path_factory):
+    """One small real run: coordinator, two worker processes, Zenoh, the recorder; read back."""
+    tmp = tmp_path_factory.mktemp("run")
+    cfg = small_config(250)
+    path = tmp / "run.mcap"
+    run = RunningCoordinator(cfg)
+    recorder = Recorder(path, cfg, run.coordinator.run_id, flush_every=50)
+    attach(recorder, run.coordinator, cfg)
+    run.start()
+    workers = [WorkerProcess(run.endpoint, tmp / f"w{i}.log") for i in range(2)]
+    try:
+        summary = run.finish()
+    finally:
+        for w in workers:
+            w.stop()
+        run.close()
+        recorder.close({"evaluations": "0"})
+    return path, summary, cfg
+
+
+def test_every_evaluation_is_recorded_exactly_once_with_its_trajectory(recorded_run):
+    path, summary, cfg = recorded_run
+    run = load_run(path, trajectories=True)
+    ids = run.evaluations["eval_id"].tolist()
+    assert len(ids) == len(set(ids)) == summary.evaluations  # as many as the coordinator counted
+    assert run.trajectory_count == len(ids) and set(run.trajectories) == set(ids)
+    assert run.tournaments == cfg.engine.max_tournaments
+    assert run.complete_file and run.problem is None
+    # a trajectory has one sample per step simulated (record_every = 1), and fits its record
+    by_id = dict(zip(ids, run.evaluations["steps"].tolist(), strict=True))
+    for eval_id, cols in list(run.trajectories.items())[:50]:
+        assert len(cols["t"]) == by_id[eval_id]
+    best = run.best
+    assert best is not None and best["fitness"] == summary.best_fitness
+
+
+def _protobuf_class(schema_name, data):
+    fds = descriptor_pb2.FileDescriptorSet.FromString(data)
+    pool = descriptor_pool.DescriptorPool()
+    for f in fds.file:
+        pool.Add(f)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema_name))
+
+
+def test_every_message_validates_against_its_channel_schema(recorded_run):
+    path, _, _ = recorded_run
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert {ch.topic for ch in summary.channels.values()} == set(TOPICS)
+        seen = set()
+        classes = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            assert channel.schema_id != 0, "every channel has a schema"
+            seen.add(channel.topic)
+            if channel.message_encoding == "json":
+                assert schema.encoding == "jsonschema"
+                jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+            else:
+                assert channel.message_encoding == "protobuf" and schema.encoding == "protobuf"
+                cls = classes.setdefault(schema.name, _protobuf_class(schema.name, schema.data))
+                decoded = cls.FromString(message.data)
+                if schema.name == "legfarm.Trajectory":
+                    eval_id, cols = decode_trajectory(message.data)
+                    assert decoded.eval_id == eval_id and np.array_equal(
+                        np.array(decoded.tcp_z, np.float32), cols["tcp_z"]
+                    )
+    assert {"/evaluation", "/trajectory", "/tournament", "/best", "/replay/tf", "/replay/scene"} <= seen
+
+
+def test_replays_sit_in_their_own_time_windows(recorded_run):
+    path, _, _ = recorded_run
+    windows = []
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(topics=["/replay/scene", "/replay/tf"]):
+            if channel.topic == "/replay/scene":
+                windows.append([message.log_time, message.log_time])
+            else:
+                windows[-1][1] = max(windows[-1][1], message.log_time)
+    assert windows
+    for (_, end), (start, _) in itertools.pairwise(windows):
+        assert start > end  # no two replays overlap on the timeline
+
+
+@settings(max_examples=30)
+@given(st.integers(0, 2**40), st.integers(0, 50))
+def test_hand_encoded_trajectory_is_byte_identical_to_protobuf(eval_id, n):
+    rng = np.random.default_rng(n)
+    t, tcp, q, tau = rng.random(n), rng.random((n, 3)), rng.random((n, 3)), rng.random((n, 3))
+    data = encode_trajectory(eval_id, t, tcp, q, tau)
+    cls = _protobuf_class("legfarm.Trajectory", schema_data("legfarm.Trajectory"))
+    msg = cls(eval_id=eval_id, t=t.astype(np.float32), tcp_x=tcp[:, 0].astype(np.float32))
+    msg.tcp_y.extend(tcp[:, 1].astype(np.float32))
+    msg.tcp_z.extend(tcp[:, 2].astype(np.float32))
+    for j in range(3):
+        getattr(msg, f"q{j}").extend(q[:, j].astype(np.float32))
+        getattr(msg, f"tau{j}").extend(tau[:, j].astype(np.float32))
+    assert data == msg.SerializeToString()
+    back_id, cols = decode_trajectory(data)
+    assert back_id == eval_id and np.array_equal(cols["tau2"], tau[:, 2].astype(np.float32))
+
+
+def test_json_schemas_are_valid_schemas():
+    for schema in JSON_SCHEMAS.values():
+        jsonschema.Draft202012Validator.check_schema(schema)
+
+
+def test_an_existing_file_is_never_overwritten_unless_asked(tmp_path):
+    path = tmp_path / "run.mcap"
+    path.write_bytes(b"precious")
+    with pytest.raises(FileExistsError, match="pass --overwrite"):
+        Recorder(path, small_config(), "r")
+    assert path.read_bytes() == b"precious"
+    out = subprocess.run(
+        [sys.executable, "-m", "farm", "coordinator", "-c", str(ROOT / "configs/smoke.toml"), "-o", path],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 2 and "exists" in out.stderr and path.read_bytes() == b"precious"
+
+
+def test_killed_coordinator_leaves_a_readable_file_that_recovers(tmp_path):
+    cfg = tmp_path / "long.toml"
+    cfg.write_text(
+        (ROOT / "configs/smoke.toml")
+        .read_text()
+        .replace("max_tournaments = 1000", "max_tournaments = 100000")
+        + "\n[record]\nflush_every = 50\nflush_seconds = 0.5\n"
+    )
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "farm", "coordinator", "-c", cfg, "--local-workers", "2", "-o", path, "-q"],
+        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+    )  # fmt: skip
+    try:
+        wait_until(
+            lambda: path.exists() and path.stat().st_size > 400_000, timeout=90, what="a growing run file"
+        )
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        proc.stderr.close()
+    # its local workers (same process group) notice that their run is gone and leave by themselves
+    wait_until(lambda: not _group_alive(proc.pid), timeout=30, what="the local workers to exit")
+    with open(path, "rb") as f, pytest.raises(McapError):  # no footer: the indexed reader cannot open it
+        make_reader(f, validate_crcs=True).get_summary()
+    broken = scan(path)
+    assert not broken.complete and len(broken.messages) > 100
+    fixed = tmp_path / "fixed.mcap"
+    out = subprocess.run([sys.executable, "-m", "farm", "log", "recover", str(path), str(fixed)],
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert re.search(r"was incomplete .* wrote \d+ messages", out.stdout)
+    with open(fixed, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        assert reader.get_summary() is not None
+        assert sum(1 for _ in reader.iter_messages()) == len(broken.messages)
+    run = load_run(fixed)
+    assert len(run) > 50 and len(set(run.evaluations["eval_id"].tolist())) == len(run)
+    assert recover(fixed, tmp_path / "again.mcap").was_complete
+
+
+def _group_alive(pgid):
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_report_writes_its_plots(recorded_run, tmp_path):
+    path, _, _ = recorded_run
+    out = subprocess.run([sys.executable, "-m", "farm", "report", str(path), "-o", str(tmp_path / "rep")],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    names = {"convergence.png", "termination.png", "throughput.png", "best_trajectory.png", "forces.png"}
+    for name in names:
+        data = (tmp_path / "rep" / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+    index = (tmp_path / "rep" / "index.md").read_text()
+    assert all(f"({n})" in index for n in names)
+
+
+def test_replay_reproduces_the_recorded_fitness_and_writes_a_gif(recorded_run, tmp_path):
+    path, summary, _ = recorded_run
+    gif = tmp_path / "best.gif"
+    out = subprocess.run([sys.executable, "-m", "farm", "replay", str(path), "--best", "--gif", str(gif)],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert f"matches the recorded {summary.best_fitness!r}" in out.stdout
+    assert gif.read_bytes()[:6] == b"GIF89a"
+
+
+def test_inspect_json_has_the_promised_keys(recorded_run):
+    path, summary, _ = recorded_run
+    out = subprocess.run([sys.executable, "-m", "farm", "inspect", str(path), "--json"],
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)
+    assert info["evaluations"] == summary.evaluations == info["trajectories"]
+    assert info["best_fitness"] == summary.best_fitness and info["workers"] == 2
+    for key in ("tournaments", "terminated_fraction", "lost", "redispatched", "duplicates"):
+        assert key in info
