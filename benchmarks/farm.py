@@ -9,6 +9,7 @@
 2. Coordinator capacity: workers whose evaluation returns at once; evaluations per second.
 3. Projection to many workers: simulated workers whose evaluation sleeps 50 ms (several worker slots
    per process); speed-up against one such worker.
+4. Recording: the same runs with the recorder on (every evaluation and trajectory to MCAP) and off.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import dataclasses
 import multiprocessing as mp
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -26,10 +28,11 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 import zenoh  # noqa: E402
 
 from coordinator.farm import Coordinator  # noqa: E402
+from coordinator.recorder import Recorder  # noqa: E402
 from farm.bus import listening_endpoints, new_run_id, session_config  # noqa: E402
 from farm.config import FarmConfig  # noqa: E402
 from farm.genome import Genome  # noqa: E402
-from farm.run_farm import local_endpoint, stop_workers  # noqa: E402
+from farm.run_farm import attach, local_endpoint, stop_workers  # noqa: E402
 from farm.task import ChannelSpec, EvalTask  # noqa: E402
 
 
@@ -43,8 +46,11 @@ def config(population: int, evaluations: int, channel: bool = False) -> FarmConf
     return dataclasses.replace(base, task=task, engine=engine)
 
 
-def farm_rate(cfg: FarmConfig, procs: int, worker_args: list[str], skip: int) -> tuple[float, list[Genome]]:
-    """Evaluations per second between evaluation ``skip`` and the end, and the genomes evaluated."""
+def farm_rate(
+    cfg: FarmConfig, procs: int, worker_args: list[str], skip: int, record: Path | None = None
+) -> tuple[float, list[Genome]]:
+    """Evaluations per second between evaluation ``skip`` and the end, and the genomes evaluated;
+    with ``record`` the run is recorded there (every trajectory)."""
     session = zenoh.open(session_config("router", ["tcp/127.0.0.1:0"]))
     run_id = new_run_id()
     endpoint = local_endpoint(listening_endpoints(session))
@@ -76,12 +82,19 @@ def farm_rate(cfg: FarmConfig, procs: int, worker_args: list[str], skip: int) ->
             marks["start"] = time.perf_counter()
 
     coordinator.subscribe(on_event)
+    recorder = None
+    if record is not None:
+        recorder = Recorder(record, cfg, run_id, overwrite=True, compression=cfg.record.compression)
+    if recorder is not None:
+        attach(recorder, coordinator, cfg)
     try:
-        summary = coordinator.run()
+        summary = coordinator.run(on_tick=recorder.tick if recorder is not None else None)
         end = time.perf_counter()
     finally:
         stop_workers(workers)
         session.close()
+        if recorder is not None:
+            recorder.close()
     return (summary.evaluations - skip) / (end - marks["start"]), genomes
 
 
@@ -159,6 +172,28 @@ def main() -> None:
         rate, _ = farm_rate(cfg, procs, ["--fake-eval-time", "0.05", "--slots", str(slots)], skip=n // 5)
         base = base or rate
         print(f"| {workers} | {procs} x {slots} | {rate:.1f} | {rate / base:.1f} |")
+
+    print("\n4. Recording every evaluation and trajectory to MCAP (mean of 2 alternating runs)")
+    print("| evaluations | workers | off: evals/s | on: evals/s | on / off | MB per 1000 evaluations |")
+    print("|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "bench.mcap"
+        noop = ["--fake-eval-time", "0"]
+        cases = (
+            ("leg, complete, zstd", 300 if q else 2000, 100, [], "zstd"),
+            ("no-op, 720-sample, zstd", 3000 if q else 20000, 4000, noop, "zstd"),
+            ("no-op, 720-sample, lz4", 3000 if q else 20000, 4000, noop, "lz4"),
+        )
+        for label, n, pop, args, compression in cases:
+            cfg = config(population=pop, evaluations=n)
+            cfg = dataclasses.replace(cfg, record=dataclasses.replace(cfg.record, compression=compression))
+            off, on = [], []
+            for _ in range(2):
+                off.append(farm_rate(cfg, w, args, skip=n // 10)[0])
+                on.append(farm_rate(cfg, w, args, skip=n // 10, record=out)[0])
+            mb = out.stat().st_size / 1e6 / n * 1000
+            r_off, r_on = sum(off) / 2, sum(on) / 2
+            print(f"| {label} ({n}) | {w} | {r_off:.0f} | {r_on:.0f} | {r_on / r_off:.1%} | {mb:.1f} |")
 
 
 if __name__ == "__main__":

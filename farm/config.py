@@ -86,6 +86,7 @@ class RecordSettings:
     flush_every: int = 200  # evaluations between flushes (what a killed coordinator can lose)
     flush_seconds: float = 2.0
     overwrite: bool = False
+    compression: str = "zstd"  # chunk compression: "zstd" (smallest), "lz4" (twice as fast), "none"
 
 
 @dataclass(frozen=True)
@@ -306,6 +307,8 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
     if not farm.prefix or any(c in farm.prefix for c in "*$?#") or farm.prefix.strip("/") != farm.prefix:
         ld.fail("farm", "prefix", f"{farm.prefix!r} must be a Zenoh key without wildcards or edge slashes")
     record = ld.build(RecordSettings, data.get("record", {}), "record")
+    if record.compression not in ("zstd", "lz4", "none"):
+        ld.fail("record", "compression", f"{record.compression!r} is not one of 'zstd', 'lz4', 'none'")
     try:
         record.output.format(name="x", run="x")
     except (KeyError, IndexError, ValueError) as exc:

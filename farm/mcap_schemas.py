@@ -205,20 +205,27 @@ def _varint(n: int) -> bytes:
             return bytes(out)
 
 
+_TAGS = [_varint((number + 2) << 3 | 2) for number in range(len(TRAJECTORY_FIELDS))]
+
+
 def encode_trajectory(
     eval_id: int, t: npt.ArrayLike, tcp: npt.ArrayLike, joint_angles: npt.ArrayLike, torques: npt.ArrayLike
 ) -> bytes:
     """The protobuf bytes of legfarm.Trajectory; byte-identical to the protobuf library's output."""
-    tcp_a = np.asarray(tcp, dtype="<f4")
-    q = np.asarray(joint_angles, dtype="<f4")
-    tau = np.asarray(torques, dtype="<f4")
-    cols = [np.asarray(t, dtype="<f4"), tcp_a[:, 0], tcp_a[:, 1], tcp_a[:, 2]]
-    cols += [q[:, j] for j in range(3)] + [tau[:, j] for j in range(3)]
+    # one transposing copy into rows (10, n), then each row's bytes: column slices of (n, 3) arrays
+    # are strided, and copying them one by one cost four times as much
+    t_a = np.asarray(t, dtype="<f4")
+    n = len(t_a)
+    rows = np.empty((len(TRAJECTORY_FIELDS), n), dtype="<f4")
+    rows[0] = t_a
+    rows[1:4] = np.asarray(tcp, dtype="<f4").T
+    rows[4:7] = np.asarray(joint_angles, dtype="<f4").T[:3]
+    rows[7:10] = np.asarray(torques, dtype="<f4").T[:3]
     parts = [b"\x08" + _varint(eval_id)] if eval_id else []
-    for number, col in enumerate(cols, start=2):
-        if len(col):
-            raw = np.ascontiguousarray(col).tobytes()
-            parts.append(_varint(number << 3 | 2) + _varint(len(raw)) + raw)
+    if n:
+        size = _varint(4 * n)
+        for number in range(len(TRAJECTORY_FIELDS)):
+            parts.append(_TAGS[number] + size + rows[number].tobytes())
     return b"".join(parts)
 
 

@@ -81,6 +81,7 @@ def run(
             overwrite or cfg.record.overwrite,
             cfg.record.flush_every,
             cfg.record.flush_seconds,
+            compression=cfg.record.compression,
         )
     session = zenoh.open(session_config("router", listen, connect, zenoh_config))
     workers: list[subprocess.Popen[bytes]] = []

@@ -17,6 +17,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
 import zenoh
 
 from farm.bus import Keys
@@ -50,13 +51,31 @@ def simulate(task: EvalTask, t: WireTask, record: bool) -> WireResult:
 
 
 def fixed_time(seconds: float) -> Evaluator:
-    """A stand-in evaluation taking ``seconds`` (benchmarks of the farm itself, not of the physics)."""
+    """A stand-in evaluation taking ``seconds`` (benchmarks of the farm itself, not of the physics);
+    asked to record, it returns a synthetic trajectory of a complete run's length."""
+    synthetic: dict[int, WireTrajectory] = {}
 
     def run(task: EvalTask, t: WireTask, record: bool) -> WireResult:
         t0 = time.perf_counter()
         if seconds > 0:
             time.sleep(seconds)
-        return WireResult(t.eval_id, t.attempt, float(len(t.genome)), False, 0, time.perf_counter() - t0)
+        traj = None
+        if record:
+            n = task.sim.n_steps
+            if n not in synthetic:
+                rng = np.random.default_rng(n)
+                f4 = np.float32
+                synthetic[n] = WireTrajectory(
+                    (np.arange(1, n + 1) * task.sim.dt).astype(f4),
+                    rng.random((n, 3)).astype(f4),
+                    rng.random((n, 3)).astype(f4),
+                    rng.random((n, 3)).astype(f4),
+                )
+            traj = synthetic[n]
+        steps = task.sim.n_steps
+        return WireResult(
+            t.eval_id, t.attempt, float(len(t.genome)), False, steps, time.perf_counter() - t0, None, traj
+        )
 
     return run
 
