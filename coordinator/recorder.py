@@ -8,6 +8,7 @@ every ``flush_every`` evaluations or ``flush_seconds``, so a killed coordinator 
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import logging
 import math
@@ -46,8 +47,8 @@ from farm.mcap_schemas import (
     schema_encoding,
 )
 from farm.task import LegSpec
+from farm.trajectory import ideal_path
 from farm.wire import WireResult, WireTrajectory
-from sim.trajectory import ideal_path
 
 REPLAY_GAP = 0.5  # s of timeline between two replayed evaluations
 REPLAY_RATE = 60.0  # Hz of the replayed transforms (the simulation runs at 240)
@@ -113,18 +114,13 @@ class Recorder:
 
     # -- lifecycle -----------------------------------------------------------------------------------
     def _write_metadata(self) -> None:
-        import numpy
-        import pybullet
-        import zenoh
-
         cfg = self.cfg
-        versions = {
-            "legfarm_format": FORMAT_VERSION,
-            "python": platform.python_version(),
-            "numpy": numpy.__version__,
-            "pybullet": str(getattr(pybullet, "__version__", "unknown")),
-            "zenoh": str(getattr(zenoh, "__version__", "unknown")),
-        }
+        versions = {"legfarm_format": FORMAT_VERSION, "python": platform.python_version()}
+        for package in ("legfarm", "numpy", "pybullet", "eclipse-zenoh", "mcap"):
+            try:
+                versions[package] = importlib.metadata.version(package)
+            except importlib.metadata.PackageNotFoundError:
+                versions[package] = "unknown"
         self.writer.add_metadata(
             "run",
             {
@@ -325,6 +321,8 @@ class Recorder:
 
 
 def rest_tcp(leg: LegSpec) -> np.ndarray:
+    """The TCP of the hanging leg (zero angles), from the geometry of sim/urdf.py; equal to what
+    PyBullet reports to float32 precision (tests/test_recording.py)."""
     return np.array([leg.coxa_length, 0.0, leg.mount_height - leg.femur_length - leg.tibia_length])
 
 

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 import sys
 import time
 from collections.abc import Callable
 
 from rich.console import Console
 from rich.live import Live
+from rich.logging import RichHandler
 from rich.table import Table
 
 from coordinator.farm import Coordinator
@@ -22,13 +24,26 @@ class Progress:
         self._last_line = 0.0
         self._last = (0.0, 0)
         self.rate = 0.0
+        self._handlers: list[logging.Handler] = []
         if not quiet and sys.stdout.isatty():
-            self.live = Live(console=Console(), refresh_per_second=4, transient=False)
+            console = Console()
+            self.live = Live(console=console, refresh_per_second=4, transient=False)
+            # log lines must go through the live display, or they tear the panel apart
+            root = logging.getLogger()
+            self._handlers = [h for h in root.handlers if type(h) is logging.StreamHandler]
+            for h in self._handlers:
+                root.removeHandler(h)
+            self._rich = RichHandler(console=console, show_path=False)
+            root.addHandler(self._rich)
             self.live.start()
 
     def stop(self) -> None:
         if self.live is not None:
             self.live.stop()
+            root = logging.getLogger()
+            root.removeHandler(self._rich)
+            for h in self._handlers:
+                root.addHandler(h)
 
     def __call__(self, c: Coordinator) -> None:
         if self.quiet:

@@ -93,7 +93,7 @@ def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
     task = EvalTask.from_dict(task_dict) if task_dict else EvalTask()
     if best is not None and best["eval_id"] in run.trajectories:
         from coordinator.recorder import rest_tcp
-        from sim.trajectory import ideal_path
+        from farm.trajectory import ideal_path
 
         tr = run.trajectories[best["eval_id"]]
         t = tr["t"].astype(float)

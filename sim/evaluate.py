@@ -14,8 +14,8 @@ import numpy as np
 from farm.forces import force_table
 from farm.genome import Genome, validate
 from farm.task import EvalResult, EvalTask, ExitPenalty, FloatArray, LegSpec, Trajectory
+from farm.trajectory import ideal_path
 from sim.leg import LegWorld
-from sim.trajectory import ideal_path
 
 _WORLDS: OrderedDict[tuple[LegSpec, float, float], LegWorld] = OrderedDict()
 _MAX_WORLDS = 4

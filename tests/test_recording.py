@@ -230,3 +230,19 @@ def test_inspect_json_has_the_promised_keys(recorded_run):
     assert info["best_fitness"] == summary.best_fitness and info["workers"] == 2
     for key in ("tournaments", "terminated_fraction", "lost", "redispatched", "duplicates"):
         assert key in info
+
+
+def test_rest_tcp_from_geometry_equals_pybullet():
+    from coordinator.recorder import rest_tcp
+    from farm.task import EvalTask
+    from sim import world_for
+
+    task = EvalTask()
+    assert np.allclose(rest_tcp(task.leg), world_for(task).rest_tcp, atol=1e-6)
+
+
+def test_the_coordinator_does_not_load_pybullet():
+    # its stdout is for people and scripts: PyBullet prints a banner once loaded
+    code = "import sys, farm.run_farm, coordinator.recorder, farm.runlog; print('pybullet' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == "False", out.stdout + out.stderr

@@ -11,7 +11,8 @@ import pytest
 from farm.codec import encode_genome
 from farm.genome import GenomeError, GenomeKind, instruction_genome, random_genome, spline_genome
 from farm.task import ChannelSpec, EvalTask, ExitPenalty, HexapodSpec, SimSettings
-from sim import evaluate, ideal_path, world_for
+from farm.trajectory import ideal_path
+from sim import evaluate, world_for
 from sim._pybullet import pb
 from sim.hexapod import HexapodWorld, fuzzy_legs, hexapod_urdf
 from sim.leg import LegWorld
