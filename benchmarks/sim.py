@@ -46,11 +46,10 @@ def speed_table(task: EvalTask, repeats: int) -> None:
     n = task.sim.n_steps
     cid, body, joints, tcp = world.client, world.body, world.joints, world.tcp_link
     rng = np.random.default_rng(0)
-    instr = random_genome(GenomeKind.INSTRUCTIONS, task.bounds, 30, rng)
-    spline = random_genome(GenomeKind.SPLINE, task.bounds, 30, rng)
-    # The floors drive the leg with the instruction genome's own torques: the physics (joint limits
-    # reached or not) then costs the same in every row, and the ratios measure only our overhead.
-    rows = force_table(instr, task.sim.dt, n, task.sim.t_end, task.leg.max_force).tolist()
+    genomes = {
+        "instructions": random_genome(GenomeKind.INSTRUCTIONS, task.bounds, 30, rng),
+        "B-spline": random_genome(GenomeKind.SPLINE, task.bounds, 30, rng),
+    }
     complete = dataclasses.replace(task, channel=ChannelSpec(enabled=False))
 
     def bare() -> None:
@@ -58,37 +57,45 @@ def speed_table(task: EvalTask, repeats: int) -> None:
         for _ in range(n):
             pb.stepSimulation(physicsClientId=cid)
 
-    def minimal() -> None:
-        pb.restoreState(world.state, physicsClientId=cid)
-        for k in range(n):
-            pb.setJointMotorControlArray(body, joints, pb.TORQUE_CONTROL, forces=rows[k], physicsClientId=cid)
-            pb.stepSimulation(physicsClientId=cid)
-            pb.getLinkState(body, tcp, 0, 1, physicsClientId=cid)
+    def minimal_with(rows: list[list[float]]):  # type: ignore[no-untyped-def]
+        # The floor drives the leg with the same genome's torques as the evaluation it is compared
+        # with: the physics (joint limits reached or not) then costs the same, and the ratio measures
+        # only our overhead (decoding, the channel check, the trajectory, the fitness).
+        def minimal() -> None:
+            pb.restoreState(world.state, physicsClientId=cid)
+            for k in range(n):
+                pb.setJointMotorControlArray(
+                    body, joints, pb.TORQUE_CONTROL, forces=rows[k], physicsClientId=cid
+                )
+                pb.stepSimulation(physicsClientId=cid)
+                pb.getLinkState(body, tcp, 0, 1, physicsClientId=cid)
 
+        return minimal
+
+    cases = {"bare stepSimulation": bare}
+    for label, g in genomes.items():
+        rows = force_table(g, task.sim.dt, n, task.sim.t_end, task.leg.max_force).tolist()
+        cases[f"minimal torque loop, {label}"] = minimal_with(rows)
+        cases[f"evaluate, {label}, complete"] = lambda g=g: evaluate(complete, g)
     randoms = [random_genome(GenomeKind.INSTRUCTIONS, task.bounds, 30, rng) for _ in range(200)]
-    cases = {
-        "bare stepSimulation": bare,
-        "minimal torque loop": minimal,
-        "evaluate, instructions, complete": lambda: evaluate(complete, instr),
-        "evaluate, B-spline, complete (*)": lambda: evaluate(complete, spline),
-    }
     # Interleave the cases in every round so that machine noise hits them alike.
     times = {name: float("inf") for name in cases}
     for _ in range(repeats):
         for name, fn in cases.items():
             times[name] = min(times[name], best_of(fn, 3))
-    base = times["minimal torque loop"]
     print(f"\nTable 1: one core, {n} steps of {task.sim.dt * 1e3:.3f} ms, best of {repeats}x3")
-    print(f"| {'case':<34} | {'us/step':>8} | {'x minimal':>9} | {'evals/s':>8} |")
-    print(f"|{'-' * 36}|{'-' * 10}|{'-' * 11}|{'-' * 10}|")
+    print(f"| {'case':<38} | {'us/step':>8} | {'x minimal':>9} | {'evals/s':>8} |")
+    print(f"|{'-' * 40}|{'-' * 10}|{'-' * 11}|{'-' * 10}|")
     for name, t in times.items():
-        print(f"| {name:<34} | {t / n * 1e6:>8.2f} | {t / base:>9.3f} | {1 / t:>8.1f} |")
-    print("(*) its own torques, so its physics differs from the floors' as well as its overhead")
+        label = name.split(", ")[1] if ", " in name else "instructions"
+        base = times[f"minimal torque loop, {label}"]
+        print(f"| {name:<38} | {t / n * 1e6:>8.2f} | {t / base:>9.3f} | {1 / t:>8.1f} |")
+    print("(x minimal: against the minimal loop driven by the same genome's torques)")
     t0 = time.perf_counter()
     steps = sum(evaluate(task, g, record=True).steps for g in randoms)
     elapsed = time.perf_counter() - t0
     print(
-        f"| {'evaluate, channel on, 200 random':<34} | {elapsed / steps * 1e6:>8.2f} | {'':>9} | "
+        f"| {'evaluate, channel on, 200 random':<38} | {elapsed / steps * 1e6:>8.2f} | {'':>9} | "
         f"{len(randoms) / elapsed:>8.1f} |  (mean {steps / len(randoms):.0f} steps, "
         f"{n * len(randoms) / steps:.1f}x fewer than complete)"
     )

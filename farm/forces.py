@@ -97,37 +97,7 @@ class BSplineCurve:
 
     def parameter(self, t: npt.ArrayLike) -> tuple[npt.NDArray[np.intp], FloatArray]:
         """Segment index and local parameter u in [0, 1] with C_x(u) = t, for each time in ``t``."""
-        t = np.asarray(t, dtype=np.float64)
-        segments = len(self.coef_t)
-        # A monotone lookup table of C_x gives a start within 1e-4 of the root; Newton steps, kept inside
-        # the table's bracket, then converge to rounding in two or three steps (C_x is a cubic that can be
-        # far from linear when control times are uneven, which defeats plain Newton from a linear guess).
-        grid = _LOOKUP_U
-        xs = _horner(self.coef_t[:, None, :], grid[None, :]).ravel()
-        ss = (np.arange(segments)[:, None] + grid[None, :]).ravel()
-        # The left-most root: where control points share a time the curve is vertical there, and its
-        # value at that time is the one it arrives with (so the fixed zero at t = 0 always holds).
-        i = np.clip(np.searchsorted(xs, t, side="left"), 1, len(xs) - 1)
-        x_lo, x_hi = xs[i - 1], xs[i]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            frac = np.where(x_hi > x_lo, np.clip((t - x_lo) / (x_hi - x_lo), 0.0, 1.0), 0.0)
-        s = ss[i - 1] + frac * (ss[i] - ss[i - 1])
-        seg = np.minimum(s.astype(np.intp), segments - 1)
-        u = s - seg
-        if self.degree == 1:
-            return seg, np.clip(u, 0.0, 1.0)
-        lo = np.clip(ss[i - 1] - seg, 0.0, 1.0)
-        hi = np.clip(ss[i] - seg, 0.0, 1.0)
-        c = self.coef_t[seg]
-        dc = c[:, 1:] * np.arange(1, self.degree + 1)
-        for _ in range(40):
-            f = _horner(c, u) - t
-            if not np.any(np.abs(f) > 1e-12):
-                break
-            with np.errstate(divide="ignore", invalid="ignore"):
-                u = np.clip(u - f / _horner(dc, u), lo, hi)
-            u = np.where(np.isfinite(u), u, 0.5 * (lo + hi))
-        return seg, u
+        return _solve_time(self.coef_t, np.asarray(t, dtype=np.float64))
 
     def __call__(self, t: npt.ArrayLike) -> FloatArray:
         t = np.asarray(t, dtype=np.float64)
@@ -150,6 +120,61 @@ class BSplineCurve:
         ft = vu / tu
         ftt = (vuu * tu - vu * tuu) / tu**3
         return v, vu, vuu, ft, ftt
+
+
+def _solve_time(coef_t: FloatArray, t: FloatArray) -> tuple[npt.NDArray[np.intp], FloatArray]:
+    """For polynomial segments whose time coordinates run monotonically from one to the next, the
+    segment and the parameter u with C_x(u) = t for every t; the left-most root where C_x is flat."""
+    segments = len(coef_t)
+    # A monotone lookup table of C_x gives a start within 1e-4 of the root; Newton steps, kept inside
+    # the table's bracket, then converge to rounding in two or three steps (C_x is a cubic that can be
+    # far from linear when control times are uneven, which defeats plain Newton from a linear guess).
+    grid = _LOOKUP_U
+    xs = _horner(coef_t[:, None, :], grid[None, :]).ravel()
+    ss = (np.arange(segments)[:, None] + grid[None, :]).ravel()
+    # The left-most root: where control points share a time the curve is vertical there, and its
+    # value at that time is the one it arrives with (so the fixed zero at t = 0 always holds).
+    i = np.clip(np.searchsorted(xs, t, side="left"), 1, len(xs) - 1)
+    x_lo, x_hi = xs[i - 1], xs[i]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.where(x_hi > x_lo, np.clip((t - x_lo) / (x_hi - x_lo), 0.0, 1.0), 0.0)
+    s = ss[i - 1] + frac * (ss[i] - ss[i - 1])
+    seg = np.minimum(s.astype(np.intp), segments - 1)
+    u = s - seg
+    lo = np.clip(ss[i - 1] - seg, 0.0, 1.0)
+    hi = np.clip(ss[i] - seg, 0.0, 1.0)
+    c = coef_t[seg]
+    dc = c[:, 1:] * np.arange(1, c.shape[1])
+    for _ in range(40):
+        f = _horner(c, u) - t
+        if not np.any(np.abs(f) > 1e-12):
+            break
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.clip(u - f / _horner(dc, u), lo, hi)
+        u = np.where(np.isfinite(u), u, 0.5 * (lo + hi))
+    return seg, u
+
+
+def _spline_table(genome: Genome, times: FloatArray, t_end: float, n_joints: int) -> FloatArray:
+    """All joints' curves at once: their segments laid end to end on one time axis (joint j shifted
+    by j x (t_end + 1)), so one lookup and one Newton loop serve every joint."""
+    mine = [genome.joints == j for j in range(n_joints)]
+    curves = [BSplineCurve.through(genome.values[m, 0], genome.values[m, 1], t_end) for m in mine]
+    span = t_end + 1.0
+    coef_t = np.zeros((sum(len(c.coef_t) for c in curves), 4))
+    coef_v = np.zeros_like(coef_t)
+    row = 0
+    for j, c in enumerate(curves):
+        k, width = c.coef_t.shape  # lower orders fill fewer power-basis columns
+        coef_t[row : row + k, :width] = c.coef_t
+        coef_t[row : row + k, 0] += j * span
+        coef_v[row : row + k, :width] = c.coef_v
+        row += k
+    queries = (times[None, :] + span * np.arange(n_joints)[:, None]).ravel()
+    seg, u = _solve_time(coef_t, queries)
+    values = _horner(coef_v[seg], u).reshape(n_joints, len(times)).T
+    inside = (times > 0.0) & (times < t_end)
+    return np.where(inside[:, None], values, 0.0)
 
 
 def step_times(dt: float, n_steps: int) -> FloatArray:
@@ -177,10 +202,6 @@ def force_table(
             for j, k0, k1, f in zip(genome.joints[order], first, last, v[order, 2], strict=True):
                 table[k0:k1, j] += f
     else:
-        for j in range(n_joints):
-            mine = genome.joints == j
-            if np.any(mine):
-                curve = BSplineCurve.through(genome.values[mine, 0], genome.values[mine, 1], t_end)
-                table[:, j] = curve(times)
+        table = _spline_table(genome, times, t_end, n_joints)
     limit = np.asarray(max_force, dtype=np.float64)
     return np.clip(table, -limit, limit)

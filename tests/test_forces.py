@@ -127,3 +127,14 @@ def test_instruction_table_does_not_depend_on_order():
     a = force_table(instruction_genome(genes), DT, N, T_END, MAX)
     b = force_table(instruction_genome(genes[::-1]), DT, N, T_END, MAX)
     assert a.tobytes() == b.tobytes()
+
+
+@given(st.lists(st.tuples(st.integers(0, 2), st.floats(0.0, 3.0), st.floats(-3.0, 3.0)), max_size=15))
+def test_spline_force_table_equals_each_joints_curve(genes):
+    g = spline_genome(genes)
+    table = force_table(g, DT, N, T_END, (10.0, 10.0, 10.0))
+    times = np.arange(N) * DT
+    for j in range(3):
+        mine = g.joints == j
+        curve = BSplineCurve.through(g.values[mine, 0], g.values[mine, 1], T_END)
+        assert np.allclose(table[:, j], curve(times), atol=1e-9)
