@@ -124,6 +124,7 @@ class Engine:
         self.ranges = Ranges.of(kind, bounds)
         self.rng = np.random.default_rng(seed)
         self.channel_width = channel_width
+        self._capacity = cfg.queue_capacity
         self.rates: dict[str, float] = {name: getattr(cfg, f"p_{name}") for name in OPERATORS}
         self._base_rates = dict(self.rates)
         self._success = dict.fromkeys(OPERATORS, 0.2)
@@ -197,7 +198,7 @@ class Engine:
                 self._request(ind.ident, ind.genome, complete=True, front=True)
         if not terminated:
             self._offer_best(req.eval_id, ind.ident, ind.genome, fitness)
-        while len(self.queue) >= self.cfg.queue_capacity and not self.done():
+        while len(self.queue) >= self._capacity and not self.done():
             self._tournament()
         return Told.ACCEPTED
 

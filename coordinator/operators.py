@@ -83,7 +83,8 @@ def macro_mutation(g: Genome, r: Ranges, rng: np.random.Generator) -> Genome:
             np.concatenate((g.values[:i], g.values[i + 1 :])),
         )
     j = int(rng.integers(r.bounds.n_joints))
-    gene = rng.uniform(r.lo[j], r.hi[j])
+    lo, hi = r.lo[j], r.hi[j]
+    gene = lo + (hi - lo) * rng.random(len(lo))  # Generator.uniform validates its bounds: 5 us more
     at = int(rng.integers(n + 1))
     # concatenate, not np.insert: the latter's generality costs 10 us a call
     joints = np.concatenate((g.joints[:at], np.array([j], dtype=np.int64), g.joints[at:]))
