@@ -15,7 +15,7 @@ from farm.forces import force_table
 from farm.genome import Genome, validate
 from farm.task import EvalResult, EvalTask, ExitPenalty, FloatArray, LegSpec, Trajectory
 from farm.trajectory import ideal_path
-from sim.leg import LegWorld
+from sim.leg import LegWorld, gc_paused
 
 _WORLDS: OrderedDict[tuple[LegSpec, float, float], LegWorld] = OrderedDict()
 _MAX_WORLDS = 4
@@ -61,9 +61,10 @@ def evaluate(task: EvalTask, genome: Genome, *, record: bool = True, check: bool
     torques = force_table(genome, sim.dt, n, sim.t_end, task.leg.max_force)
     times_after, ideal, ideal_rows = ideal_for(world, task)
     channel_on = check and task.channel.enabled
-    out = world.run(
-        torques.tolist(), ideal_rows, task.channel_check_steps if channel_on else 0, task.channel.width
-    )
+    with gc_paused():  # the torque rows are 720 small lists: created and freed with the GC off
+        rows = torques.tolist()
+        out = world.run(rows, ideal_rows, task.channel_check_steps if channel_on else 0, task.channel.width)
+        del rows
     errors = np.sum((out.positions - ideal[: out.steps]) ** 2, axis=1)
     error_so_far = float(np.sum(errors))
     fitness = error_so_far

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import os
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from itertools import chain
 
@@ -34,6 +36,20 @@ def disable_velocity_motors(client: int, body: int, joints: list[int]) -> None:
     pb.setJointMotorControlArray(
         body, joints, pb.VELOCITY_CONTROL, forces=[0.0] * len(joints), physicsClientId=client
     )
+
+
+@contextlib.contextmanager
+def gc_paused() -> Iterator[None]:
+    """The loop keeps thousands of small tuples alive (link states, torque rows); the cyclic GC would
+    rescan them again and again (they cannot form cycles), about 0.5 us a step. Callers delete them
+    before the block ends: re-enabled while they live, the next allocation would scan them all."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 @dataclass
@@ -95,11 +111,8 @@ class LegWorld:
         states: list[tuple] = []
         keep = states.append
         left_at = None
-        # The loop keeps thousands of small tuples alive; the cyclic GC would rescan them again and
-        # again (they cannot form cycles), which cost about 0.5 us a step.
-        gc_was_enabled = gc.isenabled()
-        gc.disable()
-        try:
+        ls: tuple = ()
+        with gc_paused():
             for k in range(n):
                 set_torques(body, joints, torque_mode, forces=torques[k], physicsClientId=cid)
                 step(physicsClientId=cid)
@@ -113,13 +126,11 @@ class LegWorld:
                     if (pos[0] - x[0]) ** 2 + (pos[1] - x[1]) ** 2 + (pos[2] - x[2]) ** 2 > w2:
                         left_at = k
                         break
-        finally:
-            if gc_was_enabled:
-                gc.enable()
-        steps = len(states)
-        # fromiter over a flat chain is twice as fast as np.array on a list of tuples
-        positions = np.fromiter(chain.from_iterable([s[4] for s in states]), np.float64, 3 * steps)
-        orientations = np.fromiter(chain.from_iterable([s[5] for s in states]), np.float64, 4 * steps)
+            steps = len(states)
+            # fromiter over a flat chain is twice as fast as np.array on a list of tuples
+            positions = np.fromiter(chain.from_iterable([s[4] for s in states]), np.float64, 3 * steps)
+            orientations = np.fromiter(chain.from_iterable([s[5] for s in states]), np.float64, 4 * steps)
+            del states, ls
         return RunOutcome(steps, left_at, positions.reshape(steps, 3), orientations.reshape(steps, 4))
 
     def joint_angles(self, positions: FloatArray, orientations: FloatArray) -> FloatArray:
