@@ -54,8 +54,8 @@ class Individual:
 
 class Told(Enum):
     ACCEPTED = "accepted"
-    DUPLICATE = "duplicate"  # this id was told before: a late copy of a re-dispatched evaluation
-    UNKNOWN = "unknown"  # never asked, or abandoned
+    DUPLICATE = "duplicate"  # told before, or abandoned: a late copy of a re-dispatched or lost evaluation
+    UNKNOWN = "unknown"  # never asked
 
 
 # Events for listeners (recorders, progress displays). The engine only emits them.
@@ -181,9 +181,8 @@ class Engine:
             self._offer_best(req.eval_id, req.individual, req.genome, fitness)
             self._correct_estimate(req.individual, fitness)
             return Told.ACCEPTED
-        ind = self.individuals.get(req.individual)
-        if ind is None:
-            return Told.ACCEPTED  # replaced while its re-dispatched copy was out
+        # Only evaluated individuals are ever replaced, and a lost one takes its request with it.
+        ind = self.individuals[req.individual]
         ind.fitness = fitness
         ind.terminated = terminated
         self.stats.terminated += terminated

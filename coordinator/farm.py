@@ -9,6 +9,7 @@ the first result of every evaluation.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import queue
 import statistics
@@ -67,7 +68,7 @@ class FarmStats:
     deadline_misses: int = 0
     workers_seen: set[str] = field(default_factory=set)
     workers_alive: set[str] = field(default_factory=set)
-    per_worker: Counter[str] = field(default_factory=Counter)
+    per_worker: Counter[str] = field(default_factory=Counter)  # accepted results by worker
     eval_wall: float = 0.0  # running mean of the workers' evaluation time, seconds
 
 
@@ -117,7 +118,10 @@ class Coordinator:
 
     def _emit(self, kind: str, payload: object) -> None:
         for listener in self._listeners:
-            listener(kind, payload)
+            try:
+                listener(kind, payload)
+            except Exception:  # a listener's failure (the recorder's disk, say) must not stop the run
+                self.bad.exception("listener", "a farm listener failed on a %s event", kind)
 
     # -- Zenoh side: callbacks only enqueue -----------------------------------------------------------
     def open(self) -> None:
@@ -133,9 +137,20 @@ class Coordinator:
         ]
 
     def close(self) -> None:
+        done = WorkReply(self.run_id, self.task_hash, (), True)
         for held in self._held:
-            self._reply(held.query, WorkReply(self.run_id, self.task_hash, (), True))
+            self._reply(held.query, done)
         self._held.clear()
+        # Queries still queued would keep their workers waiting for their timeout: answer them too.
+        while True:
+            try:
+                kind, item = self._events.get_nowait()
+            except queue.Empty:
+                break
+            if kind == "work":
+                self._reply(item, done)  # type: ignore[arg-type]
+            elif kind == "task":
+                self._handle(kind, item)
         for d in reversed(self._declared):
             with contextlib.suppress(zenoh.ZError):
                 d.undeclare()  # type: ignore[attr-defined]
@@ -202,6 +217,8 @@ class Coordinator:
             self._emit("worker", (worker, True))
             return
         self.stats.workers_alive.discard(worker)
+        # its waiting query leads nowhere now: tasks sent there would only come back by deadline
+        self._held = deque(h for h in self._held if h.worker != worker)
         mine = [d for d in self._inflight.values() if d.worker == worker and not d.expired]
         if mine:
             self.stats.lost_workers += 1
@@ -241,16 +258,23 @@ class Coordinator:
             self._held.append(HeldQuery(q, req.worker, req.want, now + self.cfg.farm.long_poll))
 
     def _on_result(self, worker: str, r: WireResult, now: float) -> None:
-        self.stats.per_worker[worker] += 1
         d = self._inflight.get(r.eval_id)
         if r.error is not None:
             self.stats.rejected += 1
             self.bad.warning("rejected", "worker %s refused evaluation %d: %s", worker, r.eval_id, r.error)
+            self._emit("refused", (r.eval_id, worker, r.error))
             if d is not None and d.attempt == r.attempt and not d.expired:
                 self._put_back(d, "refused")
             return
+        n_joints = self.cfg.task.leg.n_joints
+        if r.trajectory is not None and (got := r.trajectory.joint_angles.shape[1]) != n_joints:
+            self.stats.bad_messages += 1
+            msg = "dropped the trajectory of evaluation %d from %s: %d joints, the task has %d"
+            self.bad.warning("bad-trajectory", msg, r.eval_id, worker, got, n_joints)
+            r = dataclasses.replace(r, trajectory=None)
         told = self.engine.tell(r.eval_id, r.fitness, r.terminated)
         if told is Told.ACCEPTED:
+            self.stats.per_worker[worker] += 1
             self._inflight.pop(r.eval_id, None)
             self._attempts.pop(r.eval_id, None)
             n = self.engine.stats.evaluations
@@ -327,7 +351,7 @@ class Coordinator:
         try:
             with q:
                 q.reply(q.key_expr, encode_work_reply(reply))
-        except zenoh.ZError as exc:  # the worker's query timed out meanwhile: its tasks come back by deadline
+        except zenoh.ZError as exc:  # defensive: a reply Zenoh refuses; its tasks come back by deadline
             log.debug("reply failed: %s", exc)
 
     # -- views for progress displays ------------------------------------------------------------------

@@ -11,7 +11,6 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import logging
-import math
 import os
 import platform
 import socket
@@ -43,6 +42,7 @@ from farm.mcap_schemas import (
     PROFILE,
     TOPICS,
     encode_trajectory,
+    json_number,
     schema_data,
     schema_encoding,
 )
@@ -52,11 +52,6 @@ from farm.wire import WireResult, WireTrajectory
 
 REPLAY_GAP = 0.5  # s of timeline between two replayed evaluations
 REPLAY_RATE = 60.0  # Hz of the replayed transforms (the simulation runs at 240)
-
-
-def _finite(x: float) -> float:
-    # JSON has no inf; a refused or lost fitness is recorded as the largest double
-    return x if math.isfinite(x) else sys.float_info.max
 
 
 def _ns(t: float) -> int:
@@ -214,10 +209,12 @@ class Recorder:
             worker, r, told, _ = payload
             if told.value == "accepted":
                 self._evaluation(worker, r, now)
-            elif r.error is None:
-                self._event(told.value, r.eval_id, worker, "a second result for this evaluation", now)
             else:
-                self._event("unknown", r.eval_id, worker, r.error, now)
+                reason = "a second result" if told.value == "duplicate" else "an evaluation nobody asked for"
+                self._event(told.value, r.eval_id, worker, reason, now)
+        elif kind == "refused":
+            eval_id, worker, reason = payload
+            self._event("refused", eval_id, worker, reason, now)
         elif kind == "redispatched":
             eval_id, worker, reason = payload
             self._event("redispatched", eval_id, worker, reason, now)
@@ -231,6 +228,7 @@ class Recorder:
 
     def _event(self, kind: str, eval_id: int | None, worker: str, reason: str, now: float) -> None:
         self._json("/farm/event", {"kind": kind, "eval_id": eval_id, "worker": worker, "reason": reason}, now)
+        self._since_flush += 1  # counted for the time-based flush in tick()
 
     def _evaluation(self, worker: str, r: WireResult, now: float) -> None:
         d = self._dispatched.pop(r.eval_id, None)
@@ -244,7 +242,7 @@ class Recorder:
                 "individual": d.individual,
                 "attempt": r.attempt,
                 "worker": worker,
-                "fitness": _finite(r.fitness),
+                "fitness": json_number(r.fitness),
                 "complete": d.complete,
                 "terminated": r.terminated,
                 "terminated_at": r.steps * dt if r.terminated else None,
@@ -271,8 +269,11 @@ class Recorder:
         self._maybe_flush()
 
     def tick(self, c: Any) -> None:
-        """Periodic population statistics (``c`` is the Coordinator); at most once a second."""
+        """Periodic population statistics (``c`` is the Coordinator); at most once a second. Also
+        flushes on time when no evaluation arrives (a stall is when events and logs matter)."""
         now = self.clock()
+        if self._since_flush and now - self._last_flush >= self.flush_seconds:
+            self.flush()
         if now - self._last_stats < 1.0:
             return
         self._last_stats = now
@@ -285,10 +286,10 @@ class Recorder:
             {
                 "evaluations": st.evaluations,
                 "tournaments": st.tournaments,
-                "best": _finite(st.best_fitness),
-                "best_estimate": _finite(min(fits)) if fits else sys.float_info.max,
-                "median": _finite(statistics.median(fits)) if fits else sys.float_info.max,
-                "worst": _finite(max(fits)) if fits else sys.float_info.max,
+                "best": json_number(st.best_fitness),
+                "best_estimate": json_number(min(fits)) if fits else sys.float_info.max,
+                "median": json_number(statistics.median(fits)) if fits else sys.float_info.max,
+                "worst": json_number(max(fits)) if fits else sys.float_info.max,
                 "length_mean": float(np.mean(lengths)) if lengths else 0.0,
                 "length_min": min(lengths, default=0),
                 "length_max": max(lengths, default=0),

@@ -138,7 +138,7 @@ RANGES: dict[str, dict[str, Range]] = {
     "engine": {
         "population": (4, 10_000_000, True, True),
         "queue_fraction": (0.0, 1.0, False, True),
-        "tournament_size": (3, 1000, True, True),
+        "tournament_size": (4, 1000, True, True),  # 2 parents and 2 replaced must be different
         "init_length_min": (0, None, True, True),
         "init_length_max": (0, None, True, True),
         "p_micro_mutation": (0.0, 1.0, True, True),

@@ -9,6 +9,8 @@ library) and for the Foxglove types (``foxglove.FrameTransforms``, ``foxglove.Sc
 from __future__ import annotations
 
 import json
+import math
+import sys
 from typing import Any
 
 import numpy as np
@@ -23,6 +25,11 @@ _NUMBER = {"type": "number"}
 _INT = {"type": "integer"}
 _STR = {"type": "string"}
 _BOOL = {"type": "boolean"}
+
+
+def json_number(x: float) -> float:
+    """JSON has no inf: an infinite fitness (a refused task) is recorded as the largest double."""
+    return x if math.isfinite(x) else sys.float_info.max
 
 
 def _nullable(schema: dict[str, Any]) -> dict[str, Any]:
@@ -109,7 +116,15 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
         "legfarm.FarmEvent",
         {
             "kind": {
-                "enum": ["duplicate", "unknown", "redispatched", "lost", "worker_joined", "worker_left"]
+                "enum": [
+                    "duplicate",
+                    "unknown",
+                    "refused",
+                    "redispatched",
+                    "lost",
+                    "worker_joined",
+                    "worker_left",
+                ]
             },
             "eval_id": _nullable(_INT),
             "worker": _STR,

@@ -18,6 +18,13 @@ class RateLimitedLog:
         self._suppressed: dict[str, int] = {}
 
     def warning(self, key: str, msg: str, *args: object) -> None:
+        self._say(logging.WARNING, key, msg, args, False)
+
+    def exception(self, key: str, msg: str, *args: object) -> None:
+        """An error with its traceback, at most once per interval and key."""
+        self._say(logging.ERROR, key, msg, args, True)
+
+    def _say(self, level: int, key: str, msg: str, args: tuple[object, ...], exc_info: bool) -> None:
         now = self.clock()
         last = self._last.get(key)
         if last is not None and now - last < self.interval:
@@ -26,4 +33,4 @@ class RateLimitedLog:
         skipped = self._suppressed.pop(key, 0)
         self._last[key] = now
         suffix = f" ({skipped} more like this suppressed)" if skipped else ""
-        self.logger.warning(msg + suffix, *args)
+        self.logger.log(level, msg + suffix, *args, exc_info=exc_info)

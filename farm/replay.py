@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,6 +12,7 @@ import numpy as np
 from farm.codec import genome_from_json
 from farm.forces import force_table
 from farm.genome import Genome
+from farm.mcap_schemas import json_number
 from farm.runlog import iter_messages, metadata
 from farm.task import EvalResult, EvalTask
 
@@ -31,7 +31,7 @@ class Replayed:
 
     @property
     def exact(self) -> bool:
-        return self.recorded == self.reproduced or (math.isinf(self.recorded) and math.isinf(self.reproduced))
+        return self.recorded == json_number(self.reproduced)
 
 
 def find_evaluation(path: str | Path, eval_id: int | None) -> dict[str, Any]:

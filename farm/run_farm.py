@@ -72,22 +72,22 @@ def run(
         listen = ["tcp/127.0.0.1:0"]
     run_id = new_run_id()
     path = output_path(cfg, output, run_id)
-    recorder = None
-    if path is not None:
-        recorder = Recorder(
-            path,
-            cfg,
-            run_id,
-            overwrite or cfg.record.overwrite,
-            cfg.record.flush_every,
-            cfg.record.flush_seconds,
-            compression=cfg.record.compression,
-        )
+    if path is not None and path.exists() and not (overwrite or cfg.record.overwrite):
+        raise FileExistsError(f"{path} exists; choose another --output or pass --overwrite")
+    # the session first: if it cannot open (a port in use), no half-written file is left behind
     session = zenoh.open(session_config("router", listen, connect, zenoh_config))
+    recorder = None
     workers: list[subprocess.Popen[bytes]] = []
-    progress = Progress(quiet=quiet, echo=echo)
+    progress: Progress | None = None
     summary = None
     try:
+        if path is not None:
+            rec = cfg.record
+            recorder = Recorder(
+                path, cfg, run_id, overwrite or rec.overwrite, rec.flush_every, rec.flush_seconds,
+                compression=rec.compression,
+            )  # fmt: skip
+        progress = Progress(quiet=quiet, echo=echo)
         endpoints = listening_endpoints(session)
         e = cfg.engine
         echo(
@@ -104,7 +104,8 @@ def run(
             workers = start_local_workers(cfg, local_workers, local_endpoint(endpoints), run_id)
         summary = coordinator.run(on_tick=on_tick)
     finally:
-        progress.stop()
+        if progress is not None:
+            progress.stop()
         stop_workers(workers)
         session.close()
         if recorder is not None:

@@ -118,9 +118,12 @@ def _int(value: Any, name: str, what: str, lo: int = 0, hi: int = 2**63 - 1) -> 
     return value
 
 
-def _real(value: Any, name: str, what: str) -> float:
+def _real(value: Any, name: str, what: str, lo: float = -math.inf, hi: float = math.inf) -> float:
+    """A number in [lo, hi]; NaN never passes, infinities only where the range includes them."""
     if isinstance(value, bool) or not isinstance(value, int | float) or math.isnan(value):
         raise WireError(f"{what}: {name} = {value!r} is not a number")
+    if not lo <= value <= hi:
+        raise WireError(f"{what}: {name} = {value!r} is outside [{lo:g}, {hi:g}]")
     return float(value)
 
 
@@ -156,8 +159,13 @@ def trajectory_from_dict(obj: Any, what: str) -> WireTrajectory:
             raise WireError(f"{what}: trajectory '{key}' must be float32 bytes")
         cols[key] = np.frombuffer(raw, dtype=_F4)
     n = len(cols["t"])
-    if n > MAX_SAMPLES:
-        raise WireError(f"{what}: trajectory has {n} samples, more than {MAX_SAMPLES}")
+    if not 1 <= n <= MAX_SAMPLES:
+        raise WireError(f"{what}: trajectory has {n} samples, allowed 1 to {MAX_SAMPLES}")
+    for key, col in cols.items():
+        if not np.isfinite(col).all():
+            raise WireError(f"{what}: trajectory '{key}' holds a value that is not finite")
+    if cols["t"].min() < 0 or cols["t"].max() > 1e6:
+        raise WireError(f"{what}: trajectory times must lie in [0, 1e6] s")
     shapes = {"tcp": 3, "q": n_joints, "tau": n_joints}
     for key, width in shapes.items():
         if len(cols[key]) != n * width:
@@ -183,10 +191,10 @@ def result_from_list(item: Any, what: str = "result") -> WireResult:
     return WireResult(
         _int(eval_id, "eval id", what),
         _int(attempt, "attempt", what, 0, 1_000_000),
-        _real(fitness, "fitness", what),
+        _real(fitness, "fitness", what, 0.0, math.inf),  # a sum of squares; inf for a refused task
         terminated,
         _int(steps, "steps", what),
-        _real(wall, "wall time", what),
+        _real(wall, "wall time", what, 0.0, 1e6),
         error[:500] if error else None,
         trajectory_from_dict(traj, what) if traj is not None else None,
     )
@@ -254,9 +262,7 @@ def decode_work_reply(
             raise WireError(f"{where}: expected a list of 6 fields")
         eval_id = _int(item[0], "eval id", where)
         attempt = _int(item[1], "attempt", where, 0, 1_000_000)
-        width = _real(item[2], "channel width", where)
-        if not width > 0:
-            raise WireError(f"{where}: channel width = {width!r} must be positive")
+        width = _real(item[2], "channel width", where, 1e-9, 1e6)
         if not isinstance(item[3], bool):
             raise WireError(f"{where}: complete = {item[3]!r} is not a boolean")
         seed = _int(item[4], "seed", where)

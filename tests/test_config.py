@@ -41,6 +41,12 @@ def test_every_shipped_config_loads(path):
         ("[runn]\n", r"\[runn\]: unknown section"),
         ("[sim]\nt_end = 0.001\n", r"\[sim\] t_end: 0.001 must be at least one step"),
         ("[genome]\nmax_genes = 0\n", r"\[genome\] max_genes: 0 is outside"),
+        (
+            "[engine]\ntournament_size = 3\n",
+            r"\[engine\] tournament_size: 3 is outside the allowed range \[4, 1000\]",
+        ),
+        ("[record]\ncompression = 'gzip'\n", r"\[record\] compression: 'gzip' is not one of"),
+        ("[record]\noutput = 'runs/{when}.mcap'\n", r"\[record\] output: .* may only use"),
         ("sim = 3\n", r"\[sim\]: must be a table"),
         ("[sim\n", r"not valid TOML"),
     ],

@@ -185,14 +185,15 @@ def test_a_worker_survives_a_coordinator_that_sends_garbage(workers, tmp_path):
     fake = zenoh.open(session_config("client", connect=[run.endpoint]))
     keys = Keys()
     fake_run = "29991231T000000-bogus"  # sorts after every real run: the worker tries it first
-    answers = [b"\xc1 garbage", msgpack.packb({"v": 99})]
     bad_genome = instruction_genome([(7, 0.0, 1.0, 1.0)])  # joint 7 does not exist
     good_task_hash = cfg.task.content_hash()
-    answers.append(
-        encode_work_reply(
-            WorkReply(fake_run, good_task_hash, (WireTask(1, 0, 0.1, False, 0, bad_genome),), False)
-        )
-    )
+    bad_task = WireTask(1, 0, 0.1, False, 0, bad_genome)
+    answers = [
+        b"\xc1 garbage",
+        msgpack.packb({"v": 99}),
+        encode_work_reply(WorkReply(fake_run, "broken-task", (), False)),  # its description is malformed
+        encode_work_reply(WorkReply(fake_run, good_task_hash, (bad_task,), False)),
+    ]
     asked = []
 
     def on_work(q):
@@ -204,7 +205,11 @@ def test_a_worker_survives_a_coordinator_that_sends_garbage(workers, tmp_path):
         from farm.wire import encode_task_reply
 
         with q:
-            q.reply(q.key_expr, encode_task_reply(fake_run, good_task_hash, cfg.task.to_dict()))
+            if len(asked) <= 3:
+                broken = {**cfg.task.to_dict(), "leg": [1, 2]}
+                q.reply(q.key_expr, encode_task_reply(fake_run, "broken-task", broken))
+            else:
+                q.reply(q.key_expr, encode_task_reply(fake_run, good_task_hash, cfg.task.to_dict()))
 
     decls = [
         fake.declare_queryable(keys.work(fake_run), on_work, complete=True),
@@ -216,9 +221,11 @@ def test_a_worker_survives_a_coordinator_that_sends_garbage(workers, tmp_path):
         summary = run.finish()
         check_complete(run, summary, cfg)
         # it comes back to the fake run after each back-off, and survives every answer
-        wait_until(lambda: len(asked) >= 3, what="three tries of the fake run")
+        wait_until(lambda: len(asked) >= 4, timeout=60, what="four tries of the fake run")
+        time.sleep(0.5)
         log = w.stop()
         assert "dropped a bad work reply" in log and "refused evaluation 1" in log
+        assert "task description that cannot be used" in log
         assert "Traceback" not in log
     finally:
         for d in decls:

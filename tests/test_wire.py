@@ -82,6 +82,12 @@ def _request(**changes):
         (_request(results=[[1, 0, 1.0, 0, 1, 0.1, None, None]]), "terminated = 0 is not a boolean"),
         (_request(results=[[-5, 0, 1.0, False, 1, 0.1, None, None]]), "eval id = -5 is not an integer"),
         (
+            _request(results=[[1, 0, float("-inf"), False, 1, 0.1, None, None]]),
+            r"fitness = -inf is outside \[0, inf\]",
+        ),
+        (_request(results=[[1, 0, -0.5, False, 1, 0.1, None, None]]), "fitness = -0.5 is outside"),
+        (_request(results=[[1, 0, 1.0, False, 1, float("inf"), None, None]]), "wall time = inf is outside"),
+        (
             _request(results=[[1, 0, 1.0, False, 1, 0.1, None, {"n_joints": 3, "t": b"\0" * 4}]]),
             "'tcp' must be",
         ),
@@ -92,6 +98,26 @@ def _request(**changes):
 def test_bad_work_requests_are_refused_with_the_reason(data, message):
     with pytest.raises(WireError, match=message):
         decode_work_request(data)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda d: d.update(t=b""), "0 samples"),
+        (
+            lambda d: d.update(tcp=np.full(30, np.nan, np.float32).tobytes()),
+            "'tcp' holds a value that is not finite",
+        ),
+        (lambda d: d.update(t=np.full(10, -1.0, np.float32).tobytes()), r"times must lie in \[0, 1e6\]"),
+    ],
+)
+def test_bad_trajectory_values_are_refused(change, message):
+    tr = trajectory(10)
+    d = {"n_joints": 3, "t": tr.t.tobytes(), "tcp": tr.tcp.tobytes(), "q": tr.joint_angles.tobytes()}
+    d["tau"] = tr.torques.tobytes()
+    change(d)
+    with pytest.raises(WireError, match=message):
+        decode_work_request(_request(results=[[1, 0, 1.0, False, 1, 0.1, None, d]]))
 
 
 def test_bad_trajectory_shapes_are_refused():

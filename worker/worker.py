@@ -117,6 +117,7 @@ class Worker:
         self._runs_changed = threading.Event()
         self._lock = threading.Lock()
         self._tasks: dict[str, EvalTask] = {}  # task hash -> description
+        self._unsent: dict[str, list[WireResult]] = {}  # results of a run left for a while
         self._eval_time = 0.005  # running mean, seconds; sizes the prefetch
         self._rtt = 0.001
 
@@ -181,13 +182,14 @@ class Worker:
             try:
                 _, got_hash, d = decode_task_reply(reply.ok.payload.to_bytes())
                 task = EvalTask.from_dict(d)
-            except (WireError, KeyError, TypeError, ValueError) as exc:
+                actual_hash = task.content_hash()
+            except Exception as exc:  # anything from the bus: a malformed description must not kill us
                 self.stats.bad_messages += 1
                 self.bad.warning(
-                    "bad-task", "run %s sent a task description that cannot be used: %s", run, exc
+                    "bad-task", "run %s sent a task description that cannot be used: %r", run, exc
                 )
                 continue
-            if task.content_hash() != got_hash:
+            if actual_hash != got_hash:
                 self.stats.bad_messages += 1
                 self.bad.warning("bad-hash", "run %s: task description does not match its hash", run)
                 continue
@@ -196,8 +198,16 @@ class Worker:
         return None
 
     def _serve_run(self, run: str, stop: threading.Event) -> None:
+        results = self._unsent.pop(run, [])
+        try:
+            self._serve_run_loop(run, stop, results)
+        finally:
+            if results and self._run_alive(run):  # they go with the next request to this run
+                self._unsent[run] = results
+
+    def _serve_run_loop(self, run: str, stop: threading.Event, results: list[WireResult]) -> None:
+        """``results`` holds the finished results not yet sent; it is changed in place."""
         buffer: deque[WireTask] = deque()
-        results: list[WireResult] = []
         in_transit: list[WireResult] = []
         pending = None  # the outstanding work query's reply handler
         sent_at = 0.0
@@ -210,7 +220,8 @@ class Worker:
                 want = max(1, self._prefetch() - len(buffer))
                 sent_buffered = len(buffer)
                 msg = WorkRequest(run, self.worker_id, want, sent_buffered, tuple(results))
-                in_transit, results = results, []
+                in_transit = results[:]
+                results.clear()
                 sent_at = time.perf_counter()
                 pending = _PendingQuery()
                 self.session.get(
@@ -230,7 +241,7 @@ class Worker:
             pending = None
             reply, arrived = got
             if reply is None:  # no answer: the coordinator is gone or slow; resend later
-                results = in_transit + results
+                results[:0] = in_transit
                 time.sleep(0.05)
                 continue
             if sent_buffered:  # a request from an idle worker may be held (long poll): not a round trip
@@ -239,11 +250,11 @@ class Worker:
                 message = decode_error(reply.err.payload.to_bytes())
                 if message is None:  # Zenoh's own error (a timeout): as if there was no answer
                     log.info("run %s did not answer: %s", run, reply.err.payload.to_bytes()[:100])
-                    results = in_transit + results
+                    results[:0] = in_transit
                     continue
                 self.stats.bad_messages += 1
                 self.bad.warning("refused", "run %s refused our request: %s", run, message)
-                results = in_transit + results
+                results[:0] = in_transit
                 self._penalise(run)
                 return
             payload = reply.ok.payload.to_bytes() if reply.ok is not None else b""
@@ -254,7 +265,7 @@ class Worker:
             except WireError as exc:
                 self.stats.bad_messages += 1
                 self.bad.warning("bad-reply", "dropped a bad work reply from run %s: %s", run, exc)
-                results = in_transit + results
+                results[:0] = in_transit
                 self._penalise(run)
                 return
             if work.done:
