@@ -344,7 +344,8 @@ class Coordinator:
                 return
             self._held.popleft()
             self._reply(
-                held.query, WorkReply(self.run_id, self.task_hash, tasks, False, self.want_trajectories)
+                held.query,
+                WorkReply(self.run_id, self.task_hash, tasks, False, self.want_trajectories, held=True),
             )
 
     def _reply(self, q: zenoh.Query, reply: WorkReply) -> None:

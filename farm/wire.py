@@ -84,6 +84,7 @@ class WorkReply:
     tasks: tuple[WireTask, ...]
     done: bool  # the run is over: drop anything buffered
     trajectories: bool = False  # send each evaluation's trajectory back with its result
+    held: bool = False  # the coordinator kept the query waiting (long poll): not a round trip
 
 
 def _pack(obj: dict[str, Any]) -> bytes:
@@ -235,6 +236,7 @@ def encode_work_reply(reply: WorkReply) -> bytes:
             "task": reply.task_hash,
             "done": reply.done,
             "trajectories": reply.trajectories,
+            "held": reply.held,
             "tasks": [
                 [t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, genome_to_dict(t.genome)]
                 for t in reply.tasks
@@ -254,6 +256,7 @@ def decode_work_reply(
     task_hash = _field(obj, "task", str, what)
     done = _field(obj, "done", bool, what)
     trajectories = _field(obj, "trajectories", bool, what)
+    held = _field(obj, "held", bool, what)
     tasks: list[WireTask] = []
     refused: list[tuple[int, int, str]] = []
     for i, item in enumerate(_batch(obj, "tasks", what)):
@@ -272,7 +275,7 @@ def decode_work_reply(
             refused.append((eval_id, attempt, f"genome: {exc}"))
             continue
         tasks.append(WireTask(eval_id, attempt, width, item[3], seed, genome))
-    return WorkReply(run, task_hash, tuple(tasks), done, trajectories), refused
+    return WorkReply(run, task_hash, tuple(tasks), done, trajectories, held), refused
 
 
 # -- the task description, fetched once per run by content hash ------------------------------------

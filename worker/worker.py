@@ -211,15 +211,13 @@ class Worker:
         in_transit: list[WireResult] = []
         pending = None  # the outstanding work query's reply handler
         sent_at = 0.0
-        sent_buffered = 0
         task: EvalTask | None = None
         task_hash: str | None = None
         record = False
         while not stop.is_set() and self._run_alive(run):
             if pending is None and len(buffer) <= self._low_water():
                 want = max(1, self._prefetch() - len(buffer))
-                sent_buffered = len(buffer)
-                msg = WorkRequest(run, self.worker_id, want, sent_buffered, tuple(results))
+                msg = WorkRequest(run, self.worker_id, want, len(buffer), tuple(results))
                 in_transit = results[:]
                 results.clear()
                 sent_at = time.perf_counter()
@@ -244,8 +242,6 @@ class Worker:
                 results[:0] = in_transit
                 time.sleep(0.05)
                 continue
-            if sent_buffered:  # a request from an idle worker may be held (long poll): not a round trip
-                self._rtt += (arrived - sent_at - self._rtt) * 0.2
             if reply.err is not None:
                 message = decode_error(reply.err.payload.to_bytes())
                 if message is None:  # Zenoh's own error (a timeout): as if there was no answer
@@ -268,6 +264,8 @@ class Worker:
                 results[:0] = in_transit
                 self._penalise(run)
                 return
+            if not work.held:  # a held query measured the wait for work, not the network
+                self._rtt += (arrived - sent_at - self._rtt) * 0.2
             if work.done:
                 log.info("run %s is done", run)
                 with self._lock:
