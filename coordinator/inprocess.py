@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 from coordinator.engine import Engine, EvalRequest, Event
 from farm.config import FarmConfig
 from farm.task import EvalResult, EvalTask
+from farm.wire import WireResult, WireTrajectory
+
+WORKER = "inprocess"  # the worker name that in-process evaluations are recorded under
 
 
 @dataclass(frozen=True)
@@ -21,29 +25,72 @@ class RunSummary:
     engine: Engine
 
 
+@dataclass
+class _Stats:
+    workers_alive: set[str] = field(default_factory=lambda: {WORKER})
+
+
+@dataclass
+class InProcessView:
+    """What a periodic listener (the recorder's ``tick``) reads of a running farm, for this runner."""
+
+    engine: Engine
+    stats: _Stats = field(default_factory=_Stats)
+    in_flight: int = 0
+
+
 def run_inprocess(
     cfg: FarmConfig,
     listener: Callable[[Event], None] | None = None,
     evaluate: Callable[[EvalTask, EvalRequest], EvalResult] | None = None,
+    farm_listener: Callable[[str, Any], None] | None = None,
+    record: bool = False,
+    on_tick: Callable[[InProcessView], None] | None = None,
 ) -> RunSummary:
-    """Evolve until the engine is done; every evaluation runs here, sequentially, in ask order."""
+    """Evolve until the engine is done; every evaluation runs here, sequentially, in ask order.
+
+    ``farm_listener`` receives the same "dispatched" and "result" events as the farm's coordinator
+    emits (so the MCAP recorder works unchanged); ``record`` keeps each evaluation's trajectory.
+    """
     if evaluate is None:
         from sim import evaluate as simulate
 
         def evaluate(task: EvalTask, req: EvalRequest) -> EvalResult:
-            return simulate(task, req.genome, record=False, check=not req.complete)
+            return simulate(task, req.genome, record=record, check=not req.complete)
 
     engine = Engine(cfg.engine, cfg.run.genome, cfg.task.bounds, cfg.task.channel.width, cfg.run.seed)
     if listener is not None:
         engine.subscribe(listener)
+    view = InProcessView(engine)
     t0 = time.perf_counter()
+    next_tick = t0
     while not engine.done(time.perf_counter() - t0):
         batch = engine.ask(16)
         if not batch:
             break  # nothing left to evaluate: every individual was lost
         for req in batch:
+            if farm_listener is not None:
+                farm_listener("dispatched", (WORKER, req, 0, time.time()))
             result = evaluate(cfg.task.with_channel_width(req.channel_width), req)
-            engine.tell(req.eval_id, result.fitness, result.terminated)
+            told = engine.tell(req.eval_id, result.fitness, result.terminated)
+            if farm_listener is not None:
+                traj = WireTrajectory.of(result.trajectory) if result.trajectory is not None else None
+                wire = WireResult(
+                    req.eval_id,
+                    0,
+                    result.fitness,
+                    result.terminated,
+                    result.steps,
+                    result.wall_time,
+                    None,
+                    traj,
+                )
+                farm_listener("result", (WORKER, wire, told, time.time()))
+        if on_tick is not None and time.perf_counter() >= next_tick:
+            on_tick(view)
+            next_tick = time.perf_counter() + 0.25
+    if on_tick is not None:
+        on_tick(view)
     st = engine.stats
     return RunSummary(
         evaluations=st.evaluations,

@@ -321,6 +321,25 @@ class Recorder:
             self._write("/replay/tf", frame_transforms(leg, tr.joint_angles[k], t), t, now)
 
 
+def output_path(cfg: FarmConfig, output: Path | None, run_id: str) -> Path | None:
+    """The run's file: ``--output`` or ``[record] output``, with {name} and {run} filled in."""
+    template = str(output) if output is not None else cfg.record.output
+    return Path(template.format(name=cfg.run.name, run=run_id)) if template else None
+
+
+def open_recorder(cfg: FarmConfig, path: Path, run_id: str, overwrite: bool = False) -> Recorder:
+    rec = cfg.record
+    return Recorder(
+        path,
+        cfg,
+        run_id,
+        overwrite or rec.overwrite,
+        rec.flush_every,
+        rec.flush_seconds,
+        compression=rec.compression,
+    )
+
+
 def rest_tcp(leg: LegSpec) -> np.ndarray:
     """The TCP of the hanging leg (zero angles), from the geometry of sim/urdf.py; equal to what
     PyBullet reports to float32 precision (tests/test_recording.py)."""

@@ -92,7 +92,11 @@ def coordinator(
     if inprocess:
         from farm.run_inprocess import run as run_here
 
-        run_here(cfg, echo=typer.echo, quiet=quiet)
+        try:
+            run_here(cfg, echo=typer.echo, quiet=quiet, output=output, overwrite=overwrite)
+        except FileExistsError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
         return
     import zenoh
 

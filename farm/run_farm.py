@@ -11,7 +11,7 @@ from pathlib import Path
 import zenoh
 
 from coordinator.farm import Coordinator, FarmSummary
-from coordinator.recorder import Recorder
+from coordinator.recorder import Recorder, open_recorder, output_path
 from farm.bus import listening_endpoints, new_run_id, session_config
 from farm.config import FarmConfig
 from farm.progress import Progress
@@ -52,11 +52,6 @@ def stop_workers(procs: list[subprocess.Popen[bytes]]) -> None:
             p.wait()
 
 
-def output_path(cfg: FarmConfig, output: Path | None, run_id: str) -> Path | None:
-    template = str(output) if output is not None else cfg.record.output
-    return Path(template.format(name=cfg.run.name, run=run_id)) if template else None
-
-
 def run(
     cfg: FarmConfig,
     listen: list[str],
@@ -82,11 +77,7 @@ def run(
     summary = None
     try:
         if path is not None:
-            rec = cfg.record
-            recorder = Recorder(
-                path, cfg, run_id, overwrite or rec.overwrite, rec.flush_every, rec.flush_seconds,
-                compression=rec.compression,
-            )  # fmt: skip
+            recorder = open_recorder(cfg, path, run_id, overwrite)
         progress = Progress(quiet=quiet, echo=echo)
         endpoints = listening_endpoints(session)
         e = cfg.engine

@@ -3,13 +3,25 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 from coordinator.engine import Event, NewBest
 from coordinator.inprocess import RunSummary, run_inprocess
+from coordinator.recorder import open_recorder, output_path
+from farm.bus import new_run_id
 from farm.config import FarmConfig
 
 
-def run(cfg: FarmConfig, echo: Callable[[str], None] = print, quiet: bool = False) -> RunSummary:
+def run(
+    cfg: FarmConfig,
+    echo: Callable[[str], None] = print,
+    quiet: bool = False,
+    output: Path | None = None,
+    overwrite: bool = False,
+) -> RunSummary:
+    run_id = new_run_id()
+    path = output_path(cfg, output, run_id)
+    recorder = open_recorder(cfg, path, run_id, overwrite) if path is not None else None
     e = cfg.engine
     echo(
         f"{cfg.run.name}: population {e.population}, queue {e.queue_capacity}, up to {e.max_tournaments} "
@@ -23,7 +35,22 @@ def run(cfg: FarmConfig, echo: Callable[[str], None] = print, quiet: bool = Fals
                 f"({len(event.genome)} genes)"
             )
 
-    summary = run_inprocess(cfg, listener=on_event)
+    if recorder is None:
+        summary = run_inprocess(cfg, listener=on_event)
+    else:
+        echo(f"recording to {path}")
+
+        def both(event: Event) -> None:
+            on_event(event)
+            recorder.on_engine(event)
+
+        try:
+            summary = run_inprocess(
+                cfg, listener=both, farm_listener=recorder.on_farm, record=cfg.record.trajectories,
+                on_tick=recorder.tick,
+            )  # fmt: skip
+        finally:
+            recorder.close()
     st = summary.engine.stats
     echo(
         f"done: {summary.evaluations} evaluations ({st.reevaluations} complete re-evaluations), "
@@ -32,4 +59,6 @@ def run(cfg: FarmConfig, echo: Callable[[str], None] = print, quiet: bool = Fals
         f"channel now {summary.engine.channel_width:.3f} m"
     )
     echo(f"best fitness {summary.best_fitness:.6f} (complete evaluation)")
+    if recorder is not None:
+        echo(f"recorded {recorder.evaluations} evaluations, {recorder.trajectories} trajectories to {path}")
     return summary

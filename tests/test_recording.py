@@ -246,3 +246,20 @@ def test_the_coordinator_does_not_load_pybullet():
     code = "import sys, farm.run_farm, coordinator.recorder, farm.runlog; print('pybullet' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.stdout.strip() == "False", out.stdout + out.stderr
+
+
+def test_an_inprocess_run_is_recorded_the_same_way(tmp_path):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(
+        (ROOT / "configs/smoke.toml").read_text().replace("max_tournaments = 1000", "max_tournaments = 60")
+    )
+    path = tmp_path / "inprocess.mcap"
+    out = subprocess.run(
+        [sys.executable, "-m", "farm", "coordinator", "-c", cfg, "--inprocess", "-o", path, "-q"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    n = int(re.search(r"done: (\d+) evaluations", out.stdout).group(1))
+    run = load_run(path)
+    assert len(run) == n == run.trajectory_count and run.tournaments == 60
+    assert set(run.workers) == {"inprocess"} and run.population
