@@ -17,6 +17,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import zenoh
 
@@ -111,10 +112,28 @@ class Coordinator:
         self._declared: list[object] = []
         self._listeners: list[Callable[[str, object], None]] = []
         self.want_trajectories = False  # ask workers to send trajectories back (a recorder listens)
+        self._closing = False
 
     def subscribe(self, listener: Callable[[str, object], None]) -> None:
         """``listener(kind, payload)`` for farm events: dispatched, result, redispatched, worker."""
         self._listeners.append(listener)
+
+    def _guarded(self, fn: Callable[[Coordinator], None], what: str) -> None:
+        try:
+            fn(self)
+        except Exception:  # a progress display or recorder failure must not stop the run
+            self.bad.exception(what, "the %s listener failed", what)
+
+    def guard(self, listener: Callable[[Any], None]) -> Callable[[Any], None]:
+        """``listener`` with its exceptions logged instead of raised (for engine subscribers)."""
+
+        def guarded(event: Any) -> None:
+            try:
+                listener(event)
+            except Exception:
+                self.bad.exception("engine-listener", "an engine listener failed on %s", type(event).__name__)
+
+        return guarded
 
     def _emit(self, kind: str, payload: object) -> None:
         for listener in self._listeners:
@@ -137,20 +156,17 @@ class Coordinator:
         ]
 
     def close(self) -> None:
-        done = WorkReply(self.run_id, self.task_hash, (), True)
-        for held in self._held:
-            self._reply(held.query, done)
+        self._closing = True
+        for held in self._held:  # held=True: the wait was for work, not a round trip
+            self._reply(held.query, WorkReply(self.run_id, self.task_hash, (), True, held=True))
         self._held.clear()
-        # Queries still queued would keep their workers waiting for their timeout: answer them too.
+        # Queries still queued would keep their workers waiting for their timeout: answer them too,
+        # after taking the results they carry (a closing coordinator answers every work query "done").
         while True:
             try:
-                kind, item = self._events.get_nowait()
+                self._handle(*self._events.get_nowait())
             except queue.Empty:
                 break
-            if kind == "work":
-                self._reply(item, done)  # type: ignore[arg-type]
-            elif kind == "task":
-                self._handle(kind, item)
         for d in reversed(self._declared):
             with contextlib.suppress(zenoh.ZError):
                 d.undeclare()  # type: ignore[attr-defined]
@@ -180,12 +196,12 @@ class Coordinator:
                     self._sweep_deadlines(now)
                     next_sweep = now + 0.1
                 if on_tick is not None and now >= next_tick:
-                    on_tick(self)
+                    self._guarded(on_tick, "tick")
                     next_tick = now + tick
         finally:
             self.close()
         if on_tick is not None:
-            on_tick(self)
+            self._guarded(on_tick, "tick")
         st = self.engine.stats
         return FarmSummary(
             self.run_id,
@@ -234,7 +250,7 @@ class Coordinator:
     def _on_work(self, q: zenoh.Query) -> None:
         payload = q.payload.to_bytes() if q.payload is not None else b""
         try:
-            req = decode_work_request(payload)
+            req, dropped = decode_work_request(payload)
             if req.run != self.run_id:
                 raise WireError(
                     f"work request names run {req.run!r}; this coordinator serves {self.run_id!r}"
@@ -246,9 +262,12 @@ class Coordinator:
                 q.reply_err(encode_error(str(exc)))
             return
         now = self.clock()
+        for reason in dropped:  # results that failed validation; their evaluations come back by deadline
+            self.stats.bad_messages += 1
+            self.bad.warning("bad-result", "dropped a bad result from %s: %s", req.worker, reason)
         for r in req.results:
             self._on_result(req.worker, r, now)
-        if self.engine.done(now - self.stats.started):
+        if self._closing or self.engine.done(now - self.stats.started):
             self._reply(q, WorkReply(self.run_id, self.task_hash, (), True))
             return
         tasks = self._take(req.worker, req.want, now)

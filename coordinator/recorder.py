@@ -26,6 +26,7 @@ from mcap.writer import CompressionType, Writer
 
 from coordinator.engine import (
     ChannelAdapted,
+    Engine,
     Event,
     NewBest,
     RatesAdapted,
@@ -99,7 +100,8 @@ class Recorder:
         self._dispatched: dict[int, _Dispatch] = {}
         self._replay_wanted: set[int] = set()
         self._replay_free = 0.0  # wall time at which the replay timeline is free again
-        self._since_flush = 0
+        self._since_flush = 0  # evaluations since the last flush
+        self._unflushed = 0  # messages of any kind since the last flush
         self._last_flush = clock()
         self._last_stats = 0.0
         self.evaluations = 0
@@ -150,6 +152,7 @@ class Recorder:
         t = _ns(log_time)
         pub = _ns(publish_time) if publish_time is not None else t
         self.writer.add_message(self._channels[topic], log_time=t, data=payload, publish_time=pub)
+        self._unflushed += 1
 
     def _json(self, topic: str, obj: dict[str, Any], log_time: float) -> None:
         self._write(topic, json.dumps(obj, separators=(",", ":")).encode(), log_time)
@@ -164,6 +167,7 @@ class Recorder:
         self.writer.flush()
         self._file.flush()
         self._since_flush = 0
+        self._unflushed = 0
         self._last_flush = self.clock()
 
     # -- listeners -----------------------------------------------------------------------------------
@@ -228,7 +232,6 @@ class Recorder:
 
     def _event(self, kind: str, eval_id: int | None, worker: str, reason: str, now: float) -> None:
         self._json("/farm/event", {"kind": kind, "eval_id": eval_id, "worker": worker, "reason": reason}, now)
-        self._since_flush += 1  # counted for the time-based flush in tick()
 
     def _evaluation(self, worker: str, r: WireResult, now: float) -> None:
         d = self._dispatched.pop(r.eval_id, None)
@@ -272,7 +275,7 @@ class Recorder:
         """Periodic population statistics (``c`` is the Coordinator); at most once a second. Also
         flushes on time when no evaluation arrives (a stall is when events and logs matter)."""
         now = self.clock()
-        if self._since_flush and now - self._last_flush >= self.flush_seconds:
+        if self._unflushed and now - self._last_flush >= self.flush_seconds:
             self.flush()
         if now - self._last_stats < 1.0:
             return
@@ -319,6 +322,29 @@ class Recorder:
         for k in range(0, len(tr), step):
             t = start + float(tr.t[k])
             self._write("/replay/tf", frame_transforms(leg, tr.joint_angles[k], t), t, now)
+
+
+def run_summary(
+    engine: Engine,
+    wall_time: float,
+    workers: int,
+    redispatched: int = 0,
+    duplicates: int = 0,
+    bad_messages: int = 0,
+) -> dict[str, str]:
+    """The ``summary`` metadata record written at a normal end."""
+    st = engine.stats
+    return {
+        "evaluations": str(st.evaluations),
+        "tournaments": str(st.tournaments),
+        "best_fitness": repr(st.best_fitness),
+        "wall_time": repr(wall_time),
+        "workers": str(workers),
+        "redispatched": str(redispatched),
+        "duplicates": str(duplicates),
+        "lost": str(st.lost),
+        "bad_messages": str(bad_messages),
+    }
 
 
 def output_path(cfg: FarmConfig, output: Path | None, run_id: str) -> Path | None:

@@ -11,7 +11,7 @@ from pathlib import Path
 import zenoh
 
 from coordinator.farm import Coordinator, FarmSummary
-from coordinator.recorder import Recorder, open_recorder, output_path
+from coordinator.recorder import Recorder, open_recorder, output_path, run_summary
 from farm.bus import listening_endpoints, new_run_id, session_config
 from farm.config import FarmConfig
 from farm.progress import Progress
@@ -118,7 +118,7 @@ def run(
 
 
 def attach(recorder: Recorder, coordinator: Coordinator, cfg: FarmConfig) -> None:
-    coordinator.engine.subscribe(recorder.on_engine)
+    coordinator.engine.subscribe(coordinator.guard(recorder.on_engine))
     coordinator.subscribe(recorder.on_farm)
     coordinator.want_trajectories = cfg.record.trajectories
     logging.getLogger("farm").addHandler(recorder.log_handler)
@@ -135,15 +135,12 @@ def _both(
 
 
 def summary_metadata(summary: FarmSummary) -> dict[str, str]:
-    st, fs = summary.engine.stats, summary.stats
-    return {
-        "evaluations": str(st.evaluations),
-        "tournaments": str(st.tournaments),
-        "best_fitness": repr(st.best_fitness),
-        "wall_time": repr(summary.wall_time),
-        "workers": str(len(fs.workers_seen)),
-        "redispatched": str(fs.redispatched),
-        "duplicates": str(fs.duplicates),
-        "lost": str(st.lost),
-        "bad_messages": str(fs.bad_messages),
-    }
+    fs = summary.stats
+    return run_summary(
+        summary.engine,
+        summary.wall_time,
+        len(fs.workers_seen),
+        fs.redispatched,
+        fs.duplicates,
+        fs.bad_messages,
+    )

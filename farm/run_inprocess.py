@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from pathlib import Path
 
 from coordinator.engine import Event, NewBest
 from coordinator.inprocess import RunSummary, run_inprocess
-from coordinator.recorder import open_recorder, output_path
+from coordinator.recorder import open_recorder, output_path, run_summary
 from farm.bus import new_run_id
 from farm.config import FarmConfig
 
@@ -44,13 +45,18 @@ def run(
             on_event(event)
             recorder.on_engine(event)
 
+        logging.getLogger("farm").addHandler(recorder.log_handler)
+        finished = None
         try:
-            summary = run_inprocess(
+            finished = summary = run_inprocess(
                 cfg, listener=both, farm_listener=recorder.on_farm, record=cfg.record.trajectories,
                 on_tick=recorder.tick,
             )  # fmt: skip
         finally:
-            recorder.close()
+            logging.getLogger("farm").removeHandler(recorder.log_handler)
+            recorder.close(
+                run_summary(finished.engine, finished.wall_time, 1) if finished is not None else None
+            )
     st = summary.engine.stats
     echo(
         f"done: {summary.evaluations} evaluations ({st.reevaluations} complete re-evaluations), "

@@ -213,19 +213,26 @@ def encode_work_request(req: WorkRequest) -> bytes:
     )
 
 
-def decode_work_request(data: bytes) -> WorkRequest:
+def decode_work_request(data: bytes) -> tuple[WorkRequest, list[str]]:
+    """The request, and the reasons for the results that were dropped: one bad result (a NaN from a
+    diverging simulation, say) costs only itself, never the request or the other results."""
     what = "work request"
     obj = _unpack(data, what)
-    results = tuple(
-        result_from_list(r, f"{what} result {i}") for i, r in enumerate(_batch(obj, "results", what))
-    )
-    return WorkRequest(
+    results: list[WireResult] = []
+    dropped: list[str] = []
+    for i, item in enumerate(_batch(obj, "results", what)):
+        try:
+            results.append(result_from_list(item, f"{what} result {i}"))
+        except WireError as exc:
+            dropped.append(str(exc))
+    request = WorkRequest(
         run=_field(obj, "run", str, what),
         worker=_field(obj, "worker", str, what)[:200],
         want=_int(obj.get("want"), "want", what, 0, MAX_BATCH),
         buffered=_int(obj.get("buffered"), "buffered", what, 0, MAX_BATCH),
-        results=results,
+        results=tuple(results),
     )
+    return request, dropped
 
 
 # -- tasks and work replies (coordinator -> worker) -------------------------------------------------
@@ -256,7 +263,9 @@ def decode_work_reply(
     task_hash = _field(obj, "task", str, what)
     done = _field(obj, "done", bool, what)
     trajectories = _field(obj, "trajectories", bool, what)
-    held = _field(obj, "held", bool, what)
+    held = obj.get("held", False)  # optional: absent in a reply means not held
+    if not isinstance(held, bool):
+        raise WireError(f"{what}: 'held' has type {type(held).__name__}")
     tasks: list[WireTask] = []
     refused: list[tuple[int, int, str]] = []
     for i, item in enumerate(_batch(obj, "tasks", what)):

@@ -167,10 +167,14 @@ def test_bad_messages_to_a_running_coordinator_are_dropped_and_counted(workers):
             "results": [[10**9, 0, 1.0, False, 10, 0.1, None, None]],
         }
         list(rogue.get(work, payload=msgpack.packb(unknown), timeout=5.0))
+        # a NaN result beside a good one: only the bad result is dropped, the request is answered
+        mixed = {**unknown, "results": [[10**9 + 1, 0, float("nan"), False, 1, 0.1, None, None]]}
+        answers = list(rogue.get(work, payload=msgpack.packb(mixed), timeout=5.0))
         summary = run.finish()
         check_complete(run, summary, cfg)
         assert errors == [True] * len(BAD_REQUESTS)  # each got an error reply naming the problem
-        assert summary.stats.bad_messages == len(BAD_REQUESTS)
+        assert [a.ok is not None for a in answers] == [True]
+        assert summary.stats.bad_messages == len(BAD_REQUESTS) + 1
         assert summary.stats.unknown_results == 1
     finally:
         rogue.close()

@@ -263,3 +263,4 @@ def test_an_inprocess_run_is_recorded_the_same_way(tmp_path):
     run = load_run(path)
     assert len(run) == n == run.trajectory_count and run.tournaments == 60
     assert set(run.workers) == {"inprocess"} and run.population
+    assert run.metadata["summary"]["evaluations"] == str(n)

@@ -1,5 +1,7 @@
 """The farm's messages: roundtrips and clear refusals (pure logic; the bus tests are in test_farm)."""
 
+import re
+
 import msgpack
 import numpy as np
 import pytest
@@ -52,7 +54,8 @@ def test_work_request_roundtrip_with_trajectories():
         WireResult(2, 1, 1.5, False, 720, 0.004, None, trajectory(720)),
         WireResult(3, 0, float("inf"), False, 0, 0.0, "genome: joint 7"),
     )
-    back = decode_work_request(encode_work_request(WorkRequest("r", "w", 3, 1, results)))
+    back, dropped = decode_work_request(encode_work_request(WorkRequest("r", "w", 3, 1, results)))
+    assert dropped == []
     assert back.results[0] == results[0] and back.results[2] == results[2]
     tr = back.results[1].trajectory
     assert tr is not None and len(tr) == 720
@@ -73,31 +76,37 @@ def _request(**changes):
         (_request(v=2), "protocol version 2, this build speaks 1"),
         (_request(want=-1), r"want = -1 is not an integer in \[0, 1024\]"),
         (_request(want=True), "want = True is not an integer"),
-        (_request(results=[[1, 2]]), "result 0: expected a list of 8 fields"),
-        (_request(results=[[1, 0, "x", False, 1, 0.1, None, None]]), "fitness = 'x' is not a number"),
-        (
-            _request(results=[[1, 0, float("nan"), False, 1, 0.1, None, None]]),
-            "fitness = nan is not a number",
-        ),
-        (_request(results=[[1, 0, 1.0, 0, 1, 0.1, None, None]]), "terminated = 0 is not a boolean"),
-        (_request(results=[[-5, 0, 1.0, False, 1, 0.1, None, None]]), "eval id = -5 is not an integer"),
-        (
-            _request(results=[[1, 0, float("-inf"), False, 1, 0.1, None, None]]),
-            r"fitness = -inf is outside \[0, inf\]",
-        ),
-        (_request(results=[[1, 0, -0.5, False, 1, 0.1, None, None]]), "fitness = -0.5 is outside"),
-        (_request(results=[[1, 0, 1.0, False, 1, float("inf"), None, None]]), "wall time = inf is outside"),
-        (
-            _request(results=[[1, 0, 1.0, False, 1, 0.1, None, {"n_joints": 3, "t": b"\0" * 4}]]),
-            "'tcp' must be",
-        ),
         (_request(results=[[1, 0, 1.0, False, 1, 0.1, None, None]] * (MAX_BATCH + 1)), "more than 1024"),
         (_request(worker=5), "'worker' has type int"),
+        (_request(results="all of them"), "'results' has type str"),
     ],
 )
 def test_bad_work_requests_are_refused_with_the_reason(data, message):
     with pytest.raises(WireError, match=message):
         decode_work_request(data)
+
+
+GOOD = [7, 0, 1.0, False, 1, 0.1, None, None]
+
+
+@pytest.mark.parametrize(
+    ("result", "message"),
+    [
+        ([1, 2], "result 0: expected a list of 8 fields"),
+        ([1, 0, "x", False, 1, 0.1, None, None], "fitness = 'x' is not a number"),
+        ([1, 0, float("nan"), False, 1, 0.1, None, None], "fitness = nan is not a number"),
+        ([1, 0, 1.0, 0, 1, 0.1, None, None], "terminated = 0 is not a boolean"),
+        ([-5, 0, 1.0, False, 1, 0.1, None, None], "eval id = -5 is not an integer"),
+        ([1, 0, float("-inf"), False, 1, 0.1, None, None], r"fitness = -inf is outside \[0, inf\]"),
+        ([1, 0, -0.5, False, 1, 0.1, None, None], "fitness = -0.5 is outside"),
+        ([1, 0, 1.0, False, 1, float("inf"), None, None], "wall time = inf is outside"),
+        ([1, 0, 1.0, False, 1, 0.1, None, {"n_joints": 3, "t": b"\0" * 4}], "'tcp' must be"),
+    ],
+)
+def test_a_bad_result_is_dropped_alone_with_the_reason(result, message):
+    req, dropped = decode_work_request(_request(results=[result, GOOD]))
+    assert [r.eval_id for r in req.results] == [7]  # the good one survives
+    assert len(dropped) == 1 and re.search(message, dropped[0])
 
 
 @pytest.mark.parametrize(
@@ -116,8 +125,8 @@ def test_bad_trajectory_values_are_refused(change, message):
     d = {"n_joints": 3, "t": tr.t.tobytes(), "tcp": tr.tcp.tobytes(), "q": tr.joint_angles.tobytes()}
     d["tau"] = tr.torques.tobytes()
     change(d)
-    with pytest.raises(WireError, match=message):
-        decode_work_request(_request(results=[[1, 0, 1.0, False, 1, 0.1, None, d]]))
+    _, dropped = decode_work_request(_request(results=[[1, 0, 1.0, False, 1, 0.1, None, d]]))
+    assert re.search(message, dropped[0])
 
 
 def test_bad_trajectory_shapes_are_refused():
@@ -129,8 +138,8 @@ def test_bad_trajectory_shapes_are_refused():
         "q": tr.joint_angles.tobytes(),
         "tau": b"\0" * 8,
     }
-    with pytest.raises(WireError, match=r"'tau' has 2 values, expected 10 x 3"):
-        decode_work_request(_request(results=[[1, 0, 1.0, False, 1, 0.1, None, d]]))
+    _, dropped = decode_work_request(_request(results=[[1, 0, 1.0, False, 1, 0.1, None, d]]))
+    assert re.search(r"'tau' has 2 values, expected 10 x 3", dropped[0])
 
 
 def test_a_bad_genome_refuses_only_its_task():

@@ -249,8 +249,8 @@ class Worker:
                     results[:0] = in_transit
                     continue
                 self.stats.bad_messages += 1
+                # the request as a whole was refused: sending its results again would be refused again
                 self.bad.warning("refused", "run %s refused our request: %s", run, message)
-                results[:0] = in_transit
                 self._penalise(run)
                 return
             payload = reply.ok.payload.to_bytes() if reply.ok is not None else b""
@@ -264,7 +264,7 @@ class Worker:
                 results[:0] = in_transit
                 self._penalise(run)
                 return
-            if not work.held:  # a held query measured the wait for work, not the network
+            if not work.held and not work.done:  # a held query measured the wait for work, not the network
                 self._rtt += (arrived - sent_at - self._rtt) * 0.2
             if work.done:
                 log.info("run %s is done", run)
@@ -294,6 +294,16 @@ class Worker:
             return WireResult(t.eval_id, t.attempt, math.inf, False, 0, 0.0, f"evaluation failed: {exc}")
         self.stats.evaluations += 1
         self._eval_time += (r.wall_time - self._eval_time) * 0.1
+        if math.isnan(r.fitness) or r.fitness < 0:  # a diverged simulation: report it, never send NaN
+            return WireResult(
+                t.eval_id, t.attempt, math.inf, False, r.steps, r.wall_time, f"fitness {r.fitness!r}"
+            )
+        if r.trajectory is not None and not all(
+            np.isfinite(col).all()
+            for col in (r.trajectory.tcp, r.trajectory.joint_angles, r.trajectory.torques)
+        ):
+            self.bad.warning("bad-trajectory", "evaluation %d: trajectory not finite, not sent", t.eval_id)
+            r = WireResult(r.eval_id, r.attempt, r.fitness, r.terminated, r.steps, r.wall_time, None, None)
         return r
 
     def _pipelined(self) -> bool:
