@@ -16,6 +16,12 @@ With four or more points the curve is cubic, its ends clamped by anti-reflected 
 ``2 P_0 - P_1``, which make it start at ``P_0`` with zero curvature. As the paper says, fewer points give
 lower order: three points a quadratic (ends doubled), two points (no genes) the straight line between the
 fixed zeros, i.e. no force.
+
+Control times closer than ``min_gap`` (one integration step) are spread to ``min_gap`` apart, the fixed
+zeros included. Coincident times would otherwise make the time coordinate flat over a segment (four
+points at one time) and the force jump there, also at t = 0; spread, ``dC_x/du >= min_gap`` everywhere
+(the quadratic basis of the derivative sums to one), so the force is continuous with
+``|df/dt| <= (largest value step between neighbouring points) / min_gap``.
 """
 
 from __future__ import annotations
@@ -70,12 +76,17 @@ class BSplineCurve:
     t_end: float
 
     @classmethod
-    def through(cls, times: npt.ArrayLike, values: npt.ArrayLike, t_end: float) -> BSplineCurve:
-        """The curve for a joint's control points (any order), plus the fixed zeros at 0 and t_end."""
+    def through(
+        cls, times: npt.ArrayLike, values: npt.ArrayLike, t_end: float, min_gap: float = 0.0
+    ) -> BSplineCurve:
+        """The curve for a joint's control points (any order), plus the fixed zeros at 0 and t_end;
+        consecutive control times end up at least ``min_gap`` apart (see the module docstring)."""
         t = np.asarray(times, dtype=np.float64)
         v = np.asarray(values, dtype=np.float64)
         order = np.lexsort((v, t))  # by time, ties by value: the genes' list order must not matter
         pts = np.vstack([[0.0, 0.0], np.column_stack([t[order], v[order]]), [t_end, 0.0]])
+        if min_gap > 0:
+            pts[:, 0] = spread_times(pts[:, 0], min_gap)
         n = len(pts)
         degree = min(3, n - 1)
         if degree == 3:
@@ -122,6 +133,21 @@ class BSplineCurve:
         return v, vu, vuu, ft, ftt
 
 
+def spread_times(times: FloatArray, gap: float) -> FloatArray:
+    """Sorted times with the first and last fixed, moved as little as the two passes below allow so
+    that neighbours are at least ``gap`` apart (the gap shrinks if the points do not fit otherwise)."""
+    m = len(times) - 1
+    if m < 1:
+        return times
+    gap = min(gap, (times[-1] - times[0]) / m)
+    k = np.arange(m + 1) * gap
+    forward = np.maximum.accumulate(times - k) + k  # t'_i = max(t_i, t'_(i-1) + gap)
+    forward[-1] = times[-1]
+    backward = np.minimum.accumulate((forward - k)[::-1])[::-1] + k  # t''_i = min(t'_i, t''_(i+1) - gap)
+    backward[0] = times[0]
+    return backward
+
+
 def _solve_time(coef_t: FloatArray, t: FloatArray) -> tuple[npt.NDArray[np.intp], FloatArray]:
     """For polynomial segments whose time coordinates run monotonically from one to the next, the
     segment and the parameter u with C_x(u) = t for every t; the left-most root where C_x is flat."""
@@ -155,11 +181,11 @@ def _solve_time(coef_t: FloatArray, t: FloatArray) -> tuple[npt.NDArray[np.intp]
     return seg, u
 
 
-def _spline_table(genome: Genome, times: FloatArray, t_end: float, n_joints: int) -> FloatArray:
+def _spline_table(genome: Genome, times: FloatArray, t_end: float, n_joints: int, dt: float) -> FloatArray:
     """All joints' curves at once: their segments laid end to end on one time axis (joint j shifted
     by j x (t_end + 1)), so one lookup and one Newton loop serve every joint."""
     mine = [genome.joints == j for j in range(n_joints)]
-    curves = [BSplineCurve.through(genome.values[m, 0], genome.values[m, 1], t_end) for m in mine]
+    curves = [BSplineCurve.through(genome.values[m, 0], genome.values[m, 1], t_end, dt) for m in mine]
     span = t_end + 1.0
     coef_t = np.zeros((sum(len(c.coef_t) for c in curves), 4))
     coef_v = np.zeros_like(coef_t)
@@ -181,27 +207,37 @@ def step_times(dt: float, n_steps: int) -> FloatArray:
     return np.arange(n_steps, dtype=np.float64) * dt
 
 
+# Times are compared on the step grid to this fraction of a step: a gene whose start and duration are
+# whole multiples of dt covers exactly those steps, whichever way k * dt happens to round.
+GRID_TOLERANCE = 1e-6
+
+
+def first_step_at_or_after(t_in_steps: FloatArray, n_steps: int) -> npt.NDArray[np.intp]:
+    """The first step ``k`` with ``k >= t_in_steps`` (a time divided by dt), clipped to [0, n]."""
+    return np.clip(np.ceil(t_in_steps - GRID_TOLERANCE), 0, n_steps).astype(np.intp)
+
+
 def force_table(
     genome: Genome, dt: float, n_steps: int, t_end: float, max_force: tuple[float, ...]
 ) -> FloatArray:
     """Torque per step and joint, shape (n_steps, n_joints), saturated at each joint's ``max_force``.
 
-    Instructions act on the steps whose start time lies in ``[start, start + duration)``; overlapping
-    instructions on one joint add up. The sum is then clipped to the actuator's limit, as a real motor
+    Instructions act on the steps whose start time lies in ``[start, start + duration)`` (compared on
+    the step grid, see :data:`GRID_TOLERANCE`); overlapping instructions on one joint add up. The sum is then clipped to the actuator's limit, as a real motor
     saturates. The result does not depend on the order of the genes.
     """
     n_joints = len(max_force)
-    times = step_times(dt, n_steps)
     table = np.zeros((n_steps, n_joints))
     if genome.kind is GenomeKind.INSTRUCTIONS:
         if len(genome):
             v = genome.values
             order = np.lexsort((v[:, 2], v[:, 1], v[:, 0], genome.joints))
-            first = np.searchsorted(times, v[order, 0], side="left")
-            last = np.searchsorted(times, v[order, 0] + v[order, 1], side="left")
+            start = v[order, 0] / dt
+            first = first_step_at_or_after(start, n_steps)
+            last = first_step_at_or_after(start + v[order, 1] / dt, n_steps)
             for j, k0, k1, f in zip(genome.joints[order], first, last, v[order, 2], strict=True):
                 table[k0:k1, j] += f
     else:
-        table = _spline_table(genome, times, t_end, n_joints)
+        table = _spline_table(genome, step_times(dt, n_steps), t_end, n_joints, dt)
     limit = np.asarray(max_force, dtype=np.float64)
     return np.clip(table, -limit, limit)

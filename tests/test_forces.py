@@ -136,5 +136,50 @@ def test_spline_force_table_equals_each_joints_curve(genes):
     times = np.arange(N) * DT
     for j in range(3):
         mine = g.joints == j
-        curve = BSplineCurve.through(g.values[mine, 0], g.values[mine, 1], T_END)
+        curve = BSplineCurve.through(g.values[mine, 0], g.values[mine, 1], T_END, min_gap=DT)
         assert np.allclose(table[:, j], curve(times), atol=1e-9)
+
+
+@pytest.mark.parametrize("dt", [1 / 240, 0.01, 1 / 3])
+def test_an_instruction_on_whole_steps_covers_exactly_those_steps(dt):
+    # k * dt and m * dt round both ways; [start, start + duration) must still be steps k .. k + m - 1
+    n = round(3.0 / dt)
+    for k in range(n):
+        for m in (1, 2, 3, 7, n):
+            g = instruction_genome([(0, k * dt, min(m * dt, 3.0), 1.0)])
+            covered = np.flatnonzero(force_table(g, dt, n, 3.0, MAX)[:, 0])
+            assert covered.tolist() == list(range(k, min(n, k + m))), (k, m)
+
+
+def test_an_instruction_starting_between_steps_waits_for_the_next_one():
+    table = force_table(instruction_genome([(1, 0.105, 0.01, 1.0)]), DT, N, T_END, MAX)
+    assert np.flatnonzero(table[:, 1]).tolist() == [11]  # t = 0.11 is the only step start in [0.105, 0.115)
+
+
+# Times from a small set, so that control points coincide often (with each other and the fixed zeros).
+crowded_genes = st.lists(
+    st.tuples(st.integers(0, 2), st.sampled_from([0.0, 0.0, 0.5, 1.0, 1.0, 1.0, 3.0]), st.floats(-3.0, 3.0)),
+    max_size=14,
+)
+
+
+@given(crowded_genes)
+def test_coincident_control_times_never_make_the_force_jump(genes):
+    g = spline_genome(genes)
+    fine = 1e-5
+    for j in range(3):
+        mine = g.joints == j
+        curve = BSplineCurve.through(g.values[mine, 0], g.values[mine, 1], T_END, min_gap=DT)
+        for t0 in (0.0, 0.5, 1.0, 2.99):
+            ts = t0 + np.arange(0, 0.02, fine)
+            f = curve(ts)
+            # |df/dt| <= (largest value step between neighbours) / (smallest time step) <= 2 max / gap
+            assert np.abs(np.diff(f)).max() <= 2 * 3.0 / DT * fine * (1 + 1e-6) + 1e-9, (j, t0)
+        assert curve([0.0])[0] == 0.0  # the smooth start: from exactly zero, with bounded slope
+
+
+def test_coincident_control_points_act_like_points_one_step_apart():
+    two_at_zero = force_table(spline_genome([(2, 0.0, 3.0), (2, 0.0, -3.0)]), DT, N, T_END, MAX)
+    one_step_apart = force_table(spline_genome([(2, DT, -3.0), (2, 2 * DT, 3.0)]), DT, N, T_END, MAX)
+    assert np.allclose(two_at_zero, one_step_apart, atol=1e-12)
+    assert two_at_zero[0, 2] == 0.0 and np.abs(two_at_zero[:, 2]).max() > 0.1  # the genes still act
