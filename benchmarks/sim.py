@@ -8,7 +8,8 @@ bare ``stepSimulation``; the minimal torque loop (set three torques, step, read 
 evaluations per second with the fitness channel on, for random genomes. Ratios are to the minimal loop.
 
 Table 2: Spearman rank correlation between complete and terminated fitness, for random genomes and for
-good ones (the inverse-dynamics reference controller with noise), under both exit penalties.
+good ones (the reference controller, sim/reference.py, with noise held over 50 ms blocks), under both exit
+penalties.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from farm.genome import GenomeKind, instruction_genome, random_genome  # noqa: E
 from farm.task import ChannelSpec, EvalTask, ExitPenalty  # noqa: E402
 from sim import evaluate, world_for  # noqa: E402
 from sim._pybullet import pb  # noqa: E402
-from sim.reference import inverse_dynamics_genome  # noqa: E402
+from sim.reference import reference as reference_controller  # noqa: E402
 
 
 def best_of(fn, repeats: int) -> float:
@@ -119,10 +120,11 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
 def correlation_table(task: EvalTask, count: int) -> None:
     rng = np.random.default_rng(1)
     complete_task = dataclasses.replace(task, channel=ChannelSpec(enabled=False))
-    reference = inverse_dynamics_genome(task)
+    reference = reference_controller(task).genome
     idle = evaluate(complete_task, instruction_genome([]), record=False).fitness
     good = evaluate(complete_task, reference, record=False).fitness
-    print(f"\nReference controller: complete fitness {good:.3f}; a leg that does nothing: {idle:.3f}")
+    print(f"\nReference controller: complete fitness {good:.3g}; a leg that does nothing: {idle:.3f}")
+    block = np.floor(reference.values[:, 0] / 0.05).astype(int)  # noise held over 50 ms
     families = {
         "random": [
             random_genome(GenomeKind.INSTRUCTIONS, task.bounds, int(rng.integers(5, 60)), rng)
@@ -131,7 +133,7 @@ def correlation_table(task: EvalTask, count: int) -> None:
         "good": [],
     }
     for _ in range(count):
-        noise = rng.normal(0.0, rng.uniform(0.01, 0.6), size=len(reference))
+        noise = rng.normal(0.0, rng.uniform(0.01, 0.3), size=(block.max() + 1, 3))[block, reference.joints]
         v = reference.values.copy()
         lim = np.asarray(task.leg.max_force)[reference.joints]
         v[:, 2] = np.clip(v[:, 2] + noise, -lim, lim)

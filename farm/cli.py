@@ -57,13 +57,26 @@ def evaluate(
     genomes: Annotated[int, typer.Option("--genomes", "-n", min=1, help="how many random genomes")] = 5,
     length: Annotated[int, typer.Option("--length", min=0, help="genes per random genome")] = 20,
     seed: SeedOption = None,
+    reference: Annotated[
+        bool, typer.Option("--reference", help="the floor: the reference controller's fitness, RMS, channel")
+    ] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="with --reference: one JSON object")] = False,
 ) -> None:
-    """Evaluate random genomes on the leg and print their fitness."""
-    from farm.evaluate_random import run
+    """Evaluate random genomes on the leg and print their fitness (or the reference controller's)."""
+    from farm.evaluate_random import run, run_reference
 
     cfg = _config(config)
     if seed is not None:
         cfg = cfg.with_seed(seed)
+    if reference:
+        from sim.reference import ReferenceError
+
+        try:
+            run_reference(cfg, as_json, echo=typer.echo)
+        except ReferenceError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+        return
     run(cfg, genomes, length, echo=typer.echo)
 
 

@@ -1,7 +1,8 @@
-"""``farm evaluate``: random genomes on the configured leg, one line each."""
+"""``farm evaluate``: random genomes on the configured leg, one line each; or the reference controller."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 
 import numpy as np
@@ -26,3 +27,27 @@ def run(cfg: FarmConfig, genomes: int, length: int, echo: Callable[[str], None] 
         fitnesses.append(r.fitness)
     echo(f"best fitness {min(fitnesses):.6f}")
     return fitnesses
+
+
+def run_reference(cfg: FarmConfig, as_json: bool, echo: Callable[[str], None] = print) -> dict[str, object]:
+    """The floor of the configured task (sim/reference.py); raises ReferenceError if x_s is out of reach."""
+    from sim.reference import reference
+
+    info = reference(cfg.task).summary(cfg.task)
+    if as_json:
+        echo(json.dumps(info))
+        return info
+    inside = "inside" if info["inside_channel"] else "OUTSIDE"
+    echo(f"reference controller on {cfg.source}: closed-form IK, computed torque, replayed open loop")
+    echo(f"  fitness            {info['fitness']:.6g}  (sum of squared m over {info['steps']} steps)")
+    echo(f"  RMS deviation      {info['rms_mm']:.6f} mm")
+    width = info["channel_width_mm"]
+    echo(f"  largest deviation  {info['max_deviation_mm']:.6f} mm: {inside} the {width:g} mm channel")
+    echo(
+        f"  peak torque        {info['peak_torque']:.3f} N m (first step), "
+        f"{info['peak_torque_after_first_step']:.3f} N m after; {info['saturated_steps']} steps saturated"
+    )
+    echo(f"  genome             {info['genes']} instructions (one per joint and step)")
+    if info["outside_joint_limits"]:
+        echo("  note: x_s needs joint angles beyond the limits somewhere; the leg cannot follow it there")
+    return info

@@ -223,8 +223,9 @@ def force_table(
     """Torque per step and joint, shape (n_steps, n_joints), saturated at each joint's ``max_force``.
 
     Instructions act on the steps whose start time lies in ``[start, start + duration)`` (compared on
-    the step grid, see :data:`GRID_TOLERANCE`); overlapping instructions on one joint add up. The sum is then clipped to the actuator's limit, as a real motor
-    saturates. The result does not depend on the order of the genes.
+    the step grid, see :data:`GRID_TOLERANCE`); overlapping instructions on one joint add up. The sum
+    is then clipped to the actuator's limit, as a real motor saturates. The result does not depend on
+    the order of the genes.
     """
     n_joints = len(max_force)
     table = np.zeros((n_steps, n_joints))

@@ -108,6 +108,11 @@ class EvalTask:
     def bounds(self) -> GeneBounds:
         return GeneBounds(self.leg.n_joints, self.sim.t_end, tuple(self.leg.max_force), self.max_genes)
 
+    def rms_mm(self, fitness: float) -> float:
+        """A fitness as the RMS TCP distance from x_s in millimetres: fitness is a sum of squared
+        metres over the N steps of a complete run, so RMS = sqrt(fitness / N)."""
+        return math.sqrt(fitness / self.sim.n_steps) * 1e3 if fitness >= 0 else math.nan
+
     @property
     def channel_check_steps(self) -> int:
         """Steps between channel checks (1 = every step)."""
