@@ -1,9 +1,11 @@
-"""The engine's own cost per evaluation: ask + tell + selection + variation, no simulation.
+"""The engine's own cost per result: ask + tell + selection + variation + scoring, no simulation.
 
     python benchmarks/engine.py [--tournaments 20000]
 
-Population 600 (Table 1), results told in ask order with a trivial stand-in fitness (the genome's
-length plus a seeded random number). The stand-in's own cost is measured separately and subtracted.
+Population 600 (Table 1), results told in ask order with a trivial stand-in: the genome's length plus
+a seeded random number as its error, and half of the results cut by the channel in force (so that the
+adaptive channel moves the rank width and the queue is rescored, as in a real run). The cost is per
+result, simulated or answered from the cache.
 """
 
 from __future__ import annotations
@@ -22,35 +24,54 @@ import numpy as np  # noqa: E402
 from coordinator.engine import Engine  # noqa: E402
 from farm.config import FarmConfig  # noqa: E402
 from farm.genome import GenomeKind  # noqa: E402
+from farm.termination import Cut, ErrorProfile, complete_profile  # noqa: E402
+
+N = 720
 
 
-def run(kind: GenomeKind, tournaments: int, adaptive: bool) -> tuple[float, int]:
+def stand_in(error: float, width: float, cut: bool) -> ErrorProfile:
+    if not cut:
+        return complete_profile(error, N)
+    d2 = 2 * width * width
+    return ErrorProfile(N, 100, error, Cut.CHANNEL, width, np.inf, (99,), (d2,), (error,))
+
+
+def run(kind: GenomeKind, tournaments: int, adaptive: bool, bound: bool) -> tuple[float, int, int]:
     cfg = FarmConfig()
     engine_cfg = dataclasses.replace(
-        cfg.engine, max_tournaments=tournaments, adaptive_rates=adaptive, adaptive_channel=adaptive
+        cfg.engine,
+        max_tournaments=tournaments,
+        adaptive_rates=adaptive,
+        adaptive_channel=adaptive,
+        bound=bound,
     )
-    eng = Engine(engine_cfg, kind, cfg.task.bounds, cfg.task.channel.width, seed=1)
+    eng = Engine(engine_cfg, kind, cfg.task.bounds, cfg.task.channel, seed=1)
     noise = np.random.default_rng(0).random(4 * tournaments + 10_000).tolist()
     t0 = time.perf_counter()
     i = 0
     while not eng.done():
         for r in eng.ask(32):
-            eng.tell(r.eval_id, len(r.genome) + noise[i], terminated=noise[i] < 0.5)
+            cut = noise[i] < 0.5 and not r.complete
+            eng.tell(r.eval_id, stand_in(len(r.genome) + noise[i], r.channel_width, cut))
             i += 1
-    return time.perf_counter() - t0, eng.stats.evaluations
+    return time.perf_counter() - t0, eng.stats.results, eng.stats.cache_hits
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tournaments", type=int, default=20_000)
     args = ap.parse_args()
-    print(f"\nEngine cost per evaluation, population 600, {args.tournaments} tournaments")
-    print(f"| {'genome':<13} | {'adaptive':<8} | {'evaluations':>11} | {'us/eval':>8} |")
-    print(f"|{'-' * 15}|{'-' * 10}|{'-' * 13}|{'-' * 10}|")
+    print(f"\nEngine cost per result, population 600, {args.tournaments} tournaments")
+    head = f"| {'genome':<13} | {'adaptive':<8} | {'bound':<5} | {'results':>8} | {'cache hits':>10} |"
+    print(f"{head} {'us/result':>9} |")
+    print(f"|{'-' * 15}|{'-' * 10}|{'-' * 7}|{'-' * 10}|{'-' * 12}|{'-' * 11}|")
     for kind in GenomeKind:
-        for adaptive in (False, True):
-            elapsed, evals = run(kind, args.tournaments, adaptive)
-            print(f"| {kind.value:<13} | {adaptive!s:<8} | {evals:>11} | {elapsed / evals * 1e6:>8.2f} |")
+        for adaptive, bound in ((False, False), (True, False), (True, True)):
+            elapsed, results, hits = run(kind, args.tournaments, adaptive, bound)
+            print(
+                f"| {kind.value:<13} | {adaptive!s:<8} | {bound!s:<5} | {results:>8} | {hits:>10} | "
+                f"{elapsed / results * 1e6:>9.2f} |"
+            )
 
 
 if __name__ == "__main__":

@@ -1,13 +1,18 @@
 """The steady-state GP engine of seed paper sections 3 and 4, as an ask/tell object with no I/O.
 
-``ask(n)`` hands out up to ``n`` evaluation requests, each with its own id; ``tell(id, ...)`` takes
+``ask(n)`` hands out up to ``n`` evaluation requests, each with its own id; ``tell(id, profile)`` takes
 results by id in any order, with any number in flight. The engine never sees the network, the clock
 or files: the farm passes elapsed time in, and recorders listen to its events. See docs/algorithm.md.
+
+Selection ranks every queue member by its score at one common channel width, the *rank width*: the
+narrowest width any member was cut at (farm/termination.py), so that scores made under an adaptive
+channel are never compared as if alike.
 """
 
 from __future__ import annotations
 
-from collections import deque
+import math
+from collections import Counter, OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
@@ -24,14 +29,16 @@ from coordinator.operators import (
 )
 from farm.config import EngineConfig
 from farm.genome import GeneBounds, Genome, GenomeKind, random_genome
+from farm.task import ChannelSpec
+from farm.termination import Cut, ErrorProfile
 
 OPERATORS = ("micro_mutation", "macro_mutation", "micro_crossover", "macro_crossover", "homologous_crossover")
 
 
 @dataclass(frozen=True)
 class EvalRequest:
-    """One evaluation to run: the genome, the channel width in force, and whether to ignore the
-    channel (a complete re-evaluation of a best candidate)."""
+    """One evaluation to run: the genome, the channel width and the bound in force, and whether to
+    ignore both (a complete evaluation of a best candidate)."""
 
     eval_id: int
     individual: int
@@ -39,6 +46,7 @@ class EvalRequest:
     channel_width: float
     complete: bool
     seed: int
+    bound: float = math.inf
 
 
 @dataclass
@@ -47,9 +55,13 @@ class Individual:
     genome: Genome
     parents: tuple[int, ...] = ()
     operators: tuple[str, ...] = ()
-    parent_fitness: float = float("inf")
-    fitness: float | None = None
-    terminated: bool = False
+    parent_score: float = math.inf  # the better parent's score when this one was made
+    profile: ErrorProfile | None = None  # what its evaluation told (None: not evaluated yet)
+    score: float = math.inf  # at the engine's rank width, while in the queue
+
+
+class RunStalled(RuntimeError):
+    """Raised by the runners when the engine stalled (``Stats.stalled`` says why)."""
 
 
 class Told(Enum):
@@ -62,8 +74,13 @@ class Told(Enum):
 @dataclass(frozen=True)
 class Evaluated:
     request: EvalRequest
-    fitness: float
-    terminated: bool
+    profile: ErrorProfile
+    fitness: float  # the score under the channel the run had (none for a complete one): what it reported
+    cached_from: int | None = None  # the evaluation whose result was reused, for a cache hit
+
+    @property
+    def terminated(self) -> bool:
+        return self.profile.cut is not Cut.COMPLETE
 
 
 @dataclass(frozen=True)
@@ -95,35 +112,55 @@ class RatesAdapted:
     rates: dict[str, float]
 
 
-Event = Evaluated | TournamentDone | NewBest | ChannelAdapted | RatesAdapted
+@dataclass(frozen=True)
+class LostReplaced:
+    lost: int  # the individual whose evaluation was given up
+    replacement: int  # the new individual in its place
+    parents: tuple[int, ...]  # its tournament's parents; () for a random genome
+
+
+Event = Evaluated | TournamentDone | NewBest | ChannelAdapted | RatesAdapted | LostReplaced
 
 
 @dataclass
 class Stats:
-    evaluations: int = 0
+    evaluations: int = 0  # simulated results accepted (a budget counts these)
+    cache_hits: int = 0  # results reused from the cache instead of simulated
+    steps: int = 0  # integration steps simulated by the accepted evaluations
     tournaments: int = 0
     duplicates: int = 0
     unknown: int = 0
     lost: int = 0
-    terminated: int = 0
+    replaced: int = 0  # lost individuals replaced by a new one
+    terminated: int = 0  # requests cut by the channel
+    bound_cuts: int = 0  # requests cut by the bound
+    bound_cut_parents: int = 0  # tournament parents known only by a lower bound
     reevaluations: int = 0
     best_fitness: float = float("inf")
     best_individual: int | None = None
     best_genome: Genome | None = None
     history: list[tuple[int, float]] = field(default_factory=list)  # (evaluations, best) at each new best
+    stalled: str | None = None  # why the run cannot go on, once it cannot
+
+    @property
+    def results(self) -> int:
+        """Every accepted result, simulated or from the cache."""
+        return self.evaluations + self.cache_hits
 
 
 class Engine:
     """Steady-state tournaments over a result queue of ``queue_fraction`` of the population."""
 
     def __init__(
-        self, cfg: EngineConfig, kind: GenomeKind, bounds: GeneBounds, channel_width: float, seed: int
+        self, cfg: EngineConfig, kind: GenomeKind, bounds: GeneBounds, channel: ChannelSpec, seed: int
     ) -> None:
         self.cfg = cfg
         self.kind = kind
+        self.bounds = bounds
         self.ranges = Ranges.of(kind, bounds)
         self.rng = np.random.default_rng(seed)
-        self.channel_width = channel_width
+        self.channel = channel
+        self.channel_width = channel.width  # in force for new requests (it adapts)
         self._capacity = cfg.queue_capacity
         self.rates: dict[str, float] = {name: getattr(cfg, f"p_{name}") for name in OPERATORS}
         self._base_rates = dict(self.rates)
@@ -132,16 +169,22 @@ class Engine:
         self.individuals: dict[int, Individual] = {}
         self.queue: list[int] = []  # evaluated individuals eligible for tournaments
         self._queue_pos: dict[int, int] = {}
+        self._scores = np.empty(cfg.population + 2)  # queue members' scores, by queue position
+        self._exact = np.empty(cfg.population + 2, dtype=bool)  # their score is not a bound's lower bound
+        self._cut_widths: Counter[float] = Counter()  # widths the queue's channel-cut members ran at
+        self.rank_width = channel.width if channel.enabled else math.inf
+        self._level: float | None = math.inf  # the bound level; None: to be computed
+        self._leader: float | None = math.inf  # the queue's lowest score; None: to be computed
         self._pending: deque[EvalRequest] = deque()  # created, not yet asked
         self._outstanding: dict[int, EvalRequest] = {}  # asked, not yet told
+        self._cache: OrderedDict[Genome, tuple[ErrorProfile, int]] = OrderedDict()
         self._next_eval = 0
         self._next_individual = 0
         self._listeners: list[Callable[[Event], None]] = []
         self._window: list[bool] = []
-        self._leader = float("inf")  # lowest fitness in the queue
+        self._losses_in_a_row = 0
         for _ in range(cfg.population):
-            n = int(self.rng.integers(cfg.init_length_min, cfg.init_length_max + 1))
-            self._spawn(random_genome(kind, bounds, n, self.rng))
+            self._spawn(self._random_genome())
 
     # -- listeners -----------------------------------------------------------------------------------
     def subscribe(self, listener: Callable[[Event], None]) -> None:
@@ -153,17 +196,27 @@ class Engine:
 
     # -- ask / tell ----------------------------------------------------------------------------------
     def ask(self, n: int = 1) -> list[EvalRequest]:
-        """Up to ``n`` requests not handed out before (fewer when the tournament queue must fill first)."""
+        """Up to ``n`` requests not handed out before (fewer when the tournament queue must fill first).
+        Requests whose genome's result is in the cache are answered here and never handed out."""
         out: list[EvalRequest] = []
-        while self._pending and len(out) < n:
-            # The channel in force when the request leaves travels with it (it adapts during the run).
+        answered = 0
+        while self._pending and len(out) < n and not self.done():
+            # The channel and bound in force when the request leaves travel with it.
             p = self._pending.popleft()
-            req = EvalRequest(p.eval_id, p.individual, p.genome, self.channel_width, p.complete, p.seed)
+            bound = math.inf if p.complete else self.bound_level()
+            req = EvalRequest(
+                p.eval_id, p.individual, p.genome, self.channel_width, p.complete, p.seed, bound
+            )
+            hit = self._cache_lookup(req) if answered < 10 * max(n, 16) else None
+            if hit is not None:
+                answered += 1
+                self._accept(req, hit[0], cached_from=hit[1])
+                continue
             self._outstanding[req.eval_id] = req
             out.append(req)
         return out
 
-    def tell(self, eval_id: int, fitness: float, terminated: bool = False) -> Told:
+    def tell(self, eval_id: int, profile: ErrorProfile) -> Told:
         """Take the result of an asked evaluation. A second result for the same id is refused."""
         req = self._outstanding.pop(eval_id, None)
         if req is None:
@@ -175,40 +228,26 @@ class Engine:
             self.stats.unknown += 1
             return Told.UNKNOWN
         self.stats.evaluations += 1
-        self._emit(Evaluated(req, fitness, terminated))
-        if req.complete:
-            self.stats.reevaluations += 1
-            self._offer_best(req.eval_id, req.individual, req.genome, fitness)
-            self._correct_estimate(req.individual, fitness)
-            return Told.ACCEPTED
-        # Only evaluated individuals are ever replaced, and a lost one takes its request with it.
-        ind = self.individuals[req.individual]
-        ind.fitness = fitness
-        ind.terminated = terminated
-        self.stats.terminated += terminated
-        self._queue_add(ind.ident)
-        self._learn_operators(ind)
-        self._adapt_channel(terminated)
-        if fitness < self._leader:
-            self._leader = fitness
-            if terminated:
-                # Honest best: a terminated fitness is an estimate; a new leader of the queue is
-                # confirmed by a complete run before it can be reported.
-                self._request(ind.ident, ind.genome, complete=True, front=True)
-        if not terminated:
-            self._offer_best(req.eval_id, ind.ident, ind.genome, fitness)
-        while len(self.queue) >= self._capacity and not self.done():
-            self._tournament()
+        self.stats.steps += profile.steps
+        self._cache_store(req.genome, profile, req.eval_id)
+        self._accept(req, profile, cached_from=None)
         return Told.ACCEPTED
 
     def abandon(self, eval_id: int) -> bool:
-        """Give up an asked evaluation for good (its individual is lost, as in section 4)."""
+        """Give up an asked evaluation for good (lost, section 4). Its individual is replaced by a new
+        one, so that losses never shrink the population; a run that loses ``stall_limit`` evaluations
+        in a row is stalled (``stats.stalled``, and :meth:`done` is true)."""
         req = self._outstanding.pop(eval_id, None)
         if req is None:
             return False
         self.stats.lost += 1
-        if not req.complete:
-            self.individuals.pop(req.individual, None)
+        self._losses_in_a_row += 1
+        if self._losses_in_a_row >= self.cfg.stall_limit and self.stats.stalled is None:
+            self.stats.stalled = (
+                f"the last {self._losses_in_a_row} evaluations were all lost or refused, none came back"
+            )
+        if not req.complete and self.individuals.pop(req.individual, None) is not None:
+            self._replace_lost(req.individual)
         return True
 
     def done(self, elapsed: float | None = None) -> bool:
@@ -218,6 +257,7 @@ class Engine:
             or (cfg.max_evaluations > 0 and st.evaluations >= cfg.max_evaluations)
             or (cfg.target_fitness >= 0 and st.best_fitness <= cfg.target_fitness)
             or (cfg.max_wall_time > 0 and elapsed is not None and elapsed >= cfg.max_wall_time)
+            or st.stalled is not None
         )
 
     @property
@@ -235,17 +275,168 @@ class Engine:
         """The asked request ``eval_id`` while it waits for its result, else None."""
         return self._outstanding.get(eval_id)
 
-    # -- internals -----------------------------------------------------------------------------------
+    def queue_scores(self) -> np.ndarray:
+        """The queue members' scores at the rank width (a copy, in queue order)."""
+        return self._scores[: len(self.queue)].copy()
+
+    def bound_level(self) -> float:
+        """The bound sent with new requests: the configured quantile of the queue's exact scores (no
+        lower bounds: they would ratchet the level up), once tournaments run; else inf."""
+        if not self.cfg.bound or self.stats.tournaments == 0:
+            return math.inf
+        if self._level is None:
+            exact = self._scores[: len(self.queue)][self._exact[: len(self.queue)]]
+            if not len(exact):
+                self._level = math.inf
+            elif self.cfg.bound_quantile >= 1.0:
+                self._level = float(exact.max())
+            else:
+                self._level = float(np.quantile(exact, self.cfg.bound_quantile))
+        return self._level
+
+    # -- results -------------------------------------------------------------------------------------
+    def _accept(self, req: EvalRequest, profile: ErrorProfile, cached_from: int | None) -> None:
+        self._losses_in_a_row = 0
+        if cached_from is not None:
+            self.stats.cache_hits += 1
+        self._emit(Evaluated(req, profile, profile.score(profile.width, self.channel.penalty), cached_from))
+        if profile.complete:
+            self._offer_best(req.eval_id, req.individual, req.genome, profile.error)
+        if req.complete:
+            self.stats.reevaluations += 1
+            ind = self.individuals.get(req.individual)
+            if ind is not None and ind.ident in self._queue_pos and ind.profile is not None:
+                # the complete run scores as its cut one did at the rank width (the same simulation);
+                # keeping it only widens the widths it covers
+                self._queue_remove(ind.ident)
+                ind.profile = profile
+                self._queue_add(ind.ident)
+            return
+        ind = self.individuals[req.individual]  # a request's individual lives until it is evaluated
+        ind.profile = profile
+        self.stats.terminated += profile.cut is Cut.CHANNEL
+        self.stats.bound_cuts += profile.cut is Cut.BOUND
+        leader = self._lowest_score()
+        self._queue_add(ind.ident)
+        self._learn_operators(ind)
+        self._adapt_channel(profile.cut is Cut.CHANNEL)
+        if ind.score < leader and not profile.complete and profile.cut is not Cut.BOUND:
+            # Honest best: an estimate that leads the queue is confirmed by a complete run before it
+            # can be reported (it keeps its queue score: the same simulation, scored the same way).
+            self._request(ind.ident, ind.genome, complete=True, front=True)
+        while len(self.queue) >= self._capacity and not self.done():
+            self._tournament()
+
+    def _offer_best(self, eval_id: int, ident: int, genome: Genome, fitness: float) -> None:
+        if fitness < self.stats.best_fitness:
+            st = self.stats
+            st.best_fitness, st.best_individual, st.best_genome = fitness, ident, genome
+            st.history.append((st.evaluations, fitness))
+            self._emit(NewBest(eval_id, ident, genome, fitness, st.evaluations))
+
+    # -- the cache -----------------------------------------------------------------------------------
+    def _cache_lookup(self, req: EvalRequest) -> tuple[ErrorProfile, int] | None:
+        """A cached result that is this request's result: the simulation is deterministic, and a
+        profile answers any request whose channel and bound it covers."""
+        if not self.cfg.cache_size:
+            return None
+        hit = self._cache.get(req.genome)
+        if hit is None:
+            return None
+        p = hit[0]
+        if req.complete and not p.complete:
+            return None
+        if not p.covers(req.channel_width) or (p.cut is Cut.BOUND and req.bound > p.bound):
+            return None  # this request's run would go further than the cached one did
+        self._cache.move_to_end(req.genome)
+        return hit
+
+    def _cache_store(self, genome: Genome, profile: ErrorProfile, eval_id: int) -> None:
+        if not self.cfg.cache_size:
+            return
+        old = self._cache.get(genome)
+        if old is None or not old[0].complete:  # a complete result answers every later request
+            self._cache[genome] = (profile, eval_id)
+        self._cache.move_to_end(genome)
+        if len(self._cache) > self.cfg.cache_size:
+            self._cache.popitem(last=False)
+
+    # -- the queue, scored at the rank width ---------------------------------------------------------
+    def _score(self, ind: Individual) -> float:
+        assert ind.profile is not None, "only evaluated individuals are in the queue"
+        if not self.channel.enabled:
+            return ind.profile.score(math.inf, self.channel.penalty)
+        return ind.profile.score(self.rank_width, self.channel.penalty)
+
+    def _lowest_score(self) -> float:
+        if self._leader is None:
+            self._leader = float(self._scores[: len(self.queue)].min()) if self.queue else math.inf
+        return self._leader
+
+    def _queue_add(self, ident: int) -> None:
+        ind = self.individuals[ident]
+        assert ind.profile is not None
+        if ind.profile.cut is Cut.CHANNEL:
+            self._cut_widths[ind.profile.width] += 1
+            if ind.profile.width < self.rank_width:
+                self._set_rank_width(ind.profile.width)
+        pos = len(self.queue)
+        self._queue_pos[ident] = pos
+        self.queue.append(ident)
+        ind.score = self._score(ind)
+        self._scores[pos] = ind.score
+        self._exact[pos] = ind.profile.cut is not Cut.BOUND
+        self._level = None
+        if self._leader is not None:
+            self._leader = min(self._leader, ind.score)
+
+    def _queue_remove(self, ident: int) -> None:
+        pos = self._queue_pos.pop(ident)
+        if self._scores[pos] == self._leader:
+            self._leader = None
+        last = self.queue.pop()
+        end = len(self.queue)
+        if last != ident:
+            self.queue[pos] = last
+            self._queue_pos[last] = pos
+            self._scores[pos] = self._scores[end]
+            self._exact[pos] = self._exact[end]
+        self._level = None
+        profile = self.individuals[ident].profile
+        if profile is not None and profile.cut is Cut.CHANNEL:
+            self._cut_widths[profile.width] -= 1
+            if not self._cut_widths[profile.width]:
+                del self._cut_widths[profile.width]
+                if profile.width == self.rank_width:
+                    self._set_rank_width(min(self._cut_widths, default=self.channel_width))
+
+    def _set_rank_width(self, width: float) -> None:
+        """Score every queue member again at ``width`` (every member covers it: it is at most the
+        width any channel-cut member ran at)."""
+        if width == self.rank_width:
+            return
+        self.rank_width = width
+        for pos, ident in enumerate(self.queue):
+            ind = self.individuals[ident]
+            ind.score = self._score(ind)
+            self._scores[pos] = ind.score
+        self._level = self._leader = None
+
+    # -- selection and variation ---------------------------------------------------------------------
+    def _random_genome(self) -> Genome:
+        n = int(self.rng.integers(self.cfg.init_length_min, self.cfg.init_length_max + 1))
+        return random_genome(self.kind, self.bounds, n, self.rng)
+
     def _spawn(
         self,
         genome: Genome,
         parents: tuple[int, ...] = (),
         ops: tuple[str, ...] = (),
-        pf: float = float("inf"),
+        parent_score: float = math.inf,
     ) -> int:
         ident = self._next_individual
         self._next_individual += 1
-        self.individuals[ident] = Individual(ident, genome, parents, ops, pf)
+        self.individuals[ident] = Individual(ident, genome, parents, ops, parent_score)
         self._request(ident, genome, complete=False)
         return ident
 
@@ -259,40 +450,44 @@ class Engine:
         else:
             self._pending.append(req)
 
-    def _fitness(self, ident: int) -> float:
-        fitness = self.individuals[ident].fitness
-        assert fitness is not None, "only evaluated individuals are in the queue"
-        return fitness
-
-    def _queue_add(self, ident: int) -> None:
-        self._queue_pos[ident] = len(self.queue)
-        self.queue.append(ident)
-
-    def _queue_remove(self, ident: int) -> None:
-        pos = self._queue_pos.pop(ident)
-        last = self.queue.pop()
-        if last != ident:
-            self.queue[pos] = last
-            self._queue_pos[last] = pos
+    def _ranked_picks(self) -> list[int]:
+        """``tournament_size`` distinct queue members, best first (ties broken by id, so the order
+        never depends on dict or queue layout)."""
+        picks = [self.queue[i] for i in self._distinct_picks(len(self.queue), self.cfg.tournament_size)]
+        return sorted(picks, key=lambda i: (self.individuals[i].score, i))
 
     def _tournament(self) -> None:
-        participants = [
-            self.queue[i] for i in self._distinct_picks(len(self.queue), self.cfg.tournament_size)
-        ]
-        # Ties broken by individual id, so the order never depends on dict or queue layout.
-        ranked = sorted(participants, key=lambda i: (self._fitness(i), i))
+        ranked = self._ranked_picks()
         mother, father = self.individuals[ranked[0]], self.individuals[ranked[1]]
+        self.stats.bound_cut_parents += sum(
+            p.profile is not None and p.profile.cut is Cut.BOUND for p in (mother, father)
+        )
         worst = (ranked[-1], ranked[-2])
         for ident in worst:
             self._queue_remove(ident)
             del self.individuals[ident]
         (a, b), (ops_a, ops_b) = self._vary(mother.genome, father.genome)
-        pf = min(self._fitness(mother.ident), self._fitness(father.ident))
+        score = min(mother.score, father.score)
         parents = (mother.ident, father.ident)
-        ca = self._spawn(a, parents, ops_a, pf)
-        cb = self._spawn(b, parents, ops_b, pf)
+        ca = self._spawn(a, parents, ops_a, score)
+        cb = self._spawn(b, parents, ops_b, score)
         self.stats.tournaments += 1
-        self._emit(TournamentDone(self.stats.tournaments, tuple(participants), parents, worst, (ca, cb)))
+        self._emit(TournamentDone(self.stats.tournaments, tuple(ranked), parents, worst, (ca, cb)))
+
+    def _replace_lost(self, lost: int) -> None:
+        """A new individual for a lost one: a tournament's offspring (nobody is culled: the lost one
+        already left), or a random genome while the queue is too small for a tournament."""
+        self.stats.replaced += 1
+        if len(self.queue) >= self.cfg.tournament_size:
+            ranked = self._ranked_picks()
+            mother, father = self.individuals[ranked[0]], self.individuals[ranked[1]]
+            (child, _), (ops, _) = self._vary(mother.genome, father.genome)
+            parents: tuple[int, ...] = (mother.ident, father.ident)
+            new = self._spawn(child, parents, ops, min(mother.score, father.score))
+        else:
+            parents = ()
+            new = self._spawn(self._random_genome())
+        self._emit(LostReplaced(lost, new, parents))
 
     def _distinct_picks(self, n: int, k: int) -> list[int]:
         """k distinct uniform indices below n. Rejection sampling: Generator.choice without replacement
@@ -330,29 +525,13 @@ class Engine:
             children.append(child)
         return (children[0], children[1]), (tuple(ops_a), tuple(ops_b))
 
-    def _offer_best(self, eval_id: int, ident: int, genome: Genome, fitness: float) -> None:
-        if fitness < self.stats.best_fitness:
-            st = self.stats
-            st.best_fitness, st.best_individual, st.best_genome = fitness, ident, genome
-            st.history.append((st.evaluations, fitness))
-            self._emit(NewBest(eval_id, ident, genome, fitness, st.evaluations))
-
-    def _correct_estimate(self, ident: int, fitness: float) -> None:
-        """A complete re-evaluation replaces the individual's estimate in the queue too: a leader that
-        only looked good because it was cut short must not keep winning tournaments."""
-        ind = self.individuals.get(ident)
-        if ind is None or ident not in self._queue_pos or not ind.terminated:
-            return
-        was_leader = ind.fitness == self._leader
-        ind.fitness, ind.terminated = fitness, False
-        if was_leader:
-            self._leader = min(self._fitness(i) for i in self.queue)
-
+    # -- adaptation ----------------------------------------------------------------------------------
     def _learn_operators(self, ind: Individual) -> None:
         if not self.cfg.adaptive_rates or not ind.operators:
             return
-        assert ind.fitness is not None
-        success = 1.0 if ind.fitness < ind.parent_fitness else 0.0
+        # against the parents' scores now, at the same rank width, where they are still in the queue
+        now = [self.individuals[p].score for p in ind.parents if p in self._queue_pos]
+        success = 1.0 if ind.score < min(now, default=ind.parent_score) else 0.0
         m = self.cfg.rate_memory
         for name in set(ind.operators):
             self._success[name] += m * (success - self._success[name])
@@ -363,13 +542,13 @@ class Engine:
         self.rates = {
             name: min(hi, max(lo, self._base_rates[name] * self._success[name] / mean)) for name in OPERATORS
         }
-        if self.stats.evaluations % 100 == 0:
+        if self.stats.results % 100 == 0:
             self._emit(RatesAdapted(dict(self.rates)))
 
-    def _adapt_channel(self, terminated: bool) -> None:
-        if not self.cfg.adaptive_channel:
+    def _adapt_channel(self, left_channel: bool) -> None:
+        if not self.cfg.adaptive_channel or not self.channel.enabled:
             return
-        self._window.append(terminated)
+        self._window.append(left_channel)
         if len(self._window) < self.cfg.channel_window:
             return
         fraction = sum(self._window) / len(self._window)
@@ -382,4 +561,6 @@ class Engine:
         else:
             return
         self.channel_width = min(self.cfg.channel_max, max(self.cfg.channel_min, width))
+        if not self._cut_widths:
+            self._set_rank_width(self.channel_width)
         self._emit(ChannelAdapted(self.channel_width, fraction))

@@ -97,9 +97,7 @@ class Coordinator:
         self.run_id = run_id
         self.keys = Keys(cfg.farm.prefix)
         self.clock = clock
-        self.engine = Engine(
-            cfg.engine, cfg.run.genome, cfg.task.bounds, cfg.task.channel.width, cfg.run.seed
-        )
+        self.engine = Engine(cfg.engine, cfg.run.genome, cfg.task.bounds, cfg.task.channel, cfg.run.seed)
         self.task_dict = cfg.task.to_dict()
         self.task_hash = cfg.task.content_hash()
         self.stats = FarmStats()
@@ -250,7 +248,7 @@ class Coordinator:
     def _on_work(self, q: zenoh.Query) -> None:
         payload = q.payload.to_bytes() if q.payload is not None else b""
         try:
-            req, dropped = decode_work_request(payload)
+            req, dropped = decode_work_request(payload, self.cfg.task.sim.n_steps)
             if req.run != self.run_id:
                 raise WireError(
                     f"work request names run {req.run!r}; this coordinator serves {self.run_id!r}"
@@ -291,7 +289,8 @@ class Coordinator:
             msg = "dropped the trajectory of evaluation %d from %s: %d joints, the task has %d"
             self.bad.warning("bad-trajectory", msg, r.eval_id, worker, got, n_joints)
             r = dataclasses.replace(r, trajectory=None)
-        told = self.engine.tell(r.eval_id, r.fitness, r.terminated)
+        assert r.profile is not None  # decoded results carry a profile or an error
+        told = self.engine.tell(r.eval_id, r.profile)
         if told is Told.ACCEPTED:
             self.stats.per_worker[worker] += 1
             self._inflight.pop(r.eval_id, None)
@@ -322,7 +321,9 @@ class Coordinator:
             self._inflight[req.eval_id] = Dispatch(req.eval_id, attempt, worker, now)
             self.stats.dispatched += 1
             tasks.append(
-                WireTask(req.eval_id, attempt, req.channel_width, req.complete, req.seed, req.genome)
+                WireTask(
+                    req.eval_id, attempt, req.channel_width, req.complete, req.seed, req.genome, req.bound
+                )
             )
             self._emit("dispatched", (worker, req, attempt, now))
         return tuple(tasks)
@@ -380,5 +381,5 @@ class Coordinator:
         return sum(1 for d in self._inflight.values() if not d.expired)
 
     def median_fitness(self) -> float:
-        fits = [f for i in self.engine.queue if (f := self.engine.individuals[i].fitness) is not None]
-        return statistics.median(fits) if fits else float("nan")
+        scores = self.engine.queue_scores()
+        return float(statistics.median(scores)) if len(scores) else float("nan")

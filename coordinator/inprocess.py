@@ -56,9 +56,9 @@ def run_inprocess(
         from sim import evaluate as simulate
 
         def evaluate(task: EvalTask, req: EvalRequest) -> EvalResult:
-            return simulate(task, req.genome, record=record, check=not req.complete)
+            return simulate(task, req.genome, record=record, check=not req.complete, bound=req.bound)
 
-    engine = Engine(cfg.engine, cfg.run.genome, cfg.task.bounds, cfg.task.channel.width, cfg.run.seed)
+    engine = Engine(cfg.engine, cfg.run.genome, cfg.task.bounds, cfg.task.channel, cfg.run.seed)
     if listener is not None:
         engine.subscribe(listener)
     view = InProcessView(engine)
@@ -66,25 +66,23 @@ def run_inprocess(
     next_tick = t0
     while not engine.done(time.perf_counter() - t0):
         batch = engine.ask(16)
-        if not batch:
-            break  # nothing left to evaluate: every individual was lost
+        if not batch and not engine.done():
+            engine.stats.stalled = "nothing is left to evaluate"  # cannot happen: losses are replaced
         for req in batch:
             if farm_listener is not None:
                 farm_listener("dispatched", (WORKER, req, 0, time.time()))
             result = evaluate(cfg.task.with_channel_width(req.channel_width), req)
-            told = engine.tell(req.eval_id, result.fitness, result.terminated)
+            if result.profile is None:  # refused (a diverged simulation): deterministic, so lost
+                engine.abandon(req.eval_id)
+                if farm_listener is not None:
+                    reason = result.refused or "refused"
+                    farm_listener("refused", (req.eval_id, WORKER, reason))
+                    farm_listener("lost", (req.eval_id, WORKER, reason))
+                continue
+            told = engine.tell(req.eval_id, result.profile)
             if farm_listener is not None:
                 traj = WireTrajectory.of(result.trajectory) if result.trajectory is not None else None
-                wire = WireResult(
-                    req.eval_id,
-                    0,
-                    result.fitness,
-                    result.terminated,
-                    result.steps,
-                    result.wall_time,
-                    None,
-                    traj,
-                )
+                wire = WireResult(req.eval_id, 0, result.profile, result.wall_time, None, traj)
                 farm_listener("result", (WORKER, wire, told, time.time()))
         if on_tick is not None and time.perf_counter() >= next_tick:
             on_tick(view)
@@ -96,7 +94,7 @@ def run_inprocess(
         evaluations=st.evaluations,
         tournaments=st.tournaments,
         best_fitness=st.best_fitness,
-        terminated_fraction=st.terminated / max(1, st.evaluations - st.reevaluations),
+        terminated_fraction=st.terminated / max(1, st.results - st.reevaluations),
         wall_time=time.perf_counter() - t0,
         engine=engine,
     )

@@ -11,10 +11,10 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import logging
+import math
 import os
 import platform
 import socket
-import statistics
 import sys
 import time
 from dataclasses import dataclass
@@ -28,6 +28,7 @@ from coordinator.engine import (
     ChannelAdapted,
     Engine,
     Event,
+    LostReplaced,
     NewBest,
     RatesAdapted,
     TournamentDone,
@@ -39,6 +40,7 @@ from farm.codec import genome_to_json
 from farm.config import FarmConfig
 from farm.genome import Genome
 from farm.mcap_schemas import (
+    CACHE_WORKER,
     FORMAT_VERSION,
     PROFILE,
     TOPICS,
@@ -48,6 +50,7 @@ from farm.mcap_schemas import (
     schema_encoding,
 )
 from farm.task import LegSpec
+from farm.termination import Cut, ErrorProfile
 from farm.trajectory import ideal_path
 from farm.wire import WireResult, WireTrajectory
 
@@ -66,6 +69,7 @@ class _Dispatch:
     channel_width: float
     complete: bool
     sent: float
+    bound: float
 
 
 class Recorder:
@@ -105,6 +109,7 @@ class Recorder:
         self._last_flush = clock()
         self._last_stats = 0.0
         self.evaluations = 0
+        self.cache_hits = 0
         self.trajectories = 0
         self._write_metadata()
         self.log_handler = _McapLogHandler(self)
@@ -198,8 +203,10 @@ class Recorder:
                 now,
             )
             self._replay_wanted.add(event.eval_id)
-        elif isinstance(event, ChannelAdapted | RatesAdapted | EngineEvaluated):
-            pass  # in /population and /evaluation
+        elif isinstance(event, EngineEvaluated) and event.cached_from is not None:
+            self._cached_evaluation(event, now)
+        elif isinstance(event, ChannelAdapted | RatesAdapted | EngineEvaluated | LostReplaced):
+            pass  # in /population and /evaluation (simulated ones come with the farm's result event)
 
     def on_farm(self, kind: str, payload: Any) -> None:
         now = self.clock()
@@ -207,7 +214,7 @@ class Recorder:
             worker, req, _attempt, _ = payload
             if req.eval_id not in self._dispatched:  # keep the first dispatch time
                 self._dispatched[req.eval_id] = _Dispatch(
-                    req.individual, req.genome, req.channel_width, req.complete, now
+                    req.individual, req.genome, req.channel_width, req.complete, now, req.bound
                 )
         elif kind == "result":
             worker, r, told, _ = payload
@@ -233,30 +240,48 @@ class Recorder:
     def _event(self, kind: str, eval_id: int | None, worker: str, reason: str, now: float) -> None:
         self._json("/farm/event", {"kind": kind, "eval_id": eval_id, "worker": worker, "reason": reason}, now)
 
+    def _evaluation_record(
+        self,
+        eval_id: int,
+        d: _Dispatch,
+        worker: str,
+        attempt: int,
+        profile: ErrorProfile,
+        wall: float,
+        now: float,
+    ) -> dict[str, Any]:
+        terminated = profile.cut is not Cut.COMPLETE
+        record: dict[str, Any] = {
+            "eval_id": eval_id,
+            "individual": d.individual,
+            "attempt": attempt,
+            "worker": worker,
+            "fitness": json_number(profile.score(profile.width, self.cfg.task.channel.penalty)),
+            "error": profile.error,
+            "complete": d.complete,
+            "terminated": terminated,
+            "terminated_at": profile.steps * self.cfg.task.sim.dt if terminated else None,
+            "cut": profile.cut.value,
+            "steps": profile.steps,
+            "channel_width": d.channel_width,
+            "wall_time": wall,
+            "dispatched_at": d.sent,
+            "received_at": now,
+            "cached": False,
+            "genes": len(d.genome),
+            "genome": genome_to_json(d.genome),
+        }
+        if math.isfinite(d.bound):
+            record["bound"] = d.bound
+        return record
+
     def _evaluation(self, worker: str, r: WireResult, now: float) -> None:
         d = self._dispatched.pop(r.eval_id, None)
-        if d is None:
+        if d is None or r.profile is None:
             return
-        dt = self.cfg.task.sim.dt
         self._json(
             "/evaluation",
-            {
-                "eval_id": r.eval_id,
-                "individual": d.individual,
-                "attempt": r.attempt,
-                "worker": worker,
-                "fitness": json_number(r.fitness),
-                "complete": d.complete,
-                "terminated": r.terminated,
-                "terminated_at": r.steps * dt if r.terminated else None,
-                "steps": r.steps,
-                "channel_width": d.channel_width,
-                "wall_time": r.wall_time,
-                "dispatched_at": d.sent,
-                "received_at": now,
-                "genes": len(d.genome),
-                "genome": genome_to_json(d.genome),
-            },
+            self._evaluation_record(r.eval_id, d, worker, r.attempt, r.profile, r.wall_time, now),
             now,
         )
         self.evaluations += 1
@@ -268,7 +293,19 @@ class Recorder:
             self.trajectories += 1
             if r.eval_id in self._replay_wanted:
                 self._replay_wanted.discard(r.eval_id)
-                self.replay(r.eval_id, r.fitness, tr, now)
+                self.replay(r.eval_id, r.fitness(self.cfg.task.channel.penalty), tr, now)
+        self._maybe_flush()
+
+    def _cached_evaluation(self, event: EngineEvaluated, now: float) -> None:
+        """A result the engine reused: recorded once under its own id, marked, with its source."""
+        req = event.request
+        d = _Dispatch(req.individual, req.genome, req.channel_width, req.complete, now, req.bound)
+        record = self._evaluation_record(req.eval_id, d, CACHE_WORKER, 0, event.profile, 0.0, now)
+        record["cached"] = True
+        record["cached_from"] = event.cached_from
+        self._json("/evaluation", record, now)
+        self.evaluations += 1
+        self.cache_hits += 1
         self._maybe_flush()
 
     def tick(self, c: Any) -> None:
@@ -281,29 +318,34 @@ class Recorder:
             return
         self._last_stats = now
         eng = c.engine
-        fits = [f for i in eng.queue if (f := eng.individuals[i].fitness) is not None]
+        fits = eng.queue_scores()
         lengths = [len(ind.genome) for ind in eng.individuals.values()]
         st = eng.stats
-        self._json(
-            "/population",
-            {
-                "evaluations": st.evaluations,
-                "tournaments": st.tournaments,
-                "best": json_number(st.best_fitness),
-                "best_estimate": json_number(min(fits)) if fits else sys.float_info.max,
-                "median": json_number(statistics.median(fits)) if fits else sys.float_info.max,
-                "worst": json_number(max(fits)) if fits else sys.float_info.max,
-                "length_mean": float(np.mean(lengths)) if lengths else 0.0,
-                "length_min": min(lengths, default=0),
-                "length_max": max(lengths, default=0),
-                "terminated_fraction": st.terminated / max(1, st.evaluations - st.reevaluations),
-                "channel_width": eng.channel_width,
-                "rates": dict(eng.rates),
-                "workers": len(c.stats.workers_alive),
-                "in_flight": c.in_flight,
-            },
-            now,
-        )
+        told = max(1, st.results - st.reevaluations)
+        population: dict[str, Any] = {
+            "evaluations": st.evaluations,
+            "cache_hits": st.cache_hits,
+            "tournaments": st.tournaments,
+            "best": json_number(st.best_fitness),
+            "best_estimate": json_number(float(fits.min())) if len(fits) else sys.float_info.max,
+            "median": json_number(float(np.median(fits))) if len(fits) else sys.float_info.max,
+            "worst": json_number(float(fits.max())) if len(fits) else sys.float_info.max,
+            "length_mean": float(np.mean(lengths)) if lengths else 0.0,
+            "length_min": min(lengths, default=0),
+            "length_max": max(lengths, default=0),
+            "terminated_fraction": st.terminated / told,
+            "bound_cut_fraction": st.bound_cuts / told,
+            "steps_per_evaluation": st.steps / max(1, st.evaluations),
+            "channel_width": eng.channel_width,
+            "rank_width": json_number(eng.rank_width),
+            "rates": dict(eng.rates),
+            "workers": len(c.stats.workers_alive),
+            "in_flight": c.in_flight,
+        }
+        level = eng.bound_level()
+        if math.isfinite(level):
+            population["bound_level"] = level
+        self._json("/population", population, now)
 
     # -- 3D replay ------------------------------------------------------------------------------------
     def replay(self, eval_id: int, fitness: float, tr: WireTrajectory, now: float) -> None:
@@ -334,8 +376,12 @@ def run_summary(
 ) -> dict[str, str]:
     """The ``summary`` metadata record written at a normal end."""
     st = engine.stats
-    return {
+    summary = {
         "evaluations": str(st.evaluations),
+        "cache_hits": str(st.cache_hits),
+        "steps": str(st.steps),
+        "bound_cuts": str(st.bound_cuts),
+        "replaced": str(st.replaced),
         "tournaments": str(st.tournaments),
         "best_fitness": repr(st.best_fitness),
         "wall_time": repr(wall_time),
@@ -345,6 +391,9 @@ def run_summary(
         "lost": str(st.lost),
         "bad_messages": str(bad_messages),
     }
+    if st.stalled is not None:
+        summary["stalled"] = st.stalled
+    return summary
 
 
 def output_path(cfg: FarmConfig, output: Path | None, run_id: str) -> Path | None:

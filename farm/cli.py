@@ -102,6 +102,8 @@ def coordinator(
     if seed is not None:
         cfg = cfg.with_seed(seed)
     _logging(quiet)
+    from coordinator.engine import RunStalled
+
     if inprocess:
         from farm.run_inprocess import run as run_here
 
@@ -110,6 +112,9 @@ def coordinator(
         except FileExistsError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2) from None
+        except RunStalled as exc:
+            typer.echo(f"error: the run stalled and was stopped: {exc}", err=True)
+            raise typer.Exit(1) from None
         return
     import zenoh
 
@@ -130,6 +135,9 @@ def coordinator(
     except FileExistsError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+    except RunStalled as exc:
+        typer.echo(f"error: the run stalled and was stopped: {exc}", err=True)
+        raise typer.Exit(1) from None
     except zenoh.ZError as exc:
         typer.echo(f"error: zenoh: {exc}", err=True)
         raise typer.Exit(1) from None

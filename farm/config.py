@@ -55,6 +55,14 @@ class EngineConfig:
     channel_max: float = 1.0
     channel_step: float = 0.05  # relative change of the width per adaptation
     channel_window: int = 50  # evaluations between adaptations
+    bound: bool = (
+        False  # stop a run once its error sum passes the queue's bound level (exact, docs/algorithm.md)
+    )
+    bound_quantile: float = 1.0  # the level: this quantile of the queue's exact scores (1: the worst)
+    cache_size: int = 10_000  # evaluated genomes remembered, so that a clone is not simulated again; 0: off
+    max_consecutive_losses: int = (
+        0  # lost evaluations in a row before the run stops as stalled; 0: population
+    )
     max_tournaments: int = 10_000
     max_evaluations: int = 0  # 0: no limit
     max_wall_time: float = 0.0  # seconds; 0: no limit
@@ -63,6 +71,10 @@ class EngineConfig:
     @property
     def queue_capacity(self) -> int:
         return max(self.tournament_size, round(self.queue_fraction * self.population))
+
+    @property
+    def stall_limit(self) -> int:
+        return self.max_consecutive_losses or self.population
 
 
 @dataclass(frozen=True)
@@ -155,6 +167,9 @@ RANGES: dict[str, dict[str, Range]] = {
         "channel_max": POSITIVE,
         "channel_step": (0.0, 1.0, False, False),
         "channel_window": (1, None, True, True),
+        "bound_quantile": (0.0, 1.0, False, True),
+        "cache_size": (0, 10_000_000, True, True),
+        "max_consecutive_losses": (0, None, True, True),
         "max_tournaments": (1, None, True, True),
         "max_evaluations": (0, None, True, True),
         "max_wall_time": NON_NEGATIVE,

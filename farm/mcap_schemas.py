@@ -19,7 +19,8 @@ from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import FileDescriptor
 
 PROFILE = "legfarm"
-FORMAT_VERSION = "1"
+CACHE_WORKER = "cache"  # the worker that cached results are recorded under
+FORMAT_VERSION = "2"  # 2: evaluations carry cut, error, bound and cache fields
 
 _NUMBER = {"type": "number"}
 _INT = {"type": "integer"}
@@ -36,13 +37,14 @@ def _nullable(schema: dict[str, Any]) -> dict[str, Any]:
     return {"anyOf": [schema, {"type": "null"}]}
 
 
-def _object(title: str, properties: dict[str, Any]) -> dict[str, Any]:
+def _object(title: str, properties: dict[str, Any], optional: tuple[str, ...] = ()) -> dict[str, Any]:
+    """A record schema; the ``optional`` fields are left out of a message when they do not apply."""
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": title,
         "type": "object",
         "properties": properties,
-        "required": sorted(properties),
+        "required": sorted(set(properties) - set(optional)),
         "additionalProperties": False,
     }
 
@@ -67,17 +69,23 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "attempt": _INT,
             "worker": _STR,
             "fitness": _NUMBER,
+            "error": _NUMBER,
             "complete": _BOOL,
             "terminated": _BOOL,
             "terminated_at": _nullable(_NUMBER),
+            "cut": _STR,
             "steps": _INT,
             "channel_width": _NUMBER,
+            "bound": _NUMBER,
             "wall_time": _NUMBER,
             "dispatched_at": _NUMBER,
             "received_at": _NUMBER,
+            "cached": _BOOL,
+            "cached_from": _INT,
             "genes": _INT,
             "genome": GENOME,
         },
+        optional=("bound", "cached_from"),
     ),
     "legfarm.Tournament": _object(
         "legfarm.Tournament",
@@ -93,6 +101,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
         "legfarm.Population",
         {
             "evaluations": _INT,
+            "cache_hits": _INT,
             "tournaments": _INT,
             "best": _NUMBER,
             "best_estimate": _NUMBER,
@@ -102,11 +111,16 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "length_min": _INT,
             "length_max": _INT,
             "terminated_fraction": _NUMBER,
+            "bound_cut_fraction": _NUMBER,
+            "steps_per_evaluation": _NUMBER,
             "channel_width": _NUMBER,
+            "rank_width": _NUMBER,
+            "bound_level": _NUMBER,
             "rates": {"type": "object", "additionalProperties": _NUMBER},
             "workers": _INT,
             "in_flight": _INT,
         },
+        optional=("bound_level",),
     ),
     "legfarm.Best": _object(
         "legfarm.Best",

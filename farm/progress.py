@@ -61,19 +61,27 @@ class Progress:
             self.echo(self.line(c))
 
     def rows(self, c: Coordinator) -> list[tuple[str, str]]:
-        st, fs = c.engine.stats, c.stats
-        told = max(1, st.evaluations - st.reevaluations)
+        st, fs, eng = c.engine.stats, c.stats, c.engine
+        told = max(1, st.results - st.reevaluations)
+        rms = c.cfg.task.rms_mm(st.best_fitness) if st.best_fitness < float("inf") else float("nan")
+        level = eng.bound_level()
         return [
             ("run", c.run_id),
             ("tournaments", f"{st.tournaments} / {c.cfg.engine.max_tournaments}"),
             ("evaluations", f"{st.evaluations}  ({self.rate:.0f}/s)"),
-            ("best fitness", f"{st.best_fitness:.6f}"),
-            ("median fitness", f"{c.median_fitness():.6f}"),
+            ("cache hits", f"{st.cache_hits}  ({st.cache_hits / max(1, st.results):.0%} of results)"),
+            ("best fitness", f"{st.best_fitness:.6f}  ({rms:.1f} mm RMS)"),
+            ("median score", f"{c.median_fitness():.6f}"),
             ("workers alive", str(len(fs.workers_alive))),
             ("in flight", str(c.in_flight)),
             ("re-dispatched", str(fs.redispatched)),
             ("duplicates", str(fs.duplicates)),
-            ("terminated early", f"{st.terminated / told:.0%}"),
+            (
+                "terminated early",
+                f"{st.terminated / told:.0%} by the channel, {st.bound_cuts / told:.0%} by the bound",
+            ),
+            ("steps / evaluation", f"{st.steps / max(1, st.evaluations):.0f} of {c.cfg.task.sim.n_steps}"),
+            ("bound level", f"{level:.4f}" if level < float("inf") else "-"),
             ("bad messages", str(fs.bad_messages)),
         ]
 

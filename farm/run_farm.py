@@ -10,6 +10,7 @@ from pathlib import Path
 
 import zenoh
 
+from coordinator.engine import RunStalled
 from coordinator.farm import Coordinator, FarmSummary
 from coordinator.recorder import Recorder, open_recorder, output_path, run_summary
 from farm.bus import listening_endpoints, new_run_id, session_config
@@ -106,14 +107,17 @@ def run(
     echo(
         f"done: {st.evaluations} evaluations, {st.tournaments} tournaments in {summary.wall_time:.1f} s "
         f"({st.evaluations / max(summary.wall_time, 1e-9):.0f}/s) by {len(fs.workers_seen)} workers; "
-        f"re-dispatched {fs.redispatched}, duplicates {fs.duplicates}, lost {st.lost}, "
-        f"bad messages {fs.bad_messages}"
+        f"{st.cache_hits} answered from the cache; re-dispatched {fs.redispatched}, duplicates "
+        f"{fs.duplicates}, lost {st.lost} (replaced), bad messages {fs.bad_messages}"
     )
-    echo(f"best fitness {st.best_fitness:.6f} (complete evaluation)")
+    rms = cfg.task.rms_mm(st.best_fitness)
+    echo(f"best fitness {st.best_fitness:.6f} (complete evaluation; {rms:.2f} mm RMS)")
     if recorder is not None:
         size = path.stat().st_size if path is not None else 0
         echo(f"recorded {recorder.evaluations} evaluations, {recorder.trajectories} trajectories to {path} "
              f"({size / 1e6:.1f} MB)")  # fmt: skip
+    if st.stalled is not None:
+        raise RunStalled(st.stalled)
     return summary
 
 

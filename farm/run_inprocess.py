@@ -6,7 +6,7 @@ import logging
 from collections.abc import Callable
 from pathlib import Path
 
-from coordinator.engine import Event, NewBest
+from coordinator.engine import Event, NewBest, RunStalled
 from coordinator.inprocess import RunSummary, run_inprocess
 from coordinator.recorder import open_recorder, output_path, run_summary
 from farm.bus import new_run_id
@@ -57,14 +57,21 @@ def run(
             recorder.close(
                 run_summary(finished.engine, finished.wall_time, 1) if finished is not None else None
             )
+
     st = summary.engine.stats
     echo(
-        f"done: {summary.evaluations} evaluations ({st.reevaluations} complete re-evaluations), "
-        f"{summary.tournaments} tournaments in {summary.wall_time:.1f} s; "
-        f"terminated early {summary.terminated_fraction:.0%}; "
+        f"done: {summary.evaluations} evaluations (and {st.cache_hits} answered from the cache; "
+        f"{st.reevaluations} complete re-evaluations), {summary.tournaments} tournaments in "
+        f"{summary.wall_time:.1f} s; cut by the channel {summary.terminated_fraction:.0%}, "
+        f"by the bound {st.bound_cuts / max(1, st.results - st.reevaluations):.0%}; "
         f"channel now {summary.engine.channel_width:.3f} m"
     )
-    echo(f"best fitness {summary.best_fitness:.6f} (complete evaluation)")
+    echo(
+        f"best fitness {summary.best_fitness:.6f} (complete evaluation; "
+        f"{cfg.task.rms_mm(summary.best_fitness):.2f} mm RMS)"
+    )
     if recorder is not None:
         echo(f"recorded {recorder.evaluations} evaluations, {recorder.trajectories} trajectories to {path}")
+    if st.stalled is not None:
+        raise RunStalled(st.stalled)
     return summary

@@ -21,7 +21,7 @@ from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Sch
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from farm.mcap_schemas import decode_trajectory
+from farm.mcap_schemas import CACHE_WORKER, decode_trajectory
 
 
 @dataclass
@@ -110,19 +110,23 @@ def metadata(path: str | Path) -> dict[str, dict[str, str]]:
         return {m.name: dict(m.metadata) for m in scan(path).metadata}
 
 
-EVAL_FIELDS: dict[str, Any] = {
-    "eval_id": np.int64,
-    "individual": np.int64,
-    "attempt": np.int64,
-    "fitness": np.float64,
-    "complete": bool,
-    "terminated": bool,
-    "steps": np.int64,
-    "channel_width": np.float64,
-    "wall_time": np.float64,
-    "dispatched_at": np.float64,
-    "received_at": np.float64,
-    "genes": np.int64,
+# name -> (dtype, value in files of format 1, which lack the field)
+EVAL_FIELDS: dict[str, tuple[Any, Any]] = {
+    "eval_id": (np.int64, None),
+    "individual": (np.int64, None),
+    "attempt": (np.int64, None),
+    "fitness": (np.float64, None),
+    "error": (np.float64, np.nan),
+    "complete": (bool, None),
+    "terminated": (bool, None),
+    "cached": (bool, False),
+    "steps": (np.int64, None),
+    "channel_width": (np.float64, None),
+    "bound": (np.float64, np.inf),
+    "wall_time": (np.float64, None),
+    "dispatched_at": (np.float64, None),
+    "received_at": (np.float64, None),
+    "genes": (np.int64, None),
 }
 
 
@@ -191,8 +195,12 @@ def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> Ru
         elif topic == "/farm/event":
             events[json.loads(m.data)["kind"]] += 1
     evaluations = {
-        name: np.array([r[name] for r in rows], dtype=dtype) for name, dtype in EVAL_FIELDS.items()
+        name: np.array([r[name] if missing is None else r.get(name, missing) for r in rows], dtype=dtype)
+        for name, (dtype, missing) in EVAL_FIELDS.items()
     }
+    evaluations["cut"] = np.array(
+        [r.get("cut", "channel" if r["terminated"] else "complete") for r in rows], dtype=object
+    )
     meta = {md.name: dict(md.metadata) for md in s.metadata}
     return RunLog(
         path=path,
@@ -217,6 +225,7 @@ def summary(run: RunLog) -> dict[str, Any]:
     """What ``farm inspect`` prints."""
     ev = run.evaluations
     estimates = ~ev["complete"]
+    simulated = ~ev["cached"]
     best = run.best
     meta_run = run.metadata.get("run", {})
     return {
@@ -228,7 +237,8 @@ def summary(run: RunLog) -> dict[str, Any]:
         "seed": meta_run.get("seed"),
         "genome_kind": meta_run.get("genome"),
         "config_source": meta_run.get("source"),
-        "evaluations": len(run),
+        "evaluations": int(simulated.sum()),
+        "cache_hits": int(ev["cached"].sum()),
         "trajectories": run.trajectory_count,
         "tournaments": run.tournaments,
         "complete_reevaluations": int(ev["complete"].sum()),
@@ -236,11 +246,15 @@ def summary(run: RunLog) -> dict[str, Any]:
         "best_eval_id": best["eval_id"] if best else None,
         "best_genome": best["genome"] if best else None,
         "terminated_fraction": float(ev["terminated"][estimates].mean()) if estimates.any() else 0.0,
-        "workers": len(set(run.workers)),
-        "evaluations_per_worker": dict(Counter(run.workers)),
+        "cut_by_channel": int(np.sum(run.evaluations["cut"] == "channel")),
+        "cut_by_bound": int(np.sum(run.evaluations["cut"] == "bound")),
+        "steps_per_evaluation": float(ev["steps"][simulated].mean()) if simulated.any() else 0.0,
+        "workers": len(set(run.workers) - {CACHE_WORKER}),
+        "evaluations_per_worker": dict(Counter(w for w in run.workers if w != CACHE_WORKER)),
         "lost": run.events["lost"],
         "redispatched": run.events["redispatched"],
         "duplicates": run.events["duplicate"],
         # the replays of best individuals sit on the timeline after the run: time it by its evaluations
         "duration": float(ev["received_at"].max() - ev["dispatched_at"].min()) if len(run) else 0.0,
+        "stalled": run.metadata.get("summary", {}).get("stalled"),
     }

@@ -12,12 +12,15 @@ import json
 import math
 from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
 from farm.genome import DEFAULT_MAX_GENES, GeneBounds
+
+if TYPE_CHECKING:
+    from farm.termination import ErrorProfile
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -166,13 +169,17 @@ class Trajectory:
 
 @dataclass(frozen=True, eq=False)
 class EvalResult:
-    fitness: float
+    fitness: (
+        float  # under the run's own channel: an estimate if it left it, a lower bound if cut by the bound
+    )
     steps: int  # integration steps simulated
-    terminated: bool  # left the fitness channel before t_end
-    terminated_at: float | None  # simulated time at which it left, seconds
+    terminated: bool  # stopped before t_end (by the channel or by the bound; ``profile.cut`` says which)
+    terminated_at: float | None  # simulated time at which it stopped, seconds
     wall_time: float  # seconds spent in evaluate()
     trajectory: Trajectory | None
     error_so_far: float = math.nan  # squared error summed over the simulated steps only
+    profile: ErrorProfile | None = None  # what the engine scores it by (farm/termination.py)
+    refused: str | None = None  # why the result cannot be used (a diverged simulation), else None
 
 
 @dataclass(frozen=True)

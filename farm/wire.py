@@ -16,9 +16,10 @@ import numpy.typing as npt
 
 from farm.codec import genome_from_dict, genome_to_dict
 from farm.genome import GeneBounds, Genome, GenomeError
-from farm.task import Trajectory
+from farm.task import ExitPenalty, Trajectory
+from farm.termination import Cut, ErrorProfile, ProfileError, check_profile
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 MAX_BATCH = 1024  # tasks or results in one message
 MAX_SAMPLES = 1_000_000  # samples in one trajectory
 
@@ -35,6 +36,7 @@ class WireTask:
     complete: bool
     seed: int
     genome: Genome
+    bound: float = math.inf  # stop once the error sum passes this (farm/termination.py)
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,14 +60,26 @@ class WireTrajectory:
 
 @dataclass(frozen=True)
 class WireResult:
+    """A worker's answer to one task: the run's error profile, or why it refused the task."""
+
     eval_id: int
     attempt: int
-    fitness: float
-    terminated: bool
-    steps: int
+    profile: ErrorProfile | None  # None when refused
     wall_time: float
-    error: str | None = None  # the worker refused the task (e.g. its genome failed validation)
+    error: str | None = None  # the worker refused the task (its genome failed validation, say)
     trajectory: WireTrajectory | None = None
+
+    @property
+    def steps(self) -> int:
+        return self.profile.steps if self.profile is not None else 0
+
+    @property
+    def terminated(self) -> bool:
+        return self.profile is not None and self.profile.cut is not Cut.COMPLETE
+
+    def fitness(self, penalty: ExitPenalty) -> float:
+        """What the run itself scored: under its own channel (inf for a refused task)."""
+        return self.profile.score(self.profile.width, penalty) if self.profile is not None else math.inf
 
 
 @dataclass(frozen=True)
@@ -176,25 +190,76 @@ def trajectory_from_dict(obj: Any, what: str) -> WireTrajectory:
     )
 
 
+_I4 = np.dtype("<i4")
+_F8 = np.dtype("<f8")
+
+
+def profile_to_dict(p: ErrorProfile) -> dict[str, Any]:
+    return {
+        "n": p.n_steps,
+        "steps": p.steps,
+        "error": p.error,
+        "cut": p.cut.value,
+        "width": p.width,
+        "bound": p.bound,
+        "k": np.asarray(p.record_steps, dtype=_I4).tobytes(),
+        "d2": np.asarray(p.record_d2, dtype=_F8).tobytes(),
+        "e": np.asarray(p.record_error, dtype=_F8).tobytes(),
+    }
+
+
+def profile_from_dict(obj: Any, n_steps: int | None, what: str) -> ErrorProfile:
+    """Decode, and with ``n_steps`` check against the task (farm/termination.py, ``check_profile``)."""
+    if not isinstance(obj, dict):
+        raise WireError(f"{what}: profile must be a map")
+    try:
+        cut = Cut(str(obj.get("cut")))
+    except ValueError:
+        raise WireError(
+            f"{what}: profile cut = {obj.get('cut')!r} is not one of {[c.value for c in Cut]}"
+        ) from None
+    n = _int(obj.get("n"), "profile n", what, 1, 2**31 - 1)
+    cols = {}
+    for key, dtype in (("k", _I4), ("d2", _F8), ("e", _F8)):
+        raw = obj.get(key)
+        if not isinstance(raw, bytes) or len(raw) % dtype.itemsize or len(raw) // dtype.itemsize > n:
+            raise WireError(f"{what}: profile '{key}' must be at most {n} {dtype.name} values as bytes")
+        cols[key] = np.frombuffer(raw, dtype=dtype)
+    profile = ErrorProfile(
+        n_steps=n,
+        steps=_int(obj.get("steps"), "profile steps", what, 0, n),
+        error=_real(obj.get("error"), "profile error", what, 0.0, math.inf),
+        cut=cut,
+        width=_real(obj.get("width"), "profile width", what, 0.0, math.inf),
+        bound=_real(obj.get("bound"), "profile bound", what, 0.0, math.inf),
+        record_steps=tuple(cols["k"].tolist()),
+        record_d2=tuple(cols["d2"].tolist()),
+        record_error=tuple(cols["e"].tolist()),
+    )
+    try:
+        return check_profile(profile, n if n_steps is None else n_steps)
+    except ProfileError as exc:
+        raise WireError(f"{what}: {exc}") from None
+
+
 def result_to_list(r: WireResult) -> list[Any]:
     traj = trajectory_to_dict(r.trajectory) if r.trajectory is not None else None
-    return [r.eval_id, r.attempt, r.fitness, r.terminated, r.steps, r.wall_time, r.error, traj]
+    profile = profile_to_dict(r.profile) if r.profile is not None else None
+    return [r.eval_id, r.attempt, profile, r.wall_time, r.error, traj]
 
 
-def result_from_list(item: Any, what: str = "result") -> WireResult:
-    if not isinstance(item, list) or len(item) != 8:
-        raise WireError(f"{what}: expected a list of 8 fields")
-    eval_id, attempt, fitness, terminated, steps, wall, error, traj = item
-    if not isinstance(terminated, bool):
-        raise WireError(f"{what}: terminated = {terminated!r} is not a boolean")
+def result_from_list(item: Any, what: str = "result", n_steps: int | None = None) -> WireResult:
+    if not isinstance(item, list) or len(item) != 6:
+        raise WireError(f"{what}: expected a list of 6 fields")
+    eval_id, attempt, profile, wall, error, traj = item
     if error is not None and not isinstance(error, str):
         raise WireError(f"{what}: error = {error!r} is not a string")
+    if (profile is None) == (error is None):
+        raise WireError(f"{what}: a result carries either a profile or an error")
     return WireResult(
         _int(eval_id, "eval id", what),
         _int(attempt, "attempt", what, 0, 1_000_000),
-        _real(fitness, "fitness", what, 0.0, math.inf),  # a sum of squares; inf for a refused task
-        terminated,
-        _int(steps, "steps", what),
+        profile_from_dict(profile, n_steps, what) if profile is not None else None,
         _real(wall, "wall time", what, 0.0, 1e6),
         error[:500] if error else None,
         trajectory_from_dict(traj, what) if traj is not None else None,
@@ -213,16 +278,17 @@ def encode_work_request(req: WorkRequest) -> bytes:
     )
 
 
-def decode_work_request(data: bytes) -> tuple[WorkRequest, list[str]]:
+def decode_work_request(data: bytes, n_steps: int | None = None) -> tuple[WorkRequest, list[str]]:
     """The request, and the reasons for the results that were dropped: one bad result (a NaN from a
-    diverging simulation, say) costs only itself, never the request or the other results."""
+    diverging simulation, say) costs only itself, never the request or the other results. With
+    ``n_steps`` each result's profile is checked against the task."""
     what = "work request"
     obj = _unpack(data, what)
     results: list[WireResult] = []
     dropped: list[str] = []
     for i, item in enumerate(_batch(obj, "results", what)):
         try:
-            results.append(result_from_list(item, f"{what} result {i}"))
+            results.append(result_from_list(item, f"{what} result {i}", n_steps))
         except WireError as exc:
             dropped.append(str(exc))
     request = WorkRequest(
@@ -245,7 +311,7 @@ def encode_work_reply(reply: WorkReply) -> bytes:
             "trajectories": reply.trajectories,
             "held": reply.held,
             "tasks": [
-                [t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, genome_to_dict(t.genome)]
+                [t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, genome_to_dict(t.genome), t.bound]
                 for t in reply.tasks
             ],
         }
@@ -270,11 +336,12 @@ def decode_work_reply(
     refused: list[tuple[int, int, str]] = []
     for i, item in enumerate(_batch(obj, "tasks", what)):
         where = f"{what} task {i}"
-        if not isinstance(item, list) or len(item) != 6:
-            raise WireError(f"{where}: expected a list of 6 fields")
+        if not isinstance(item, list) or len(item) != 7:
+            raise WireError(f"{where}: expected a list of 7 fields")
         eval_id = _int(item[0], "eval id", where)
         attempt = _int(item[1], "attempt", where, 0, 1_000_000)
         width = _real(item[2], "channel width", where, 1e-9, 1e6)
+        bound = _real(item[6], "bound", where, 0.0, math.inf)
         if not isinstance(item[3], bool):
             raise WireError(f"{where}: complete = {item[3]!r} is not a boolean")
         seed = _int(item[4], "seed", where)
@@ -283,7 +350,7 @@ def decode_work_reply(
         except GenomeError as exc:
             refused.append((eval_id, attempt, f"genome: {exc}"))
             continue
-        tasks.append(WireTask(eval_id, attempt, width, item[3], seed, genome))
+        tasks.append(WireTask(eval_id, attempt, width, item[3], seed, genome, bound))
     return WorkReply(run, task_hash, tuple(tasks), done, trajectories, held), refused
 
 

@@ -6,6 +6,7 @@ same saved state before each run, which changes the speed, never the result.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import OrderedDict
 
@@ -13,7 +14,8 @@ import numpy as np
 
 from farm.forces import force_table
 from farm.genome import Genome, validate
-from farm.task import EvalResult, EvalTask, ExitPenalty, FloatArray, LegSpec, Trajectory
+from farm.task import EvalResult, EvalTask, FloatArray, LegSpec, Trajectory
+from farm.termination import Cut, profile_of
 from farm.trajectory import ideal_path
 from sim.leg import LegWorld, gc_paused
 
@@ -46,12 +48,15 @@ def ideal_for(world: LegWorld, task: EvalTask) -> tuple[FloatArray, FloatArray, 
     return world.ideal_cache[key]
 
 
-def evaluate(task: EvalTask, genome: Genome, *, record: bool = True, check: bool = True) -> EvalResult:
+def evaluate(
+    task: EvalTask, genome: Genome, *, record: bool = True, check: bool = True, bound: float = math.inf
+) -> EvalResult:
     """Simulate ``genome`` on the task's leg for ``t_end`` seconds and score it (lower is better).
 
     ``check=False`` ignores the fitness channel (a complete evaluation, used for the honest best);
+    ``bound`` stops the run once the squared error summed so far exceeds it (farm/termination.py);
     ``record=False`` skips building the trajectory. Raises :class:`~farm.genome.GenomeError` for an
-    invalid genome.
+    invalid genome; a run whose fitness is not finite (a diverged simulation) comes back ``refused``.
     """
     t0 = time.perf_counter()
     validate(genome, task.bounds)
@@ -61,16 +66,16 @@ def evaluate(task: EvalTask, genome: Genome, *, record: bool = True, check: bool
     torques = force_table(genome, sim.dt, n, sim.t_end, task.leg.max_force)
     times_after, ideal, ideal_rows = ideal_for(world, task)
     channel_on = check and task.channel.enabled
+    width = task.channel.width if channel_on else math.inf
     with gc_paused():  # the torque rows are 720 small lists: created and freed with the GC off
         rows = torques.tolist()
-        out = world.run(rows, ideal_rows, task.channel_check_steps if channel_on else 0, task.channel.width)
+        out = world.run(rows, ideal_rows, task.channel_check_steps if channel_on else 0, width, bound)
         del rows
     errors = np.sum((out.positions - ideal[: out.steps]) ** 2, axis=1)
-    error_so_far = float(np.sum(errors))
-    fitness = error_so_far
-    if out.left_at is not None:
-        per_step = errors[-1] if task.channel.penalty is ExitPenalty.HOLD else task.channel.width**2
-        fitness = error_so_far + (n - out.steps) * float(per_step)
+    # records at the task's checked steps also for an unchecked run: the engine scores it at its width
+    check_every = task.channel_check_steps if task.channel.enabled else 0
+    profile = profile_of(errors, n, out.cut, width, bound, check_every)
+    fitness = profile.score(width, task.channel.penalty)
     trajectory = None
     if record:
         idx = np.arange(sim.record_every - 1, out.steps, sim.record_every)
@@ -82,7 +87,8 @@ def evaluate(task: EvalTask, genome: Genome, *, record: bool = True, check: bool
             joint_angles=world.joint_angles(out.positions[idx], out.orientations[idx]),
             torques=torques[idx],
         )
-    terminated = out.left_at is not None
+    terminated = out.cut is not Cut.COMPLETE
+    finite = math.isfinite(fitness)
     return EvalResult(
         fitness=fitness,
         steps=out.steps,
@@ -90,5 +96,7 @@ def evaluate(task: EvalTask, genome: Genome, *, record: bool = True, check: bool
         terminated_at=float(times_after[out.steps - 1]) if terminated else None,
         wall_time=time.perf_counter() - t0,
         trajectory=trajectory,
-        error_so_far=error_so_far,
+        error_so_far=profile.error,
+        profile=profile if finite else None,
+        refused=None if finite else f"the simulation diverged: fitness {fitness!r}",
     )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import math
 import os
 import tempfile
 from collections.abc import Iterator
@@ -14,6 +15,7 @@ import numpy as np
 import numpy.typing as npt
 
 from farm.task import LegSpec, SimSettings
+from farm.termination import Cut
 from sim._pybullet import connect_direct, disconnect, pb
 from sim.urdf import leg_urdf
 
@@ -57,9 +59,19 @@ class RunOutcome:
     """Raw output of one simulated run, before scoring."""
 
     steps: int  # steps simulated
-    left_at: int | None  # step index at which the TCP left the channel
+    cut: Cut  # why the run ended
     positions: FloatArray  # (steps, 3) TCP after each step
     orientations: FloatArray  # (steps, 4) TCP link quaternion (x, y, z, w) after each step
+
+
+def _outcome(states: list[tuple], cut: Cut) -> RunOutcome:
+    """Link-state tuples to arrays; called with the GC paused (the caller then frees ``states``)."""
+    steps = len(states)
+    # fromiter over a flat chain is twice as fast as np.array on a list of tuples
+    positions = np.fromiter(chain.from_iterable([s[4] for s in states]), np.float64, 3 * steps)
+    orientations = np.fromiter(chain.from_iterable([s[5] for s in states]), np.float64, 4 * steps)
+    states.clear()
+    return RunOutcome(steps, cut, positions.reshape(steps, 3), orientations.reshape(steps, 4))
 
 
 class LegWorld:
@@ -93,10 +105,18 @@ class LegWorld:
         disconnect(self.client)
 
     def run(
-        self, torques: list[list[float]], ideal: list[list[float]], check_every: int, width: float
+        self,
+        torques: list[list[float]],
+        ideal: list[list[float]],
+        check_every: int,
+        width: float,
+        bound: float = math.inf,
     ) -> RunOutcome:
         """Simulate ``len(torques)`` steps; stop after the first checked step whose TCP is farther than
-        ``width`` from ``ideal`` (``check_every`` 0 disables the channel)."""
+        ``width`` from ``ideal`` (``check_every`` 0 disables the channel), or after the first step at
+        which the squared error summed so far exceeds ``bound``."""
+        if bound < math.inf:
+            return self._run_bounded(torques, ideal, check_every, width, bound)
         pb.restoreState(self.state, physicsClientId=self.client)
         cid, body, joints, tcp = self.client, self.body, self.joints, self.tcp_link
         set_torques, step, link_state, torque_mode = (
@@ -110,7 +130,7 @@ class LegWorld:
         next_check = check_every - 1 if check_every > 0 else n
         states: list[tuple] = []
         keep = states.append
-        left_at = None
+        cut = Cut.COMPLETE
         ls: tuple = ()
         with gc_paused():
             for k in range(n):
@@ -124,14 +144,56 @@ class LegWorld:
                     x = ideal[k]
                     pos = ls[4]
                     if (pos[0] - x[0]) ** 2 + (pos[1] - x[1]) ** 2 + (pos[2] - x[2]) ** 2 > w2:
-                        left_at = k
+                        cut = Cut.CHANNEL
                         break
-            steps = len(states)
-            # fromiter over a flat chain is twice as fast as np.array on a list of tuples
-            positions = np.fromiter(chain.from_iterable([s[4] for s in states]), np.float64, 3 * steps)
-            orientations = np.fromiter(chain.from_iterable([s[5] for s in states]), np.float64, 4 * steps)
-            del states, ls
-        return RunOutcome(steps, left_at, positions.reshape(steps, 3), orientations.reshape(steps, 4))
+            del ls
+            return _outcome(states, cut)
+
+    def _run_bounded(
+        self,
+        torques: list[list[float]],
+        ideal: list[list[float]],
+        check_every: int,
+        width: float,
+        bound: float,
+    ) -> RunOutcome:
+        """:meth:`run` with the error summed every step (about 0.4 us a step more), in the order of
+        :func:`farm.termination.profile_of`'s sum, so that both agree on where the bound was passed."""
+        pb.restoreState(self.state, physicsClientId=self.client)
+        cid, body, joints, tcp = self.client, self.body, self.joints, self.tcp_link
+        set_torques, step, link_state, torque_mode = (
+            pb.setJointMotorControlArray,
+            pb.stepSimulation,
+            pb.getLinkState,
+            pb.TORQUE_CONTROL,
+        )
+        w2 = width * width
+        next_check = check_every - 1 if check_every > 0 else len(torques)
+        states: list[tuple] = []
+        keep = states.append
+        cut = Cut.COMPLETE
+        total = 0.0
+        ls: tuple = ()
+        with gc_paused():
+            for k in range(len(torques)):
+                set_torques(body, joints, torque_mode, forces=torques[k], physicsClientId=cid)
+                step(physicsClientId=cid)
+                ls = link_state(body, tcp, 0, 1, physicsClientId=cid)
+                keep(ls)
+                x = ideal[k]
+                pos = ls[4]
+                d2 = (pos[0] - x[0]) ** 2 + (pos[1] - x[1]) ** 2 + (pos[2] - x[2]) ** 2
+                total += d2
+                if k == next_check:
+                    next_check += check_every
+                    if d2 > w2:
+                        cut = Cut.CHANNEL
+                        break
+                if total > bound:
+                    cut = Cut.BOUND
+                    break
+            del ls
+            return _outcome(states, cut)
 
     def joint_angles(self, positions: FloatArray, orientations: FloatArray) -> FloatArray:
         """Joint angles recovered from the TCP pose, shape (n, 3).

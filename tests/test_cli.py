@@ -63,7 +63,7 @@ def test_coordinator_with_local_workers_runs_a_whole_evolution(tmp_path):
     )
     assert out.returncode == 0, out.stderr
     assert re.search(r"done: \d+ evaluations, 200 tournaments .* by 2 workers", out.stdout), out.stdout
-    assert re.search(r"best fitness \d+\.\d+ \(complete evaluation\)", out.stdout)
+    assert re.search(r"best fitness \d+\.\d+ \(complete evaluation; [\d.]+ mm RMS\)", out.stdout)
     assert "Traceback" not in out.stderr
 
 

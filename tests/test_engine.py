@@ -12,11 +12,13 @@ from coordinator.inprocess import run_inprocess
 from farm.config import EngineConfig, FarmConfig, load_config
 from farm.genome import GeneBounds, GenomeKind, validate
 from farm.task import ChannelSpec
+from farm.termination import Cut, ErrorProfile, complete_profile
 from sim import evaluate
 
 ROOT = Path(__file__).parent.parent
 BOUNDS = GeneBounds(3, 3.0, (3.0, 3.0, 3.0))
 SMALL = EngineConfig(population=20, init_length_min=1, init_length_max=8, max_tournaments=300)
+N = 100  # steps of the fake runs
 
 
 def fake_fitness(genome):
@@ -24,8 +26,18 @@ def fake_fitness(genome):
     return abs(len(genome) - 10) + float(np.sum(3.0 - np.abs(genome.values[genome.joints == 1, -1])))
 
 
-def make(cfg=SMALL, kind=GenomeKind.INSTRUCTIONS, seed=1):
-    return Engine(cfg, kind, BOUNDS, 0.05, seed)
+def fake(genome):
+    return complete_profile(fake_fitness(genome), N)
+
+
+def cut_profile(error, width, steps=10):
+    """A run that left a channel of ``width`` at its last step, with the squared distance 2 width^2."""
+    d2 = 2 * width * width
+    return ErrorProfile(N, steps, error, Cut.CHANNEL, width, np.inf, (steps - 1,), (d2,), (error,))
+
+
+def make(cfg=SMALL, kind=GenomeKind.INSTRUCTIONS, seed=1, channel=None):
+    return Engine(cfg, kind, BOUNDS, channel or ChannelSpec(width=0.05), seed)
 
 
 def test_tournaments_start_only_when_the_queue_is_full():
@@ -35,9 +47,9 @@ def test_tournaments_start_only_when_the_queue_is_full():
     cap = SMALL.queue_capacity
     assert cap == 16
     for r in reqs[: cap - 1]:
-        eng.tell(r.eval_id, fake_fitness(r.genome))
+        eng.tell(r.eval_id, fake(r.genome))
     assert eng.stats.tournaments == 0 and len(eng.queue) == cap - 1
-    eng.tell(reqs[cap - 1].eval_id, 1.0)
+    eng.tell(reqs[cap - 1].eval_id, complete_profile(1.0, N))
     assert eng.stats.tournaments == 1 and len(eng.queue) == cap - 2
     assert eng.waiting == 2  # the two offspring wait to be asked
 
@@ -46,15 +58,17 @@ def test_selection_replaces_the_two_worst_of_each_tournament_and_keeps_invariant
     eng = make()
     tournaments = []
     eng.subscribe(lambda e: tournaments.append(e) if isinstance(e, TournamentDone) else None)
-    told = {}  # individual -> fitness it was told with (fake results are never terminated)
+    told = {}  # individual -> fitness it was told with, or answered from the cache with
+    eng.subscribe(
+        lambda e: told.__setitem__(e.request.individual, e.fitness) if isinstance(e, Evaluated) else None
+    )
     rng = np.random.default_rng(0)
     inflight = []
     while not eng.done():
         inflight += eng.ask(5)
         rng.shuffle(inflight)  # results in any order
         r = inflight.pop()
-        told[r.individual] = fake_fitness(r.genome)
-        eng.tell(r.eval_id, told[r.individual])
+        eng.tell(r.eval_id, fake(r.genome))
         assert len(eng.queue) <= SMALL.queue_capacity
         assert len(eng.individuals) == SMALL.population  # constant
         queued = set(eng.queue)
@@ -62,6 +76,7 @@ def test_selection_replaces_the_two_worst_of_each_tournament_and_keeps_invariant
         assert len(queued) == len(eng.queue) and not queued & flying  # no individual in two places
         assert queued | flying == set(eng.individuals)
     assert eng.stats.tournaments == SMALL.max_tournaments == len(tournaments)
+    assert eng.stats.cache_hits > 0  # clones of parents were not evaluated again
     for ev in tournaments:
         ranked = sorted(ev.participants, key=lambda i: (told[i], i))
         assert set(ev.parents) == set(ranked[:2]) and set(ev.replaced) == set(ranked[2:])
@@ -71,41 +86,67 @@ def test_selection_replaces_the_two_worst_of_each_tournament_and_keeps_invariant
 def test_duplicate_and_unknown_results_are_refused_and_counted():
     eng = make()
     r = eng.ask(1)[0]
-    assert eng.tell(r.eval_id, 1.0) is Told.ACCEPTED
-    assert eng.tell(r.eval_id, 0.5) is Told.DUPLICATE
-    assert eng.tell(10_000, 0.5) is Told.UNKNOWN
+    assert eng.tell(r.eval_id, complete_profile(1.0, N)) is Told.ACCEPTED
+    assert eng.tell(r.eval_id, complete_profile(0.5, N)) is Told.DUPLICATE
+    assert eng.tell(10_000, complete_profile(0.5, N)) is Told.UNKNOWN
     pending_id = eng.ask(1)[0].eval_id + 1  # created but never asked
-    assert eng.tell(pending_id, 0.5) is Told.UNKNOWN
+    assert eng.tell(pending_id, complete_profile(0.5, N)) is Told.UNKNOWN
     assert (eng.stats.duplicates, eng.stats.unknown) == (1, 2)
-    assert eng.individuals[r.individual].fitness == 1.0  # the first result wins
+    assert eng.individuals[r.individual].score == 1.0  # the first result wins
 
 
-def test_lost_individuals_are_tolerated_while_the_queue_can_fill():
-    eng = make()
+@pytest.mark.parametrize("queue_fraction", [0.8, 1.0])
+def test_lost_individuals_are_replaced_so_the_queue_always_fills(queue_fraction):
+    cfg = dataclasses.replace(SMALL, queue_fraction=queue_fraction)
+    eng = make(cfg)
     reqs = eng.ask(20)
-    for r in reqs[:3]:
+    for r in reqs[:8]:  # more than population - queue: without replacement the queue could never fill
         assert eng.abandon(r.eval_id)
-    for r in reqs[3:]:
-        eng.tell(r.eval_id, fake_fitness(r.genome))
-    assert eng.stats.lost == 3 and eng.stats.tournaments >= 1
+    assert len(eng.individuals) == cfg.population and eng.stats.replaced == 8
+    for r in reqs[8:]:
+        eng.tell(r.eval_id, fake(r.genome))
+    rng = np.random.default_rng(0)
     while not eng.done():
         for r in eng.ask(4):
-            eng.tell(r.eval_id, fake_fitness(r.genome))
-    assert eng.stats.tournaments == SMALL.max_tournaments
+            if rng.random() < 0.2:
+                eng.abandon(r.eval_id)  # a fifth of everything is lost, all run long
+            else:
+                eng.tell(r.eval_id, fake(r.genome))
+        assert len(eng.individuals) == cfg.population
+    assert eng.stats.tournaments == cfg.max_tournaments and eng.stats.stalled is None
+    assert eng.stats.lost == eng.stats.replaced > 100
 
 
-def test_terminated_leaders_are_confirmed_by_complete_runs_before_being_reported():
+def test_a_run_that_loses_everything_stops_as_stalled():
+    eng = make(dataclasses.replace(SMALL, max_consecutive_losses=50))
+    asked = 0
+    while not eng.done():
+        batch = eng.ask(1)
+        assert batch, "an unfinished engine always has work"
+        for r in batch:
+            eng.abandon(r.eval_id)
+            asked += 1
+    assert asked == 50 and "the last 50 evaluations were all lost" in eng.stats.stalled
+
+
+def test_terminated_leaders_are_confirmed_by_complete_runs_without_changing_the_queues_scale():
     eng = make()
     best = []
     eng.subscribe(lambda e: best.append(e) if isinstance(e, NewBest) else None)
     reqs = eng.ask(20)
-    eng.tell(reqs[0].eval_id, 0.5, terminated=True)
+    estimate = cut_profile(0.5, 0.05)
+    eng.tell(reqs[0].eval_id, estimate)
     assert eng.stats.best_fitness == np.inf and not best
     confirm = eng.ask(1)[0]
-    assert confirm.complete and confirm.individual == reqs[0].individual
-    eng.tell(confirm.eval_id, 7.0)
+    assert confirm.complete and confirm.individual == reqs[0].individual and confirm.bound == np.inf
+    # the complete run of the same genome: the same first 10 steps, then more error
+    d2 = estimate.record_d2
+    full = ErrorProfile(N, N, 7.0, Cut.COMPLETE, np.inf, np.inf, (9, 50), (*d2, 1.0), (0.5, 3.0))
+    eng.tell(confirm.eval_id, full)
     assert best[-1].fitness == 7.0 and eng.stats.best_fitness == 7.0
-    assert eng.individuals[reqs[0].individual].fitness == 7.0  # the estimate is corrected in the queue
+    # the queue keeps scoring it at the rank width, as every other member: its estimate there
+    ind = eng.individuals[reqs[0].individual]
+    assert ind.score == estimate.score(0.05, eng.channel.penalty) == full.score(0.05, eng.channel.penalty)
 
 
 def test_adaptive_channel_moves_towards_the_target_fraction():
@@ -115,7 +156,7 @@ def test_adaptive_channel_moves_towards_the_target_fraction():
     for _ in range(6):
         for r in eng.ask(10):
             widths.append(r.channel_width)
-            eng.tell(r.eval_id, 1.0, terminated=True)  # everything terminated: the channel must widen
+            eng.tell(r.eval_id, cut_profile(1.0, r.channel_width))  # all cut: the channel must widen
     assert eng.channel_width > 0.05 and widths == sorted(widths)
     assert eng.channel_width <= cfg.channel_max
 
@@ -125,7 +166,7 @@ def test_adaptive_rates_follow_operator_success_within_bounds():
     eng = make(cfg)
     while not eng.done():
         for r in eng.ask(4):
-            eng.tell(r.eval_id, fake_fitness(r.genome))
+            eng.tell(r.eval_id, fake(r.genome))
     assert eng.rates != eng._base_rates
     assert all(cfg.rate_min <= p <= cfg.rate_max for p in eng.rates.values())
 
@@ -138,7 +179,7 @@ def test_same_seed_same_run(kind):
         while not eng.done():
             for r in eng.ask(3):
                 out.append((r.eval_id, r.genome.values.tobytes()))
-                eng.tell(r.eval_id, fake_fitness(r.genome))
+                eng.tell(r.eval_id, fake(r.genome))
         return out, eng.stats.best_fitness
 
     assert trace(5) == trace(5)
@@ -150,7 +191,7 @@ def test_offspring_are_valid_genomes():
     while not eng.done():
         for r in eng.ask(4):
             validate(r.genome, BOUNDS)
-            eng.tell(r.eval_id, fake_fitness(r.genome))
+            eng.tell(r.eval_id, fake(r.genome))
 
 
 GOLDEN = ROOT / "tests" / "golden" / "smoke_first_results.json"
@@ -193,7 +234,9 @@ def test_smoke_run_improves_clearly_on_the_initial_population():
     )
     complete = dataclasses.replace(cfg.task, channel=ChannelSpec(enabled=False))
     initial_best = min(evaluate(complete, g, record=False).fitness for g in initial)
-    assert summary.evaluations >= 2000
+    st = summary.engine.stats
+    assert st.results >= 2000 and st.evaluations == summary.evaluations == st.results - st.cache_hits
+    assert st.cache_hits > 50  # clones of their parents, answered without simulating
     assert summary.best_fitness < 0.7 * initial_best
     # the reported best is honest: its genome's complete evaluation gives that fitness
     best = summary.engine.stats.best_genome

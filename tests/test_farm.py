@@ -9,11 +9,12 @@ import pytest
 import zenoh
 from farmkit import RunningCoordinator, WorkerProcess, free_port, small_config, wait_until
 
-from coordinator.engine import Told
 from farm.bus import Keys, session_config
-from farm.codec import genome_to_dict
 from farm.genome import instruction_genome
-from farm.wire import PROTOCOL_VERSION, WireTask, WorkReply, encode_work_reply
+from farm.termination import complete_profile
+from farm.wire import PROTOCOL_VERSION, WireResult, WireTask, WorkReply, encode_work_reply, result_to_list
+
+N = 720  # steps of the task in configs/smoke.toml
 
 
 @pytest.fixture
@@ -164,11 +165,12 @@ def test_bad_messages_to_a_running_coordinator_are_dropped_and_counted(workers):
             "worker": "rogue",
             "want": 0,
             "buffered": 1,
-            "results": [[10**9, 0, 1.0, False, 10, 0.1, None, None]],
+            "results": [result_to_list(WireResult(10**9, 0, complete_profile(1.0, N), 0.1))],
         }
         list(rogue.get(work, payload=msgpack.packb(unknown), timeout=5.0))
         # a NaN result beside a good one: only the bad result is dropped, the request is answered
-        mixed = {**unknown, "results": [[10**9 + 1, 0, float("nan"), False, 1, 0.1, None, None]]}
+        nan = result_to_list(WireResult(10**9 + 1, 0, complete_profile(float("nan"), N), 0.1))
+        mixed = {**unknown, "results": [nan]}
         answers = list(rogue.get(work, payload=msgpack.packb(mixed), timeout=5.0))
         summary = run.finish()
         check_complete(run, summary, cfg)
@@ -236,15 +238,3 @@ def test_a_worker_survives_a_coordinator_that_sends_garbage(workers, tmp_path):
             d.undeclare()
         fake.close()
         run.close()
-
-
-def test_engine_refuses_a_second_result_for_one_evaluation():
-    # the farm relies on this: first result wins
-    from coordinator.engine import Engine
-    from farm.config import EngineConfig
-    from farm.genome import GeneBounds, GenomeKind
-
-    eng = Engine(EngineConfig(population=10), GenomeKind.INSTRUCTIONS, GeneBounds(3, 3.0, (3.0,) * 3), 0.1, 0)
-    r = eng.ask(1)[0]
-    assert eng.tell(r.eval_id, 1.0) is Told.ACCEPTED and eng.tell(r.eval_id, 2.0) is Told.DUPLICATE
-    assert genome_to_dict(r.genome)["v"] == 1

@@ -49,8 +49,20 @@ def test_every_evaluation_is_recorded_exactly_once_with_its_trajectory(recorded_
     path, summary, cfg = recorded_run
     run = load_run(path, trajectories=True)
     ids = run.evaluations["eval_id"].tolist()
-    assert len(ids) == len(set(ids)) == summary.evaluations  # as many as the coordinator counted
-    assert run.trajectory_count == len(ids) and set(run.trajectories) == set(ids)
+    st = summary.engine.stats
+    assert len(ids) == len(set(ids)) == st.results  # as many as the engine counted, simulated or cached
+    cached = run.evaluations["cached"]
+    assert cached.sum() == st.cache_hits > 0 and (~cached).sum() == summary.evaluations
+    simulated = set(run.evaluations["eval_id"][~cached].tolist())
+    assert run.trajectory_count == len(simulated) and set(run.trajectories) == simulated
+    # a cached result names the evaluation it reused, which was recorded with the same genome
+    records = {r["eval_id"]: r for _, _, data in _evaluation_rows(path) for r in [json.loads(data)]}
+    for r in records.values():
+        if r["cached"]:
+            source = records[r["cached_from"]]
+            assert (
+                r["worker"] == "cache" and source["genome"] == r["genome"] and source["eval_id"] in simulated
+            )
     assert run.tournaments == cfg.engine.max_tournaments
     assert run.complete_file and run.problem is None
     # a trajectory has one sample per step simulated (record_every = 1), and fits its record
@@ -59,6 +71,12 @@ def test_every_evaluation_is_recorded_exactly_once_with_its_trajectory(recorded_
         assert len(cols["t"]) == by_id[eval_id]
     best = run.best
     assert best is not None and best["fitness"] == summary.best_fitness
+
+
+def _evaluation_rows(path):
+    from farm.runlog import iter_messages
+
+    return iter_messages(path, ["/evaluation"])
 
 
 def _protobuf_class(schema_name, data):
@@ -259,8 +277,10 @@ def test_an_inprocess_run_is_recorded_the_same_way(tmp_path):
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
-    n = int(re.search(r"done: (\d+) evaluations", out.stdout).group(1))
+    found = re.search(r"done: (\d+) evaluations \(and (\d+) answered from the cache", out.stdout)
+    n, hits = int(found.group(1)), int(found.group(2))
     run = load_run(path)
-    assert len(run) == n == run.trajectory_count and run.tournaments == 60
-    assert set(run.workers) == {"inprocess"} and run.population
+    assert len(run) == n + hits and n == run.trajectory_count and run.tournaments == 60
+    assert set(run.workers) <= {"inprocess", "cache"} and run.population
     assert run.metadata["summary"]["evaluations"] == str(n)
+    assert run.metadata["summary"]["cache_hits"] == str(hits) == str(int(run.evaluations["cached"].sum()))

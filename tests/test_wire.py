@@ -9,6 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from strategies import BOUNDS, genomes
 
+from farm.termination import Cut, ErrorProfile, complete_profile, profile_of
 from farm.wire import (
     MAX_BATCH,
     PROTOCOL_VERSION,
@@ -22,7 +23,23 @@ from farm.wire import (
     decode_work_request,
     encode_work_reply,
     encode_work_request,
+    profile_to_dict,
 )
+
+CUT = profile_of(np.array([0.1, 0.3, 0.2, 0.5, 0.9]), 10, Cut.CHANNEL, 0.8, 7.5, 1)
+
+
+def same_profile(a: ErrorProfile, b: ErrorProfile) -> bool:
+    return (a.n_steps, a.steps, a.error, a.cut, a.width, a.bound) == (
+        b.n_steps,
+        b.steps,
+        b.error,
+        b.cut,
+        b.width,
+        b.bound,
+    ) and all(
+        np.array_equal(getattr(a, k), getattr(b, k)) for k in ("record_steps", "record_d2", "record_error")
+    )
 
 
 def trajectory(n, j=3):
@@ -38,25 +55,29 @@ def trajectory(n, j=3):
 
 @given(st.lists(genomes(), max_size=5), st.booleans(), st.booleans())
 def test_work_reply_roundtrip(gs, done, trajectories):
-    tasks = tuple(WireTask(i, i % 3, 0.05 + i, bool(i % 2), 2**62 + i, g) for i, g in enumerate(gs))
+    bounds = [np.inf, 0.0, 3.25]
+    tasks = tuple(
+        WireTask(i, i % 3, 0.05 + i, bool(i % 2), 2**62 + i, g, bounds[i % 3]) for i, g in enumerate(gs)
+    )
     reply = WorkReply("run-1", "abc", tasks, done, trajectories)
     back, refused = decode_work_reply(encode_work_reply(reply), BOUNDS)
     assert refused == [] and back.run == "run-1" and back.done is done and back.trajectories is trajectories
-    assert [(t.eval_id, t.attempt, t.channel_width, t.complete, t.seed) for t in back.tasks] == [
-        (t.eval_id, t.attempt, t.channel_width, t.complete, t.seed) for t in tasks
+    assert [(t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, t.bound) for t in back.tasks] == [
+        (t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, t.bound) for t in tasks
     ]
     assert all(a.genome == b.genome for a, b in zip(back.tasks, tasks, strict=True))
 
 
 def test_work_request_roundtrip_with_trajectories():
     results = (
-        WireResult(1, 0, 0.5, True, 98, 0.001),
-        WireResult(2, 1, 1.5, False, 720, 0.004, None, trajectory(720)),
-        WireResult(3, 0, float("inf"), False, 0, 0.0, "genome: joint 7"),
+        WireResult(1, 0, CUT, 0.001),
+        WireResult(2, 1, complete_profile(1.5, 720), 0.004, None, trajectory(720)),
+        WireResult(3, 0, None, 0.0, "genome: joint 7"),
     )
     back, dropped = decode_work_request(encode_work_request(WorkRequest("r", "w", 3, 1, results)))
     assert dropped == []
-    assert back.results[0] == results[0] and back.results[2] == results[2]
+    assert same_profile(back.results[0].profile, CUT) and back.results[2] == results[2]
+    assert back.results[0].terminated and back.results[0].steps == 5
     tr = back.results[1].trajectory
     assert tr is not None and len(tr) == 720
     assert np.array_equal(tr.tcp, results[1].trajectory.tcp) and tr.torques.shape == (720, 3)
@@ -73,10 +94,10 @@ def _request(**changes):
     [
         (b"\x93\x01", "not valid msgpack"),
         (msgpack.packb("hello"), "expected a map, got str"),
-        (_request(v=2), "protocol version 2, this build speaks 1"),
+        (_request(v=1), "protocol version 1, this build speaks 2"),
         (_request(want=-1), r"want = -1 is not an integer in \[0, 1024\]"),
         (_request(want=True), "want = True is not an integer"),
-        (_request(results=[[1, 0, 1.0, False, 1, 0.1, None, None]] * (MAX_BATCH + 1)), "more than 1024"),
+        (_request(results=[[1, 0, None, 0.1, "x", None]] * (MAX_BATCH + 1)), "more than 1024"),
         (_request(worker=5), "'worker' has type int"),
         (_request(results="all of them"), "'results' has type str"),
     ],
@@ -86,27 +107,44 @@ def test_bad_work_requests_are_refused_with_the_reason(data, message):
         decode_work_request(data)
 
 
-GOOD = [7, 0, 1.0, False, 1, 0.1, None, None]
+P = profile_to_dict(CUT)
+GOOD = [7, 0, P, 0.1, None, None]
+
+
+def _with(**changes):
+    return {**P, **changes}
 
 
 @pytest.mark.parametrize(
     ("result", "message"),
     [
-        ([1, 2], "result 0: expected a list of 8 fields"),
-        ([1, 0, "x", False, 1, 0.1, None, None], "fitness = 'x' is not a number"),
-        ([1, 0, float("nan"), False, 1, 0.1, None, None], "fitness = nan is not a number"),
-        ([1, 0, 1.0, 0, 1, 0.1, None, None], "terminated = 0 is not a boolean"),
-        ([-5, 0, 1.0, False, 1, 0.1, None, None], "eval id = -5 is not an integer"),
-        ([1, 0, float("-inf"), False, 1, 0.1, None, None], r"fitness = -inf is outside \[0, inf\]"),
-        ([1, 0, -0.5, False, 1, 0.1, None, None], "fitness = -0.5 is outside"),
-        ([1, 0, 1.0, False, 1, float("inf"), None, None], "wall time = inf is outside"),
-        ([1, 0, 1.0, False, 1, 0.1, None, {"n_joints": 3, "t": b"\0" * 4}], "'tcp' must be"),
+        ([1, 2], "result 0: expected a list of 6 fields"),
+        ([1, 0, None, 0.1, None, None], "either a profile or an error"),
+        ([1, 0, P, 0.1, "refused", None], "either a profile or an error"),
+        ([1, 0, "x", 0.1, None, None], "profile must be a map"),
+        ([1, 0, _with(error=float("nan")), 0.1, None, None], "profile error = nan is not a number"),
+        ([1, 0, _with(error=-0.5), 0.1, None, None], "profile error = -0.5 is outside"),
+        ([1, 0, _with(cut="maybe"), 0.1, None, None], "profile cut = 'maybe' is not one of"),
+        ([1, 0, _with(steps=11), 0.1, None, None], r"profile steps = 11 is not an integer in \[0, 10\]"),
+        ([1, 0, _with(k=b"\0" * 3), 0.1, None, None], "profile 'k' must be"),
+        ([1, 0, _with(d2=P["d2"][::-1]), 0.1, None, None], "the record columns|increase strictly"),
+        ([1, 0, _with(cut="complete"), 0.1, None, None], "a complete run simulates all 10 steps"),
+        ([1, 0, _with(cut="bound"), 0.1, None, None], "a run cut by the bound must end above it"),
+        ([1, 0, _with(width=5.0), 0.1, None, None], "ends on a record outside its channel"),
+        ([-5, 0, P, 0.1, None, None], "eval id = -5 is not an integer"),
+        ([1, 0, P, float("inf"), None, None], "wall time = inf is outside"),
+        ([1, 0, P, 0.1, None, {"n_joints": 3, "t": b"\0" * 4}], "'tcp' must be"),
     ],
 )
 def test_a_bad_result_is_dropped_alone_with_the_reason(result, message):
     req, dropped = decode_work_request(_request(results=[result, GOOD]))
     assert [r.eval_id for r in req.results] == [7]  # the good one survives
     assert len(dropped) == 1 and re.search(message, dropped[0])
+
+
+def test_a_profile_for_another_task_length_is_dropped():
+    req, dropped = decode_work_request(_request(results=[GOOD]), n_steps=720)
+    assert req.results == () and "profile is for 10 steps, the task has 720" in dropped[0]
 
 
 @pytest.mark.parametrize(
@@ -125,7 +163,7 @@ def test_bad_trajectory_values_are_refused(change, message):
     d = {"n_joints": 3, "t": tr.t.tobytes(), "tcp": tr.tcp.tobytes(), "q": tr.joint_angles.tobytes()}
     d["tau"] = tr.torques.tobytes()
     change(d)
-    _, dropped = decode_work_request(_request(results=[[1, 0, 1.0, False, 1, 0.1, None, d]]))
+    _, dropped = decode_work_request(_request(results=[[1, 0, P, 0.1, None, d]]))
     assert re.search(message, dropped[0])
 
 
@@ -138,7 +176,7 @@ def test_bad_trajectory_shapes_are_refused():
         "q": tr.joint_angles.tobytes(),
         "tau": b"\0" * 8,
     }
-    _, dropped = decode_work_request(_request(results=[[1, 0, 1.0, False, 1, 0.1, None, d]]))
+    _, dropped = decode_work_request(_request(results=[[1, 0, P, 0.1, None, d]]))
     assert re.search(r"'tau' has 2 values, expected 10 x 3", dropped[0])
 
 

@@ -23,6 +23,7 @@ import zenoh
 from farm.bus import Keys
 from farm.ratelimit import RateLimitedLog
 from farm.task import EvalTask
+from farm.termination import complete_profile
 from farm.wire import (
     WireError,
     WireResult,
@@ -41,13 +42,15 @@ Evaluator = Callable[[EvalTask, WireTask, bool], WireResult]
 
 
 def simulate(task: EvalTask, t: WireTask, record: bool) -> WireResult:
-    """The real evaluation: PyBullet, with the channel width that travelled with the task; with
-    ``record`` the trajectory comes back too."""
+    """The real evaluation: PyBullet, with the channel width and the bound that travelled with the
+    task; with ``record`` the trajectory comes back too."""
     from sim import evaluate
 
-    r = evaluate(task.with_channel_width(t.channel_width), t.genome, record=record, check=not t.complete)
+    r = evaluate(
+        task.with_channel_width(t.channel_width), t.genome, record=record, check=not t.complete, bound=t.bound
+    )
     traj = WireTrajectory.of(r.trajectory) if r.trajectory is not None else None
-    return WireResult(t.eval_id, t.attempt, r.fitness, r.terminated, r.steps, r.wall_time, None, traj)
+    return WireResult(t.eval_id, t.attempt, r.profile, r.wall_time, r.refused, traj)
 
 
 def fixed_time(seconds: float) -> Evaluator:
@@ -72,10 +75,8 @@ def fixed_time(seconds: float) -> Evaluator:
                     rng.random((n, 3)).astype(f4),
                 )
             traj = synthetic[n]
-        steps = task.sim.n_steps
-        return WireResult(
-            t.eval_id, t.attempt, float(len(t.genome)), False, steps, time.perf_counter() - t0, None, traj
-        )
+        profile = complete_profile(float(len(t.genome)), task.sim.n_steps)
+        return WireResult(t.eval_id, t.attempt, profile, time.perf_counter() - t0, None, traj)
 
     return run
 
@@ -282,7 +283,7 @@ class Worker:
             for eval_id, attempt, reason in refused:
                 self.stats.refused += 1
                 self.bad.warning("bad-genome", "refused evaluation %d: %s", eval_id, reason)
-                results.append(WireResult(eval_id, attempt, math.inf, False, 0, 0.0, reason))
+                results.append(WireResult(eval_id, attempt, None, 0.0, reason))
             record = work.trajectories
             buffer.extend(work.tasks)
 
@@ -291,19 +292,17 @@ class Worker:
             r = self.evaluator(task, t, record)
         except Exception as exc:  # a crash of one simulation must not take the worker down
             log.exception("evaluation %d failed", t.eval_id)
-            return WireResult(t.eval_id, t.attempt, math.inf, False, 0, 0.0, f"evaluation failed: {exc}")
+            return WireResult(t.eval_id, t.attempt, None, 0.0, f"evaluation failed: {exc}")
         self.stats.evaluations += 1
         self._eval_time += (r.wall_time - self._eval_time) * 0.1
-        if math.isnan(r.fitness) or r.fitness < 0:  # a diverged simulation: report it, never send NaN
-            return WireResult(
-                t.eval_id, t.attempt, math.inf, False, r.steps, r.wall_time, f"fitness {r.fitness!r}"
-            )
+        if r.error is not None:  # a diverged simulation: reported as refused, never sent as a number
+            return WireResult(r.eval_id, r.attempt, None, r.wall_time, r.error)
         if r.trajectory is not None and not all(
             np.isfinite(col).all()
             for col in (r.trajectory.tcp, r.trajectory.joint_angles, r.trajectory.torques)
         ):
             self.bad.warning("bad-trajectory", "evaluation %d: trajectory not finite, not sent", t.eval_id)
-            r = WireResult(r.eval_id, r.attempt, r.fitness, r.terminated, r.steps, r.wall_time, None, None)
+            r = WireResult(r.eval_id, r.attempt, r.profile, r.wall_time, None, None)
         return r
 
     def _pipelined(self) -> bool:
