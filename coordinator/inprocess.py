@@ -69,6 +69,8 @@ def run_inprocess(
         if not batch and not engine.done():
             engine.stats.stalled = "nothing is left to evaluate"  # cannot happen: losses are replaced
         for req in batch:
+            if engine.done():  # the rest of the batch is not needed (a stall, or a target reached)
+                break
             if farm_listener is not None:
                 farm_listener("dispatched", (WORKER, req, 0, time.time()))
             result = evaluate(cfg.task.with_channel_width(req.channel_width), req)

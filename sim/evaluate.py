@@ -36,6 +36,14 @@ def world_for(task: EvalTask) -> LegWorld:
     return world
 
 
+def discard_world(task: EvalTask) -> None:
+    """Close the task's cached world: after a diverged run its solver keeps non-finite state that
+    restoreState does not reset, and later runs on it would differ (the next call builds a new one)."""
+    world = _WORLDS.pop((task.leg, task.sim.dt, task.sim.gravity), None)
+    if world is not None:
+        world.close()
+
+
 def ideal_for(world: LegWorld, task: EvalTask) -> tuple[FloatArray, FloatArray, list[list[float]]]:
     """Times after each step, x_s at those times, and x_s as Python rows for the loop (cached)."""
     key = (task.trajectory, task.sim.n_steps)
@@ -89,6 +97,8 @@ def evaluate(
         )
     terminated = out.cut is not Cut.COMPLETE
     finite = math.isfinite(fitness)
+    if not finite:
+        discard_world(task)
     return EvalResult(
         fitness=fitness,
         steps=out.steps,

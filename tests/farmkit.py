@@ -106,3 +106,59 @@ class WorkerProcess:
                 self.proc.kill()
                 self.proc.wait()
         return self.log.read_text()
+
+
+class ScriptedWorker:
+    """A worker written in the test: a plain Zenoh client that speaks the protocol and answers each
+    task as ``answer(task)`` says: an error profile, or a string to refuse it. A peer that lies."""
+
+    def __init__(self, endpoint: str, run_id: str | None, answer, name: str = "scripted") -> None:
+        from farm.bus import Keys
+
+        self.session = zenoh.open(session_config("client", connect=[endpoint]))
+        self.keys = Keys()
+        while run_id is None:  # the newest run on the bus, as a real worker finds it
+            live = self.session.liveliness().get(self.keys.coordinators, timeout=2.0)
+            runs = [self.keys.run_of(str(r.ok.key_expr)) for r in live if r.ok is not None]
+            run_id = max((r for r in runs if r), default=None)
+        self.run_id = run_id
+        self.answer = answer
+        self.name = name
+        self.token = self.session.liveliness().declare_token(self.keys.worker(name))
+        self.tasks = 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._loop, daemon=True)
+
+    def start(self) -> ScriptedWorker:
+        self.thread.start()
+        return self
+
+    def _loop(self) -> None:
+        from farm.wire import WireResult, WorkRequest, decode_work_reply, encode_work_request
+
+        results: list = []
+        while not self.stop.is_set():
+            msg = WorkRequest(self.run_id, self.name, 8, 0, tuple(results))
+            results = []
+            replies = list(
+                self.session.get(self.keys.work(self.run_id), payload=encode_work_request(msg), timeout=5.0)
+            )
+            if not replies or replies[0].ok is None:
+                time.sleep(0.05)
+                continue
+            reply, _ = decode_work_reply(replies[0].ok.payload.to_bytes())
+            if reply.done:
+                return
+            for t in reply.tasks:
+                self.tasks += 1
+                out = self.answer(t)
+                if isinstance(out, str):
+                    results.append(WireResult(t.eval_id, t.attempt, None, 0.0, out))
+                else:
+                    results.append(WireResult(t.eval_id, t.attempt, out, 0.001))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(10)
+        self.token.undeclare()
+        self.session.close()

@@ -1,6 +1,7 @@
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from typer.testing import CliRunner
@@ -70,3 +71,58 @@ def test_coordinator_with_local_workers_runs_a_whole_evolution(tmp_path):
 def test_worker_refuses_slots_without_fake_evaluation():
     result = CliRunner().invoke(app, ["worker", "--slots", "4"])
     assert result.exit_code == 2 and "--slots needs --fake-eval-time" in result.output
+
+
+def test_a_farm_run_whose_tasks_are_all_refused_ends_with_a_clear_error(tmp_path):
+    from farmkit import ScriptedWorker, free_port
+
+    cfg = tmp_path / "stall.toml"
+    cfg.write_text((ROOT / "configs/smoke.toml").read_text() + "\n[farm]\nmax_attempts = 1\n")
+    port = free_port()
+    coordinator = subprocess.Popen(
+        [sys.executable, "-m", "farm", "coordinator", "--config", str(cfg), "--listen", f"tcp/127.0.0.1:{port}",
+         "-o", str(tmp_path / "stall.mcap"), "--quiet"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    liar = None
+    try:
+        deadline = time.monotonic() + 30
+        while liar is None and time.monotonic() < deadline:
+            try:
+                liar = ScriptedWorker(f"tcp/127.0.0.1:{port}", None, lambda task: "no").start()
+            except Exception:  # the coordinator is not listening yet
+                time.sleep(0.2)
+        out, err = coordinator.communicate(timeout=120)
+    finally:
+        if coordinator.poll() is None:
+            coordinator.kill()
+        if liar is not None:
+            liar.close()
+    assert coordinator.returncode == 1, err
+    assert "error: the run stalled and was stopped: the last 60 evaluations were all lost" in err
+    assert "Traceback" not in err
+    from farm.runlog import load_run, summary
+
+    info = summary(load_run(tmp_path / "stall.mcap"))  # the record is complete, and says why
+    assert info["complete_file"] and "all lost or refused" in info["stalled"]
+
+
+def test_an_inprocess_run_of_diverging_simulations_ends_with_a_clear_error(tmp_path, monkeypatch):
+    import importlib
+
+    import numpy as np
+
+    sim_evaluate = importlib.import_module("sim.evaluate")  # the module: sim.evaluate is also the function
+    real = sim_evaluate.force_table
+    # PyBullet fed NaN torques diverges for real; evaluate must refuse the result, never tell a NaN
+    monkeypatch.setattr(sim_evaluate, "force_table", lambda *a: real(*a) * np.nan)
+    path = tmp_path / "nan.mcap"
+    result = CliRunner().invoke(
+        app, ["coordinator", "-c", str(ROOT / "configs/smoke.toml"), "--inprocess", "-o", str(path), "-q"]
+    )
+    assert result.exit_code == 1
+    assert "the run stalled and was stopped: the last 60 evaluations were all lost" in result.output
+    from farm.runlog import load_run
+
+    run = load_run(path)
+    assert len(run) == 0 and run.events["refused"] == 60 and run.events["lost"] == 60

@@ -1,13 +1,14 @@
 """The farm over real Zenoh sessions on loopback: a coordinator (router) and worker processes."""
 
 import contextlib
+import dataclasses
 import signal
 import time
 
 import msgpack
 import pytest
 import zenoh
-from farmkit import RunningCoordinator, WorkerProcess, free_port, small_config, wait_until
+from farmkit import RunningCoordinator, ScriptedWorker, WorkerProcess, free_port, small_config, wait_until
 
 from farm.bus import Keys, session_config
 from farm.genome import instruction_genome
@@ -237,4 +238,41 @@ def test_a_worker_survives_a_coordinator_that_sends_garbage(workers, tmp_path):
         for d in decls:
             d.undeclare()
         fake.close()
+        run.close()
+
+
+def test_lost_individuals_are_replaced_and_the_run_completes(tmp_path):
+    """A worker refuses a quarter of its tasks; with one attempt each, every refusal is a loss. Far
+    more are lost than population - queue, which used to leave the queue unfillable for good."""
+    cfg = small_config(150, max_attempts=1)
+    run = RunningCoordinator(cfg).start()
+
+    def answer(task):
+        return "refused on purpose" if task.eval_id % 4 == 0 else complete_profile(float(len(task.genome)), N)
+
+    liar = ScriptedWorker(run.endpoint, run.coordinator.run_id, answer).start()
+    try:
+        summary = run.finish(timeout=60)
+        st = summary.engine.stats
+        assert st.tournaments == 150 and st.stalled is None
+        assert st.lost == st.replaced > cfg.engine.population - cfg.engine.queue_capacity
+        assert len(summary.engine.individuals) == cfg.engine.population
+        assert summary.stats.rejected == st.lost
+    finally:
+        liar.close()
+        run.close()
+
+
+def test_a_run_whose_every_task_is_refused_stops_with_a_clear_reason():
+    cfg = small_config(150, max_attempts=2)
+    cfg = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, max_consecutive_losses=40))
+    run = RunningCoordinator(cfg).start()
+    liar = ScriptedWorker(run.endpoint, run.coordinator.run_id, lambda task: "I refuse everything").start()
+    try:
+        summary = run.finish(timeout=60)  # it ends, it does not loop
+        st = summary.engine.stats
+        assert st.stalled is not None and "the last 40 evaluations were all lost" in st.stalled
+        assert st.lost == 40 and st.evaluations == 0 and summary.stats.rejected == 80
+    finally:
+        liar.close()
         run.close()

@@ -193,3 +193,19 @@ def test_hexapod_stands_on_the_ground_and_simulates():
         assert np.isfinite(world.body_position()).all() and world.body_position()[2] < height - 0.1
     finally:
         world.close()
+
+
+def test_a_diverged_run_is_refused_and_leaves_no_trace_on_later_runs(monkeypatch):
+    import importlib
+
+    module = importlib.import_module("sim.evaluate")  # sim.evaluate is also the function's name
+    rng = np.random.default_rng(21)
+    genomes = [random_genome(GenomeKind.INSTRUCTIONS, TASK.bounds, 25, rng) for _ in range(8)]
+    before = [evaluate(TASK, g, record=False).fitness for g in genomes]
+    real = module.force_table
+    monkeypatch.setattr(module, "force_table", lambda *a: real(*a) * np.nan)  # PyBullet diverges for real
+    diverged = evaluate(TASK, genomes[0])
+    assert diverged.refused is not None and "diverged" in diverged.refused and diverged.profile is None
+    monkeypatch.setattr(module, "force_table", real)
+    # the solver kept non-finite state that restoreState does not reset: the world is rebuilt
+    assert [evaluate(TASK, g, record=False).fitness for g in genomes] == before
