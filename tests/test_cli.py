@@ -80,8 +80,8 @@ def test_a_farm_run_whose_tasks_are_all_refused_ends_with_a_clear_error(tmp_path
     cfg.write_text((ROOT / "configs/smoke.toml").read_text() + "\n[farm]\nmax_attempts = 1\n")
     port = free_port()
     coordinator = subprocess.Popen(
-        [sys.executable, "-m", "farm", "coordinator", "--config", str(cfg), "--listen", f"tcp/127.0.0.1:{port}",
-         "-o", str(tmp_path / "stall.mcap"), "--quiet"],
+        [sys.executable, "-m", "farm", "coordinator", "--config", str(cfg),
+         "--listen", f"tcp/127.0.0.1:{port}", "-o", str(tmp_path / "stall.mcap"), "--quiet"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     liar = None
@@ -92,7 +92,7 @@ def test_a_farm_run_whose_tasks_are_all_refused_ends_with_a_clear_error(tmp_path
                 liar = ScriptedWorker(f"tcp/127.0.0.1:{port}", None, lambda task: "no").start()
             except Exception:  # the coordinator is not listening yet
                 time.sleep(0.2)
-        out, err = coordinator.communicate(timeout=120)
+        _, err = coordinator.communicate(timeout=120)
     finally:
         if coordinator.poll() is None:
             coordinator.kill()
