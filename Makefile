@@ -33,13 +33,13 @@ bench: $(STAMP)  ## the benchmarks (prints tables; see docs/benchmarks.md)
 	$(BIN)/python benchmarks/sim.py
 	$(BIN)/python benchmarks/engine.py
 	$(BIN)/python benchmarks/farm.py
-	$(BIN)/python benchmarks/channel.py --seconds 8
+	$(BIN)/python benchmarks/termination.py --seeds 5 --seconds 300 --save runs/termination.json
 
 bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep running)
 	$(BIN)/python benchmarks/sim.py --repeats 1 --genomes 20
 	$(BIN)/python benchmarks/engine.py --tournaments 500
 	$(BIN)/python benchmarks/farm.py --quick
-	$(BIN)/python benchmarks/channel.py --evaluations 200 --seeds 1
+	$(BIN)/python benchmarks/termination.py --config configs/smoke.toml --seeds 1 --seconds 3 --rules off,every-15th,adaptive,bound
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -78,6 +78,8 @@ def speed_table(task: EvalTask, repeats: int) -> None:
         rows = force_table(g, task.sim.dt, n, task.sim.t_end, task.leg.max_force).tolist()
         cases[f"minimal torque loop, {label}"] = minimal_with(rows)
         cases[f"evaluate, {label}, complete"] = lambda g=g: evaluate(complete, g)
+        # the bounded loop sums the error every step; a bound never reached shows what that costs
+        cases[f"evaluate, {label}, bound unreached"] = lambda g=g: evaluate(complete, g, bound=1e9)
     randoms = [random_genome(GenomeKind.INSTRUCTIONS, task.bounds, 30, rng) for _ in range(200)]
     # Interleave the cases in every round so that machine noise hits them alike.
     times = {name: float("inf") for name in cases}
@@ -85,18 +87,18 @@ def speed_table(task: EvalTask, repeats: int) -> None:
         for name, fn in cases.items():
             times[name] = min(times[name], best_of(fn, 3))
     print(f"\nTable 1: one core, {n} steps of {task.sim.dt * 1e3:.3f} ms, best of {repeats}x3")
-    print(f"| {'case':<38} | {'us/step':>8} | {'x minimal':>9} | {'evals/s':>8} |")
-    print(f"|{'-' * 40}|{'-' * 10}|{'-' * 11}|{'-' * 10}|")
+    print(f"| {'case':<42} | {'us/step':>8} | {'x minimal':>9} | {'evals/s':>8} |")
+    print(f"|{'-' * 44}|{'-' * 10}|{'-' * 11}|{'-' * 10}|")
     for name, t in times.items():
         label = name.split(", ")[1] if ", " in name else "instructions"
         base = times[f"minimal torque loop, {label}"]
-        print(f"| {name:<38} | {t / n * 1e6:>8.2f} | {t / base:>9.3f} | {1 / t:>8.1f} |")
+        print(f"| {name:<42} | {t / n * 1e6:>8.2f} | {t / base:>9.3f} | {1 / t:>8.1f} |")
     print("(x minimal: against the minimal loop driven by the same genome's torques)")
     t0 = time.perf_counter()
     steps = sum(evaluate(task, g, record=True).steps for g in randoms)
     elapsed = time.perf_counter() - t0
     print(
-        f"| {'evaluate, channel on, 200 random':<38} | {elapsed / steps * 1e6:>8.2f} | {'':>9} | "
+        f"| {'evaluate, channel on, 200 random':<42} | {elapsed / steps * 1e6:>8.2f} | {'':>9} | "
         f"{len(randoms) / elapsed:>8.1f} |  (mean {steps / len(randoms):.0f} steps, "
         f"{n * len(randoms) / steps:.1f}x fewer than complete)"
     )

@@ -98,7 +98,8 @@ class NewBest:
     individual: int
     genome: Genome
     fitness: float  # from a complete evaluation
-    evaluations: int
+    evaluations: int  # simulated so far
+    steps: int = 0  # integration steps simulated so far (the cost)
 
 
 @dataclass(frozen=True)
@@ -332,7 +333,7 @@ class Engine:
             st = self.stats
             st.best_fitness, st.best_individual, st.best_genome = fitness, ident, genome
             st.history.append((st.evaluations, fitness))
-            self._emit(NewBest(eval_id, ident, genome, fitness, st.evaluations))
+            self._emit(NewBest(eval_id, ident, genome, fitness, st.evaluations, st.steps))
 
     # -- the cache -----------------------------------------------------------------------------------
     def _cache_lookup(self, req: EvalRequest) -> tuple[ErrorProfile, int] | None:

@@ -276,3 +276,25 @@ def test_a_run_whose_every_task_is_refused_stops_with_a_clear_reason():
     finally:
         liar.close()
         run.close()
+
+
+def test_the_live_panel_shows_cache_hits_cuts_and_the_best_in_millimetres():
+    from farm.progress import Progress
+
+    cfg = small_config(40)
+    session = zenoh.open(session_config("peer", ["tcp/127.0.0.1:0"]))
+    try:
+        from coordinator.farm import Coordinator
+
+        c = Coordinator(cfg, session, "run-x")
+        eng = c.engine
+        while not eng.done():
+            for r in eng.ask(8):
+                eng.tell(r.eval_id, complete_profile(1.0 + len(r.genome) / 100, N))
+        line = Progress(echo=lambda s: None).line(c)
+        st = eng.stats
+        assert st.cache_hits > 0 and f"cache hits {st.cache_hits}" in line
+        rms = cfg.task.rms_mm(st.best_fitness)
+        assert f"({rms:.1f} mm RMS)" in line and "by the bound" in line and "steps / evaluation 720" in line
+    finally:
+        session.close()
