@@ -136,7 +136,8 @@ class Stats:
     terminated: int = 0  # requests cut by the channel
     bound_cuts: int = 0  # requests cut by the bound
     bound_cut_parents: int = 0  # tournament parents known only by a lower bound
-    reevaluations: int = 0
+    reevaluations: int = 0  # complete runs of evaluated genomes (honest best, rank-width refreshes)
+    refreshes: int = 0  # of those, asked so that the rank width can follow a widened channel
     best_fitness: float = float("inf")
     best_individual: int | None = None
     best_genome: Genome | None = None
@@ -184,6 +185,7 @@ class Engine:
         self._listeners: list[Callable[[Event], None]] = []
         self._window: list[bool] = []
         self._losses_in_a_row = 0
+        self._refreshing: set[int] = set()  # members with a complete run asked to widen the rank width
         for _ in range(cfg.population):
             self._spawn(self._random_genome())
 
@@ -243,6 +245,7 @@ class Engine:
             return False
         self.stats.lost += 1
         self._losses_in_a_row += 1
+        self._refreshing.discard(req.individual)
         if self._losses_in_a_row >= self.cfg.stall_limit and self.stats.stalled is None:
             self.stats.stalled = (
                 f"the last {self._losses_in_a_row} evaluations were all lost or refused, none came back"
@@ -305,6 +308,7 @@ class Engine:
             self._offer_best(req.eval_id, req.individual, req.genome, profile.error)
         if req.complete:
             self.stats.reevaluations += 1
+            self._refreshing.discard(req.individual)
             ind = self.individuals.get(req.individual)
             if ind is not None and ind.ident in self._queue_pos and ind.profile is not None:
                 # the complete run scores as its cut one did at the rank width (the same simulation);
@@ -467,6 +471,7 @@ class Engine:
         for ident in worst:
             self._queue_remove(ident)
             del self.individuals[ident]
+            self._refreshing.discard(ident)
         (a, b), (ops_a, ops_b) = self._vary(mother.genome, father.genome)
         score = min(mother.score, father.score)
         parents = (mother.ident, father.ident)
@@ -564,4 +569,19 @@ class Engine:
         self.channel_width = min(self.cfg.channel_max, max(self.cfg.channel_min, width))
         if not self._cut_widths:
             self._set_rank_width(self.channel_width)
+        elif self.channel_width > self.rank_width * (1 + step) ** 2:
+            self._refresh_narrowest()
         self._emit(ChannelAdapted(self.channel_width, fraction))
+
+    def _refresh_narrowest(self) -> None:
+        """The rank width cannot pass the width of the narrowest channel-cut member, and a good one
+        lives long; once the channel has widened two steps past it, each member cut at the rank width
+        gets one complete run (its profile then covers every width), so the rank width can follow."""
+        for ident in self.queue:
+            ind = self.individuals[ident]
+            p = ind.profile
+            if ident not in self._refreshing and p is not None and p.cut is Cut.CHANNEL:
+                if p.width == self.rank_width:
+                    self._refreshing.add(ident)
+                    self.stats.refreshes += 1
+                    self._request(ident, ind.genome, complete=True)

@@ -382,6 +382,8 @@ def run_summary(
         "steps": str(st.steps),
         "bound_cuts": str(st.bound_cuts),
         "replaced": str(st.replaced),
+        "reevaluations": str(st.reevaluations),
+        "refreshes": str(st.refreshes),
         "tournaments": str(st.tournaments),
         "best_fitness": repr(st.best_fitness),
         "wall_time": repr(wall_time),

@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from enum import StrEnum
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -118,18 +119,19 @@ class Genome:
     def __len__(self) -> int:
         return int(self.joints.shape[0])
 
+    @cached_property
+    def content(self) -> bytes:
+        """The genome's identity as bytes: kind, joints and values, bitwise (so -0.0 != 0.0 and a NaN
+        equals itself). Computed once: the engine's result cache looks genomes up by it."""
+        return self.kind.value.encode() + b":" + self.joints.tobytes() + self.values.tobytes()
+
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Genome):
             return NotImplemented
-        return (
-            self.kind == other.kind
-            and np.array_equal(self.joints, other.joints)
-            # bitwise, so that -0.0 != 0.0 and a NaN equals itself: equality means "same bytes"
-            and self.values.tobytes() == other.values.tobytes()
-        )
+        return self.content == other.content
 
     def __hash__(self) -> int:
-        return hash((self.kind, self.joints.tobytes(), self.values.tobytes()))
+        return hash(self.content)
 
     def genes(self) -> Iterator[Instruction | ControlPoint]:
         gene = Instruction if self.kind is GenomeKind.INSTRUCTIONS else ControlPoint

@@ -12,7 +12,7 @@ from coordinator.inprocess import run_inprocess
 from farm.config import EngineConfig, FarmConfig, load_config
 from farm.genome import GeneBounds, GenomeKind, validate
 from farm.task import ChannelSpec
-from farm.termination import Cut, ErrorProfile, complete_profile
+from farm.termination import Cut, ErrorProfile, complete_profile, profile_of
 from sim import evaluate
 
 ROOT = Path(__file__).parent.parent
@@ -248,3 +248,99 @@ def test_default_config_is_table_1():
     assert (e.population, e.tournament_size, e.queue_capacity) == (600, 4, 480)
     assert (e.p_micro_crossover, e.p_macro_crossover, e.p_homologous_crossover) == (0.3, 0.3, 0.3)
     assert (e.p_micro_mutation, e.p_macro_mutation, e.mutation_sigma) == (0.45, 0.45, 1.0)
+
+
+def fake_run(genome, width, bound, complete, n=N):
+    """A stand-in simulation with real profiles: a squared distance that grows at a rate set by the
+    genome, cut by the channel or the bound as the worker's loop would cut it."""
+    rate = 0.002 + (fake_fitness(genome) % 7) / 700
+    errors = (rate * np.arange(1, n + 1)) ** 2
+    if complete:
+        width, bound = np.inf, np.inf
+    outside = np.flatnonzero(errors > width * width)
+    over = np.flatnonzero(np.cumsum(errors) > bound)
+    stops = [(int(outside[0]), Cut.CHANNEL)] if outside.size else []
+    stops += [(int(over[0]), Cut.BOUND)] if over.size else []
+    k, cut = min(stops, key=lambda s: (s[0], s[1] is Cut.BOUND)) if stops else (n - 1, Cut.COMPLETE)
+    return profile_of(errors[: k + 1], n, cut, width, bound, 1)
+
+
+def test_every_queue_member_is_scored_at_one_width_that_all_of_them_cover():
+    cfg = dataclasses.replace(
+        SMALL, adaptive_channel=True, channel_window=10, bound=True, max_tournaments=600
+    )
+    eng = make(cfg, channel=ChannelSpec(width=0.1))
+    widths, ranks = set(), set()
+    while not eng.done():
+        for r in eng.ask(5):
+            widths.add(r.channel_width)
+            eng.tell(r.eval_id, fake_run(r.genome, r.channel_width, r.bound, r.complete))
+            w = eng.rank_width
+            ranks.add(w)
+            for pos, ident in enumerate(eng.queue):
+                p = eng.individuals[ident].profile
+                assert p.covers(w)  # the score below is what a run at w would have scored
+                assert (
+                    eng.individuals[ident].score == eng.queue_scores()[pos] == p.score(w, eng.channel.penalty)
+                )
+            cut = [
+                eng.individuals[i].profile.width
+                for i in eng.queue
+                if eng.individuals[i].profile.cut is Cut.CHANNEL
+            ]
+            assert w == min(cut, default=eng.channel_width)
+    assert len(widths) > 5 and len(ranks) > 5  # the channel adapted, and the rank width followed it
+    assert eng.stats.terminated > 0 and eng.stats.refreshes > 0  # pinned members were run completely
+
+
+def test_the_bound_is_the_queues_worst_exact_score_and_cut_runs_are_worse_than_it():
+    cfg = dataclasses.replace(SMALL, bound=True, max_tournaments=300)
+    eng = make(cfg, channel=ChannelSpec(enabled=False))
+    first = eng.ask(20)
+    assert all(r.bound == np.inf for r in first)  # no level before tournaments run
+    for r in first:
+        eng.tell(r.eval_id, fake_run(r.genome, np.inf, r.bound, r.complete))
+    while not eng.done():
+        for r in eng.ask(1):  # the level is set when a request is asked
+            exact = [
+                eng.individuals[i].score for i in eng.queue if eng.individuals[i].profile.cut is not Cut.BOUND
+            ]
+            assert r.bound == max(exact)
+            p = fake_run(r.genome, np.inf, r.bound, r.complete)
+            complete = fake_run(r.genome, np.inf, np.inf, True)
+            if p.cut is Cut.BOUND:
+                assert r.bound < p.error <= complete.error  # truly worse than the level
+            else:
+                assert p.error == complete.error
+            eng.tell(r.eval_id, p)
+    assert eng.stats.bound_cuts > 0
+
+
+def test_a_clone_is_answered_from_the_cache_only_when_the_cached_run_covers_the_request():
+    eng = make(channel=ChannelSpec(width=0.05))
+    g = eng.ask(1)[0].genome
+    seen = []
+    eng.subscribe(lambda e: seen.append(e) if isinstance(e, Evaluated) else None)
+
+    def req(width, bound=np.inf, complete=False):
+        from coordinator.engine import EvalRequest
+
+        return EvalRequest(999, 0, g, width, complete, 0, bound)
+
+    narrow_cut = fake_run(g, 0.001, np.inf, False)
+    assert narrow_cut.cut is Cut.CHANNEL
+    eng._cache_store(g, narrow_cut, 7)
+    assert eng._cache_lookup(req(0.001)) is not None and eng._cache_lookup(req(0.0005)) is not None
+    assert eng._cache_lookup(req(0.05)) is None  # a wider channel would have let the run go further
+    assert eng._cache_lookup(req(0.0005, complete=True)) is None
+    bounded = fake_run(g, np.inf, 1e-4, False)
+    assert bounded.cut is Cut.BOUND
+    eng._cache_store(g, bounded, 8)
+    assert eng._cache_lookup(req(0.05, bound=1e-5)) is not None  # a lower level cuts no later
+    assert eng._cache_lookup(req(0.05, bound=1e-3)) is None
+    full = fake_run(g, 0.05, np.inf, True)
+    eng._cache_store(g, full, 9)
+    eng._cache_store(g, narrow_cut, 10)  # a complete result is kept: it answers everything
+    assert eng._cache_lookup(req(0.05, bound=1.0, complete=True))[1] == 9
+    cfg = dataclasses.replace(SMALL, cache_size=0)
+    assert make(cfg)._cache_lookup(req(0.05)) is None
