@@ -580,8 +580,8 @@ class Engine:
         for ident in self.queue:
             ind = self.individuals[ident]
             p = ind.profile
-            if ident not in self._refreshing and p is not None and p.cut is Cut.CHANNEL:
-                if p.width == self.rank_width:
-                    self._refreshing.add(ident)
-                    self.stats.refreshes += 1
-                    self._request(ident, ind.genome, complete=True)
+            pinning = p is not None and p.cut is Cut.CHANNEL and p.width == self.rank_width
+            if pinning and ident not in self._refreshing:
+                self._refreshing.add(ident)
+                self.stats.refreshes += 1
+                self._request(ident, ind.genome, complete=True)
