@@ -11,6 +11,7 @@ channel are never compared as if alike.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections import Counter, OrderedDict, deque
 from collections.abc import Callable
@@ -120,7 +121,23 @@ class LostReplaced:
     parents: tuple[int, ...]  # its tournament's parents; () for a random genome
 
 
-Event = Evaluated | TournamentDone | NewBest | ChannelAdapted | RatesAdapted | LostReplaced
+@dataclass(frozen=True)
+class Asked:
+    """One call of ``ask``: how many requests were wanted and which went out (a record of these,
+    the tells and the abandons in their order is enough to drive an engine through a run again)."""
+
+    wanted: int
+    eval_ids: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class Abandoned:
+    eval_id: int
+
+
+Event = (
+    Evaluated | TournamentDone | NewBest | ChannelAdapted | RatesAdapted | LostReplaced | Asked | Abandoned
+)
 
 
 @dataclass
@@ -217,6 +234,7 @@ class Engine:
                 continue
             self._outstanding[req.eval_id] = req
             out.append(req)
+        self._emit(Asked(n, tuple(r.eval_id for r in out)))
         return out
 
     def tell(self, eval_id: int, profile: ErrorProfile) -> Told:
@@ -243,6 +261,7 @@ class Engine:
         req = self._outstanding.pop(eval_id, None)
         if req is None:
             return False
+        self._emit(Abandoned(eval_id))
         self.stats.lost += 1
         self._losses_in_a_row += 1
         self._refreshing.discard(req.individual)
@@ -278,6 +297,21 @@ class Engine:
     def request(self, eval_id: int) -> EvalRequest | None:
         """The asked request ``eval_id`` while it waits for its result, else None."""
         return self._outstanding.get(eval_id)
+
+    def genome_lengths(self) -> list[int]:
+        return [len(ind.genome) for ind in self.individuals.values()]
+
+    def digest(self) -> str:
+        """A hash of the population: every individual's id, genome and score, and where it is
+        (queue, pending or out), with the best; two engines with equal digests are in one state."""
+        h = hashlib.sha256()
+        for ident in sorted(self.individuals):
+            ind = self.individuals[ident]
+            place = "q" if ident in self._queue_pos else "o"
+            h.update(f"{ident}:{place}:{ind.score!r}:".encode() + ind.genome.content)
+        h.update(repr((self.stats.best_fitness, self.stats.best_individual, self.channel_width)).encode())
+        h.update(repr(self.rng.bit_generator.state).encode())
+        return h.hexdigest()[:32]
 
     def queue_scores(self) -> np.ndarray:
         """The queue members' scores at the rank width (a copy, in queue order)."""

@@ -21,7 +21,8 @@ from typing import Any
 
 import zenoh
 
-from coordinator.engine import Engine, EvalRequest, Told
+from coordinator.engine import EvalRequest, Told
+from coordinator.optimizer import AskTell, make_optimizer
 from farm.bus import Keys
 from farm.config import FarmConfig
 from farm.ratelimit import RateLimitedLog
@@ -81,7 +82,7 @@ class FarmSummary:
     best_fitness: float
     wall_time: float
     stats: FarmStats
-    engine: Engine
+    engine: AskTell
 
 
 class Coordinator:
@@ -97,7 +98,7 @@ class Coordinator:
         self.run_id = run_id
         self.keys = Keys(cfg.farm.prefix)
         self.clock = clock
-        self.engine = Engine(cfg.engine, cfg.run.genome, cfg.task.bounds, cfg.task.channel, cfg.run.seed)
+        self.engine: AskTell = make_optimizer(cfg)
         self.task_dict = cfg.task.to_dict()
         self.task_hash = cfg.task.content_hash()
         self.stats = FarmStats()

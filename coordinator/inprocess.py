@@ -7,7 +7,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from coordinator.engine import Engine, EvalRequest, Event
+from coordinator.engine import EvalRequest, Event
+from coordinator.optimizer import AskTell, make_optimizer
 from farm.config import FarmConfig
 from farm.task import EvalResult, EvalTask
 from farm.wire import WireResult, WireTrajectory
@@ -22,7 +23,7 @@ class RunSummary:
     best_fitness: float
     terminated_fraction: float
     wall_time: float
-    engine: Engine
+    engine: AskTell
 
 
 @dataclass
@@ -34,7 +35,7 @@ class _Stats:
 class InProcessView:
     """What a periodic listener (the recorder's ``tick``) reads of a running farm, for this runner."""
 
-    engine: Engine
+    engine: AskTell
     stats: _Stats = field(default_factory=_Stats)
     in_flight: int = 0
 
@@ -58,7 +59,7 @@ def run_inprocess(
         def evaluate(task: EvalTask, req: EvalRequest) -> EvalResult:
             return simulate(task, req.genome, record=record, check=not req.complete, bound=req.bound)
 
-    engine = Engine(cfg.engine, cfg.run.genome, cfg.task.bounds, cfg.task.channel, cfg.run.seed)
+    engine = make_optimizer(cfg)
     if listener is not None:
         engine.subscribe(listener)
     view = InProcessView(engine)

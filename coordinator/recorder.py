@@ -25,8 +25,9 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from coordinator.engine import (
+    Abandoned,
+    Asked,
     ChannelAdapted,
-    Engine,
     Event,
     LostReplaced,
     NewBest,
@@ -36,12 +37,17 @@ from coordinator.engine import (
 from coordinator.engine import (
     Evaluated as EngineEvaluated,
 )
+from coordinator.optimizer import AskTell
 from farm.codec import genome_to_json
 from farm.config import FarmConfig
 from farm.genome import Genome
 from farm.mcap_schemas import (
     CACHE_WORKER,
     FORMAT_VERSION,
+    ORDER_ABANDON,
+    ORDER_ASK,
+    ORDER_HANDED_OUT,
+    ORDER_TELL,
     PROFILE,
     TOPICS,
     encode_trajectory,
@@ -108,6 +114,8 @@ class Recorder:
         self._unflushed = 0  # messages of any kind since the last flush
         self._last_flush = clock()
         self._last_stats = 0.0
+        self._order: list[tuple[int, int]] = []  # (op, value) of engine calls not written yet
+        self._order_written = 0
         self.evaluations = 0
         self.cache_hits = 0
         self.trajectories = 0
@@ -142,12 +150,15 @@ class Recorder:
             {
                 "task": json.dumps(cfg.task.to_dict()),
                 "engine": json.dumps(cfg.engine.__dict__),
+                "optimizer": cfg.run.optimizer.value,
+                "cmaes": json.dumps(cfg.cmaes.__dict__),
                 "farm": json.dumps(cfg.farm.__dict__),
                 "task_hash": cfg.task.content_hash(),
             },
         )
 
     def close(self, summary: dict[str, str] | None = None) -> None:
+        self._write_order()
         if summary:
             self.writer.add_metadata("summary", summary)
         self.writer.finish()
@@ -169,6 +180,7 @@ class Recorder:
             self.flush()
 
     def flush(self) -> None:
+        self._write_order()
         self.writer.flush()
         self._file.flush()
         self._since_flush = 0
@@ -203,9 +215,15 @@ class Recorder:
                 now,
             )
             self._replay_wanted.add(event.eval_id)
+        elif isinstance(event, Asked):
+            self._order += [(ORDER_ASK, event.wanted), *((ORDER_HANDED_OUT, i) for i in event.eval_ids)]
         elif isinstance(event, EngineEvaluated) and event.cached_from is not None:
             self._cached_evaluation(event, now)
-        elif isinstance(event, ChannelAdapted | RatesAdapted | EngineEvaluated | LostReplaced):
+        elif isinstance(event, EngineEvaluated):
+            self._order.append((ORDER_TELL, event.request.eval_id))
+        elif isinstance(event, Abandoned):
+            self._order.append((ORDER_ABANDON, event.eval_id))
+        elif isinstance(event, ChannelAdapted | RatesAdapted | LostReplaced):
             pass  # in /population and /evaluation (simulated ones come with the farm's result event)
 
     def on_farm(self, kind: str, payload: Any) -> None:
@@ -236,6 +254,19 @@ class Recorder:
         elif kind == "worker":
             worker, joined = payload
             self._event("worker_joined" if joined else "worker_left", None, worker, "", now)
+
+    def _write_order(self) -> None:
+        """The engine's calls since the last flush, in their order (``farm rerun`` drives them again)."""
+        if not self._order:
+            return
+        op, value = zip(*self._order, strict=True)
+        self._json(
+            "/engine/order",
+            {"first": self._order_written, "op": list(op), "value": list(value)},
+            self.clock(),
+        )
+        self._order_written += len(self._order)
+        self._order.clear()
 
     def _event(self, kind: str, eval_id: int | None, worker: str, reason: str, now: float) -> None:
         self._json("/farm/event", {"kind": kind, "eval_id": eval_id, "worker": worker, "reason": reason}, now)
@@ -273,6 +304,10 @@ class Recorder:
         }
         if math.isfinite(d.bound):
             record["bound"] = d.bound
+        # the rest of the profile, so that the result can be told to an engine again (farm rerun)
+        record["records_k"] = list(profile.record_steps)
+        record["records_d2"] = list(profile.record_d2)
+        record["records_e"] = list(profile.record_error)
         return record
 
     def _evaluation(self, worker: str, r: WireResult, now: float) -> None:
@@ -319,7 +354,7 @@ class Recorder:
         self._last_stats = now
         eng = c.engine
         fits = eng.queue_scores()
-        lengths = [len(ind.genome) for ind in eng.individuals.values()]
+        lengths = eng.genome_lengths()
         st = eng.stats
         told = max(1, st.results - st.reevaluations)
         population: dict[str, Any] = {
@@ -367,7 +402,7 @@ class Recorder:
 
 
 def run_summary(
-    engine: Engine,
+    engine: AskTell,
     wall_time: float,
     workers: int,
     redispatched: int = 0,
@@ -377,6 +412,7 @@ def run_summary(
     """The ``summary`` metadata record written at a normal end."""
     st = engine.stats
     summary = {
+        "digest": engine.digest(),
         "evaluations": str(st.evaluations),
         "cache_hits": str(st.cache_hits),
         "steps": str(st.steps),

@@ -192,6 +192,57 @@ def worker(
     run_worker(opts)
 
 
+@app.command()
+def sweep(
+    config: Annotated[Path, typer.Argument(help="a run configuration, or an experiment file with [sweep]")],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="folder for DIR/<setting>/<seed>.mcap and the summary")
+    ],
+    seeds: Annotated[int | None, typer.Option("--seeds", min=1, help="seeds 1..N (default 5)")] = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="section.key=v1,v2,... (repeatable; the values make a grid)"),
+    ] = None,
+    budget_evaluations: Annotated[
+        int | None, typer.Option("--budget-evaluations", min=1, help="simulated evaluations per run")
+    ] = None,
+    budget_seconds: Annotated[
+        float | None, typer.Option("--budget-seconds", min=0.1, help="wall time per run")
+    ] = None,
+    workers: Annotated[
+        int | None, typer.Option("--workers", min=1, help="run through the farm with N local workers")
+    ] = None,
+    inprocess: Annotated[bool, typer.Option("--inprocess", help="evaluate in the sweep's process")] = False,
+) -> None:
+    """Run one configuration over seeds and settings, record every run, compare them (table, plots)."""
+    import shlex
+    import sys
+
+    from farm.compare import write_comparison
+    from farm.sweep import SweepError, load_sweep, run_sweep
+
+    if inprocess and workers is not None:
+        typer.echo("error: give --workers N or --inprocess, not both", err=True)
+        raise typer.Exit(2)
+    if budget_evaluations is not None and budget_seconds is not None:
+        typer.echo("error: give --budget-evaluations or --budget-seconds, not both", err=True)
+        raise typer.Exit(2)
+    runner = "farm" if workers is not None else ("inprocess" if inprocess else None)
+    try:
+        plan = load_sweep(config, set_ or [], seeds, budget_evaluations, budget_seconds, runner, workers)
+        run_sweep(plan, out, echo=typer.echo)
+    except SweepError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    except KeyboardInterrupt:
+        typer.echo("interrupted: run the same command again to go on where it stopped", err=True)
+        raise typer.Exit(130) from None
+    command = "farm " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["sweep"] else ""
+    path, md = write_comparison(out, [s.name for s in plan.settings], list(plan.seeds), plan.levels, command)
+    typer.echo(md)
+    typer.echo(f"wrote {path} and its plots")
+
+
 RunFile = Annotated[Path, typer.Argument(help="a run's MCAP file", exists=True, dir_okay=False)]
 
 
@@ -275,6 +326,29 @@ def replay(
         frames = render_gif(task, genome, out)
         typer.echo(f"wrote {out} ({frames} frames)")
     if not r.exact:
+        raise typer.Exit(1)
+
+
+@app.command()
+def rerun(
+    path: RunFile,
+    simulate: Annotated[bool, typer.Option("--simulate", help="simulate every result again")] = False,
+) -> None:
+    """Drive a fresh engine through a recorded run, call by call, and check it ends the same."""
+    from farm.rerun import RerunError
+    from farm.rerun import rerun as run_rerun
+
+    try:
+        r = run_rerun(path, simulate)
+    except RerunError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    how = f"{r.simulated} simulated again" if simulate else "with the recorded results"
+    typer.echo(f"replayed {r.calls} engine calls ({r.tells} results told, {how})")
+    typer.echo(f"best fitness {r.best_fitness!r}; the run recorded {r.recorded_best!r}")
+    typer.echo(f"state digest {r.digest}; the run recorded {r.recorded_digest}")
+    typer.echo("the same run, bit for bit" if r.same else "DIFFERENT from the recorded run")
+    if not r.same:
         raise typer.Exit(1)
 
 

@@ -11,7 +11,7 @@ import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -23,11 +23,27 @@ class ConfigError(ValueError):
     """A configuration that cannot be used; the message says where and why."""
 
 
+class Optimizer(StrEnum):
+    GP = "gp"  # the seed paper's steady-state GP (coordinator/engine.py)
+    CMAES = "cmaes"  # a modern baseline: CMA-ES over fixed-time B-spline values (coordinator/cmaes.py)
+
+
 @dataclass(frozen=True)
 class RunSettings:
     name: str = "leg"
     seed: int = 1
     genome: GenomeKind = GenomeKind.INSTRUCTIONS
+    optimizer: Optimizer = Optimizer.GP
+
+
+@dataclass(frozen=True)
+class CmaesConfig:
+    """The CMA-ES baseline: each joint's force curve is a B-spline through ``control_points`` values
+    at fixed, evenly spaced times (plus the fixed zeros at 0 and t_end); CMA-ES searches the values."""
+
+    control_points: int = 8  # per joint
+    sigma0: float = 0.1  # initial step size, as a fraction of each joint's max force
+    popsize: int = 0  # 0: CMA-ES's default, 4 + 3 ln(dimension)
 
 
 @dataclass(frozen=True)
@@ -108,6 +124,7 @@ class FarmConfig:
     engine: EngineConfig = field(default_factory=EngineConfig)
     farm: FarmSettings = field(default_factory=FarmSettings)
     record: RecordSettings = field(default_factory=RecordSettings)
+    cmaes: CmaesConfig = field(default_factory=CmaesConfig)
     source: str = "<defaults>"
 
     def with_seed(self, seed: int) -> FarmConfig:
@@ -182,6 +199,11 @@ RANGES: dict[str, dict[str, Range]] = {
         "worker_lease_ms": (500, 600_000, True, True),
     },
     "record": {"flush_every": (1, None, True, True), "flush_seconds": (0.0, None, False, True)},
+    "cmaes": {
+        "control_points": (1, 1000, True, True),
+        "sigma0": (0.0, 10.0, False, True),
+        "popsize": (0, 1_000_000, True, True),
+    },
 }
 
 
@@ -273,7 +295,7 @@ def load_config(path: str | Path) -> FarmConfig:
     return config_from_dict(data, str(path))
 
 
-SECTIONS = ("run", "leg", "trajectory", "channel", "sim", "genome", "engine", "farm", "record")
+SECTIONS = ("run", "leg", "trajectory", "channel", "sim", "genome", "engine", "farm", "record", "cmaes")
 
 
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig:
@@ -328,4 +350,10 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
         record.output.format(name="x", run="x")
     except (KeyError, IndexError, ValueError) as exc:
         ld.fail("record", "output", f"{record.output!r} may only use {{name}} and {{run}} ({exc})")
-    return FarmConfig(run=run, task=task, engine=engine, farm=farm, record=record, source=source)
+    cmaes = ld.build(CmaesConfig, data.get("cmaes", {}), "cmaes")
+    if run.optimizer is Optimizer.CMAES:
+        if channel.enabled:
+            ld.fail("channel", "enabled", "the CMA-ES baseline evaluates completely: set it to false")
+        if engine.bound:
+            ld.fail("engine", "bound", "the CMA-ES baseline evaluates completely: set it to false")
+    return FarmConfig(run=run, task=task, engine=engine, farm=farm, record=record, cmaes=cmaes, source=source)

@@ -20,7 +20,9 @@ from google.protobuf.descriptor import FileDescriptor
 
 PROFILE = "legfarm"
 CACHE_WORKER = "cache"  # the worker that cached results are recorded under
-FORMAT_VERSION = "2"  # 2: evaluations carry cut, error, bound and cache fields
+# /engine/order: the engine's calls as (op, value) pairs: ask(value); the asked request value; tell(value)
+ORDER_ASK, ORDER_HANDED_OUT, ORDER_TELL, ORDER_ABANDON = 0, 1, 2, 3
+FORMAT_VERSION = "3"  # 2: evaluations carry cut, error, bound, cache fields; 3: their records, the call order
 
 _NUMBER = {"type": "number"}
 _INT = {"type": "integer"}
@@ -84,8 +86,19 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "cached_from": _INT,
             "genes": _INT,
             "genome": GENOME,
+            "records_k": {"type": "array", "items": _INT},
+            "records_d2": {"type": "array", "items": _NUMBER},
+            "records_e": {"type": "array", "items": _NUMBER},
         },
         optional=("bound", "cached_from"),
+    ),
+    "legfarm.EngineOrder": _object(
+        "legfarm.EngineOrder",
+        {
+            "first": _INT,  # index of this message's first call in the whole run
+            "op": {"type": "array", "items": _INT},  # 0 ask(n), 1 a request it handed out, 2 tell, 3 abandon
+            "value": {"type": "array", "items": _INT},  # n for an ask, else the eval id
+        },
     ),
     "legfarm.Tournament": _object(
         "legfarm.Tournament",
@@ -155,6 +168,7 @@ TOPICS: dict[str, tuple[str, str]] = {
     "/population": ("legfarm.Population", "json"),
     "/best": ("legfarm.Best", "json"),
     "/farm/event": ("legfarm.FarmEvent", "json"),
+    "/engine/order": ("legfarm.EngineOrder", "json"),
     "/log": ("foxglove.Log", "protobuf"),
     "/replay/tf": ("foxglove.FrameTransforms", "protobuf"),
     "/replay/scene": ("foxglove.SceneUpdate", "protobuf"),

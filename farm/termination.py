@@ -41,7 +41,7 @@ class Cut(StrEnum):
     BOUND = "bound"  # the error sum passed the task's bound
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True)
 class ErrorProfile:
     """What one run tells about a genome's error, in squared metres (see the module docstring)."""
 

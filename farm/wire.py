@@ -69,14 +69,6 @@ class WireResult:
     error: str | None = None  # the worker refused the task (its genome failed validation, say)
     trajectory: WireTrajectory | None = None
 
-    @property
-    def steps(self) -> int:
-        return self.profile.steps if self.profile is not None else 0
-
-    @property
-    def terminated(self) -> bool:
-        return self.profile is not None and self.profile.cut is not Cut.COMPLETE
-
     def fitness(self, penalty: ExitPenalty) -> float:
         """What the run itself scored: under its own channel (inf for a refused task)."""
         return self.profile.score(self.profile.width, penalty) if self.profile is not None else math.inf
@@ -252,8 +244,8 @@ def result_from_list(item: Any, what: str = "result", n_steps: int | None = None
     if not isinstance(item, list) or len(item) != 6:
         raise WireError(f"{what}: expected a list of 6 fields")
     eval_id, attempt, profile, wall, error, traj = item
-    if error is not None and not isinstance(error, str):
-        raise WireError(f"{what}: error = {error!r} is not a string")
+    if error is not None and (not isinstance(error, str) or not error):
+        raise WireError(f"{what}: error = {error!r} is not a non-empty string")
     if (profile is None) == (error is None):
         raise WireError(f"{what}: a result carries either a profile or an error")
     return WireResult(
@@ -261,7 +253,7 @@ def result_from_list(item: Any, what: str = "result", n_steps: int | None = None
         _int(attempt, "attempt", what, 0, 1_000_000),
         profile_from_dict(profile, n_steps, what) if profile is not None else None,
         _real(wall, "wall time", what, 0.0, 1e6),
-        error[:500] if error else None,
+        error[:500] if error is not None else None,
         trajectory_from_dict(traj, what) if traj is not None else None,
     )
 

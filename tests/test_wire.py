@@ -77,7 +77,7 @@ def test_work_request_roundtrip_with_trajectories():
     back, dropped = decode_work_request(encode_work_request(WorkRequest("r", "w", 3, 1, results)))
     assert dropped == []
     assert same_profile(back.results[0].profile, CUT) and back.results[2] == results[2]
-    assert back.results[0].terminated and back.results[0].steps == 5
+    assert back.results[0].profile.steps == 5
     tr = back.results[1].trajectory
     assert tr is not None and len(tr) == 720
     assert np.array_equal(tr.tcp, results[1].trajectory.tcp) and tr.torques.shape == (720, 3)
@@ -121,6 +121,7 @@ def _with(**changes):
         ([1, 2], "result 0: expected a list of 6 fields"),
         ([1, 0, None, 0.1, None, None], "either a profile or an error"),
         ([1, 0, P, 0.1, "refused", None], "either a profile or an error"),
+        ([1, 0, None, 0.1, "", None], "error = '' is not a non-empty string"),
         ([1, 0, "x", 0.1, None, None], "profile must be a map"),
         ([1, 0, _with(error=float("nan")), 0.1, None, None], "profile error = nan is not a number"),
         ([1, 0, _with(error=-0.5), 0.1, None, None], "profile error = -0.5 is outside"),

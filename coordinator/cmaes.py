@@ -1,0 +1,181 @@
+"""A modern baseline behind the engine's seam: CMA-ES over fixed-time B-spline force curves.
+
+Each joint's force curve is a B-spline (farm/forces.py) through ``control_points`` values at evenly
+spaced fixed times, plus the paper's fixed zeros at 0 and t_end; CMA-ES (the ``cma`` package) searches
+those values, each scaled to its joint's max force and bounded to it. A candidate travels to the
+workers as a spline genome, so workers cannot tell which optimiser asked. Evaluations are complete
+(the config refuses a channel or a bound with this optimiser): CMA-ES ranks a generation by fitness.
+
+The farm is asynchronous and CMA-ES is generational: a generation's candidates are handed out as
+they are asked for, and the next generation is sampled once all of them are told. A lost candidate
+is replaced by a fresh sample of the same distribution.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from coordinator.engine import Abandoned, Asked, EvalRequest, Evaluated, Event, NewBest, Stats, Told
+from farm.config import CmaesConfig, EngineConfig
+from farm.genome import GeneBounds, Genome, GenomeKind
+from farm.task import ChannelSpec
+from farm.termination import Cut, ErrorProfile
+
+
+class CmaEs:
+    """The same ask/tell contract as :class:`coordinator.engine.Engine` (docs/algorithm.md)."""
+
+    def __init__(
+        self,
+        cfg: CmaesConfig,
+        limits: EngineConfig,
+        bounds: GeneBounds,
+        channel: ChannelSpec,
+        seed: int,
+    ) -> None:
+        import cma
+
+        self.cfg = cfg
+        self.limits = limits  # the run's budget (max_evaluations, max_wall_time, ...), as for the GP
+        self.bounds = bounds
+        self.channel = channel
+        self.channel_width = channel.width
+        self.rank_width = math.inf
+        self.rates: dict[str, float] = {}
+        self.stats = Stats()
+        k = cfg.control_points
+        self._times = np.linspace(0.0, bounds.t_end, k + 2)[1:-1]
+        self._joints = np.repeat(np.arange(bounds.n_joints), k)
+        self._scale = np.repeat(np.asarray(bounds.max_force, dtype=float), k)
+        options = {"seed": seed % (2**31 - 1) + 1, "bounds": [-1.0, 1.0], "verbose": -9}
+        if cfg.popsize:
+            options["popsize"] = cfg.popsize
+        self.es = cma.CMAEvolutionStrategy(np.zeros(len(self._scale)), cfg.sigma0, options)
+        self._listeners: list[Callable[[Event], None]] = []
+        self._next_eval = 0
+        self._generation: dict[int, np.ndarray] = {}  # eval id -> candidate of the current generation
+        self._told: dict[int, float] = {}
+        self._pending: list[int] = []  # of the current generation, not asked yet
+        self._outstanding: dict[int, EvalRequest] = {}
+        self._requests: dict[int, EvalRequest] = {}
+        self._losses_in_a_row = 0
+        self._last_fitness: list[float] = []
+
+    # -- the seam ------------------------------------------------------------------------------------
+    def subscribe(self, listener: Callable[[Event], None]) -> None:
+        self._listeners.append(listener)
+
+    def _emit(self, event: Event) -> None:
+        for listener in self._listeners:
+            listener(event)
+
+    def genome(self, x: np.ndarray) -> Genome:
+        """A candidate as the spline genome the workers simulate."""
+        values = np.column_stack([np.tile(self._times, self.bounds.n_joints), x * self._scale])
+        return Genome.from_arrays(GenomeKind.SPLINE, self._joints, values)
+
+    def _new_request(self, x: np.ndarray) -> int:
+        eval_id = self._next_eval
+        self._next_eval += 1
+        x = np.clip(x, -1.0, 1.0)
+        self._generation[eval_id] = x
+        self._requests[eval_id] = EvalRequest(
+            eval_id, eval_id, self.genome(x), self.channel_width, False, eval_id, math.inf
+        )
+        self._pending.append(eval_id)
+        return eval_id
+
+    def ask(self, n: int = 1) -> list[EvalRequest]:
+        if not self._generation and not self.done():
+            for x in self.es.ask():
+                self._new_request(np.asarray(x))
+        out: list[EvalRequest] = []
+        while self._pending and len(out) < n:
+            req = self._requests[self._pending.pop(0)]
+            self._outstanding[req.eval_id] = req
+            out.append(req)
+        self._emit(Asked(n, tuple(r.eval_id for r in out)))
+        return out
+
+    def tell(self, eval_id: int, profile: ErrorProfile) -> Told:
+        req = self._outstanding.pop(eval_id, None)
+        if req is None:
+            if 0 <= eval_id < self._next_eval and eval_id not in self._pending:
+                self.stats.duplicates += 1
+                return Told.DUPLICATE
+            self.stats.unknown += 1
+            return Told.UNKNOWN
+        self._losses_in_a_row = 0
+        st = self.stats
+        st.evaluations += 1
+        st.steps += profile.steps
+        # complete by construction (no channel, no bound): the error is the fitness
+        fitness = profile.error if profile.cut is Cut.COMPLETE else math.inf
+        self._emit(Evaluated(req, profile, fitness))
+        if fitness < st.best_fitness:
+            st.best_fitness, st.best_individual, st.best_genome = fitness, eval_id, req.genome
+            st.history.append((st.evaluations, fitness))
+            self._emit(NewBest(eval_id, eval_id, req.genome, fitness, st.evaluations, st.steps))
+        self._told[eval_id] = fitness
+        if len(self._told) == len(self._generation):
+            ids = sorted(self._generation)
+            self.es.tell([self._generation[i] for i in ids], [self._told[i] for i in ids])
+            self._last_fitness = [self._told[i] for i in ids]
+            self._generation.clear()
+            self._told.clear()
+            st.tournaments += 1  # a generation, the unit a budget of tournaments counts
+        return Told.ACCEPTED
+
+    def abandon(self, eval_id: int) -> bool:
+        if self._outstanding.pop(eval_id, None) is None:
+            return False
+        self._emit(Abandoned(eval_id))
+        st = self.stats
+        st.lost += 1
+        self._losses_in_a_row += 1
+        if self._losses_in_a_row >= self.limits.stall_limit and st.stalled is None:
+            st.stalled = (
+                f"the last {self._losses_in_a_row} evaluations were all lost or refused, none came back"
+            )
+        self._generation.pop(eval_id, None)
+        self._requests.pop(eval_id, None)
+        self._new_request(np.asarray(self.es.ask(1)[0]))  # a fresh sample in its place
+        st.replaced += 1
+        return True
+
+    def done(self, elapsed: float | None = None) -> bool:
+        cfg, st = self.limits, self.stats
+        return (
+            st.tournaments >= cfg.max_tournaments
+            or (cfg.max_evaluations > 0 and st.evaluations >= cfg.max_evaluations)
+            or (cfg.target_fitness >= 0 and st.best_fitness <= cfg.target_fitness)
+            or (cfg.max_wall_time > 0 and elapsed is not None and elapsed >= cfg.max_wall_time)
+            or st.stalled is not None
+        )
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._outstanding)
+
+    def request(self, eval_id: int) -> EvalRequest | None:
+        return self._outstanding.get(eval_id)
+
+    def queue_scores(self) -> np.ndarray:
+        """The fitness of the last whole generation (CMA-ES has no result queue)."""
+        return np.array(self._last_fitness)
+
+    def bound_level(self) -> float:
+        return math.inf
+
+    def genome_lengths(self) -> list[int]:
+        return [len(self._scale)] * len(self._generation)
+
+    def digest(self) -> str:
+        """A hash of the search state: the distribution's mean and step size, and the best."""
+        h = hashlib.sha256(np.asarray(self.es.mean, dtype=float).tobytes())
+        h.update(repr((float(self.es.sigma), self.stats.best_fitness, self.stats.best_individual)).encode())
+        return h.hexdigest()[:32]

@@ -1,0 +1,68 @@
+"""The seam between the farm and an optimiser: one ask/tell contract, two implementations.
+
+The coordinator, the in-process runner, the recorder and the panel use only what :class:`AskTell`
+declares, so the seed paper's GP (:class:`coordinator.engine.Engine`) and the CMA-ES baseline
+(:class:`coordinator.cmaes.CmaEs`) run through the same farm, and workers cannot tell them apart.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from coordinator.engine import Engine, EvalRequest, Event, Stats, Told
+from farm.config import FarmConfig, Optimizer
+from farm.termination import ErrorProfile
+
+
+class AskTell(Protocol):
+    stats: Stats
+    channel_width: float  # in force for new requests
+    rank_width: float  # the width scores are compared at (inf: complete evaluations)
+    rates: dict[str, float]  # operator rates (empty without operators)
+
+    def subscribe(self, listener: Callable[[Event], None]) -> None: ...
+
+    def ask(self, n: int = 1) -> list[EvalRequest]:
+        """Up to ``n`` new requests, each with its own eval id (fewer, or none, while waiting)."""
+        ...
+
+    def tell(self, eval_id: int, profile: ErrorProfile) -> Told:
+        """The result of an asked request, in any order; a second one for an id is refused."""
+        ...
+
+    def abandon(self, eval_id: int) -> bool:
+        """Give an asked request up for good (lost)."""
+        ...
+
+    def done(self, elapsed: float | None = None) -> bool: ...
+
+    def request(self, eval_id: int) -> EvalRequest | None:
+        """The asked request ``eval_id`` while it waits for its result."""
+        ...
+
+    @property
+    def in_flight(self) -> int: ...
+
+    def queue_scores(self) -> np.ndarray:
+        """The scores selection compares now (for displays and the record)."""
+        ...
+
+    def bound_level(self) -> float: ...
+
+    def genome_lengths(self) -> list[int]: ...
+
+    def digest(self) -> str:
+        """A hash of the optimiser's state: equal digests, equal states (``farm rerun`` checks it)."""
+        ...
+
+
+def make_optimizer(cfg: FarmConfig) -> AskTell:
+    """The optimiser ``[run] optimizer`` names, seeded from ``[run] seed``."""
+    if cfg.run.optimizer is Optimizer.CMAES:
+        from coordinator.cmaes import CmaEs
+
+        return CmaEs(cfg.cmaes, cfg.engine, cfg.task.bounds, cfg.task.channel, cfg.run.seed)
+    return Engine(cfg.engine, cfg.run.genome, cfg.task.bounds, cfg.task.channel, cfg.run.seed)

@@ -1,0 +1,169 @@
+"""``farm rerun RUN.mcap [--simulate]``: drive a fresh engine through a recorded run, call by call.
+
+A farm run is not reproducible from its seed: results arrive in the workers' timing order, and the
+engine's random draws follow that order. The record keeps the order (``/engine/order``: every ask
+with the requests it handed out, every tell and every abandon) and every result's error profile
+(``/evaluation``), so the run can be driven again in process: the engine, seeded as the run was, is
+asked and told exactly as the coordinator did. With the recorded results it must hand out the same
+requests at every ask and end in the same state (the summary's ``digest``: population, scores, best
+and random state) with the same best; with ``--simulate`` every told result is simulated again and
+must equal the recorded one bit for bit. Any difference is reported with the call where it appeared.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from farm.config import (
+    CmaesConfig,
+    EngineConfig,
+    FarmConfig,
+    FarmSettings,
+    Optimizer,
+    RunSettings,
+)
+from farm.genome import GenomeKind
+from farm.mcap_schemas import ORDER_ABANDON, ORDER_ASK, ORDER_HANDED_OUT, ORDER_TELL
+from farm.runlog import iter_messages, metadata
+from farm.task import EvalTask
+from farm.termination import Cut, ErrorProfile
+
+
+class RerunError(ValueError):
+    """The record cannot be driven again, or the run it drives differs; the message says where."""
+
+
+@dataclass(frozen=True)
+class RerunReport:
+    calls: int
+    tells: int
+    simulated: int
+    best_fitness: float
+    recorded_best: float
+    digest: str
+    recorded_digest: str | None
+
+    @property
+    def same(self) -> bool:
+        return self.digest == self.recorded_digest and self.best_fitness == self.recorded_best
+
+
+def config_of(meta: dict[str, dict[str, str]]) -> FarmConfig:
+    """The run's configuration, from its ``run`` and ``config`` metadata."""
+    run, config = meta.get("run", {}), meta.get("config", {})
+    if "task" not in config or "engine" not in config:
+        raise RerunError("the record has no configuration metadata (not a legfarm run?)")
+    try:
+        return FarmConfig(
+            run=RunSettings(
+                name=run.get("name", "rerun"),
+                seed=int(run["seed"]),
+                genome=GenomeKind(run["genome"]),
+                optimizer=Optimizer(config.get("optimizer", "gp")),
+            ),
+            task=EvalTask.from_dict(json.loads(config["task"])),
+            engine=EngineConfig(**json.loads(config["engine"])),
+            farm=FarmSettings(**json.loads(config.get("farm", "{}"))),
+            cmaes=CmaesConfig(**json.loads(config.get("cmaes", "{}"))),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RerunError(f"the record's configuration cannot be read: {exc!r}") from None
+
+
+def _profile(record: dict[str, Any], cfg: FarmConfig) -> ErrorProfile:
+    complete = bool(record["complete"])
+    checked = cfg.task.channel.enabled and not complete
+    return ErrorProfile(
+        n_steps=cfg.task.sim.n_steps,
+        steps=int(record["steps"]),
+        error=float(record["error"]),
+        cut=Cut(record["cut"]),
+        width=float(record["channel_width"]) if checked else math.inf,
+        bound=float(record.get("bound", math.inf)),
+        record_steps=tuple(record["records_k"]),
+        record_d2=tuple(float(x) for x in record["records_d2"]),
+        record_error=tuple(float(x) for x in record["records_e"]),
+    )
+
+
+def rerun(path: str | Path, simulate: bool = False) -> RerunReport:
+    from coordinator.optimizer import make_optimizer
+
+    meta = metadata(path)
+    if meta.get("run", {}).get("legfarm_format") not in ("3",):
+        raise RerunError("the record was written before runs kept their order (format 3); it cannot be rerun")
+    cfg = config_of(meta)
+    order: list[tuple[int, int]] = []
+    records: dict[int, dict[str, Any]] = {}
+    for topic, _, data in iter_messages(path, ["/engine/order", "/evaluation"]):
+        msg = json.loads(data)
+        if topic == "/engine/order":
+            if msg["first"] != len(order):
+                raise RerunError(
+                    f"the order log has a gap: calls {len(order)} to {msg['first'] - 1} are missing"
+                )
+            order += zip(msg["op"], msg["value"], strict=True)
+        elif not msg["cached"]:
+            records[int(msg["eval_id"])] = msg
+    engine = make_optimizer(cfg)
+    tells = simulated = 0
+    i = 0
+    while i < len(order):
+        op, value = order[i]
+        if op == ORDER_ASK:
+            want = []
+            i += 1
+            while i < len(order) and order[i][0] == ORDER_HANDED_OUT:
+                want.append(order[i][1])
+                i += 1
+            got = [r.eval_id for r in engine.ask(value)]
+            if got != want:
+                raise RerunError(f"call {i}: ask({value}) handed out {got}; the run handed out {want}")
+            continue
+        if op == ORDER_TELL:
+            record = records.get(value)
+            if record is None:
+                raise RerunError(f"call {i}: evaluation {value} was told, but its record is missing")
+            profile = _profile(record, cfg)
+            if simulate:
+                profile = _simulate(engine, value, cfg, profile, i)
+                simulated += 1
+            told = engine.tell(value, profile)
+            if told.value != "accepted":
+                raise RerunError(f"call {i}: telling evaluation {value} was {told.value}")
+            tells += 1
+        elif op == ORDER_ABANDON:
+            engine.abandon(value)
+        else:
+            raise RerunError(f"call {i}: unknown operation {op}")
+        i += 1
+    summary = meta.get("summary", {})
+    return RerunReport(
+        calls=len(order),
+        tells=tells,
+        simulated=simulated,
+        best_fitness=engine.stats.best_fitness,
+        recorded_best=float(summary.get("best_fitness", "inf")),
+        digest=engine.digest(),
+        recorded_digest=summary.get("digest"),
+    )
+
+
+def _simulate(engine: Any, eval_id: int, cfg: FarmConfig, recorded: ErrorProfile, call: int) -> ErrorProfile:
+    from sim import evaluate
+
+    req = engine.request(eval_id)
+    if req is None:
+        raise RerunError(f"call {call}: evaluation {eval_id} is told but was never asked")
+    task = cfg.task.with_channel_width(req.channel_width)
+    r = evaluate(task, req.genome, record=False, check=not req.complete, bound=req.bound)
+    if r.profile is None or r.profile != recorded:
+        raise RerunError(
+            f"call {call}: evaluation {eval_id} simulated again gives {r.fitness!r} over {r.steps} steps; "
+            f"the record has error {recorded.error!r} over {recorded.steps} steps"
+        )
+    return r.profile

@@ -1,0 +1,110 @@
+"""farm rerun: a recorded run, in process or through the real farm, driven again call by call."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+from farmkit import ROOT, RunningCoordinator, WorkerProcess, small_config
+from mcap.writer import Writer
+from typer.testing import CliRunner
+
+from coordinator.recorder import Recorder
+from farm.cli import app
+from farm.rerun import RerunError, rerun
+from farm.run_farm import attach, summary_metadata
+from farm.runlog import scan
+
+
+def tampered_copy(src, dst, eval_id, factor):
+    """The same record with one simulated evaluation's errors scaled by ``factor``."""
+    s = scan(src)
+    with open(dst, "wb") as f:
+        w = Writer(f)
+        w.start(profile="legfarm", library="test")
+        schemas = {sid: w.register_schema(sc.name, sc.encoding, sc.data) for sid, sc in s.schemas.items()}
+        channels = {
+            cid: w.register_channel(ch.topic, ch.message_encoding, schemas[ch.schema_id], ch.metadata)
+            for cid, ch in s.channels.items()
+        }
+        for m in s.messages:
+            data = m.data
+            if s.channels[m.channel_id].topic == "/evaluation":
+                rec = json.loads(data)
+                if rec["eval_id"] == eval_id:
+                    rec["error"] *= factor
+                    rec["records_e"] = [e * factor for e in rec["records_e"]]
+                    rec["records_d2"] = [d * factor for d in rec["records_d2"]]
+                    data = json.dumps(rec).encode()
+            w.add_message(channels[m.channel_id], m.log_time, data, m.publish_time)
+        for md in s.metadata:
+            w.add_metadata(md.name, md.metadata)
+        w.finish()
+
+
+def test_an_inprocess_run_is_driven_again_to_the_same_state_bit_for_bit(tmp_path):
+    path = tmp_path / "run.mcap"
+    done = subprocess.run(
+        [sys.executable, "-m", "farm", "coordinator", "-c", str(ROOT / "configs/smoke.toml"), "--inprocess",
+         "-o", str(path), "-q"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    recorded = rerun(path)
+    assert recorded.same and recorded.tells > 1500 and recorded.calls > recorded.tells
+    out = CliRunner().invoke(app, ["rerun", str(path), "--simulate"])
+    assert out.exit_code == 0, out.output
+    assert "the same run, bit for bit" in out.output and f"{recorded.tells} simulated again" in out.output
+    bad = tmp_path / "tampered.mcap"
+    tampered_copy(path, bad, eval_id=300, factor=1 + 1e-15)  # the last digit: simulating again sees it
+    with pytest.raises(RerunError, match="evaluation 300 simulated again gives"):
+        rerun(bad, simulate=True)
+    tampered_copy(path, bad, eval_id=300, factor=0.01)  # a result that would have changed the run
+    out = CliRunner().invoke(app, ["rerun", str(bad)])
+    assert out.exit_code == 1 and (
+        "DIFFERENT from the recorded run" in out.output or "handed out" in out.output
+    )
+
+
+def test_a_farm_run_with_real_workers_is_driven_again_in_process(tmp_path):
+    cfg = small_config(300)
+    path = tmp_path / "farm.mcap"
+    run = RunningCoordinator(cfg)
+    recorder = Recorder(path, cfg, run.coordinator.run_id)
+    attach(recorder, run.coordinator, cfg)
+    run.start()
+    workers = [WorkerProcess(run.endpoint, tmp_path / f"w{i}.log") for i in range(2)]
+    try:
+        summary = run.finish()
+    finally:
+        for w in workers:
+            w.stop()
+        run.close()
+        recorder.close(summary_metadata(summary))
+    assert len(summary.stats.per_worker) == 2  # both workers took part: the order is theirs
+    for simulate in (False, True):
+        r = rerun(path, simulate=simulate)
+        assert r.same, r
+        assert r.best_fitness == summary.best_fitness and r.digest == summary.engine.digest()
+
+
+def test_a_record_without_the_order_is_refused_clearly(tmp_path):
+    from farm.runlog import recover
+
+    path = tmp_path / "run.mcap"
+    CliRunner().invoke(
+        app, ["coordinator", "-c", str(ROOT / "configs/smoke.toml"), "--inprocess", "-o", str(path), "-q"]
+    )
+    old = tmp_path / "old.mcap"
+    recover(path, old)  # then claim an older format
+    s = scan(old)
+    with open(tmp_path / "v2.mcap", "wb") as f:
+        w = Writer(f)
+        w.start()
+        for md in s.metadata:
+            w.add_metadata(
+                md.name, {**md.metadata, "legfarm_format": "2"} if md.name == "run" else md.metadata
+            )
+        w.finish()
+    out = CliRunner().invoke(app, ["rerun", str(tmp_path / "v2.mcap")])
+    assert out.exit_code == 1 and "before runs kept their order" in out.output
