@@ -11,6 +11,7 @@ channel are never compared as if alike.
 
 from __future__ import annotations
 
+import bisect
 import hashlib
 import math
 from collections import Counter, OrderedDict, deque
@@ -59,6 +60,17 @@ class Individual:
     parent_score: float = math.inf  # the better parent's score when this one was made
     profile: ErrorProfile | None = None  # what its evaluation told (None: not evaluated yet)
     score: float = math.inf  # at the engine's rank width, while in the queue
+
+
+def _answers_more(new: ErrorProfile, old: ErrorProfile) -> bool:
+    """Whether ``new`` answers every request ``old`` answers (a cache keeps the one that does)."""
+    if old.complete or new.complete:
+        return new.complete and not old.complete
+    if new.cut is Cut.CHANNEL and old.cut is Cut.CHANNEL:
+        return new.width > old.width
+    if new.cut is Cut.BOUND and old.cut is Cut.BOUND:
+        return new.bound > old.bound
+    return True  # a channel cut and a bound cut: neither answers all the other does; keep the newer
 
 
 class RunStalled(RuntimeError):
@@ -188,8 +200,8 @@ class Engine:
         self.individuals: dict[int, Individual] = {}
         self.queue: list[int] = []  # evaluated individuals eligible for tournaments
         self._queue_pos: dict[int, int] = {}
-        self._scores = np.empty(cfg.population + 2)  # queue members' scores, by queue position
-        self._exact = np.empty(cfg.population + 2, dtype=bool)  # their score is not a bound's lower bound
+        self._scores = np.empty(cfg.population)  # queue members' scores, by queue position
+        self._exact = np.empty(cfg.population, dtype=bool)  # their score is not a bound's lower bound
         self._cut_widths: Counter[float] = Counter()  # widths the queue's channel-cut members ran at
         self.rank_width = channel.width if channel.enabled else math.inf
         self._level: float | None = math.inf  # the bound level; None: to be computed
@@ -202,7 +214,7 @@ class Engine:
         self._listeners: list[Callable[[Event], None]] = []
         self._window: list[bool] = []
         self._losses_in_a_row = 0
-        self._refreshing: set[int] = set()  # members with a complete run asked to widen the rank width
+        self._completing: set[int] = set()  # members with a complete run asked (honest best, refresh)
         for _ in range(cfg.population):
             self._spawn(self._random_genome())
 
@@ -217,7 +229,8 @@ class Engine:
     # -- ask / tell ----------------------------------------------------------------------------------
     def ask(self, n: int = 1) -> list[EvalRequest]:
         """Up to ``n`` requests not handed out before (fewer when the tournament queue must fill first).
-        Requests whose genome's result is in the cache are answered here and never handed out."""
+        Requests whose genome's result is in the cache are answered here and never handed out (up to
+        ten times ``max(n, 16)`` a call, so that one call cannot run away: the rest go out)."""
         out: list[EvalRequest] = []
         answered = 0
         while self._pending and len(out) < n and not self.done():
@@ -250,6 +263,7 @@ class Engine:
             return Told.UNKNOWN
         self.stats.evaluations += 1
         self.stats.steps += profile.steps
+        self._losses_in_a_row = 0  # only a simulated result shows that evaluations come back
         self._cache_store(req.genome, profile, req.eval_id)
         self._accept(req, profile, cached_from=None)
         return Told.ACCEPTED
@@ -264,7 +278,7 @@ class Engine:
         self._emit(Abandoned(eval_id))
         self.stats.lost += 1
         self._losses_in_a_row += 1
-        self._refreshing.discard(req.individual)
+        self._completing.discard(req.individual)
         if self._losses_in_a_row >= self.cfg.stall_limit and self.stats.stalled is None:
             self.stats.stalled = (
                 f"the last {self._losses_in_a_row} evaluations were all lost or refused, none came back"
@@ -334,7 +348,6 @@ class Engine:
 
     # -- results -------------------------------------------------------------------------------------
     def _accept(self, req: EvalRequest, profile: ErrorProfile, cached_from: int | None) -> None:
-        self._losses_in_a_row = 0
         if cached_from is not None:
             self.stats.cache_hits += 1
         self._emit(Evaluated(req, profile, profile.score(profile.width, self.channel.penalty), cached_from))
@@ -342,29 +355,41 @@ class Engine:
             self._offer_best(req.eval_id, req.individual, req.genome, profile.error)
         if req.complete:
             self.stats.reevaluations += 1
-            self._refreshing.discard(req.individual)
+            self._completing.discard(req.individual)
             ind = self.individuals.get(req.individual)
-            if ind is not None and ind.ident in self._queue_pos and ind.profile is not None:
-                # the complete run scores as its cut one did at the rank width (the same simulation);
-                # keeping it only widens the widths it covers
+            if ind is not None and ind.ident in self._queue_pos:
+                # the same simulation as its cut run, so it scores the same at the rank width; it
+                # covers every width, which lets the rank width widen if it was the last cut there
                 self._queue_remove(ind.ident)
                 ind.profile = profile
                 self._queue_add(ind.ident)
             return
         ind = self.individuals[req.individual]  # a request's individual lives until it is evaluated
         ind.profile = profile
-        self.stats.terminated += profile.cut is Cut.CHANNEL
-        self.stats.bound_cuts += profile.cut is Cut.BOUND
-        leader = self._lowest_score()
+        # from the profile, not its cut: a cached run may have gone further than this request's would
+        left = self._would_leave(profile, req.channel_width)
+        self.stats.terminated += left
+        self.stats.bound_cuts += profile.cut is Cut.BOUND and not left
         self._queue_add(ind.ident)
         self._learn_operators(ind)
-        self._adapt_channel(profile.cut is Cut.CHANNEL)
-        if ind.score < leader and not profile.complete and profile.cut is not Cut.BOUND:
-            # Honest best: an estimate that leads the queue is confirmed by a complete run before it
-            # can be reported (it keeps its queue score: the same simulation, scored the same way).
-            self._request(ind.ident, ind.genome, complete=True, front=True)
+        self._adapt_channel(left)
+        if profile.cut is Cut.CHANNEL and ind.score <= self._lowest_score():
+            self._confirm(ind)
         while len(self.queue) >= self._capacity and not self.done():
             self._tournament()
+
+    def _would_leave(self, profile: ErrorProfile, width: float) -> bool:
+        """Whether a run of this profile's genome under a channel of ``width`` leaves it."""
+        if not self.channel.enabled:
+            return False
+        return bisect.bisect_right(profile.record_d2, width * width) < len(profile.record_d2)
+
+    def _confirm(self, ind: Individual) -> None:
+        """Honest best: an estimate that leads the queue is confirmed by a complete run (first in
+        line) before it can be reported; it keeps its queue score, the same simulation scored alike."""
+        if ind.ident not in self._completing:
+            self._completing.add(ind.ident)
+            self._request(ind.ident, ind.genome, complete=True, front=True)
 
     def _offer_best(self, eval_id: int, ident: int, genome: Genome, fitness: float) -> None:
         if fitness < self.stats.best_fitness:
@@ -394,7 +419,7 @@ class Engine:
         if not self.cfg.cache_size:
             return
         old = self._cache.get(genome)
-        if old is None or not old[0].complete:  # a complete result answers every later request
+        if old is None or _answers_more(profile, old[0]):
             self._cache[genome] = (profile, eval_id)
         self._cache.move_to_end(genome)
         if len(self._cache) > self.cfg.cache_size:
@@ -417,8 +442,7 @@ class Engine:
         assert ind.profile is not None
         if ind.profile.cut is Cut.CHANNEL:
             self._cut_widths[ind.profile.width] += 1
-            if ind.profile.width < self.rank_width:
-                self._set_rank_width(ind.profile.width)
+            self._sync_rank_width()  # before scoring it: the rank width may have to narrow to it
         pos = len(self.queue)
         self._queue_pos[ident] = pos
         self.queue.append(ident)
@@ -446,12 +470,14 @@ class Engine:
             self._cut_widths[profile.width] -= 1
             if not self._cut_widths[profile.width]:
                 del self._cut_widths[profile.width]
-                if profile.width == self.rank_width:
-                    self._set_rank_width(min(self._cut_widths, default=self.channel_width))
+                self._sync_rank_width()
 
-    def _set_rank_width(self, width: float) -> None:
-        """Score every queue member again at ``width`` (every member covers it: it is at most the
-        width any channel-cut member ran at)."""
+    def _sync_rank_width(self) -> None:
+        """Keep ``rank_width`` the narrowest width a channel-cut queue member ran at (the channel's
+        width while none was cut), and every member scored there: each covers it."""
+        if not self.channel.enabled:
+            return
+        width = min(self._cut_widths) if self._cut_widths else self.channel_width
         if width == self.rank_width:
             return
         self.rank_width = width
@@ -460,6 +486,10 @@ class Engine:
             ind.score = self._score(ind)
             self._scores[pos] = ind.score
         self._level = self._leader = None
+        if self.queue:  # the scores moved: the leader may be another estimate now
+            best = self.individuals[self.queue[int(np.argmin(self._scores[: len(self.queue)]))]]
+            if best.profile is not None and best.profile.cut is Cut.CHANNEL:
+                self._confirm(best)
 
     # -- selection and variation ---------------------------------------------------------------------
     def _random_genome(self) -> Genome:
@@ -505,7 +535,7 @@ class Engine:
         for ident in worst:
             self._queue_remove(ident)
             del self.individuals[ident]
-            self._refreshing.discard(ident)
+            self._completing.discard(ident)
         (a, b), (ops_a, ops_b) = self._vary(mother.genome, father.genome)
         score = min(mother.score, father.score)
         parents = (mother.ident, father.ident)
@@ -601,9 +631,10 @@ class Engine:
         else:
             return
         self.channel_width = min(self.cfg.channel_max, max(self.cfg.channel_min, width))
-        if not self._cut_widths:
-            self._set_rank_width(self.channel_width)
-        elif self.channel_width > self.rank_width * (1 + step) ** 2:
+        self._sync_rank_width()
+        if self.channel_width > self.rank_width * (1 + step) ** 2 * (
+            1 - 1e-9
+        ):  # two steps, give or take rounding
             self._refresh_narrowest()
         self._emit(ChannelAdapted(self.channel_width, fraction))
 
@@ -615,7 +646,7 @@ class Engine:
             ind = self.individuals[ident]
             p = ind.profile
             pinning = p is not None and p.cut is Cut.CHANNEL and p.width == self.rank_width
-            if pinning and ident not in self._refreshing:
-                self._refreshing.add(ident)
+            if pinning and ident not in self._completing:
+                self._completing.add(ident)
                 self.stats.refreshes += 1
                 self._request(ident, ind.genome, complete=True)

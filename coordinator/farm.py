@@ -26,6 +26,7 @@ from coordinator.optimizer import AskTell, make_optimizer
 from farm.bus import Keys
 from farm.config import FarmConfig
 from farm.ratelimit import RateLimitedLog
+from farm.termination import ProfileError, check_answers
 from farm.wire import (
     WireError,
     WireResult,
@@ -249,7 +250,9 @@ class Coordinator:
     def _on_work(self, q: zenoh.Query) -> None:
         payload = q.payload.to_bytes() if q.payload is not None else b""
         try:
-            req, dropped = decode_work_request(payload, self.cfg.task.sim.n_steps)
+            task = self.cfg.task
+            check_every = task.channel_check_steps if task.channel.enabled else 0
+            req, dropped = decode_work_request(payload, task.sim.n_steps, check_every)
             if req.run != self.run_id:
                 raise WireError(
                     f"work request names run {req.run!r}; this coordinator serves {self.run_id!r}"
@@ -291,6 +294,18 @@ class Coordinator:
             self.bad.warning("bad-trajectory", msg, r.eval_id, worker, got, n_joints)
             r = dataclasses.replace(r, trajectory=None)
         assert r.profile is not None  # decoded results carry a profile or an error
+        asked = self.engine.request(r.eval_id)
+        if asked is not None:
+            try:
+                check_answers(
+                    r.profile, asked.channel_width, asked.bound, asked.complete, self.cfg.task.channel.enabled
+                )
+            except ProfileError as exc:  # not the run this evaluation asked for: it comes back by deadline
+                self.stats.bad_messages += 1
+                self.bad.warning(
+                    "bad-profile", "dropped the result of evaluation %d from %s: %s", r.eval_id, worker, exc
+                )
+                return
         told = self.engine.tell(r.eval_id, r.profile)
         if told is Told.ACCEPTED:
             self.stats.per_worker[worker] += 1

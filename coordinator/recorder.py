@@ -223,8 +223,12 @@ class Recorder:
             self._order.append((ORDER_TELL, event.request.eval_id))
         elif isinstance(event, Abandoned):
             self._order.append((ORDER_ABANDON, event.eval_id))
-        elif isinstance(event, ChannelAdapted | RatesAdapted | LostReplaced):
-            pass  # in /population and /evaluation (simulated ones come with the farm's result event)
+        elif isinstance(event, LostReplaced):
+            parents = ", ".join(map(str, event.parents)) or "none: a random genome"
+            reason = f"individual {event.lost} replaced by {event.replacement} (parents {parents})"
+            self._event("replaced", None, "", reason, now)
+        elif isinstance(event, ChannelAdapted | RatesAdapted):
+            pass  # in /population
 
     def on_farm(self, kind: str, payload: Any) -> None:
         now = self.clock()

@@ -312,6 +312,8 @@ def replay(
     except ReplayError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+    if eval_id is not None and r.eval_id != eval_id:
+        typer.echo(f"evaluation {eval_id} was answered from the cache with evaluation {r.eval_id}'s result")
     verdict = "matches" if r.exact else "DIFFERS from"
     typer.echo(
         f"evaluation {r.eval_id}: re-simulated fitness {r.reproduced!r} {verdict} the recorded {r.recorded!r}"

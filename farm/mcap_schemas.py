@@ -149,6 +149,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
                     "refused",
                     "redispatched",
                     "lost",
+                    "replaced",
                     "worker_joined",
                     "worker_left",
                 ]

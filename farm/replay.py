@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,22 +36,34 @@ class Replayed:
 
 
 def find_evaluation(path: str | Path, eval_id: int | None) -> dict[str, Any]:
-    """The /evaluation record of ``eval_id``, or of the best complete evaluation when None."""
+    """The /evaluation record of ``eval_id``, or of the best complete evaluation when None. A result
+    answered from the cache leads to the simulated evaluation it reused (its channel and bound)."""
     import json
 
     best: dict[str, Any] | None = None
+    by_id: dict[int, dict[str, Any]] = {}
     for _, _, data in iter_messages(path, ["/evaluation"]):
         rec = json.loads(data)
-        if eval_id is not None and rec["eval_id"] == eval_id:
-            return rec
+        by_id[rec["eval_id"]] = rec
         is_complete = rec["complete"] or not rec["terminated"]
-        if eval_id is None and is_complete and (best is None or rec["fitness"] < best["fitness"]):
+        simulated = not rec.get("cached", False)
+        if simulated and is_complete and (best is None or rec["fitness"] < best["fitness"]):
             best = rec
-    if eval_id is not None:
+    if eval_id is None:
+        if best is None:
+            raise ReplayError(f"{path}: no complete evaluation is recorded")
+        return best
+    rec = by_id.get(eval_id)
+    if rec is None:
         raise ReplayError(f"{path}: no evaluation {eval_id} is recorded")
-    if best is None:
-        raise ReplayError(f"{path}: no complete evaluation is recorded")
-    return best
+    while rec.get("cached", False):
+        source = by_id.get(rec["cached_from"])
+        if source is None:
+            raise ReplayError(
+                f"{path}: evaluation {eval_id} reused {rec['cached_from']}, which is not recorded"
+            )
+        rec = source
+    return rec
 
 
 def load_task(path: str | Path) -> EvalTask:
@@ -69,7 +82,8 @@ def replay(path: str | Path, eval_id: int | None = None) -> tuple[Replayed, Eval
     task = load_task(path)
     genome = genome_from_json(rec["genome"], task.bounds)
     run_task = task.with_channel_width(rec["channel_width"])
-    result = evaluate(run_task, genome, record=True, check=not rec["complete"])
+    bound = rec.get("bound", math.inf)  # format 1 and 2 files, and runs without a bound, have none
+    result = evaluate(run_task, genome, record=True, check=not rec["complete"], bound=bound)
     return Replayed(rec["eval_id"], rec["fitness"], result.fitness, rec["complete"], result), run_task, genome
 
 

@@ -241,17 +241,21 @@ def summary(run: RunLog) -> dict[str, Any]:
         "cache_hits": int(ev["cached"].sum()),
         "trajectories": run.trajectory_count,
         "tournaments": run.tournaments,
-        "complete_reevaluations": int(ev["complete"].sum()),
+        "complete_reevaluations": int((ev["complete"] & simulated).sum()),
         "best_fitness": best["fitness"] if best else None,
         "best_eval_id": best["eval_id"] if best else None,
         "best_genome": best["genome"] if best else None,
-        "terminated_fraction": float(ev["terminated"][estimates].mean()) if estimates.any() else 0.0,
+        # of the results of ordinary (not complete) requests, those the channel cut, as /population has it
+        "terminated_fraction": float((run.evaluations["cut"][estimates] == "channel").mean())
+        if estimates.any()
+        else 0.0,
         "cut_by_channel": int(np.sum(run.evaluations["cut"] == "channel")),
         "cut_by_bound": int(np.sum(run.evaluations["cut"] == "bound")),
         "steps_per_evaluation": float(ev["steps"][simulated].mean()) if simulated.any() else 0.0,
         "workers": len(set(run.workers) - {CACHE_WORKER}),
         "evaluations_per_worker": dict(Counter(w for w in run.workers if w != CACHE_WORKER)),
         "lost": run.events["lost"],
+        "replaced": run.events["replaced"],
         "redispatched": run.events["redispatched"],
         "duplicates": run.events["duplicate"],
         # the replays of best individuals sit on the timeline after the run: time it by its evaluations

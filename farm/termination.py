@@ -112,17 +112,37 @@ def profile_of(
     )
 
 
-def complete_profile(error: float, n_steps: int) -> ErrorProfile:
+def complete_profile(
+    error: float, n_steps: int, width: float = math.inf, bound: float = math.inf
+) -> ErrorProfile:
     """A complete run known only by its fitness, with no channel records (stand-in evaluators)."""
-    return ErrorProfile(n_steps, n_steps, error, Cut.COMPLETE, math.inf, math.inf, (), (), ())
+    return ErrorProfile(n_steps, n_steps, error, Cut.COMPLETE, width, bound, (), (), ())
 
 
 class ProfileError(ValueError):
     """A profile that cannot come from a real run; the message says what is wrong."""
 
 
-def check_profile(p: ErrorProfile, n_steps: int) -> ErrorProfile:
-    """``p`` unchanged if it is internally consistent and fits a task of ``n_steps``, else
+def check_answers(
+    p: ErrorProfile, width: float, bound: float, complete: bool, channel_enabled: bool
+) -> ErrorProfile:
+    """``p`` unchanged if it is the result of the request it answers (that channel, that bound, a
+    complete run for a complete request), else :class:`ProfileError`."""
+    if complete:
+        if p.cut is not Cut.COMPLETE or p.width != math.inf or p.bound != math.inf:
+            raise ProfileError("a complete request needs a complete run without channel or bound")
+        return p
+    expected = width if channel_enabled else math.inf
+    if p.width != expected or p.bound != bound:
+        raise ProfileError(
+            f"the run had width {p.width!r} and bound {p.bound!r}; the request had {expected!r} and {bound!r}"
+        )
+    return p
+
+
+def check_profile(p: ErrorProfile, n_steps: int, check_every: int | None = None) -> ErrorProfile:
+    """``p`` unchanged if it is internally consistent and fits a task of ``n_steps`` whose channel is
+    checked every ``check_every`` steps (0: no channel; None: not known here), else
     :class:`ProfileError` (profiles arrive from the bus)."""
     if p.n_steps != n_steps:
         raise ProfileError(f"profile is for {p.n_steps} steps, the task has {n_steps}")
@@ -142,8 +162,16 @@ def check_profile(p: ErrorProfile, n_steps: int) -> ErrorProfile:
             raise ProfileError("record distances must be finite and increase strictly")
         if e[0] < 0 or np.any(np.diff(e) < 0) or e[-1] > p.error:
             raise ProfileError("record error sums must grow and stay within the run's error")
+    if check_every is not None and len(k) and (check_every == 0 or np.any((k + 1) % check_every)):
+        raise ProfileError(f"records lie off the task's checked steps (every {check_every})")
     if p.cut is Cut.COMPLETE and p.steps != n_steps:
         raise ProfileError(f"a complete run simulates all {n_steps} steps, not {p.steps}")
+    if p.cut is Cut.COMPLETE and p.error > p.bound:
+        raise ProfileError(f"a complete run's error {p.error!r} is above its bound {p.bound!r}")
+    if p.cut is not Cut.CHANNEL and len(k) and d2[-1] > p.width * p.width:
+        raise ProfileError("a run not cut by its channel has a record outside it")
+    if p.cut is Cut.CHANNEL and len(k) and e[-1] != p.error:
+        raise ProfileError("a run cut by the channel ends on its last record, so their error sums agree")
     if p.cut is Cut.CHANNEL and (not len(k) or k[-1] != p.steps - 1 or d2[-1] <= p.width * p.width):
         raise ProfileError("a run cut by the channel ends on a record outside its channel")
     if p.cut is Cut.BOUND and not p.error > p.bound:

@@ -200,7 +200,9 @@ def profile_to_dict(p: ErrorProfile) -> dict[str, Any]:
     }
 
 
-def profile_from_dict(obj: Any, n_steps: int | None, what: str) -> ErrorProfile:
+def profile_from_dict(
+    obj: Any, n_steps: int | None, what: str, check_every: int | None = None
+) -> ErrorProfile:
     """Decode, and with ``n_steps`` check against the task (farm/termination.py, ``check_profile``)."""
     if not isinstance(obj, dict):
         raise WireError(f"{what}: profile must be a map")
@@ -229,7 +231,7 @@ def profile_from_dict(obj: Any, n_steps: int | None, what: str) -> ErrorProfile:
         record_error=tuple(cols["e"].tolist()),
     )
     try:
-        return check_profile(profile, n if n_steps is None else n_steps)
+        return check_profile(profile, n if n_steps is None else n_steps, check_every)
     except ProfileError as exc:
         raise WireError(f"{what}: {exc}") from None
 
@@ -240,7 +242,9 @@ def result_to_list(r: WireResult) -> list[Any]:
     return [r.eval_id, r.attempt, profile, r.wall_time, r.error, traj]
 
 
-def result_from_list(item: Any, what: str = "result", n_steps: int | None = None) -> WireResult:
+def result_from_list(
+    item: Any, what: str = "result", n_steps: int | None = None, check_every: int | None = None
+) -> WireResult:
     if not isinstance(item, list) or len(item) != 6:
         raise WireError(f"{what}: expected a list of 6 fields")
     eval_id, attempt, profile, wall, error, traj = item
@@ -251,7 +255,7 @@ def result_from_list(item: Any, what: str = "result", n_steps: int | None = None
     return WireResult(
         _int(eval_id, "eval id", what),
         _int(attempt, "attempt", what, 0, 1_000_000),
-        profile_from_dict(profile, n_steps, what) if profile is not None else None,
+        profile_from_dict(profile, n_steps, what, check_every) if profile is not None else None,
         _real(wall, "wall time", what, 0.0, 1e6),
         error[:500] if error is not None else None,
         trajectory_from_dict(traj, what) if traj is not None else None,
@@ -270,17 +274,19 @@ def encode_work_request(req: WorkRequest) -> bytes:
     )
 
 
-def decode_work_request(data: bytes, n_steps: int | None = None) -> tuple[WorkRequest, list[str]]:
+def decode_work_request(
+    data: bytes, n_steps: int | None = None, check_every: int | None = None
+) -> tuple[WorkRequest, list[str]]:
     """The request, and the reasons for the results that were dropped: one bad result (a NaN from a
     diverging simulation, say) costs only itself, never the request or the other results. With
-    ``n_steps`` each result's profile is checked against the task."""
+    ``n_steps`` (and the channel's ``check_every``) each result's profile is checked against the task."""
     what = "work request"
     obj = _unpack(data, what)
     results: list[WireResult] = []
     dropped: list[str] = []
     for i, item in enumerate(_batch(obj, "results", what)):
         try:
-            results.append(result_from_list(item, f"{what} result {i}", n_steps))
+            results.append(result_from_list(item, f"{what} result {i}", n_steps, check_every))
         except WireError as exc:
             dropped.append(str(exc))
     request = WorkRequest(

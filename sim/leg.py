@@ -143,7 +143,10 @@ class LegWorld:
                     next_check += check_every
                     x = ideal[k]
                     pos = ls[4]
-                    if (pos[0] - x[0]) ** 2 + (pos[1] - x[1]) ** 2 + (pos[2] - x[2]) ** 2 > w2:
+                    # dx * dx, not dx ** 2: pow can differ from numpy's square in the last bit, and the
+                    # profile's records (numpy) must agree with the loop on where the run left
+                    dx, dy, dz = pos[0] - x[0], pos[1] - x[1], pos[2] - x[2]
+                    if dx * dx + dy * dy + dz * dz > w2:
                         cut = Cut.CHANNEL
                         break
             del ls
@@ -182,7 +185,8 @@ class LegWorld:
                 keep(ls)
                 x = ideal[k]
                 pos = ls[4]
-                d2 = (pos[0] - x[0]) ** 2 + (pos[1] - x[1]) ** 2 + (pos[2] - x[2]) ** 2
+                dx, dy, dz = pos[0] - x[0], pos[1] - x[1], pos[2] - x[2]
+                d2 = dx * dx + dy * dy + dz * dz
                 total += d2
                 if k == next_check:
                     next_check += check_every

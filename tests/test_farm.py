@@ -6,6 +6,7 @@ import signal
 import time
 
 import msgpack
+import numpy as np
 import pytest
 import zenoh
 from farmkit import RunningCoordinator, ScriptedWorker, WorkerProcess, free_port, small_config, wait_until
@@ -248,7 +249,9 @@ def test_lost_individuals_are_replaced_and_the_run_completes(tmp_path):
     run = RunningCoordinator(cfg).start()
 
     def answer(task):
-        return "refused on purpose" if task.eval_id % 4 == 0 else complete_profile(float(len(task.genome)), N)
+        if task.eval_id % 4 == 0:
+            return "refused on purpose"
+        return complete_profile(float(len(task.genome)), N, np.inf if task.complete else task.channel_width)
 
     liar = ScriptedWorker(run.endpoint, run.coordinator.run_id, answer).start()
     try:
@@ -298,3 +301,26 @@ def test_the_live_panel_shows_cache_hits_cuts_and_the_best_in_millimetres():
         assert f"({rms:.1f} mm RMS)" in line and "by the bound" in line and "steps / evaluation 720" in line
     finally:
         session.close()
+
+
+def test_a_result_for_another_channel_or_bound_than_its_request_is_dropped():
+    """A worker claims a run cut by a channel of 1e-9 m: consistent in itself, so the wire accepts
+    it, but not the run its request asked for; told, it would drag the rank width to nothing."""
+    from farm.termination import Cut, ErrorProfile
+
+    cfg = small_config(120, max_attempts=2, min_deadline=0.5)
+    run = RunningCoordinator(cfg).start()
+
+    def answer(task):
+        if task.eval_id % 3 == 0 and not task.complete:
+            return ErrorProfile(N, 1, 1.0, Cut.CHANNEL, 1e-9, task.bound, (0,), (1.0,), (1.0,))
+        return complete_profile(float(len(task.genome)), N, np.inf if task.complete else task.channel_width)
+
+    liar = ScriptedWorker(run.endpoint, run.coordinator.run_id, answer).start()
+    try:
+        summary = run.finish(timeout=90)
+        assert summary.stats.bad_messages > 0 and summary.engine.stats.tournaments == 120
+        assert summary.engine.rank_width >= cfg.engine.channel_min
+    finally:
+        liar.close()
+        run.close()

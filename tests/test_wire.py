@@ -130,7 +130,9 @@ def _with(**changes):
         ([1, 0, _with(k=b"\0" * 3), 0.1, None, None], "profile 'k' must be"),
         ([1, 0, _with(d2=P["d2"][::-1]), 0.1, None, None], "the record columns|increase strictly"),
         ([1, 0, _with(cut="complete"), 0.1, None, None], "a complete run simulates all 10 steps"),
-        ([1, 0, _with(cut="bound"), 0.1, None, None], "a run cut by the bound must end above it"),
+        ([1, 0, _with(cut="bound", width=5.0), 0.1, None, None], "a run cut by the bound must end above it"),
+        ([1, 0, _with(cut="bound"), 0.1, None, None], "not cut by its channel has a record outside it"),
+        ([1, 0, _with(error=P["error"] + 1), 0.1, None, None], "their error sums agree"),
         ([1, 0, _with(width=5.0), 0.1, None, None], "ends on a record outside its channel"),
         ([-5, 0, P, 0.1, None, None], "eval id = -5 is not an integer"),
         ([1, 0, P, float("inf"), None, None], "wall time = inf is outside"),
@@ -143,9 +145,24 @@ def test_a_bad_result_is_dropped_alone_with_the_reason(result, message):
     assert len(dropped) == 1 and re.search(message, dropped[0])
 
 
-def test_a_profile_for_another_task_length_is_dropped():
+def test_a_profile_for_another_task_length_or_check_schedule_is_dropped():
     req, dropped = decode_work_request(_request(results=[GOOD]), n_steps=720)
     assert req.results == () and "profile is for 10 steps, the task has 720" in dropped[0]
+    req, dropped = decode_work_request(_request(results=[GOOD]), n_steps=10, check_every=2)
+    assert req.results == () and "records lie off the task's checked steps (every 2)" in dropped[0]
+    req, _ = decode_work_request(_request(results=[GOOD]), n_steps=10, check_every=1)
+    assert len(req.results) == 1
+
+
+def test_a_profile_must_answer_the_request_it_claims_to():
+    from farm.termination import ProfileError, check_answers
+
+    assert check_answers(CUT, 0.8, 7.5, False, True) is CUT
+    for width, bound, complete in ((0.5, 7.5, False), (0.8, np.inf, False), (0.8, 7.5, True)):
+        with pytest.raises(ProfileError):
+            check_answers(CUT, width, bound, complete, True)
+    with pytest.raises(ProfileError, match="the request had inf"):
+        check_answers(CUT, 0.8, 7.5, False, False)  # the task has no channel: a channel cut is a lie
 
 
 @pytest.mark.parametrize(

@@ -8,6 +8,7 @@ the CPU does not wait for the network.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import queue
@@ -23,7 +24,7 @@ import zenoh
 from farm.bus import Keys
 from farm.ratelimit import RateLimitedLog
 from farm.task import EvalTask
-from farm.termination import complete_profile
+from farm.termination import Cut, complete_profile
 from farm.wire import (
     WireError,
     WireResult,
@@ -75,7 +76,12 @@ def fixed_time(seconds: float) -> Evaluator:
                     rng.random((n, 3)).astype(f4),
                 )
             traj = synthetic[n]
-        profile = complete_profile(float(len(t.genome)), task.sim.n_steps)
+        # a stand-in that answers the request it was given: its channel and its bound
+        width = math.inf if t.complete or not task.channel.enabled else t.channel_width
+        bound = math.inf if t.complete else t.bound
+        profile = complete_profile(float(len(t.genome)), task.sim.n_steps, width, bound)
+        if profile.error > bound:
+            profile = dataclasses.replace(profile, cut=Cut.BOUND)
         return WireResult(t.eval_id, t.attempt, profile, time.perf_counter() - t0, None, traj)
 
     return run
