@@ -373,10 +373,17 @@ class Engine:
         self._queue_add(ind.ident)
         self._learn_operators(ind)
         self._adapt_channel(left)
-        if profile.cut is Cut.CHANNEL and ind.score <= self._lowest_score():
+        if profile.cut is Cut.CHANNEL and self._leads(ind):
             self._confirm(ind)
         while len(self.queue) >= self._capacity and not self.done():
             self._tournament()
+
+    def _leads(self, ind: Individual) -> bool:
+        """Whether ``ind`` alone has the queue's lowest score: a tie with a leader is not a new
+        leader (on a plateau of equal estimates, confirming every tie cost a tenth of all runs)."""
+        if ind.score > self._lowest_score():
+            return False
+        return int(np.count_nonzero(self._scores[: len(self.queue)] == ind.score)) == 1
 
     def _would_leave(self, profile: ErrorProfile, width: float) -> bool:
         """Whether a run of this profile's genome under a channel of ``width`` leaves it."""
@@ -488,7 +495,7 @@ class Engine:
         self._level = self._leader = None
         if self.queue:  # the scores moved: the leader may be another estimate now
             best = self.individuals[self.queue[int(np.argmin(self._scores[: len(self.queue)]))]]
-            if best.profile is not None and best.profile.cut is Cut.CHANNEL:
+            if best.profile is not None and best.profile.cut is Cut.CHANNEL and self._leads(best):
                 self._confirm(best)
 
     # -- selection and variation ---------------------------------------------------------------------
