@@ -174,6 +174,9 @@ class CmaEs:
     def genome_lengths(self) -> list[int]:
         return [len(self._scale)] * len(self._generation)
 
+    def queue_makeup(self) -> tuple[float, float]:
+        return 0.0, float(self.stats.steps / max(1, self.stats.evaluations))
+
     def digest(self) -> str:
         """A hash of the search state: the distribution's mean and step size, and the best."""
         h = hashlib.sha256(np.asarray(self.es.mean, dtype=float).tobytes())

@@ -315,6 +315,15 @@ class Engine:
     def genome_lengths(self) -> list[int]:
         return [len(ind.genome) for ind in self.individuals.values()]
 
+    def queue_makeup(self) -> tuple[float, float]:
+        """(share of queue members whose run was cut early, mean steps of their runs): what
+        asynchronous evaluation can bias towards (short runs come back first)."""
+        profiles = [p for i in self.queue if (p := self.individuals[i].profile) is not None]
+        if not profiles:
+            return 0.0, 0.0
+        cut = sum(p.cut is not Cut.COMPLETE for p in profiles)
+        return cut / len(profiles), sum(p.steps for p in profiles) / len(profiles)
+
     def digest(self) -> str:
         """A hash of the population: every individual's id, genome and score, and where it is
         (queue, pending or out), with the best; two engines with equal digests are in one state."""

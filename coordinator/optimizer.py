@@ -54,6 +54,10 @@ class AskTell(Protocol):
 
     def genome_lengths(self) -> list[int]: ...
 
+    def queue_makeup(self) -> tuple[float, float]:
+        """(share of the compared members whose run was cut, mean steps of their runs)."""
+        ...
+
     def digest(self) -> str:
         """A hash of the optimiser's state: equal digests, equal states (``farm rerun`` checks it)."""
         ...

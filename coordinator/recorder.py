@@ -361,6 +361,7 @@ class Recorder:
         lengths = eng.genome_lengths()
         st = eng.stats
         told = max(1, st.results - st.reevaluations)
+        makeup = eng.queue_makeup()
         population: dict[str, Any] = {
             "evaluations": st.evaluations,
             "cache_hits": st.cache_hits,
@@ -375,6 +376,8 @@ class Recorder:
             "terminated_fraction": st.terminated / told,
             "bound_cut_fraction": st.bound_cuts / told,
             "steps_per_evaluation": st.steps / max(1, st.evaluations),
+            "queue_cut_fraction": makeup[0],
+            "queue_steps_mean": makeup[1],
             "channel_width": eng.channel_width,
             "rank_width": json_number(eng.rank_width),
             "rates": dict(eng.rates),

@@ -213,6 +213,9 @@ def sweep(
         int | None, typer.Option("--workers", min=1, help="run through the farm with N local workers")
     ] = None,
     inprocess: Annotated[bool, typer.Option("--inprocess", help="evaluate in the sweep's process")] = False,
+    quick: Annotated[
+        bool, typer.Option("--quick", help="the short form: 2 seeds, 2 settings, a tiny budget (a check)")
+    ] = False,
 ) -> None:
     """Run one configuration over seeds and settings, record every run, compare them (table, plots)."""
     import shlex
@@ -229,7 +232,9 @@ def sweep(
         raise typer.Exit(2)
     runner = "farm" if workers is not None else ("inprocess" if inprocess else None)
     try:
-        plan = load_sweep(config, set_ or [], seeds, budget_evaluations, budget_seconds, runner, workers)
+        plan = load_sweep(
+            config, set_ or [], seeds, budget_evaluations, budget_seconds, runner, workers, quick
+        )
         run_sweep(plan, out, echo=typer.echo)
     except SweepError as exc:
         typer.echo(f"error: {exc}", err=True)

@@ -36,6 +36,16 @@ class RunCurve:
     steps: FloatArray  # steps of every simulated evaluation, in arrival order
     n_steps: int  # of a complete run
     stalled: str | None
+    # the second half of the run: share of results cut early and their mean steps, against the same
+    # of the queue's members (asynchronous evaluation can favour short runs: they come back first)
+    results_cut: float
+    results_steps: float
+    queue_cut: float
+    queue_steps: float
+
+    @property
+    def rate(self) -> float:
+        return self.total_evaluations / self.total_seconds if self.total_seconds > 0 else 0.0
 
     @property
     def best(self) -> float:
@@ -64,6 +74,13 @@ def curve_of(path: Path, setting: str, seed: int) -> RunCurve:
     sim = task.get("sim", {})
     n_steps = round(sim.get("t_end", 3.0) / sim.get("dt", 1 / 240))
     simulated = ~ev["cached"]
+    ordinary = simulated & ~ev["complete"]
+    later = np.zeros(len(run), dtype=bool)
+    later[len(run) // 2 :] = True
+    half = ordinary & later
+    late_population = run.population[len(run.population) // 2 :]
+    queue_cut = [p["queue_cut_fraction"] for p in late_population if "queue_cut_fraction" in p]
+    queue_steps = [p["queue_steps_mean"] for p in late_population if "queue_steps_mean" in p]
     return RunCurve(
         setting=setting,
         seed=seed,
@@ -76,6 +93,10 @@ def curve_of(path: Path, setting: str, seed: int) -> RunCurve:
         steps=ev["steps"][simulated].astype(float),
         n_steps=n_steps,
         stalled=run.metadata.get("summary", {}).get("stalled"),
+        results_cut=float((ev["cut"][half] != "complete").mean()) if half.any() else float("nan"),
+        results_steps=float(ev["steps"][half].mean()) if half.any() else float("nan"),
+        queue_cut=float(np.mean(queue_cut)) if queue_cut else float("nan"),
+        queue_steps=float(np.mean(queue_steps)) if queue_steps else float("nan"),
     )
 
 
@@ -97,7 +118,15 @@ def _median_range(values: list[float], fmt: str) -> str:
 
 def table(curves: dict[str, list[RunCurve]], levels: tuple[float, ...]) -> str:
     """The comparison as a markdown table: medians over seeds, ranges in brackets."""
-    head = ["setting", "seeds", "best fitness", "best, mm RMS", "evaluations", "steps / evaluation"]
+    head = [
+        "setting",
+        "seeds",
+        "best fitness",
+        "best, mm RMS",
+        "evaluations",
+        "evaluations / s",
+        "steps / evaluation",
+    ]
     for lv in levels:
         head += [f"evaluations to {lv:g}", f"s to {lv:g}"]
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -110,6 +139,7 @@ def table(curves: dict[str, list[RunCurve]], levels: tuple[float, ...]) -> str:
             _median_range(bests, ".3g"),
             _median_range(rms, ".1f"),
             _median_range([float(r.total_evaluations) for r in rs], ".0f"),
+            _median_range([r.rate for r in rs], ".0f"),
             _median_range([float(r.steps.mean()) if len(r.steps) else 0.0 for r in rs], ".0f"),
         ]
         for lv in levels:
@@ -121,6 +151,27 @@ def table(curves: dict[str, list[RunCurve]], levels: tuple[float, ...]) -> str:
             cells.append(_median_range([h[0] for h in hits], ".0f") + note)
             cells.append(_median_range([h[1] for h in hits], ".0f") + note)
         rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def makeup_table(curves: dict[str, list[RunCurve]]) -> str:
+    """What the queue is made of against what comes back, over the second half of the runs."""
+    rows = [
+        "| setting | results cut early | queue members cut early | steps of results | steps of queue members"
+        " |",
+        "|---|---|---|---|---|",
+    ]
+    for name, rs in curves.items():
+        cells = []
+        for attr, fmt in (
+            ("results_cut", ".0%"),
+            ("queue_cut", ".0%"),
+            ("results_steps", ".0f"),
+            ("queue_steps", ".0f"),
+        ):
+            values = [v for r in rs if np.isfinite(v := getattr(r, attr))]
+            cells.append(_median_range(values, fmt))
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
 
@@ -213,6 +264,11 @@ def write_comparison(
         "Evaluations are simulated ones (results answered from the cache are not counted).",
         "",
         md_table,
+        "",
+        "Queue make-up over the second half of each run (median over seeds): asynchronous evaluation",
+        "can favour runs that come back fast, and runs cut early are the fastest.",
+        "",
+        makeup_table(curves),
         "",
         *(f"Stalled: {s}" for s in stalled),
         *(f"![{p.stem}]({p.name})" for p in images),

@@ -126,6 +126,8 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "terminated_fraction": _NUMBER,
             "bound_cut_fraction": _NUMBER,
             "steps_per_evaluation": _NUMBER,
+            "queue_cut_fraction": _NUMBER,
+            "queue_steps_mean": _NUMBER,
             "channel_width": _NUMBER,
             "rank_width": _NUMBER,
             "bound_level": _NUMBER,

@@ -198,9 +198,14 @@ def load_sweep(
     budget_seconds: float | None = None,
     runner: str | None = None,
     workers: int | None = None,
+    quick: bool = False,
 ) -> Sweep:
     """A sweep from a run configuration and ``--set`` grids, or from an experiment file; the
-    command line's options override the file's. Every configuration is built and checked."""
+    command line's options override the file's. Every configuration is built and checked.
+
+    ``quick``: the experiment's short form, to check that it runs end to end (numbers mean little):
+    two seeds, its first two settings, and the file's ``[sweep.quick]`` overrides (by default a
+    population of 60 and 400 evaluations a run)."""
     path = Path(path)
     data = _read_toml(path)
     spec = data.get("sweep")
@@ -266,7 +271,28 @@ def load_sweep(
     )
     if sweep.budget_evaluations and sweep.budget_seconds:
         raise SweepError(f"{path}: give a budget in evaluations or in seconds, not both")
+    if quick:
+        sweep = _quick(sweep, spec.get("quick", {}), path)
     return build(sweep)
+
+
+QUICK = {"engine.population": 60}
+
+
+def _quick(sweep: Sweep, raw: Any, path: Path) -> Sweep:
+    if not isinstance(raw, dict):
+        raise SweepError(f"{path}: [sweep.quick] must be a table")
+    raw = dict(raw)
+    evaluations = _count(raw.pop("budget_evaluations", 400), "quick budget_evaluations", path)
+    overrides = {**QUICK, **raw}
+    for key in overrides:
+        _key(key, f"{path}: [sweep.quick]")
+    settings = tuple(
+        dataclasses.replace(s, overrides={**s.overrides, **overrides}) for s in sweep.settings[:2]
+    )
+    return dataclasses.replace(
+        sweep, settings=settings, seeds=sweep.seeds[:2], budget_evaluations=evaluations, budget_seconds=0.0
+    )
 
 
 def _file_settings(path: Path, raw: Any) -> tuple[Setting, ...]:
