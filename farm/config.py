@@ -352,6 +352,9 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
         ld.fail("record", "output", f"{record.output!r} may only use {{name}} and {{run}} ({exc})")
     cmaes = ld.build(CmaesConfig, data.get("cmaes", {}), "cmaes")
     if run.optimizer is Optimizer.CMAES:
+        if data.get("run", {}).get("genome", "spline") != "spline":
+            ld.fail("run", "genome", "the CMA-ES baseline searches B-spline force curves: 'spline'")
+        run = dataclasses.replace(run, genome=GenomeKind.SPLINE)
         if channel.enabled:
             ld.fail("channel", "enabled", "the CMA-ES baseline evaluates completely: set it to false")
         if engine.bound:

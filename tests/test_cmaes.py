@@ -1,0 +1,107 @@
+"""The CMA-ES baseline behind the engine's seam: in process, through the real farm, recorded, rerun."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from farmkit import ROOT, RunningCoordinator, WorkerProcess
+from typer.testing import CliRunner
+
+from coordinator.cmaes import CmaEs
+from coordinator.inprocess import run_inprocess
+from coordinator.recorder import Recorder
+from farm.cli import app
+from farm.config import ConfigError, config_from_dict, load_config
+from farm.genome import GenomeKind
+from farm.rerun import rerun
+from farm.run_farm import attach, summary_metadata
+from farm.termination import complete_profile
+
+CMA = {
+    "run": {"optimizer": "cmaes", "seed": 3},
+    "channel": {"enabled": False},
+    "engine": {"adaptive_channel": False, "max_evaluations": 300},
+    "cmaes": {"control_points": 4},
+}
+
+
+def test_the_config_refuses_cma_es_with_a_channel_or_a_bound():
+    with pytest.raises(ConfigError, match=r"\[channel\] enabled: the CMA-ES baseline evaluates completely"):
+        config_from_dict({"run": {"optimizer": "cmaes"}})
+    with pytest.raises(ConfigError, match=r"\[run\] genome: the CMA-ES baseline searches B-spline"):
+        config_from_dict(
+            {"run": {"optimizer": "cmaes", "genome": "instructions"}, "channel": {"enabled": False}}
+        )
+    with pytest.raises(ConfigError, match=r"\[engine\] bound"):
+        config_from_dict(
+            {"run": {"optimizer": "cmaes"}, "channel": {"enabled": False}, "engine": {"bound": True}}
+        )
+
+
+def test_candidates_are_fixed_time_spline_genomes_and_generations_turn_over():
+    cfg = config_from_dict(CMA)
+    es = CmaEs(cfg.cmaes, cfg.engine, cfg.task.bounds, cfg.task.channel, seed=1)
+    first = es.ask(100)
+    assert len(first) == es.es.popsize and es.ask(5) == []  # one generation at a time
+    g = first[0].genome
+    assert g.kind is GenomeKind.SPLINE and len(g) == 12
+    assert np.allclose(sorted(set(g.values[:, 0])), [0.6, 1.2, 1.8, 2.4])  # 4 fixed times in 3 s
+    assert np.all(np.abs(g.values[:, 1]) <= 3.0)
+    assert es.abandon(first[0].eval_id)  # a lost candidate is resampled in its place
+    for r in first[1:]:
+        es.tell(r.eval_id, complete_profile(float(np.sum(r.genome.values[:, 1] ** 2)), 720))
+    assert es.stats.tournaments == 0
+    (extra,) = es.ask(5)
+    es.tell(extra.eval_id, complete_profile(1.0, 720))
+    assert es.stats.tournaments == 1 and len(es.ask(100)) == es.es.popsize  # the next generation
+
+
+def test_cma_es_improves_in_process_and_is_told_the_true_fitness():
+    cfg = config_from_dict(CMA)
+    summary = run_inprocess(cfg)
+    st = summary.engine.stats
+    assert st.evaluations == 300 and st.history[0][1] > st.best_fitness
+    from farm.task import ChannelSpec
+    from sim import evaluate
+
+    complete = dataclasses.replace(cfg.task, channel=ChannelSpec(enabled=False))
+    assert evaluate(complete, st.best_genome, record=False).fitness == st.best_fitness
+
+
+def test_cma_es_runs_through_the_real_farm_recorded_and_rerun(tmp_path):
+    cfg = config_from_dict({**CMA, "engine": {**CMA["engine"], "max_evaluations": 200}}, "cma")
+    path = tmp_path / "cma.mcap"
+    run = RunningCoordinator(cfg)
+    recorder = Recorder(path, cfg, run.coordinator.run_id)
+    attach(recorder, run.coordinator, cfg)
+    run.start()
+    workers = [WorkerProcess(run.endpoint, tmp_path / f"w{i}.log") for i in range(2)]
+    try:
+        summary = run.finish()
+    finally:
+        for w in workers:
+            w.stop()
+        run.close()
+        recorder.close(summary_metadata(summary))
+    assert summary.evaluations >= 200 and len(summary.stats.per_worker) == 2
+    for simulate in (False, True):
+        assert rerun(path, simulate=simulate).same
+    out = CliRunner().invoke(app, ["inspect", str(path), "--json"])
+    assert out.exit_code == 0 and '"genome_kind": "spline"' in out.output
+
+
+def test_an_experiment_compares_cma_es_with_the_gp(tmp_path):
+    out = CliRunner().invoke(
+        app,
+        [
+            "sweep",
+            str(ROOT / "configs/experiments/cmaes-evaluations.toml"),
+            "--quick",
+            "--inprocess",
+            "-o",
+            str(tmp_path),
+        ],
+    )
+    assert out.exit_code == 0, out.output
+    assert "| GP | 2 |" in out.output and "| CMA-ES | 2 |" in out.output
+    assert load_config(ROOT / "configs/leg.toml").run.optimizer.value == "gp"
