@@ -15,7 +15,6 @@ import math
 import os
 import platform
 import socket
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,7 +50,6 @@ from farm.mcap_schemas import (
     PROFILE,
     TOPICS,
     encode_trajectory,
-    json_number,
     schema_data,
     schema_encoding,
 )
@@ -273,7 +271,10 @@ class Recorder:
         self._order.clear()
 
     def _event(self, kind: str, eval_id: int | None, worker: str, reason: str, now: float) -> None:
-        self._json("/farm/event", {"kind": kind, "eval_id": eval_id, "worker": worker, "reason": reason}, now)
+        event: dict[str, Any] = {"kind": kind, "worker": worker, "reason": reason}
+        if eval_id is not None:
+            event["eval_id"] = eval_id
+        self._json("/farm/event", event, now)
 
     def _evaluation_record(
         self,
@@ -291,11 +292,11 @@ class Recorder:
             "individual": d.individual,
             "attempt": attempt,
             "worker": worker,
-            "fitness": json_number(profile.score(profile.width, self.cfg.task.channel.penalty)),
+            # finite: check_profile let only finite errors and records through
+            "fitness": profile.score(profile.width, self.cfg.task.channel.penalty),
             "error": profile.error,
             "complete": d.complete,
             "terminated": terminated,
-            "terminated_at": profile.steps * self.cfg.task.sim.dt if terminated else None,
             "cut": profile.cut.value,
             "steps": profile.steps,
             "channel_width": d.channel_width,
@@ -308,6 +309,8 @@ class Recorder:
         }
         if math.isfinite(d.bound):
             record["bound"] = d.bound
+        if terminated:
+            record["terminated_at"] = profile.steps * self.cfg.task.sim.dt
         # the rest of the profile, so that the result can be told to an engine again (farm rerun)
         record["records_k"] = list(profile.record_steps)
         record["records_d2"] = list(profile.record_d2)
@@ -366,10 +369,6 @@ class Recorder:
             "evaluations": st.evaluations,
             "cache_hits": st.cache_hits,
             "tournaments": st.tournaments,
-            "best": json_number(st.best_fitness),
-            "best_estimate": json_number(float(fits.min())) if len(fits) else sys.float_info.max,
-            "median": json_number(float(np.median(fits))) if len(fits) else sys.float_info.max,
-            "worst": json_number(float(fits.max())) if len(fits) else sys.float_info.max,
             "length_mean": float(np.mean(lengths)) if lengths else 0.0,
             "length_min": min(lengths, default=0),
             "length_max": max(lengths, default=0),
@@ -379,14 +378,20 @@ class Recorder:
             "queue_cut_fraction": makeup[0],
             "queue_steps_mean": makeup[1],
             "channel_width": eng.channel_width,
-            "rank_width": json_number(eng.rank_width),
             "rates": dict(eng.rates),
             "workers": len(c.stats.workers_alive),
             "in_flight": c.in_flight,
         }
-        level = eng.bound_level()
-        if math.isfinite(level):
-            population["bound_level"] = level
+        # what is not known yet is left out: a placeholder such as 1.8e308 wrecks a plot's axis
+        known = {
+            "best": st.best_fitness,
+            "best_estimate": float(fits.min()) if len(fits) else math.inf,
+            "median": float(np.median(fits)) if len(fits) else math.inf,
+            "worst": float(fits.max()) if len(fits) else math.inf,
+            "rank_width": eng.rank_width,
+            "bound_level": eng.bound_level(),
+        }
+        population.update({k: v for k, v in known.items() if math.isfinite(v)})
         self._json("/population", population, now)
 
     # -- 3D replay ------------------------------------------------------------------------------------

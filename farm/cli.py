@@ -277,7 +277,9 @@ def inspect(
         typer.echo(f"{'':<{width}}  {worker}: {n} evaluations")
     if genome is not None:
         typer.echo(f"best genome ({genome['kind']}, {len(genome['joints'])} genes):")
-        for j, row in zip(genome["joints"], genome["values"], strict=True):
+        from farm.codec import genome_rows
+
+        for j, row in zip(genome["joints"], genome_rows(genome), strict=True):
             typer.echo(f"  joint {j}: " + ", ".join(f"{v:.6g}" for v in row))
 
 

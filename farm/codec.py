@@ -67,12 +67,19 @@ def genome_from_dict(obj: object, bounds: GeneBounds | None = None) -> Genome:
 
 
 def genome_to_json(genome: Genome) -> dict[str, Any]:
-    """The readable form used in the MCAP log: {kind, joints: [...], values: [[...], ...]} (lossless:
-    JSON numbers are written with Python's shortest round-trip repr)."""
-    return {"kind": genome.kind.value, "joints": genome.joints.tolist(), "values": genome.values.tolist()}
+    """The readable form used in the MCAP log: {kind, joints: [...], columns: k, values: [...]}, the
+    gene table flattened row by row (viewers refuse arrays of arrays); lossless, as JSON numbers are
+    written with Python's shortest round-trip repr."""
+    return {
+        "kind": genome.kind.value,
+        "joints": genome.joints.tolist(),
+        "columns": len(COLUMNS[genome.kind]),
+        "values": genome.values.ravel().tolist(),
+    }
 
 
 def genome_from_json(obj: Any, bounds: GeneBounds | None = None) -> Genome:
+    """Both forms: the flat one, and format 1 to 3 files' list of rows."""
     if (
         not isinstance(obj, dict)
         or not isinstance(obj.get("joints"), list)
@@ -85,6 +92,15 @@ def genome_from_json(obj: Any, bounds: GeneBounds | None = None) -> Genome:
     except (ValueError, TypeError) as exc:
         raise GenomeError(f"genome cannot be read: {exc}") from None
     return validate(genome, bounds) if bounds is not None else genome
+
+
+def genome_rows(obj: dict[str, Any]) -> list[list[float]]:
+    """The gene rows of a recorded genome, either form."""
+    values = obj["values"]
+    if values and isinstance(values[0], list):
+        return [list(map(float, row)) for row in values]
+    k = int(obj.get("columns") or len(COLUMNS[GenomeKind(str(obj["kind"]))]))
+    return [list(map(float, values[i : i + k])) for i in range(0, len(values), k)]
 
 
 def encode_genome(genome: Genome) -> bytes:

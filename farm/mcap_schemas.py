@@ -22,7 +22,9 @@ PROFILE = "legfarm"
 CACHE_WORKER = "cache"  # the worker that cached results are recorded under
 # /engine/order: the engine's calls as (op, value) pairs: ask(value); the asked request value; tell(value)
 ORDER_ASK, ORDER_HANDED_OUT, ORDER_TELL, ORDER_ABANDON = 0, 1, 2, 3
-FORMAT_VERSION = "3"  # 2: evaluations carry cut, error, bound, cache fields; 3: their records, the call order
+# 2: evaluations carry cut, error, bound, cache fields; 3: their records, the call order;
+# 4: plain jsonschema types (flat gene tables, no nulls, no placeholders)
+FORMAT_VERSION = "4"
 
 _NUMBER = {"type": "number"}
 _INT = {"type": "integer"}
@@ -31,12 +33,9 @@ _BOOL = {"type": "boolean"}
 
 
 def json_number(x: float) -> float:
-    """JSON has no inf: an infinite fitness (a refused task) is recorded as the largest double."""
+    """A number as format 1 to 3 files wrote it: JSON has no inf, so the largest double stood for
+    it (readers of those files compare with this; new files leave an unknown value out)."""
     return x if math.isfinite(x) else sys.float_info.max
-
-
-def _nullable(schema: dict[str, Any]) -> dict[str, Any]:
-    return {"anyOf": [schema, {"type": "null"}]}
 
 
 def _object(title: str, properties: dict[str, Any], optional: tuple[str, ...] = ()) -> dict[str, Any]:
@@ -51,14 +50,31 @@ def _object(title: str, properties: dict[str, Any], optional: tuple[str, ...] = 
     }
 
 
+# Plain types only, as every viewer takes them (Lichtblick refuses anyOf, null, a type-less enum
+# and arrays of arrays): the gene table is flattened row by row, ``columns`` values a gene.
 GENOME = {
     "type": "object",
     "properties": {
-        "kind": {"enum": ["instructions", "spline"]},
+        "kind": _STR,  # "instructions" or "spline"
         "joints": {"type": "array", "items": _INT},
-        "values": {"type": "array", "items": {"type": "array", "items": _NUMBER}},
+        "columns": _INT,
+        "values": {"type": "array", "items": _NUMBER},
     },
-    "required": ["kind", "joints", "values"],
+    "required": ["columns", "joints", "kind", "values"],
+    "additionalProperties": False,
+}
+RATES = {
+    "type": "object",
+    "properties": {
+        name: _NUMBER
+        for name in (
+            "micro_mutation",
+            "macro_mutation",
+            "micro_crossover",
+            "macro_crossover",
+            "homologous_crossover",
+        )
+    },
     "additionalProperties": False,
 }
 
@@ -74,7 +90,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "error": _NUMBER,
             "complete": _BOOL,
             "terminated": _BOOL,
-            "terminated_at": _nullable(_NUMBER),
+            "terminated_at": _NUMBER,
             "cut": _STR,
             "steps": _INT,
             "channel_width": _NUMBER,
@@ -90,7 +106,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "records_d2": {"type": "array", "items": _NUMBER},
             "records_e": {"type": "array", "items": _NUMBER},
         },
-        optional=("bound", "cached_from"),
+        optional=("bound", "cached_from", "terminated_at"),
     ),
     "legfarm.EngineOrder": _object(
         "legfarm.EngineOrder",
@@ -131,11 +147,12 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "channel_width": _NUMBER,
             "rank_width": _NUMBER,
             "bound_level": _NUMBER,
-            "rates": {"type": "object", "additionalProperties": _NUMBER},
+            "rates": RATES,
             "workers": _INT,
             "in_flight": _INT,
         },
-        optional=("bound_level",),
+        # left out while not known (a placeholder such as 1.8e308 wrecks a plot's axis)
+        optional=("best", "best_estimate", "median", "worst", "rank_width", "bound_level"),
     ),
     "legfarm.Best": _object(
         "legfarm.Best",
@@ -144,22 +161,13 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
     "legfarm.FarmEvent": _object(
         "legfarm.FarmEvent",
         {
-            "kind": {
-                "enum": [
-                    "duplicate",
-                    "unknown",
-                    "refused",
-                    "redispatched",
-                    "lost",
-                    "replaced",
-                    "worker_joined",
-                    "worker_left",
-                ]
-            },
-            "eval_id": _nullable(_INT),
+            # duplicate, unknown, refused, redispatched, lost, replaced, worker_joined, worker_left
+            "kind": _STR,
+            "eval_id": _INT,
             "worker": _STR,
             "reason": _STR,
         },
+        optional=("eval_id",),
     ),
 }
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +48,8 @@ def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
 
     # Convergence, as the paper's Fig. 4 and Fig. 6 right
     fig, ax = plt.subplots(figsize=(7, 4))
-    stats = [p for p in run.population if p["median"] < 1e300]  # before the queue holds anything
+    # the median is left out (format 4), or a huge placeholder (older), before the queue holds anything
+    stats = [p for p in run.population if p.get("median", math.inf) < 1e300]
     if stats:
         ax.plot([p["evaluations"] for p in stats], [p["median"] for p in stats], label="median of the queue")
     if run.bests:

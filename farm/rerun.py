@@ -94,7 +94,8 @@ def rerun(path: str | Path, simulate: bool = False) -> RerunReport:
     from coordinator.optimizer import make_optimizer
 
     meta = metadata(path)
-    if meta.get("run", {}).get("legfarm_format") not in ("3",):
+    version = meta.get("run", {}).get("legfarm_format", "0")
+    if not version.isdigit() or int(version) < 3:
         raise RerunError("the record was written before runs kept their order (format 3); it cannot be rerun")
     cfg = config_of(meta)
     order: list[tuple[int, int]] = []

@@ -1,0 +1,86 @@
+"""Files of earlier formats stay readable: nested gene tables, nulls and 1.8e308 placeholders."""
+
+import json
+import sys
+
+from mcap.writer import Writer
+from typer.testing import CliRunner
+
+from farm.cli import app
+from farm.codec import genome_rows
+from farm.genome import instruction_genome
+from farm.runlog import load_run
+from farm.task import EvalTask
+from sim import evaluate
+
+TASK = EvalTask()
+GENOME = instruction_genome([(1, 0.0, 0.4, 1.5), (2, 0.2, 0.5, -1.0), (0, 0.1, 1.0, 0.3)])
+
+
+def write_format_2(path):
+    """What a format 2 recorder wrote, message for message (the fields readers use)."""
+    complete = evaluate(TASK.with_channel_width(0.05), GENOME, check=False)
+    nested = {"kind": "instructions", "joints": GENOME.joints.tolist(), "values": GENOME.values.tolist()}
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="legfarm", library="legfarm")
+        ids = {}
+        for topic in ("/evaluation", "/best", "/population", "/farm/event"):
+            sid = w.register_schema(topic, "jsonschema", b"{}")
+            ids[topic] = w.register_channel(topic, "json", sid)
+
+        def put(topic, obj, t):
+            w.add_message(
+                ids[topic], log_time=int(t * 1e9), data=json.dumps(obj).encode(), publish_time=int(t * 1e9)
+            )
+
+        put("/population", {"evaluations": 0, "tournaments": 0, "best": sys.float_info.max,
+                            "median": sys.float_info.max, "terminated_fraction": 0.0}, 1.0)  # fmt: skip
+        for i in range(3):  # a channel of 10 m: the runs stay in it, complete
+            record = {
+                "eval_id": i,
+                "individual": i,
+                "attempt": 0,
+                "worker": "w1",
+                "fitness": complete.fitness,
+            }
+            record |= {"complete": i == 2, "terminated": False, "terminated_at": None, "steps": 720}
+            record |= {
+                "channel_width": 10.0,
+                "wall_time": 0.01,
+                "dispatched_at": 1.0 + i,
+                "received_at": 1.5 + i,
+            }
+            put("/evaluation", {**record, "genes": 3, "genome": nested}, 1.5 + i)
+        put(
+            "/best",
+            {"eval_id": 2, "individual": 2, "fitness": complete.fitness, "evaluations": 3, "genome": nested},
+            4,
+        )
+        put("/population", {"evaluations": 3, "tournaments": 0, "best": complete.fitness, "median": 2.0,
+                            "terminated_fraction": 0.0}, 5.0)  # fmt: skip
+        put("/farm/event", {"kind": "worker_joined", "eval_id": None, "worker": "w1", "reason": ""}, 0.5)
+        w.add_metadata("run", {"run_id": "old", "name": "old", "seed": "1", "genome": "instructions",
+                               "legfarm_format": "2"})  # fmt: skip
+        w.add_metadata("config", {"task": json.dumps(TASK.to_dict())})
+        w.add_metadata("summary", {"evaluations": "3"})
+        w.finish()
+    return complete.fitness
+
+
+def test_a_format_2_file_is_read_inspected_reported_and_replayed(tmp_path):
+    path = tmp_path / "old.mcap"
+    fitness = write_format_2(path)
+    run = load_run(path)
+    assert len(run) == 3 and not run.evaluations["cached"].any() and run.best["fitness"] == fitness
+    assert genome_rows(run.best["genome"]) == GENOME.values.tolist()
+    info = CliRunner().invoke(app, ["inspect", str(path), "--json"])
+    assert info.exit_code == 0 and json.loads(info.output)["evaluations"] == 3
+    text = CliRunner().invoke(app, ["inspect", str(path)])
+    assert "joint 1: 0, 0.4, 1.5" in text.output
+    report = CliRunner().invoke(app, ["report", str(path), "-o", str(tmp_path / "report")])
+    assert report.exit_code == 0, report.output
+    replay = CliRunner().invoke(app, ["replay", str(path), "--best", "--gif", str(tmp_path / "best.gif")])
+    assert replay.exit_code == 0 and "matches the recorded" in replay.output
+    rerun = CliRunner().invoke(app, ["rerun", str(path)])
+    assert rerun.exit_code == 1 and "before runs kept their order" in rerun.output
