@@ -396,6 +396,9 @@ class Coordinator:
     def in_flight(self) -> int:
         return sum(1 for d in self._inflight.values() if not d.expired)
 
+    def in_flight_by_worker(self) -> Counter[str]:
+        return Counter(d.worker for d in self._inflight.values() if not d.expired)
+
     def median_fitness(self) -> float:
         scores = self.engine.queue_scores()
         return float(statistics.median(scores)) if len(scores) else float("nan")

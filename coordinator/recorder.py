@@ -311,6 +311,8 @@ class Recorder:
             record["bound"] = d.bound
         if terminated:
             record["terminated_at"] = profile.steps * self.cfg.task.sim.dt
+        if record["fitness"] > 0:  # plots read it: the viewers have no log scale
+            record["log10_fitness"] = math.log10(record["fitness"])
         # the rest of the profile, so that the result can be told to an engine again (farm rerun)
         record["records_k"] = list(profile.record_steps)
         record["records_d2"] = list(profile.record_d2)
@@ -392,6 +394,9 @@ class Recorder:
             "bound_level": eng.bound_level(),
         }
         population.update({k: v for k, v in known.items() if math.isfinite(v)})
+        for name in ("best", "median"):  # plots read these: the viewers have no log scale
+            if 0 < known[name] < math.inf:
+                population[f"log10_{name}"] = math.log10(known[name])
         self._json("/population", population, now)
 
     # -- 3D replay ------------------------------------------------------------------------------------

@@ -44,11 +44,14 @@ def _config(path: Path | None) -> FarmConfig:
 
 
 def _logging(quiet: bool) -> None:
+    """INFO and up are made, whatever the terminal shows: the run's record keeps them all (/log);
+    ``quiet`` only keeps the console to warnings."""
     logging.basicConfig(
-        level=logging.WARNING if quiet else logging.INFO,
-        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-        datefmt="%H:%M:%S",
+        level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", datefmt="%H:%M:%S"
     )
+    if quiet:
+        for handler in logging.getLogger().handlers:
+            handler.setLevel(logging.WARNING)
 
 
 @app.command()

@@ -87,6 +87,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "attempt": _INT,
             "worker": _STR,
             "fitness": _NUMBER,
+            "log10_fitness": _NUMBER,
             "error": _NUMBER,
             "complete": _BOOL,
             "terminated": _BOOL,
@@ -106,7 +107,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "records_d2": {"type": "array", "items": _NUMBER},
             "records_e": {"type": "array", "items": _NUMBER},
         },
-        optional=("bound", "cached_from", "terminated_at"),
+        optional=("bound", "cached_from", "terminated_at", "log10_fitness"),
     ),
     "legfarm.EngineOrder": _object(
         "legfarm.EngineOrder",
@@ -136,6 +137,8 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "best_estimate": _NUMBER,
             "median": _NUMBER,
             "worst": _NUMBER,
+            "log10_best": _NUMBER,
+            "log10_median": _NUMBER,
             "length_mean": _NUMBER,
             "length_min": _INT,
             "length_max": _INT,
@@ -152,7 +155,16 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "in_flight": _INT,
         },
         # left out while not known (a placeholder such as 1.8e308 wrecks a plot's axis)
-        optional=("best", "best_estimate", "median", "worst", "rank_width", "bound_level"),
+        optional=(
+            "best",
+            "best_estimate",
+            "median",
+            "worst",
+            "log10_best",
+            "log10_median",
+            "rank_width",
+            "bound_level",
+        ),
     ),
     "legfarm.Best": _object(
         "legfarm.Best",

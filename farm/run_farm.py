@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import subprocess
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -31,17 +32,34 @@ def local_endpoint(endpoints: list[str]) -> str:
     return tcp[0]
 
 
-def start_local_workers(cfg: FarmConfig, n: int, endpoint: str, run_id: str) -> list[subprocess.Popen[bytes]]:
+def start_local_workers(cfg: FarmConfig, n: int, endpoint: str, run_id: str) -> list[subprocess.Popen[str]]:
     cmd = [
         sys.executable, "-m", "farm", "worker", "--connect", endpoint, "--run", run_id,
         "--prefix", cfg.farm.prefix, "--lease-ms", str(cfg.farm.worker_lease_ms), "--procs", "1",
         "--exit-after-run", "--quiet",
     ]  # fmt: skip
-    # stdout is not theirs to write on (the coordinator's panel is there); warnings go to stderr
-    return [subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL) for _ in range(n)]
+    # Nothing of theirs goes to the terminal directly: raw lines there tear the coordinator's live
+    # panel. What they print on stderr (warnings) is logged here, above the panel and into /log.
+    procs = []
+    for i in range(n):
+        p = subprocess.Popen(
+            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        )
+        threading.Thread(target=_forward, args=(p, f"local worker {i}"), daemon=True).start()
+        procs.append(p)
+    return procs
 
 
-def stop_workers(procs: list[subprocess.Popen[bytes]]) -> None:
+def _forward(proc: subprocess.Popen[str], name: str) -> None:
+    worker_log = logging.getLogger("farm.worker.local")
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        line = line.rstrip()
+        if line and not line.startswith("pybullet build time"):  # PyBullet's banner at exit
+            worker_log.warning("%s: %s", name, line)
+
+
+def stop_workers(procs: list[subprocess.Popen[str]]) -> None:
     for p in procs:
         if p.poll() is None:
             p.terminate()
@@ -73,7 +91,7 @@ def run(
     # the session first: if it cannot open (a port in use), no half-written file is left behind
     session = zenoh.open(session_config("router", listen, connect, zenoh_config))
     recorder = None
-    workers: list[subprocess.Popen[bytes]] = []
+    workers: list[subprocess.Popen[str]] = []
     progress: Progress | None = None
     summary = None
     try:

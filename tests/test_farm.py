@@ -281,7 +281,54 @@ def test_a_run_whose_every_task_is_refused_stops_with_a_clear_reason():
         run.close()
 
 
-def test_the_live_panel_shows_cache_hits_cuts_and_the_best_in_millimetres():
+def test_the_live_panel_on_a_terminal_screen(caplog):
+    """The panel as a terminal shows it (rich writes to an emulated VT100 screen): log lines above
+    it, once each, the panel's title once, the progress towards the run's limit, the workers."""
+    import io
+    import logging
+
+    import pyte
+    from rich.console import Console
+
+    from farm.progress import Progress
+
+    cfg = small_config(40)
+    cfg = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, max_evaluations=60))
+    session = zenoh.open(session_config("peer", ["tcp/127.0.0.1:0"]))
+    try:
+        from coordinator.farm import Coordinator
+
+        c = Coordinator(cfg, session, "run-x")
+        out = io.StringIO()
+        console = Console(file=out, force_terminal=True, width=110, height=60, color_system=None)
+        panel = Progress(console=console)
+        log = logging.getLogger("farm.coordinator")
+        c.stats.started = time.monotonic() - 30
+        for i in range(3):
+            for r in c.engine.ask(8):
+                c.engine.tell(r.eval_id, complete_profile(1.0 + len(r.genome) / 100, N))
+            c.stats.workers_seen.add(f"w{i}")
+            c.stats.workers_alive.add(f"w{i}")
+            c.stats.per_worker[f"w{i}"] += 8
+            panel(c)
+            log.warning("worker w%d joined", i)
+        panel(c)
+        panel.live.refresh()
+        panel.stop()
+    finally:
+        session.close()
+    screen = pyte.Screen(110, 60)
+    pyte.Stream(screen).feed(out.getvalue().replace("\n", "\r\n"))
+    text = "\n".join(line.rstrip() for line in screen.display)
+    assert text.count("legfarm coordinator") == 1
+    assert [text.count(f"worker w{i} joined") for i in range(3)] == [1, 1, 1]
+    assert text.index("worker w2 joined") < text.index("legfarm coordinator")  # above the panel
+    assert "40% of the evaluations" in text and "ETA 0:45" in text  # 24 of 60 in 30 s: 45 s to go
+    assert "best fitness" in text and "mm RMS" in text and "channel          10.0 cm" in text
+    assert "w2      alive        8" in text
+
+
+def test_without_a_terminal_the_panel_is_a_status_line():
     from farm.progress import Progress
 
     cfg = small_config(40)
@@ -294,11 +341,16 @@ def test_the_live_panel_shows_cache_hits_cuts_and_the_best_in_millimetres():
         while not eng.done():
             for r in eng.ask(8):
                 eng.tell(r.eval_id, complete_profile(1.0 + len(r.genome) / 100, N))
-        line = Progress(echo=lambda s: None).line(c)
+        lines = []
+        Progress(echo=lines.append, line_every=0.0)(c)
         st = eng.stats
-        assert st.cache_hits > 0 and f"cache hits {st.cache_hits}" in line
+        assert len(lines) == 1 and st.cache_hits > 0 and f"cache hits {st.cache_hits}" in lines[0]
         rms = cfg.task.rms_mm(st.best_fitness)
-        assert f"({rms:.1f} mm RMS)" in line and "by the bound" in line and "steps / evaluation 720" in line
+        assert (
+            f"({rms:.1f} mm RMS)" in lines[0]
+            and "by the bound" in lines[0]
+            and "100% of the tournaments" in lines[0]
+        )
     finally:
         session.close()
 
