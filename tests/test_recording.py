@@ -284,3 +284,26 @@ def test_an_inprocess_run_is_recorded_the_same_way(tmp_path):
     assert set(run.workers) <= {"inprocess", "cache"} and run.population
     assert run.metadata["summary"]["evaluations"] == str(n)
     assert run.metadata["summary"]["cache_hits"] == str(hits) == str(int(run.evaluations["cached"].sum()))
+
+
+def test_every_log_line_of_a_quiet_run_with_local_workers_lands_in_the_log_channel(tmp_path):
+    from foxglove_schemas_protobuf.Log_pb2 import Log
+
+    from farm.runlog import iter_messages
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(
+        (ROOT / "configs/smoke.toml").read_text().replace("max_tournaments = 1000", "max_tournaments = 60")
+    )
+    path = tmp_path / "quiet.mcap"
+    out = subprocess.run(
+        [sys.executable, "-m", "farm", "coordinator", "-c", cfg, "--local-workers", "2", "-o", path, "-q"],
+        capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "INFO" not in out.stdout + out.stderr  # quiet on the console
+    lines = [Log.FromString(data) for _, _, data in iter_messages(path, ["/log"])]
+    joined = [m for m in lines if m.message.endswith(" joined")]
+    assert len(joined) == 2 and all(m.level == 2 and m.name == "farm.coordinator" for m in joined)
+    run = load_run(path)
+    assert run.events["worker_joined"] == 2  # the same two, as farm events
