@@ -4,7 +4,9 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: help demo test soak lint bench bench-smoke clean
+.PHONY: help demo test soak lint bench bench-smoke experiments experiments-quick clean
+
+EXPERIMENTS := termination representation queue rates bias speedup cmaes-evaluations cmaes-time
 
 help:  ## list the targets
 	@grep -E '^[a-z]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
@@ -44,6 +46,14 @@ bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep runnin
 	$(BIN)/python benchmarks/engine.py --tournaments 500
 	$(BIN)/python benchmarks/farm.py --quick
 	$(BIN)/python benchmarks/termination.py --config configs/smoke.toml --seeds 1 --seconds 3 --rules off,every-15th,adaptive,bound
+	rm -rf runs/ci-quick-sweep && $(BIN)/farm sweep configs/experiments/termination.toml --quick -o runs/ci-quick-sweep
+	test -s runs/ci-quick-sweep/summary.md && test -s runs/ci-quick-sweep/best_vs_evaluations.png
+
+experiments: $(STAMP)  ## the paper's experiments, one sweep each (about 2 hours on 2 cores; docs/experiments.md)
+	for e in $(EXPERIMENTS); do $(BIN)/farm sweep configs/experiments/$$e.toml -o runs/exp-$$e || exit 1; done
+
+experiments-quick: $(STAMP)  ## every experiment in its short form (a check that each runs end to end)
+	for e in $(EXPERIMENTS); do $(BIN)/farm sweep configs/experiments/$$e.toml --quick -o runs/quick-$$e || exit 1; done
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
