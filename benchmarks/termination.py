@@ -187,6 +187,7 @@ def main() -> None:
     ap.add_argument("--rules", default="off,every-step,every-15th,adaptive,bound,bound-median,adaptive+bound")
     ap.add_argument("--save", default=None, help="write every run's trace to this JSON file")
     ap.add_argument("--load", default=None, help="print the tables of a saved file instead of running")
+    ap.add_argument("--resume", action="store_true", help="keep the runs already in --save, run the rest")
     args = ap.parse_args()
     base = load_config(args.config)
     if args.load:
@@ -202,13 +203,18 @@ def main() -> None:
         sys.exit(f"unknown rule {unknown[0]!r}; known: {', '.join(chosen)}")
     # seeds outermost, rules interleaved: the machine's load drifts alike for every rule
     jobs = [(name, chosen[name], seed) for seed in range(1, args.seeds + 1) for name in wanted]
+    runs: list[dict[str, Any]] = []
+    if args.resume and args.save and Path(args.save).exists():
+        runs = [r for r in json.loads(Path(args.save).read_text()) if r["rule"] in wanted]
+        done = {(r["rule"], r["seed"]) for r in runs}
+        jobs = [j for j in jobs if (j[0], j[2]) not in done]
+        print(f"resuming: {len(runs)} runs kept from {args.save}")
     print(
         f"Termination rules on {args.config}: population {base.engine.population}, "
         f"{args.seconds:g} s per run, seeds 1..{args.seeds}, {args.jobs} runs at a time ({len(jobs)} runs)",
         flush=True,
     )
     ctx = multiprocessing.get_context("spawn")
-    runs: list[dict[str, Any]] = []
     with ctx.Pool(args.jobs, maxtasksperchild=1) as pool:
         for r in pool.imap_unordered(one_run, jobs):
             runs.append(r)
