@@ -42,7 +42,6 @@ class CmaEs:
         self.cfg = cfg
         self.limits = limits  # the run's budget (max_evaluations, max_wall_time, ...), as for the GP
         self.bounds = bounds
-        self.channel = channel
         self.channel_width = channel.width
         self.rank_width = math.inf
         self.rates: dict[str, float] = {}
@@ -51,7 +50,9 @@ class CmaEs:
         self._times = np.linspace(0.0, bounds.t_end, k + 2)[1:-1]
         self._joints = np.repeat(np.arange(bounds.n_joints), k)
         self._scale = np.repeat(np.asarray(bounds.max_force, dtype=float), k)
-        options = {"seed": seed % (2**31 - 1) + 1, "bounds": [-1.0, 1.0], "verbose": -9}
+        # its own generator: cma's "seed" option reseeds numpy's global one, shared by everything
+        self._random = np.random.RandomState(seed % (2**32))
+        options: dict[str, object] = {"randn": self._random.randn, "bounds": [-1.0, 1.0], "verbose": -9}
         if cfg.popsize:
             options["popsize"] = cfg.popsize
         self.es = cma.CMAEvolutionStrategy(np.zeros(len(self._scale)), cfg.sigma0, options)
@@ -94,7 +95,7 @@ class CmaEs:
             for x in self.es.ask():
                 self._new_request(np.asarray(x))
         out: list[EvalRequest] = []
-        while self._pending and len(out) < n:
+        while self._pending and len(out) < n and not self.done():
             req = self._requests[self._pending.pop(0)]
             self._outstanding[req.eval_id] = req
             out.append(req)
@@ -121,6 +122,7 @@ class CmaEs:
             st.history.append((st.evaluations, fitness))
             self._emit(NewBest(eval_id, eval_id, req.genome, fitness, st.evaluations, st.steps))
         self._told[eval_id] = fitness
+        self._requests.pop(eval_id, None)
         if len(self._told) == len(self._generation):
             ids = sorted(self._generation)
             self.es.tell([self._generation[i] for i in ids], [self._told[i] for i in ids])
@@ -178,7 +180,19 @@ class CmaEs:
         return 0.0, float(self.stats.steps / max(1, self.stats.evaluations))
 
     def digest(self) -> str:
-        """A hash of the search state: the distribution's mean and step size, and the best."""
-        h = hashlib.sha256(np.asarray(self.es.mean, dtype=float).tobytes())
-        h.update(repr((float(self.es.sigma), self.stats.best_fitness, self.stats.best_individual)).encode())
+        """A hash of the search state: the distribution (mean, step size, covariance, evolution paths,
+        iteration), the current generation's candidates, the random state and the best."""
+        h = hashlib.sha256()
+        for part in (self.es.mean, self.es.C, self.es.pc, self.es.ps):
+            h.update(np.asarray(part, dtype=float).tobytes())
+        for eval_id in sorted(self._generation):
+            h.update(f"{eval_id}:".encode() + self._generation[eval_id].tobytes())
+        random = self._random.get_state(legacy=False)
+        h.update(np.asarray(random["state"]["key"]).tobytes())
+        h.update(repr((random["state"]["pos"], random["has_gauss"], random["gauss"])).encode())
+        h.update(
+            repr(
+                (float(self.es.sigma), self.es.countiter, self.stats.best_fitness, self.stats.best_individual)
+            ).encode()
+        )
         return h.hexdigest()[:32]

@@ -118,7 +118,7 @@ class Coordinator:
         """``listener(kind, payload)`` for farm events: dispatched, result, redispatched, worker."""
         self._listeners.append(listener)
 
-    def _guarded(self, fn: Callable[[Coordinator], None], what: str) -> None:
+    def call_guarded(self, fn: Callable[[Coordinator], None], what: str) -> None:
         try:
             fn(self)
         except Exception:  # a progress display or recorder failure must not stop the run
@@ -196,12 +196,12 @@ class Coordinator:
                     self._sweep_deadlines(now)
                     next_sweep = now + 0.1
                 if on_tick is not None and now >= next_tick:
-                    self._guarded(on_tick, "tick")
+                    self.call_guarded(on_tick, "tick")
                     next_tick = now + tick
         finally:
             self.close()
         if on_tick is not None:
-            self._guarded(on_tick, "tick")
+            self.call_guarded(on_tick, "tick")
         st = self.engine.stats
         return FarmSummary(
             self.run_id,

@@ -14,6 +14,7 @@ import logging
 import math
 import os
 import platform
+import queue
 import socket
 import time
 from dataclasses import dataclass
@@ -115,7 +116,6 @@ class Recorder:
         self._order: list[tuple[int, int]] = []  # (op, value) of engine calls not written yet
         self._order_written = 0
         self.evaluations = 0
-        self.cache_hits = 0
         self.trajectories = 0
         self._write_metadata()
         self.log_handler = _McapLogHandler(self)
@@ -156,6 +156,7 @@ class Recorder:
         )
 
     def close(self, summary: dict[str, str] | None = None) -> None:
+        self.log_handler.drain()
         self._write_order()
         if summary:
             self.writer.add_metadata("summary", summary)
@@ -178,6 +179,7 @@ class Recorder:
             self.flush()
 
     def flush(self) -> None:
+        self.log_handler.drain()
         self._write_order()
         self.writer.flush()
         self._file.flush()
@@ -349,13 +351,14 @@ class Recorder:
         record["cached_from"] = event.cached_from
         self._json("/evaluation", record, now)
         self.evaluations += 1
-        self.cache_hits += 1
         self._maybe_flush()
 
     def tick(self, c: Any) -> None:
         """Periodic population statistics (``c`` is the Coordinator); at most once a second. Also
         flushes on time when no evaluation arrives (a stall is when events and logs matter)."""
         now = self.clock()
+        if not self.log_handler.waiting.empty():
+            self._unflushed += 1  # log lines waiting count as news: written with the next flush
         if self._unflushed and now - self._last_flush >= self.flush_seconds:
             self.flush()
         if now - self._last_stats < 1.0:
@@ -379,7 +382,6 @@ class Recorder:
             "steps_per_evaluation": st.steps / max(1, st.evaluations),
             "queue_cut_fraction": makeup[0],
             "queue_steps_mean": makeup[1],
-            "channel_width": eng.channel_width,
             "rates": dict(eng.rates),
             "workers": len(c.stats.workers_alive),
             "in_flight": c.in_flight,
@@ -390,7 +392,8 @@ class Recorder:
             "best_estimate": float(fits.min()) if len(fits) else math.inf,
             "median": float(np.median(fits)) if len(fits) else math.inf,
             "worst": float(fits.max()) if len(fits) else math.inf,
-            "rank_width": eng.rank_width,
+            "channel_width": eng.channel_width if self.cfg.task.channel.enabled else math.inf,
+            "rank_width": eng.rank_width if self.cfg.task.channel.enabled else math.inf,
             "bound_level": eng.bound_level(),
         }
         population.update({k: v for k, v in known.items() if math.isfinite(v)})
@@ -451,6 +454,14 @@ def run_summary(
     return summary
 
 
+def record_log(recorder: Recorder) -> None:
+    """INFO and up of the farm's loggers into the record, whatever the console shows."""
+    farm_log = logging.getLogger("farm")
+    if farm_log.getEffectiveLevel() > logging.INFO:
+        farm_log.setLevel(logging.INFO)
+    farm_log.addHandler(recorder.log_handler)
+
+
 def output_path(cfg: FarmConfig, output: Path | None, run_id: str) -> Path | None:
     """The run's file: ``--output`` or ``[record] output``, with {name} and {run} filled in."""
     template = str(output) if output is not None else cfg.record.output
@@ -490,6 +501,9 @@ class _McapLogHandler(logging.Handler):
     def __init__(self, recorder: Recorder) -> None:
         super().__init__(logging.INFO)
         self.recorder = recorder
+        # Records come from any thread (the local workers' stderr readers, Zenoh's); the MCAP writer
+        # has no lock, so they wait here for the recorder's own thread (drain, at each write or tick).
+        self.waiting: queue.SimpleQueue[tuple[bytes, float]] = queue.SimpleQueue()
 
     def emit(self, record: logging.LogRecord) -> None:
         from foxglove_schemas_protobuf.Log_pb2 import Log
@@ -503,6 +517,14 @@ class _McapLogHandler(logging.Handler):
                 line=record.lineno,
             )
             msg.timestamp.FromNanoseconds(_ns(record.created))
-            self.recorder._write("/log", msg.SerializeToString(), record.created)
+            self.waiting.put((msg.SerializeToString(), record.created))
         except Exception:  # logging must never take the run down
             self.handleError(record)
+
+    def drain(self) -> None:
+        while True:
+            try:
+                data, created = self.waiting.get_nowait()
+            except queue.Empty:
+                return
+            self.recorder._write("/log", data, created)

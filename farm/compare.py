@@ -32,7 +32,6 @@ class RunCurve:
     fitness: FloatArray  # the bests, decreasing
     total_evaluations: int
     total_seconds: float
-    cache_hits: int
     steps: FloatArray  # steps of every simulated evaluation, in arrival order
     n_steps: int  # of a complete run
     stalled: str | None
@@ -59,9 +58,9 @@ class RunCurve:
     def best_at(self, x: FloatArray, along: str) -> FloatArray:
         """The best reached by each of ``x`` evaluations or seconds (inf before the first)."""
         xs = self.evaluations if along == "evaluations" else self.seconds
-        i = np.searchsorted(xs, x, side="right")
-        values = np.concatenate([[np.inf], self.fitness])
-        return values[i]
+        order = np.argsort(xs, kind="stable")  # seconds need not follow the order of the bests
+        values = np.concatenate([[np.inf], np.minimum.accumulate(self.fitness[order])])
+        return values[np.searchsorted(xs[order], x, side="right")]
 
 
 def curve_of(path: Path, setting: str, seed: int) -> RunCurve:
@@ -89,7 +88,6 @@ def curve_of(path: Path, setting: str, seed: int) -> RunCurve:
         fitness=np.array([b["fitness"] for b in bests], dtype=float),
         total_evaluations=int(simulated.sum()),
         total_seconds=float(ev["received_at"].max() - start) if len(run) else 0.0,
-        cache_hits=int(ev["cached"].sum()),
         steps=ev["steps"][simulated].astype(float),
         n_steps=n_steps,
         stalled=run.metadata.get("summary", {}).get("stalled"),
@@ -132,6 +130,7 @@ def table(curves: dict[str, list[RunCurve]], levels: tuple[float, ...]) -> str:
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, rs in curves.items():
         bests = [r.best for r in rs]
+        # a run without a complete evaluation has no best: it counts in "best fitness" (as inf), not here
         rms = [(b / r.n_steps) ** 0.5 * 1e3 for b, r in zip(bests, rs, strict=True) if np.isfinite(b)]
         cells = [
             name,
@@ -140,7 +139,7 @@ def table(curves: dict[str, list[RunCurve]], levels: tuple[float, ...]) -> str:
             _median_range(rms, ".1f"),
             _median_range([float(r.total_evaluations) for r in rs], ".0f"),
             _median_range([r.rate for r in rs], ".0f"),
-            _median_range([float(r.steps.mean()) if len(r.steps) else 0.0 for r in rs], ".0f"),
+            _median_range([float(r.steps.mean()) for r in rs if len(r.steps)], ".0f"),
         ]
         for lv in levels:
             hits = [h for r in rs if (h := r.reached(lv)) is not None]
@@ -271,6 +270,7 @@ def write_comparison(
         makeup_table(curves),
         "",
         *(f"Stalled: {s}" for s in stalled),
+        "",
         *(f"![{p.stem}]({p.name})" for p in images),
         "",
     ]

@@ -298,14 +298,10 @@ def load_config(path: str | Path) -> FarmConfig:
 SECTIONS = ("run", "leg", "trajectory", "channel", "sim", "genome", "engine", "farm", "record", "cmaes")
 
 
-def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig:
-    ld = _Loader(source)
-    unknown = sorted(set(data) - set(SECTIONS))
-    if unknown:
-        raise ConfigError(
-            f"{source}: [{unknown[0]}]: unknown section; known sections are {', '.join(SECTIONS)}"
-        )
-    run = ld.build(RunSettings, data.get("run", {}), "run")
+MAX_STEPS = 1_000_000  # steps of one evaluation: a bound on what a task may ask a worker to simulate
+
+
+def _task(ld: _Loader, data: dict[str, Any]) -> EvalTask:
     leg = ld.build(LegSpec, data.get("leg", {}), "leg")
     for i, (lo, hi) in enumerate(zip(leg.joint_lower, leg.joint_upper, strict=True)):
         if lo >= hi:
@@ -315,6 +311,12 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
     sim = ld.build(SimSettings, data.get("sim", {}), "sim")
     if sim.t_end < sim.dt:
         ld.fail("sim", "t_end", f"{sim.t_end} must be at least one step (dt = {sim.dt})")
+    if sim.n_steps > MAX_STEPS:
+        ld.fail(
+            "sim",
+            "dt",
+            f"t_end / dt = {sim.n_steps} steps, more than the {MAX_STEPS:,} an evaluation may take",
+        )
     genome = data.get("genome", {})
     if not isinstance(genome, dict):
         ld.fail("genome", None, "must be a table")
@@ -322,7 +324,38 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
     if unknown_genome:
         ld.fail("genome", unknown_genome[0], "unknown key; known keys are max_genes")
     max_genes = ld.coerce("genome", "max_genes", genome.get("max_genes", EvalTask().max_genes), int)
-    task = EvalTask(leg=leg, trajectory=trajectory, channel=channel, sim=sim, max_genes=max_genes)
+    return EvalTask(leg=leg, trajectory=trajectory, channel=channel, sim=sim, max_genes=max_genes)
+
+
+def task_from_dict(d: Any, source: str) -> EvalTask:
+    """A task description as it travels (``EvalTask.to_dict``), checked with the config's own ranges;
+    :class:`ConfigError` names what is wrong (workers get theirs from the bus)."""
+    if not isinstance(d, dict):
+        raise ConfigError(f"{source}: a task description must be a map")
+    unknown = sorted(set(d) - {"leg", "trajectory", "channel", "sim", "max_genes"})
+    if unknown:
+        raise ConfigError(f"{source}: unknown part {unknown[0]!r}")
+    data = {k: d[k] for k in ("leg", "trajectory", "channel", "sim") if k in d}
+    if "max_genes" in d:
+        data["genome"] = {"max_genes": d["max_genes"]}
+    ld = _Loader(source)
+    for section in data:
+        if not isinstance(data[section], dict):
+            ld.fail(section, None, "must be a table")
+    return _task(ld, data)
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig:
+    ld = _Loader(source)
+    unknown = sorted(set(data) - set(SECTIONS))
+    if unknown:
+        raise ConfigError(
+            f"{source}: [{unknown[0]}]: unknown section; known sections are {', '.join(SECTIONS)}"
+        )
+    run = ld.build(RunSettings, data.get("run", {}), "run")
+    task = _task(ld, data)
+    channel = task.channel
+    max_genes = task.max_genes
     engine = ld.build(EngineConfig, data.get("engine", {}), "engine")
     if engine.init_length_min > engine.init_length_max:
         ld.fail(

@@ -129,6 +129,7 @@ def rerun(path: str | Path, simulate: bool = False) -> RerunReport:
             record = records.get(value)
             if record is None:
                 raise RerunError(f"call {i}: evaluation {value} was told, but its record is missing")
+            _same_request(engine.request(value), record, cfg, i)
             profile = _profile(record, cfg)
             if simulate:
                 profile = _simulate(engine, value, cfg, profile, i)
@@ -138,7 +139,8 @@ def rerun(path: str | Path, simulate: bool = False) -> RerunReport:
                 raise RerunError(f"call {i}: telling evaluation {value} was {told.value}")
             tells += 1
         elif op == ORDER_ABANDON:
-            engine.abandon(value)
+            if not engine.abandon(value):
+                raise RerunError(f"call {i}: evaluation {value} was given up, but it was not out")
         else:
             raise RerunError(f"call {i}: unknown operation {op}")
         i += 1
@@ -152,6 +154,25 @@ def rerun(path: str | Path, simulate: bool = False) -> RerunReport:
         digest=engine.digest(),
         recorded_digest=summary.get("digest"),
     )
+
+
+def _same_request(req: Any, record: dict[str, Any], cfg: FarmConfig, call: int) -> None:
+    """The engine must be asking what the run asked: the same genome, channel, bound and kind."""
+    from farm.codec import genome_from_json
+
+    if req is None:
+        raise RerunError(f"call {call}: evaluation {record['eval_id']} is told but was never asked")
+    want = (
+        genome_from_json(record["genome"]),
+        float(record["channel_width"]),
+        float(record.get("bound", math.inf)),
+    )
+    got = (req.genome, req.channel_width, req.bound)
+    if got != want or bool(record["complete"]) != req.complete:
+        raise RerunError(
+            f"call {call}: evaluation {record['eval_id']} asks for another run than the record holds "
+            f"(genome, channel width, bound or completeness differ)"
+        )
 
 
 def _simulate(engine: Any, eval_id: int, cfg: FarmConfig, recorded: ErrorProfile, call: int) -> ErrorProfile:

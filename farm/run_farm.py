@@ -7,13 +7,14 @@ import subprocess
 import sys
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
 from coordinator.engine import RunStalled
 from coordinator.farm import Coordinator, FarmSummary
-from coordinator.recorder import Recorder, open_recorder, output_path, run_summary
+from coordinator.recorder import Recorder, open_recorder, output_path, record_log, run_summary
 from farm.bus import listening_endpoints, new_run_id, session_config
 from farm.config import FarmConfig
 from farm.progress import Progress
@@ -32,7 +33,7 @@ def local_endpoint(endpoints: list[str]) -> str:
     return tcp[0]
 
 
-def start_local_workers(cfg: FarmConfig, n: int, endpoint: str, run_id: str) -> list[subprocess.Popen[str]]:
+def start_local_workers(cfg: FarmConfig, n: int, endpoint: str, run_id: str) -> list[LocalWorker]:
     cmd = [
         sys.executable, "-m", "farm", "worker", "--connect", endpoint, "--run", run_id,
         "--prefix", cfg.farm.prefix, "--lease-ms", str(cfg.farm.worker_lease_ms), "--procs", "1",
@@ -43,11 +44,23 @@ def start_local_workers(cfg: FarmConfig, n: int, endpoint: str, run_id: str) -> 
     procs = []
     for i in range(n):
         p = subprocess.Popen(
-            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            errors="replace",  # a stray byte must not end the reader and block the worker on a full pipe
         )
-        threading.Thread(target=_forward, args=(p, f"local worker {i}"), daemon=True).start()
-        procs.append(p)
+        reader = threading.Thread(target=_forward, args=(p, f"local worker {i}"), daemon=True)
+        reader.start()
+        procs.append(LocalWorker(p, reader))
     return procs
+
+
+@dataclass
+class LocalWorker:
+    proc: subprocess.Popen[str]
+    reader: threading.Thread  # logs the worker's stderr lines
 
 
 def _forward(proc: subprocess.Popen[str], name: str) -> None:
@@ -55,20 +68,28 @@ def _forward(proc: subprocess.Popen[str], name: str) -> None:
     assert proc.stderr is not None
     for line in proc.stderr:
         line = line.rstrip()
-        if line and not line.startswith("pybullet build time"):  # PyBullet's banner at exit
-            worker_log.warning("%s: %s", name, line)
+        if not line or line.startswith("pybullet build time"):  # PyBullet's banner at exit
+            continue
+        # the worker's own format is "time name LEVEL message": keep its level
+        level = next(
+            (lv for lv in (logging.ERROR, logging.CRITICAL) if f" {logging.getLevelName(lv)} " in line),
+            logging.WARNING,
+        )
+        worker_log.log(level, "%s: %s", name, line)
 
 
-def stop_workers(procs: list[subprocess.Popen[str]]) -> None:
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    for p in procs:
+def stop_workers(workers: list[LocalWorker]) -> None:
+    for w in workers:
+        if w.proc.poll() is None:
+            w.proc.terminate()
+    for w in workers:
         try:
-            p.wait(timeout=10)
+            w.proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+            w.proc.kill()
+            w.proc.wait()
+    for w in workers:  # their last lines, before the record closes
+        w.reader.join(timeout=5)
 
 
 def run(
@@ -91,7 +112,7 @@ def run(
     # the session first: if it cannot open (a port in use), no half-written file is left behind
     session = zenoh.open(session_config("router", listen, connect, zenoh_config))
     recorder = None
-    workers: list[subprocess.Popen[str]] = []
+    workers: list[LocalWorker] = []
     progress: Progress | None = None
     summary = None
     try:
@@ -105,14 +126,15 @@ def run(
             f"tournaments ({cfg.source}); listening on {', '.join(endpoints) or '(nothing)'}"
         )
         coordinator = Coordinator(cfg, session, run_id)
-        on_tick: Callable[[Coordinator], None] = progress
+        ticks: list[Callable[[Coordinator], None]] = [progress]
         if recorder is not None:
             attach(recorder, coordinator, cfg)
-            on_tick = _both(progress, recorder.tick)
+            ticks.append(recorder.tick)
             echo(f"recording to {path}")
         if local_workers:
             workers = start_local_workers(cfg, local_workers, local_endpoint(endpoints), run_id)
-        summary = coordinator.run(on_tick=on_tick)
+            ticks.append(lambda c: _stall_without_workers(c, workers))
+        summary = coordinator.run(on_tick=_each(ticks))
     finally:
         if progress is not None:
             progress.stop()
@@ -143,17 +165,31 @@ def attach(recorder: Recorder, coordinator: Coordinator, cfg: FarmConfig) -> Non
     coordinator.engine.subscribe(coordinator.guard(recorder.on_engine))
     coordinator.subscribe(recorder.on_farm)
     coordinator.want_trajectories = cfg.record.trajectories
-    logging.getLogger("farm").addHandler(recorder.log_handler)
+    record_log(recorder)
 
 
-def _both(
-    a: Callable[[Coordinator], None], b: Callable[[Coordinator], None]
-) -> Callable[[Coordinator], None]:
+def _each(ticks: list[Callable[[Coordinator], None]]) -> Callable[[Coordinator], None]:
+    """One tick calling every one, each guarded on its own: a panel failure must not stop the record."""
+
     def tick(c: Coordinator) -> None:
-        a(c)
-        b(c)
+        for t in ticks:
+            c.call_guarded(t, "tick")
 
     return tick
+
+
+def _stall_without_workers(c: Coordinator, workers: list[LocalWorker]) -> None:
+    """A run on local workers alone cannot go on once they have all exited (an import error, say):
+    no evaluation goes out, so none is lost, and the run would wait for ever."""
+    if (
+        c.engine.stats.stalled is None
+        and not c.stats.workers_alive
+        and all(w.proc.poll() is not None for w in workers)
+    ):
+        codes = ", ".join(str(w.proc.returncode) for w in workers)
+        c.engine.stats.stalled = (
+            f"every local worker exited (exit codes {codes}; their last lines are in the log)"
+        )
 
 
 def summary_metadata(summary: FarmSummary) -> dict[str, str]:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from coordinator.engine import Event, NewBest, RunStalled
 from coordinator.inprocess import RunSummary, run_inprocess
-from coordinator.recorder import open_recorder, output_path, run_summary
+from coordinator.recorder import open_recorder, output_path, record_log, run_summary
 from farm.bus import new_run_id
 from farm.config import FarmConfig
 
@@ -45,7 +45,7 @@ def run(
             on_event(event)
             recorder.on_engine(event)
 
-        logging.getLogger("farm").addHandler(recorder.log_handler)
+        record_log(recorder)
         finished = None
         try:
             finished = summary = run_inprocess(

@@ -164,15 +164,27 @@ def _with_budget(data: dict[str, Any], evaluations: int, seconds: float) -> dict
     return data
 
 
+BUDGET_KEYS = ("engine.max_evaluations", "engine.max_wall_time", "engine.max_tournaments")
+RESERVED_NAMES = ("sweep.json", "summary.md")
+
+
 def build(sweep: Sweep) -> Sweep:
     """``sweep`` with every setting's configuration built and checked; :class:`SweepError` names the
     setting and the key of the first that cannot be used."""
     configs = {}
     if len({s.name for s in sweep.settings}) != len(sweep.settings):
         raise SweepError(f"{sweep.source}: two settings have the same name")
+    budget = sweep.budget_evaluations or sweep.budget_seconds
     for s in sweep.settings:
+        where = f"{sweep.source}: setting {s.name!r}"
+        if s.name.startswith(".") or s.name in RESERVED_NAMES or s.name.endswith(".png"):
+            raise SweepError(f"{where}: the name cannot be a folder of its own")
         for key in s.overrides:
-            _key(key, f"{sweep.source}: setting {s.name!r}")
+            _key(key, where)
+            if key == "run.seed":
+                raise SweepError(f"{where}: run.seed is the sweep's to set (--seeds, or seeds =)")
+            if budget and key in BUDGET_KEYS:
+                raise SweepError(f"{where}: {key} is set by the sweep's budget; give the budget there")
         data = _with_budget(apply(sweep.base, s.overrides), sweep.budget_evaluations, sweep.budget_seconds)
         try:
             configs[s.name] = config_from_dict(data, f"{sweep.base_source} with setting {s.name!r}")
@@ -225,6 +237,7 @@ def load_sweep(
             "workers",
             "levels",
             "settings",
+            "quick",
         }
         unknown = sorted(set(spec) - known)
         if unknown:
@@ -256,14 +269,20 @@ def load_sweep(
         seeds=tuple(
             range(1, _count(seeds if seeds is not None else spec.get("seeds", 5), "seeds", path) + 1)
         ),
+        # a budget on the command line replaces the file's, whichever kind it is
         budget_evaluations=_count(
-            budget_evaluations if budget_evaluations is not None else spec.get("budget_evaluations", 0),
+            budget_evaluations
+            if budget_evaluations is not None
+            else (0 if budget_seconds is not None else spec.get("budget_evaluations", 0)),
             "budget_evaluations",
             path,
             zero=True,
         ),
         budget_seconds=_seconds(
-            budget_seconds if budget_seconds is not None else spec.get("budget_seconds", 0.0), path
+            budget_seconds
+            if budget_seconds is not None
+            else (0.0 if budget_evaluations is not None else spec.get("budget_seconds", 0.0)),
+            path,
         ),
         runner=_runner(runner if runner is not None else spec.get("runner", "inprocess"), path),
         workers=_count(workers if workers is not None else spec.get("workers", 2), "workers", path),
@@ -360,7 +379,10 @@ def _check_plan(out: Path, sweep: Sweep) -> None:
     plan_file = out / "sweep.json"
     plan = sweep.plan()
     if plan_file.exists():
-        old = dict(json.loads(plan_file.read_text()).get("plan", {}))
+        try:
+            old = dict(json.loads(plan_file.read_text())["plan"])
+        except (ValueError, KeyError, TypeError):
+            raise SweepError(f"{plan_file} cannot be read; remove it, or choose another -o folder") from None
         new = json.loads(json.dumps(plan))
         old.pop("seeds", None)
         new.pop("seeds", None)  # more (or fewer) seeds of the same sweep: the finished runs still count
@@ -370,14 +392,48 @@ def _check_plan(out: Path, sweep: Sweep) -> None:
                 "choose another -o folder, or remove that one"
             )
     out.mkdir(parents=True, exist_ok=True)
-    plan_file.write_text(json.dumps({"source": sweep.source, "plan": plan}, indent=1))
+    partial = plan_file.with_suffix(".json.partial")
+    partial.write_text(json.dumps({"source": sweep.source, "plan": plan}, indent=1))
+    partial.replace(plan_file)
+
+
+def made_with(path: Path, cfg: FarmConfig) -> str | None:
+    """Why a finished run's file was not made with ``cfg`` (the configuration as its record keeps
+    it: task, engine, optimiser and seed), or None if it was."""
+    from farm.runlog import metadata
+
+    meta = metadata(path)
+    run, recorded = meta.get("run", {}), meta.get("config", {})
+    wanted = {
+        "seed": str(cfg.run.seed),
+        "genome": cfg.run.genome.value,
+        "task_hash": cfg.task.content_hash(),
+        "engine": json.dumps(cfg.engine.__dict__),
+        "optimizer": cfg.run.optimizer.value,
+    }
+    found = {
+        **{k: run.get(k) for k in ("seed", "genome")},
+        **{k: recorded.get(k) for k in ("task_hash", "engine", "optimizer")},
+    }
+    differ = [k for k in wanted if found[k] is not None and found[k] != wanted[k]]
+    if not differ:
+        return None
+    return f"its {', '.join(differ)} {'differs' if len(differ) == 1 else 'differ'}"
 
 
 def run_sweep(sweep: Sweep, out: str | Path, echo: Callable[[str], None] = print) -> list[Path]:
     """Run every (setting, seed) not finished yet; return every run's file, finished or new."""
     out = Path(out)
     _check_plan(out, sweep)
-    todo = [(s, seed) for s, seed in sweep.runs() if not finished(run_path(out, s, seed))]
+    todo = []
+    for s, seed in sweep.runs():
+        path = run_path(out, s, seed)
+        if not finished(path):
+            todo.append((s, seed))
+        elif (why := made_with(path, sweep.config(s, seed))) is not None:
+            raise SweepError(
+                f"{path} was made with another configuration ({why}); remove it, or choose another -o"
+            )
     total = len(sweep.runs())
     echo(
         f"sweep of {sweep.source}: {len(sweep.settings)} settings x {len(sweep.seeds)} seeds = {total} runs, "

@@ -233,7 +233,7 @@ def test_a_worker_survives_a_coordinator_that_sends_garbage(workers, tmp_path):
         time.sleep(0.5)
         log = w.stop()
         assert "dropped a bad work reply" in log and "refused evaluation 1" in log
-        assert "task description that cannot be used" in log
+        assert "refused a task description: run 29991231T000000-bogus's task description: [leg]" in log
         assert "Traceback" not in log
     finally:
         for d in decls:
@@ -375,4 +375,43 @@ def test_a_result_for_another_channel_or_bound_than_its_request_is_dropped():
         assert summary.engine.rank_width >= cfg.engine.channel_min
     finally:
         liar.close()
+        run.close()
+
+
+def test_a_worker_refuses_a_task_description_out_of_range_and_serves_the_real_run(workers):
+    """dt = 1e-12 asks for 3e12 steps a run: the worker would run out of memory. It applies the
+    config loader's ranges, says what is wrong, and goes on with the real run."""
+    from farm.wire import encode_task_reply
+
+    cfg = small_config(150)
+    run = RunningCoordinator(cfg).start()
+    fake = zenoh.open(session_config("client", connect=[run.endpoint]))
+    keys = Keys()
+    fake_run = "29991231T000000-greedy"
+    greedy = {**cfg.task.to_dict(), "sim": {**cfg.task.to_dict()["sim"], "dt": 1e-12}}
+
+    def on_work(q):
+        with q:
+            q.reply(q.key_expr, encode_work_reply(WorkReply(fake_run, "greedy", (), False)))
+
+    def on_task(q):
+        with q:
+            q.reply(q.key_expr, encode_task_reply(fake_run, "greedy", greedy))
+
+    decls = [
+        fake.declare_queryable(keys.work(fake_run), on_work, complete=True),
+        fake.declare_queryable(keys.task(fake_run), on_task, complete=True),
+        fake.liveliness().declare_token(keys.coordinator(fake_run)),
+    ]
+    try:
+        w = workers(run.endpoint)
+        summary = run.finish()
+        check_complete(run, summary, cfg)
+        log = w.stop()
+        assert "[sim] dt: t_end / dt = 3000000000000 steps, more than the 1,000,000" in log
+        assert "Traceback" not in log
+    finally:
+        for d in decls:
+            d.undeclare()
+        fake.close()
         run.close()

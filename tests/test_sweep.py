@@ -44,13 +44,16 @@ def test_set_values_are_read_as_toml_and_make_a_grid():
         (["engine.queue_fraction=1.5"], r"queue_fraction: 1.5 is outside the allowed range"),
         (["run.genome=trees"], r"\[run\] genome: 'trees' is not one of"),
         (["nosuch.key=1"], r"\[nosuch\]: unknown section"),
+        (["run.seed=7,8"], "run.seed is the sweep's to set"),
+        (["engine.max_evaluations=5"], "set by the sweep's budget"),
     ],
 )
 def test_bad_settings_are_refused_before_anything_runs(sets, message, tmp_path):
     with pytest.raises(SweepError, match=message):
-        load_sweep(SMOKE, sets)
+        load_sweep(SMOKE, sets, budget_evaluations=100)
     out = tmp_path / "never"
-    result = CliRunner().invoke(app, ["sweep", str(SMOKE), *(f"--set={s}" for s in sets), "-o", str(out)])
+    args = ["sweep", str(SMOKE), *(f"--set={s}" for s in sets), "--budget-evaluations", "100", "-o", str(out)]
+    result = CliRunner().invoke(app, args)
     assert result.exit_code == 2 and "error:" in result.output and "Traceback" not in result.output
     assert not out.exists()
 
@@ -70,8 +73,16 @@ def test_experiment_files_are_checked(tmp_path):
     with pytest.raises(SweepError, match=r"setting 'a': \[engine\] population: 2 is outside"):
         load_sweep(exp)
     for path in sorted((ROOT / "configs" / "experiments").glob("*.toml")):
-        sweep = load_sweep(path)  # every shipped experiment builds
+        sweep = load_sweep(path)  # every shipped experiment builds, in full and in its quick form
         assert len(sweep.settings) >= 2 and len(sweep.seeds) >= 5, path
+        quick = load_sweep(path, quick=True)
+        assert len(quick.settings) == len(quick.seeds) == 2 and quick.budget_evaluations == 400
+    exp.write_text(f'[sweep]\nbase = "{SMOKE}"\nbudget_evaluations = 900\n[[sweep.settings]]\nname = "a"\n')
+    replaced = load_sweep(exp, budget_seconds=5.0)  # the command line's budget replaces the file's
+    assert (replaced.budget_seconds, replaced.budget_evaluations) == (5.0, 0)
+    exp.write_text(f'[sweep]\nbase = "{SMOKE}"\n[[sweep.settings]]\nname = ".."\n')
+    with pytest.raises(SweepError, match="cannot be a folder of its own"):
+        load_sweep(exp)
 
 
 def test_a_sweep_runs_records_compares_and_picks_up_where_it_stopped(tmp_path):
@@ -106,6 +117,20 @@ def test_a_sweep_runs_records_compares_and_picks_up_where_it_stopped(tmp_path):
     assert more.exit_code == 0 and "6 runs, 4 already finished" in more.output
     other = CliRunner().invoke(app, [*args[:-3], "--budget-evaluations", "90", "--inprocess", "-o", str(out)])
     assert other.exit_code == 2 and "holds a sweep with another plan" in other.output
+    # a run file from another configuration is never counted as this sweep's
+    plan = json.loads((out / "sweep.json").read_text())
+    (out / "sweep.json").unlink()
+    CliRunner().invoke(app, ["sweep", str(SMOKE), "--seeds", "1", "--budget-evaluations", "60", "--inprocess",
+                             "-o", str(tmp_path / "elsewhere")])  # fmt: skip
+    (out / "queue_fraction=0.5" / "1.mcap").write_bytes(
+        (tmp_path / "elsewhere" / "base" / "1.mcap").read_bytes()
+    )
+    (out / "sweep.json").write_text(json.dumps({"plan": plan["plan"]}))
+    mixed = CliRunner().invoke(app, args)
+    assert mixed.exit_code == 2 and "was made with another configuration (its engine differs" in mixed.output
+    (out / "sweep.json").write_text("{not json")
+    broken = CliRunner().invoke(app, args)
+    assert broken.exit_code == 2 and "sweep.json cannot be read" in broken.output
 
 
 def test_a_sweep_runs_through_the_real_farm(tmp_path):

@@ -22,6 +22,7 @@ import numpy as np
 import zenoh
 
 from farm.bus import Keys
+from farm.config import ConfigError, task_from_dict
 from farm.ratelimit import RateLimitedLog
 from farm.task import EvalTask
 from farm.termination import Cut, complete_profile
@@ -188,8 +189,13 @@ class Worker:
                 continue
             try:
                 _, got_hash, d = decode_task_reply(reply.ok.payload.to_bytes())
-                task = EvalTask.from_dict(d)
+                # the config's own ranges: a description asking for 3e12 steps would exhaust memory
+                task = task_from_dict(d, f"run {run}'s task description")
                 actual_hash = task.content_hash()
+            except ConfigError as exc:
+                self.stats.bad_messages += 1
+                self.bad.warning("bad-task", "refused a task description: %s", exc)
+                continue
             except Exception as exc:  # anything from the bus: a malformed description must not kill us
                 self.stats.bad_messages += 1
                 self.bad.warning(
