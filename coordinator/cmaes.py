@@ -183,7 +183,9 @@ class CmaEs:
         """A hash of the search state: the distribution (mean, step size, covariance, evolution paths,
         iteration), the current generation's candidates, the random state and the best."""
         h = hashlib.sha256()
-        for part in (self.es.mean, self.es.C, self.es.pc, self.es.ps):
+        # cma keeps the step-size path on its sigma adaptation object, not on the strategy.
+        sigma_path = getattr(self.es.adapt_sigma, "ps", None)
+        for part in (self.es.mean, self.es.C, self.es.pc, sigma_path if sigma_path is not None else []):
             h.update(np.asarray(part, dtype=float).tobytes())
         for eval_id in sorted(self._generation):
             h.update(f"{eval_id}:".encode() + self._generation[eval_id].tobytes())

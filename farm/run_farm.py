@@ -142,7 +142,11 @@ def run(
         session.close()
         if recorder is not None:
             logging.getLogger("farm").removeHandler(recorder.log_handler)
-            recorder.close(summary_metadata(summary) if summary is not None else None)
+            metadata = None
+            try:
+                metadata = summary_metadata(summary) if summary is not None else None
+            finally:  # the record is closed (and readable) even if the summary cannot be made
+                recorder.close(metadata)
     st, fs = summary.engine.stats, summary.stats
     echo(
         f"done: {st.evaluations} evaluations, {st.tournaments} tournaments in {summary.wall_time:.1f} s "

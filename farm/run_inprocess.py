@@ -54,9 +54,11 @@ def run(
             )  # fmt: skip
         finally:
             logging.getLogger("farm").removeHandler(recorder.log_handler)
-            recorder.close(
-                run_summary(finished.engine, finished.wall_time, 1) if finished is not None else None
-            )
+            metadata = None
+            try:
+                metadata = run_summary(finished.engine, finished.wall_time, 1) if finished else None
+            finally:  # the record is closed (and readable) even if the summary cannot be made
+                recorder.close(metadata)
 
     st = summary.engine.stats
     echo(
