@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hmac
 import logging
 import queue
+import secrets
 import statistics
 import time
 from collections import Counter, deque
@@ -23,11 +25,12 @@ import zenoh
 
 from coordinator.engine import EvalRequest, Told
 from coordinator.optimizer import AskTell, make_optimizer
-from farm.bus import Keys
+from farm.bus import Keys, owns
 from farm.config import FarmConfig
 from farm.ratelimit import RateLimitedLog
 from farm.termination import ProfileError, check_answers
 from farm.wire import (
+    TOKEN_BYTES,
     WireError,
     WireResult,
     WireTask,
@@ -47,6 +50,7 @@ class Dispatch:
     attempt: int
     worker: str
     sent: float
+    token: bytes
     expired: bool = False  # already put back for re-dispatch
 
 
@@ -67,6 +71,8 @@ class FarmStats:
     unknown_results: int = 0
     rejected: int = 0  # tasks a worker refused (their genome failed its validation)
     bad_messages: int = 0
+    forged: int = 0  # results for an outstanding evaluation without the token its dispatch carried
+    impostors: int = 0  # requests naming a worker id that another peer holds
     lost_workers: int = 0
     deadline_misses: int = 0
     workers_seen: set[str] = field(default_factory=set)
@@ -107,6 +113,9 @@ class Coordinator:
         self._events: queue.SimpleQueue[tuple[str, object]] = queue.SimpleQueue()
         self._inflight: dict[int, Dispatch] = {}
         self._attempts: Counter[int] = Counter()
+        # every dispatch of an outstanding evaluation: attempt -> (worker, token). Older attempts stay
+        # valid, so a slow worker's late answer still counts once its task was sent elsewhere too.
+        self._issued: dict[int, dict[int, tuple[str, bytes]]] = {}
         self._redispatch: deque[int] = deque()
         self._held: deque[HeldQuery] = deque()
         self._declared: list[object] = []
@@ -263,6 +272,13 @@ class Coordinator:
             with q:
                 q.reply_err(encode_error(str(exc)))
             return
+        if not owns(req.worker, req.key):  # the id is made from the key (farm/bus.py)
+            self.stats.impostors += 1
+            msg = f"worker id {req.worker!r} does not belong to the key sent with it (docs/protocol.md)"
+            self.bad.warning("impostor", "refused a work request: %s", msg)
+            with q:
+                q.reply_err(encode_error(msg))
+            return
         now = self.clock()
         for reason in dropped:  # results that failed validation; their evaluations come back by deadline
             self.stats.bad_messages += 1
@@ -278,7 +294,23 @@ class Coordinator:
         else:
             self._held.append(HeldQuery(q, req.worker, req.want, now + self.cfg.farm.long_poll))
 
+    def _dispatched_to(self, worker: str, r: WireResult) -> bool:
+        """Whether this result answers a dispatch of its evaluation to ``worker``, with its token."""
+        issued = self._issued.get(r.eval_id, {}).get(r.attempt)
+        return issued is not None and issued[0] == worker and hmac.compare_digest(issued[1], r.token)
+
     def _on_result(self, worker: str, r: WireResult, now: float) -> None:
+        if r.eval_id in self._inflight and not self._dispatched_to(worker, r):
+            # outstanding, but not given to this sender with this token: a stranger or a liar
+            self.stats.forged += 1
+            self.bad.warning(
+                "forged",
+                "dropped a result for evaluation %d from %s: not dispatched to it with that token",
+                r.eval_id,
+                worker,
+            )
+            self._emit("forged", (r.eval_id, worker))
+            return
         d = self._inflight.get(r.eval_id)
         if r.error is not None:
             self.stats.rejected += 1
@@ -311,6 +343,7 @@ class Coordinator:
             self.stats.per_worker[worker] += 1
             self._inflight.pop(r.eval_id, None)
             self._attempts.pop(r.eval_id, None)
+            self._issued.pop(r.eval_id, None)
             n = self.engine.stats.evaluations
             self.stats.eval_wall += (r.wall_time - self.stats.eval_wall) / min(n, 100)
         elif told is Told.DUPLICATE:
@@ -334,11 +367,20 @@ class Coordinator:
         for req in reqs:
             attempt = self._attempts[req.eval_id]
             self._attempts[req.eval_id] += 1
-            self._inflight[req.eval_id] = Dispatch(req.eval_id, attempt, worker, now)
+            token = secrets.token_bytes(TOKEN_BYTES)
+            self._inflight[req.eval_id] = Dispatch(req.eval_id, attempt, worker, now, token)
+            self._issued.setdefault(req.eval_id, {})[attempt] = (worker, token)
             self.stats.dispatched += 1
             tasks.append(
                 WireTask(
-                    req.eval_id, attempt, req.channel_width, req.complete, req.seed, req.genome, req.bound
+                    req.eval_id,
+                    attempt,
+                    req.channel_width,
+                    req.complete,
+                    req.seed,
+                    req.genome,
+                    req.bound,
+                    token,
                 )
             )
             self._emit("dispatched", (worker, req, attempt, now))
@@ -352,6 +394,7 @@ class Coordinator:
             )
             self.engine.abandon(d.eval_id)
             self._inflight.pop(d.eval_id, None)
+            self._issued.pop(d.eval_id, None)
             self._emit("lost", (d.eval_id, d.worker, reason))
             return
         self.stats.redispatched += 1

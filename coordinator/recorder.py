@@ -61,6 +61,7 @@ from farm.wire import WireResult, WireTrajectory
 
 REPLAY_GAP = 0.5  # s of timeline between two replayed evaluations
 REPLAY_RATE = 60.0  # Hz of the replayed transforms (the simulation runs at 240)
+MAX_FORGED_EVENTS = 1000  # forged results recorded one by one; the rest only counted
 
 
 def _ns(t: float) -> int:
@@ -116,6 +117,7 @@ class Recorder:
         self._order: list[tuple[int, int]] = []  # (op, value) of engine calls not written yet
         self._order_written = 0
         self.evaluations = 0
+        self.forged = 0  # forged results seen (farm/protocol: dispatch tokens)
         self.trajectories = 0
         self._write_metadata()
         self.log_handler = _McapLogHandler(self)
@@ -255,6 +257,11 @@ class Recorder:
             eval_id, worker, reason = payload
             self._event("lost", eval_id, worker, reason, now)
             self._dispatched.pop(eval_id, None)
+        elif kind == "forged":  # a stranger may send these by the million: the summary has the count
+            eval_id, worker = payload
+            self.forged += 1
+            if self.forged <= MAX_FORGED_EVENTS:
+                self._event("forged", eval_id, worker, "not dispatched to this sender with this token", now)
         elif kind == "worker":
             worker, joined = payload
             self._event("worker_joined" if joined else "worker_left", None, worker, "", now)
@@ -428,6 +435,8 @@ def run_summary(
     redispatched: int = 0,
     duplicates: int = 0,
     bad_messages: int = 0,
+    forged: int = 0,
+    impostors: int = 0,
 ) -> dict[str, str]:
     """The ``summary`` metadata record written at a normal end."""
     st = engine.stats
@@ -448,6 +457,8 @@ def run_summary(
         "duplicates": str(duplicates),
         "lost": str(st.lost),
         "bad_messages": str(bad_messages),
+        "forged": str(forged),
+        "impostors": str(impostors),
     }
     if st.stalled is not None:
         summary["stalled"] = st.stalled

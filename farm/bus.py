@@ -11,6 +11,7 @@ Keys, under a configurable prefix (default ``farm``):
 
 from __future__ import annotations
 
+import hashlib
 import json
 import secrets
 import socket
@@ -63,9 +64,28 @@ def new_run_id() -> str:
     return time.strftime("%Y%m%dT%H%M%S", time.gmtime()) + "-" + secrets.token_hex(3)
 
 
-def new_worker_id() -> str:
-    host = socket.gethostname().split(".")[0].replace("/", "_").replace("*", "_") or "host"
-    return f"{host}-{secrets.token_hex(4)}"
+@dataclass(frozen=True)
+class WorkerIdentity:
+    """A worker id that proves itself: it ends with the fingerprint of a secret key that travels with
+    every work request, so no other peer can speak under it (docs/protocol.md, "Threats")."""
+
+    id: str
+    key: bytes
+
+
+def key_fingerprint(key: bytes) -> str:
+    return hashlib.sha256(key).hexdigest()[:16]  # 64 bits: a second preimage is out of reach
+
+
+def owns(worker_id: str, key: bytes) -> bool:
+    return worker_id.endswith("-" + key_fingerprint(key))
+
+
+def new_worker_id(name: str | None = None) -> WorkerIdentity:
+    if name is None:
+        name = socket.gethostname().split(".")[0].replace("/", "_").replace("*", "_") or "host"
+    key = secrets.token_bytes(16)
+    return WorkerIdentity(f"{name}-{key_fingerprint(key)}", key)
 
 
 def session_config(

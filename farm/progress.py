@@ -151,6 +151,8 @@ class Progress:
             ("lost (replaced)", str(st.lost)),
             ("bad messages", str(fs.bad_messages)),
         ]
+        if fs.forged or fs.impostors:  # someone on the bus lies: say so
+            rows.append(("forged / impostors", f"{fs.forged} / {fs.impostors}"))
         return rows
 
     def workers(self, c: Coordinator) -> Table:

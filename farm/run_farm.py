@@ -152,7 +152,8 @@ def run(
         f"done: {st.evaluations} evaluations, {st.tournaments} tournaments in {summary.wall_time:.1f} s "
         f"({st.evaluations / max(summary.wall_time, 1e-9):.0f}/s) by {len(fs.workers_seen)} workers; "
         f"{st.cache_hits} answered from the cache; re-dispatched {fs.redispatched}, duplicates "
-        f"{fs.duplicates}, lost {st.lost} (replaced), bad messages {fs.bad_messages}"
+        f"{fs.duplicates}, lost {st.lost} (replaced), bad messages {fs.bad_messages}, "
+        f"forged results {fs.forged}, impostors {fs.impostors}"
     )
     rms = cfg.task.rms_mm(st.best_fitness)
     echo(f"best fitness {st.best_fitness:.6f} (complete evaluation; {rms:.2f} mm RMS)")
@@ -205,4 +206,6 @@ def summary_metadata(summary: FarmSummary) -> dict[str, str]:
         fs.redispatched,
         fs.duplicates,
         fs.bad_messages,
+        fs.forged,
+        fs.impostors,
     )

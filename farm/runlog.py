@@ -258,6 +258,9 @@ def summary(run: RunLog) -> dict[str, Any]:
         "replaced": run.events["replaced"],
         "redispatched": run.events["redispatched"],
         "duplicates": run.events["duplicate"],
+        # the summary counts them all; events hold at most the first thousand
+        "forged": int(run.metadata.get("summary", {}).get("forged", run.events["forged"])),
+        "impostors": int(run.metadata.get("summary", {}).get("impostors", 0)),
         # the replays of best individuals sit on the timeline after the run: time it by its evaluations
         "duration": float(ev["received_at"].max() - ev["dispatched_at"].min()) if len(run) else 0.0,
         "stalled": run.metadata.get("summary", {}).get("stalled"),

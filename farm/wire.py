@@ -19,9 +19,10 @@ from farm.genome import GeneBounds, Genome, GenomeError
 from farm.task import ExitPenalty, Trajectory
 from farm.termination import Cut, ErrorProfile, ProfileError, check_profile
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3  # 3: dispatch tokens and worker keys (docs/protocol.md, "Threats")
 MAX_BATCH = 1024  # tasks or results in one message
 MAX_SAMPLES = 1_000_000  # samples in one trajectory
+TOKEN_BYTES = 16  # a dispatch token, and a worker's key: unguessable, from secrets.token_bytes
 
 
 class WireError(ValueError):
@@ -37,6 +38,7 @@ class WireTask:
     seed: int
     genome: Genome
     bound: float = math.inf  # stop once the error sum passes this (farm/termination.py)
+    token: bytes = b""  # the result must echo it: only the peer this task was given to can answer it
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,6 +70,7 @@ class WireResult:
     wall_time: float
     error: str | None = None  # the worker refused the task (its genome failed validation, say)
     trajectory: WireTrajectory | None = None
+    token: bytes = b""  # the token of the task this answers
 
     def fitness(self, penalty: ExitPenalty) -> float:
         """What the run itself scored: under its own channel (inf for a refused task)."""
@@ -81,6 +84,7 @@ class WorkRequest:
     want: int  # how many tasks the worker can take now
     buffered: int  # tasks it still holds; 0 means it is idle and may be kept waiting (long poll)
     results: tuple[WireResult, ...]
+    key: bytes = b""  # the worker's secret: the first request binds the worker id to it
 
 
 @dataclass(frozen=True)
@@ -132,6 +136,12 @@ def _real(value: Any, name: str, what: str, lo: float = -math.inf, hi: float = m
     if not lo <= value <= hi:
         raise WireError(f"{what}: {name} = {value!r} is outside [{lo:g}, {hi:g}]")
     return float(value)
+
+
+def _token(value: Any, name: str, what: str) -> bytes:
+    if not isinstance(value, bytes) or len(value) != TOKEN_BYTES:
+        raise WireError(f"{what}: {name} must be {TOKEN_BYTES} bytes")
+    return value
 
 
 def _batch(obj: dict[str, Any], key: str, what: str) -> list[Any]:
@@ -239,15 +249,15 @@ def profile_from_dict(
 def result_to_list(r: WireResult) -> list[Any]:
     traj = trajectory_to_dict(r.trajectory) if r.trajectory is not None else None
     profile = profile_to_dict(r.profile) if r.profile is not None else None
-    return [r.eval_id, r.attempt, profile, r.wall_time, r.error, traj]
+    return [r.eval_id, r.attempt, profile, r.wall_time, r.error, traj, r.token]
 
 
 def result_from_list(
     item: Any, what: str = "result", n_steps: int | None = None, check_every: int | None = None
 ) -> WireResult:
-    if not isinstance(item, list) or len(item) != 6:
-        raise WireError(f"{what}: expected a list of 6 fields")
-    eval_id, attempt, profile, wall, error, traj = item
+    if not isinstance(item, list) or len(item) != 7:
+        raise WireError(f"{what}: expected a list of 7 fields")
+    eval_id, attempt, profile, wall, error, traj, token = item
     if error is not None and (not isinstance(error, str) or not error):
         raise WireError(f"{what}: error = {error!r} is not a non-empty string")
     if (profile is None) == (error is None):
@@ -259,6 +269,7 @@ def result_from_list(
         _real(wall, "wall time", what, 0.0, 1e6),
         error[:500] if error is not None else None,
         trajectory_from_dict(traj, what) if traj is not None else None,
+        _token(token, "token", what),
     )
 
 
@@ -270,6 +281,7 @@ def encode_work_request(req: WorkRequest) -> bytes:
             "want": req.want,
             "buffered": req.buffered,
             "results": [result_to_list(r) for r in req.results],
+            "key": req.key,
         }
     )
 
@@ -295,6 +307,7 @@ def decode_work_request(
         want=_int(obj.get("want"), "want", what, 0, MAX_BATCH),
         buffered=_int(obj.get("buffered"), "buffered", what, 0, MAX_BATCH),
         results=tuple(results),
+        key=_token(obj.get("key"), "worker key", what),
     )
     return request, dropped
 
@@ -309,7 +322,16 @@ def encode_work_reply(reply: WorkReply) -> bytes:
             "trajectories": reply.trajectories,
             "held": reply.held,
             "tasks": [
-                [t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, genome_to_dict(t.genome), t.bound]
+                [
+                    t.eval_id,
+                    t.attempt,
+                    t.channel_width,
+                    t.complete,
+                    t.seed,
+                    genome_to_dict(t.genome),
+                    t.bound,
+                    t.token,
+                ]
                 for t in reply.tasks
             ],
         }
@@ -318,9 +340,9 @@ def encode_work_reply(reply: WorkReply) -> bytes:
 
 def decode_work_reply(
     data: bytes, bounds: GeneBounds | None = None
-) -> tuple[WorkReply, list[tuple[int, int, str]]]:
-    """The reply, and the tasks that were refused as ``(eval_id, attempt, reason)``: a task whose genome
-    fails validation is dropped on its own, the others in the batch still run."""
+) -> tuple[WorkReply, list[tuple[int, int, str, bytes]]]:
+    """The reply, and the tasks that were refused as ``(eval_id, attempt, reason, token)``: a task whose
+    genome fails validation is dropped on its own, the others in the batch still run."""
     what = "work reply"
     obj = _unpack(data, what)
     run = _field(obj, "run", str, what)
@@ -331,11 +353,11 @@ def decode_work_reply(
     if not isinstance(held, bool):
         raise WireError(f"{what}: 'held' has type {type(held).__name__}")
     tasks: list[WireTask] = []
-    refused: list[tuple[int, int, str]] = []
+    refused: list[tuple[int, int, str, bytes]] = []
     for i, item in enumerate(_batch(obj, "tasks", what)):
         where = f"{what} task {i}"
-        if not isinstance(item, list) or len(item) != 7:
-            raise WireError(f"{where}: expected a list of 7 fields")
+        if not isinstance(item, list) or len(item) != 8:
+            raise WireError(f"{where}: expected a list of 8 fields")
         eval_id = _int(item[0], "eval id", where)
         attempt = _int(item[1], "attempt", where, 0, 1_000_000)
         width = _real(item[2], "channel width", where, 1e-9, 1e6)
@@ -343,12 +365,13 @@ def decode_work_reply(
         if not isinstance(item[3], bool):
             raise WireError(f"{where}: complete = {item[3]!r} is not a boolean")
         seed = _int(item[4], "seed", where)
+        token = _token(item[7], "token", where)
         try:
             genome = genome_from_dict(item[5], bounds)
         except GenomeError as exc:
-            refused.append((eval_id, attempt, f"genome: {exc}"))
+            refused.append((eval_id, attempt, f"genome: {exc}", token))
             continue
-        tasks.append(WireTask(eval_id, attempt, width, item[3], seed, genome, bound))
+        tasks.append(WireTask(eval_id, attempt, width, item[3], seed, genome, bound, token))
     return WorkReply(run, task_hash, tuple(tasks), done, trajectories, held), refused
 
 

@@ -113,7 +113,7 @@ class ScriptedWorker:
     task as ``answer(task)`` says: an error profile, or a string to refuse it. A peer that lies."""
 
     def __init__(self, endpoint: str, run_id: str | None, answer, name: str = "scripted") -> None:
-        from farm.bus import Keys
+        from farm.bus import Keys, new_worker_id
 
         self.session = zenoh.open(session_config("client", connect=[endpoint]))
         self.keys = Keys()
@@ -123,8 +123,9 @@ class ScriptedWorker:
             run_id = max((r for r in runs if r), default=None)
         self.run_id = run_id
         self.answer = answer
-        self.name = name
-        self.token = self.session.liveliness().declare_token(self.keys.worker(name))
+        self.identity = new_worker_id(name)
+        self.name = self.identity.id
+        self.token = self.session.liveliness().declare_token(self.keys.worker(self.name))
         self.tasks = 0
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._loop, daemon=True)
@@ -138,7 +139,7 @@ class ScriptedWorker:
 
         results: list = []
         while not self.stop.is_set():
-            msg = WorkRequest(self.run_id, self.name, 8, 0, tuple(results))
+            msg = WorkRequest(self.run_id, self.name, 8, 0, tuple(results), self.identity.key)
             results = []
             replies = list(
                 self.session.get(self.keys.work(self.run_id), payload=encode_work_request(msg), timeout=5.0)
@@ -153,9 +154,9 @@ class ScriptedWorker:
                 self.tasks += 1
                 out = self.answer(t)
                 if isinstance(out, str):
-                    results.append(WireResult(t.eval_id, t.attempt, None, 0.0, out))
+                    results.append(WireResult(t.eval_id, t.attempt, None, 0.0, out, token=t.token))
                 else:
-                    results.append(WireResult(t.eval_id, t.attempt, out, 0.001))
+                    results.append(WireResult(t.eval_id, t.attempt, out, 0.001, token=t.token))
 
     def close(self) -> None:
         self.stop.set()

@@ -11,10 +11,21 @@ import pytest
 import zenoh
 from farmkit import RunningCoordinator, ScriptedWorker, WorkerProcess, free_port, small_config, wait_until
 
-from farm.bus import Keys, session_config
+from farm.bus import Keys, new_worker_id, session_config
 from farm.genome import instruction_genome
 from farm.termination import complete_profile
-from farm.wire import PROTOCOL_VERSION, WireResult, WireTask, WorkReply, encode_work_reply, result_to_list
+from farm.wire import (
+    PROTOCOL_VERSION,
+    TOKEN_BYTES,
+    WireResult,
+    WireTask,
+    WorkReply,
+    WorkRequest,
+    decode_error,
+    encode_work_reply,
+    encode_work_request,
+    result_to_list,
+)
 
 N = 720  # steps of the task in configs/smoke.toml
 
@@ -161,17 +172,19 @@ def test_bad_messages_to_a_running_coordinator_are_dropped_and_counted(workers):
             for reply in rogue.get(work, payload=payload, timeout=5.0):
                 errors.append(reply.err is not None)
         # results for evaluations nobody asked for, with the right run id: counted as unknown
+        me = new_worker_id("rogue")
         unknown = {
             "v": PROTOCOL_VERSION,
             "run": run.coordinator.run_id,
-            "worker": "rogue",
+            "worker": me.id,
+            "key": me.key,
             "want": 0,
             "buffered": 1,
-            "results": [result_to_list(WireResult(10**9, 0, complete_profile(1.0, N), 0.1))],
+            "results": [result_to_list(WireResult(10**9, 0, complete_profile(1.0, N), 0.1, token=me.key))],
         }
         list(rogue.get(work, payload=msgpack.packb(unknown), timeout=5.0))
         # a NaN result beside a good one: only the bad result is dropped, the request is answered
-        nan = result_to_list(WireResult(10**9 + 1, 0, complete_profile(float("nan"), N), 0.1))
+        nan = result_to_list(WireResult(10**9 + 1, 0, complete_profile(float("nan"), N), 0.1, token=me.key))
         mixed = {**unknown, "results": [nan]}
         answers = list(rogue.get(work, payload=msgpack.packb(mixed), timeout=5.0))
         summary = run.finish()
@@ -415,3 +428,76 @@ def test_a_worker_refuses_a_task_description_out_of_range_and_serves_the_real_ru
             d.undeclare()
         fake.close()
         run.close()
+
+
+def test_a_stranger_cannot_fake_results_or_speak_as_another_worker(workers):
+    """The attack of the trust issue: a peer that was never given a task sends fitness 0 for the
+    evaluations near the front, again and again, under its own id and under a real worker's. None of
+    it counts: the best is what the real worker simulated."""
+    cfg = small_config(200)
+    run = RunningCoordinator(cfg).start()
+    stranger = zenoh.open(session_config("client", connect=[run.endpoint]))
+    me = new_worker_id("stranger")
+    work = Keys().work(run.coordinator.run_id)
+    try:
+        workers(run.endpoint)
+        wait_until(lambda: run.coordinator.stats.workers_alive, what="a worker")
+        victim = next(iter(run.coordinator.stats.workers_alive))
+        forged_sent = impostor_errors = 0
+        while run.thread.is_alive() and forged_sent < 2000:
+            front = run.evaluations
+            fake = tuple(
+                WireResult(i, a, complete_profile(0.0, N), 0.001, token=bytes(TOKEN_BYTES))
+                for i in range(max(0, front - 20), front + 30)
+                for a in range(2)
+            )
+            forged_sent += len(fake)
+            for worker, key in ((me.id, me.key), (victim, me.key)):
+                request = WorkRequest(run.coordinator.run_id, worker, 0, 1, fake, key)
+                for reply in stranger.get(work, payload=encode_work_request(request), timeout=5.0):
+                    if reply.err is not None:
+                        message = decode_error(reply.err.payload.to_bytes())
+                        assert message is not None and "does not belong to the key" in message
+                        impostor_errors += 1
+            time.sleep(0.05)
+        summary = run.finish()
+        check_complete(run, summary, cfg)
+        assert summary.best_fitness > 0.0  # no forged zero got in
+        assert summary.stats.forged > 0 and impostor_errors == summary.stats.impostors > 0
+        assert victim in summary.stats.per_worker and me.id not in summary.stats.per_worker
+        assert sum(summary.stats.per_worker.values()) == summary.evaluations
+    finally:
+        stranger.close()
+        run.close()
+
+
+def test_a_late_answer_to_an_earlier_dispatch_still_counts_and_a_swapped_token_does_not():
+    """Tokens of earlier attempts stay valid, so a slow worker's answer is not taken for a forgery
+    once its task was sent elsewhere too; a token only answers the dispatch to the worker it went to."""
+    from coordinator.engine import Told
+    from coordinator.farm import Coordinator
+
+    cfg = small_config(50)
+    session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
+    try:
+        c = Coordinator(cfg, session, "unit-run")
+        told = []
+        c.subscribe(lambda kind, payload: told.append(payload[2]) if kind == "result" else None)
+        (first,) = c._take("slow-worker", 1, 0.0)
+        c._put_back(c._inflight[first.eval_id], "deadline")
+        (again,) = c._take("fast-worker", 1, 1.0)
+        assert (again.eval_id, again.attempt) == (first.eval_id, 1) and again.token != first.token
+
+        def answer(task, token):
+            width = np.inf if task.complete else task.channel_width
+            return WireResult(task.eval_id, task.attempt, complete_profile(1.0, N, width), 0.01, token=token)
+
+        c._on_result("fast-worker", answer(first, first.token), 2.0)  # the slow worker's token
+        c._on_result("slow-worker", answer(first, again.token), 2.0)  # the fast worker's token
+        assert c.stats.forged == 2 and told == []
+        c._on_result("slow-worker", answer(first, first.token), 2.0)  # the late, honest answer
+        c._on_result("fast-worker", answer(again, again.token), 2.0)  # the second, now a duplicate
+        assert c.stats.forged == 2 and told == [Told.ACCEPTED, Told.DUPLICATE]
+        assert c.stats.per_worker == {"slow-worker": 1}
+    finally:
+        session.close()

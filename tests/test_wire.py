@@ -13,6 +13,7 @@ from farm.termination import Cut, ErrorProfile, complete_profile, profile_of
 from farm.wire import (
     MAX_BATCH,
     PROTOCOL_VERSION,
+    TOKEN_BYTES,
     WireError,
     WireResult,
     WireTask,
@@ -26,6 +27,8 @@ from farm.wire import (
     profile_to_dict,
 )
 
+TOKEN = b"t" * TOKEN_BYTES
+KEY = b"k" * TOKEN_BYTES
 CUT = profile_of(np.array([0.1, 0.3, 0.2, 0.5, 0.9]), 10, Cut.CHANNEL, 0.8, 7.5, 1)
 
 
@@ -57,25 +60,27 @@ def trajectory(n, j=3):
 def test_work_reply_roundtrip(gs, done, trajectories):
     bounds = [np.inf, 0.0, 3.25]
     tasks = tuple(
-        WireTask(i, i % 3, 0.05 + i, bool(i % 2), 2**62 + i, g, bounds[i % 3]) for i, g in enumerate(gs)
+        WireTask(i, i % 3, 0.05 + i, bool(i % 2), 2**62 + i, g, bounds[i % 3], bytes([i]) * TOKEN_BYTES)
+        for i, g in enumerate(gs)
     )
     reply = WorkReply("run-1", "abc", tasks, done, trajectories)
     back, refused = decode_work_reply(encode_work_reply(reply), BOUNDS)
     assert refused == [] and back.run == "run-1" and back.done is done and back.trajectories is trajectories
-    assert [(t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, t.bound) for t in back.tasks] == [
-        (t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, t.bound) for t in tasks
-    ]
+    fields = [(t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, t.bound, t.token) for t in tasks]
+    assert [
+        (t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, t.bound, t.token) for t in back.tasks
+    ] == fields
     assert all(a.genome == b.genome for a, b in zip(back.tasks, tasks, strict=True))
 
 
 def test_work_request_roundtrip_with_trajectories():
     results = (
-        WireResult(1, 0, CUT, 0.001),
-        WireResult(2, 1, complete_profile(1.5, 720), 0.004, None, trajectory(720)),
-        WireResult(3, 0, None, 0.0, "genome: joint 7"),
+        WireResult(1, 0, CUT, 0.001, token=TOKEN),
+        WireResult(2, 1, complete_profile(1.5, 720), 0.004, None, trajectory(720), TOKEN),
+        WireResult(3, 0, None, 0.0, "genome: joint 7", token=TOKEN),
     )
-    back, dropped = decode_work_request(encode_work_request(WorkRequest("r", "w", 3, 1, results)))
-    assert dropped == []
+    back, dropped = decode_work_request(encode_work_request(WorkRequest("r", "w", 3, 1, results, KEY)))
+    assert dropped == [] and back.key == KEY and back.results[0].token == TOKEN
     assert same_profile(back.results[0].profile, CUT) and back.results[2] == results[2]
     assert back.results[0].profile.steps == 5
     tr = back.results[1].trajectory
@@ -84,8 +89,19 @@ def test_work_request_roundtrip_with_trajectories():
 
 
 def _request(**changes):
-    d = {"v": PROTOCOL_VERSION, "run": "r", "worker": "w", "want": 1, "buffered": 0, "results": []}
+    d = {
+        "v": PROTOCOL_VERSION,
+        "run": "r",
+        "worker": "w",
+        "want": 1,
+        "buffered": 0,
+        "results": [],
+        "key": KEY,
+    }
     d.update(changes)
+    # results written below without their last field, the token, get a valid one
+    if isinstance(d["results"], list):
+        d["results"] = [[*r, TOKEN] if isinstance(r, list) and len(r) == 6 else r for r in d["results"]]
     return msgpack.packb(d)
 
 
@@ -94,7 +110,9 @@ def _request(**changes):
     [
         (b"\x93\x01", "not valid msgpack"),
         (msgpack.packb("hello"), "expected a map, got str"),
-        (_request(v=1), "protocol version 1, this build speaks 2"),
+        (_request(v=1), "protocol version 1, this build speaks 3"),
+        (_request(key=b"short"), "worker key must be 16 bytes"),
+        (_request(key=None), "worker key must be 16 bytes"),
         (_request(want=-1), r"want = -1 is not an integer in \[0, 1024\]"),
         (_request(want=True), "want = True is not an integer"),
         (_request(results=[[1, 0, None, 0.1, "x", None]] * (MAX_BATCH + 1)), "more than 1024"),
@@ -118,7 +136,9 @@ def _with(**changes):
 @pytest.mark.parametrize(
     ("result", "message"),
     [
-        ([1, 2], "result 0: expected a list of 6 fields"),
+        ([1, 2], "result 0: expected a list of 7 fields"),
+        ([1, 0, P, 0.1, None, None, b"forged"], "token must be 16 bytes"),
+        ([1, 0, P, 0.1, None, None, None], "token must be 16 bytes"),
         ([1, 0, None, 0.1, None, None], "either a profile or an error"),
         ([1, 0, P, 0.1, "refused", None], "either a profile or an error"),
         ([1, 0, None, 0.1, "", None], "error = '' is not a non-empty string"),
@@ -204,8 +224,14 @@ def test_a_bad_genome_refuses_only_its_task():
     good = instruction_genome([(0, 0.0, 1.0, 1.0)])
     bad = instruction_genome([(9, 0.0, 1.0, 1.0)])
     data = encode_work_reply(
-        WorkReply("r", "h", (WireTask(1, 0, 0.1, False, 0, bad), WireTask(2, 0, 0.1, False, 0, good)), False)
+        WorkReply(
+            "r",
+            "h",
+            (WireTask(1, 0, 0.1, False, 0, bad, token=TOKEN), WireTask(2, 0, 0.1, False, 0, good, token=KEY)),
+            False,
+        )
     )
     reply, refused = decode_work_reply(data, BOUNDS)
-    assert [t.eval_id for t in reply.tasks] == [2]
+    assert [t.eval_id for t in reply.tasks] == [2] and reply.tasks[0].token == KEY
     assert refused[0][:2] == (1, 0) and "joint = 9 is unknown" in refused[0][2]
+    assert refused[0][3] == TOKEN  # the refusal answers the task it refuses

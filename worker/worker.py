@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from farm.bus import Keys
+from farm.bus import Keys, WorkerIdentity
 from farm.config import ConfigError, task_from_dict
 from farm.ratelimit import RateLimitedLog
 from farm.task import EvalTask
@@ -103,7 +103,7 @@ class Worker:
         self,
         session: zenoh.Session,
         keys: Keys,
-        worker_id: str,
+        identity: WorkerIdentity,
         run_filter: str | None = None,
         evaluator: Evaluator = simulate,
         request_timeout: float = 10.0,
@@ -111,7 +111,8 @@ class Worker:
     ) -> None:
         self.session = session
         self.keys = keys
-        self.worker_id = worker_id
+        self.worker_id = identity.id
+        self.key = identity.key  # sent with every request: proves the id is ours (farm/bus.py)
         self.run_filter = run_filter
         self.evaluator = evaluator
         self.request_timeout = request_timeout
@@ -230,7 +231,7 @@ class Worker:
         while not stop.is_set() and self._run_alive(run):
             if pending is None and len(buffer) <= self._low_water():
                 want = max(1, self._prefetch() - len(buffer))
-                msg = WorkRequest(run, self.worker_id, want, len(buffer), tuple(results))
+                msg = WorkRequest(run, self.worker_id, want, len(buffer), tuple(results), self.key)
                 in_transit = results[:]
                 results.clear()
                 sent_at = time.perf_counter()
@@ -292,29 +293,30 @@ class Worker:
                 task_hash = work.task_hash
                 # genomes were validated against no bounds before the task was known: check them now
                 work, refused = decode_work_reply(payload, task.bounds)
-            for eval_id, attempt, reason in refused:
+            for eval_id, attempt, reason, token in refused:
                 self.stats.refused += 1
                 self.bad.warning("bad-genome", "refused evaluation %d: %s", eval_id, reason)
-                results.append(WireResult(eval_id, attempt, None, 0.0, reason))
+                results.append(WireResult(eval_id, attempt, None, 0.0, reason, token=token))
             record = work.trajectories
             buffer.extend(work.tasks)
 
     def _evaluate(self, task: EvalTask, t: WireTask, record: bool) -> WireResult:
+        """The answer to ``t``, carrying its token (the coordinator takes no answer without it)."""
         try:
-            r = self.evaluator(task, t, record)
+            r = dataclasses.replace(self.evaluator(task, t, record), token=t.token)
         except Exception as exc:  # a crash of one simulation must not take the worker down
             log.exception("evaluation %d failed", t.eval_id)
-            return WireResult(t.eval_id, t.attempt, None, 0.0, f"evaluation failed: {exc}")
+            return WireResult(t.eval_id, t.attempt, None, 0.0, f"evaluation failed: {exc}", token=t.token)
         self.stats.evaluations += 1
         self._eval_time += (r.wall_time - self._eval_time) * 0.1
         if r.error is not None:  # a diverged simulation: reported as refused, never sent as a number
-            return WireResult(r.eval_id, r.attempt, None, r.wall_time, r.error)
+            return WireResult(r.eval_id, r.attempt, None, r.wall_time, r.error, token=r.token)
         if r.trajectory is not None and not all(
             np.isfinite(col).all()
             for col in (r.trajectory.tcp, r.trajectory.joint_angles, r.trajectory.torques)
         ):
             self.bad.warning("bad-trajectory", "evaluation %d: trajectory not finite, not sent", t.eval_id)
-            r = WireResult(r.eval_id, r.attempt, r.profile, r.wall_time, None, None)
+            r = dataclasses.replace(r, trajectory=None)
         return r
 
     def _pipelined(self) -> bool:
