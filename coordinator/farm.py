@@ -25,6 +25,7 @@ import zenoh
 
 from coordinator.engine import EvalRequest, Told
 from coordinator.optimizer import AskTell, make_optimizer
+from coordinator.quota import WorkerQuota
 from farm.bus import Keys, owns
 from farm.config import FarmConfig
 from farm.ratelimit import RateLimitedLog
@@ -73,6 +74,7 @@ class FarmStats:
     bad_messages: int = 0
     forged: int = 0  # results for an outstanding evaluation without the token its dispatch carried
     impostors: int = 0  # requests naming a worker id that another peer holds
+    quarantines: int = 0  # workers sent to quarantine (coordinator/quota.py), counted each time
     lost_workers: int = 0
     deadline_misses: int = 0
     workers_seen: set[str] = field(default_factory=set)
@@ -118,6 +120,9 @@ class Coordinator:
         self._issued: dict[int, dict[int, tuple[str, bytes]]] = {}
         self._redispatch: deque[int] = deque()
         self._held: deque[HeldQuery] = deque()
+        # the engine keeps at most population - queue in flight; newcomers share half of that
+        in_flight_cap = max(1, cfg.engine.population - cfg.engine.queue_capacity)
+        self.quota = WorkerQuota(cfg.farm.min_deadline, newcomer_pool=max(16, in_flight_cap // 2))
         self._declared: list[object] = []
         self._listeners: list[Callable[[str, object], None]] = []
         self.want_trajectories = False  # ask workers to send trajectories back (a recorder listens)
@@ -340,6 +345,9 @@ class Coordinator:
                 return
         told = self.engine.tell(r.eval_id, r.profile)
         if told is Told.ACCEPTED:
+            if d is not None and not d.expired:
+                self.quota.released(d.worker)  # whoever holds its current dispatch holds it no more
+            self.quota.returned(worker, now)
             self.stats.per_worker[worker] += 1
             self._inflight.pop(r.eval_id, None)
             self._attempts.pop(r.eval_id, None)
@@ -356,6 +364,9 @@ class Coordinator:
         self._emit("result", (worker, r, told, now))
 
     def _take(self, worker: str, want: int, now: float) -> tuple[WireTask, ...]:
+        want = min(want, self.quota.allowance(worker, now))
+        if want <= 0:
+            return ()
         reqs: list[EvalRequest] = []
         while self._redispatch and len(reqs) < want:
             req = self.engine.request(self._redispatch.popleft())
@@ -370,6 +381,7 @@ class Coordinator:
             token = secrets.token_bytes(TOKEN_BYTES)
             self._inflight[req.eval_id] = Dispatch(req.eval_id, attempt, worker, now, token)
             self._issued.setdefault(req.eval_id, {})[attempt] = (worker, token)
+            self.quota.dispatched(worker)
             self.stats.dispatched += 1
             tasks.append(
                 WireTask(
@@ -386,8 +398,21 @@ class Coordinator:
             self._emit("dispatched", (worker, req, attempt, now))
         return tuple(tasks)
 
-    def _put_back(self, d: Dispatch, reason: str) -> None:
+    def _put_back(self, d: Dispatch, reason: str, now: float | None = None) -> None:
         d.expired = True
+        if reason == "deadline":
+            now = self.clock() if now is None else now
+            length = self.quota.expired(d.worker, now)
+            if length is not None:
+                self.stats.quarantines += 1
+                log.warning(
+                    "worker %s quarantined for %.0f s: its tasks keep missing their deadline",
+                    d.worker,
+                    length,
+                )
+                self._emit("quarantined", (d.worker, length))
+        else:
+            self.quota.released(d.worker)
         if self._attempts[d.eval_id] >= self.cfg.farm.max_attempts:
             log.warning(
                 "evaluation %d given up after %d attempts (%s)", d.eval_id, self._attempts[d.eval_id], reason
@@ -405,11 +430,12 @@ class Coordinator:
         return max(self.cfg.farm.min_deadline, self.cfg.farm.deadline_factor * self.stats.eval_wall)
 
     def _sweep_deadlines(self, now: float) -> None:
+        self.quota.window = self.deadline()
         limit = now - self.deadline()
         late = [d for d in self._inflight.values() if d.sent < limit and not d.expired]
         for d in late:
             self.stats.deadline_misses += 1
-            self._put_back(d, "deadline")
+            self._put_back(d, "deadline", now)
         if late:
             log.warning(
                 "%d evaluations missed their deadline of %.1f s; re-dispatched", len(late), self.deadline()

@@ -262,6 +262,11 @@ class Recorder:
             self.forged += 1
             if self.forged <= MAX_FORGED_EVENTS:
                 self._event("forged", eval_id, worker, "not dispatched to this sender with this token", now)
+        elif kind == "quarantined":
+            worker, length = payload
+            self._event(
+                "quarantined", None, worker, f"its tasks keep missing their deadline: {length:.0f} s", now
+            )
         elif kind == "worker":
             worker, joined = payload
             self._event("worker_joined" if joined else "worker_left", None, worker, "", now)

@@ -173,7 +173,8 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
     "legfarm.FarmEvent": _object(
         "legfarm.FarmEvent",
         {
-            # duplicate, unknown, forged, refused, redispatched, lost, replaced, worker_joined, worker_left
+            # duplicate, unknown, forged, quarantined, refused, redispatched, lost, replaced,
+            # worker_joined, worker_left
             "kind": _STR,
             "eval_id": _INT,
             "worker": _STR,

@@ -151,8 +151,10 @@ class Progress:
             ("lost (replaced)", str(st.lost)),
             ("bad messages", str(fs.bad_messages)),
         ]
-        if fs.forged or fs.impostors:  # someone on the bus lies: say so
-            rows.append(("forged / impostors", f"{fs.forged} / {fs.impostors}"))
+        if fs.forged or fs.impostors or fs.quarantines:  # someone on the bus lies or stalls: say so
+            rows.append(
+                ("forged / impostors / quarantines", f"{fs.forged} / {fs.impostors} / {fs.quarantines}")
+            )
         return rows
 
     def workers(self, c: Coordinator) -> Table:
@@ -166,8 +168,9 @@ class Progress:
         ):
             table.add_column(name, justify=justify)  # type: ignore[arg-type]
         flying = c.in_flight_by_worker()
+        now = c.clock()
         for worker in sorted(c.stats.workers_seen):
-            state = "alive" if worker in c.stats.workers_alive else "left"
+            state = c.quota.standing(worker, now).value if worker in c.stats.workers_alive else "left"
             rate = self._worker_rates.get(worker, 0.0)
             table.add_row(
                 worker, state, str(c.stats.per_worker[worker]), f"{rate:.0f}/s", str(flying.get(worker, 0))

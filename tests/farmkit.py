@@ -110,7 +110,8 @@ class WorkerProcess:
 
 class ScriptedWorker:
     """A worker written in the test: a plain Zenoh client that speaks the protocol and answers each
-    task as ``answer(task)`` says: an error profile, or a string to refuse it. A peer that lies."""
+    task as ``answer(task)`` says: an error profile, a string to refuse it, or None to keep it and never
+    answer. A peer that lies."""
 
     def __init__(self, endpoint: str, run_id: str | None, answer, name: str = "scripted") -> None:
         from farm.bus import Keys, new_worker_id
@@ -153,6 +154,8 @@ class ScriptedWorker:
             for t in reply.tasks:
                 self.tasks += 1
                 out = self.answer(t)
+                if out is None:  # a black hole: takes the task, never answers
+                    continue
                 if isinstance(out, str):
                     results.append(WireResult(t.eval_id, t.attempt, None, 0.0, out, token=t.token))
                 else:

@@ -501,3 +501,26 @@ def test_a_late_answer_to_an_earlier_dispatch_still_counts_and_a_swapped_token_d
         assert c.stats.per_worker == {"slow-worker": 1}
     finally:
         session.close()
+
+
+def test_a_worker_that_takes_tasks_and_never_answers_is_quarantined_and_the_run_goes_on(workers):
+    from coordinator.quota import START_ALLOWANCE
+
+    cfg = small_config(200, min_deadline=0.5, deadline_factor=1.0)
+    run = RunningCoordinator(cfg).start()
+    hole = ScriptedWorker(run.endpoint, run.coordinator.run_id, lambda task: None, name="hole").start()
+    try:
+        workers(run.endpoint)
+        summary = run.finish()
+        check_complete(run, summary, cfg)
+        assert summary.stats.quarantines >= 1
+        # it asked for 8 tasks a query, all run long: without the quota it would have held hundreds
+        assert hole.tasks <= START_ALLOWANCE + summary.stats.quarantines
+        assert summary.stats.per_worker[hole.name] == 0
+        assert run.coordinator.quota.standing(hole.name, run.coordinator.clock()).value in (
+            "quarantined",
+            "probation",
+        )
+    finally:
+        hole.close()
+        run.close()
