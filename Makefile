@@ -39,7 +39,7 @@ bench: $(STAMP)  ## the benchmarks (prints tables; see docs/benchmarks.md)
 	$(BIN)/python benchmarks/sim.py
 	$(BIN)/python benchmarks/engine.py
 	$(BIN)/python benchmarks/farm.py
-	$(BIN)/python benchmarks/termination.py --seeds 5 --seconds 300 --save runs/termination.json
+	$(BIN)/python benchmarks/termination.py --seeds 5 --seconds 480 --save runs/termination.json
 
 bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep running)
 	$(BIN)/python benchmarks/sim.py --repeats 1 --genomes 20

@@ -52,9 +52,9 @@ def rules(base: FarmConfig) -> dict[str, FarmConfig]:
         "every-step": rule(ChannelSpec(width=0.05)),
         "every-15th": rule(ChannelSpec(width=0.05, check_interval=1 / 15)),
         "adaptive": rule(ChannelSpec(width=0.10), adaptive_channel=True),
-        "bound": rule(ChannelSpec(enabled=False), bound=True),
+        "bound": rule(ChannelSpec(enabled=False), bound=True, bound_quantile=1.0),
         "bound-median": rule(ChannelSpec(enabled=False), bound=True, bound_quantile=0.5),
-        "adaptive+bound": rule(ChannelSpec(width=0.10), adaptive_channel=True, bound=True),
+        "adaptive+bound": rule(ChannelSpec(width=0.10), adaptive_channel=True, bound=True, bound_quantile=1.0),
     }
 
 

@@ -1,3 +1,4 @@
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -10,7 +11,11 @@ CONFIGS = Path(__file__).parent.parent / "configs"
 
 def test_leg_toml_loads_and_equals_the_defaults():
     cfg = load_config(CONFIGS / "leg.toml")
-    assert cfg.task == FarmConfig().task
+    defaults = FarmConfig()
+    # the one difference: leg.toml turns the paper's channel off for the bound, the benchmark's winner
+    channel_off = dataclasses.replace(defaults.task.channel, enabled=False)
+    assert cfg.task == dataclasses.replace(defaults.task, channel=channel_off)
+    assert cfg.engine == dataclasses.replace(defaults.engine, bound=True, bound_quantile=0.5)
     assert cfg.run.genome is GenomeKind.INSTRUCTIONS
 
 
