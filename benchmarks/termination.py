@@ -54,7 +54,9 @@ def rules(base: FarmConfig) -> dict[str, FarmConfig]:
         "adaptive": rule(ChannelSpec(width=0.10), adaptive_channel=True),
         "bound": rule(ChannelSpec(enabled=False), bound=True, bound_quantile=1.0),
         "bound-median": rule(ChannelSpec(enabled=False), bound=True, bound_quantile=0.5),
-        "adaptive+bound": rule(ChannelSpec(width=0.10), adaptive_channel=True, bound=True, bound_quantile=1.0),
+        "adaptive+bound": rule(
+            ChannelSpec(width=0.10), adaptive_channel=True, bound=True, bound_quantile=1.0
+        ),
     }
 
 

@@ -398,20 +398,9 @@ class Coordinator:
             self._emit("dispatched", (worker, req, attempt, now))
         return tuple(tasks)
 
-    def _put_back(self, d: Dispatch, reason: str, now: float | None = None) -> None:
+    def _put_back(self, d: Dispatch, reason: str) -> None:
         d.expired = True
-        if reason == "deadline":
-            now = self.clock() if now is None else now
-            length = self.quota.expired(d.worker, now)
-            if length is not None:
-                self.stats.quarantines += 1
-                log.warning(
-                    "worker %s quarantined for %.0f s: its tasks keep missing their deadline",
-                    d.worker,
-                    length,
-                )
-                self._emit("quarantined", (d.worker, length))
-        else:
+        if reason != "deadline":  # a deadline's expiries go to the quota by worker, in _sweep_deadlines
             self.quota.released(d.worker)
         if self._attempts[d.eval_id] >= self.cfg.farm.max_attempts:
             log.warning(
@@ -435,7 +424,15 @@ class Coordinator:
         late = [d for d in self._inflight.values() if d.sent < limit and not d.expired]
         for d in late:
             self.stats.deadline_misses += 1
-            self._put_back(d, "deadline", now)
+            self._put_back(d, "deadline")
+        for worker, n in Counter(d.worker for d in late).items():
+            length = self.quota.expired(worker, now, n)
+            if length is not None:
+                self.stats.quarantines += 1
+                log.warning(
+                    "worker %s quarantined for %.0f s: its tasks keep missing their deadline", worker, length
+                )
+                self._emit("quarantined", (worker, length))
         if late:
             log.warning(
                 "%d evaluations missed their deadline of %.1f s; re-dispatched", len(late), self.deadline()

@@ -5,8 +5,9 @@ out tasks.
 
 - **Need.** A worker may hold ``2 x`` the results it returned in the last deadline window, plus a
   small start allowance: enough to keep a batching worker's pipeline full, never the whole queue.
-- **Strikes.** Each of its tasks that expires (missed its deadline) is a strike; its allowance halves
-  with every strike. An accepted result clears them.
+- **Strikes.** Each deadline sweep that finds tasks of it expired is one strike, however many tasks
+  (a worker that drops its buffer, leaving for another run, loses one batch, not eight lives); its
+  allowance halves with every strike. An accepted result clears them.
 - **Quarantine.** At ``STRIKES`` strikes it gets nothing for a while (5 s, doubling with every
   quarantine, at most 5 min). Afterwards it is on probation: one task at a time until it returns a
   result; a strike on probation sends it back to quarantine.
@@ -21,7 +22,7 @@ from dataclasses import dataclass
 from enum import Enum
 
 START_ALLOWANCE = 8  # tasks a worker never seen to return anything may hold
-STRIKES = 8  # expired tasks since its last result that send a worker to quarantine
+STRIKES = 8  # sweeps with expired tasks since its last result that send a worker to quarantine
 MAX_TRACKED = 10_000  # records kept before newcomers holding nothing are forgotten
 FIRST_QUARANTINE = 5.0  # s; doubles with each quarantine of the same worker
 MAX_QUARANTINE = 300.0
@@ -110,10 +111,11 @@ class WorkerQuota:
         or it left)."""
         self._hold(self._get(worker), -1)
 
-    def expired(self, worker: str, now: float) -> float | None:
-        """A task of ``worker`` missed its deadline; the quarantine's length if this starts one."""
+    def expired(self, worker: str, now: float, tasks: int = 1) -> float | None:
+        """``tasks`` of ``worker`` missed their deadline (one strike); the quarantine's length if this
+        starts one."""
         w = self._get(worker)
-        self._hold(w, -1)
+        self._hold(w, -tasks)
         w.strikes += 1
         if now < w.until or (not w.probation and w.strikes < STRIKES):
             return None

@@ -90,6 +90,8 @@ def stop_workers(workers: list[LocalWorker]) -> None:
             w.proc.wait()
     for w in workers:  # their last lines, before the record closes
         w.reader.join(timeout=5)
+        if w.proc.stderr is not None and not w.reader.is_alive():
+            w.proc.stderr.close()
 
 
 def run(

@@ -208,7 +208,7 @@ def test_a_worker_survives_a_coordinator_that_sends_garbage(workers, tmp_path):
     fake_run = "29991231T000000-bogus"  # sorts after every real run: the worker tries it first
     bad_genome = instruction_genome([(7, 0.0, 1.0, 1.0)])  # joint 7 does not exist
     good_task_hash = cfg.task.content_hash()
-    bad_task = WireTask(1, 0, 0.1, False, 0, bad_genome)
+    bad_task = WireTask(1, 0, 0.1, False, 0, bad_genome, token=bytes(TOKEN_BYTES))
     answers = [
         b"\xc1 garbage",
         msgpack.packb({"v": 99}),
@@ -368,7 +368,7 @@ def test_without_a_terminal_the_panel_is_a_status_line():
         session.close()
 
 
-def test_a_result_for_another_channel_or_bound_than_its_request_is_dropped():
+def test_a_result_for_another_channel_or_bound_than_its_request_is_dropped(workers):
     """A worker claims a run cut by a channel of 1e-9 m: consistent in itself, so the wire accepts
     it, but not the run its request asked for; told, it would drag the rank width to nothing."""
     from farm.termination import Cut, ErrorProfile
@@ -382,6 +382,7 @@ def test_a_result_for_another_channel_or_bound_than_its_request_is_dropped():
         return complete_profile(float(len(task.genome)), N, np.inf if task.complete else task.channel_width)
 
     liar = ScriptedWorker(run.endpoint, run.coordinator.run_id, answer).start()
+    workers(run.endpoint)  # an honest one beside it: the liar's tasks expire, and it is quarantined
     try:
         summary = run.finish(timeout=90)
         assert summary.stats.bad_messages > 0 and summary.engine.stats.tournaments == 120
@@ -504,18 +505,19 @@ def test_a_late_answer_to_an_earlier_dispatch_still_counts_and_a_swapped_token_d
 
 
 def test_a_worker_that_takes_tasks_and_never_answers_is_quarantined_and_the_run_goes_on(workers):
-    from coordinator.quota import START_ALLOWANCE
+    from coordinator.quota import START_ALLOWANCE, STRIKES
 
-    cfg = small_config(200, min_deadline=0.5, deadline_factor=1.0)
+    cfg = small_config(1200, min_deadline=0.3, deadline_factor=1.0)  # long enough for 8 strikes
     run = RunningCoordinator(cfg).start()
     hole = ScriptedWorker(run.endpoint, run.coordinator.run_id, lambda task: None, name="hole").start()
     try:
         workers(run.endpoint)
         summary = run.finish()
-        check_complete(run, summary, cfg)
+        assert summary.engine.stats.tournaments == 1200 and summary.best_fitness < float("inf")
         assert summary.stats.quarantines >= 1
-        # it asked for 8 tasks a query, all run long: without the quota it would have held hundreds
-        assert hole.tasks <= START_ALLOWANCE + summary.stats.quarantines
+        # it asked for 8 tasks a query, all run long: without the quota it would have held hundreds.
+        # With it: 8, 4, 2, then one a sweep until quarantine, then one per probation
+        assert hole.tasks <= 2 * START_ALLOWANCE + STRIKES + summary.stats.quarantines
         assert summary.stats.per_worker[hole.name] == 0
         assert run.coordinator.quota.standing(hole.name, run.coordinator.clock()).value in (
             "quarantined",

@@ -17,14 +17,19 @@ def test_a_new_worker_gets_the_start_allowance_and_a_working_one_what_it_returns
 
 def test_a_worker_that_never_answers_gets_less_then_none_then_probation():
     q = WorkerQuota(window=2.0, newcomer_pool=100)
-    q.dispatched("liar", START_ALLOWANCE)
-    started = [q.expired("liar", 3.0) for _ in range(STRIKES - 1)]
-    assert started == [None] * (STRIKES - 1) and q.standing("liar", 3.0) is Standing.WARNED
-    assert q.allowance("liar", 3.0) == 0  # its cap, halved with every strike, is one: the one it holds
-    assert q.expired("liar", 3.0) == FIRST_QUARANTINE  # the eighth strike
-    assert q.allowance("liar", 3.0 + FIRST_QUARANTINE - 0.1) == 0
-    assert q.standing("liar", 4.0) is Standing.QUARANTINED
-    after = 3.0 + FIRST_QUARANTINE
+    given = []
+    for sweep in range(STRIKES - 1):  # each sweep finds all it was given expired: one strike each
+        n = q.allowance("liar", float(sweep))
+        q.dispatched("liar", n)
+        given.append(n)
+        assert q.expired("liar", sweep + 0.5, n) is None
+    assert given == [8, 4, 2, 1, 1, 1, 1]  # halved with every strike, never below one
+    assert q.standing("liar", 7.0) is Standing.WARNED
+    q.dispatched("liar", q.allowance("liar", 7.0))
+    assert q.expired("liar", 7.5) == FIRST_QUARANTINE  # the eighth strike
+    assert q.allowance("liar", 7.5 + FIRST_QUARANTINE - 0.1) == 0
+    assert q.standing("liar", 8.0) is Standing.QUARANTINED
+    after = 7.5 + FIRST_QUARANTINE
     assert q.standing("liar", after) is Standing.PROBATION and q.allowance("liar", after) == 1
     q.dispatched("liar")
     assert q.allowance("liar", after) == 0  # one at a time on probation
@@ -32,12 +37,19 @@ def test_a_worker_that_never_answers_gets_less_then_none_then_probation():
     assert q.quarantines("liar") == 2
 
 
+def test_a_worker_dropping_a_whole_batch_at_once_takes_one_strike():
+    q = WorkerQuota(window=2.0, newcomer_pool=100)
+    q.dispatched("w", START_ALLOWANCE)
+    assert q.expired("w", 3.0, START_ALLOWANCE) is None  # eight tasks, one sweep: one strike
+    assert q.standing("w", 3.0) is Standing.WARNED and q.allowance("w", 3.0) == START_ALLOWANCE // 2
+
+
 def test_a_result_clears_strikes_and_probation():
     q = WorkerQuota(window=2.0, newcomer_pool=100)
     q.dispatched("w", 3)
     for _ in range(3):
         q.expired("w", 1.0)
-    assert q.allowance("w", 1.0) == 1
+    assert q.allowance("w", 1.0) == START_ALLOWANCE >> 3
     q.returned("w", 1.5)
     assert q.standing("w", 1.5) is Standing.GOOD and q.allowance("w", 1.5) == 2 * 1 + START_ALLOWANCE
 
@@ -54,8 +66,7 @@ def test_new_ids_share_one_pool_so_a_stranger_cannot_take_more_under_fresh_names
     q.returned("honest", 0.1)  # a worker with a record is judged on its own
     assert q.allowance("honest", 0.2) == 2 + START_ALLOWANCE
     for i in range(100):  # expiring frees the pool again
-        for _ in range(q.holding(f"sybil-{i}")):
-            q.expired(f"sybil-{i}", 3.0)
+        q.expired(f"sybil-{i}", 3.0, q.holding(f"sybil-{i}"))
     assert q.allowance("late-newcomer", 3.0) == START_ALLOWANCE
 
 
