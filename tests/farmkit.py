@@ -166,3 +166,24 @@ class ScriptedWorker:
         self.thread.join(10)
         self.token.undeclare()
         self.session.close()
+
+
+def record_farm_run(cfg: FarmConfig, path: Path, n_workers: int = 2, **recorder_options) -> FarmSummary:
+    """A whole run through the farm, recorded to ``path``: coordinator, worker processes, recorder."""
+    from coordinator.recorder import Recorder
+    from farm.run_farm import attach, summary_metadata
+
+    run = RunningCoordinator(cfg)
+    recorder = Recorder(path, cfg, run.coordinator.run_id, **recorder_options)
+    attach(recorder, run.coordinator, cfg)
+    run.start()
+    workers = [WorkerProcess(run.endpoint, path.parent / f"{path.stem}-w{i}.log") for i in range(n_workers)]
+    summary = None
+    try:
+        summary = run.finish()
+    finally:
+        for w in workers:
+            w.stop()
+        run.close()
+        recorder.close(summary_metadata(summary) if summary is not None else None)
+    return summary

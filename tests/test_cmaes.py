@@ -4,17 +4,15 @@ import dataclasses
 
 import numpy as np
 import pytest
-from farmkit import ROOT, RunningCoordinator, WorkerProcess
+from farmkit import ROOT, record_farm_run
 from typer.testing import CliRunner
 
 from coordinator.cmaes import CmaEs
 from coordinator.inprocess import run_inprocess
-from coordinator.recorder import Recorder
 from farm.cli import app
 from farm.config import ConfigError, config_from_dict, load_config
 from farm.genome import GenomeKind
 from farm.rerun import rerun
-from farm.run_farm import attach, summary_metadata
 from farm.termination import complete_profile
 
 CMA = {
@@ -71,18 +69,7 @@ def test_cma_es_improves_in_process_and_is_told_the_true_fitness():
 def test_cma_es_runs_through_the_real_farm_recorded_and_rerun(tmp_path):
     cfg = config_from_dict({**CMA, "engine": {**CMA["engine"], "max_evaluations": 200}}, "cma")
     path = tmp_path / "cma.mcap"
-    run = RunningCoordinator(cfg)
-    recorder = Recorder(path, cfg, run.coordinator.run_id)
-    attach(recorder, run.coordinator, cfg)
-    run.start()
-    workers = [WorkerProcess(run.endpoint, tmp_path / f"w{i}.log") for i in range(2)]
-    try:
-        summary = run.finish()
-    finally:
-        for w in workers:
-            w.stop()
-        run.close()
-        recorder.close(summary_metadata(summary))
+    summary = record_farm_run(cfg, path)
     assert summary.evaluations >= 200 and len(summary.stats.per_worker) == 2
     for simulate in (False, True):
         assert rerun(path, simulate=simulate).same

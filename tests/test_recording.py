@@ -11,7 +11,7 @@ import sys
 import jsonschema
 import numpy as np
 import pytest
-from farmkit import ROOT, RunningCoordinator, WorkerProcess, small_config, wait_until
+from farmkit import ROOT, record_farm_run, small_config, wait_until
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -20,7 +20,6 @@ from mcap.reader import make_reader
 
 from coordinator.recorder import Recorder
 from farm.mcap_schemas import JSON_SCHEMAS, TOPICS, decode_trajectory, encode_trajectory, schema_data
-from farm.run_farm import attach
 from farm.runlog import load_run, recover, scan
 
 
@@ -30,18 +29,7 @@ def recorded_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("run")
     cfg = small_config(250)
     path = tmp / "run.mcap"
-    run = RunningCoordinator(cfg)
-    recorder = Recorder(path, cfg, run.coordinator.run_id, flush_every=50)
-    attach(recorder, run.coordinator, cfg)
-    run.start()
-    workers = [WorkerProcess(run.endpoint, tmp / f"w{i}.log") for i in range(2)]
-    try:
-        summary = run.finish()
-    finally:
-        for w in workers:
-            w.stop()
-        run.close()
-        recorder.close({"evaluations": "0"})
+    summary = record_farm_run(cfg, path, flush_every=50)
     return path, summary, cfg
 
 

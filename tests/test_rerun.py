@@ -5,14 +5,12 @@ import subprocess
 import sys
 
 import pytest
-from farmkit import ROOT, RunningCoordinator, WorkerProcess, small_config
+from farmkit import ROOT, record_farm_run, small_config
 from mcap.writer import Writer
 from typer.testing import CliRunner
 
-from coordinator.recorder import Recorder
 from farm.cli import app
 from farm.rerun import RerunError, rerun
-from farm.run_farm import attach, summary_metadata
 from farm.runlog import scan
 
 
@@ -69,18 +67,7 @@ def test_an_inprocess_run_is_driven_again_to_the_same_state_bit_for_bit(tmp_path
 def test_a_farm_run_with_real_workers_is_driven_again_in_process(tmp_path):
     cfg = small_config(300)
     path = tmp_path / "farm.mcap"
-    run = RunningCoordinator(cfg)
-    recorder = Recorder(path, cfg, run.coordinator.run_id)
-    attach(recorder, run.coordinator, cfg)
-    run.start()
-    workers = [WorkerProcess(run.endpoint, tmp_path / f"w{i}.log") for i in range(2)]
-    try:
-        summary = run.finish()
-    finally:
-        for w in workers:
-            w.stop()
-        run.close()
-        recorder.close(summary_metadata(summary))
+    summary = record_farm_run(cfg, path)
     assert len(summary.stats.per_worker) == 2  # both workers took part: the order is theirs
     for simulate in (False, True):
         r = rerun(path, simulate=simulate)
