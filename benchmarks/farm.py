@@ -32,7 +32,7 @@ from coordinator.recorder import Recorder  # noqa: E402
 from farm.bus import listening_endpoints, new_run_id, session_config  # noqa: E402
 from farm.config import FarmConfig  # noqa: E402
 from farm.genome import Genome  # noqa: E402
-from farm.run_farm import attach, local_endpoint, stop_workers  # noqa: E402
+from farm.run_farm import attach, local_endpoint, stop_processes  # noqa: E402
 from farm.task import ChannelSpec, EvalTask  # noqa: E402
 
 
@@ -91,7 +91,7 @@ def farm_rate(
         summary = coordinator.run(on_tick=recorder.tick if recorder is not None else None)
         end = time.perf_counter()
     finally:
-        stop_workers(workers)
+        stop_processes(workers)
         session.close()
         if recorder is not None:
             recorder.close()

@@ -78,16 +78,21 @@ def _forward(proc: subprocess.Popen[str], name: str) -> None:
         worker_log.log(level, "%s: %s", name, line)
 
 
-def stop_workers(workers: list[LocalWorker]) -> None:
-    for w in workers:
-        if w.proc.poll() is None:
-            w.proc.terminate()
-    for w in workers:
+def stop_processes(procs: list[subprocess.Popen[str]] | list[subprocess.Popen[bytes]]) -> None:
+    """SIGTERM (a worker's clean stop), then SIGKILL for any that has not ended after 10 s."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
         try:
-            w.proc.wait(timeout=10)
+            p.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            w.proc.kill()
-            w.proc.wait()
+            p.kill()
+            p.wait()
+
+
+def stop_workers(workers: list[LocalWorker]) -> None:
+    stop_processes([w.proc for w in workers])
     for w in workers:  # their last lines, before the record closes
         w.reader.join(timeout=5)
         if w.proc.stderr is not None and not w.reader.is_alive():
