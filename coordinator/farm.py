@@ -51,7 +51,6 @@ class Dispatch:
     attempt: int
     worker: str
     sent: float
-    token: bytes
     expired: bool = False  # already put back for re-dispatch
 
 
@@ -73,7 +72,7 @@ class FarmStats:
     rejected: int = 0  # tasks a worker refused (their genome failed its validation)
     bad_messages: int = 0
     forged: int = 0  # results for an outstanding evaluation without the token its dispatch carried
-    impostors: int = 0  # requests naming a worker id that another peer holds
+    impostors: int = 0  # requests whose worker id is not made from the key they carry
     quarantines: int = 0  # workers sent to quarantine (coordinator/quota.py), counted each time
     lost_workers: int = 0
     deadline_misses: int = 0
@@ -379,7 +378,7 @@ class Coordinator:
             attempt = self._attempts[req.eval_id]
             self._attempts[req.eval_id] += 1
             token = secrets.token_bytes(TOKEN_BYTES)
-            self._inflight[req.eval_id] = Dispatch(req.eval_id, attempt, worker, now, token)
+            self._inflight[req.eval_id] = Dispatch(req.eval_id, attempt, worker, now)
             self._issued.setdefault(req.eval_id, {})[attempt] = (worker, token)
             self.quota.dispatched(worker)
             self.stats.dispatched += 1
