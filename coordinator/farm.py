@@ -438,16 +438,25 @@ class Coordinator:
             )
 
     def _serve_held(self, now: float) -> None:
+        """Answer the waiting queries that can have work now, and those whose wait is over. A query
+        whose worker may take nothing (quarantined) must not keep the others behind it waiting."""
+        waiting: deque[HeldQuery] = deque()
+        work_left = True
         while self._held:
-            held = self._held[0]
-            tasks = self._take(held.worker, held.want, now)
-            if not tasks and held.until > now:
-                return
-            self._held.popleft()
-            self._reply(
-                held.query,
-                WorkReply(self.run_id, self.task_hash, tasks, False, self.want_trajectories, held=True),
-            )
+            held = self._held.popleft()
+            tasks: tuple[WireTask, ...] = ()
+            if work_left:
+                may_take = self.quota.allowance(held.worker, now) > 0
+                tasks = self._take(held.worker, held.want, now)
+                work_left = bool(tasks) or not may_take  # none for a worker that may take: none at all
+            if tasks or held.until <= now:
+                self._reply(
+                    held.query,
+                    WorkReply(self.run_id, self.task_hash, tasks, False, self.want_trajectories, held=True),
+                )
+            else:
+                waiting.append(held)
+        self._held = waiting
 
     def _reply(self, q: zenoh.Query, reply: WorkReply) -> None:
         try:

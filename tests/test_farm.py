@@ -526,3 +526,42 @@ def test_a_worker_that_takes_tasks_and_never_answers_is_quarantined_and_the_run_
     finally:
         hole.close()
         run.close()
+
+
+def test_a_quarantined_workers_waiting_query_does_not_hold_up_the_others():
+    """Held queries are served in order; one whose worker may take nothing is passed over."""
+    from coordinator.farm import Coordinator, HeldQuery
+    from coordinator.quota import STRIKES
+
+    class Query:  # what _reply uses of a zenoh.Query
+        key_expr = "k"
+
+        def __init__(self):
+            self.replies = []
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def reply(self, key, payload):
+            self.replies.append(payload)
+
+    cfg = small_config(50)
+    session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
+    try:
+        c = Coordinator(cfg, session, "unit-run")
+        for k in range(STRIKES):  # the hole takes tasks and lets every one expire
+            c.quota.dispatched("hole", 1)
+            c.quota.expired("hole", 0.1 * k)
+        assert c.quota.allowance("hole", 1.0) == 0
+        hole, honest = Query(), Query()
+        c._held.extend([HeldQuery(hole, "hole", 8, 10.0), HeldQuery(honest, "honest", 8, 10.0)])
+        c._serve_held(1.0)
+        assert hole.replies == [] and len(honest.replies) == 1  # honest got its tasks at once
+        assert [h.worker for h in c._held] == ["hole"]
+        c._serve_held(10.0)  # the hole's wait ends with an empty answer
+        assert len(hole.replies) == 1 and not c._held
+    finally:
+        session.close()
