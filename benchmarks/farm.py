@@ -10,6 +10,10 @@
 3. Projection to many workers: simulated workers whose evaluation sleeps 50 ms (several worker slots
    per process); speed-up against one such worker.
 4. Recording: the same runs with the recorder on (every evaluation and trajectory to MCAP) and off.
+5. Verification: leg evaluations with every new best and a sample re-evaluated on another worker
+   (coordinator/verify.py) against none; the extra simulations a told result costs.
+
+    python benchmarks/farm.py --only 5     # one section
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 import zenoh  # noqa: E402
 
-from coordinator.farm import Coordinator  # noqa: E402
+from coordinator.farm import Coordinator, FarmSummary  # noqa: E402
 from coordinator.recorder import Recorder  # noqa: E402
 from farm.bus import listening_endpoints, new_run_id, session_config  # noqa: E402
 from farm.config import FarmConfig  # noqa: E402
@@ -47,7 +51,12 @@ def config(population: int, evaluations: int, channel: bool = False) -> FarmConf
 
 
 def farm_rate(
-    cfg: FarmConfig, procs: int, worker_args: list[str], skip: int, record: Path | None = None
+    cfg: FarmConfig,
+    procs: int,
+    worker_args: list[str],
+    skip: int,
+    record: Path | None = None,
+    summaries: list[FarmSummary] | None = None,
 ) -> tuple[float, list[Genome]]:
     """Evaluations per second between evaluation ``skip`` and the end, and the genomes evaluated;
     with ``record`` the run is recorded there (every trajectory)."""
@@ -95,6 +104,8 @@ def farm_rate(
         session.close()
         if recorder is not None:
             recorder.close()
+    if summaries is not None:
+        summaries.append(summary)
     return (summary.evaluations - skip) / (end - marks["start"]), genomes
 
 
@@ -129,10 +140,24 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--only", type=int, action="append", help="run only this section (repeatable)")
     args = ap.parse_args()
     q = args.quick
     w = args.workers
+    sections = set(args.only or (1, 2, 3, 4, 5))
+    if 1 in sections:
+        efficiency(q, w)
+    if 2 in sections:
+        capacity(q)
+    if 3 in sections:
+        projection(q)
+    if 4 in sections:
+        recording(q, w)
+    if 5 in sections:
+        verification(q, w)
 
+
+def efficiency(q: bool, w: int) -> None:
     n = 300 if q else 2000
     cfg = config(population=100, evaluations=n)
     # alternate farm, pool, farm, pool so that drifts of the shared machine hit both alike
@@ -150,6 +175,8 @@ def main() -> None:
     print(f"| multiprocessing.Pool imap_unordered | {pool:.1f} ({pools[0]:.0f}, {pools[1]:.0f}) | |")
     print(f"| farm over Zenoh | {farm:.1f} ({farms[0]:.0f}, {farms[1]:.0f}) | {farm / pool:.1%} |")
 
+
+def capacity(q: bool) -> None:
     n = 5000 if q else 40000
     print(f"\n2. Coordinator capacity, no-op evaluations, {n} evaluations")
     print("| worker processes | evals/s |")
@@ -160,6 +187,8 @@ def main() -> None:
         )
         print(f"| {procs} | {rate:.0f} |")
 
+
+def projection(q: bool) -> None:
     print("\n3. Projection: simulated workers of 50 ms an evaluation")
     print("| workers | processes x slots | evals/s | speed-up |")
     print("|---|---|---|---|")
@@ -173,6 +202,8 @@ def main() -> None:
         base = base or rate
         print(f"| {workers} | {procs} x {slots} | {rate:.1f} | {rate / base:.1f} |")
 
+
+def recording(q: bool, w: int) -> None:
     print("\n4. Recording every evaluation and trajectory to MCAP (mean of 2 alternating runs)")
     print("| evaluations | workers | off: evals/s | on: evals/s | on / off | MB per 1000 evaluations |")
     print("|---|---|---|---|---|---|")
@@ -194,6 +225,36 @@ def main() -> None:
             mb = out.stat().st_size / 1e6 / n * 1000
             r_off, r_on = sum(off) / 2, sum(on) / 2
             print(f"| {label} ({n}) | {w} | {r_off:.0f} | {r_on:.0f} | {r_on / r_off:.1%} | {mb:.1f} |")
+
+
+def verification(q: bool, w: int) -> None:
+    n = 300 if q else 3000
+    print(f"\n5. Verification, {w} worker processes, {n} complete leg evaluations, 2 alternating runs")
+    print("| verification | evals/s (runs) | against none | checks | simulations per told result |")
+    print("|---|---|---|---|---|")
+    base_cfg = config(population=100, evaluations=n)
+    settings = (
+        ("none", False, 0.0),
+        ("every new best", True, 0.0),
+        ("bests + 2 % (default)", True, 0.02),
+        ("bests + 10 %", True, 0.10),
+    )
+    rates: dict[str, list[float]] = {name: [] for name, _, _ in settings}
+    runs: dict[str, list[FarmSummary]] = {name: [] for name, _, _ in settings}
+    for _ in range(2):
+        for name, bests, fraction in settings:
+            farm = dataclasses.replace(base_cfg.farm, verify_bests=bests, verify_fraction=fraction)
+            cfg = dataclasses.replace(base_cfg, farm=farm)
+            rates[name].append(farm_rate(cfg, w, [], skip=n // 10, summaries=runs[name])[0])
+    none = sum(rates["none"]) / 2
+    for name, _, _ in settings:
+        r = sum(rates[name]) / 2
+        checks = sum(s.stats.checks for s in runs[name]) / 2
+        sims = sum(s.stats.dispatched for s in runs[name]) / sum(s.evaluations for s in runs[name])
+        print(
+            f"| {name} | {r:.1f} ({rates[name][0]:.0f}, {rates[name][1]:.0f}) | {r / none:.1%} "
+            f"| {checks:.0f} | {sims:.3f} |"
+        )
 
 
 if __name__ == "__main__":

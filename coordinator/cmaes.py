@@ -19,7 +19,17 @@ from collections.abc import Callable
 
 import numpy as np
 
-from coordinator.engine import Abandoned, Asked, EvalRequest, Evaluated, Event, NewBest, Stats, Told
+from coordinator.engine import (
+    Abandoned,
+    Asked,
+    EvalRequest,
+    Evaluated,
+    Event,
+    NewBest,
+    Retracted,
+    Stats,
+    Told,
+)
 from farm.config import CmaesConfig, EngineConfig
 from farm.genome import GeneBounds, Genome, GenomeKind
 from farm.task import ChannelSpec
@@ -67,6 +77,13 @@ class CmaEs:
         self._last_fitness: list[float] = []
 
     # -- the seam ------------------------------------------------------------------------------------
+    def __getstate__(self) -> dict[str, object]:
+        """What a checkpoint keeps (coordinator/checkpoint.py): everything but the listeners, which
+        belong to the process (a recorder, a display) and subscribe again on resume."""
+        state = self.__dict__.copy()
+        state["_listeners"] = []
+        return state
+
     def subscribe(self, listener: Callable[[Event], None]) -> None:
         self._listeners.append(listener)
 
@@ -131,6 +148,17 @@ class CmaEs:
             self._told.clear()
             st.tournaments += 1  # a generation, the unit a budget of tournaments counts
         return Told.ACCEPTED
+
+    def outstanding(self) -> list[EvalRequest]:
+        return list(self._outstanding.values())
+
+    def retract(self, eval_id: int) -> int:
+        """A told result proved false: CMA-ES has folded its generation into the distribution, so
+        nothing can be taken back; it is counted and recorded (bests and sampled results are checked
+        before they are told, coordinator/verify.py)."""
+        self.stats.retracted += 1
+        self._emit(Retracted(eval_id, ()))
+        return 0
 
     def abandon(self, eval_id: int) -> bool:
         if self._outstanding.pop(eval_id, None) is None:

@@ -59,6 +59,7 @@ class Individual:
     operators: tuple[str, ...] = ()
     parent_score: float = math.inf  # the better parent's score when this one was made
     profile: ErrorProfile | None = None  # what its evaluation told (None: not evaluated yet)
+    source: int = -1  # the eval id whose run that profile is (a cached one's original run)
     score: float = math.inf  # at the engine's rank width, while in the queue
 
 
@@ -147,8 +148,24 @@ class Abandoned:
     eval_id: int
 
 
+@dataclass(frozen=True)
+class Retracted:
+    """A result proved false after it was told (coordinator/verify.py): taken back."""
+
+    eval_id: int
+    individuals: tuple[int, ...]  # the queue members it scored, now evaluated again
+
+
 Event = (
-    Evaluated | TournamentDone | NewBest | ChannelAdapted | RatesAdapted | LostReplaced | Asked | Abandoned
+    Evaluated
+    | TournamentDone
+    | NewBest
+    | ChannelAdapted
+    | RatesAdapted
+    | LostReplaced
+    | Asked
+    | Abandoned
+    | Retracted
 )
 
 
@@ -167,6 +184,7 @@ class Stats:
     bound_cut_parents: int = 0  # tournament parents known only by a lower bound
     reevaluations: int = 0  # complete runs of evaluated genomes (honest best, rank-width refreshes)
     refreshes: int = 0  # of those, asked so that the rank width can follow a widened channel
+    retracted: int = 0  # told results taken back (a verification proved their worker wrong)
     best_fitness: float = float("inf")
     best_individual: int | None = None
     best_genome: Genome | None = None
@@ -217,6 +235,13 @@ class Engine:
         self._completing: set[int] = set()  # members with a complete run asked (honest best, refresh)
         for _ in range(cfg.population):
             self._spawn(self._random_genome())
+
+    def __getstate__(self) -> dict[str, object]:
+        """What a checkpoint keeps (coordinator/checkpoint.py): everything but the listeners, which
+        belong to the process (a recorder, a display) and subscribe again on resume."""
+        state = self.__dict__.copy()
+        state["_listeners"] = []
+        return state
 
     # -- listeners -----------------------------------------------------------------------------------
     def subscribe(self, listener: Callable[[Event], None]) -> None:
@@ -286,6 +311,24 @@ class Engine:
         if not req.complete and self.individuals.pop(req.individual, None) is not None:
             self._replace_lost(req.individual)
         return True
+
+    def retract(self, eval_id: int) -> int:
+        """Take back a told result (its worker was proved to lie): it leaves the cache, and the queue
+        members it scored (itself, and any that reused it from the cache) leave the queue and are
+        evaluated again, first in line. What selection already did with it stays done. Returns how
+        many members it still scored."""
+        for genome, (_, source) in list(self._cache.items()):
+            if source == eval_id:
+                del self._cache[genome]
+        scored = [self.individuals[i] for i in self.queue if self.individuals[i].source == eval_id]
+        self.stats.retracted += 1
+        self._emit(Retracted(eval_id, tuple(ind.ident for ind in scored)))
+        for ind in scored:
+            self._queue_remove(ind.ident)
+            ind.profile, ind.score, ind.source = None, math.inf, -1
+            self._completing.discard(ind.ident)
+            self._request(ind.ident, ind.genome, complete=False, front=True)
+        return len(scored)
 
     def done(self, elapsed: float | None = None) -> bool:
         cfg, st = self.cfg, self.stats
@@ -371,10 +414,12 @@ class Engine:
                 # covers every width, which lets the rank width widen if it was the last cut there
                 self._queue_remove(ind.ident)
                 ind.profile = profile
+                ind.source = req.eval_id if cached_from is None else cached_from
                 self._queue_add(ind.ident)
             return
         ind = self.individuals[req.individual]  # a request's individual lives until it is evaluated
         ind.profile = profile
+        ind.source = req.eval_id if cached_from is None else cached_from
         # from the profile, not its cut: a cached run may have gone further than this request's would
         left = self._would_leave(profile, req.channel_width)
         self.stats.terminated += left

@@ -23,9 +23,11 @@ from typing import Any
 
 import zenoh
 
+from coordinator.checkpoint import Checkpoint, CheckpointError, take
 from coordinator.engine import EvalRequest, Told
 from coordinator.optimizer import AskTell, make_optimizer
-from coordinator.quota import WorkerQuota
+from coordinator.quota import Standing, WorkerQuota
+from coordinator.verify import Answer, Check, Judgement, Outcome, Verifier
 from farm.bus import Keys, owns
 from farm.config import FarmConfig
 from farm.ratelimit import RateLimitedLog
@@ -43,6 +45,7 @@ from farm.wire import (
 )
 
 log = logging.getLogger("farm.coordinator")
+CHECK_DEADLINES = 3  # deadlines a held result waits for its checkers before it is settled without them
 
 
 @dataclass
@@ -74,6 +77,13 @@ class FarmStats:
     forged: int = 0  # results for an outstanding evaluation without the token its dispatch carried
     impostors: int = 0  # requests whose worker id is not made from the key they carry
     quarantines: int = 0  # workers sent to quarantine (coordinator/quota.py), counted each time
+    # verification (coordinator/verify.py)
+    checks: int = 0  # results held until another worker evaluated them again
+    verified: int = 0  # of those, agreed
+    unverified: int = 0  # accepted unchecked: no other worker came in time
+    failed_checks: int = 0  # no two answers agreed: evaluated afresh
+    convictions: int = 0  # answers proved wrong on the platform of an agreeing worker
+    platform_differences: int = 0  # disagreements between platforms: dropped, not punished
     lost_workers: int = 0
     deadline_misses: int = 0
     workers_seen: set[str] = field(default_factory=set)
@@ -100,6 +110,7 @@ class Coordinator:
         session: zenoh.Session,
         run_id: str,
         clock: Callable[[], float] = time.monotonic,
+        resume: Checkpoint | None = None,
     ) -> None:
         self.cfg = cfg
         self.session = session
@@ -122,10 +133,51 @@ class Coordinator:
         # the engine keeps at most population - queue in flight; newcomers share half of that
         in_flight_cap = max(1, cfg.engine.population - cfg.engine.queue_capacity)
         self.quota = WorkerQuota(cfg.farm.min_deadline, newcomer_pool=max(16, in_flight_cap // 2))
+        farm = cfg.farm
+        self.verifier = Verifier(
+            farm.verify_fraction, farm.verify_bests, farm.verify_tolerance, seed=cfg.run.seed ^ 0x5E_11F1
+        )
+        self._checks: dict[int, Check] = {}  # held results, by eval id, until another worker agrees
+        self._check_queue: deque[int] = deque()  # checks waiting for a checker
+        self._check_dispatches: Counter[int] = Counter()  # not attempts: they do not use up max_attempts
+        # recent told results of each worker: taken back if it is convicted of lying
+        self._told_from: dict[str, deque[int]] = {}
         self._declared: list[object] = []
         self._listeners: list[Callable[[str, object], None]] = []
         self.want_trajectories = False  # ask workers to send trajectories back (a recorder listens)
         self._closing = False
+        self._elapsed_before = 0.0  # run time of the segments before this one (a resumed run)
+        if resume is not None:
+            self._resume(resume)
+
+    # -- checkpoints (coordinator/checkpoint.py) ------------------------------------------------------
+    def checkpoint(self, messages: int, recorder: dict[str, int]) -> bytes:
+        """The whole state, as of now: the optimiser and the counters. What is in flight is not
+        kept: a resumed run dispatches every outstanding evaluation again."""
+        farm = {"stats": self.stats}
+        return take(self.run_id, self.cfg, self.engine, self.elapsed(), messages, recorder, farm)
+
+    def _resume(self, cp: Checkpoint) -> None:
+        self.engine = cp.engine
+        stats = cp.farm["stats"]
+        if not isinstance(stats, FarmStats):
+            raise CheckpointError(f"the checkpoint's farm statistics are a {type(stats).__name__}")
+        stats.workers_alive = set()  # they announce themselves again
+        self.stats = stats
+        self._elapsed_before = cp.elapsed
+        for req in sorted(self.engine.outstanding(), key=lambda r: r.eval_id):
+            self._redispatch.append(req.eval_id)  # in flight at the checkpoint: dispatched again
+        log.info(
+            "resumed run %s at %.1f s: %d evaluations done, %d to dispatch again",
+            cp.run_id,
+            cp.elapsed,
+            self.engine.stats.evaluations,
+            len(self._redispatch),
+        )
+
+    def elapsed(self) -> float:
+        """Run time so far, across every segment of a resumed run."""
+        return self.clock() - self.stats.started if self.stats.started else self._elapsed_before
 
     def subscribe(self, listener: Callable[[str, object], None]) -> None:
         """``listener(kind, payload)`` for farm events: dispatched, result, redispatched, worker."""
@@ -170,6 +222,9 @@ class Coordinator:
 
     def close(self) -> None:
         self._closing = True
+        now = self.clock()
+        for check in list(self._checks.values()):  # trusted only as a check that timed out would be
+            self._settle(check, self._judge_late(check, now), now)
         for held in self._held:  # held=True: the wait was for work, not a round trip
             self._reply(held.query, WorkReply(self.run_id, self.task_hash, (), True, held=True))
         self._held.clear()
@@ -189,7 +244,7 @@ class Coordinator:
     def run(self, on_tick: Callable[[Coordinator], None] | None = None, tick: float = 0.25) -> FarmSummary:
         """Serve workers until the engine is done; ``on_tick`` is called every ``tick`` seconds."""
         self.open()
-        start = self.stats.started = self.clock()
+        start = self.stats.started = self.clock() - self._elapsed_before
         next_tick = start
         next_sweep = start
         try:
@@ -342,6 +397,17 @@ class Coordinator:
                     "bad-profile", "dropped the result of evaluation %d from %s: %s", r.eval_id, worker, exc
                 )
                 return
+            check = self._checks.get(r.eval_id)
+            if check is not None:
+                self._check_answer(check, worker, r, d, now)
+                return
+            if self.verifier.enabled and self._open_check(worker, r, d, now):
+                return
+        self._tell(worker, r, d, now)
+
+    def _tell(self, worker: str, r: WireResult, d: Dispatch | None, now: float) -> None:
+        """Tell the engine; ``d`` is the evaluation's current dispatch (None: already released)."""
+        assert r.profile is not None
         told = self.engine.tell(r.eval_id, r.profile)
         if told is Told.ACCEPTED:
             if d is not None and not d.expired:
@@ -350,7 +416,12 @@ class Coordinator:
             self.stats.per_worker[worker] += 1
             self._inflight.pop(r.eval_id, None)
             self._attempts.pop(r.eval_id, None)
+            self._check_dispatches.pop(r.eval_id, None)
             self._issued.pop(r.eval_id, None)
+            told_from = self._told_from.get(worker)
+            if told_from is None:
+                told_from = self._told_from[worker] = deque(maxlen=self.cfg.engine.population)
+            told_from.append(r.eval_id)
             n = self.engine.stats.evaluations
             self.stats.eval_wall += (r.wall_time - self.stats.eval_wall) / min(n, 100)
         elif told is Told.DUPLICATE:
@@ -362,14 +433,144 @@ class Coordinator:
             )
         self._emit("result", (worker, r, told, now))
 
+    # -- verification (coordinator/verify.py) --------------------------------------------------------
+    def _open_check(self, worker: str, r: WireResult, d: Dispatch | None, now: float) -> bool:
+        """Hold this first answer until another worker agrees, if it is to be checked and anyone else
+        could check it."""
+        assert r.profile is not None
+        reason = self.verifier.wants(r.profile, self.engine.stats.best_fitness)
+        if reason is None:
+            return False
+        if not self._can_check({worker}, now):
+            self.stats.unverified += 1  # nobody else to ask: a one-worker farm cannot check itself
+            return False
+        self.stats.checks += 1
+        if d is not None and not d.expired:
+            self.quota.released(d.worker)
+        self._inflight.pop(r.eval_id, None)
+        self.quota.returned(worker, now)
+        check = Check(r.eval_id, reason, now, [Answer(worker, r.platform, r.profile, r)], waiting=True)
+        self._checks[r.eval_id] = check
+        self._check_queue.append(r.eval_id)
+        return True
+
+    def _check_answer(self, check: Check, worker: str, r: WireResult, d: Dispatch | None, now: float) -> None:
+        if d is not None and d.worker == worker and not d.expired:  # its current dispatch is answered
+            self.quota.released(worker)
+            self._inflight.pop(r.eval_id, None)
+        if check.answered_by(worker):
+            self.stats.duplicates += 1
+            return
+        self.quota.returned(worker, now)
+        assert r.profile is not None
+        check.answers.append(Answer(worker, r.platform, r.profile, r))
+        self._settle(check, self.verifier.judge(check), now)
+
+    def _settle(self, check: Check, j: Judgement, now: float) -> None:
+        eval_id = check.eval_id
+        if j.outcome is Outcome.WAIT:
+            d = self._inflight.get(eval_id)
+            if not check.waiting and (d is None or d.expired):
+                check.waiting = True
+                self._check_queue.append(eval_id)
+            return
+        del self._checks[eval_id]
+        d = self._inflight.pop(eval_id, None)
+        if d is not None and not d.expired:
+            self.quota.released(d.worker)
+        answers = ", ".join(
+            f"{a.worker}: {a.profile.error:.6g} in {a.profile.steps} steps" for a in check.answers
+        )
+        for a in j.platform_differences:
+            self.stats.platform_differences += 1
+            log.warning(
+                "evaluation %d differs between platforms (%s); dropped %s's answer on %r, nobody punished",
+                eval_id,
+                answers,
+                a.worker,
+                a.platform,
+            )
+            self._emit("mismatch", (eval_id, a.worker, f"platform difference on {a.platform!r}: {answers}"))
+        for a in j.convicted:
+            self._convict(a.worker, eval_id, answers, now)
+        if j.accepted is not None:
+            agreed = j.outcome is Outcome.AGREED
+            self.stats.verified += agreed
+            self.stats.unverified += not agreed
+            checkers = tuple(a.worker for a in check.answers if a.worker != j.accepted.worker)
+            self._emit("verified", (eval_id, j.accepted.worker, checkers, check.reason, agreed))
+            result = j.accepted.payload
+            assert isinstance(result, WireResult)
+            self._tell(j.accepted.worker, result, None, now)
+            return
+        self.stats.failed_checks += 1  # no agreement: none of these answers counts, evaluate afresh
+        answered = {a.worker for a in check.answers}
+        issued = self._issued.get(eval_id, {})
+        self._issued[eval_id] = {k: v for k, v in issued.items() if v[0] not in answered}
+        self._redispatch.append(eval_id)
+        why = "no other worker checked it in time" if len(check.answers) == 1 else "no answers agreed"
+        self._emit("redispatched", (eval_id, check.answers[0].worker, f"{why}: {answers}"))
+
+    def _can_check(self, answered: set[str], now: float) -> bool:
+        """Whether a worker other than these is there to check a result: alive, and neither in
+        quarantine nor on probation (a worker that lets its tasks expire must not hold checks up)."""
+        return any(
+            w not in answered and self.quota.standing(w, now) in (Standing.GOOD, Standing.WARNED)
+            for w in self.stats.workers_alive
+        )
+
+    def _judge_late(self, check: Check, now: float) -> Judgement:
+        alone = not self._can_check({a.worker for a in check.answers}, now)
+        return self.verifier.judge(check, timed_out=True, alone=alone)
+
+    def _convict(self, worker: str, eval_id: int, answers: str, now: float) -> None:
+        """``worker`` answered a check wrongly on the platform of a worker that agreed: quarantine it,
+        take back its results the engine still uses, and give its work to others."""
+        self.stats.convictions += 1
+        self.stats.quarantines += 1
+        length = self.quota.convicted(worker, now)
+        why = f"its answer to evaluation {eval_id} was proved wrong ({answers})"
+        log.warning("worker %s quarantined for %.0f s: %s", worker, length, why)
+        self._emit("quarantined", (worker, length, why))
+        for told in self._told_from.pop(worker, ()):
+            self.engine.retract(told)
+        for other in list(self._checks.values()):  # its answers to other checks count no more
+            if other.answered_by(worker):
+                other.answers = [a for a in other.answers if a.worker != worker]
+                if not other.answers:
+                    del self._checks[other.eval_id]
+                    d = self._inflight.get(other.eval_id)
+                    if d is None or d.expired:  # nobody has it: evaluate it afresh
+                        self._redispatch.append(other.eval_id)
+        for d in [d for d in self._inflight.values() if d.worker == worker and not d.expired]:
+            self._put_back(d, "its worker was convicted")
+
     def _take(self, worker: str, want: int, now: float) -> tuple[WireTask, ...]:
         want = min(want, self.quota.allowance(worker, now))
         if want <= 0:
             return ()
         reqs: list[EvalRequest] = []
+        if self._check_queue and self.quota.standing(worker, now) is not Standing.PROBATION:
+            # checks first (a held result holds up the engine), never to a worker on probation
+            skipped: list[int] = []
+            while self._check_queue and len(reqs) < want:
+                eval_id = self._check_queue.popleft()
+                check = self._checks.get(eval_id)
+                if check is None or not check.waiting:
+                    continue  # settled, or a checker has it
+                if check.answered_by(worker):
+                    skipped.append(eval_id)  # a check must come from another worker
+                    continue
+                req = self.engine.request(eval_id)
+                if req is not None:
+                    check.waiting = False
+                    self._check_dispatches[eval_id] += 1
+                    reqs.append(req)
+            self._check_queue.extendleft(reversed(skipped))
         while self._redispatch and len(reqs) < want:
-            req = self.engine.request(self._redispatch.popleft())
-            if req is not None:  # else its result arrived in the meantime
+            eval_id = self._redispatch.popleft()
+            req = self.engine.request(eval_id)
+            if req is not None and eval_id not in self._checks:  # else answered, or held for a check
                 reqs.append(req)
         if len(reqs) < want:
             reqs.extend(self.engine.ask(want - len(reqs)))
@@ -401,12 +602,20 @@ class Coordinator:
         d.expired = True
         if reason != "deadline":  # a deadline's expiries go to the quota by worker, in _sweep_deadlines
             self.quota.released(d.worker)
-        if self._attempts[d.eval_id] >= self.cfg.farm.max_attempts:
+        check = self._checks.get(d.eval_id)
+        if check is not None:  # a checker's task: another checker is asked (the check times out)
+            self._inflight.pop(d.eval_id, None)
+            if not check.waiting:
+                check.waiting = True
+                self._check_queue.append(d.eval_id)
+            return
+        if self._attempts[d.eval_id] - self._check_dispatches[d.eval_id] >= self.cfg.farm.max_attempts:
             log.warning(
                 "evaluation %d given up after %d attempts (%s)", d.eval_id, self._attempts[d.eval_id], reason
             )
             self.engine.abandon(d.eval_id)
             self._inflight.pop(d.eval_id, None)
+            self._check_dispatches.pop(d.eval_id, None)
             self._issued.pop(d.eval_id, None)
             self._emit("lost", (d.eval_id, d.worker, reason))
             return
@@ -428,14 +637,17 @@ class Coordinator:
             length = self.quota.expired(worker, now, n)
             if length is not None:
                 self.stats.quarantines += 1
-                log.warning(
-                    "worker %s quarantined for %.0f s: its tasks keep missing their deadline", worker, length
-                )
-                self._emit("quarantined", (worker, length))
+                why = "its tasks keep missing their deadline"
+                log.warning("worker %s quarantined for %.0f s: %s", worker, length, why)
+                self._emit("quarantined", (worker, length, why))
         if late:
             log.warning(
                 "%d evaluations missed their deadline of %.1f s; re-dispatched", len(late), self.deadline()
             )
+        if self._checks:  # a check no second (or third) worker took in time is settled without it
+            expired = now - CHECK_DEADLINES * self.deadline()
+            for check in [c for c in self._checks.values() if c.opened < expired]:
+                self._settle(check, self._judge_late(check, now), now)
 
     def _serve_held(self, now: float) -> None:
         """Answer the waiting queries that can have work now, and those whose wait is over. A query

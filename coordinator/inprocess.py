@@ -47,11 +47,18 @@ def run_inprocess(
     farm_listener: Callable[[str, Any], None] | None = None,
     record: bool = False,
     on_tick: Callable[[InProcessView], None] | None = None,
+    engine: AskTell | None = None,
+    elapsed: float = 0.0,
+    checkpoint: Callable[[AskTell, float], None] | None = None,
+    checkpoint_seconds: float = 30.0,
 ) -> RunSummary:
     """Evolve until the engine is done; every evaluation runs here, sequentially, in ask order.
 
     ``farm_listener`` receives the same "dispatched" and "result" events as the farm's coordinator
     emits (so the MCAP recorder works unchanged); ``record`` keeps each evaluation's trajectory.
+    ``checkpoint(engine, elapsed)`` is called between batches every ``checkpoint_seconds`` (0: every
+    batch); ``engine`` and ``elapsed`` resume from one: what it had asked is evaluated first, in order,
+    so that a resumed run is the run left alone.
     """
     if evaluate is None:
         from sim import evaluate as simulate
@@ -59,14 +66,19 @@ def run_inprocess(
         def evaluate(task: EvalTask, req: EvalRequest) -> EvalResult:
             return simulate(task, req.genome, record=record, check=not req.complete, bound=req.bound)
 
-    engine = make_optimizer(cfg)
+    engine = make_optimizer(cfg) if engine is None else engine
     if listener is not None:
         engine.subscribe(listener)
     view = InProcessView(engine)
-    t0 = time.perf_counter()
+    t0 = time.perf_counter() - elapsed
     next_tick = t0
+    last_checkpoint = time.perf_counter()
+    carried = sorted(engine.outstanding(), key=lambda r: r.eval_id)  # asked before the checkpoint
     while not engine.done(time.perf_counter() - t0):
-        batch = engine.ask(16)
+        if checkpoint is not None and time.perf_counter() - last_checkpoint >= checkpoint_seconds:
+            checkpoint(engine, time.perf_counter() - t0)
+            last_checkpoint = time.perf_counter()
+        batch, carried = (carried, []) if carried else (engine.ask(16), [])
         if not batch and not engine.done():
             engine.stats.stalled = "nothing is left to evaluate"  # cannot happen: losses are replaced
         for req in batch:

@@ -37,6 +37,14 @@ class AskTell(Protocol):
         """Give an asked request up for good (lost)."""
         ...
 
+    def outstanding(self) -> list[EvalRequest]:
+        """The asked requests still waiting for their result."""
+        ...
+
+    def retract(self, eval_id: int) -> int:
+        """Take back a told result proved false; how many compared members it still scored."""
+        ...
+
     def done(self, elapsed: float | None = None) -> bool: ...
 
     def request(self, eval_id: int) -> EvalRequest | None:

@@ -11,6 +11,7 @@ out tasks.
 - **Quarantine.** At ``STRIKES`` strikes it gets nothing for a while (5 s, doubling with every
   quarantine, at most 5 min). Afterwards it is on probation: one task at a time until it returns a
   result; a strike on probation sends it back to quarantine.
+- **Convictions.** A worker whose answer a verification proved wrong is quarantined at once.
 - **Newcomers share one pool.** Worker ids cost nothing to make, so a stranger could take the start
   allowance under a new id with every query. Workers that have not yet returned a result together
   hold at most ``newcomer_pool`` tasks; a worker that has is judged on its own record.
@@ -122,6 +123,17 @@ class WorkerQuota:
         length = min(MAX_QUARANTINE, FIRST_QUARANTINE * 2**w.quarantines)
         w.quarantines += 1
         w.until = now + length
+        w.strikes = 0
+        w.probation = True
+        return length
+
+    def convicted(self, worker: str, now: float) -> float:
+        """``worker`` answered a verified task wrongly (coordinator/verify.py): quarantine now, for the
+        length its next quarantine would have; the coordinator takes back what it held."""
+        w = self._get(worker)
+        length = min(MAX_QUARANTINE, FIRST_QUARANTINE * 2**w.quarantines)
+        w.quarantines += 1
+        w.until = max(w.until, now + length)
         w.strikes = 0
         w.probation = True
         return length

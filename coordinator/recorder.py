@@ -17,6 +17,7 @@ import platform
 import queue
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, ClassVar
@@ -24,6 +25,7 @@ from typing import IO, Any, ClassVar
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from coordinator import checkpoint
 from coordinator.engine import (
     Abandoned,
     Asked,
@@ -32,6 +34,7 @@ from coordinator.engine import (
     LostReplaced,
     NewBest,
     RatesAdapted,
+    Retracted,
     TournamentDone,
 )
 from coordinator.engine import (
@@ -47,6 +50,7 @@ from farm.mcap_schemas import (
     ORDER_ABANDON,
     ORDER_ASK,
     ORDER_HANDED_OUT,
+    ORDER_RETRACT,
     ORDER_TELL,
     PROFILE,
     TOPICS,
@@ -54,6 +58,7 @@ from farm.mcap_schemas import (
     schema_data,
     schema_encoding,
 )
+from farm.runlog import Scan
 from farm.task import LegSpec
 from farm.termination import Cut, ErrorProfile
 from farm.trajectory import ideal_path
@@ -89,6 +94,7 @@ class Recorder:
         flush_seconds: float = 2.0,
         clock: Any = time.time,
         compression: str = "zstd",
+        lineage: dict[str, str] | None = None,
     ) -> None:
         if path.exists() and not overwrite:
             raise FileExistsError(f"{path} exists; choose another --output or pass --overwrite")
@@ -118,7 +124,11 @@ class Recorder:
         self._order_written = 0
         self.evaluations = 0
         self.forged = 0  # forged results seen (farm/protocol: dispatch tokens)
+        self._verified: dict[int, tuple[str, str]] = {}  # eval id -> (why checked, who agreed)
         self.trajectories = 0
+        self.lineage = lineage or {}  # a resumed run: the segment before it (farm/resume.py)
+        self.messages = 0  # written so far: a checkpoint says how many a resumed record keeps
+        self.checkpoints = 0
         self._write_metadata()
         self.log_handler = _McapLogHandler(self)
 
@@ -143,6 +153,7 @@ class Recorder:
                 "pid": str(os.getpid()),
                 "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.clock())),
                 **versions,
+                **self.lineage,
             },
         )
         self.writer.add_metadata(
@@ -157,6 +168,38 @@ class Recorder:
             },
         )
 
+    # -- checkpoints (coordinator/checkpoint.py) -------------------------------------------------------
+    COUNTERS = ("evaluations", "trajectories", "forged", "_order_written", "checkpoints")
+
+    def counters(self) -> dict[str, int]:
+        return {name: getattr(self, name) for name in self.COUNTERS}
+
+    def checkpoint(self, make: Callable[[int, dict[str, int]], bytes]) -> int:
+        """Flush, then attach ``make(messages, counters)``: the state as of every message so far.
+        Returns the checkpoint's size in bytes."""
+        self.flush()
+        self.checkpoints += 1
+        blob = make(self.messages, self.counters())
+        t = _ns(self.clock())
+        self.writer.add_attachment(t, t, checkpoint.ATTACHMENT, checkpoint.MEDIA_TYPE, blob)
+        self._file.flush()
+        return len(blob)
+
+    def resume_from(self, old: Scan, messages: int, counters: dict[str, int]) -> None:
+        """Start this record with the first ``messages`` messages of the crashed one (all that its
+        checkpoint covers, in their order and with their times), and its counters."""
+        topics = {cid: ch.topic for cid, ch in old.channels.items()}
+        for m in old.messages[:messages]:
+            topic = topics.get(m.channel_id)
+            if topic in self._channels:
+                self.writer.add_message(
+                    self._channels[topic], log_time=m.log_time, data=m.data, publish_time=m.publish_time
+                )
+                self.messages += 1
+        for name in self.COUNTERS:
+            setattr(self, name, int(counters.get(name, 0)))
+        self.flush()
+
     def close(self, summary: dict[str, str] | None = None) -> None:
         self.log_handler.drain()
         self._write_order()
@@ -170,6 +213,7 @@ class Recorder:
         pub = _ns(publish_time) if publish_time is not None else t
         self.writer.add_message(self._channels[topic], log_time=t, data=payload, publish_time=pub)
         self._unflushed += 1
+        self.messages += 1
 
     def _json(self, topic: str, obj: dict[str, Any], log_time: float) -> None:
         self._write(topic, json.dumps(obj, separators=(",", ":")).encode(), log_time)
@@ -225,6 +269,11 @@ class Recorder:
             self._order.append((ORDER_TELL, event.request.eval_id))
         elif isinstance(event, Abandoned):
             self._order.append((ORDER_ABANDON, event.eval_id))
+        elif isinstance(event, Retracted):
+            self._order.append((ORDER_RETRACT, event.eval_id))
+            members = ", ".join(map(str, event.individuals)) or "none still in the queue"
+            reason = f"a verification proved it wrong; re-evaluating {members}"
+            self._event("retracted", event.eval_id, "", reason, now)
         elif isinstance(event, LostReplaced):
             parents = ", ".join(map(str, event.parents)) or "none: a random genome"
             reason = f"individual {event.lost} replaced by {event.replacement} (parents {parents})"
@@ -263,10 +312,14 @@ class Recorder:
             if self.forged <= MAX_FORGED_EVENTS:
                 self._event("forged", eval_id, worker, "not dispatched to this sender with this token", now)
         elif kind == "quarantined":
-            worker, length = payload
-            self._event(
-                "quarantined", None, worker, f"its tasks keep missing their deadline: {length:.0f} s", now
-            )
+            worker, length, why = payload
+            self._event("quarantined", None, worker, f"{why}: {length:.0f} s", now)
+        elif kind == "verified":
+            eval_id, _worker, checkers, reason, agreed = payload
+            self._verified[eval_id] = (reason, ", ".join(checkers) if agreed else "")
+        elif kind == "mismatch":
+            eval_id, worker, why = payload
+            self._event("mismatch", eval_id, worker, why, now)
         elif kind == "worker":
             worker, joined = payload
             self._event("worker_joined" if joined else "worker_left", None, worker, "", now)
@@ -337,11 +390,14 @@ class Recorder:
         d = self._dispatched.pop(r.eval_id, None)
         if d is None or r.profile is None:
             return
-        self._json(
-            "/evaluation",
-            self._evaluation_record(r.eval_id, d, worker, r.attempt, r.profile, r.wall_time, now),
-            now,
-        )
+        record = self._evaluation_record(r.eval_id, d, worker, r.attempt, r.profile, r.wall_time, now)
+        if r.platform:
+            record["platform"] = r.platform
+        verified = self._verified.pop(r.eval_id, None)
+        if verified is not None:  # held until other workers evaluated it again (coordinator/verify.py)
+            record["checked"] = verified[0]
+            record["verified_by"] = verified[1]  # empty: nobody else came in time, unverified
+        self._json("/evaluation", record, now)
         self.evaluations += 1
         tr = r.trajectory
         if tr is not None:
@@ -442,6 +498,7 @@ def run_summary(
     bad_messages: int = 0,
     forged: int = 0,
     impostors: int = 0,
+    verification: dict[str, int] | None = None,
 ) -> dict[str, str]:
     """The ``summary`` metadata record written at a normal end."""
     st = engine.stats
@@ -464,7 +521,10 @@ def run_summary(
         "bad_messages": str(bad_messages),
         "forged": str(forged),
         "impostors": str(impostors),
+        "retracted": str(st.retracted),
     }
+    for key, value in (verification or {}).items():
+        summary[key] = str(value)
     if st.stalled is not None:
         summary["stalled"] = st.stalled
     return summary
@@ -484,7 +544,9 @@ def output_path(cfg: FarmConfig, output: Path | None, run_id: str) -> Path | Non
     return Path(template.format(name=cfg.run.name, run=run_id)) if template else None
 
 
-def open_recorder(cfg: FarmConfig, path: Path, run_id: str, overwrite: bool = False) -> Recorder:
+def open_recorder(
+    cfg: FarmConfig, path: Path, run_id: str, overwrite: bool = False, lineage: dict[str, str] | None = None
+) -> Recorder:
     rec = cfg.record
     return Recorder(
         path,
@@ -494,6 +556,7 @@ def open_recorder(cfg: FarmConfig, path: Path, run_id: str, overwrite: bool = Fa
         rec.flush_every,
         rec.flush_seconds,
         compression=rec.compression,
+        lineage=lineage,
     )
 
 

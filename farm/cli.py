@@ -85,7 +85,13 @@ def evaluate(
 
 @app.command()
 def coordinator(
-    config: Annotated[Path, typer.Option("--config", "-c", help="run configuration (TOML)")],
+    config: Annotated[
+        Path | None, typer.Option("--config", "-c", help="run configuration (TOML); required unless --resume")
+    ] = None,
+    resume: Annotated[
+        Path | None,
+        typer.Option("--resume", help="go on with this run's record from its last checkpoint (a new file)"),
+    ] = None,
     seed: SeedOption = None,
     listen: Endpoints = None,
     connect: Endpoints = None,
@@ -101,17 +107,31 @@ def coordinator(
     quiet: Quiet = False,
 ) -> None:
     """Run an evolution: hand genomes to workers over Zenoh (or --inprocess) and report the best."""
+    if config is None and resume is None:
+        typer.echo("error: give --config FILE (or --resume RUN.mcap)", err=True)
+        raise typer.Exit(2)
     cfg = _config(config)
     if seed is not None:
         cfg = cfg.with_seed(seed)
     _logging(quiet)
+    from coordinator.checkpoint import CheckpointError
     from coordinator.engine import RunStalled
+    from farm.resume import prepare
+
+    resumed = None
+    if resume is not None:
+        try:
+            resumed = prepare(resume, cfg if config is not None else None, output, overwrite)
+        except (CheckpointError, FileExistsError) as exc:
+            typer.echo(f"error: cannot resume: {exc}", err=True)
+            raise typer.Exit(2) from None
+        typer.echo(f"resuming {resume} as run {resumed.run_id}, recording to {resumed.path}")
 
     if inprocess:
         from farm.run_inprocess import run as run_here
 
         try:
-            run_here(cfg, echo=typer.echo, quiet=quiet, output=output, overwrite=overwrite)
+            run_here(cfg, echo=typer.echo, quiet=quiet, output=output, overwrite=overwrite, resumed=resumed)
         except FileExistsError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2) from None
@@ -134,6 +154,7 @@ def coordinator(
             typer.echo,
             output,
             overwrite,
+            resumed,
         )
     except FileExistsError as exc:
         typer.echo(f"error: {exc}", err=True)

@@ -103,6 +103,10 @@ class FarmSettings:
     deadline_factor: float = 20.0  # deadline = max(min_deadline, factor x mean evaluation time)
     max_attempts: int = 5  # dispatches of one evaluation before it is given up as lost
     worker_lease_ms: int = 3000  # lease local workers announce: a silent one is dropped after this
+    # verification (coordinator/verify.py): results evaluated again by another worker before use
+    verify_bests: bool = True  # every result that would be a new best
+    verify_fraction: float = 0.02  # and this share of the others, drawn at random
+    verify_tolerance: float = 1e-9  # relative difference of two errors that still agree
 
 
 @dataclass(frozen=True)
@@ -115,6 +119,7 @@ class RecordSettings:
     flush_seconds: float = 2.0
     overwrite: bool = False
     compression: str = "zstd"  # chunk compression: "zstd" (smallest), "lz4" (twice as fast), "none"
+    checkpoint_seconds: float = 30.0  # s between checkpoints of the whole state (--resume); 0: only at exit
 
 
 @dataclass(frozen=True)
@@ -197,8 +202,14 @@ RANGES: dict[str, dict[str, Range]] = {
         "deadline_factor": (1.0, None, True, True),
         "max_attempts": (1, 1000, True, True),
         "worker_lease_ms": (500, 600_000, True, True),
+        "verify_fraction": (0.0, 1.0, True, True),
+        "verify_tolerance": (0.0, 1.0, True, True),
     },
-    "record": {"flush_every": (1, None, True, True), "flush_seconds": (0.0, None, False, True)},
+    "record": {
+        "flush_every": (1, None, True, True),
+        "flush_seconds": (0.0, None, False, True),
+        "checkpoint_seconds": (0.0, None, True, True),
+    },
     "cmaes": {
         "control_points": (1, 1000, True, True),
         "sigma0": (0.0, 10.0, False, True),

@@ -20,8 +20,9 @@ from google.protobuf.descriptor import FileDescriptor
 
 PROFILE = "legfarm"
 CACHE_WORKER = "cache"  # the worker that cached results are recorded under
-# /engine/order: the engine's calls as (op, value) pairs: ask(value); the asked request value; tell(value)
-ORDER_ASK, ORDER_HANDED_OUT, ORDER_TELL, ORDER_ABANDON = 0, 1, 2, 3
+# /engine/order: the engine's calls as (op, value) pairs: ask(value); the asked request value; tell(value);
+# abandon(value); retract(value)
+ORDER_ASK, ORDER_HANDED_OUT, ORDER_TELL, ORDER_ABANDON, ORDER_RETRACT = 0, 1, 2, 3, 4
 # 2: evaluations carry cut, error, bound, cache fields; 3: their records, the call order;
 # 4: plain jsonschema types (flat gene tables, no nulls, no placeholders)
 FORMAT_VERSION = "4"
@@ -106,14 +107,26 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "records_k": {"type": "array", "items": _INT},
             "records_d2": {"type": "array", "items": _NUMBER},
             "records_e": {"type": "array", "items": _NUMBER},
+            "platform": _STR,  # the worker's OS, CPU, Python and library versions
+            "checked": _STR,  # held for verification: "best" or "sample"
+            "verified_by": _STR,  # the workers that agreed (empty: accepted unverified)
         },
-        optional=("bound", "cached_from", "terminated_at", "log10_fitness"),
+        optional=(
+            "bound",
+            "cached_from",
+            "terminated_at",
+            "log10_fitness",
+            "platform",
+            "checked",
+            "verified_by",
+        ),
     ),
     "legfarm.EngineOrder": _object(
         "legfarm.EngineOrder",
         {
             "first": _INT,  # index of this message's first call in the whole run
-            "op": {"type": "array", "items": _INT},  # 0 ask(n), 1 a request it handed out, 2 tell, 3 abandon
+            # 0 ask(n), 1 a request it handed out, 2 tell, 3 abandon, 4 retract
+            "op": {"type": "array", "items": _INT},
             "value": {"type": "array", "items": _INT},  # n for an ask, else the eval id
         },
     ),
@@ -173,8 +186,8 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
     "legfarm.FarmEvent": _object(
         "legfarm.FarmEvent",
         {
-            # duplicate, unknown, forged, quarantined, refused, redispatched, lost, replaced,
-            # worker_joined, worker_left
+            # duplicate, unknown, forged, quarantined, mismatch, retracted, refused, redispatched,
+            # lost, replaced, worker_joined, worker_left
             "kind": _STR,
             "eval_id": _INT,
             "worker": _STR,

@@ -151,9 +151,17 @@ class Progress:
             ("lost (replaced)", str(st.lost)),
             ("bad messages", str(fs.bad_messages)),
         ]
+        rows.append(("verified", f"{fs.verified} of {fs.checks}"))
         if fs.forged or fs.impostors or fs.quarantines:  # someone on the bus lies or stalls: say so
             rows.append(
                 ("forged / impostors / quarantines", f"{fs.forged} / {fs.impostors} / {fs.quarantines}")
+            )
+        if fs.convictions or fs.platform_differences or fs.failed_checks:
+            rows.append(
+                (
+                    "convicted / platform diff. / unsettled",
+                    f"{fs.convictions} / {fs.platform_differences} / {fs.failed_checks}",
+                )
             )
         return rows
 

@@ -27,7 +27,7 @@ from farm.config import (
     RunSettings,
 )
 from farm.genome import GenomeKind
-from farm.mcap_schemas import ORDER_ABANDON, ORDER_ASK, ORDER_HANDED_OUT, ORDER_TELL
+from farm.mcap_schemas import ORDER_ABANDON, ORDER_ASK, ORDER_HANDED_OUT, ORDER_RETRACT, ORDER_TELL
 from farm.runlog import iter_messages, metadata
 from farm.task import EvalTask
 from farm.termination import Cut, ErrorProfile
@@ -141,6 +141,8 @@ def rerun(path: str | Path, simulate: bool = False) -> RerunReport:
         elif op == ORDER_ABANDON:
             if not engine.abandon(value):
                 raise RerunError(f"call {i}: evaluation {value} was given up, but it was not out")
+        elif op == ORDER_RETRACT:
+            engine.retract(value)
         else:
             raise RerunError(f"call {i}: unknown operation {op}")
         i += 1

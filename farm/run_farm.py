@@ -18,6 +18,7 @@ from coordinator.recorder import Recorder, open_recorder, output_path, record_lo
 from farm.bus import listening_endpoints, new_run_id, session_config
 from farm.config import FarmConfig
 from farm.progress import Progress
+from farm.resume import Resumed, checkpoints, start_segment
 
 log = logging.getLogger("farm.coordinator")
 
@@ -109,11 +110,17 @@ def run(
     echo: Callable[[str], None] = print,
     output: Path | None = None,
     overwrite: bool = False,
+    resumed: Resumed | None = None,
 ) -> FarmSummary:
+    """A run through the farm; with ``resumed`` (farm/resume.py) the next segment of a crashed one."""
     if local_workers and not listen and zenoh_config is None:
         listen = ["tcp/127.0.0.1:0"]
-    run_id = new_run_id()
-    path = output_path(cfg, output, run_id)
+    path: Path | None
+    if resumed is not None:
+        cfg, run_id, path = resumed.cfg, resumed.run_id, resumed.path
+    else:
+        run_id = new_run_id()
+        path = output_path(cfg, output, run_id)
     if path is not None and path.exists() and not (overwrite or cfg.record.overwrite):
         raise FileExistsError(f"{path} exists; choose another --output or pass --overwrite")
     # the session first: if it cannot open (a port in use), no half-written file is left behind
@@ -121,10 +128,14 @@ def run(
     recorder = None
     workers: list[LocalWorker] = []
     progress: Progress | None = None
+    coordinator: Coordinator | None = None
     summary = None
     try:
         if path is not None:
-            recorder = open_recorder(cfg, path, run_id, overwrite)
+            lineage = resumed.lineage if resumed is not None else None
+            recorder = open_recorder(cfg, path, run_id, overwrite, lineage)
+            if resumed is not None:
+                start_segment(recorder, resumed)
         progress = Progress(quiet=quiet, echo=echo)
         endpoints = listening_endpoints(session)
         e = cfg.engine
@@ -132,11 +143,14 @@ def run(
             f"run {run_id}: population {e.population}, queue {e.queue_capacity}, up to {e.max_tournaments} "
             f"tournaments ({cfg.source}); listening on {', '.join(endpoints) or '(nothing)'}"
         )
-        coordinator = Coordinator(cfg, session, run_id)
+        coordinator = Coordinator(
+            cfg, session, run_id, resume=resumed.checkpoint if resumed is not None else None
+        )
         ticks: list[Callable[[Coordinator], None]] = [progress]
         if recorder is not None:
             attach(recorder, coordinator, cfg)
             ticks.append(recorder.tick)
+            ticks.append(checkpoints(recorder, coordinator.checkpoint, cfg.record.checkpoint_seconds))
             echo(f"recording to {path}")
         if local_workers:
             workers = start_local_workers(cfg, local_workers, local_endpoint(endpoints), run_id)
@@ -151,6 +165,8 @@ def run(
             logging.getLogger("farm").removeHandler(recorder.log_handler)
             metadata = None
             try:
+                if coordinator is not None:  # the state at exit: resumable, even after Ctrl-C
+                    recorder.checkpoint(coordinator.checkpoint)
                 metadata = summary_metadata(summary) if summary is not None else None
             finally:  # the record is closed (and readable) even if the summary cannot be made
                 recorder.close(metadata)
@@ -160,7 +176,8 @@ def run(
         f"({st.evaluations / max(summary.wall_time, 1e-9):.0f}/s) by {len(fs.workers_seen)} workers; "
         f"{st.cache_hits} answered from the cache; re-dispatched {fs.redispatched}, duplicates "
         f"{fs.duplicates}, lost {st.lost} (replaced), bad messages {fs.bad_messages}, "
-        f"forged results {fs.forged}, impostors {fs.impostors}"
+        f"forged results {fs.forged}, impostors {fs.impostors}; verified {fs.verified} of {fs.checks} "
+        f"checked results, convicted {fs.convictions}, platform differences {fs.platform_differences}"
     )
     rms = cfg.task.rms_mm(st.best_fitness)
     echo(f"best fitness {st.best_fitness:.6f} (complete evaluation; {rms:.2f} mm RMS)")
@@ -215,4 +232,13 @@ def summary_metadata(summary: FarmSummary) -> dict[str, str]:
         fs.bad_messages,
         fs.forged,
         fs.impostors,
+        {
+            "checks": fs.checks,
+            "verified": fs.verified,
+            "unverified": fs.unverified,
+            "failed_checks": fs.failed_checks,
+            "convictions": fs.convictions,
+            "platform_differences": fs.platform_differences,
+            "quarantines": fs.quarantines,
+        },
     )

@@ -6,11 +6,14 @@ import logging
 from collections.abc import Callable
 from pathlib import Path
 
+from coordinator.checkpoint import take
 from coordinator.engine import Event, NewBest, RunStalled
 from coordinator.inprocess import RunSummary, run_inprocess
+from coordinator.optimizer import AskTell
 from coordinator.recorder import open_recorder, output_path, record_log, run_summary
 from farm.bus import new_run_id
 from farm.config import FarmConfig
+from farm.resume import Resumed, start_segment
 
 
 def run(
@@ -19,10 +22,20 @@ def run(
     quiet: bool = False,
     output: Path | None = None,
     overwrite: bool = False,
+    resumed: Resumed | None = None,
 ) -> RunSummary:
-    run_id = new_run_id()
-    path = output_path(cfg, output, run_id)
-    recorder = open_recorder(cfg, path, run_id, overwrite) if path is not None else None
+    path: Path | None
+    if resumed is not None:
+        cfg, run_id, path = resumed.cfg, resumed.run_id, resumed.path
+    else:
+        run_id = new_run_id()
+        path = output_path(cfg, output, run_id)
+    lineage = resumed.lineage if resumed is not None else None
+    recorder = open_recorder(cfg, path, run_id, overwrite, lineage) if path is not None else None
+    if recorder is not None and resumed is not None:
+        start_segment(recorder, resumed)
+    engine = resumed.checkpoint.engine if resumed is not None else None
+    elapsed = resumed.checkpoint.elapsed if resumed is not None else 0.0
     e = cfg.engine
     echo(
         f"{cfg.run.name}: population {e.population}, queue {e.queue_capacity}, up to {e.max_tournaments} "
@@ -37,7 +50,7 @@ def run(
             )
 
     if recorder is None:
-        summary = run_inprocess(cfg, listener=on_event)
+        summary = run_inprocess(cfg, listener=on_event, engine=engine, elapsed=elapsed)
     else:
         echo(f"recording to {path}")
 
@@ -47,15 +60,22 @@ def run(
 
         record_log(recorder)
         finished = None
+
+        def checkpoint(eng: AskTell, at: float) -> None:
+            recorder.checkpoint(lambda messages, counters: take(run_id, cfg, eng, at, messages, counters))
+
         try:
             finished = summary = run_inprocess(
                 cfg, listener=both, farm_listener=recorder.on_farm, record=cfg.record.trajectories,
-                on_tick=recorder.tick,
+                on_tick=recorder.tick, engine=engine, elapsed=elapsed, checkpoint=checkpoint,
+                checkpoint_seconds=cfg.record.checkpoint_seconds,
             )  # fmt: skip
         finally:
             logging.getLogger("farm").removeHandler(recorder.log_handler)
             metadata = None
             try:
+                if finished is not None:  # the state at the end (an interrupted run keeps its last)
+                    checkpoint(finished.engine, finished.wall_time)
                 metadata = run_summary(finished.engine, finished.wall_time, 1) if finished else None
             finally:  # the record is closed (and readable) even if the summary cannot be made
                 recorder.close(metadata)

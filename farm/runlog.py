@@ -17,7 +17,7 @@ import numpy as np
 import numpy.typing as npt
 from mcap.exceptions import McapError
 from mcap.reader import breakup_chunk, make_reader
-from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -32,6 +32,8 @@ class Scan:
     channels: dict[int, Channel] = field(default_factory=dict)
     messages: list[Message] = field(default_factory=list)
     metadata: list[Metadata] = field(default_factory=list)
+    # (messages before it, attachment): checkpoints are attachments (coordinator/checkpoint.py)
+    attachments: list[tuple[int, Attachment]] = field(default_factory=list)
     complete: bool = False  # the file ended with its footer
     problem: str | None = None  # why reading stopped early
 
@@ -53,6 +55,8 @@ def scan(path: str | Path) -> Scan:
                         out.messages.append(r)
                     elif isinstance(r, Metadata):
                         out.metadata.append(r)
+                    elif isinstance(r, Attachment):
+                        out.attachments.append((len(out.messages), r))
                     elif isinstance(r, Footer | DataEnd):
                         out.complete = out.complete or isinstance(r, Footer)
         except (McapError, EOFError, ValueError, OSError, KeyError) as exc:

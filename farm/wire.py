@@ -19,9 +19,10 @@ from farm.genome import GeneBounds, Genome, GenomeError
 from farm.task import ExitPenalty, Trajectory
 from farm.termination import Cut, ErrorProfile, ProfileError, check_profile
 
-PROTOCOL_VERSION = 3  # 3: dispatch tokens and worker keys (docs/protocol.md, "Threats")
+PROTOCOL_VERSION = 4  # 3: dispatch tokens and worker keys (docs/protocol.md, "Threats"); 4: platform
 MAX_BATCH = 1024  # tasks or results in one message
 MAX_SAMPLES = 1_000_000  # samples in one trajectory
+MAX_PLATFORM = 200  # characters of a worker's platform description
 TOKEN_BYTES = 16  # a dispatch token, and a worker's key: unguessable, from secrets.token_bytes
 
 
@@ -71,6 +72,7 @@ class WireResult:
     error: str | None = None  # the worker refused the task (its genome failed validation, say)
     trajectory: WireTrajectory | None = None
     token: bytes = b""  # the token of the task this answers
+    platform: str = ""  # the answering worker's platform (from its request; not sent per result)
 
     def fitness(self, penalty: ExitPenalty) -> float:
         """What the run itself scored: under its own channel (inf for a refused task)."""
@@ -85,6 +87,7 @@ class WorkRequest:
     buffered: int  # tasks it still holds; 0 means it is idle and may be kept waiting (long poll)
     results: tuple[WireResult, ...]
     key: bytes = b""  # the worker's secret: the first request binds the worker id to it
+    platform: str = ""  # OS, CPU, Python and library versions: what a deterministic result depends on
 
 
 @dataclass(frozen=True)
@@ -253,7 +256,11 @@ def result_to_list(r: WireResult) -> list[Any]:
 
 
 def result_from_list(
-    item: Any, what: str = "result", n_steps: int | None = None, check_every: int | None = None
+    item: Any,
+    what: str = "result",
+    n_steps: int | None = None,
+    check_every: int | None = None,
+    platform: str = "",
 ) -> WireResult:
     if not isinstance(item, list) or len(item) != 7:
         raise WireError(f"{what}: expected a list of 7 fields")
@@ -270,6 +277,7 @@ def result_from_list(
         error[:500] if error is not None else None,
         trajectory_from_dict(traj, what) if traj is not None else None,
         _token(token, "token", what),
+        platform,
     )
 
 
@@ -282,6 +290,7 @@ def encode_work_request(req: WorkRequest) -> bytes:
             "buffered": req.buffered,
             "results": [result_to_list(r) for r in req.results],
             "key": req.key,
+            "platform": req.platform,
         }
     )
 
@@ -294,11 +303,12 @@ def decode_work_request(
     ``n_steps`` (and the channel's ``check_every``) each result's profile is checked against the task."""
     what = "work request"
     obj = _unpack(data, what)
+    platform = _field(obj, "platform", str, what)[:MAX_PLATFORM]
     results: list[WireResult] = []
     dropped: list[str] = []
     for i, item in enumerate(_batch(obj, "results", what)):
         try:
-            results.append(result_from_list(item, f"{what} result {i}", n_steps, check_every))
+            results.append(result_from_list(item, f"{what} result {i}", n_steps, check_every, platform))
         except WireError as exc:
             dropped.append(str(exc))
     request = WorkRequest(
@@ -308,6 +318,7 @@ def decode_work_request(
         buffered=_int(obj.get("buffered"), "buffered", what, 0, MAX_BATCH),
         results=tuple(results),
         key=_token(obj.get("key"), "worker key", what),
+        platform=platform,
     )
     return request, dropped
 

@@ -113,9 +113,12 @@ class ScriptedWorker:
     task as ``answer(task)`` says: an error profile, a string to refuse it, or None to keep it and never
     answer. A peer that lies."""
 
-    def __init__(self, endpoint: str, run_id: str | None, answer, name: str = "scripted") -> None:
+    def __init__(
+        self, endpoint: str, run_id: str | None, answer, name: str = "scripted", platform: str = ""
+    ) -> None:
         from farm.bus import Keys, new_worker_id
 
+        self.platform = platform
         self.session = zenoh.open(session_config("client", connect=[endpoint]))
         self.keys = Keys()
         while run_id is None:  # the newest run on the bus, as a real worker finds it
@@ -140,7 +143,7 @@ class ScriptedWorker:
 
         results: list = []
         while not self.stop.is_set():
-            msg = WorkRequest(self.run_id, self.name, 8, 0, tuple(results), self.identity.key)
+            msg = WorkRequest(self.run_id, self.name, 8, 0, tuple(results), self.identity.key, self.platform)
             results = []
             replies = list(
                 self.session.get(self.keys.work(self.run_id), payload=encode_work_request(msg), timeout=5.0)

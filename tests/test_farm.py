@@ -55,7 +55,8 @@ def check_complete(run, summary, cfg):
 
 
 def test_two_workers_complete_a_run_sharing_the_work(workers):
-    cfg = small_config(250)
+    # the dispatch accounting below is one dispatch per evaluation: no checks (tests/test_verify.py)
+    cfg = small_config(250, verify_bests=False, verify_fraction=0.0)
     run = RunningCoordinator(cfg).start()
     try:
         a, b = workers(run.endpoint), workers(run.endpoint)
@@ -178,6 +179,7 @@ def test_bad_messages_to_a_running_coordinator_are_dropped_and_counted(workers):
             "run": run.coordinator.run_id,
             "worker": me.id,
             "key": me.key,
+            "platform": "",
             "want": 0,
             "buffered": 1,
             "results": [result_to_list(WireResult(10**9, 0, complete_profile(1.0, N), 0.1, token=me.key))],
@@ -478,7 +480,7 @@ def test_a_late_answer_to_an_earlier_dispatch_still_counts_and_a_swapped_token_d
     from coordinator.engine import Told
     from coordinator.farm import Coordinator
 
-    cfg = small_config(50)
+    cfg = small_config(50, verify_bests=False, verify_fraction=0.0)  # no result held for a check here
     session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
     try:
         c = Coordinator(cfg, session, "unit-run")

@@ -78,3 +78,16 @@ def test_results_age_out_of_the_window():
     assert q.allowance("w", 0.5) == 2 * 11 + START_ALLOWANCE
     assert q.allowance("w", 1.5) == 2 * 11 + START_ALLOWANCE  # the window before still counts
     assert q.allowance("w", 5.0) == START_ALLOWANCE  # long silent: back to the start allowance
+
+
+def test_a_convicted_worker_is_quarantined_at_once_for_longer_each_time():
+    q = WorkerQuota(window=2.0, newcomer_pool=100)
+    q.dispatched("liar", 1)
+    q.released("liar")
+    q.returned("liar", 0.0)  # a proven worker with a good record
+    assert q.convicted("liar", 1.0) == FIRST_QUARANTINE
+    assert q.allowance("liar", 1.0 + FIRST_QUARANTINE - 0.1) == 0
+    assert q.standing("liar", 1.5) is Standing.QUARANTINED
+    assert q.allowance("liar", 1.0 + FIRST_QUARANTINE) == 1  # then probation: one task at a time
+    assert q.convicted("liar", 10.0) == 2 * FIRST_QUARANTINE
+    assert q.quarantines("liar") == 2

@@ -88,6 +88,18 @@ def test_work_request_roundtrip_with_trajectories():
     assert np.array_equal(tr.tcp, results[1].trajectory.tcp) and tr.torques.shape == (720, 3)
 
 
+def test_a_work_requests_platform_is_stamped_on_each_of_its_results_and_kept_short():
+    results = (WireResult(1, 0, CUT, 0.001, token=TOKEN), WireResult(2, 0, None, 0.0, "x", token=TOKEN))
+    req = WorkRequest("r", "w", 3, 1, results, KEY, "Linux-x86_64 python 3.11")
+    back, _ = decode_work_request(encode_work_request(req))
+    assert back.platform == "Linux-x86_64 python 3.11"
+    assert [r.platform for r in back.results] == ["Linux-x86_64 python 3.11"] * 2
+    long, _ = decode_work_request(
+        encode_work_request(WorkRequest("r", "w", 1, 0, results, KEY, "x" * 10_000))
+    )
+    assert long.platform == "x" * 200 and long.results[0].platform == long.platform
+
+
 def _request(**changes):
     d = {
         "v": PROTOCOL_VERSION,
@@ -97,6 +109,7 @@ def _request(**changes):
         "buffered": 0,
         "results": [],
         "key": KEY,
+        "platform": "Linux-x86_64",
     }
     d.update(changes)
     # results written below without their last field, the token, get a valid one
@@ -110,7 +123,8 @@ def _request(**changes):
     [
         (b"\x93\x01", "not valid msgpack"),
         (msgpack.packb("hello"), "expected a map, got str"),
-        (_request(v=1), "protocol version 1, this build speaks 3"),
+        (_request(v=1), f"protocol version 1, this build speaks {PROTOCOL_VERSION}"),
+        (_request(platform=None), "'platform' has type NoneType"),
         (_request(key=b"short"), "worker key must be 16 bytes"),
         (_request(key=None), "worker key must be 16 bytes"),
         (_request(want=-1), r"want = -1 is not an integer in \[0, 1024\]"),

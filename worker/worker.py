@@ -88,6 +88,25 @@ def fixed_time(seconds: float) -> Evaluator:
     return run
 
 
+def platform_description() -> str:
+    """What a deterministic simulation's result depends on besides its inputs: OS, CPU, Python and the
+    numerical libraries. Sent with every work request; each recorded result keeps it, so that a
+    verification mismatch between platforms can be told from a fake (coordinator/verify.py)."""
+    import platform
+    from importlib import metadata
+
+    def version(dist: str) -> str:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return "none"
+
+    return (
+        f"{platform.system()}-{platform.machine()} python {platform.python_version()} "
+        f"pybullet {version('pybullet')} numpy {np.__version__}"
+    )
+
+
 @dataclass
 class WorkerStats:
     evaluations: int = 0
@@ -108,8 +127,10 @@ class Worker:
         evaluator: Evaluator = simulate,
         request_timeout: float = 10.0,
         exit_after_run: bool = False,
+        platform: str | None = None,
     ) -> None:
         self.session = session
+        self.platform = platform_description() if platform is None else platform
         self.keys = keys
         self.worker_id = identity.id
         self.key = identity.key  # sent with every request: proves the id is ours (farm/bus.py)
@@ -133,7 +154,9 @@ class Worker:
     # -- discovery ----------------------------------------------------------------------------------
     def _on_coordinator(self, sample: zenoh.Sample) -> None:
         run = self.keys.run_of(str(sample.key_expr))
-        if run is None or (self.run_filter is not None and run != self.run_filter):
+        # --run ID serves that run and its resumed segments (ID-r1, ID-r2: farm/resume.py)
+        wanted = self.run_filter
+        if run is None or (wanted is not None and run != wanted and not run.startswith(f"{wanted}-r")):
             return
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
@@ -231,7 +254,9 @@ class Worker:
         while not stop.is_set() and self._run_alive(run):
             if pending is None and len(buffer) <= self._low_water():
                 want = max(1, self._prefetch() - len(buffer))
-                msg = WorkRequest(run, self.worker_id, want, len(buffer), tuple(results), self.key)
+                msg = WorkRequest(
+                    run, self.worker_id, want, len(buffer), tuple(results), self.key, self.platform
+                )
                 in_transit = results[:]
                 results.clear()
                 sent_at = time.perf_counter()

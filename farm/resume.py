@@ -1,0 +1,104 @@
+"""``farm coordinator --resume RUN.mcap``: go on with a run from its last checkpoint (issue 11).
+
+The resumed segment is a new file that starts with every message the checkpoint covers and goes on
+from there, so it holds the whole run, each evaluation once, and `farm inspect`, `farm report` and the
+viewers read it as one run. Its run id is the first segment's with ``-r<k>``: workers that were
+serving the crashed segment drop what they held for it (answers to dispatches nobody remembers) and
+find the new one by themselves; ``farm worker --run ID`` follows the segments of ``ID``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from coordinator.checkpoint import Checkpoint, CheckpointError, check_matches, last_in
+from coordinator.recorder import Recorder
+from farm.config import FarmConfig
+from farm.runlog import Scan
+
+log = logging.getLogger("farm.coordinator")
+
+
+@dataclass(frozen=True)
+class Resumed:
+    checkpoint: Checkpoint
+    old: Scan
+    cfg: FarmConfig
+    run_id: str
+    path: Path  # the new segment's file
+    lineage: dict[str, str]  # run metadata linking it to the one before
+
+
+def segment_run_id(first: str, segment: int) -> str:
+    return f"{first}-r{segment}"
+
+
+def prepare(resume: Path, cfg: FarmConfig | None, output: Path | None, overwrite: bool) -> Resumed:
+    """Read ``resume``'s last intact checkpoint and decide the new segment (CheckpointError if the
+    file or its checkpoint cannot be used, or ``cfg`` is not the run's configuration)."""
+    from farm.rerun import RerunError, config_of
+
+    if not resume.is_file():
+        raise CheckpointError(f"{resume}: no such file")
+    cp, old = last_in(resume)
+    meta = {m.name: dict(m.metadata) for m in old.metadata}
+    run = meta.get("run", {})
+    if run.get("run_id") != cp.run_id:
+        raise CheckpointError(
+            f"{resume}: the checkpoint is of run {cp.run_id!r}, the record of {run.get('run_id')!r}"
+        )
+    if cfg is None:
+        try:
+            cfg = config_of(meta)
+        except RerunError as exc:
+            raise CheckpointError(f"{resume}: {exc}") from None
+    check_matches(cp, cfg, str(resume))
+    segment = int(run.get("segment", "0")) + 1
+    first = run.get("first_run_id", cp.run_id)
+    path = output if output is not None else resume.with_name(f"{resume.stem}-resume{segment}.mcap")
+    if path.resolve() == resume.resolve():
+        raise CheckpointError(f"{path}: the resumed segment cannot overwrite the record it resumes")
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; choose another --output or pass --overwrite")
+    lineage = {
+        "first_run_id": first,
+        "segment": str(segment),
+        "resumed_from": str(resume),
+        "resumed_from_run_id": cp.run_id,
+        "resumed_at_elapsed": repr(cp.elapsed),
+    }
+    return Resumed(cp, old, cfg, segment_run_id(first, segment), path, lineage)
+
+
+def start_segment(recorder: Recorder, resumed: Resumed) -> None:
+    """The new file begins with what the checkpoint covers."""
+    cp = resumed.checkpoint
+    recorder.resume_from(resumed.old, cp.messages, cp.recorder)
+    log.info(
+        "resuming %s at %.1f s of run time: %d messages kept, %d evaluations done",
+        cp.run_id,
+        cp.elapsed,
+        cp.messages,
+        cp.engine.stats.evaluations,
+    )
+
+
+def checkpoints(
+    recorder: Recorder, state: Callable[[int, dict[str, int]], bytes], every: float
+) -> Callable[[object], None]:
+    """A tick that attaches a checkpoint to the record every ``every`` seconds (0: never; the caller
+    takes one at exit)."""
+    last = time.monotonic()
+
+    def tick(_: object) -> None:
+        nonlocal last
+        now = time.monotonic()
+        if every > 0 and now - last >= every:
+            last = now
+            recorder.checkpoint(state)
+
+    return tick

@@ -1,0 +1,220 @@
+"""Checkpoints and resume (coordinator/checkpoint.py, farm/resume.py): the encoding refuses damaged and
+crafted files; a seeded in-process run interrupted and resumed is the run left alone; a farm whose
+coordinator is SIGKILLed mid-run is resumed and completes, each evaluation recorded once."""
+
+import dataclasses
+import hashlib
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import zstandard
+from farmkit import small_config, wait_until
+
+from coordinator import checkpoint
+from coordinator.checkpoint import MAGIC, Checkpoint, CheckpointError, decode, encode, take
+from coordinator.inprocess import run_inprocess
+from coordinator.optimizer import make_optimizer
+from farm.runlog import iter_messages, metadata, scan
+
+ROOT = Path(__file__).parent.parent
+
+
+def smoke(tournaments=300):
+    return small_config(tournaments)
+
+
+def a_checkpoint(cfg):
+    engine = make_optimizer(cfg)
+    engine.ask(10)
+    return Checkpoint("run-1", cfg.task.content_hash(), checkpoint.settings_of(cfg), 1.5, 7, engine, {}, {})
+
+
+def test_a_checkpoint_round_trips_and_damage_is_named():
+    cfg = smoke()
+    cp = a_checkpoint(cfg)
+    back = decode(encode(cp))
+    assert back.engine.digest() == cp.engine.digest() and back.messages == 7 and back.elapsed == 1.5
+    blob = bytearray(encode(cp))
+    blob[-10] ^= 0xFF
+    with pytest.raises(CheckpointError, match="damaged"):
+        decode(bytes(blob))
+    with pytest.raises(CheckpointError, match="not a legfarm checkpoint"):
+        decode(b"PK\x03\x04 a zip file")
+    with pytest.raises(CheckpointError, match="cut short"):
+        decode(MAGIC + b"\x01")
+
+
+def _signed(payload: bytes) -> bytes:
+    body = zstandard.ZstdCompressor().compress(payload)
+    return MAGIC + checkpoint._HEADER.pack(checkpoint.VERSION, hashlib.sha256(body).digest()) + body
+
+
+class _Exploit:  # unpickling this would run a shell command
+    def __reduce__(self):
+        return (os.system, ("touch /tmp/legfarm-pwned",))
+
+
+def test_a_crafted_checkpoint_cannot_run_code():
+    with pytest.raises(CheckpointError, match="may not contain"):
+        decode(_signed(pickle.dumps(_Exploit())))
+    with pytest.raises(CheckpointError, match="may not contain"):  # a class of ours that opens files
+        from coordinator.recorder import Recorder
+
+        decode(_signed(pickle.dumps(Recorder)))
+    assert not Path("/tmp/legfarm-pwned").exists()
+    with pytest.raises(CheckpointError, match="not a checkpoint"):
+        decode(_signed(pickle.dumps({"engine": 1})))
+
+
+def test_a_checkpoint_of_another_configuration_is_refused_naming_the_difference():
+    cfg = smoke()
+    cp = a_checkpoint(cfg)
+    checkpoint.check_matches(cp, cfg, "run.mcap")
+    other = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, population=61))
+    with pytest.raises(CheckpointError, match=r"other settings \(engine.population\)"):
+        checkpoint.check_matches(cp, other, "run.mcap")
+    moved = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, channel=cfg.task.channel.__class__()))
+    if moved.task.content_hash() != cfg.task.content_hash():
+        with pytest.raises(CheckpointError, match="task"):
+            checkpoint.check_matches(cp, moved, "run.mcap")
+
+
+class _Crash(Exception):
+    pass
+
+
+def test_a_seeded_run_interrupted_at_a_checkpoint_and_resumed_is_the_run_left_alone():
+    cfg = smoke()
+    alone = run_inprocess(cfg)
+    saved: list[bytes] = []
+
+    def crash_at_the_fifth(engine, elapsed):
+        saved.append(take("r", cfg, engine, elapsed, 0, {}))
+        if len(saved) == 5:
+            raise _Crash
+
+    with pytest.raises(_Crash):
+        run_inprocess(cfg, checkpoint=crash_at_the_fifth, checkpoint_seconds=0)
+    cp = decode(saved[-1])
+    assert 0 < cp.engine.stats.evaluations < alone.evaluations
+    resumed = run_inprocess(cfg, engine=cp.engine, elapsed=cp.elapsed)
+    assert resumed.engine.digest() == alone.engine.digest()
+    assert (resumed.evaluations, resumed.tournaments, resumed.best_fitness) == (
+        alone.evaluations,
+        alone.tournaments,
+        alone.best_fitness,
+    )
+
+
+def _config_file(tmp_path, tournaments, checkpoint_seconds):
+    text = (ROOT / "configs" / "smoke.toml").read_text()
+    text = text.replace("max_tournaments = 1000", f"max_tournaments = {tournaments}")
+    path = tmp_path / "run.toml"
+    path.write_text(text + f"\n[record]\ncheckpoint_seconds = {checkpoint_seconds}\n")
+    return path
+
+
+def _farm(*args, log):
+    return subprocess.Popen(
+        [sys.executable, "-m", "farm", "coordinator", "-q", *args],
+        stdin=subprocess.DEVNULL,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,  # a SIGKILL of the coordinator leaves its local workers: ended below
+    )
+
+
+def _kill_after_a_checkpoint(proc, record: Path, evaluations: int = 100):
+    """SIGKILL once a checkpoint covers ``evaluations`` recorded evaluations."""
+
+    def covered():
+        assert proc.poll() is None, "the run ended before it could be killed"
+        if not record.exists():
+            return False
+        s = scan(record)
+        if not s.attachments:
+            return False
+        topics = {cid: ch.topic for cid, ch in s.channels.items()}
+        before = s.messages[: s.attachments[-1][0]]
+        return sum(topics.get(m.channel_id) == "/evaluation" for m in before) >= evaluations
+
+    wait_until(covered, timeout=120, what="a checkpoint covering some evaluations")
+    os.killpg(proc.pid, signal.SIGKILL)  # the coordinator and its local workers, no clean-up
+    proc.wait()
+
+
+def _evaluations(path):
+    return [json.loads(d) for _, _, d in iter_messages(path, ["/evaluation"])]
+
+
+def test_an_inprocess_run_killed_and_resumed_from_its_record_ends_as_the_run_left_alone(tmp_path):
+    cfg_path = _config_file(tmp_path, 800, 0.5)
+    alone_file, killed, resumed = tmp_path / "alone.mcap", tmp_path / "killed.mcap", tmp_path / "resumed.mcap"
+    with (tmp_path / "log").open("w") as log:
+        assert _farm("-c", str(cfg_path), "--inprocess", "-o", str(alone_file), log=log).wait() == 0
+        proc = _farm("-c", str(cfg_path), "--inprocess", "-o", str(killed), log=log)
+        _kill_after_a_checkpoint(proc, killed)
+        assert metadata(killed).get("summary") is None  # it really died mid-run
+        done = _farm("--resume", str(killed), "--inprocess", "-o", str(resumed), log=log).wait()
+    assert done == 0, (tmp_path / "log").read_text()
+    want, got = metadata(alone_file)["summary"], metadata(resumed)["summary"]
+    assert got["digest"] == want["digest"] and got["evaluations"] == want["evaluations"]
+    assert got["best_fitness"] == want["best_fitness"]
+    ids = [r["eval_id"] for r in _evaluations(resumed)]
+    assert len(ids) == len(set(ids)) == len(_evaluations(alone_file))  # every evaluation once
+    run = metadata(resumed)["run"]
+    assert run["segment"] == "1" and run["resumed_from"] == str(killed)
+    assert run["run_id"] == run["first_run_id"] + "-r1"
+
+
+def test_a_farm_whose_coordinator_is_killed_mid_run_resumes_and_completes(tmp_path):
+    cfg_path = _config_file(tmp_path, 1200, 0.5)
+    killed, resumed = tmp_path / "killed.mcap", tmp_path / "resumed.mcap"
+    with (tmp_path / "log").open("w") as log:
+        proc = _farm("-c", str(cfg_path), "--local-workers", "2", "-o", str(killed), log=log)
+        _kill_after_a_checkpoint(proc, killed)
+        done = _farm("--resume", str(killed), "--local-workers", "2", "-o", str(resumed), log=log).wait()
+    assert done == 0, (tmp_path / "log").read_text()
+    summary = metadata(resumed)["summary"]
+    assert int(summary["tournaments"]) == 1200
+    records = _evaluations(resumed)
+    ids = [r["eval_id"] for r in records]
+    assert len(ids) == len(set(ids))  # across the crash, every evaluation recorded once
+    simulated = sum(1 for r in records if not r["cached"])
+    assert simulated == int(summary["evaluations"])
+    workers_before = {r["worker"] for r in _evaluations(killed)}
+    assert workers_before and {r["worker"] for r in records} > workers_before  # new workers went on
+
+
+def test_resuming_a_damaged_or_foreign_record_is_a_clear_error(tmp_path):
+    from typer.testing import CliRunner
+
+    from farm.cli import app
+
+    runner = CliRunner()
+    empty = tmp_path / "none.mcap"
+    empty.write_bytes(b"\x89MCAP0\r\n")
+    out = runner.invoke(app, ["coordinator", "--resume", str(empty), "--inprocess"])
+    assert out.exit_code == 2 and "holds no checkpoint" in out.output
+    out = runner.invoke(app, ["coordinator", "--resume", str(tmp_path / "missing.mcap"), "--inprocess"])
+    assert out.exit_code == 2 and "no such file" in out.output
+    out = runner.invoke(app, ["coordinator", "--inprocess"])
+    assert out.exit_code == 2 and "give --config" in out.output
+    # a real record, resumed with another configuration
+    record = tmp_path / "run.mcap"
+    cfg_path = _config_file(tmp_path, 30, 0)
+    assert (
+        runner.invoke(app, ["coordinator", "-c", str(cfg_path), "--inprocess", "-o", str(record)]).exit_code
+        == 0
+    )
+    other = tmp_path / "other.toml"
+    other.write_text(cfg_path.read_text().replace("population = 60", "population = 40"))
+    out = runner.invoke(app, ["coordinator", "--resume", str(record), "-c", str(other), "--inprocess"])
+    assert out.exit_code == 2 and "engine.population" in out.output
+    assert not Path(str(record).replace(".mcap", "-resume1.mcap")).exists()

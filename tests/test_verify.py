@@ -1,0 +1,164 @@
+"""Verification's judgement (pure logic), the engine taking a result back, and a lying worker caught
+on a real farm: real Zenoh on loopback, real PyBullet workers, the record read back."""
+
+import json
+
+import numpy as np
+import pytest
+from farmkit import RunningCoordinator, ScriptedWorker, WorkerProcess, small_config, wait_until
+
+from coordinator.engine import Retracted
+from coordinator.verify import Answer, Check, Outcome, Verifier, agree
+from farm.termination import Cut, complete_profile
+
+N = 720
+HERE = "Linux-x86_64 python 3.11 pybullet 3.2.7 numpy 2"
+
+
+def ans(worker, error, platform=HERE, steps=N):
+    p = complete_profile(error, N)
+    if steps != N:
+        p = type(p)(N, steps, error, Cut.BOUND, np.inf, error / 2, (), (), ())
+    return Answer(worker, platform, p, None)
+
+
+def judge(*answers, timed_out=False, alone=False, tolerance=1e-9):
+    check = Check(7, "best", 0.0, list(answers))
+    return Verifier(0.0, True, tolerance, 1).judge(check, timed_out, alone)
+
+
+def test_two_runs_agree_only_with_the_same_cut_steps_and_error_within_the_tolerance():
+    a = complete_profile(1.0, N)
+    assert agree(a, complete_profile(1.0 + 1e-12, N), 1e-9)
+    assert not agree(a, complete_profile(1.0 + 1e-6, N), 1e-9)
+    assert agree(a, complete_profile(1.0 + 1e-6, N), 1e-5)
+    assert not agree(ans("a", 1.0).profile, ans("b", 1.0, steps=100).profile, 1.0)
+
+
+def test_a_first_answer_waits_and_two_agreeing_answers_settle_it():
+    assert judge(ans("a", 1.0)).outcome is Outcome.WAIT
+    j = judge(ans("a", 1.0), ans("b", 1.0))
+    assert j.outcome is Outcome.AGREED and j.accepted.worker == "a" and not j.convicted
+
+
+def test_a_disagreement_asks_a_third_worker_who_decides_so_a_lying_checker_cannot_frame_anyone():
+    assert judge(ans("honest", 1.0), ans("liar", 0.0)).outcome is Outcome.WAIT
+    j = judge(ans("honest", 1.0), ans("liar", 0.0), ans("third", 1.0))
+    assert j.outcome is Outcome.AGREED and j.accepted.worker == "honest"
+    assert [a.worker for a in j.convicted] == ["liar"]
+    j = judge(ans("liar", 0.0), ans("honest", 1.0), ans("third", 1.0))  # the liar answered first
+    assert j.accepted.worker == "honest" and [a.worker for a in j.convicted] == ["liar"]
+
+
+def test_a_disagreement_from_another_platform_is_counted_not_punished():
+    j = judge(ans("a", 1.0), ans("mac", 1.001, platform="Darwin-arm64"), ans("b", 1.0))
+    assert j.outcome is Outcome.AGREED and not j.convicted
+    assert [a.worker for a in j.platform_differences] == ["mac"]
+
+
+def test_no_agreement_among_three_fails_and_flags_the_first_on_a_shared_platform():
+    j = judge(ans("a", 1.0), ans("b", 2.0), ans("c", 3.0))
+    assert j.outcome is Outcome.FAILED and j.accepted is None
+    assert [a.worker for a in j.convicted] == ["a"]
+
+
+def test_a_check_nobody_else_takes_in_time_is_settled_without_them():
+    j = judge(ans("a", 1.0), timed_out=True, alone=True)  # nobody else to ask: taken as it is
+    assert j.outcome is Outcome.UNVERIFIED and j.accepted.worker == "a"
+    j = judge(ans("a", 1.0), timed_out=True)  # others there, and none checked it yet: it waits
+    assert j.outcome is Outcome.WAIT
+    j = judge(ans("a", 1.0), ans("b", 2.0), timed_out=True)  # two that disagree: the first is flagged
+    assert j.outcome is Outcome.FAILED and [a.worker for a in j.convicted] == ["a"]
+    j = judge(ans("a", 1.0), ans("b", 2.0, platform="other"), timed_out=True)
+    assert j.outcome is Outcome.FAILED and not j.convicted and len(j.platform_differences) == 1
+
+
+def test_every_new_best_and_a_sample_of_the_rest_are_checked():
+    v = Verifier(0.02, True, 1e-9, seed=3)
+    assert v.wants(complete_profile(0.5, N), best_so_far=1.0) == "best"
+    picks = [v.wants(complete_profile(2.0, N), best_so_far=1.0) for _ in range(20_000)]
+    share = picks.count("sample") / len(picks)
+    assert 0.015 < share < 0.025 and set(picks) <= {"sample", None}
+    off = Verifier(0.0, False, 1e-9, seed=3)
+    assert not off.enabled and off.wants(complete_profile(0.5, N), 1.0) is None
+
+
+def test_a_retracted_result_leaves_the_queue_and_the_cache_and_its_member_is_evaluated_again():
+    from test_engine import SMALL, fake, make
+
+    eng = make()
+    seen = []
+    eng.subscribe(lambda e: seen.append(e) if isinstance(e, Retracted) else None)
+    reqs = eng.ask(5)
+    for r in reqs:
+        eng.tell(r.eval_id, fake(r.genome))
+    liar = reqs[2]
+    assert liar.individual in eng.queue and liar.genome in eng._cache
+    assert eng.retract(liar.eval_id) == 1
+    assert liar.individual not in eng.queue and liar.genome not in eng._cache
+    assert eng.stats.retracted == 1 and seen == [Retracted(liar.eval_id, (liar.individual,))]
+    again = eng.ask(1)[0]  # first in line, the same individual and genome
+    assert again.individual == liar.individual and again.genome == liar.genome
+    assert again.eval_id != liar.eval_id
+    eng.tell(again.eval_id, fake(again.genome))
+    assert liar.individual in eng.queue
+    assert eng.retract(10_000) == 0  # a result that scores nothing any more is only counted
+    assert SMALL.queue_capacity > len(eng.queue)
+
+
+def lying_answer(task):
+    """A fake best, consistent with the request it answers (so that only a second run can tell):
+    a complete run of error 1e-9 inside the channel and under the bound, whatever the genome."""
+    width = np.inf if task.complete else task.channel_width
+    return complete_profile(1e-9, N, width, np.inf if task.complete else task.bound)
+
+
+@pytest.mark.parametrize("same_platform", [True, False])
+def test_a_worker_that_fakes_bests_is_caught_by_the_honest_workers_and_its_results_never_count(
+    tmp_path, same_platform
+):
+    from worker.worker import platform_description
+
+    cfg = small_config(150, verify_fraction=1.0)  # every result is checked
+    run = RunningCoordinator(cfg).start()
+    honest = [WorkerProcess(run.endpoint, tmp_path / f"w{i}.log") for i in range(2)]
+    alive = run.coordinator.stats.workers_alive
+    wait_until(lambda: len(alive) >= 2, what="the honest workers")
+    platform = platform_description() if same_platform else "Plan9-vax python 0.1"
+    liar = ScriptedWorker(run.endpoint, run.coordinator.run_id, lying_answer, "liar", platform).start()
+    try:
+        summary = run.finish(timeout=240)
+        fs = summary.stats
+        assert liar.tasks > 0  # it was given work: the check must have caught it, not the quota
+        assert summary.best_fitness > 1e-6  # no fake best was ever accepted
+        assert fs.per_worker[liar.name] == 0
+        assert fs.verified > 0 and fs.checks >= fs.verified
+        c = run.coordinator
+        if same_platform:
+            assert fs.convictions >= 1
+            assert c.quota.standing(liar.name, c.clock()).value in ("quarantined", "probation")
+        else:  # its platform differs from everyone else's: dropped, counted, not punished
+            assert fs.convictions == 0 and fs.platform_differences >= 1
+    finally:
+        liar.close()
+        for w in honest:
+            w.stop()
+        run.close()
+
+
+def test_each_recorded_result_names_its_platform_and_who_verified_it(tmp_path):
+    from farmkit import record_farm_run
+
+    from farm.runlog import iter_messages
+    from worker.worker import platform_description
+
+    cfg = small_config(60, verify_fraction=0.5)
+    path = tmp_path / "run.mcap"
+    record_farm_run(cfg, path, n_workers=2)
+    records = [json.loads(d) for topic, _, d in iter_messages(path, ["/evaluation"])]
+    simulated = [r for r in records if not r["cached"]]
+    assert simulated and all(r["platform"] == platform_description() for r in simulated)
+    checked = [r for r in simulated if "checked" in r]
+    assert checked and {r["checked"] for r in checked} <= {"best", "sample"}
+    agreed = [r for r in checked if r["verified_by"]]
+    assert agreed and all(r["verified_by"] != r["worker"] for r in agreed)
