@@ -26,6 +26,25 @@ ZenohConfig = Annotated[
     Path | None, typer.Option("--zenoh-config", help="a full Zenoh config (json5): TLS, routers")
 ]
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="only the summary and warnings")]
+SecureDir = Annotated[
+    Path | None,
+    typer.Option("--secure", help="a directory made by `farm secure init`: mutual TLS and the ACL"),
+]
+
+
+def _zenoh_config(zenoh_config: Path | None, secure: Path | None, role: str) -> Path | None:
+    if secure is None:
+        return zenoh_config
+    if zenoh_config is not None:
+        typer.echo("error: give --zenoh-config or --secure, not both", err=True)
+        raise typer.Exit(2)
+    from farm.secure import SecureError, config_file
+
+    try:
+        return config_file(secure, role)
+    except SecureError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
 
 
 @app.callback()
@@ -96,6 +115,7 @@ def coordinator(
     listen: Endpoints = None,
     connect: Endpoints = None,
     zenoh_config: ZenohConfig = None,
+    secure: SecureDir = None,
     local_workers: Annotated[int, typer.Option("--local-workers", min=0, help="start N local workers")] = 0,
     inprocess: Annotated[
         bool, typer.Option("--inprocess", help="evaluate in this process, sequentially")
@@ -110,6 +130,7 @@ def coordinator(
     if config is None and resume is None:
         typer.echo("error: give --config FILE (or --resume RUN.mcap)", err=True)
         raise typer.Exit(2)
+    zenoh_config = _zenoh_config(zenoh_config, secure, "coordinator")
     cfg = _config(config)
     if seed is not None:
         cfg = cfg.with_seed(seed)
@@ -155,6 +176,7 @@ def coordinator(
             output,
             overwrite,
             resumed,
+            secure,
         )
     except FileExistsError as exc:
         typer.echo(f"error: {exc}", err=True)
@@ -175,6 +197,7 @@ def worker(
     connect: Endpoints = None,
     listen: Endpoints = None,
     zenoh_config: ZenohConfig = None,
+    secure: SecureDir = None,
     procs: Annotated[int, typer.Option("--procs", min=0, help="worker processes; 0: one per core")] = 0,
     run: Annotated[str | None, typer.Option("--run", help="serve only this run id")] = None,
     prefix: Annotated[str, typer.Option("--prefix", help="key prefix of the farm")] = "farm",
@@ -194,6 +217,7 @@ def worker(
     quiet: Quiet = False,
 ) -> None:
     """Serve evaluations to coordinators on the bus until stopped (Ctrl-C)."""
+    zenoh_config = _zenoh_config(zenoh_config, secure, "worker")
     from worker.main import WorkerOptions
     from worker.main import run as run_worker
 
@@ -403,3 +427,36 @@ def log_recover(
     r = recover(broken, fixed)
     state = "was complete" if r.was_complete else f"was incomplete ({r.problem})"
     typer.echo(f"{broken} {state}: wrote {r.messages} messages and {r.metadata} metadata records to {fixed}")
+
+
+secure_app = typer.Typer(no_args_is_help=True, help="A TLS deployment: certificates, Zenoh configs, an ACL.")
+app.add_typer(secure_app, name="secure")
+
+
+@secure_app.command("init")
+def secure_init(
+    directory: Annotated[Path, typer.Argument(help="a new directory for the CA, certificates and configs")],
+    host: Annotated[
+        list[str] | None,
+        typer.Option("--host", help="name or address workers reach the coordinator at (repeatable)"),
+    ] = None,
+    port: Annotated[int, typer.Option("--port", min=1, max=65535, help="the coordinator's TLS port")] = 7447,
+    days: Annotated[int, typer.Option("--days", min=1, help="how long the certificates are valid")] = 825,
+    prefix: Annotated[str, typer.Option("--prefix", help="key prefix of the farm (the ACL's keys)")] = "farm",
+) -> None:
+    """Make a CA, router/coordinator/worker certificates and Zenoh configs for mutual TLS with an ACL;
+    then `farm coordinator --secure DIR` and `farm worker --secure DIR` (deploy/README.md)."""
+    from farm.secure import SecureError, init
+
+    try:
+        written = init(directory, host or ["localhost"], port, days, prefix)
+    except SecureError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"wrote {len(written)} files to {directory}:")
+    for path in written:
+        typer.echo(f"  {path.name}")
+    typer.echo(
+        "copy ca.pem, worker.pem, worker.key and worker.json5 to each worker host (never ca.key); "
+        "run `farm coordinator --secure DIR` and `farm worker --secure DIR`"
+    )

@@ -24,22 +24,30 @@ log = logging.getLogger("farm.coordinator")
 
 
 def local_endpoint(endpoints: list[str]) -> str:
-    """The endpoint a worker on this host should connect to."""
+    """The endpoint a worker on this host should connect to: plain tcp, or TLS to ``localhost`` (the
+    name the router's certificate carries, farm/secure.py)."""
     tcp = [e for e in endpoints if e.startswith("tcp/")]
     for e in tcp:
         if "127.0.0.1" in e:
             return e
-    if not tcp:
-        raise RuntimeError(f"the coordinator listens on no tcp endpoint ({endpoints}); give --listen tcp/...")
-    return tcp[0]
+    if tcp:
+        return tcp[0]
+    tls = [e for e in endpoints if e.startswith("tls/")]
+    if tls:
+        return f"tls/localhost:{tls[0].rsplit(':', 1)[1]}"
+    raise RuntimeError(f"the coordinator listens on no tcp or tls endpoint ({endpoints}); give --listen")
 
 
-def start_local_workers(cfg: FarmConfig, n: int, endpoint: str, run_id: str) -> list[LocalWorker]:
+def start_local_workers(
+    cfg: FarmConfig, n: int, endpoint: str, run_id: str, secure: Path | None = None
+) -> list[LocalWorker]:
     cmd = [
         sys.executable, "-m", "farm", "worker", "--connect", endpoint, "--run", run_id,
         "--prefix", cfg.farm.prefix, "--lease-ms", str(cfg.farm.worker_lease_ms), "--procs", "1",
         "--exit-after-run", "--quiet",
     ]  # fmt: skip
+    if secure is not None:
+        cmd += ["--secure", str(secure)]
     # Nothing of theirs goes to the terminal directly: raw lines there tear the coordinator's live
     # panel. What they print on stderr (warnings) is logged here, above the panel and into /log.
     procs = []
@@ -111,6 +119,7 @@ def run(
     output: Path | None = None,
     overwrite: bool = False,
     resumed: Resumed | None = None,
+    secure: Path | None = None,
 ) -> FarmSummary:
     """A run through the farm; with ``resumed`` (farm/resume.py) the next segment of a crashed one."""
     if local_workers and not listen and zenoh_config is None:
@@ -153,7 +162,7 @@ def run(
             ticks.append(checkpoints(recorder, coordinator.checkpoint, cfg.record.checkpoint_seconds))
             echo(f"recording to {path}")
         if local_workers:
-            workers = start_local_workers(cfg, local_workers, local_endpoint(endpoints), run_id)
+            workers = start_local_workers(cfg, local_workers, local_endpoint(endpoints), run_id, secure)
             ticks.append(lambda c: _stall_without_workers(c, workers))
         summary = coordinator.run(on_tick=_each(ticks))
     finally:
