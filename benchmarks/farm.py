@@ -12,6 +12,8 @@
 4. Recording: the same runs with the recorder on (every evaluation and trajectory to MCAP) and off.
 5. Verification: leg evaluations with every new best and a sample re-evaluated on another worker
    (coordinator/verify.py) against none; the extra simulations a told result costs.
+6. Load: 200 simulated worker slots (50 ms evaluations), clean against the same with a worker that
+   takes tasks and never answers and a peer that sends malformed requests, both all the time.
 
     python benchmarks/farm.py --only 5     # one section
 """
@@ -30,6 +32,9 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
 
 import zenoh  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent.parent / "tests"))  # the tests' hostile peers
+from farmkit import Garbler, ScriptedWorker  # noqa: E402
 
 from coordinator.farm import Coordinator, FarmSummary  # noqa: E402
 from coordinator.recorder import Recorder  # noqa: E402
@@ -57,6 +62,7 @@ def farm_rate(
     skip: int,
     record: Path | None = None,
     summaries: list[FarmSummary] | None = None,
+    hostile: bool = False,
 ) -> tuple[float, list[Genome]]:
     """Evaluations per second between evaluation ``skip`` and the end, and the genomes evaluated;
     with ``record`` the run is recorded there (every trajectory)."""
@@ -91,6 +97,12 @@ def farm_rate(
             marks["start"] = time.perf_counter()
 
     coordinator.subscribe(on_event)
+    peers: list = []
+    if hostile:  # the tests' lying peers (tests/farmkit.py): a black hole and a garbler
+        peers = [
+            ScriptedWorker(endpoint, run_id, lambda task: None, name="hole").start(),
+            Garbler(endpoint, run_id).start(),
+        ]
     recorder = None
     if record is not None:
         recorder = Recorder(record, cfg, run_id, overwrite=True, compression=cfg.record.compression)
@@ -100,6 +112,8 @@ def farm_rate(
         summary = coordinator.run(on_tick=recorder.tick if recorder is not None else None)
         end = time.perf_counter()
     finally:
+        for peer in peers:
+            peer.close()
         stop_processes(workers)
         session.close()
         if recorder is not None:
@@ -144,7 +158,7 @@ def main() -> None:
     args = ap.parse_args()
     q = args.quick
     w = args.workers
-    sections = set(args.only or (1, 2, 3, 4, 5))
+    sections = set(args.only or (1, 2, 3, 4, 5, 6))
     if 1 in sections:
         efficiency(q, w)
     if 2 in sections:
@@ -155,6 +169,8 @@ def main() -> None:
         recording(q, w)
     if 5 in sections:
         verification(q, w)
+    if 6 in sections:
+        load(q)
 
 
 def efficiency(q: bool, w: int) -> None:
@@ -254,6 +270,33 @@ def verification(q: bool, w: int) -> None:
         print(
             f"| {name} | {r:.1f} ({rates[name][0]:.0f}, {rates[name][1]:.0f}) | {r / none:.1%} "
             f"| {checks:.0f} | {sims:.3f} |"
+        )
+
+
+def load(q: bool) -> None:
+    workers, procs = 200, 4
+    n = 2000 if q else 12000  # 0.5 or 3 s of work at 200 x 20 evaluations a second
+    print(f"\n6. Load: {workers} simulated workers of 50 ms ({procs} x {workers // procs}), {n} evaluations,")
+    print("   mean of 2 alternating runs; hostile: a black hole and a peer sending malformed requests")
+    print("| run | evals/s (runs) | against clean | quarantines | bad messages |")
+    print("|---|---|---|---|---|")
+    cfg = config(population=10 * workers, evaluations=n)
+    args = ["--fake-eval-time", "0.05", "--slots", str(workers // procs)]
+    rates: dict[bool, list[float]] = {False: [], True: []}
+    runs: dict[bool, list[FarmSummary]] = {False: [], True: []}
+    for _ in range(2):
+        for hostile in (False, True):
+            rate, _ = farm_rate(cfg, procs, args, skip=n // 5, summaries=runs[hostile], hostile=hostile)
+            rates[hostile].append(rate)
+    clean = sum(rates[False]) / 2
+    for hostile in (False, True):
+        r = sum(rates[hostile]) / 2
+        quarantines = sum(s.stats.quarantines for s in runs[hostile]) / 2
+        bad = sum(s.stats.bad_messages for s in runs[hostile]) / 2
+        label = "hostile" if hostile else "clean"
+        print(
+            f"| {label} | {r:.0f} ({rates[hostile][0]:.0f}, {rates[hostile][1]:.0f}) | {r / clean:.1%} "
+            f"| {quarantines:.0f} | {bad:.0f} |"
         )
 
 

@@ -190,3 +190,47 @@ def record_farm_run(cfg: FarmConfig, path: Path, n_workers: int = 2, **recorder_
         run.close()
         recorder.close(summary_metadata(summary) if summary is not None else None)
     return summary
+
+
+class Garbler:
+    """A peer that sends malformed work requests in a loop (garbage bytes, wrong versions, wrong
+    types, oversized batches) as fast as the coordinator answers them, up to ``rate`` a second."""
+
+    def __init__(self, endpoint: str, run_id: str, rate: float = 200.0) -> None:
+        import msgpack
+
+        from farm.bus import Keys
+
+        self.session = zenoh.open(session_config("client", connect=[endpoint]))
+        self.key = Keys().work(run_id)
+        self.rate = rate
+        self.sent = 0
+        self.payloads = [
+            b"\x00\xff garbage",
+            msgpack.packb({"v": 1, "run": run_id}),
+            msgpack.packb({"v": 4, "run": run_id, "worker": 7, "want": "all", "results": "x"}),
+            msgpack.packb({"v": 4, "run": run_id, "worker": "w", "want": 1, "buffered": 0,
+                           "results": [[1, 0, None, 0.1, "x", None, b"t"]] * 2000, "key": b"k" * 16,
+                           "platform": ""}),
+        ]  # fmt: skip
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._loop, daemon=True)
+
+    def start(self) -> Garbler:
+        self.thread.start()
+        return self
+
+    def _loop(self) -> None:
+        while not self.stop.is_set():
+            payload = self.payloads[self.sent % len(self.payloads)]
+            try:
+                list(self.session.get(self.key, payload=payload, timeout=2.0))
+            except zenoh.ZError:
+                return
+            self.sent += 1
+            time.sleep(1.0 / self.rate)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(10)
+        self.session.close()

@@ -49,3 +49,37 @@ def test_shared_memory_transport_on_cpu_saturated_workers(tmp_path):
         for w in workers:
             w.stop()
         run.close()
+
+
+def test_200_worker_slots_with_a_black_hole_and_a_garbler_complete_the_run(tmp_path):
+    """Issue 11's load test: 200 simulated slots (4 processes x 50, 50 ms evaluations), a worker that
+    takes tasks and never answers, and a peer sending malformed requests all the time."""
+    import dataclasses
+
+    from farmkit import Garbler, ScriptedWorker
+
+    cfg = small_config(30000)  # about 20 s of 200 slots
+    cfg = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, population=2000))
+    run = RunningCoordinator(cfg).start()
+    run_id = run.coordinator.run_id
+    hole = ScriptedWorker(run.endpoint, run_id, lambda task: None, name="hole").start()
+    garbler = Garbler(run.endpoint, run_id).start()
+    slots = [
+        WorkerProcess(run.endpoint, tmp_path / f"w{i}.log", "--fake-eval-time", "0.05", "--slots", "50")
+        for i in range(4)
+    ]
+    try:
+        summary = run.finish(timeout=300)
+        fs = summary.stats
+        assert summary.engine.stats.tournaments == 30000
+        assert len(fs.per_worker) >= 150  # most of the 200 slots did work
+        # the hole took tasks and they came back by deadline; among 200 honest askers it seldom gets
+        # more (the quota halves what it may hold with every expiry: tests/test_farm.py, quarantine)
+        assert hole.tasks >= 1 and fs.per_worker[hole.name] == 0 and fs.redispatched >= 1
+        assert garbler.sent > 100 and fs.bad_messages >= garbler.sent // 2
+    finally:
+        garbler.close()
+        hole.close()
+        for w in slots:
+            w.stop()
+        run.close()
