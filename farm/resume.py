@@ -16,7 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from coordinator.checkpoint import Checkpoint, CheckpointError, check_matches, last_in
-from coordinator.recorder import Recorder
+from coordinator.recorder import Recorder, open_recorder, output_path
+from farm.bus import new_run_id
 from farm.config import FarmConfig
 from farm.runlog import Scan
 
@@ -72,6 +73,26 @@ def prepare(resume: Path, cfg: FarmConfig | None, output: Path | None, overwrite
         "resumed_at_elapsed": repr(cp.elapsed),
     }
     return Resumed(cp, old, cfg, segment_run_id(first, segment), path, lineage)
+
+
+def target(
+    cfg: FarmConfig, output: Path | None, resumed: Resumed | None
+) -> tuple[FarmConfig, str, Path | None]:
+    """(configuration, run id, record path) of a run: a new one, or the next segment of ``resumed``."""
+    if resumed is not None:
+        return resumed.cfg, resumed.run_id, resumed.path
+    run_id = new_run_id()
+    return cfg, run_id, output_path(cfg, output, run_id)
+
+
+def open_record(
+    cfg: FarmConfig, path: Path, run_id: str, overwrite: bool, resumed: Resumed | None
+) -> Recorder:
+    """The run's recorder; a resumed segment's starts with what its checkpoint covers."""
+    recorder = open_recorder(cfg, path, run_id, overwrite, resumed.lineage if resumed is not None else None)
+    if resumed is not None:
+        start_segment(recorder, resumed)
+    return recorder
 
 
 def start_segment(recorder: Recorder, resumed: Resumed) -> None:

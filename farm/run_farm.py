@@ -14,11 +14,11 @@ import zenoh
 
 from coordinator.engine import RunStalled
 from coordinator.farm import Coordinator, FarmSummary
-from coordinator.recorder import Recorder, open_recorder, output_path, record_log, run_summary
-from farm.bus import listening_endpoints, new_run_id, session_config
+from coordinator.recorder import Recorder, record_log, run_summary
+from farm.bus import listening_endpoints, session_config
 from farm.config import FarmConfig
 from farm.progress import Progress
-from farm.resume import Resumed, checkpoints, start_segment
+from farm.resume import Resumed, checkpoints, open_record, target
 
 log = logging.getLogger("farm.coordinator")
 
@@ -124,12 +124,7 @@ def run(
     """A run through the farm; with ``resumed`` (farm/resume.py) the next segment of a crashed one."""
     if local_workers and not listen and zenoh_config is None:
         listen = ["tcp/127.0.0.1:0"]
-    path: Path | None
-    if resumed is not None:
-        cfg, run_id, path = resumed.cfg, resumed.run_id, resumed.path
-    else:
-        run_id = new_run_id()
-        path = output_path(cfg, output, run_id)
+    cfg, run_id, path = target(cfg, output, resumed)
     if path is not None and path.exists() and not (overwrite or cfg.record.overwrite):
         raise FileExistsError(f"{path} exists; choose another --output or pass --overwrite")
     # the session first: if it cannot open (a port in use), no half-written file is left behind
@@ -141,10 +136,7 @@ def run(
     summary = None
     try:
         if path is not None:
-            lineage = resumed.lineage if resumed is not None else None
-            recorder = open_recorder(cfg, path, run_id, overwrite, lineage)
-            if resumed is not None:
-                start_segment(recorder, resumed)
+            recorder = open_record(cfg, path, run_id, overwrite, resumed)
         progress = Progress(quiet=quiet, echo=echo)
         endpoints = listening_endpoints(session)
         e = cfg.engine

@@ -10,10 +10,9 @@ from coordinator.checkpoint import take
 from coordinator.engine import Event, NewBest, RunStalled
 from coordinator.inprocess import RunSummary, run_inprocess
 from coordinator.optimizer import AskTell
-from coordinator.recorder import open_recorder, output_path, record_log, run_summary
-from farm.bus import new_run_id
+from coordinator.recorder import record_log, run_summary
 from farm.config import FarmConfig
-from farm.resume import Resumed, start_segment
+from farm.resume import Resumed, open_record, target
 
 
 def run(
@@ -24,16 +23,8 @@ def run(
     overwrite: bool = False,
     resumed: Resumed | None = None,
 ) -> RunSummary:
-    path: Path | None
-    if resumed is not None:
-        cfg, run_id, path = resumed.cfg, resumed.run_id, resumed.path
-    else:
-        run_id = new_run_id()
-        path = output_path(cfg, output, run_id)
-    lineage = resumed.lineage if resumed is not None else None
-    recorder = open_recorder(cfg, path, run_id, overwrite, lineage) if path is not None else None
-    if recorder is not None and resumed is not None:
-        start_segment(recorder, resumed)
+    cfg, run_id, path = target(cfg, output, resumed)
+    recorder = open_record(cfg, path, run_id, overwrite, resumed) if path is not None else None
     engine = resumed.checkpoint.engine if resumed is not None else None
     elapsed = resumed.checkpoint.elapsed if resumed is not None else 0.0
     e = cfg.engine

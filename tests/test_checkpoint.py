@@ -168,6 +168,11 @@ def test_an_inprocess_run_killed_and_resumed_from_its_record_ends_as_the_run_lef
     assert got["best_fitness"] == want["best_fitness"]
     ids = [r["eval_id"] for r in _evaluations(resumed)]
     assert len(ids) == len(set(ids)) == len(_evaluations(alone_file))  # every evaluation once
+    from farm.runlog import load_run, summary  # what `farm inspect` reads: the run as one
+
+    seen, whole = summary(load_run(resumed)), summary(load_run(alone_file))
+    for key in ("evaluations", "cache_hits", "tournaments", "best_fitness", "trajectories"):
+        assert seen[key] == whole[key], key
     run = metadata(resumed)["run"]
     assert run["segment"] == "1" and run["resumed_from"] == str(killed)
     assert run["run_id"] == run["first_run_id"] + "-r1"
