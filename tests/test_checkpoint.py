@@ -10,6 +10,7 @@ import pickle
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -195,6 +196,30 @@ def test_a_farm_whose_coordinator_is_killed_mid_run_resumes_and_completes(tmp_pa
     assert simulated == int(summary["evaluations"])
     workers_before = {r["worker"] for r in _evaluations(killed)}
     assert workers_before and {r["worker"] for r in records} > workers_before  # new workers went on
+
+
+def test_a_running_worker_carries_on_into_the_resumed_segment_without_a_restart(tmp_path):
+    from farmkit import WorkerProcess, free_port
+
+    cfg_path = _config_file(tmp_path, 800, 0.5)
+    killed, resumed = tmp_path / "killed.mcap", tmp_path / "resumed.mcap"
+    listen = f"tcp/127.0.0.1:{free_port()}"  # the resumed coordinator listens where the first did
+    worker = WorkerProcess(listen, tmp_path / "worker.log")  # one worker, alive across the crash
+    try:
+        with (tmp_path / "log").open("w") as log:
+            proc = _farm("-c", str(cfg_path), "--listen", listen, "-o", str(killed), log=log)
+            _kill_after_a_checkpoint(proc, killed)
+            first = {r["worker"] for r in _evaluations(killed) if not r["cached"]}
+            again = _farm("--resume", str(killed), "--listen", listen, "-o", str(resumed), log=log)
+            assert again.wait(timeout=300) == 0, (tmp_path / "log").read_text()
+        assert worker.proc.poll() is None  # never restarted
+        import calendar
+
+        started = calendar.timegm(time.strptime(metadata(resumed)["run"]["started"], "%Y-%m-%dT%H:%M:%SZ"))
+        segment = [r for r in _evaluations(resumed) if r["received_at"] >= started and not r["cached"]]
+        assert segment and first and {r["worker"] for r in segment} == first  # it served the new segment
+    finally:
+        worker.stop()
 
 
 def test_resuming_a_damaged_or_foreign_record_is_a_clear_error(tmp_path):
