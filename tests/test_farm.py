@@ -420,6 +420,12 @@ def test_a_worker_refuses_a_task_description_out_of_range_and_serves_the_real_ru
         fake.liveliness().declare_token(keys.coordinator(fake_run)),
     ]
     try:
+        # the worker picks the newest run it knows when it starts: it must know the greedy one by then
+        def greedy_known():
+            got = run.session.liveliness().get(keys.coordinator(fake_run), timeout=1.0)
+            return any(r.ok is not None for r in got)
+
+        wait_until(greedy_known, what="the greedy run's token at the router")
         w = workers(run.endpoint)
         summary = run.finish()
         check_complete(run, summary, cfg)

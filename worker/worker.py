@@ -8,6 +8,7 @@ the CPU does not wait for the network.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
@@ -189,6 +190,12 @@ class Worker:
         sub = self.session.liveliness().declare_subscriber(
             self.keys.coordinators, self._on_coordinator, history=True
         )
+        # The subscriber's history arrives one token at a time: ask for all live coordinators at once
+        # first, so that the first pick sees every run there is and the newest wins.
+        with contextlib.suppress(zenoh.ZError):
+            for reply in self.session.liveliness().get(self.keys.coordinators, timeout=1.0):
+                if reply.ok is not None:
+                    self._on_coordinator(reply.ok)
         try:
             while not stop.is_set():
                 run = self._pick_run()
