@@ -497,7 +497,10 @@ class Coordinator:
             agreed = j.outcome is Outcome.AGREED
             self.stats.verified += agreed
             self.stats.unverified += not agreed
-            checkers = tuple(a.worker for a in check.answers if a.worker != j.accepted.worker)
+            disagreed = {a.worker for a in (*j.convicted, *j.platform_differences)}
+            checkers = tuple(  # the workers that agreed: a liar out-voted by a third is not one
+                a.worker for a in check.answers if a.worker != j.accepted.worker and a.worker not in disagreed
+            )
             self._emit("verified", (eval_id, j.accepted.worker, checkers, check.reason, agreed))
             result = j.accepted.payload
             assert isinstance(result, WireResult)

@@ -120,7 +120,10 @@ def test_a_worker_that_fakes_bests_is_caught_by_the_honest_workers_and_its_resul
     from worker.worker import platform_description
 
     cfg = small_config(150, verify_fraction=1.0)  # every result is checked
-    run = RunningCoordinator(cfg).start()
+    run = RunningCoordinator(cfg)
+    vouched: list[str] = []  # the workers named as having agreed with an accepted result
+    run.coordinator.subscribe(lambda kind, p: vouched.extend(p[2]) if kind == "verified" else None)
+    run.start()
     honest = [WorkerProcess(run.endpoint, tmp_path / f"w{i}.log") for i in range(2)]
     alive = run.coordinator.stats.workers_alive
     wait_until(lambda: len(alive) >= 2, what="the honest workers")
@@ -133,6 +136,7 @@ def test_a_worker_that_fakes_bests_is_caught_by_the_honest_workers_and_its_resul
         assert summary.best_fitness > 1e-6  # no fake best was ever accepted
         assert fs.per_worker[liar.name] == 0
         assert fs.verified > 0 and fs.checks >= fs.verified
+        assert vouched and liar.name not in vouched  # it answered checks, and never vouched for one
         c = run.coordinator
         if same_platform:
             assert fs.convictions >= 1
