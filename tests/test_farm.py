@@ -420,7 +420,9 @@ def test_a_worker_refuses_a_task_description_out_of_range_and_serves_the_real_ru
         fake.liveliness().declare_token(keys.coordinator(fake_run)),
     ]
     try:
-        # the worker picks the newest run it knows when it starts: it must know the greedy one by then
+        # the worker picks the newest run it knows when it starts, so it usually meets the greedy one
+        # first; on a loaded machine it may see the real run first and meet the greedy one when the real
+        # run ends. Either way it must refuse the description and serve the real run to the end.
         def greedy_known():
             got = run.session.liveliness().get(keys.coordinator(fake_run), timeout=1.0)
             return any(r.ok is not None for r in got)
@@ -429,8 +431,9 @@ def test_a_worker_refuses_a_task_description_out_of_range_and_serves_the_real_ru
         w = workers(run.endpoint)
         summary = run.finish()
         check_complete(run, summary, cfg)
+        refusal = "[sim] dt: t_end / dt = 3000000000000 steps, more than the 1,000,000"
+        wait_until(lambda: refusal in w.log.read_text(), timeout=20, what="the worker's refusal")
         log = w.stop()
-        assert "[sim] dt: t_end / dt = 3000000000000 steps, more than the 1,000,000" in log
         assert "Traceback" not in log
     finally:
         for d in decls:
