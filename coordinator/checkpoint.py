@@ -16,6 +16,7 @@ damaged one; the run id, task hash and optimiser settings must match the record'
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import json
@@ -34,8 +35,9 @@ from farm.runlog import Scan, scan
 ATTACHMENT = "legfarm-checkpoint"
 MEDIA_TYPE = "application/x-legfarm-checkpoint"
 MAGIC = b"LEGFARM-CHECKPOINT\n"
-VERSION = 1
-_HEADER = struct.Struct("<H32s")  # version, sha256 of the compressed state
+VERSION = 2  # 2: the message count outside the compressed state, sealed in by the record's writer
+_HEADER = struct.Struct("<H32s")  # version, sha256 of (count and) the compressed state
+_COUNT = struct.Struct("<Q")  # messages the checkpoint covers
 
 # What a checkpoint may contain, by name: the classes of our optimisers' state, NumPy's arrays and
 # generators, cma's classes, plain containers. Anything else (os.system, builtins.eval, a Recorder that
@@ -106,9 +108,20 @@ class _Unpickler(pickle.Unpickler):
         raise CheckpointError(f"the checkpoint holds {module}.{name}, which a checkpoint may not contain")
 
 
+def state_body(cp: Checkpoint) -> bytes:
+    """The compressed state; how many messages it covers is added by :func:`seal`, where the record is
+    written (a recorder on another host knows that count, the coordinator does not)."""
+    return zstandard.ZstdCompressor(level=3).compress(pickle.dumps(cp, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def seal(body: bytes, messages: int) -> bytes:
+    """The attachment: ``body`` (:func:`state_body`) covering the record's first ``messages`` messages."""
+    digest = hashlib.sha256(_COUNT.pack(messages) + body).digest()
+    return MAGIC + _HEADER.pack(VERSION, digest) + _COUNT.pack(messages) + body
+
+
 def encode(cp: Checkpoint) -> bytes:
-    body = zstandard.ZstdCompressor(level=3).compress(pickle.dumps(cp, protocol=pickle.HIGHEST_PROTOCOL))
-    return MAGIC + _HEADER.pack(VERSION, hashlib.sha256(body).digest()) + body
+    return seal(state_body(cp), cp.messages)
 
 
 def decode(data: bytes) -> Checkpoint:
@@ -118,10 +131,16 @@ def decode(data: bytes) -> Checkpoint:
     if len(head) < _HEADER.size:
         raise CheckpointError("the checkpoint is cut short")
     version, digest = _HEADER.unpack(head)
-    if version != VERSION:
-        raise CheckpointError(f"checkpoint format {version}; this build reads {VERSION}")
-    body = data[len(MAGIC) + _HEADER.size :]
-    if hashlib.sha256(body).digest() != digest:
+    rest = data[len(MAGIC) + _HEADER.size :]
+    if version == 1:  # the count inside the state (records of the first checkpointing build)
+        count, body, hashed = None, rest, rest
+    elif version == VERSION:
+        if len(rest) < _COUNT.size:
+            raise CheckpointError("the checkpoint is cut short")
+        (count,), body, hashed = _COUNT.unpack(rest[: _COUNT.size]), rest[_COUNT.size :], rest
+    else:
+        raise CheckpointError(f"checkpoint format {version}; this build reads 1 and {VERSION}")
+    if hashlib.sha256(hashed).digest() != digest:
         raise CheckpointError("the checkpoint is damaged: its SHA-256 does not match")
     try:
         raw = zstandard.ZstdDecompressor().decompress(body)
@@ -132,7 +151,7 @@ def decode(data: bytes) -> Checkpoint:
         raise CheckpointError(f"the checkpoint cannot be read by this build: {exc!r}") from None
     if not isinstance(cp, Checkpoint):
         raise CheckpointError(f"the checkpoint holds a {type(cp).__name__}, not a checkpoint")
-    return cp
+    return cp if count is None else dataclasses.replace(cp, messages=count)
 
 
 def take(
@@ -140,18 +159,18 @@ def take(
     cfg: FarmConfig,
     engine: Any,
     elapsed: float,
-    messages: int,
     recorder: dict[str, Any],
     farm: dict[str, Any] | None = None,
 ) -> bytes:
-    """A checkpoint of ``engine`` (and the coordinator's ``farm`` counters), encoded."""
-    return encode(
+    """A checkpoint of ``engine`` (and the coordinator's ``farm`` counters), as a :func:`state_body`
+    for the record's writer to :func:`seal`."""
+    return state_body(
         Checkpoint(
             run_id=run_id,
             task_hash=cfg.task.content_hash(),
             settings=settings_of(cfg),
             elapsed=elapsed,
-            messages=messages,
+            messages=-1,  # sealed in by the writer
             engine=engine,
             farm=farm or {},
             recorder=recorder,

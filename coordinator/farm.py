@@ -151,11 +151,11 @@ class Coordinator:
             self._resume(resume)
 
     # -- checkpoints (coordinator/checkpoint.py) ------------------------------------------------------
-    def checkpoint(self, messages: int, recorder: dict[str, int]) -> bytes:
+    def checkpoint(self, recorder: dict[str, int]) -> bytes:
         """The whole state, as of now: the optimiser and the counters. What is in flight is not
         kept: a resumed run dispatches every outstanding evaluation again."""
         farm = {"stats": self.stats}
-        return take(self.run_id, self.cfg, self.engine, self.elapsed(), messages, recorder, farm)
+        return take(self.run_id, self.cfg, self.engine, self.elapsed(), recorder, farm)
 
     def _resume(self, cp: Checkpoint) -> None:
         self.engine = cp.engine

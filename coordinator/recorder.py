@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, ClassVar
+from typing import IO, Any, ClassVar, Protocol
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
@@ -54,11 +54,12 @@ from farm.mcap_schemas import (
     ORDER_TELL,
     PROFILE,
     TOPICS,
+    decode_trajectory,
     encode_trajectory,
     schema_data,
     schema_encoding,
 )
-from farm.runlog import Scan
+from farm.runlog import Scan, scan
 from farm.task import LegSpec
 from farm.termination import Cut, ErrorProfile
 from farm.trajectory import ideal_path
@@ -83,10 +84,181 @@ class _Dispatch:
     bound: float
 
 
-class Recorder:
+def run_metadata(
+    cfg: FarmConfig, run_id: str, lineage: dict[str, str] | None, clock: Callable[[], float] = time.time
+) -> dict[str, dict[str, str]]:
+    """The record's ``run`` and ``config`` metadata: made where the run is (its host and pid), written
+    by whichever process holds the file; ``farm.rerun.config_of`` reads the configuration back."""
+    versions = {"legfarm_format": FORMAT_VERSION, "python": platform.python_version()}
+    for package in ("legfarm", "numpy", "pybullet", "eclipse-zenoh", "mcap"):
+        try:
+            versions[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            versions[package] = "unknown"
+    run = {
+        "run_id": run_id,
+        "name": cfg.run.name,
+        "seed": str(cfg.run.seed),
+        "genome": cfg.run.genome.value,
+        "source": cfg.source,
+        "host": socket.gethostname(),
+        "pid": str(os.getpid()),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(clock())),
+        **versions,
+        **(lineage or {}),
+    }
+    config = {
+        "task": json.dumps(cfg.task.to_dict()),
+        "engine": json.dumps(cfg.engine.__dict__),
+        "optimizer": cfg.run.optimizer.value,
+        "cmaes": json.dumps(cfg.cmaes.__dict__),
+        "farm": json.dumps(cfg.farm.__dict__),
+        "task_hash": cfg.task.content_hash(),
+    }
+    return {"run": run, "config": config}
+
+
+class RecordOut(Protocol):
+    """Where a :class:`Recorder`'s messages go: an MCAP file here (:class:`McapOut`), or the bus to a
+    ``farm recorder`` process (farm/recordfeed.py)."""
+
+    def json(self, topic: str, obj: dict[str, Any], t: float) -> None: ...
+    def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None: ...
+    def expect_trajectory(
+        self, eval_id: int, digest: bytes, t: float, replay_fitness: float | None
+    ) -> None: ...
+    def log(self, data: bytes, t: float) -> None: ...
+    def flush(self) -> None: ...
+    def checkpoint(self, body: bytes, t: float) -> int: ...
+    def resume_from(self, old: Scan | Path, messages: int) -> None: ...
+    def close(self, summary: dict[str, str] | None) -> None: ...
+
+
+class McapOut:
+    """The run's MCAP file: channels, messages, the 3D replay of new bests, checkpoints."""
+
     def __init__(
         self,
         path: Path,
+        cfg: FarmConfig,
+        metadata: dict[str, dict[str, str]],
+        overwrite: bool = False,
+        compression: str = "zstd",
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        if path.exists() and not overwrite:
+            raise FileExistsError(f"{path} exists; choose another --output or pass --overwrite")
+        if compression not in _COMPRESSION:
+            raise ValueError(f"compression {compression!r}: choose one of {', '.join(_COMPRESSION)}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.cfg = cfg
+        self.clock = clock
+        self._file: IO[bytes] = path.open("wb")
+        self.writer = Writer(self._file, chunk_size=1 << 20, compression=_COMPRESSION[compression])
+        self.writer.start(profile=PROFILE, library="legfarm")
+        self._channels: dict[str, int] = {}
+        for topic, (schema, encoding) in TOPICS.items():
+            sid = self.writer.register_schema(schema, schema_encoding(encoding), schema_data(schema))
+            self._channels[topic] = self.writer.register_channel(topic, encoding, sid)
+        for name in ("run", "config"):
+            self.writer.add_metadata(name, metadata[name])
+        self._replay_free = 0.0  # wall time at which the replay timeline is free again
+        self.messages = 0  # written so far: a checkpoint says how many a resumed record keeps
+        self.trajectories = 0
+
+    def write(self, topic: str, payload: bytes, log_time: float, publish_time: float | None = None) -> None:
+        t = _ns(log_time)
+        pub = _ns(publish_time) if publish_time is not None else t
+        self.writer.add_message(self._channels[topic], log_time=t, data=payload, publish_time=pub)
+        self.messages += 1
+
+    def json(self, topic: str, obj: dict[str, Any], t: float) -> None:
+        self.write(topic, json.dumps(obj, separators=(",", ":")).encode(), t)
+
+    def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None:
+        """``payload``: legfarm.Trajectory protobuf bytes (farm/mcap_schemas.py); with a fitness, the
+        evaluation was a new best and is replayed in 3D."""
+        self.write("/trajectory", payload, t)
+        self.trajectories += 1
+        if replay_fitness is not None:
+            _, cols = decode_trajectory(payload)
+            tr = WireTrajectory(
+                cols["t"],
+                np.stack([cols[k] for k in ("tcp_x", "tcp_y", "tcp_z")], axis=1),
+                np.stack([cols[k] for k in ("q0", "q1", "q2")], axis=1),
+                np.stack([cols[k] for k in ("tau0", "tau1", "tau2")], axis=1),
+            )
+            self.replay(eval_id, replay_fitness, tr, t)
+
+    def expect_trajectory(self, eval_id: int, digest: bytes, t: float, replay_fitness: float | None) -> None:
+        raise RuntimeError("a trajectory published on the bus reaches a file through farm/recordfeed.py")
+
+    def log(self, data: bytes, t: float) -> None:
+        self.write("/log", data, t)
+
+    def flush(self) -> None:
+        self.writer.flush()
+        self._file.flush()
+
+    def checkpoint(self, body: bytes, t: float) -> int:
+        """Attach the state ``body`` (coordinator/checkpoint.py), sealed with every message so far."""
+        self.flush()
+        blob = checkpoint.seal(body, self.messages)
+        self.writer.add_attachment(_ns(t), _ns(t), checkpoint.ATTACHMENT, checkpoint.MEDIA_TYPE, blob)
+        self._file.flush()
+        return len(blob)
+
+    def resume_from(self, old: Scan | Path, messages: int) -> None:
+        """Start with the first ``messages`` messages of a crashed record (all that its checkpoint
+        covers, in their order and with their times)."""
+        if isinstance(old, Path):
+            old = scan(old)
+        topics = {cid: ch.topic for cid, ch in old.channels.items()}
+        for m in old.messages[:messages]:
+            topic = topics.get(m.channel_id)
+            if topic in self._channels:
+                self.writer.add_message(
+                    self._channels[topic], log_time=m.log_time, data=m.data, publish_time=m.publish_time
+                )
+                self.messages += 1
+        self.flush()
+
+    def close(self, summary: dict[str, str] | None) -> None:
+        if summary:
+            self.writer.add_metadata("summary", summary)
+        self.writer.finish()
+        self._file.close()
+
+    # -- 3D replay ------------------------------------------------------------------------------------
+    def replay(self, eval_id: int, fitness: float, tr: WireTrajectory, now: float) -> None:
+        """The leg moving along its recorded trajectory, in its own window of the timeline: it starts
+        when the evaluation came in, or after the previous replay, whichever is later."""
+        start = max(now, self._replay_free)
+        self._replay_free = start + float(tr.t[-1]) + REPLAY_GAP
+        leg = self.cfg.task.leg
+        from coordinator.replay_scene import frame_transforms, scene_update
+
+        ideal = ideal_path(self.cfg.task.trajectory, rest_tcp(leg), tr.t.astype(np.float64))
+        self.write("/replay/scene", scene_update(leg, tr, ideal, eval_id, fitness, start), start, now)
+        step = max(
+            1, round(1.0 / (REPLAY_RATE * float(self.cfg.task.sim.dt * self.cfg.task.sim.record_every)))
+        )
+        for k in range(0, len(tr), step):
+            t = start + float(tr.t[k])
+            self.write("/replay/tf", frame_transforms(leg, tr.joint_angles[k], t), t, now)
+
+
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+
+
+class Recorder:
+    """Turns the engine's and the farm's events into the record's messages, for an :class:`RecordOut`.
+    ``Recorder(path, cfg, run_id)`` writes the file itself; :meth:`to` feeds another out."""
+
+    def __init__(
+        self,
+        path: Path | None,
         cfg: FarmConfig,
         run_id: str,
         overwrite: bool = False,
@@ -95,27 +267,23 @@ class Recorder:
         clock: Any = time.time,
         compression: str = "zstd",
         lineage: dict[str, str] | None = None,
+        out: RecordOut | None = None,
     ) -> None:
-        if path.exists() and not overwrite:
-            raise FileExistsError(f"{path} exists; choose another --output or pass --overwrite")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.path = path
         self.cfg = cfg
         self.run_id = run_id
         self.flush_every = flush_every
         self.flush_seconds = flush_seconds
         self.clock = clock
-        self._file: IO[bytes] = path.open("wb")
-        kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-        self.writer = Writer(self._file, chunk_size=1 << 20, compression=kinds[compression])
-        self.writer.start(profile=PROFILE, library="legfarm")
-        self._channels: dict[str, int] = {}
-        for topic, (schema, encoding) in TOPICS.items():
-            sid = self.writer.register_schema(schema, schema_encoding(encoding), schema_data(schema))
-            self._channels[topic] = self.writer.register_channel(topic, encoding, sid)
+        self.lineage = lineage or {}  # a resumed run: the segment before it (farm/resume.py)
+        self.metadata = run_metadata(cfg, run_id, lineage, clock)
+        if out is None:
+            if path is None:
+                raise ValueError("a recorder needs a path or an out")
+            out = McapOut(path, cfg, self.metadata, overwrite, compression, clock)
+        self.path = path
+        self.out: RecordOut = out
         self._dispatched: dict[int, _Dispatch] = {}
         self._replay_wanted: set[int] = set()
-        self._replay_free = 0.0  # wall time at which the replay timeline is free again
         self._since_flush = 0  # evaluations since the last flush
         self._unflushed = 0  # messages of any kind since the last flush
         self._last_flush = clock()
@@ -126,47 +294,8 @@ class Recorder:
         self.forged = 0  # forged results seen (farm/protocol: dispatch tokens)
         self._verified: dict[int, tuple[str, str]] = {}  # eval id -> (why checked, who agreed)
         self.trajectories = 0
-        self.lineage = lineage or {}  # a resumed run: the segment before it (farm/resume.py)
-        self.messages = 0  # written so far: a checkpoint says how many a resumed record keeps
         self.checkpoints = 0
-        self._write_metadata()
         self.log_handler = _McapLogHandler(self)
-
-    # -- lifecycle -----------------------------------------------------------------------------------
-    def _write_metadata(self) -> None:
-        cfg = self.cfg
-        versions = {"legfarm_format": FORMAT_VERSION, "python": platform.python_version()}
-        for package in ("legfarm", "numpy", "pybullet", "eclipse-zenoh", "mcap"):
-            try:
-                versions[package] = importlib.metadata.version(package)
-            except importlib.metadata.PackageNotFoundError:
-                versions[package] = "unknown"
-        self.writer.add_metadata(
-            "run",
-            {
-                "run_id": self.run_id,
-                "name": cfg.run.name,
-                "seed": str(cfg.run.seed),
-                "genome": cfg.run.genome.value,
-                "source": cfg.source,
-                "host": socket.gethostname(),
-                "pid": str(os.getpid()),
-                "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.clock())),
-                **versions,
-                **self.lineage,
-            },
-        )
-        self.writer.add_metadata(
-            "config",
-            {
-                "task": json.dumps(cfg.task.to_dict()),
-                "engine": json.dumps(cfg.engine.__dict__),
-                "optimizer": cfg.run.optimizer.value,
-                "cmaes": json.dumps(cfg.cmaes.__dict__),
-                "farm": json.dumps(cfg.farm.__dict__),
-                "task_hash": cfg.task.content_hash(),
-            },
-        )
 
     # -- checkpoints (coordinator/checkpoint.py) -------------------------------------------------------
     COUNTERS = ("evaluations", "trajectories", "forged", "_order_written", "checkpoints")
@@ -174,49 +303,25 @@ class Recorder:
     def counters(self) -> dict[str, int]:
         return {name: getattr(self, name) for name in self.COUNTERS}
 
-    def checkpoint(self, make: Callable[[int, dict[str, int]], bytes]) -> int:
-        """Flush, then attach ``make(messages, counters)``: the state as of every message so far.
-        Returns the checkpoint's size in bytes."""
+    def checkpoint(self, make: Callable[[dict[str, int]], bytes]) -> int:
+        """Flush, then attach ``make(counters)``: the state as of every message so far. Returns the
+        checkpoint's size in bytes."""
         self.flush()
         self.checkpoints += 1
-        blob = make(self.messages, self.counters())
-        t = _ns(self.clock())
-        self.writer.add_attachment(t, t, checkpoint.ATTACHMENT, checkpoint.MEDIA_TYPE, blob)
-        self._file.flush()
-        return len(blob)
+        return self.out.checkpoint(make(self.counters()), self.clock())
 
-    def resume_from(self, old: Scan, messages: int, counters: dict[str, int]) -> None:
-        """Start this record with the first ``messages`` messages of the crashed one (all that its
-        checkpoint covers, in their order and with their times), and its counters."""
-        topics = {cid: ch.topic for cid, ch in old.channels.items()}
-        for m in old.messages[:messages]:
-            topic = topics.get(m.channel_id)
-            if topic in self._channels:
-                self.writer.add_message(
-                    self._channels[topic], log_time=m.log_time, data=m.data, publish_time=m.publish_time
-                )
-                self.messages += 1
+    def resume_counters(self, counters: dict[str, int]) -> None:
         for name in self.COUNTERS:
             setattr(self, name, int(counters.get(name, 0)))
-        self.flush()
 
     def close(self, summary: dict[str, str] | None = None) -> None:
         self.log_handler.drain()
         self._write_order()
-        if summary:
-            self.writer.add_metadata("summary", summary)
-        self.writer.finish()
-        self._file.close()
-
-    def _write(self, topic: str, payload: bytes, log_time: float, publish_time: float | None = None) -> None:
-        t = _ns(log_time)
-        pub = _ns(publish_time) if publish_time is not None else t
-        self.writer.add_message(self._channels[topic], log_time=t, data=payload, publish_time=pub)
-        self._unflushed += 1
-        self.messages += 1
+        self.out.close(summary)
 
     def _json(self, topic: str, obj: dict[str, Any], log_time: float) -> None:
-        self._write(topic, json.dumps(obj, separators=(",", ":")).encode(), log_time)
+        self.out.json(topic, obj, log_time)
+        self._unflushed += 1
 
     def _maybe_flush(self) -> None:
         self._since_flush += 1
@@ -227,8 +332,7 @@ class Recorder:
     def flush(self) -> None:
         self.log_handler.drain()
         self._write_order()
-        self.writer.flush()
-        self._file.flush()
+        self.out.flush()
         self._since_flush = 0
         self._unflushed = 0
         self._last_flush = self.clock()
@@ -399,15 +503,18 @@ class Recorder:
             record["verified_by"] = verified[1]  # empty: nobody else came in time, unverified
         self._json("/evaluation", record, now)
         self.evaluations += 1
+        replay = None
+        if r.eval_id in self._replay_wanted and (r.trajectory is not None or r.trajectory_digest):
+            self._replay_wanted.discard(r.eval_id)
+            replay = r.fitness(self.cfg.task.channel.penalty)
         tr = r.trajectory
         if tr is not None:
-            self._write(
-                "/trajectory", encode_trajectory(r.eval_id, tr.t, tr.tcp, tr.joint_angles, tr.torques), now
-            )
+            payload = encode_trajectory(r.eval_id, tr.t, tr.tcp, tr.joint_angles, tr.torques)
+            self.out.trajectory(r.eval_id, payload, now, replay)
             self.trajectories += 1
-            if r.eval_id in self._replay_wanted:
-                self._replay_wanted.discard(r.eval_id)
-                self.replay(r.eval_id, r.fitness(self.cfg.task.channel.penalty), tr, now)
+        elif r.trajectory_digest:  # published straight to a recorder (farm/recordfeed.py)
+            self.out.expect_trajectory(r.eval_id, r.trajectory_digest, now, replay)
+            self.trajectories += 1
         self._maybe_flush()
 
     def _cached_evaluation(self, event: EngineEvaluated, now: float) -> None:
@@ -469,24 +576,6 @@ class Recorder:
             if 0 < known[name] < math.inf:
                 population[f"log10_{name}"] = math.log10(known[name])
         self._json("/population", population, now)
-
-    # -- 3D replay ------------------------------------------------------------------------------------
-    def replay(self, eval_id: int, fitness: float, tr: WireTrajectory, now: float) -> None:
-        """The leg moving along its recorded trajectory, in its own window of the timeline: it starts
-        when the evaluation came in, or after the previous replay, whichever is later."""
-        start = max(now, self._replay_free)
-        self._replay_free = start + float(tr.t[-1]) + REPLAY_GAP
-        leg = self.cfg.task.leg
-        from coordinator.replay_scene import frame_transforms, scene_update
-
-        ideal = ideal_path(self.cfg.task.trajectory, rest_tcp(leg), tr.t.astype(np.float64))
-        self._write("/replay/scene", scene_update(leg, tr, ideal, eval_id, fitness, start), start, now)
-        step = max(
-            1, round(1.0 / (REPLAY_RATE * float(self.cfg.task.sim.dt * self.cfg.task.sim.record_every)))
-        )
-        for k in range(0, len(tr), step):
-            t = start + float(tr.t[k])
-            self._write("/replay/tf", frame_transforms(leg, tr.joint_angles[k], t), t, now)
 
 
 def run_summary(
@@ -606,4 +695,5 @@ class _McapLogHandler(logging.Handler):
                 data, created = self.waiting.get_nowait()
             except queue.Empty:
                 return
-            self.recorder._write("/log", data, created)
+            self.recorder.out.log(data, created)
+            self.recorder._unflushed += 1

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from coordinator.checkpoint import Checkpoint, CheckpointError, check_matches, last_in
-from coordinator.recorder import Recorder, open_recorder, output_path
+from coordinator.recorder import McapOut, Recorder, open_recorder, output_path
 from farm.bus import new_run_id
 from farm.config import FarmConfig
 from farm.runlog import Scan
@@ -98,7 +98,11 @@ def open_record(
 def start_segment(recorder: Recorder, resumed: Resumed) -> None:
     """The new file begins with what the checkpoint covers."""
     cp = resumed.checkpoint
-    recorder.resume_from(resumed.old, cp.messages, cp.recorder)
+    # a file written here starts from the scan made already; a recorder elsewhere reads the old file
+    old = resumed.old if isinstance(recorder.out, McapOut) else Path(resumed.lineage["resumed_from"])
+    recorder.out.resume_from(old, cp.messages)
+    recorder.resume_counters(cp.recorder)
+    recorder.flush()
     log.info(
         "resuming %s at %.1f s of run time: %d messages kept, %d evaluations done",
         cp.run_id,
@@ -109,7 +113,7 @@ def start_segment(recorder: Recorder, resumed: Resumed) -> None:
 
 
 def checkpoints(
-    recorder: Recorder, state: Callable[[int, dict[str, int]], bytes], every: float
+    recorder: Recorder, state: Callable[[dict[str, int]], bytes], every: float
 ) -> Callable[[object], None]:
     """A tick that attaches a checkpoint to the record every ``every`` seconds (0: never; the caller
     takes one at exit)."""

@@ -53,7 +53,7 @@ def run(
         finished = None
 
         def checkpoint(eng: AskTell, at: float) -> None:
-            recorder.checkpoint(lambda messages, counters: take(run_id, cfg, eng, at, messages, counters))
+            recorder.checkpoint(lambda counters: take(run_id, cfg, eng, at, counters))
 
         try:
             finished = summary = run_inprocess(

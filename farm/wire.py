@@ -73,6 +73,7 @@ class WireResult:
     trajectory: WireTrajectory | None = None
     token: bytes = b""  # the token of the task this answers
     platform: str = ""  # the answering worker's platform (from its request; not sent per result)
+    trajectory_digest: bytes = b""  # SHA-256 of the trajectory it published to the recorder instead
 
     def fitness(self, penalty: ExitPenalty) -> float:
         """What the run itself scored: under its own channel (inf for a refused task)."""

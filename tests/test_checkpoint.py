@@ -3,7 +3,6 @@ crafted files; a seeded in-process run interrupted and resumed is the run left a
 coordinator is SIGKILLed mid-run is resumed and completes, each evaluation recorded once."""
 
 import dataclasses
-import hashlib
 import json
 import os
 import pickle
@@ -18,7 +17,7 @@ import zstandard
 from farmkit import small_config, wait_until
 
 from coordinator import checkpoint
-from coordinator.checkpoint import MAGIC, Checkpoint, CheckpointError, decode, encode, take
+from coordinator.checkpoint import MAGIC, Checkpoint, CheckpointError, decode, encode, seal, take
 from coordinator.inprocess import run_inprocess
 from coordinator.optimizer import make_optimizer
 from farm.runlog import iter_messages, metadata, scan
@@ -52,8 +51,7 @@ def test_a_checkpoint_round_trips_and_damage_is_named():
 
 
 def _signed(payload: bytes) -> bytes:
-    body = zstandard.ZstdCompressor().compress(payload)
-    return MAGIC + checkpoint._HEADER.pack(checkpoint.VERSION, hashlib.sha256(body).digest()) + body
+    return checkpoint.seal(zstandard.ZstdCompressor().compress(payload), 0)
 
 
 class _Exploit:  # unpickling this would run a shell command
@@ -96,7 +94,7 @@ def test_a_seeded_run_interrupted_at_a_checkpoint_and_resumed_is_the_run_left_al
     saved: list[bytes] = []
 
     def crash_at_the_fifth(engine, elapsed):
-        saved.append(take("r", cfg, engine, elapsed, 0, {}))
+        saved.append(seal(take("r", cfg, engine, elapsed, {}), 0))
         if len(saved) == 5:
             raise _Crash
 
