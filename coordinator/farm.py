@@ -145,6 +145,9 @@ class Coordinator:
         self._declared: list[object] = []
         self._listeners: list[Callable[[str, object], None]] = []
         self.want_trajectories = False  # ask workers to send trajectories back (a recorder listens)
+        self.publish_trajectories = False  # ... straight to a recorder process, with a digest to us
+        # new work goes out only while this says so (a recorder process that keeps up: back-pressure)
+        self.dispatch_gate: Callable[[], bool] | None = None
         self._closing = False
         self._elapsed_before = 0.0  # run time of the segments before this one (a resumed run)
         if resume is not None:
@@ -349,7 +352,7 @@ class Coordinator:
             return
         tasks = self._take(req.worker, req.want, now)
         if tasks or req.buffered > 0 or req.want == 0:
-            self._reply(q, WorkReply(self.run_id, self.task_hash, tasks, False, self.want_trajectories))
+            self._reply(q, self._work_reply(tasks))
         else:
             self._held.append(HeldQuery(q, req.worker, req.want, now + self.cfg.farm.long_poll))
 
@@ -549,6 +552,8 @@ class Coordinator:
             self._put_back(d, "its worker was convicted")
 
     def _take(self, worker: str, want: int, now: float) -> tuple[WireTask, ...]:
+        if self.dispatch_gate is not None and not self.dispatch_gate():
+            return ()
         want = min(want, self.quota.allowance(worker, now))
         if want <= 0:
             return ()
@@ -665,13 +670,15 @@ class Coordinator:
                 tasks = self._take(held.worker, held.want, now)
                 work_left = bool(tasks) or not may_take  # none for a worker that may take: none at all
             if tasks or held.until <= now:
-                self._reply(
-                    held.query,
-                    WorkReply(self.run_id, self.task_hash, tasks, False, self.want_trajectories, held=True),
-                )
+                self._reply(held.query, self._work_reply(tasks, held=True))
             else:
                 waiting.append(held)
         self._held = waiting
+
+    def _work_reply(self, tasks: tuple[WireTask, ...], held: bool = False) -> WorkReply:
+        return WorkReply(
+            self.run_id, self.task_hash, tasks, False, self.want_trajectories, held, self.publish_trajectories
+        )
 
     def _reply(self, q: zenoh.Query, reply: WorkReply) -> None:
         try:

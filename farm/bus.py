@@ -6,6 +6,9 @@ Keys, under a configurable prefix (default ``farm``):
 - ``{prefix}/runs/{run}/work``: queryable; a worker's query carries its finished results and asks
   for more tasks, the reply carries tasks (pull-based: faster workers ask more often);
 - ``{prefix}/runs/{run}/task``: queryable; the run's task description, fetched once by content hash;
+- ``{prefix}/runs/{run}/record``: queryable; the record's batches, pulled by a recorder
+  (farm/recordfeed.py), whose liveliness token is ``{prefix}/runs/{run}/recorders/{name}``;
+- ``{prefix}/runs/{run}/trajectories/{worker}``: puts; a worker's trajectories, for the recorder;
 - ``{prefix}/workers/{worker}``: liveliness token of a worker (the coordinator notices it leave).
 """
 
@@ -40,6 +43,21 @@ class Keys:
 
     def task(self, run: str) -> str:
         return f"{self.prefix}/runs/{run}/task"
+
+    def record(self, run: str) -> str:
+        return f"{self.prefix}/runs/{run}/record"
+
+    def recorder(self, run: str, name: str) -> str:
+        return f"{self.prefix}/runs/{run}/recorders/{name}"
+
+    def recorders(self, run: str) -> str:
+        return f"{self.prefix}/runs/{run}/recorders/*"
+
+    def trajectory(self, run: str, worker: str) -> str:
+        return f"{self.prefix}/runs/{run}/trajectories/{worker}"
+
+    def trajectories(self, run: str) -> str:
+        return f"{self.prefix}/runs/{run}/trajectories/*"
 
     def worker(self, worker: str) -> str:
         return f"{self.prefix}/workers/{worker}"

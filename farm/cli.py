@@ -124,12 +124,28 @@ def coordinator(
         Path | None, typer.Option("--output", "-o", help="the run's MCAP file ({name}, {run})")
     ] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing output file")] = False,
+    recorder: Annotated[
+        str,
+        typer.Option(
+            "--recorder",
+            help="who writes the MCAP: local (a recorder process here), remote (`farm recorder` on another "
+            "host) or inline (this process)",
+        ),
+    ] = "local",
     quiet: Quiet = False,
 ) -> None:
     """Run an evolution: hand genomes to workers over Zenoh (or --inprocess) and report the best."""
     if config is None and resume is None:
         typer.echo("error: give --config FILE (or --resume RUN.mcap)", err=True)
         raise typer.Exit(2)
+    from farm.run_farm import RecorderMode
+
+    try:
+        recorder_mode = RecorderMode(recorder)
+    except ValueError:
+        modes = ", ".join(m.value for m in RecorderMode)
+        typer.echo(f"error: --recorder {recorder!r}: choose one of {modes}", err=True)
+        raise typer.Exit(2) from None
     zenoh_config = _zenoh_config(zenoh_config, secure, "coordinator")
     cfg = _config(config)
     if seed is not None:
@@ -177,6 +193,7 @@ def coordinator(
             overwrite,
             resumed,
             secure,
+            recorder_mode,
         )
     except FileExistsError as exc:
         typer.echo(f"error: {exc}", err=True)
@@ -190,6 +207,64 @@ def coordinator(
     except KeyboardInterrupt:
         typer.echo("interrupted", err=True)
         raise typer.Exit(130) from None
+
+
+@app.command()
+def recorder(
+    connect: Endpoints = None,
+    listen: Endpoints = None,
+    zenoh_config: ZenohConfig = None,
+    secure: SecureDir = None,
+    run: Annotated[str | None, typer.Option("--run", help="record this run id (default: the newest)")] = None,
+    output: Annotated[
+        Path | None, typer.Option("--output", "-o", help="the MCAP file (default: the coordinator's choice)")
+    ] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing output file")] = False,
+    prefix: Annotated[str, typer.Option("--prefix", help="key prefix of the farm")] = "farm",
+    wait: Annotated[
+        float, typer.Option("--wait", min=1.0, help="s to wait for a coordinator before giving up")
+    ] = 60.0,
+    quiet: Quiet = False,
+) -> None:
+    """Write a run's MCAP from the bus: the coordinator's record and the workers' trajectories."""
+    zenoh_config = _zenoh_config(zenoh_config, secure, "coordinator")
+    _logging(quiet)
+    import threading
+
+    import zenoh
+
+    from farm.bus import Keys, session_config
+    from farm.recorder_service import RecorderError, RecorderService
+
+    stop = threading.Event()
+    import signal as _signal
+
+    for sig in (_signal.SIGTERM, _signal.SIGINT):
+        _signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = zenoh.open(
+            session_config("client" if connect else "peer", listen or [], connect or [], zenoh_config)
+        )
+    except zenoh.ZError as exc:
+        typer.echo(f"error: zenoh: {exc}", err=True)
+        raise typer.Exit(1) from None
+    try:
+        service = RecorderService(session, Keys(prefix), run, output, overwrite, find_timeout=wait)
+        got = service.serve(stop)
+    except (RecorderError, FileExistsError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    finally:
+        session.close()
+    ts = got.trajectories
+    typer.echo(
+        f"recorded {got.evaluations} evaluations, {ts['written']} trajectories to {got.path} "
+        f"({got.path.stat().st_size / 1e6 if got.path and got.path.exists() else 0:.1f} MB); trajectories "
+        f"missing {ts['missing']}, dropped {ts['dropped']}, unclaimed {ts['unclaimed']}"
+    )
+    if not got.ended:
+        typer.echo(f"warning: run {got.run} did not end while recording; the file holds what came", err=True)
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -120,6 +120,9 @@ class RecordSettings:
     overwrite: bool = False
     compression: str = "zstd"  # chunk compression: "zstd" (smallest), "lz4" (twice as fast), "none"
     checkpoint_seconds: float = 30.0  # s between checkpoints of the whole state (--resume); 0: only at exit
+    # a recorder process (farm/recordfeed.py): record items it may fall behind by before no new work
+    # goes out (back-pressure; about 0.4 KB each, so the default holds about 80 MB)
+    max_backlog: int = 200_000
 
 
 @dataclass(frozen=True)
@@ -209,6 +212,7 @@ RANGES: dict[str, dict[str, Range]] = {
         "flush_every": (1, None, True, True),
         "flush_seconds": (0.0, None, False, True),
         "checkpoint_seconds": (0.0, None, True, True),
+        "max_backlog": (1000, None, True, True),
     },
     "cmaes": {
         "control_points": (1, 1000, True, True),

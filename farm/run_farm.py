@@ -8,17 +8,19 @@ import sys
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 
 import zenoh
 
 from coordinator.engine import RunStalled
 from coordinator.farm import Coordinator, FarmSummary
-from coordinator.recorder import Recorder, record_log, run_summary
-from farm.bus import listening_endpoints, session_config
+from coordinator.recorder import Recorder, record_log, run_metadata, run_summary
+from farm.bus import Keys, listening_endpoints, session_config
 from farm.config import FarmConfig
 from farm.progress import Progress
-from farm.resume import Resumed, checkpoints, open_record, target
+from farm.recordfeed import FeedOut
+from farm.resume import Resumed, checkpoints, open_record, start_segment, target
 
 log = logging.getLogger("farm.coordinator")
 
@@ -108,6 +110,14 @@ def stop_workers(workers: list[LocalWorker]) -> None:
             w.proc.stderr.close()
 
 
+class RecorderMode(StrEnum):
+    """Who writes the run's MCAP (docs/recording.md, "The recorder role")."""
+
+    LOCAL = "local"  # a `farm recorder` process on this host, started and watched by the coordinator
+    REMOTE = "remote"  # a `farm recorder` elsewhere on the bus; work waits until one comes
+    INLINE = "inline"  # this process, as before the recorder role (trajectories pass through it)
+
+
 def run(
     cfg: FarmConfig,
     listen: list[str],
@@ -120,25 +130,34 @@ def run(
     overwrite: bool = False,
     resumed: Resumed | None = None,
     secure: Path | None = None,
+    recorder_mode: RecorderMode = RecorderMode.LOCAL,
 ) -> FarmSummary:
     """A run through the farm; with ``resumed`` (farm/resume.py) the next segment of a crashed one."""
-    if local_workers and not listen and zenoh_config is None:
+    if (local_workers or recorder_mode is RecorderMode.LOCAL) and not listen and zenoh_config is None:
         listen = ["tcp/127.0.0.1:0"]
     cfg, run_id, path = target(cfg, output, resumed)
-    if path is not None and path.exists() and not (overwrite or cfg.record.overwrite):
+    if recorder_mode is RecorderMode.REMOTE and path is None:
+        path = Path(f"runs/{cfg.run.name}-{run_id}.mcap")  # a suggestion: the recorder may write elsewhere
+    exists = recorder_mode is not RecorderMode.REMOTE and path is not None and path.exists()
+    if exists and not (overwrite or cfg.record.overwrite):
         raise FileExistsError(f"{path} exists; choose another --output or pass --overwrite")
     # the session first: if it cannot open (a port in use), no half-written file is left behind
     session = zenoh.open(session_config("router", listen, connect, zenoh_config))
     recorder = None
+    feed: FeedOut | None = None
+    local_recorder: LocalRecorder | None = None
     workers: list[LocalWorker] = []
     progress: Progress | None = None
     coordinator: Coordinator | None = None
     summary = None
     try:
-        if path is not None:
-            recorder = open_record(cfg, path, run_id, overwrite, resumed)
         progress = Progress(quiet=quiet, echo=echo)
         endpoints = listening_endpoints(session)
+        if path is not None and recorder_mode is RecorderMode.INLINE:
+            recorder = open_record(cfg, path, run_id, overwrite, resumed)
+        elif path is not None:
+            recorder, feed = open_feed(cfg, path, run_id, resumed)
+            feed.open(session, Keys(cfg.farm.prefix))
         e = cfg.engine
         echo(
             f"run {run_id}: population {e.population}, queue {e.queue_capacity}, up to {e.max_tournaments} "
@@ -152,6 +171,17 @@ def run(
             attach(recorder, coordinator, cfg)
             ticks.append(recorder.tick)
             ticks.append(checkpoints(recorder, coordinator.checkpoint, cfg.record.checkpoint_seconds))
+        if feed is not None:
+            assert path is not None
+            coordinator.publish_trajectories = cfg.record.trajectories
+            coordinator.dispatch_gate = feed.may_dispatch
+            if recorder_mode is RecorderMode.LOCAL:
+                local_recorder = LocalRecorder(cfg, local_endpoint(endpoints), run_id, path, secure)
+                ticks.append(local_recorder.watch)
+                echo(f"recording to {path} (a local recorder process)")
+            else:
+                echo(f"waiting for a recorder on the bus (`farm recorder --run {run_id}`); file {path}")
+        elif recorder is not None:
             echo(f"recording to {path}")
         if local_workers:
             workers = start_local_workers(cfg, local_workers, local_endpoint(endpoints), run_id, secure)
@@ -161,16 +191,24 @@ def run(
         if progress is not None:
             progress.stop()
         stop_workers(workers)
-        session.close()
-        if recorder is not None:
-            logging.getLogger("farm").removeHandler(recorder.log_handler)
-            metadata = None
-            try:
-                if coordinator is not None:  # the state at exit: resumable, even after Ctrl-C
-                    recorder.checkpoint(coordinator.checkpoint)
-                metadata = summary_metadata(summary) if summary is not None else None
-            finally:  # the record is closed (and readable) even if the summary cannot be made
-                recorder.close(metadata)
+        try:
+            if recorder is not None:
+                logging.getLogger("farm").removeHandler(recorder.log_handler)
+                metadata = None
+                try:
+                    if coordinator is not None:  # the state at exit: resumable, even after Ctrl-C
+                        recorder.checkpoint(coordinator.checkpoint)
+                    metadata = summary_metadata(summary) if summary is not None else None
+                finally:  # the record is closed (and readable) even if the summary cannot be made
+                    recorder.close(metadata)
+            if feed is not None:
+                _hand_over(feed, local_recorder)
+        finally:
+            if feed is not None:
+                feed.undeclare()
+            if local_recorder is not None:
+                local_recorder.stop()
+            session.close()
     st, fs = summary.engine.stats, summary.stats
     echo(
         f"done: {st.evaluations} evaluations, {st.tournaments} tournaments in {summary.wall_time:.1f} s "
@@ -182,13 +220,104 @@ def run(
     )
     rms = cfg.task.rms_mm(st.best_fitness)
     echo(f"best fitness {st.best_fitness:.6f} (complete evaluation; {rms:.2f} mm RMS)")
-    if recorder is not None:
+    if recorder is not None and feed is None:
         size = path.stat().st_size if path is not None else 0
         echo(f"recorded {recorder.evaluations} evaluations, {recorder.trajectories} trajectories to {path} "
              f"({size / 1e6:.1f} MB)")  # fmt: skip
+    elif recorder is not None and local_recorder is not None:
+        for line in local_recorder.reports:
+            echo(line)
     if st.stalled is not None:
         raise RunStalled(st.stalled)
     return summary
+
+
+def open_feed(cfg: FarmConfig, path: Path, run_id: str, resumed: Resumed | None) -> tuple[Recorder, FeedOut]:
+    """The run's recorder writing to the bus: a recorder process takes the feed (farm/recordfeed.py)."""
+    lineage = resumed.lineage if resumed is not None else None
+    rec = cfg.record
+    feed = FeedOut(run_id, run_metadata(cfg, run_id, lineage), str(path), rec.compression, rec.max_backlog)
+    recorder = Recorder(
+        None,
+        cfg,
+        run_id,
+        flush_every=rec.flush_every,
+        flush_seconds=rec.flush_seconds,
+        lineage=lineage,
+        out=feed,
+    )
+    if resumed is not None:
+        start_segment(recorder, resumed)
+    return recorder, feed
+
+
+def _hand_over(feed: FeedOut, local: LocalRecorder | None) -> None:
+    """Wait until the recorder has everything in its file (the coordinator's end included)."""
+    backlog = feed.backlog()
+    if feed.wait_drained(timeout=120.0 if local is None else 60.0):
+        if local is not None:
+            local.wait_exit()
+        return
+    log.error(
+        "the recorder did not take the end of the record: %d record items were not written (of %d waiting "
+        "at the end); the file ends before them", feed.backlog(), backlog,
+    )  # fmt: skip
+
+
+class LocalRecorder:
+    """A `farm recorder` process beside the coordinator, started again into a new file if it dies."""
+
+    def __init__(self, cfg: FarmConfig, endpoint: str, run_id: str, path: Path, secure: Path | None) -> None:
+        self.cmd = [
+            sys.executable, "-m", "farm", "recorder", "--connect", endpoint, "--run", run_id,
+            "--prefix", cfg.farm.prefix, "--quiet", "--overwrite",
+        ]  # fmt: skip
+        if secure is not None:
+            self.cmd += ["--secure", str(secure)]
+        self.path = path
+        self.parts = 0
+        self.reports: list[str] = []
+        self.proc: subprocess.Popen[str] | None = None
+        self.reader: threading.Thread | None = None
+        self._start(path)
+
+    def _start(self, path: Path) -> None:
+        self.parts += 1
+        self.proc = subprocess.Popen(
+            [*self.cmd, "--output", str(path)],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            errors="replace",
+        )  # fmt: skip
+        self.reader = threading.Thread(target=_forward, args=(self.proc, "local recorder"), daemon=True)
+        self.reader.start()
+
+    def watch(self, c: Coordinator) -> None:
+        """A tick: a recorder that died is started again, into the next part of the file."""
+        if self.proc is None or self.proc.poll() is None:
+            return
+        part = self.path.with_name(f"{self.path.stem}-part{self.parts + 1}{self.path.suffix}")
+        log.error(
+            "the local recorder exited (code %s); starting another into %s (the record goes on from "
+            "the first batch not in the earlier part)", self.proc.returncode, part,
+        )  # fmt: skip
+        self._start(part)
+
+    def wait_exit(self, timeout: float = 30.0) -> None:
+        if self.proc is None:
+            return
+        try:
+            self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            log.error("the local recorder did not exit after the end of the record")
+            return
+        if self.proc.stdout is not None:  # its closing lines (a few): what it wrote, where
+            self.reports = [line for line in self.proc.stdout.read().splitlines() if line.strip()]
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            stop_processes([self.proc])
+        if self.reader is not None:
+            self.reader.join(timeout=5)
 
 
 def attach(recorder: Recorder, coordinator: Coordinator, cfg: FarmConfig) -> None:

@@ -19,11 +19,13 @@ from farm.genome import GeneBounds, Genome, GenomeError
 from farm.task import ExitPenalty, Trajectory
 from farm.termination import Cut, ErrorProfile, ProfileError, check_profile
 
-PROTOCOL_VERSION = 4  # 3: dispatch tokens and worker keys (docs/protocol.md, "Threats"); 4: platform
+PROTOCOL_VERSION = 5  # 3: dispatch tokens, worker keys (docs/protocol.md, "Threats"); 4: platform;
+# 5: trajectories published to a recorder, their digest in the result
 MAX_BATCH = 1024  # tasks or results in one message
 MAX_SAMPLES = 1_000_000  # samples in one trajectory
 MAX_PLATFORM = 200  # characters of a worker's platform description
 TOKEN_BYTES = 16  # a dispatch token, and a worker's key: unguessable, from secrets.token_bytes
+DIGEST_BYTES = 32  # SHA-256 of a trajectory published to the recorder (farm/recordfeed.py)
 
 
 class WireError(ValueError):
@@ -99,6 +101,7 @@ class WorkReply:
     done: bool  # the run is over: drop anything buffered
     trajectories: bool = False  # send each evaluation's trajectory back with its result
     held: bool = False  # the coordinator kept the query waiting (long poll): not a round trip
+    publish: bool = False  # put trajectories on the bus for the recorder; the result has their digest
 
 
 def _pack(obj: dict[str, Any]) -> bytes:
@@ -253,7 +256,7 @@ def profile_from_dict(
 def result_to_list(r: WireResult) -> list[Any]:
     traj = trajectory_to_dict(r.trajectory) if r.trajectory is not None else None
     profile = profile_to_dict(r.profile) if r.profile is not None else None
-    return [r.eval_id, r.attempt, profile, r.wall_time, r.error, traj, r.token]
+    return [r.eval_id, r.attempt, profile, r.wall_time, r.error, traj, r.token, r.trajectory_digest]
 
 
 def result_from_list(
@@ -263,9 +266,13 @@ def result_from_list(
     check_every: int | None = None,
     platform: str = "",
 ) -> WireResult:
-    if not isinstance(item, list) or len(item) != 7:
-        raise WireError(f"{what}: expected a list of 7 fields")
-    eval_id, attempt, profile, wall, error, traj, token = item
+    if not isinstance(item, list) or len(item) != 8:
+        raise WireError(f"{what}: expected a list of 8 fields")
+    eval_id, attempt, profile, wall, error, traj, token, traj_digest = item
+    if not isinstance(traj_digest, bytes) or len(traj_digest) not in (0, DIGEST_BYTES):
+        raise WireError(f"{what}: trajectory digest must be empty or {DIGEST_BYTES} bytes")
+    if traj_digest and traj is not None:
+        raise WireError(f"{what}: a result carries its trajectory or its digest, not both")
     if error is not None and (not isinstance(error, str) or not error):
         raise WireError(f"{what}: error = {error!r} is not a non-empty string")
     if (profile is None) == (error is None):
@@ -279,6 +286,7 @@ def result_from_list(
         trajectory_from_dict(traj, what) if traj is not None else None,
         _token(token, "token", what),
         platform,
+        traj_digest,
     )
 
 
@@ -333,6 +341,7 @@ def encode_work_reply(reply: WorkReply) -> bytes:
             "done": reply.done,
             "trajectories": reply.trajectories,
             "held": reply.held,
+            "publish": reply.publish,
             "tasks": [
                 [
                     t.eval_id,
@@ -364,6 +373,9 @@ def decode_work_reply(
     held = obj.get("held", False)  # optional: absent in a reply means not held
     if not isinstance(held, bool):
         raise WireError(f"{what}: 'held' has type {type(held).__name__}")
+    publish = obj.get("publish", False)
+    if not isinstance(publish, bool):
+        raise WireError(f"{what}: 'publish' has type {type(publish).__name__}")
     tasks: list[WireTask] = []
     refused: list[tuple[int, int, str, bytes]] = []
     for i, item in enumerate(_batch(obj, "tasks", what)):
@@ -384,7 +396,7 @@ def decode_work_reply(
             refused.append((eval_id, attempt, f"genome: {exc}", token))
             continue
         tasks.append(WireTask(eval_id, attempt, width, item[3], seed, genome, bound, token))
-    return WorkReply(run, task_hash, tuple(tasks), done, trajectories, held), refused
+    return WorkReply(run, task_hash, tuple(tasks), done, trajectories, held, publish), refused
 
 
 # -- the task description, fetched once per run by content hash ------------------------------------

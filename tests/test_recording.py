@@ -151,7 +151,9 @@ def test_an_existing_file_is_never_overwritten_unless_asked(tmp_path):
     assert out.returncode == 2 and "exists" in out.stderr and path.read_bytes() == b"precious"
 
 
-def test_killed_coordinator_leaves_a_readable_file_that_recovers(tmp_path):
+def test_killed_coordinator_with_its_own_writer_leaves_a_readable_file_that_recovers(tmp_path):
+    """--recorder inline: the file is written by the coordinator itself, so a SIGKILL leaves it
+    without a footer (with a recorder process, tests/test_recorder_role.py, the recorder closes it)."""
     cfg = tmp_path / "long.toml"
     cfg.write_text(
         (ROOT / "configs/smoke.toml")
@@ -161,7 +163,8 @@ def test_killed_coordinator_leaves_a_readable_file_that_recovers(tmp_path):
     )
     path = tmp_path / "killed.mcap"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "farm", "coordinator", "-c", cfg, "--local-workers", "2", "-o", path, "-q"],
+        [sys.executable, "-m", "farm", "coordinator", "-c", cfg, "--local-workers", "2", "-o", path, "-q",
+         "--recorder", "inline"],
         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
     )  # fmt: skip
     try:

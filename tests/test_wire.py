@@ -150,7 +150,7 @@ def _with(**changes):
 @pytest.mark.parametrize(
     ("result", "message"),
     [
-        ([1, 2], "result 0: expected a list of 7 fields"),
+        ([1, 2], "result 0: expected a list of 8 fields"),
         ([1, 0, P, 0.1, None, None, b"forged"], "token must be 16 bytes"),
         ([1, 0, P, 0.1, None, None, None], "token must be 16 bytes"),
         ([1, 0, None, 0.1, None, None], "either a profile or an error"),

@@ -24,7 +24,9 @@ import zenoh
 
 from farm.bus import Keys, WorkerIdentity
 from farm.config import ConfigError, task_from_dict
+from farm.mcap_schemas import encode_trajectory
 from farm.ratelimit import RateLimitedLog
+from farm.recordfeed import digest, encode_trajectories
 from farm.task import EvalTask
 from farm.termination import Cut, complete_profile
 from farm.wire import (
@@ -258,8 +260,12 @@ class Worker:
         task: EvalTask | None = None
         task_hash: str | None = None
         record = False
+        publish = False
+        to_publish: list[bytes] = []  # trajectories for the recorder, put before their results go
         while not stop.is_set() and self._run_alive(run):
             if pending is None and len(buffer) <= self._low_water():
+                if to_publish:
+                    self._publish(run, to_publish)
                 want = max(1, self._prefetch() - len(buffer))
                 msg = WorkRequest(
                     run, self.worker_id, want, len(buffer), tuple(results), self.key, self.platform
@@ -276,7 +282,13 @@ class Worker:
                 )
             if buffer and task is not None:
                 t = buffer.popleft()
-                results.append(self._evaluate(task, t, record))
+                r = self._evaluate(task, t, record)
+                tr = r.trajectory
+                if publish and tr is not None:
+                    payload = encode_trajectory(r.eval_id, tr.t, tr.tcp, tr.joint_angles, tr.torques)
+                    to_publish.append(payload)
+                    r = dataclasses.replace(r, trajectory=None, trajectory_digest=digest(payload))
+                results.append(r)
                 got = pending.poll() if pending is not None else None
             else:
                 got = pending.wait() if pending is not None else None
@@ -330,7 +342,21 @@ class Worker:
                 self.bad.warning("bad-genome", "refused evaluation %d: %s", eval_id, reason)
                 results.append(WireResult(eval_id, attempt, None, 0.0, reason, token=token))
             record = work.trajectories
+            publish = work.publish
             buffer.extend(work.tasks)
+
+    def _publish(self, run: str, payloads: list[bytes]) -> None:
+        """The trajectories to the run's recorder, in one put (BLOCK: a recorder that falls behind
+        slows the workers down rather than losing them)."""
+        try:
+            self.session.put(
+                self.keys.trajectory(run, self.worker_id),
+                encode_trajectories(run, self.worker_id, payloads),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+        except zenoh.ZError as exc:  # the recorder counts them missing
+            log.warning("could not publish %d trajectories: %s", len(payloads), exc)
+        payloads.clear()
 
     def _evaluate(self, task: EvalTask, t: WireTask, record: bool) -> WireResult:
         """The answer to ``t``, carrying its token (the coordinator takes no answer without it)."""

@@ -1,0 +1,324 @@
+"""``farm recorder``: the process that writes a run's MCAP from the bus (farm/recordfeed.py).
+
+It finds a run (``--run`` or the newest), announces itself, pulls the coordinator's feed batch by
+batch, takes the workers' trajectories by digest, and writes everything with the same writer a
+coordinator uses for a file of its own (coordinator/recorder.py, :class:`McapOut`). It acknowledges a
+batch only once it is flushed to the file, so a recorder killed at any moment leaves a readable file
+(``farm log recover``) and a new recorder takes over from the first batch not flushed.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zenoh
+
+from coordinator.recorder import McapOut
+from farm.bus import Keys
+from farm.ratelimit import RateLimitedLog
+from farm.recordfeed import (
+    JSON_TOPICS,
+    TrajectoryMatcher,
+    decode_record_reply,
+    decode_trajectories,
+    encode_record_query,
+)
+from farm.wire import DIGEST_BYTES, WireError, decode_error
+
+log = logging.getLogger("farm.recorder")
+
+
+class RecorderError(RuntimeError):
+    """The recorder cannot do its job (no run, another recorder has it); the text says why."""
+
+
+@dataclass
+class RecordingSummary:
+    run: str
+    path: Path | None
+    batches: int
+    evaluations: int
+    trajectories: dict[str, int]
+    bad_items: int
+    ended: bool  # the coordinator's end arrived (else it vanished, or we were stopped)
+
+
+class RecorderService:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        run: str | None = None,
+        output: Path | None = None,
+        overwrite: bool = False,
+        poll: float = 0.05,
+        trajectory_wait: float = 30.0,
+        find_timeout: float = 60.0,
+    ) -> None:
+        self.session = session
+        self.keys = keys
+        self.run_filter = run
+        self.output = output
+        self.overwrite = overwrite
+        self.poll = poll
+        self.find_timeout = find_timeout
+        self.name = f"{socket.gethostname().split('.')[0]}-{os.getpid()}"
+        self.bad = RateLimitedLog(log)
+        self.out: McapOut | None = None
+        self.path: Path | None = None
+        self.matcher = TrajectoryMatcher(self._write_trajectory, wait=trajectory_wait)
+        self._arrivals: deque[bytes] = deque()  # trajectory messages, from Zenoh's thread
+        self._next: int | None = None  # the next batch wanted (None: start afresh)
+        self._durable = 0  # every batch below this is flushed to the file
+        self._first = 0
+        self.batches = 0
+        self.evaluations = 0
+        self.bad_items = 0
+        self._ended = False
+
+    # -- finding the run ------------------------------------------------------------------------------
+    def find_run(self, stop: threading.Event) -> str:
+        deadline = time.monotonic() + self.find_timeout
+        while not stop.is_set() and time.monotonic() < deadline:
+            runs = set()
+            for reply in self.session.liveliness().get(self.keys.coordinators, timeout=2.0):
+                if reply.ok is not None:
+                    run = self.keys.run_of(str(reply.ok.key_expr))
+                    if run is not None and (self.run_filter is None or run == self.run_filter):
+                        runs.add(run)
+            if runs:
+                return max(runs)  # run ids sort by start time: the newest
+            stop.wait(0.5)
+        what = f"run {self.run_filter}" if self.run_filter else "any run"
+        raise RecorderError(f"no coordinator of {what} answered within {self.find_timeout:.0f} s")
+
+    def _other_recorders(self, run: str) -> list[str]:
+        names = []
+        for reply in self.session.liveliness().get(self.keys.recorders(run), timeout=2.0):
+            if reply.ok is not None:
+                names.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        return [n for n in names if n != self.name]
+
+    # -- serving --------------------------------------------------------------------------------------
+    def serve(self, stop: threading.Event) -> RecordingSummary:
+        run = self.find_run(stop)
+        others = self._other_recorders(run)
+        if others:  # two recorders would split the batches between two files
+            raise RecorderError(f"run {run} already has a recorder ({', '.join(others)})")
+        sub = self.session.declare_subscriber(
+            self.keys.trajectories(run), lambda s: self._arrivals.append(s.payload.to_bytes())
+        )
+        token = self.session.liveliness().declare_token(self.keys.recorder(run, self.name))
+        gone = threading.Event()  # the coordinator's token went away: killed, or its host lost
+        watch = self.session.liveliness().declare_subscriber(
+            self.keys.coordinator(run),
+            lambda s: gone.set() if s.kind == zenoh.SampleKind.DELETE else None,
+        )
+        log.info("recorder %s records run %s", self.name, run)
+        silent_since: float | None = None
+        try:
+            while not stop.is_set() and not self._ended:
+                got = self._pull(run)
+                self._take_arrivals(run)
+                self.matcher.expire()
+                if gone.is_set() and got is None:  # its token and its feed both gone
+                    log.error("the coordinator of run %s is gone; closing the record with what came", run)
+                    break
+                if got is None:
+                    silent_since = silent_since or time.monotonic()
+                    if time.monotonic() - silent_since > 30.0:
+                        log.error("run %s has not answered for 30 s; closing the record", run)
+                        break
+                else:
+                    silent_since = None
+                if not got:
+                    stop.wait(self.poll)
+            if self._ended:  # the trajectories of the last evaluations may still be on their way
+                deadline = time.monotonic() + min(5.0, self.matcher.wait)
+                while self.matcher.waiting and time.monotonic() < deadline:
+                    self._take_arrivals(run)
+                    time.sleep(0.02)
+        finally:
+            self._take_arrivals(run)
+            self._close(run)
+            if self._ended:
+                self._acknowledge(run)
+            watch.undeclare()
+            sub.undeclare()
+            token.undeclare()
+        return RecordingSummary(
+            run, self.path, self.batches, self.evaluations, self.matcher.stats.__dict__.copy(),
+            self.bad_items, self._ended,
+        )  # fmt: skip
+
+    def _pull(self, run: str) -> int | None:
+        """Ask for the next batches and write them; the number taken, None if nobody answered."""
+        payload = encode_record_query(self._next, self._durable)
+        answered = False
+        taken = 0
+        for reply in self.session.get(self.keys.record(run), payload=payload, timeout=5.0):
+            if reply.ok is None:
+                message = decode_error(reply.err.payload.to_bytes()) if reply.err is not None else None
+                self.bad.warning("feed-error", "run %s refused the record query: %s", run, message)
+                continue
+            answered = True
+            try:
+                obj = decode_record_reply(reply.ok.payload.to_bytes())
+            except WireError as exc:
+                self.bad_items += 1
+                self.bad.warning("bad-feed", "dropped a bad record reply: %s", exc)
+                continue
+            if self.out is None:
+                self._open(run, obj)
+            for seq, packed in obj["batches"]:
+                if seq != self._next:
+                    continue  # a batch already written, or an answer out of order
+                self._apply_batch(seq, packed)
+                taken += 1
+        return taken if answered else None
+
+    def _acknowledge(self, run: str) -> None:
+        """Tell the coordinator that the last batch is in the file: it may close now."""
+        payload = encode_record_query(self._next, self._durable)
+        for _ in self.session.get(self.keys.record(run), payload=payload, timeout=5.0):
+            pass
+
+    def _open(self, run: str, obj: dict[str, Any]) -> None:
+        from farm.rerun import RerunError, config_of
+
+        start = obj.get("start")
+        if not isinstance(start, dict) or not isinstance(start.get("metadata"), dict):
+            raise RecorderError(f"run {run}'s first record reply carries no start (an older build?)")
+        metadata = start["metadata"]
+        try:
+            cfg = config_of(metadata)
+        except RerunError as exc:
+            raise RecorderError(f"run {run}: {exc}") from None
+        first = int(obj["first"])
+        path = self.output if self.output is not None else Path(str(start.get("path") or f"runs/{run}.mcap"))
+        if first > 0 and self.output is None:  # an earlier recorder wrote the batches before
+            path = path.with_name(f"{path.stem}-from{first}.mcap")
+        run_meta = dict(metadata["run"])
+        run_meta["recorder"] = self.name
+        if first > 0:
+            run_meta["continues_at_batch"] = str(first)
+        self.out = McapOut(
+            path, cfg, {"run": run_meta, "config": metadata["config"]}, self.overwrite,
+            str(start.get("compression", "zstd")),
+        )  # fmt: skip
+        self.path = path
+        self._first = self._next = first
+        self._durable = first
+        resume = start.get("resume")
+        if resume and first == 0:  # a resumed segment starts with what its checkpoint covers
+            self.out.resume_from(Path(resume[0]), int(resume[1]))
+        log.info("recording run %s to %s (from batch %d)", run, path, first)
+
+    def _apply_batch(self, seq: int, packed: bytes) -> None:
+        assert self.out is not None
+        try:
+            items = msgpack.unpackb(packed, raw=False, strict_map_key=False)
+        except Exception as exc:  # a batch that cannot be read: skipped, counted
+            items = []
+            self.bad_items += 1
+            self.bad.warning("bad-batch", "record batch %d cannot be read: %r", seq, exc)
+        for item in items if isinstance(items, list) else []:
+            try:
+                self._apply(item)
+            except Exception as exc:  # one bad item costs itself only
+                self.bad_items += 1
+                self.bad.warning("bad-item", "dropped a record item of batch %d: %r", seq, exc)
+        self.batches += 1
+        self._next = seq + 1
+
+    def _apply(self, item: list[Any]) -> None:
+        out = self.out
+        assert out is not None
+        kind = item[0]
+        if kind == "j":
+            topic = JSON_TOPICS[item[1]]
+            out.json(topic, item[2], float(item[3]))
+            if topic == "/evaluation":
+                self.evaluations += 1
+        elif kind == "td":
+            eval_id, dig, t, replay = item[1:5]
+            if not isinstance(dig, bytes) or len(dig) != DIGEST_BYTES:
+                raise ValueError("a trajectory digest must be 32 bytes")
+            self.matcher.expect(int(eval_id), dig, float(t), None if replay is None else float(replay))
+        elif kind == "tb":
+            self.matcher.stats.expected += 1
+            self._write_trajectory(int(item[1]), bytes(item[2]), float(item[3]), item[4])
+            self.matcher.stats.written += 1
+        elif kind == "l":
+            out.log(bytes(item[1]), float(item[2]))
+        elif kind == "f":
+            out.flush()
+            self._durable = self._next + 1 if self._next is not None else 0
+        elif kind == "c":
+            out.checkpoint(bytes(item[1]), float(item[2]))
+            self._durable = self._next + 1 if self._next is not None else 0
+        elif kind == "e":
+            self._summary = item[1] if isinstance(item[1], dict) else {}
+            self._ended = True
+            self._durable = self._next + 1 if self._next is not None else 0
+        else:
+            raise ValueError(f"unknown record item {kind!r}")
+
+    def _write_trajectory(self, eval_id: int, payload: bytes, t: float, replay: float | None) -> None:
+        assert self.out is not None
+        self.out.trajectory(eval_id, payload, t, replay)
+
+    def _take_arrivals(self, run: str) -> None:
+        while self._arrivals:
+            data = self._arrivals.popleft()
+            try:
+                got_run, items = decode_trajectories(data)
+                if got_run != run:
+                    raise WireError(f"trajectory message for run {got_run!r}, recording {run!r}")
+            except WireError as exc:
+                self.matcher.stats.bad += 1
+                self.bad.warning("bad-trajectory", "dropped a trajectory message: %s", exc)
+                continue
+            if self.out is None:  # not started: no evaluation can claim them yet
+                self.matcher.stats.unclaimed += len(items)
+                continue
+            for payload in items:
+                self.matcher.arrive(payload)
+
+    def _close(self, run: str) -> None:
+        if self.out is None:
+            return
+        self.matcher.expire(everything=True)
+        ts = self.matcher.stats
+        recording = {
+            "recorder": self.name,
+            "batches": str(self.batches),
+            "first_batch": str(self._first),
+            "evaluations": str(self.evaluations),
+            "ended": str(self._ended).lower(),
+            "bad_items": str(self.bad_items),
+            **{f"trajectories_{k}": str(v) for k, v in ts.__dict__.items()},
+        }
+        self.out.writer.add_metadata("recording", recording)
+        summary = getattr(self, "_summary", None)
+        self.out.close(summary or None)
+        if ts.missing or ts.dropped or not self._ended:
+            log.warning(
+                "recorded run %s to %s: %d evaluations, trajectories %d written, %d missing, %d dropped, "
+                "%d unclaimed%s", run, self.path, self.evaluations, ts.written, ts.missing, ts.dropped,
+                ts.unclaimed, "" if self._ended else "; the run did not end while recording",
+            )  # fmt: skip
+        else:
+            log.info(  # unclaimed: verification re-evaluations' trajectories, and strangers'
+                "recorded run %s to %s: %d evaluations, %d trajectories (%d unclaimed, not written)",
+                run, self.path, self.evaluations, ts.written, ts.unclaimed,
+            )  # fmt: skip

@@ -1,0 +1,386 @@
+"""The recorder role (issue 12): the run's MCAP written by ``farm recorder``, off the coordinator's path.
+
+Two streams reach the recorder (docs/recording.md, "The recorder role"):
+
+- **The feed**, coordinator to recorder. The coordinator's :class:`~coordinator.recorder.Recorder`
+  writes to a :class:`FeedOut`: each message it would write becomes a compact item, and items go out in
+  numbered batches. The recorder pulls them with a query on ``{prefix}/runs/{run}/record`` that says
+  the next batch it wants and the batches it has flushed to its file; the coordinator forgets only
+  those. A recorder that falls behind, or is gone, leaves the batches waiting; past
+  ``[record] max_backlog`` items the coordinator hands out no new work until it catches up, so
+  evaluation records are never dropped (back-pressure). A new recorder takes over from the first
+  batch not flushed.
+- **Trajectories**, worker to recorder. A worker asked to publish puts each trajectory's protobuf
+  bytes (legfarm.Trajectory) on ``{prefix}/runs/{run}/trajectories/{worker}`` and sends only their
+  SHA-256 with its result. The coordinator's evaluation item carries that digest, and the recorder
+  writes a trajectory only when its bytes hash to the digest of an accepted evaluation: a stranger
+  cannot add, replace or repeat one, and the coordinator's Python never touches the 23 KB. What does
+  not arrive in time is counted missing, what arrives unclaimed is counted and dropped, both in the
+  file's ``recording`` metadata.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import logging
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zenoh
+
+from farm.mcap_schemas import TOPICS
+from farm.runlog import Scan
+from farm.wire import PROTOCOL_VERSION, WireError
+
+log = logging.getLogger("farm.recorder")
+
+JSON_TOPICS = tuple(t for t, (_, encoding) in TOPICS.items() if encoding == "json")
+_TOPIC_CODE = {t: i for i, t in enumerate(JSON_TOPICS)}
+MAX_REPLY_BYTES = 4 << 20  # batches in one answer to the recorder's query
+SEAL_ITEMS = 2000  # items in one batch at most
+
+
+def digest(payload: bytes) -> bytes:
+    return hashlib.sha256(payload).digest()
+
+
+def _pack(obj: dict[str, Any]) -> bytes:
+    obj["v"] = PROTOCOL_VERSION
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def _unpack(data: bytes, what: str) -> dict[str, Any]:
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:
+        raise WireError(f"{what}: not valid msgpack ({exc})") from None
+    if not isinstance(obj, dict):
+        raise WireError(f"{what}: expected a map, got {type(obj).__name__}")
+    if obj.get("v") != PROTOCOL_VERSION:
+        raise WireError(f"{what}: protocol version {obj.get('v')!r}, this build speaks {PROTOCOL_VERSION}")
+    return obj
+
+
+# -- the coordinator's side -------------------------------------------------------------------------
+@dataclass
+class FeedStats:
+    batches: int = 0
+    items: int = 0
+    acknowledged: int = 0  # batches the recorder has flushed to its file
+    recorders_seen: set[str] = field(default_factory=set)
+    recorders_alive: set[str] = field(default_factory=set)
+
+
+class FeedOut:
+    """A :class:`~coordinator.recorder.RecordOut` that queues the record's messages for a recorder.
+
+    Written from the coordinator's thread, read from Zenoh's (the recorder's queries): a lock guards
+    the batches, and a query costs the coordinator's loop nothing."""
+
+    def __init__(
+        self,
+        run_id: str,
+        metadata: dict[str, dict[str, str]],
+        suggested_path: str,
+        compression: str,
+        max_backlog: int,
+    ) -> None:
+        self.run_id = run_id
+        self.max_backlog = max_backlog
+        self.stats = FeedStats()
+        # what a recorder needs before the first batch: sent to every recorder that starts afresh
+        self.start: dict[str, Any] = {
+            "metadata": metadata,
+            "path": suggested_path,
+            "compression": compression,
+            "resume": None,
+        }
+        self._lock = threading.Lock()
+        self._items: list[Any] = []  # the open batch
+        self._batches: deque[tuple[int, bytes, int]] = deque()  # (seq, packed items, item count)
+        self._next_seq = 0
+        self._backlog = 0  # items in batches not acknowledged, plus the open batch
+        self._acked = 0  # every batch below this is in a recorder's file
+        self._ended = False
+        self._declared: list[Any] = []
+
+    # RecordOut ------------------------------------------------------------------------------------
+    def _add(self, item: list[Any]) -> None:
+        with self._lock:
+            self._items.append(item)
+            self._backlog += 1
+            if len(self._items) >= SEAL_ITEMS:
+                self._seal()
+
+    def json(self, topic: str, obj: dict[str, Any], t: float) -> None:
+        self._add(["j", _TOPIC_CODE[topic], obj, t])
+
+    def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None:
+        self._add(["tb", eval_id, payload, t, replay_fitness])  # sent to the coordinator: passed on
+
+    def expect_trajectory(self, eval_id: int, digest: bytes, t: float, replay_fitness: float | None) -> None:
+        self._add(["td", eval_id, digest, t, replay_fitness])
+
+    def log(self, data: bytes, t: float) -> None:
+        self._add(["l", data, t])
+
+    def flush(self) -> None:
+        with self._lock:
+            self._items.append(["f"])
+            self._backlog += 1
+            self._seal()
+
+    def checkpoint(self, body: bytes, t: float) -> int:
+        with self._lock:
+            self._items.append(["c", body, t])
+            self._backlog += 1
+            self._seal()
+        return len(body)
+
+    def resume_from(self, old: Scan | Path, messages: int) -> None:
+        if not isinstance(old, Path):
+            raise TypeError("a recorder on the bus reads the crashed record itself: give its path")
+        with self._lock:
+            self.start["resume"] = [str(old), messages]
+
+    def close(self, summary: dict[str, str] | None) -> None:
+        with self._lock:
+            self._items.append(["e", summary or {}])
+            self._backlog += 1
+            self._ended = True
+            self._seal()
+
+    def _seal(self) -> None:  # with the lock held
+        if self._items:
+            packed = msgpack.packb(self._items, use_bin_type=True)
+            self._batches.append((self._next_seq, packed, len(self._items)))
+            self.stats.batches += 1
+            self.stats.items += len(self._items)
+            self._next_seq += 1
+            self._items = []
+
+    # the bus -------------------------------------------------------------------------------------
+    def open(self, session: zenoh.Session, keys: Any) -> None:
+        self._declared = [
+            session.declare_queryable(keys.record(self.run_id), self._on_query, complete=True),
+            session.liveliness().declare_subscriber(
+                keys.recorders(self.run_id), self._on_recorder, history=True
+            ),
+        ]
+
+    def undeclare(self) -> None:
+        for d in reversed(self._declared):
+            with contextlib.suppress(zenoh.ZError):
+                d.undeclare()
+        self._declared = []
+
+    def _on_recorder(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.stats.recorders_seen.add(name)
+                self.stats.recorders_alive.add(name)
+                joined = True
+            else:
+                self.stats.recorders_alive.discard(name)
+                joined = False
+            waiting = self._backlog
+            done = self._ended and self._acked >= self._next_seq
+        if joined:
+            log.info("recorder %s joined", name)
+        elif done:
+            log.info("recorder %s left with the whole record", name)
+        else:
+            log.warning("recorder %s left; %d record items wait for the next one", name, waiting)
+
+    def _on_query(self, q: zenoh.Query) -> None:
+        try:
+            with q:
+                try:
+                    q.reply(q.key_expr, self.answer(q.payload.to_bytes() if q.payload is not None else b""))
+                except WireError as exc:
+                    q.reply_err(_pack({"error": str(exc)}))
+        except zenoh.ZError as exc:
+            log.debug("record reply failed: %s", exc)
+
+    def answer(self, request: bytes) -> bytes:
+        """The reply to a recorder's ``{"next": seq | None, "ack": seq}``: the batches from ``next``
+        (from the first one not acknowledged for a recorder that starts afresh, with the start)."""
+        obj = _unpack(request, "record query")
+        nxt, ack = obj.get("next"), obj.get("ack")
+        if nxt is not None and (isinstance(nxt, bool) or not isinstance(nxt, int) or nxt < 0):
+            raise WireError(f"record query: next = {nxt!r} is not a batch number")
+        if isinstance(ack, bool) or not isinstance(ack, int) or ack < 0:
+            raise WireError(f"record query: ack = {ack!r} is not a batch number")
+        with self._lock:
+            if ack > self._next_seq:
+                raise WireError(f"record query: ack = {ack} is beyond the last batch ({self._next_seq})")
+            while self._batches and self._batches[0][0] < ack:
+                _, _, n = self._batches.popleft()
+                self._backlog -= n
+            self._acked = max(self._acked, ack)
+            self.stats.acknowledged = self._acked
+            if not self._items or self._ended:
+                pass
+            else:
+                self._seal()  # a query is the moment to send what has gathered
+            first = self._acked if nxt is None else nxt
+            out: list[list[Any]] = []
+            size = 0
+            for seq, packed, _ in self._batches:
+                if seq < first:
+                    continue
+                if out and size + len(packed) > MAX_REPLY_BYTES:
+                    break
+                out.append([seq, packed])
+                size += len(packed)
+            reply: dict[str, Any] = {"run": self.run_id, "batches": out, "first": first}
+            if nxt is None:
+                reply["start"] = self.start
+            reply["ended"] = self._ended
+            reply["last"] = self._next_seq
+        return _pack(reply)
+
+    # views ---------------------------------------------------------------------------------------
+    def backlog(self) -> int:
+        with self._lock:
+            return self._backlog
+
+    def may_dispatch(self) -> bool:
+        """New work may go out: a recorder has come, and the record waiting for it is not too long."""
+        with self._lock:
+            return bool(self.stats.recorders_seen) and self._backlog <= self.max_backlog
+
+    def drained(self) -> bool:
+        with self._lock:
+            return self._ended and self._acked >= self._next_seq
+
+    def wait_drained(self, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.drained():
+                return True
+            time.sleep(0.05)
+        return self.drained()
+
+
+# -- the recorder's side ----------------------------------------------------------------------------
+@dataclass
+class TrajectoryStats:
+    expected: int = 0
+    written: int = 0
+    missing: int = 0  # claimed by an evaluation, never arrived in time
+    unclaimed: int = 0  # arrived, no accepted evaluation has its digest (a stranger's, a duplicate's)
+    dropped: int = 0  # arrived while the recorder held too many waiting ones
+    bad: int = 0  # trajectory messages that could not be read
+
+
+class TrajectoryMatcher:
+    """Trajectories by digest, waiting for the evaluation that claims them (or the other way round)."""
+
+    def __init__(
+        self,
+        write: Callable[[int, bytes, float, float | None], None],
+        wait: float = 30.0,
+        max_bytes: int = 256 << 20,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.write = write
+        self.wait = wait
+        self.max_bytes = max_bytes
+        self.clock = clock
+        self.stats = TrajectoryStats()
+        self._claimed: OrderedDict[bytes, tuple[int, float, float | None, float]] = OrderedDict()
+        self._arrived: OrderedDict[bytes, tuple[bytes, float]] = OrderedDict()
+        self._bytes = 0
+
+    def expect(self, eval_id: int, dig: bytes, t: float, replay: float | None) -> None:
+        self.stats.expected += 1
+        got = self._arrived.pop(dig, None)
+        if got is not None:
+            self._bytes -= len(got[0])
+            self._write(eval_id, got[0], t, replay)
+        else:
+            self._claimed[dig] = (eval_id, t, replay, self.clock())
+
+    def arrive(self, payload: bytes) -> None:
+        dig = digest(payload)
+        claim = self._claimed.pop(dig, None)
+        if claim is not None:
+            self._write(claim[0], payload, claim[1], claim[2])
+            return
+        if dig in self._arrived:
+            self.stats.unclaimed += 1  # the same bytes twice: one is kept
+            return
+        while self._arrived and self._bytes + len(payload) > self.max_bytes:
+            _, (old, _) = self._arrived.popitem(last=False)
+            self._bytes -= len(old)
+            self.stats.dropped += 1
+        self._arrived[dig] = (payload, self.clock())
+        self._bytes += len(payload)
+
+    def _write(self, eval_id: int, payload: bytes, t: float, replay: float | None) -> None:
+        self.write(eval_id, payload, t, replay)
+        self.stats.written += 1
+
+    def expire(self, everything: bool = False) -> None:
+        """Give up on claims and arrivals older than ``wait`` (all of them at the end)."""
+        limit = self.clock() - (0.0 if everything else self.wait)
+        while self._claimed:
+            dig, claim = next(iter(self._claimed.items()))
+            if claim[3] > limit and not everything:
+                break
+            del self._claimed[dig]
+            self.stats.missing += 1
+        while self._arrived:
+            dig, (payload, at) = next(iter(self._arrived.items()))
+            if at > limit and not everything:
+                break
+            del self._arrived[dig]
+            self._bytes -= len(payload)
+            self.stats.unclaimed += 1
+
+    @property
+    def waiting(self) -> int:
+        return len(self._claimed)
+
+
+def encode_trajectories(run: str, worker: str, payloads: list[bytes]) -> bytes:
+    return _pack({"run": run, "worker": worker, "items": payloads})
+
+
+def decode_trajectories(data: bytes, max_items: int = 1024) -> tuple[str, list[bytes]]:
+    what = "trajectory message"
+    obj = _unpack(data, what)
+    run, items = obj.get("run"), obj.get("items")
+    if not isinstance(run, str):
+        raise WireError(f"{what}: 'run' must be a string")
+    if not isinstance(items, list) or len(items) > max_items or not all(isinstance(i, bytes) for i in items):
+        raise WireError(f"{what}: 'items' must be a list of at most {max_items} byte strings")
+    return run, items
+
+
+def encode_record_query(nxt: int | None, ack: int) -> bytes:
+    return _pack({"next": nxt, "ack": ack})
+
+
+def decode_record_reply(data: bytes) -> dict[str, Any]:
+    what = "record reply"
+    obj = _unpack(data, what)
+    batches = obj.get("batches")
+    if not isinstance(batches, list) or not all(
+        isinstance(b, list) and len(b) == 2 and isinstance(b[0], int) and isinstance(b[1], bytes)
+        for b in batches
+    ):
+        raise WireError(f"{what}: 'batches' must be a list of [number, bytes]")
+    for key in ("first", "last"):
+        if isinstance(obj.get(key), bool) or not isinstance(obj.get(key), int):
+            raise WireError(f"{what}: '{key}' must be a batch number")
+    return obj

@@ -1,0 +1,301 @@
+"""The recorder role (issue 12, farm/recordfeed.py): the MCAP written by a `farm recorder` process from
+the bus, exactly once per evaluation, with trajectories taken only by digest; a recorder that dies is
+replaced and the record goes on; no recorder means no new work (back-pressure)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from coordinator.checkpoint import last_in
+from farm.bus import Keys, session_config
+from farm.mcap_schemas import decode_trajectory, encode_trajectory
+from farm.recordfeed import FeedOut, TrajectoryMatcher, digest, encode_record_query, encode_trajectories
+from farm.runlog import scan
+from farm.wire import WireError
+from tests.farmkit import free_port, wait_until
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# -- pure parts -------------------------------------------------------------------------------------
+def _feed(max_backlog: int = 10_000) -> FeedOut:
+    return FeedOut("run-1", {"run": {"run_id": "run-1"}, "config": {}}, "x.mcap", "zstd", max_backlog)
+
+
+def _answer(feed: FeedOut, nxt: int | None, ack: int) -> dict:
+    return msgpack.unpackb(feed.answer(encode_record_query(nxt, ack)), raw=False)
+
+
+def test_the_feed_keeps_every_batch_until_the_recorder_has_flushed_it():
+    feed = _feed()
+    feed.json("/evaluation", {"eval_id": 1}, 1.0)
+    feed.flush()  # batch 0
+    feed.json("/evaluation", {"eval_id": 2}, 2.0)  # open: sealed by the next query
+    first = _answer(feed, None, 0)
+    assert first["start"]["path"] == "x.mcap" and [b[0] for b in first["batches"]] == [0, 1]
+    items = msgpack.unpackb(first["batches"][0][1], raw=False)
+    assert items[0][0] == "j" and items[0][2] == {"eval_id": 1} and items[-1] == ["f"]
+    # a recorder that died before flushing batch 1: its successor starts at the first unacknowledged
+    again = _answer(feed, None, 1)
+    assert [b[0] for b in again["batches"]] == [1] and feed.backlog() == 1
+    assert _answer(feed, 2, 2)["batches"] == [] and feed.backlog() == 0
+    feed.close({"evaluations": "2"})
+    assert not feed.drained()
+    assert [b[0] for b in _answer(feed, 2, 2)["batches"]] == [2]
+    _answer(feed, 3, 3)
+    assert feed.drained()
+
+
+def test_the_feed_refuses_queries_that_make_no_sense():
+    feed = _feed()
+    with pytest.raises(WireError, match="beyond the last batch"):
+        feed.answer(encode_record_query(0, 5))
+    with pytest.raises(WireError, match="ack = -1"):
+        feed.answer(encode_record_query(0, -1))
+    with pytest.raises(WireError, match="protocol version"):
+        feed.answer(msgpack.packb({"v": 1, "next": 0, "ack": 0}))
+    with pytest.raises(WireError, match="not valid msgpack"):
+        feed.answer(b"\xc1garbage")
+
+
+def test_past_the_backlog_limit_no_new_work_goes_out():
+    feed = _feed(max_backlog=3)
+    assert not feed.may_dispatch()  # no recorder has come yet
+    feed.stats.recorders_seen.add("r")
+    assert feed.may_dispatch()
+    for i in range(4):
+        feed.json("/evaluation", {"eval_id": i}, float(i))
+    assert not feed.may_dispatch()
+    _answer(feed, 0, 0)  # sealed, not yet acknowledged: still waiting
+    assert not feed.may_dispatch()
+    _answer(feed, 1, 1)
+    assert feed.may_dispatch()
+
+
+def _payload(eval_id: int, n: int = 50, value: float = 0.0) -> bytes:
+    t = np.linspace(0, 1, n, dtype=np.float32)
+    cols = np.full((n, 3), value, dtype=np.float32)
+    return encode_trajectory(eval_id, t, cols, cols, cols)
+
+
+def test_a_trajectory_is_written_only_under_the_digest_an_accepted_evaluation_claims():
+    written: list[int] = []
+    now = [0.0]
+    m = TrajectoryMatcher(lambda e, p, t, r: written.append(e), wait=10.0, clock=lambda: now[0])
+    real_1, real_2 = _payload(1), _payload(2)
+    m.arrive(real_1)
+    m.expect(1, digest(real_1), 1.0, None)  # arrived first
+    m.expect(2, digest(real_2), 2.0, None)
+    m.arrive(_payload(2, value=9.0))  # a liar's trajectory for evaluation 2: another digest
+    m.arrive(real_2)  # claimed second
+    m.arrive(real_2)  # and again: nobody claims it twice
+    assert written == [1, 2]
+    m.expect(3, digest(_payload(3)), 3.0, None)  # never comes
+    now[0] = 11.0
+    m.expire()
+    st = m.stats
+    assert (st.expected, st.written, st.missing) == (3, 2, 1)
+    assert st.unclaimed == 2  # the liar's, and the repeat
+
+
+def test_the_matcher_drops_the_oldest_unclaimed_trajectories_past_its_memory():
+    m = TrajectoryMatcher(lambda *a: None, max_bytes=3 * len(_payload(1)))
+    for i in range(5):
+        m.arrive(_payload(i + 1))
+    assert m.stats.dropped == 2
+
+
+# -- through the real parts -------------------------------------------------------------------------
+def _config(tmp_path: Path, tournaments: int, extra: str = "") -> Path:
+    cfg = tmp_path / "run.toml"
+    text = (ROOT / "configs/smoke.toml").read_text()
+    cfg.write_text(text.replace("max_tournaments = 1000", f"max_tournaments = {tournaments}") + extra)
+    return cfg
+
+
+def _farm(*args: str, log: Path) -> subprocess.Popen[bytes]:
+    with log.open("w") as out:
+        return subprocess.Popen(
+            [sys.executable, "-m", "farm", *args],
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+
+
+def _records(path: Path) -> tuple[list[dict], list[bytes], dict[str, dict[str, str]]]:
+    s = scan(path)
+    topics = {cid: ch.topic for cid, ch in s.channels.items()}
+    evaluations = [json.loads(m.data) for m in s.messages if topics[m.channel_id] == "/evaluation"]
+    trajectories = [bytes(m.data) for m in s.messages if topics[m.channel_id] == "/trajectory"]
+    return evaluations, trajectories, {m.name: dict(m.metadata) for m in s.metadata}
+
+
+def test_a_run_recorded_by_the_local_recorder_process_has_each_evaluation_and_trajectory_once(tmp_path):
+    out = tmp_path / "run.mcap"
+    cfg = _config(tmp_path, 400)
+    log = tmp_path / "coordinator.log"
+    p = _farm("coordinator", "-c", str(cfg), "--local-workers", "2", "-o", str(out), "-q", log=log)
+    assert p.wait(timeout=180) == 0, log.read_text()
+    evaluations, trajectories, meta = _records(out)
+    ids = Counter(e["eval_id"] for e in evaluations)
+    assert ids and max(ids.values()) == 1
+    simulated = {e["eval_id"] for e in evaluations if not e["cached"]}
+    traj_ids = Counter(decode_trajectory(t)[0] for t in trajectories)
+    assert max(traj_ids.values()) == 1 and set(traj_ids) == simulated  # none missing, none extra
+    rec = meta["recording"]
+    assert rec["ended"] == "true" and rec["trajectories_missing"] == "0" and rec["bad_items"] == "0"
+    assert int(meta["summary"]["evaluations"]) == len(simulated)
+    cp, _ = last_in(out)  # the checkpoint sealed by the recorder covers what precedes it
+    assert cp.engine.stats.evaluations == len(simulated)
+    assert "recorded" in log.read_text()
+
+
+def test_trajectories_from_a_lying_peer_never_reach_the_file(tmp_path):
+    """A peer on the bus publishes trajectories for the evaluation ids of the run, under its own key
+    and under a real worker's: none is written, each is counted unclaimed."""
+    port = free_port()
+    out = tmp_path / "run.mcap"
+    cfg = _config(tmp_path, 400)
+    log = tmp_path / "coordinator.log"
+    endpoint = f"tcp/127.0.0.1:{port}"
+    p = _farm(
+        "coordinator", "-c", str(cfg), "--listen", endpoint, "--local-workers", "2", "-o", str(out), "-q",
+        log=log,
+    )  # fmt: skip
+    liar = _client(endpoint)
+    keys = Keys()
+    forged = 0
+    try:
+
+        def run_id():
+            got = liar.liveliness().get(keys.coordinators, timeout=1.0)
+            runs = [keys.run_of(str(r.ok.key_expr)) for r in got if r.ok is not None]
+            return runs[0] if runs else None
+
+        wait_until(lambda: run_id() is not None, timeout=60, what="the run's token")
+        run = run_id()
+        assert run is not None
+
+        def recording():
+            got = liar.liveliness().get(keys.recorders(run), timeout=1.0)
+            return any(r.ok is not None for r in got)
+
+        wait_until(recording, timeout=60, what="the recorder's token")
+        time.sleep(0.5)  # its subscriber is declared just before its token
+        block = zenoh.CongestionControl.BLOCK
+        while p.poll() is None and forged < 1000:
+            batch = [_payload(eval_id, value=123.0) for eval_id in range(forged, forged + 20)]
+            for who in ("liar", "vm-0000000000000000"):
+                liar.put(keys.trajectory(run, who), encode_trajectories(run, who, batch), congestion_control=block)
+            forged += 40
+            time.sleep(0.005)
+    finally:
+        liar.close()
+    assert p.wait(timeout=180) == 0, log.read_text()
+    evaluations, trajectories, meta = _records(out)
+    assert forged >= 100
+    for t in trajectories:
+        _, cols = decode_trajectory(t)
+        assert not np.any(cols["tcp_x"] == 123.0)
+    simulated = {e["eval_id"] for e in evaluations if not e["cached"]}
+    assert {decode_trajectory(t)[0] for t in trajectories} == simulated
+    assert int(meta["recording"]["trajectories_unclaimed"]) >= forged
+
+
+def test_no_recorder_no_work_and_a_killed_recorder_is_replaced_without_losing_an_evaluation(tmp_path):
+    """--recorder remote: nothing is dispatched until a recorder comes; SIGKILL of the recorder
+    mid-run: a second one takes over from the first batch not flushed; the run completes, the first
+    part is readable, and every evaluation is in one part or the other."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    cfg = _config(tmp_path, 2500, "\n[record]\nflush_every = 20\nflush_seconds = 0.2\n")
+    log = tmp_path / "coordinator.log"
+    p = _farm(
+        "coordinator", "-c", str(cfg), "--listen", endpoint, "--local-workers", "2", "--recorder", "remote",
+        "-o", str(tmp_path / "suggested.mcap"), log=log,
+    )  # fmt: skip
+    first, second = tmp_path / "part1.mcap", tmp_path / "part2.mcap"
+    r1 = r2 = None
+    try:
+        wait_until(lambda: "waiting for a recorder" in log.read_text(), timeout=60, what="the coordinator")
+        time.sleep(2.0)  # the local workers are up by now, and ask for work
+        came = time.time()
+        r1 = _farm("recorder", "--connect", endpoint, "-o", str(first), log=tmp_path / "r1.log")
+        wait_until(lambda: first.exists() and first.stat().st_size > 1_000_000, timeout=90, what="part 1")
+        r1.send_signal(signal.SIGKILL)
+        r1.wait()
+        r2 = _farm("recorder", "--connect", endpoint, "-o", str(second), log=tmp_path / "r2.log")
+        assert p.wait(timeout=240) == 0, log.read_text()
+        assert r2.wait(timeout=60) == 0, (tmp_path / "r2.log").read_text()
+    finally:
+        for proc in (p, r1, r2):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+    crashed = scan(first)
+    assert not crashed.complete and crashed.messages  # readable up to its last whole chunk
+    ev1, _, _ = _records(first)
+    ev2, _, meta2 = _records(second)
+    assert ev1 and min(e["dispatched_at"] for e in ev1) >= came - 0.5  # nothing went out before
+    assert int(meta2["run"]["continues_at_batch"]) > 0
+    assert max(Counter(e["eval_id"] for e in ev2).values()) == 1
+    told = int(meta2["summary"]["evaluations"]) + int(meta2["summary"]["cache_hits"])
+    assert len({e["eval_id"] for e in ev1} | {e["eval_id"] for e in ev2}) == told
+
+
+def test_a_killed_coordinator_leaves_a_complete_file_written_by_its_recorder(tmp_path):
+    """SIGKILL of the coordinator: its recorder process sees the run's token go, writes what came and
+    closes the file with its footer, marked as a run that did not end."""
+    out = tmp_path / "killed.mcap"
+    cfg = _config(tmp_path, 100_000, "\n[record]\nflush_every = 50\nflush_seconds = 0.5\n")
+    p = subprocess.Popen(
+        [sys.executable, "-m", "farm", "coordinator", "-c", str(cfg), "--local-workers", "2",
+         "-o", str(out), "-q"],
+        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        wait_until(lambda: out.exists() and out.stat().st_size > 400_000, timeout=90, what="a growing file")
+        p.send_signal(signal.SIGKILL)
+        p.wait(timeout=10)
+        wait_until(lambda: _group_gone(p.pid), timeout=40, what="the recorder and workers to exit")
+    finally:
+        if not _group_gone(p.pid):
+            os.killpg(p.pid, signal.SIGKILL)
+    s = scan(out)
+    assert s.complete
+    evaluations, _, meta = _records(out)
+    assert len(evaluations) > 50 and max(Counter(e["eval_id"] for e in evaluations).values()) == 1
+    assert meta["recording"]["ended"] == "false" and "summary" not in meta
+
+
+def _client(endpoint: str, timeout: float = 60.0) -> zenoh.Session:
+    """A client of a coordinator that is starting: it cannot connect before the router listens."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(session_config("client", connect=[endpoint]))
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+def _group_gone(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return True
+    return False
