@@ -14,6 +14,9 @@
    (coordinator/verify.py) against none; the extra simulations a told result costs.
 6. Load: 200 simulated worker slots (50 ms evaluations), clean against the same with a worker that
    takes tasks and never answers and a peer that sends malformed requests, both all the time.
+7. Recording off the hot path: CPU time per evaluation of the coordinator's process, and of the
+   recorder process, with no-op workers sending 720-sample trajectories: no record, the coordinator
+   writing the file itself (inline), and a `farm recorder` process (the default).
 
     python benchmarks/farm.py --only 5     # one section
 """
@@ -23,6 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import multiprocessing as mp
+import os
 import subprocess
 import sys
 import tempfile
@@ -38,10 +42,15 @@ from farmkit import Garbler, ScriptedWorker  # noqa: E402
 
 from coordinator.farm import Coordinator, FarmSummary  # noqa: E402
 from coordinator.recorder import Recorder  # noqa: E402
-from farm.bus import listening_endpoints, new_run_id, session_config  # noqa: E402
+from farm.bus import (  # noqa: E402
+    Keys,
+    listening_endpoints,
+    new_run_id,
+    session_config,
+)
 from farm.config import FarmConfig  # noqa: E402
 from farm.genome import Genome  # noqa: E402
-from farm.run_farm import attach, local_endpoint, stop_processes  # noqa: E402
+from farm.run_farm import LocalRecorder, attach, local_endpoint, open_feed, stop_processes  # noqa: E402
 from farm.task import ChannelSpec, EvalTask  # noqa: E402
 
 
@@ -63,9 +72,13 @@ def farm_rate(
     record: Path | None = None,
     summaries: list[FarmSummary] | None = None,
     hostile: bool = False,
+    record_mode: str = "inline",
+    cpu: dict[str, float] | None = None,
 ) -> tuple[float, list[Genome]]:
     """Evaluations per second between evaluation ``skip`` and the end, and the genomes evaluated;
-    with ``record`` the run is recorded there (every trajectory)."""
+    with ``record`` the run is recorded there (every trajectory), by this process (``record_mode``
+    "inline") or by a recorder process ("process"); ``cpu`` receives the CPU seconds per evaluation of
+    the coordinator's process and of the recorder's."""
     session = zenoh.open(session_config("router", ["tcp/127.0.0.1:0"]))
     run_id = new_run_id()
     endpoint = local_endpoint(listening_endpoints(session))
@@ -104,23 +117,57 @@ def farm_rate(
             Garbler(endpoint, run_id).start(),
         ]
     recorder = None
-    if record is not None:
+    feed = None
+    local = None
+    if record is not None and record_mode == "inline":
         recorder = Recorder(record, cfg, run_id, overwrite=True, compression=cfg.record.compression)
+    elif record is not None:  # a recorder process, as `farm coordinator` starts by default
+        record.unlink(missing_ok=True)
+        recorder, feed = open_feed(cfg, record, run_id, None)
+        feed.open(session, Keys(cfg.farm.prefix))
+        coordinator.publish_trajectories = True
+        coordinator.dispatch_gate = feed.may_dispatch
+        local = LocalRecorder(cfg, endpoint, run_id, record, None)
     if recorder is not None:
         attach(recorder, coordinator, cfg)
+
+    def on_cpu_mark(kind: str, payload: object) -> None:
+        if kind == "result" and coordinator.engine.stats.evaluations == skip:
+            marks["cpu"] = time.process_time()
+            if local is not None and local.proc is not None:
+                marks["recorder_cpu"] = _cpu_of(local.proc.pid)
+
+    coordinator.subscribe(on_cpu_mark)
     try:
         summary = coordinator.run(on_tick=recorder.tick if recorder is not None else None)
         end = time.perf_counter()
+        cpu_end = time.process_time()
     finally:
         for peer in peers:
             peer.close()
         stop_processes(workers)
-        session.close()
         if recorder is not None:
             recorder.close()
+        if feed is not None and local is not None and local.proc is not None:
+            feed.wait_drained(120.0)
+            _, _, usage = os.wait4(local.proc.pid, 0)  # the recorder's own CPU, not its siblings'
+            local.proc.returncode = 0
+            recorder_cpu = usage.ru_utime + usage.ru_stime - marks.get("recorder_cpu", 0.0)
+            if cpu is not None:
+                cpu["recorder"] = recorder_cpu / (summary.evaluations - skip)
+            feed.undeclare()
+        session.close()
     if summaries is not None:
         summaries.append(summary)
+    if cpu is not None:
+        cpu["coordinator"] = (cpu_end - marks["cpu"]) / (summary.evaluations - skip)
     return (summary.evaluations - skip) / (end - marks["start"]), genomes
+
+
+def _cpu_of(pid: int) -> float:
+    """CPU seconds (user + system) a live process has used so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 _TASK: EvalTask | None = None
@@ -158,7 +205,7 @@ def main() -> None:
     args = ap.parse_args()
     q = args.quick
     w = args.workers
-    sections = set(args.only or (1, 2, 3, 4, 5, 6))
+    sections = set(args.only or (1, 2, 3, 4, 5, 6, 7))
     if 1 in sections:
         efficiency(q, w)
     if 2 in sections:
@@ -171,6 +218,8 @@ def main() -> None:
         verification(q, w)
     if 6 in sections:
         load(q)
+    if 7 in sections:
+        recording_cpu(q, w)
 
 
 def efficiency(q: bool, w: int) -> None:
@@ -302,3 +351,43 @@ def load(q: bool) -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def recording_cpu(q: bool, w: int) -> None:
+    n = 3000 if q else 20000
+    print(f"\n7. Recording off the hot path: CPU per evaluation, no-op workers, 720-sample trajectories, {n}")
+    print("| record | evals/s | coordinator CPU µs/eval | against no record | recorder CPU µs/eval |")
+    print("|---|---|---|---|---|")
+    cfg = config(population=4000, evaluations=n)
+    noop = ["--fake-eval-time", "0"]
+    rows: dict[str, list[tuple[float, dict[str, float]]]] = {"none": [], "inline": [], "process": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "bench.mcap"
+        for _ in range(2):  # alternating, so that drifts of the shared machine hit all alike
+            for mode in rows:
+                cpu: dict[str, float] = {}
+                rate, _ = farm_rate(
+                    cfg,
+                    w,
+                    noop,
+                    skip=n // 10,
+                    record=None if mode == "none" else out,
+                    record_mode=mode,
+                    cpu=cpu,
+                )
+                rows[mode].append((rate, cpu))
+    base = sum(c["coordinator"] for _, c in rows["none"]) / 2
+    for mode, got in rows.items():
+        rate = sum(r for r, _ in got) / 2
+        coord = sum(c["coordinator"] for _, c in got) / 2
+        rec = sum(c.get("recorder", 0.0) for _, c in got) / 2
+        rec_text = (
+            f"{rec * 1e6:.0f}" if mode == "process" else "(in the coordinator)" if mode == "inline" else ""
+        )
+        print(f"| {mode} | {rate:.0f} | {coord * 1e6:.0f} | {coord / base:.2f}x | {rec_text} |")
+    coord = sum(c["coordinator"] for _, c in rows["process"]) / 2
+    rec = sum(c["recorder"] for _, c in rows["process"]) / 2
+    print(
+        f"\nprojected, one core each: a coordinator recording through a recorder process "
+        f"{1 / coord:,.0f} evaluations/s, a recorder {1 / rec:,.0f} evaluations/s"
+    )

@@ -210,6 +210,51 @@ def coordinator(
 
 
 @app.command()
+def router(
+    listen: Endpoints = None,
+    connect: Endpoints = None,
+    zenoh_config: ZenohConfig = None,
+    secure: SecureDir = None,
+    scouting: Annotated[
+        bool, typer.Option("--scouting/--no-scouting", help="answer multicast scouting on the LAN")
+    ] = True,
+    quiet: Quiet = False,
+) -> None:
+    """A plain Zenoh router: a site's meeting point for coordinators, workers and recorders, meshed
+    with other sites' routers by --connect. Runs until stopped."""
+    zenoh_config = _zenoh_config(zenoh_config, secure, "router")
+    _logging(quiet)
+    import signal as _signal
+    import threading
+
+    import zenoh
+
+    from farm.bus import listening_endpoints, session_config
+
+    if not listen and zenoh_config is None:
+        listen = ["tcp/0.0.0.0:7447"]
+    cfg = session_config("router", listen or [], connect or [], zenoh_config)
+    if scouting and zenoh_config is None:  # explicit endpoints turn it off: a LAN router wants it
+        cfg.insert_json5("scouting/multicast/enabled", "true")
+    stop = threading.Event()
+    for sig in (_signal.SIGTERM, _signal.SIGINT):
+        _signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        typer.echo(f"error: zenoh: {exc}", err=True)
+        raise typer.Exit(1) from None
+    try:
+        typer.echo(
+            f"router {session.zid()} listening on {', '.join(listening_endpoints(session)) or '(nothing)'}"
+        )
+        while not stop.wait(0.5):  # a timed wait: the signal handler runs between waits
+            pass
+    finally:
+        session.close()
+
+
+@app.command()
 def recorder(
     connect: Endpoints = None,
     listen: Endpoints = None,
@@ -227,7 +272,8 @@ def recorder(
     quiet: Quiet = False,
 ) -> None:
     """Write a run's MCAP from the bus: the coordinator's record and the workers' trajectories."""
-    zenoh_config = _zenoh_config(zenoh_config, secure, "coordinator")
+    # secured, it connects as a coordinator does to a separate router: with the coordinator's certificate
+    zenoh_config = _zenoh_config(zenoh_config, secure, "coordinator-client")
     _logging(quiet)
     import threading
 

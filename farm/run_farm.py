@@ -300,6 +300,8 @@ class LocalRecorder:
             "the local recorder exited (code %s); starting another into %s (the record goes on from "
             "the first batch not in the earlier part)", self.proc.returncode, part,
         )  # fmt: skip
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
         self._start(part)
 
     def wait_exit(self, timeout: float = 30.0) -> None:
@@ -318,6 +320,11 @@ class LocalRecorder:
             stop_processes([self.proc])
         if self.reader is not None:
             self.reader.join(timeout=5)
+        if self.proc is not None:
+            reader_done = self.reader is None or not self.reader.is_alive()
+            for stream in (self.proc.stdout, self.proc.stderr if reader_done else None):
+                if stream is not None:
+                    stream.close()
 
 
 def attach(recorder: Recorder, coordinator: Coordinator, cfg: FarmConfig) -> None:

@@ -31,7 +31,7 @@ CA_NAME = "legfarm CA"
 ROLES = ("router", "coordinator", "worker")
 COMMON_NAMES = {"router": "legfarm-router", "coordinator": "legfarm-coordinator", "worker": "legfarm-worker"}
 DEFAULT_PORT = 7447
-WORKER_RULES = ("worker-asks", "worker-token", "worker-watches", "worker-out")
+WORKER_RULES = ("worker-asks", "worker-trajectories", "worker-token", "worker-watches", "worker-out")
 ALL_MESSAGES = [
     "put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
     "liveliness_token", "liveliness_query", "declare_liveliness_subscriber",
@@ -109,6 +109,13 @@ def acl(prefix: str = "farm") -> dict[str, object]:
                 "flows": ["ingress"],
                 "messages": ["query"],
                 "key_exprs": [f"{runs}/*/work", f"{runs}/*/task"],
+            },
+            {  # from a worker: its trajectories, for the recorder (farm/recordfeed.py)
+                "id": "worker-trajectories",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["put"],
+                "key_exprs": [f"{runs}/*/trajectories/*"],
             },
             {  # from a worker: its own liveliness token (never one under runs/: it is no coordinator)
                 "id": "worker-token",

@@ -199,7 +199,9 @@ def test_trajectories_from_a_lying_peer_never_reach_the_file(tmp_path):
         while p.poll() is None and forged < 1000:
             batch = [_payload(eval_id, value=123.0) for eval_id in range(forged, forged + 20)]
             for who in ("liar", "vm-0000000000000000"):
-                liar.put(keys.trajectory(run, who), encode_trajectories(run, who, batch), congestion_control=block)
+                liar.put(
+                    keys.trajectory(run, who), encode_trajectories(run, who, batch), congestion_control=block
+                )
             forged += 40
             time.sleep(0.005)
     finally:

@@ -294,7 +294,7 @@ def test_every_log_line_of_a_quiet_run_with_local_workers_lands_in_the_log_chann
     assert out.returncode == 0, out.stderr
     assert "INFO" not in out.stdout + out.stderr  # quiet on the console
     lines = [Log.FromString(data) for _, _, data in iter_messages(path, ["/log"])]
-    joined = [m for m in lines if m.message.endswith(" joined")]
+    joined = [m for m in lines if m.message.startswith("worker ") and m.message.endswith(" joined")]
     assert len(joined) == 2 and all(m.level == 2 and m.name == "farm.coordinator" for m in joined)
     run = load_run(path)
     assert run.events["worker_joined"] == 2  # the same two, as farm events

@@ -112,9 +112,16 @@ def _request(**changes):
         "platform": "Linux-x86_64",
     }
     d.update(changes)
-    # results written below without their last field, the token, get a valid one
+    # results written below without their last fields (token, trajectory digest) get valid ones
     if isinstance(d["results"], list):
-        d["results"] = [[*r, TOKEN] if isinstance(r, list) and len(r) == 6 else r for r in d["results"]]
+        d["results"] = [
+            [*r, TOKEN, b""]
+            if isinstance(r, list) and len(r) == 6
+            else [*r, b""]
+            if isinstance(r, list) and len(r) == 7
+            else r
+            for r in d["results"]
+        ]
     return msgpack.packb(d)
 
 
@@ -171,6 +178,8 @@ def _with(**changes):
         ([-5, 0, P, 0.1, None, None], "eval id = -5 is not an integer"),
         ([1, 0, P, float("inf"), None, None], "wall time = inf is outside"),
         ([1, 0, P, 0.1, None, {"n_joints": 3, "t": b"\0" * 4}], "'tcp' must be"),
+        ([1, 0, P, 0.1, None, None, TOKEN, b"short"], "trajectory digest must be empty or 32 bytes"),
+        ([1, 0, P, 0.1, None, {"n_joints": 3}, TOKEN, b"d" * 32], "its trajectory or its digest, not both"),
     ],
 )
 def test_a_bad_result_is_dropped_alone_with_the_reason(result, message):
