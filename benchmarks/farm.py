@@ -9,7 +9,8 @@
 2. Coordinator capacity: workers whose evaluation returns at once; evaluations per second.
 3. Projection to many workers: simulated workers whose evaluation sleeps 50 ms (several worker slots
    per process); speed-up against one such worker.
-4. Recording: the same runs with the recorder on (every evaluation and trajectory to MCAP) and off.
+4. Recording: the same runs with every evaluation and trajectory recorded (by a recorder process, the
+   default, and by the coordinator itself) and without.
 5. Verification: leg evaluations with every new best and a sample re-evaluated on another worker
    (coordinator/verify.py) against none; the extra simulations a told result costs.
 6. Load: 200 simulated worker slots (50 ms evaluations), clean against the same with a worker that
@@ -38,7 +39,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 import zenoh  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent.parent / "tests"))  # the tests' hostile peers
-from farmkit import Garbler, ScriptedWorker  # noqa: E402
+from farmkit import Garbler, ScriptedWorker, free_port  # noqa: E402
 
 from coordinator.farm import Coordinator, FarmSummary  # noqa: E402
 from coordinator.recorder import Recorder  # noqa: E402
@@ -79,9 +80,19 @@ def farm_rate(
     with ``record`` the run is recorded there (every trajectory), by this process (``record_mode``
     "inline") or by a recorder process ("process"); ``cpu`` receives the CPU seconds per evaluation of
     the coordinator's process and of the recorder's."""
-    session = zenoh.open(session_config("router", ["tcp/127.0.0.1:0"]))
+    router = None
+    if record_mode == "process-router":  # a `farm router` carries the workers' trajectories instead
+        port = free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        router = subprocess.Popen(
+            [sys.executable, "-m", "farm", "router", "--listen", endpoint, "--no-scouting", "--quiet"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+        )  # fmt: skip
+        session = _open_retrying(session_config("peer", [], [endpoint]))
+    else:
+        session = zenoh.open(session_config("router", ["tcp/127.0.0.1:0"]))
+        endpoint = local_endpoint(listening_endpoints(session))
     run_id = new_run_id()
-    endpoint = local_endpoint(listening_endpoints(session))
     cmd = [
         sys.executable,
         "-m",
@@ -134,6 +145,7 @@ def farm_rate(
     def on_cpu_mark(kind: str, payload: object) -> None:
         if kind == "result" and coordinator.engine.stats.evaluations == skip:
             marks["cpu"] = time.process_time()
+            marks["thread_cpu"] = time.thread_time()
             if local is not None and local.proc is not None:
                 marks["recorder_cpu"] = _cpu_of(local.proc.pid)
 
@@ -142,6 +154,7 @@ def farm_rate(
         summary = coordinator.run(on_tick=recorder.tick if recorder is not None else None)
         end = time.perf_counter()
         cpu_end = time.process_time()
+        thread_end = time.thread_time()
     finally:
         for peer in peers:
             peer.close()
@@ -157,11 +170,25 @@ def farm_rate(
                 cpu["recorder"] = recorder_cpu / (summary.evaluations - skip)
             feed.undeclare()
         session.close()
+        if router is not None:
+            stop_processes([router])
     if summaries is not None:
         summaries.append(summary)
     if cpu is not None:
         cpu["coordinator"] = (cpu_end - marks["cpu"]) / (summary.evaluations - skip)
+        cpu["thread"] = (thread_end - marks["thread_cpu"]) / (summary.evaluations - skip)
     return (summary.evaluations - skip) / (end - marks["start"]), genomes
+
+
+def _open_retrying(conf: zenoh.Config, timeout: float = 30.0) -> zenoh.Session:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
 
 
 def _cpu_of(pid: int) -> float:
@@ -270,26 +297,32 @@ def projection(q: bool) -> None:
 
 def recording(q: bool, w: int) -> None:
     print("\n4. Recording every evaluation and trajectory to MCAP (mean of 2 alternating runs)")
-    print("| evaluations | workers | off: evals/s | on: evals/s | on / off | MB per 1000 evaluations |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| evaluations | workers | off: evals/s | recorder process: evals/s | / off | inline: evals/s | / off "
+        "| MB per 1000 evaluations |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.mcap"
         noop = ["--fake-eval-time", "0"]
         cases = (
             ("leg, complete, zstd", 300 if q else 2000, 100, [], "zstd"),
             ("no-op, 720-sample, zstd", 3000 if q else 20000, 4000, noop, "zstd"),
-            ("no-op, 720-sample, lz4", 3000 if q else 20000, 4000, noop, "lz4"),
         )
         for label, n, pop, args, compression in cases:
             cfg = config(population=pop, evaluations=n)
             cfg = dataclasses.replace(cfg, record=dataclasses.replace(cfg.record, compression=compression))
-            off, on = [], []
+            off, process, inline = [], [], []
             for _ in range(2):
                 off.append(farm_rate(cfg, w, args, skip=n // 10)[0])
-                on.append(farm_rate(cfg, w, args, skip=n // 10, record=out)[0])
+                process.append(farm_rate(cfg, w, args, skip=n // 10, record=out, record_mode="process")[0])
+                inline.append(farm_rate(cfg, w, args, skip=n // 10, record=out, record_mode="inline")[0])
             mb = out.stat().st_size / 1e6 / n * 1000
-            r_off, r_on = sum(off) / 2, sum(on) / 2
-            print(f"| {label} ({n}) | {w} | {r_off:.0f} | {r_on:.0f} | {r_on / r_off:.1%} | {mb:.1f} |")
+            r_off, r_p, r_i = sum(off) / 2, sum(process) / 2, sum(inline) / 2
+            print(
+                f"| {label} ({n}) | {w} | {r_off:.0f} | {r_p:.0f} | {r_p / r_off:.1%} | {r_i:.0f} | "
+                f"{r_i / r_off:.1%} | {mb:.1f} |"
+            )
 
 
 def verification(q: bool, w: int) -> None:
@@ -349,45 +382,51 @@ def load(q: bool) -> None:
         )
 
 
-if __name__ == "__main__":
-    main()
-
-
 def recording_cpu(q: bool, w: int) -> None:
     n = 3000 if q else 20000
     print(f"\n7. Recording off the hot path: CPU per evaluation, no-op workers, 720-sample trajectories, {n}")
-    print("| record | evals/s | coordinator CPU µs/eval | against no record | recorder CPU µs/eval |")
-    print("|---|---|---|---|---|")
+    print(
+        "| record | evals/s | coordinator process CPU µs/eval | against no record | its Python thread "
+        "µs/eval | recorder process CPU µs/eval |"
+    )
+    print("|---|---|---|---|---|---|")
     cfg = config(population=4000, evaluations=n)
     noop = ["--fake-eval-time", "0"]
-    rows: dict[str, list[tuple[float, dict[str, float]]]] = {"none": [], "inline": [], "process": []}
+    modes = ("none", "inline", "process", "process-router")
+    rows: dict[str, list[tuple[float, dict[str, float]]]] = {m: [] for m in modes}
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.mcap"
         for _ in range(2):  # alternating, so that drifts of the shared machine hit all alike
-            for mode in rows:
+            for mode in modes:
                 cpu: dict[str, float] = {}
-                rate, _ = farm_rate(
-                    cfg,
-                    w,
-                    noop,
-                    skip=n // 10,
-                    record=None if mode == "none" else out,
-                    record_mode=mode,
-                    cpu=cpu,
-                )
+                record = None if mode == "none" else out
+                rate, _ = farm_rate(cfg, w, noop, skip=n // 10, record=record, record_mode=mode, cpu=cpu)
                 rows[mode].append((rate, cpu))
-    base = sum(c["coordinator"] for _, c in rows["none"]) / 2
-    for mode, got in rows.items():
-        rate = sum(r for r, _ in got) / 2
-        coord = sum(c["coordinator"] for _, c in got) / 2
-        rec = sum(c.get("recorder", 0.0) for _, c in got) / 2
-        rec_text = (
-            f"{rec * 1e6:.0f}" if mode == "process" else "(in the coordinator)" if mode == "inline" else ""
+
+    def mean(mode: str, key: str) -> float:
+        return sum(c.get(key, 0.0) for _, c in rows[mode]) / len(rows[mode])
+
+    base = mean("none", "coordinator")
+    labels = {
+        "none": "none",
+        "inline": "inline (the coordinator writes the file)",
+        "process": "recorder process (the default; trajectories routed by the coordinator's Zenoh)",
+        "process-router": "recorder process, trajectories through a separate `farm router`",
+    }
+    for mode in modes:
+        rate = sum(r for r, _ in rows[mode]) / len(rows[mode])
+        coord, thread = mean(mode, "coordinator"), mean(mode, "thread")
+        rec = f"{mean(mode, 'recorder') * 1e6:.0f}" if mode.startswith("process") else ""
+        print(
+            f"| {labels[mode]} | {rate:.0f} | {coord * 1e6:.0f} | {coord / base:.2f}x | "
+            f"{thread * 1e6:.0f} | {rec} |"
         )
-        print(f"| {mode} | {rate:.0f} | {coord * 1e6:.0f} | {coord / base:.2f}x | {rec_text} |")
-    coord = sum(c["coordinator"] for _, c in rows["process"]) / 2
-    rec = sum(c["recorder"] for _, c in rows["process"]) / 2
-    print(
-        f"\nprojected, one core each: a coordinator recording through a recorder process "
-        f"{1 / coord:,.0f} evaluations/s, a recorder {1 / rec:,.0f} evaluations/s"
-    )
+    for mode in ("process", "process-router"):
+        print(
+            f"projected with {mode}, one core each: the coordinator {1 / mean(mode, 'coordinator'):,.0f} "
+            f"evaluations/s, the recorder {1 / mean(mode, 'recorder'):,.0f} evaluations/s"
+        )
+
+
+if __name__ == "__main__":
+    main()

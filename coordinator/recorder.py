@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import IO, Any, ClassVar, Protocol
 
 import numpy as np
+import orjson
 from mcap.writer import CompressionType, Writer
 
 from coordinator import checkpoint
@@ -174,7 +175,11 @@ class McapOut:
         self.messages += 1
 
     def json(self, topic: str, obj: dict[str, Any], t: float) -> None:
-        self.write(topic, json.dumps(obj, separators=(",", ":")).encode(), t)
+        try:
+            data = orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
+        except TypeError:  # something orjson does not know: the standard library's rules
+            data = json.dumps(obj, separators=(",", ":")).encode()
+        self.write(topic, data, t)
 
     def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None:
         """``payload``: legfarm.Trajectory protobuf bytes (farm/mcap_schemas.py); with a fitness, the
