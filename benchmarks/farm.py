@@ -298,8 +298,8 @@ def projection(q: bool) -> None:
 def recording(q: bool, w: int) -> None:
     print("\n4. Recording every evaluation and trajectory to MCAP (mean of 2 alternating runs)")
     print(
-        "| evaluations | workers | off: evals/s | recorder process: evals/s | / off | inline: evals/s | / off "
-        "| MB per 1000 evaluations |"
+        "| evaluations | workers | off: evals/s | recorder process: evals/s | / off | inline: evals/s "
+        "| / off | MB per 1000 evaluations |"
     )
     print("|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
