@@ -288,8 +288,9 @@ def projection(q: bool) -> None:
     for workers, procs in ((1, 1), (50, 5)) if q else ((1, 1), (50, 5), (500, 10)):
         slots = workers // procs
         n = max(100, workers * 20 * (2 if q else 8))  # 2 or 8 s of work at full speed
-        # the engine keeps population - queue (20 %) evaluations in flight: enough for every worker
-        cfg = config(population=max(200, 10 * workers), evaluations=n)
+        # the engine keeps population - queue (20 %) evaluations in flight: four for every worker, so
+        # that a busy coordinator may ask for batches ([farm] query_rate, coordinator/farm.py)
+        cfg = config(population=max(200, 20 * workers), evaluations=n)
         rate, _ = farm_rate(cfg, procs, ["--fake-eval-time", "0.05", "--slots", str(slots)], skip=n // 5)
         base = base or rate
         print(f"| {workers} | {procs} x {slots} | {rate:.1f} | {rate / base:.1f} |")

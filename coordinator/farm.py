@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import hmac
 import logging
+import math
 import queue
 import secrets
 import statistics
@@ -33,6 +34,7 @@ from farm.config import FarmConfig
 from farm.ratelimit import RateLimitedLog
 from farm.termination import ProfileError, check_answers
 from farm.wire import (
+    MAX_BATCH_HINT,
     TOKEN_BYTES,
     WireError,
     WireResult,
@@ -74,6 +76,7 @@ class FarmStats:
     unknown_results: int = 0
     rejected: int = 0  # tasks a worker refused (their genome failed its validation)
     bad_messages: int = 0
+    queries: int = 0  # work requests answered or held
     forged: int = 0  # results for an outstanding evaluation without the token its dispatch carried
     impostors: int = 0  # requests whose worker id is not made from the key they carry
     quarantines: int = 0  # workers sent to quarantine (coordinator/quota.py), counted each time
@@ -148,6 +151,10 @@ class Coordinator:
         self.publish_trajectories = False  # ... straight to a recorder process, with a digest to us
         # new work goes out only while this says so (a recorder process that keeps up: back-pressure)
         self.dispatch_gate: Callable[[], bool] | None = None
+        # Many workers with slow evaluations each ask once per evaluation; past [farm] query_rate results
+        # a second they are asked to take tasks in batches, so that queries cost less per evaluation
+        self.batch = 1
+        self._rate_mark = (0.0, 0)  # (time, results told) at the last estimate
         self._closing = False
         self._elapsed_before = 0.0  # run time of the segments before this one (a resumed run)
         if resume is not None:
@@ -265,6 +272,7 @@ class Coordinator:
                 self._serve_held(now)
                 if now >= next_sweep:
                     self._sweep_deadlines(now)
+                    self._adapt_batch(now)
                     next_sweep = now + 0.1
                 if on_tick is not None and now >= next_tick:
                     self.call_guarded(on_tick, "tick")
@@ -342,6 +350,7 @@ class Coordinator:
                 q.reply_err(encode_error(msg))
             return
         now = self.clock()
+        self.stats.queries += 1
         for reason in dropped:  # results that failed validation; their evaluations come back by deadline
             self.stats.bad_messages += 1
             self.bad.warning("bad-result", "dropped a bad result from %s: %s", req.worker, reason)
@@ -634,6 +643,22 @@ class Coordinator:
     def deadline(self) -> float:
         return max(self.cfg.farm.min_deadline, self.cfg.farm.deadline_factor * self.stats.eval_wall)
 
+    def _adapt_batch(self, now: float) -> None:
+        """Every second: the batch that keeps queries near ``[farm] query_rate`` a second, at most the
+        in-flight capacity's share of each live worker (a batch beyond it would idle other workers)."""
+        t0, n0 = self._rate_mark
+        if now - t0 < 1.0:
+            return
+        told = self.engine.stats.evaluations  # simulated: cache hits need no query
+        rate = (told - n0) / (now - t0)
+        self._rate_mark = (now, told)
+        cap = max(1, self.cfg.engine.population - self.cfg.engine.queue_capacity)
+        share = max(1, cap // max(1, 2 * len(self.stats.workers_alive)))
+        batch = max(1, min(MAX_BATCH_HINT, share, math.ceil(rate / self.cfg.farm.query_rate)))
+        if batch != self.batch:
+            log.info("%.0f results a second: workers now take %d tasks at a time", rate, batch)
+            self.batch = batch
+
     def _sweep_deadlines(self, now: float) -> None:
         self.quota.window = self.deadline()
         limit = now - self.deadline()
@@ -677,8 +702,9 @@ class Coordinator:
 
     def _work_reply(self, tasks: tuple[WireTask, ...], held: bool = False) -> WorkReply:
         return WorkReply(
-            self.run_id, self.task_hash, tasks, False, self.want_trajectories, held, self.publish_trajectories
-        )
+            self.run_id, self.task_hash, tasks, False, self.want_trajectories, held,
+            self.publish_trajectories, self.batch,
+        )  # fmt: skip
 
     def _reply(self, q: zenoh.Query, reply: WorkReply) -> None:
         try:

@@ -103,6 +103,9 @@ class FarmSettings:
     deadline_factor: float = 20.0  # deadline = max(min_deadline, factor x mean evaluation time)
     max_attempts: int = 5  # dispatches of one evaluation before it is given up as lost
     worker_lease_ms: int = 3000  # lease local workers announce: a silent one is dropped after this
+    # results a second above which workers are asked to take tasks in batches (one query for several
+    # evaluations): what one coordinator answers comfortably (benchmarks/farm.py, section 3)
+    query_rate: float = 2000.0
     # verification (coordinator/verify.py): results evaluated again by another worker before use
     verify_bests: bool = True  # every result that would be a new best
     verify_fraction: float = 0.02  # and this share of the others, drawn at random
@@ -205,6 +208,7 @@ RANGES: dict[str, dict[str, Range]] = {
         "deadline_factor": (1.0, None, True, True),
         "max_attempts": (1, 1000, True, True),
         "worker_lease_ms": (500, 600_000, True, True),
+        "query_rate": (1.0, None, True, True),
         "verify_fraction": (0.0, 1.0, True, True),
         "verify_tolerance": (0.0, 1.0, True, True),
     },

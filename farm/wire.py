@@ -22,6 +22,7 @@ from farm.termination import Cut, ErrorProfile, ProfileError, check_profile
 PROTOCOL_VERSION = 5  # 3: dispatch tokens, worker keys (docs/protocol.md, "Threats"); 4: platform;
 # 5: trajectories published to a recorder, their digest in the result
 MAX_BATCH = 1024  # tasks or results in one message
+MAX_BATCH_HINT = 64  # tasks a coordinator may ask a worker to take at a time
 MAX_SAMPLES = 1_000_000  # samples in one trajectory
 MAX_PLATFORM = 200  # characters of a worker's platform description
 TOKEN_BYTES = 16  # a dispatch token, and a worker's key: unguessable, from secrets.token_bytes
@@ -102,6 +103,7 @@ class WorkReply:
     trajectories: bool = False  # send each evaluation's trajectory back with its result
     held: bool = False  # the coordinator kept the query waiting (long poll): not a round trip
     publish: bool = False  # put trajectories on the bus for the recorder; the result has their digest
+    batch: int = 1  # tasks to ask for at a time: a busy coordinator wants fewer, larger requests
 
 
 def _pack(obj: dict[str, Any]) -> bytes:
@@ -342,6 +344,7 @@ def encode_work_reply(reply: WorkReply) -> bytes:
             "trajectories": reply.trajectories,
             "held": reply.held,
             "publish": reply.publish,
+            "batch": reply.batch,
             "tasks": [
                 [
                     t.eval_id,
@@ -376,6 +379,7 @@ def decode_work_reply(
     publish = obj.get("publish", False)
     if not isinstance(publish, bool):
         raise WireError(f"{what}: 'publish' has type {type(publish).__name__}")
+    batch = _int(obj.get("batch", 1), "batch", what, 1, MAX_BATCH_HINT)
     tasks: list[WireTask] = []
     refused: list[tuple[int, int, str, bytes]] = []
     for i, item in enumerate(_batch(obj, "tasks", what)):
@@ -396,7 +400,7 @@ def decode_work_reply(
             refused.append((eval_id, attempt, f"genome: {exc}", token))
             continue
         tasks.append(WireTask(eval_id, attempt, width, item[3], seed, genome, bound, token))
-    return WorkReply(run, task_hash, tuple(tasks), done, trajectories, held, publish), refused
+    return WorkReply(run, task_hash, tuple(tasks), done, trajectories, held, publish, batch), refused
 
 
 # -- the task description, fetched once per run by content hash ------------------------------------

@@ -576,3 +576,24 @@ def test_a_quarantined_workers_waiting_query_does_not_hold_up_the_others():
         assert len(hole.replies) == 1 and not c._held
     finally:
         session.close()
+
+
+def test_a_busy_coordinator_asks_workers_for_batches_and_queries_drop(workers):
+    """Past [farm] query_rate results a second, workers are asked to take several tasks per query;
+    the same run with no limit needs about a query per evaluation."""
+    counts = {}
+    for rate in (1e9, 20.0):
+        cfg = small_config(300, query_rate=rate, verify_bests=False, verify_fraction=0.0)
+        cfg = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, population=200))
+        run = RunningCoordinator(cfg).start()
+        try:
+            w = workers(run.endpoint, "--fake-eval-time", "0.01", "--slots", "4")
+            summary = run.finish(timeout=120)
+            counts[rate] = (summary.stats.queries, summary.evaluations, run.coordinator.batch)
+        finally:
+            run.close()
+        assert "Traceback" not in w.stop()
+    queries, evaluations, batch = counts[1e9]
+    assert batch == 1 and queries > 0.8 * evaluations
+    queries, evaluations, batch = counts[20.0]
+    assert batch > 1 and queries < 0.6 * evaluations, counts

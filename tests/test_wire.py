@@ -56,16 +56,17 @@ def trajectory(n, j=3):
     )
 
 
-@given(st.lists(genomes(), max_size=5), st.booleans(), st.booleans())
-def test_work_reply_roundtrip(gs, done, trajectories):
+@given(st.lists(genomes(), max_size=5), st.booleans(), st.booleans(), st.booleans(), st.integers(1, 64))
+def test_work_reply_roundtrip(gs, done, trajectories, publish, batch):
     bounds = [np.inf, 0.0, 3.25]
     tasks = tuple(
         WireTask(i, i % 3, 0.05 + i, bool(i % 2), 2**62 + i, g, bounds[i % 3], bytes([i]) * TOKEN_BYTES)
         for i, g in enumerate(gs)
     )
-    reply = WorkReply("run-1", "abc", tasks, done, trajectories)
+    reply = WorkReply("run-1", "abc", tasks, done, trajectories, publish=publish, batch=batch)
     back, refused = decode_work_reply(encode_work_reply(reply), BOUNDS)
     assert refused == [] and back.run == "run-1" and back.done is done and back.trajectories is trajectories
+    assert back.publish is publish and back.batch == batch
     fields = [(t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, t.bound, t.token) for t in tasks]
     assert [
         (t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, t.bound, t.token) for t in back.tasks
@@ -258,3 +259,15 @@ def test_a_bad_genome_refuses_only_its_task():
     assert [t.eval_id for t in reply.tasks] == [2] and reply.tasks[0].token == KEY
     assert refused[0][:2] == (1, 0) and "joint = 9 is unknown" in refused[0][2]
     assert refused[0][3] == TOKEN  # the refusal answers the task it refuses
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("batch", 0, r"batch = 0 is not an integer in \[1, 64\]"),
+    ("batch", 10**6, "batch = 1000000 is not an integer"),
+    ("publish", "yes", "'publish' has type str"),
+])  # fmt: skip
+def test_a_work_reply_asking_for_too_much_is_refused(field, value, message):
+    obj = msgpack.unpackb(encode_work_reply(WorkReply("r", "h", (), False)))
+    obj[field] = value
+    with pytest.raises(WireError, match=message):
+        decode_work_reply(msgpack.packb(obj))

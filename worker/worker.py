@@ -153,6 +153,7 @@ class Worker:
         self._unsent: dict[str, list[WireResult]] = {}  # results of a run left for a while
         self._eval_time = 0.005  # running mean, seconds; sizes the prefetch
         self._rtt = 0.001
+        self._batch = 1  # tasks the coordinator wants us to ask for at a time (WorkReply.batch)
 
     # -- discovery ----------------------------------------------------------------------------------
     def _on_coordinator(self, sample: zenoh.Sample) -> None:
@@ -343,6 +344,7 @@ class Worker:
                 results.append(WireResult(eval_id, attempt, None, 0.0, reason, token=token))
             record = work.trajectories
             publish = work.publish
+            self._batch = work.batch
             buffer.extend(work.tasks)
 
     def _publish(self, run: str, payloads: list[bytes]) -> None:
@@ -382,15 +384,19 @@ class Worker:
         # worth it only while the round trip is a noticeable part of an evaluation.
         return self._rtt > 0.02 * self._eval_time
 
-    def _prefetch(self) -> int:
-        """Tasks to hold: enough to cover a round trip with local work (2 to 64), or just one."""
+    def _cover(self) -> int:
+        """Tasks that cover a round trip with local work (2 to 64), or just one."""
         if not self._pipelined():
             return 1
         return int(min(64, max(2, math.ceil(2 * self._rtt / max(self._eval_time, 1e-5)) + 1)))
 
     def _low_water(self) -> int:
         """Ask again when the buffer is down to this; 0 waits until the last task is done."""
-        return max(1, self._prefetch() // 2) if self._pipelined() else 0
+        return max(1, self._cover() // 2) if self._pipelined() else 0
+
+    def _prefetch(self) -> int:
+        """Tasks to hold: the cover, or the low water plus the batch the coordinator asks for."""
+        return max(self._cover(), self._low_water() + self._batch)
 
 
 class _PendingQuery:
