@@ -280,20 +280,36 @@ def capacity(q: bool) -> None:
         print(f"| {procs} | {rate:.0f} |")
 
 
-def projection(q: bool) -> None:
+def projection(q: bool, query_rates: tuple[float, ...] = (2000.0, 1e9)) -> None:
     print("\n3. Projection: simulated workers of 50 ms an evaluation")
-    print("| workers | processes x slots | evals/s | speed-up |")
-    print("|---|---|---|---|")
+    print(
+        "| workers | processes x slots | [farm] query_rate | evals/s | speed-up | queries per evaluation "
+        "| coordinator CPU µs/eval | projected evals/s (one core) | projected speed-up |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     base = None
     for workers, procs in ((1, 1), (50, 5)) if q else ((1, 1), (50, 5), (500, 10)):
         slots = workers // procs
         n = max(100, workers * 20 * (2 if q else 8))  # 2 or 8 s of work at full speed
-        # the engine keeps population - queue (20 %) evaluations in flight: four for every worker, so
-        # that a busy coordinator may ask for batches ([farm] query_rate, coordinator/farm.py)
-        cfg = config(population=max(200, 20 * workers), evaluations=n)
-        rate, _ = farm_rate(cfg, procs, ["--fake-eval-time", "0.05", "--slots", str(slots)], skip=n // 5)
-        base = base or rate
-        print(f"| {workers} | {procs} x {slots} | {rate:.1f} | {rate / base:.1f} |")
+        for query_rate in query_rates if workers > 1 else query_rates[:1]:
+            # the engine keeps population - queue (20 %) evaluations in flight: four for every worker,
+            # so that a busy coordinator may ask for batches ([farm] query_rate, coordinator/farm.py)
+            cfg = config(population=max(200, 20 * workers), evaluations=n)
+            cfg = dataclasses.replace(cfg, farm=dataclasses.replace(cfg.farm, query_rate=query_rate))
+            cpu: dict[str, float] = {}
+            summaries: list[FarmSummary] = []
+            args = ["--fake-eval-time", "0.05", "--slots", str(slots)]
+            rate, _ = farm_rate(cfg, procs, args, skip=n // 5, cpu=cpu, summaries=summaries)
+            base = base or rate
+            st = summaries[0]
+            per_query = st.stats.queries / max(1, st.evaluations)
+            projected = 1 / cpu["coordinator"]
+            limit = "none" if query_rate >= 1e9 else f"{query_rate:,.0f}"
+            print(
+                f"| {workers} | {procs} x {slots} | {limit} | {rate:.1f} | {rate / base:.1f} "
+                f"| {per_query:.2f} | {cpu['coordinator'] * 1e6:.0f} | {projected:,.0f} "
+                f"| {projected / base:.0f} |"
+            )
 
 
 def recording(q: bool, w: int) -> None:
