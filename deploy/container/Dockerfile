@@ -1,12 +1,15 @@
 # The legfarm CLI (worker, coordinator, recorder, router) in one image. Build from the repository root:
-#   podman build -f deploy/container/Dockerfile -t legfarm .     (or docker build ...)
-# and run a worker on any host:
+#   podman build -f deploy/container/Dockerfile -t legfarm .        (or docker build ...)
+# Without access to a container registry, make a Debian base first (deploy/container/build.sh).
+# Run a worker on any host:
 #   podman run --rm --network host legfarm worker --connect tcp/ROUTER:7447
-FROM docker.io/library/python:3.11-slim
+ARG BASE=docker.io/library/python:3.11-slim
+FROM ${BASE}
 
-# PyBullet has wheels for x86-64 Linux; elsewhere pip builds it and needs a compiler
-RUN apt-get update && apt-get install -y --no-install-recommends build-essential \
-    && rm -rf /var/lib/apt/lists/*
+# a base without Python (a bare Debian made by debootstrap) gets Debian's, 3.11 in bookworm
+RUN command -v python3 >/dev/null && python3 -m venv --help >/dev/null 2>&1 \
+    || (apt-get update && apt-get install -y --no-install-recommends python3 python3-venv ca-certificates \
+        && rm -rf /var/lib/apt/lists/*)
 WORKDIR /opt/legfarm
 COPY pyproject.toml README.md ./
 COPY farm farm
@@ -14,7 +17,9 @@ COPY coordinator coordinator
 COPY worker worker
 COPY sim sim
 COPY configs configs
-RUN pip install --no-cache-dir . && apt-get purge -y build-essential && apt-get autoremove -y
+# PyBullet and the rest come as wheels for x86-64 Linux
+RUN python3 -m venv /opt/legfarm/.venv && /opt/legfarm/.venv/bin/pip install --no-cache-dir . \
+    && ln -s /opt/legfarm/.venv/bin/farm /usr/local/bin/farm
 # runs and records go here (mount a volume)
 WORKDIR /data
 ENTRYPOINT ["farm"]
