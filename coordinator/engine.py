@@ -185,6 +185,7 @@ class Stats:
     reevaluations: int = 0  # complete runs of evaluated genomes (honest best, rank-width refreshes)
     refreshes: int = 0  # of those, asked so that the rank width can follow a widened channel
     retracted: int = 0  # told results taken back (a verification proved their worker wrong)
+    immigrants: int = 0  # offspring places taken by genomes from other islands
     best_fitness: float = float("inf")
     best_individual: int | None = None
     best_genome: Genome | None = None
@@ -233,6 +234,7 @@ class Engine:
         self._window: list[bool] = []
         self._losses_in_a_row = 0
         self._completing: set[int] = set()  # members with a complete run asked (honest best, refresh)
+        self._immigrants: deque[Genome] = deque()  # from other islands: they take offspring's places
         for _ in range(cfg.population):
             self._spawn(self._random_genome())
 
@@ -242,6 +244,24 @@ class Engine:
         state = self.__dict__.copy()
         state["_listeners"] = []
         return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        self.__dict__.setdefault("_immigrants", deque())  # a checkpoint of a build without islands
+
+    # -- islands (docs/algorithm.md, "Islands") ------------------------------------------------------
+    def immigrate(self, genomes: list[Genome]) -> None:
+        """Genomes from another island: each takes the place of the next offspring a tournament makes,
+        and is evaluated here like one, so its score means what every other score here means."""
+        self._immigrants.extend(genomes)
+        del_over = len(self._immigrants) - self.cfg.population // 4
+        for _ in range(max(0, del_over)):  # a flood of migrants must not replace the whole population
+            self._immigrants.popleft()
+
+    def best_genomes(self, k: int) -> list[Genome]:
+        """The ``k`` best evaluated genomes of the queue (emigrants), best first."""
+        ranked = sorted(self.queue, key=lambda i: (self.individuals[i].score, i))
+        return [self.individuals[i].genome for i in ranked[:k]]
 
     # -- listeners -----------------------------------------------------------------------------------
     def subscribe(self, listener: Callable[[Event], None]) -> None:
@@ -600,8 +620,16 @@ class Engine:
         (a, b), (ops_a, ops_b) = self._vary(mother.genome, father.genome)
         score = min(mother.score, father.score)
         parents = (mother.ident, father.ident)
-        ca = self._spawn(a, parents, ops_a, score)
-        cb = self._spawn(b, parents, ops_b, score)
+        parents_a: tuple[int, ...] = parents
+        parents_b: tuple[int, ...] = parents
+        if self._immigrants:  # varied all the same: the random stream does not depend on migration
+            a, ops_a, parents_a = self._immigrants.popleft(), (), ()
+            self.stats.immigrants += 1
+        if self._immigrants:
+            b, ops_b, parents_b = self._immigrants.popleft(), (), ()
+            self.stats.immigrants += 1
+        ca = self._spawn(a, parents_a, ops_a, score)
+        cb = self._spawn(b, parents_b, ops_b, score)
         self.stats.tournaments += 1
         self._emit(TournamentDone(self.stats.tournaments, tuple(ranked), parents, worst, (ca, cb)))
 

@@ -29,7 +29,7 @@ from coordinator.engine import EvalRequest, Told
 from coordinator.optimizer import AskTell, make_optimizer
 from coordinator.quota import Standing, WorkerQuota
 from coordinator.verify import Answer, Check, Judgement, Outcome, Verifier
-from farm.bus import Keys, owns
+from farm.bus import Keys, island_base, island_run_id, owns
 from farm.config import FarmConfig
 from farm.ratelimit import RateLimitedLog
 from farm.termination import ProfileError, check_answers
@@ -40,8 +40,10 @@ from farm.wire import (
     WireResult,
     WireTask,
     WorkReply,
+    decode_migrants,
     decode_work_request,
     encode_error,
+    encode_migrants,
     encode_task_reply,
     encode_work_reply,
 )
@@ -77,6 +79,8 @@ class FarmStats:
     rejected: int = 0  # tasks a worker refused (their genome failed its validation)
     bad_messages: int = 0
     queries: int = 0  # work requests answered or held
+    migrants_out: int = 0  # genomes this island sent to others (docs/algorithm.md, "Islands")
+    migrants_in: int = 0  # genomes it took from others
     forged: int = 0  # results for an outstanding evaluation without the token its dispatch carried
     impostors: int = 0  # requests whose worker id is not made from the key they carry
     quarantines: int = 0  # workers sent to quarantine (coordinator/quota.py), counted each time
@@ -114,8 +118,10 @@ class Coordinator:
         run_id: str,
         clock: Callable[[], float] = time.monotonic,
         resume: Checkpoint | None = None,
+        island: int | None = None,
     ) -> None:
         self.cfg = cfg
+        self.island = island  # its index in a run of several islands; its run id is island_run_id(base, i)
         self.session = session
         self.run_id = run_id
         self.keys = Keys(cfg.farm.prefix)
@@ -155,6 +161,7 @@ class Coordinator:
         # a second they are asked to take tasks in batches, so that queries cost less per evaluation
         self.batch = 1
         self._rate_mark = (0.0, 0)  # (time, results told) at the last estimate
+        self._next_migration = cfg.islands.migration_interval
         self._closing = False
         self._elapsed_before = 0.0  # run time of the segments before this one (a resumed run)
         if resume is not None:
@@ -229,6 +236,10 @@ class Coordinator:
             ),
             self.session.liveliness().declare_token(keys.coordinator(self.run_id)),
         ]
+        for source in self._migrant_sources():
+            self._declared.append(
+                self.session.declare_subscriber(keys.migrants(source), lambda s: put(("migrants", s)))
+            )
 
     def close(self) -> None:
         self._closing = True
@@ -269,6 +280,7 @@ class Coordinator:
                 except queue.Empty:
                     pass
                 now = self.clock()
+                self._emigrate()
                 self._serve_held(now)
                 if now >= next_sweep:
                     self._sweep_deadlines(now)
@@ -301,6 +313,56 @@ class Coordinator:
                 q.reply(q.key_expr, encode_task_reply(self.run_id, self.task_hash, self.task_dict))
         elif kind == "worker":
             self._on_worker(item)  # type: ignore[arg-type]
+        elif kind == "migrants":
+            self._on_migrants(item)  # type: ignore[arg-type]
+
+    # -- islands (docs/algorithm.md, "Islands") ------------------------------------------------------
+    def _migrant_sources(self) -> list[str]:
+        """The islands whose emigrants come here: the one before in the ring, or every other."""
+        n = self.cfg.islands.count
+        if self.island is None or n < 2:
+            return []
+        base = island_base(self.run_id)
+        if self.cfg.islands.topology == "ring":
+            return [island_run_id(base, (self.island - 1) % n)]
+        return [island_run_id(base, i) for i in range(n) if i != self.island]
+
+    def _on_migrants(self, sample: zenoh.Sample) -> None:
+        isl = self.cfg.islands
+        try:
+            run, genomes, refused = decode_migrants(
+                sample.payload.to_bytes(), self.cfg.task.bounds, isl.migrants
+            )
+        except WireError as exc:
+            self.stats.bad_messages += 1
+            self.bad.warning("bad-migrants", "dropped a migrants message: %s", exc)
+            return
+        for reason in refused:
+            self.stats.bad_messages += 1
+            self.bad.warning("bad-migrants", "dropped a migrant from %s: %s", run, reason)
+        if genomes and not (self._closing or self.engine.done(self.clock() - self.stats.started)):
+            self.engine.immigrate(genomes)  # type: ignore[attr-defined]
+            self.stats.migrants_in += len(genomes)
+            log.debug("took %d migrants from %s", len(genomes), run)
+            self._emit("migrants", (run, len(genomes), False))
+
+    def _emigrate(self) -> None:
+        isl = self.cfg.islands
+        tournaments = self.engine.stats.tournaments
+        if self.island is None or isl.count < 2 or tournaments < self._next_migration:
+            return
+        self._next_migration = tournaments + isl.migration_interval
+        genomes = self.engine.best_genomes(isl.migrants)  # type: ignore[attr-defined]
+        if not genomes:
+            return
+        try:
+            self.session.put(self.keys.migrants(self.run_id), encode_migrants(self.run_id, genomes))
+        except zenoh.ZError as exc:
+            log.warning("could not send %d migrants: %s", len(genomes), exc)
+            return
+        self.stats.migrants_out += len(genomes)
+        log.debug("sent %d migrants at tournament %d", len(genomes), tournaments)
+        self._emit("migrants", (self.run_id, len(genomes), True))
 
     def _on_worker(self, sample: zenoh.Sample) -> None:
         worker = self.keys.worker_of(str(sample.key_expr))

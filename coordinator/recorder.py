@@ -42,6 +42,7 @@ from coordinator.engine import (
     Evaluated as EngineEvaluated,
 )
 from coordinator.optimizer import AskTell
+from farm.bus import island_index
 from farm.codec import genome_to_json
 from farm.config import FarmConfig
 from farm.genome import Genome
@@ -108,12 +109,17 @@ def run_metadata(
         **versions,
         **(lineage or {}),
     }
+    island = island_index(run_id) if cfg.islands.count > 1 else None
+    if island is not None:  # one file per island (docs/algorithm.md, "Islands")
+        run["islands"] = str(cfg.islands.count)
+        run["island"] = str(island)
     config = {
         "task": json.dumps(cfg.task.to_dict()),
         "engine": json.dumps(cfg.engine.__dict__),
         "optimizer": cfg.run.optimizer.value,
         "cmaes": json.dumps(cfg.cmaes.__dict__),
         "farm": json.dumps(cfg.farm.__dict__),
+        "islands": json.dumps(cfg.islands.__dict__),
         "task_hash": cfg.task.content_hash(),
     }
     return {"run": run, "config": config}
@@ -432,6 +438,9 @@ class Recorder:
         elif kind == "worker":
             worker, joined = payload
             self._event("worker_joined" if joined else "worker_left", None, worker, "", now)
+        elif kind == "migrants":  # islands: the island named sent (or this one took) n genomes
+            island, n, sent = payload
+            self._event("emigrated" if sent else "immigrated", None, island, f"{n} genomes", now)
 
     def _write_order(self) -> None:
         """The engine's calls since the last flush, in their order (``farm rerun`` drives them again)."""

@@ -9,6 +9,7 @@ Keys, under a configurable prefix (default ``farm``):
 - ``{prefix}/runs/{run}/record``: queryable; the record's batches, pulled by a recorder
   (farm/recordfeed.py), whose liveliness token is ``{prefix}/runs/{run}/recorders/{name}``;
 - ``{prefix}/runs/{run}/trajectories/{worker}``: puts; a worker's trajectories, for the recorder;
+- ``{prefix}/runs/{run}/migrants``: puts; an island's emigrants, for the islands it sends to;
 - ``{prefix}/workers/{worker}``: liveliness token of a worker (the coordinator notices it leave).
 """
 
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import secrets
 import socket
 import time
@@ -53,6 +55,9 @@ class Keys:
     def recorders(self, run: str) -> str:
         return f"{self.prefix}/runs/{run}/recorders/*"
 
+    def migrants(self, run: str) -> str:
+        return f"{self.prefix}/runs/{run}/migrants"
+
     def trajectory(self, run: str, worker: str) -> str:
         return f"{self.prefix}/runs/{run}/trajectories/{worker}"
 
@@ -75,6 +80,26 @@ class Keys:
 
     def worker_of(self, key: str) -> str:
         return str(key).rsplit("/", 1)[-1]
+
+
+_ISLAND = re.compile(r"^(.*)-i(\d+)(-r\d+)?$")
+
+
+def island_run_id(base: str, island: int) -> str:
+    """The run id of one island of a run of several (docs/algorithm.md, "Islands")."""
+    return f"{base}-i{island}"
+
+
+def island_base(run: str) -> str:
+    """The run an island (or a resumed segment of one) belongs to; a run of one island is its own."""
+    m = _ISLAND.match(run)
+    return m.group(1) if m else run
+
+
+def island_index(run: str) -> int | None:
+    """Which island a run id is (of a run of several), or None."""
+    m = _ISLAND.match(run)
+    return int(m.group(2)) if m else None
 
 
 def new_run_id() -> str:

@@ -132,6 +132,13 @@ def coordinator(
             "host) or inline (this process)",
         ),
     ] = "local",
+    island: Annotated[
+        int | None,
+        typer.Option("--island", min=0, help="run one island of a run of several (with --run-base)"),
+    ] = None,
+    run_base: Annotated[
+        str | None, typer.Option("--run-base", help="the run id the islands share (--island)")
+    ] = None,
     quiet: Quiet = False,
 ) -> None:
     """Run an evolution: hand genomes to workers over Zenoh (or --inprocess) and report the best."""
@@ -178,8 +185,38 @@ def coordinator(
         return
     import zenoh
 
+    from farm.bus import island_run_id
+    from farm.resume import island_of
     from farm.run_farm import run as run_farm
+    from farm.run_farm import run_islands
 
+    count = (resumed.cfg if resumed is not None else cfg).islands.count
+    run_id = None
+    if resumed is not None:
+        island = island_of(resumed)
+    elif island is not None:
+        if count < 2 or island >= count or not run_base:
+            typer.echo(
+                f"error: --island {island} needs --run-base RUN and [islands] count above it (it is {count})",
+                err=True,
+            )
+            raise typer.Exit(2)
+        run_id = island_run_id(run_base, island)
+    elif count > 1:
+        try:
+            failed = run_islands(
+                cfg, listen or [], connect or [], zenoh_config, local_workers, quiet, typer.echo, output,
+                overwrite, secure, recorder_mode,
+            )  # fmt: skip
+        except (ValueError, zenoh.ZError) as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+        except KeyboardInterrupt:
+            typer.echo("interrupted", err=True)
+            raise typer.Exit(130) from None
+        if failed:
+            raise typer.Exit(1)
+        return
     try:
         run_farm(
             cfg,
@@ -194,6 +231,8 @@ def coordinator(
             resumed,
             secure,
             recorder_mode,
+            run_id,
+            island,
         )
     except FileExistsError as exc:
         typer.echo(f"error: {exc}", err=True)

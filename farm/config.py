@@ -129,6 +129,16 @@ class RecordSettings:
 
 
 @dataclass(frozen=True)
+class IslandSettings:
+    """Several coordinators, one population each, exchanging their best (docs/algorithm.md, "Islands")."""
+
+    count: int = 1  # islands of the run; 1: one population, no migration
+    migration_interval: int = 200  # tournaments of an island between two emigrations
+    migrants: int = 2  # its best genomes sent each time; each replaces an offspring where it arrives
+    topology: str = "ring"  # "ring": to the next island; "all": to every other island
+
+
+@dataclass(frozen=True)
 class FarmConfig:
     run: RunSettings = field(default_factory=RunSettings)
     task: EvalTask = field(default_factory=EvalTask)
@@ -136,6 +146,7 @@ class FarmConfig:
     farm: FarmSettings = field(default_factory=FarmSettings)
     record: RecordSettings = field(default_factory=RecordSettings)
     cmaes: CmaesConfig = field(default_factory=CmaesConfig)
+    islands: IslandSettings = field(default_factory=IslandSettings)
     source: str = "<defaults>"
 
     def with_seed(self, seed: int) -> FarmConfig:
@@ -217,6 +228,11 @@ RANGES: dict[str, dict[str, Range]] = {
         "flush_seconds": (0.0, None, False, True),
         "checkpoint_seconds": (0.0, None, True, True),
         "max_backlog": (1000, None, True, True),
+    },
+    "islands": {
+        "count": (1, 64, True, True),
+        "migration_interval": (1, None, True, True),
+        "migrants": (1, 1000, True, True),
     },
     "cmaes": {
         "control_points": (1, 1000, True, True),
@@ -314,7 +330,9 @@ def load_config(path: str | Path) -> FarmConfig:
     return config_from_dict(data, str(path))
 
 
-SECTIONS = ("run", "leg", "trajectory", "channel", "sim", "genome", "engine", "farm", "record", "cmaes")
+SECTIONS = (
+    "run", "leg", "trajectory", "channel", "sim", "genome", "engine", "farm", "record", "cmaes", "islands",
+)  # fmt: skip
 
 
 MAX_STEPS = 1_000_000  # steps of one evaluation: a bound on what a task may ask a worker to simulate
@@ -411,4 +429,20 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
             ld.fail("channel", "enabled", "the CMA-ES baseline evaluates completely: set it to false")
         if engine.bound:
             ld.fail("engine", "bound", "the CMA-ES baseline evaluates completely: set it to false")
-    return FarmConfig(run=run, task=task, engine=engine, farm=farm, record=record, cmaes=cmaes, source=source)
+    islands = ld.build(IslandSettings, data.get("islands", {}), "islands")
+    if islands.topology not in ("ring", "all"):
+        ld.fail("islands", "topology", f"{islands.topology!r} is not one of 'ring', 'all'")
+    if islands.migrants > engine.population // 4:
+        ld.fail("islands", "migrants", f"{islands.migrants} is more than a quarter of the population")
+    if islands.count > 1 and run.optimizer is not Optimizer.GP:
+        ld.fail("islands", "count", "islands exchange genomes between GP populations: [run] optimizer = 'gp'")
+    return FarmConfig(
+        run=run,
+        task=task,
+        engine=engine,
+        farm=farm,
+        record=record,
+        cmaes=cmaes,
+        islands=islands,
+        source=source,
+    )

@@ -23,6 +23,7 @@ from farm.config import (
     EngineConfig,
     FarmConfig,
     FarmSettings,
+    IslandSettings,
     Optimizer,
     RunSettings,
 )
@@ -69,6 +70,7 @@ def config_of(meta: dict[str, dict[str, str]]) -> FarmConfig:
             engine=EngineConfig(**json.loads(config["engine"])),
             farm=FarmSettings(**json.loads(config.get("farm", "{}"))),
             cmaes=CmaesConfig(**json.loads(config.get("cmaes", "{}"))),
+            islands=IslandSettings(**json.loads(config.get("islands", "{}"))),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise RerunError(f"the record's configuration cannot be read: {exc!r}") from None
@@ -98,6 +100,11 @@ def rerun(path: str | Path, simulate: bool = False) -> RerunReport:
     if not version.isdigit() or int(version) < 3:
         raise RerunError("the record was written before runs kept their order (format 3); it cannot be rerun")
     cfg = config_of(meta)
+    if cfg.islands.count > 1:
+        raise RerunError(
+            "an island of a run of several takes genomes from the others, which its record does not keep "
+            "as engine calls; farm rerun covers runs of one island"
+        )
     order: list[tuple[int, int]] = []
     records: dict[int, dict[str, Any]] = {}
     for topic, _, data in iter_messages(path, ["/engine/order", "/evaluation"]):

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from coordinator.checkpoint import Checkpoint, CheckpointError, check_matches, last_in
 from coordinator.recorder import McapOut, Recorder, open_recorder, output_path
-from farm.bus import new_run_id
+from farm.bus import island_index, new_run_id
 from farm.config import FarmConfig
 from farm.runlog import Scan
 
@@ -76,13 +76,19 @@ def prepare(resume: Path, cfg: FarmConfig | None, output: Path | None, overwrite
 
 
 def target(
-    cfg: FarmConfig, output: Path | None, resumed: Resumed | None
+    cfg: FarmConfig, output: Path | None, resumed: Resumed | None, run_id: str | None = None
 ) -> tuple[FarmConfig, str, Path | None]:
-    """(configuration, run id, record path) of a run: a new one, or the next segment of ``resumed``."""
+    """(configuration, run id, record path) of a run: a new one (``run_id``: an island's, given),
+    or the next segment of ``resumed``."""
     if resumed is not None:
         return resumed.cfg, resumed.run_id, resumed.path
-    run_id = new_run_id()
+    run_id = run_id or new_run_id()
     return cfg, run_id, output_path(cfg, output, run_id)
+
+
+def island_of(resumed: Resumed) -> int | None:
+    """The island a crashed segment was, so that it resumes as that island (its run id says)."""
+    return island_index(resumed.run_id) if resumed.cfg.islands.count > 1 else None
 
 
 def open_record(

@@ -16,7 +16,7 @@ import zenoh
 from coordinator.engine import RunStalled
 from coordinator.farm import Coordinator, FarmSummary
 from coordinator.recorder import Recorder, record_log, run_metadata, run_summary
-from farm.bus import Keys, listening_endpoints, session_config
+from farm.bus import Keys, listening_endpoints, new_run_id, session_config
 from farm.config import FarmConfig
 from farm.progress import Progress
 from farm.recordfeed import FeedOut
@@ -131,11 +131,14 @@ def run(
     resumed: Resumed | None = None,
     secure: Path | None = None,
     recorder_mode: RecorderMode = RecorderMode.LOCAL,
+    run_id: str | None = None,
+    island: int | None = None,
 ) -> FarmSummary:
-    """A run through the farm; with ``resumed`` (farm/resume.py) the next segment of a crashed one."""
+    """A run through the farm; with ``resumed`` (farm/resume.py) the next segment of a crashed one;
+    with ``island`` one island of a run of several (``run_id`` its island run id, run_islands)."""
     if (local_workers or recorder_mode is RecorderMode.LOCAL) and not listen and zenoh_config is None:
         listen = ["tcp/127.0.0.1:0"]
-    cfg, run_id, path = target(cfg, output, resumed)
+    cfg, run_id, path = target(cfg, output, resumed, run_id)
     if recorder_mode is RecorderMode.REMOTE and path is None:
         path = Path(f"runs/{cfg.run.name}-{run_id}.mcap")  # a suggestion: the recorder may write elsewhere
     exists = recorder_mode is not RecorderMode.REMOTE and path is not None and path.exists()
@@ -164,7 +167,7 @@ def run(
             f"tournaments ({cfg.source}); listening on {', '.join(endpoints) or '(nothing)'}"
         )
         coordinator = Coordinator(
-            cfg, session, run_id, resume=resumed.checkpoint if resumed is not None else None
+            cfg, session, run_id, resume=resumed.checkpoint if resumed is not None else None, island=island
         )
         ticks: list[Callable[[Coordinator], None]] = [progress]
         if recorder is not None:
@@ -217,6 +220,7 @@ def run(
         f"{fs.duplicates}, lost {st.lost} (replaced), bad messages {fs.bad_messages}, "
         f"forged results {fs.forged}, impostors {fs.impostors}; verified {fs.verified} of {fs.checks} "
         f"checked results, convicted {fs.convictions}, platform differences {fs.platform_differences}"
+        + (f"; migrants sent {fs.migrants_out}, taken {fs.migrants_in}" if island is not None else "")
     )
     rms = cfg.task.rms_mm(st.best_fitness)
     echo(f"best fitness {st.best_fitness:.6f} (complete evaluation; {rms:.2f} mm RMS)")
@@ -377,5 +381,86 @@ def summary_metadata(summary: FarmSummary) -> dict[str, str]:
             "convictions": fs.convictions,
             "platform_differences": fs.platform_differences,
             "quarantines": fs.quarantines,
+            "migrants_out": fs.migrants_out,
+            "migrants_in": fs.migrants_in,
         },
     )
+
+
+def run_islands(
+    cfg: FarmConfig,
+    listen: list[str],
+    connect: list[str],
+    zenoh_config: Path | None,
+    local_workers: int,
+    quiet: bool,
+    echo: Callable[[str], None] = print,
+    output: Path | None = None,
+    overwrite: bool = False,
+    secure: Path | None = None,
+    recorder_mode: RecorderMode = RecorderMode.LOCAL,
+) -> int:
+    """``[islands] count`` > 1: this process is the run's router (and starts its local workers); each
+    island is a `farm coordinator --island I` process of its own, with its own population, seed
+    (the run's plus I), recorder and file. Returns how many islands did not end cleanly: the others
+    go on without them (docs/algorithm.md, "Islands")."""
+    if cfg.source.startswith("<"):
+        raise ValueError("a run of several islands needs its configuration in a file (--config)")
+    if not listen and zenoh_config is None:
+        listen = ["tcp/127.0.0.1:0"]
+    base = new_run_id()
+    session = zenoh.open(session_config("router", listen, connect, zenoh_config))
+    islands: list[subprocess.Popen[str]] = []
+    readers: list[threading.Thread] = []
+    workers: list[LocalWorker] = []
+    failed = 0
+    try:
+        endpoint = local_endpoint(listening_endpoints(session))
+        isl = cfg.islands
+        echo(
+            f"run {base}: {isl.count} islands of population {cfg.engine.population} (migrants: "
+            f"{isl.migrants} every {isl.migration_interval} tournaments, {isl.topology}); "
+            f"router on {endpoint}"
+        )
+        for k in range(isl.count):
+            cmd = [
+                sys.executable, "-m", "farm", "coordinator", "--config", cfg.source, "--island", str(k),
+                "--run-base", base, "--seed", str(cfg.run.seed + k), "--connect", endpoint,
+                "--listen", "tcp/127.0.0.1:0", "--recorder", recorder_mode.value,
+            ]  # fmt: skip
+            if output is not None:
+                cmd += ["--output", str(output.with_name(f"{output.stem}-i{k}{output.suffix}"))]
+            if overwrite:
+                cmd.append("--overwrite")
+            if quiet:
+                cmd.append("--quiet")
+            if secure is not None:
+                cmd += ["--secure", str(secure)]
+            p = subprocess.Popen(
+                cmd, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, errors="replace"
+            )
+            reader = threading.Thread(target=_forward, args=(p, f"island {k}"), daemon=True)
+            reader.start()
+            islands.append(p)
+            readers.append(reader)
+        if local_workers:
+            workers = start_local_workers(cfg, local_workers, endpoint, base, secure)
+        for k, p in enumerate(islands):
+            code = p.wait()
+            if code != 0:
+                failed += 1
+                log.error(
+                    "island %d ended with exit code %d; the run went on without it (resume it with "
+                    "`farm coordinator --resume ITS-FILE.mcap`)", k, code,
+                )  # fmt: skip
+    finally:
+        stop_processes(islands)
+        stop_workers(workers)
+        for r in readers:
+            r.join(timeout=5)
+        for p in islands:
+            if p.stderr is not None:
+                p.stderr.close()
+        session.close()
+    echo(f"run {base}: {len(islands) - failed} of {len(islands)} islands ended cleanly")
+    return failed

@@ -426,3 +426,27 @@ def decode_error(data: bytes) -> str | None:
     except WireError:
         return None
     return str(obj.get("error"))
+
+
+# -- migrants between islands (docs/algorithm.md, "Islands") ---------------------------------------
+def encode_migrants(run: str, genomes: list[Genome]) -> bytes:
+    return _pack({"run": run, "genomes": [genome_to_dict(g) for g in genomes]})
+
+
+def decode_migrants(data: bytes, bounds: GeneBounds, max_genomes: int) -> tuple[str, list[Genome], list[str]]:
+    """The sending island's run id, the genomes that pass validation, and why the others did not.
+    A migrant is evaluated where it arrives: the worst a sender can do is send poor genomes."""
+    what = "migrants"
+    obj = _unpack(data, what)
+    run = _field(obj, "run", str, what)
+    items = _field(obj, "genomes", list, what)
+    if len(items) > max_genomes:
+        raise WireError(f"{what}: {len(items)} genomes, more than the {max_genomes} an island sends")
+    genomes: list[Genome] = []
+    refused: list[str] = []
+    for i, item in enumerate(items):
+        try:
+            genomes.append(genome_from_dict(item, bounds))
+        except GenomeError as exc:
+            refused.append(f"{what} genome {i}: {exc}")
+    return run, genomes, refused

@@ -28,6 +28,9 @@ def test_every_shipped_config_loads(path):
     ("text", "message"),
     [
         ("[sim]\ndt = 0\n", r"\[sim\] dt: 0.0 is outside the allowed range \(0, 0.1\]"),
+        ("[islands]\ncount = 0\n", r"\[islands\] count: 0 is outside the allowed range \[1, 64\]"),
+        ("[islands]\ntopology = 'star'\n", r"\[islands\] topology: 'star' is not one of 'ring', 'all'"),
+        ("[islands]\nmigrants = 500\n", r"\[islands\] migrants: 500 is more than a quarter of"),
         ("[sim]\nrecord_every = 0\n", r"\[sim\] record_every: 0 is outside the allowed range \[1, inf\)"),
         ("[sim]\ndt = 'fast'\n", r"\[sim\] dt: 'fast' must be a finite number"),
         ("[channel]\nwidht = 0.1\n", r"\[channel\] widht: unknown key; known keys are enabled, width"),

@@ -344,3 +344,32 @@ def test_a_clone_is_answered_from_the_cache_only_when_the_cached_run_covers_the_
     assert eng._cache_lookup(req(0.05, bound=1.0, complete=True))[1] == 9
     cfg = dataclasses.replace(SMALL, cache_size=0)
     assert make(cfg)._cache_lookup(req(0.05)) is None
+
+
+def test_migrants_take_the_places_of_offspring_and_are_evaluated_here():
+    """Islands (docs/algorithm.md): a migrant replaces the next offspring, is asked like one, and
+    the engine's random stream is the same with or without migration."""
+    source = make(seed=7)
+    for r in source.ask(100):
+        source.tell(r.eval_id, fake(r.genome))
+    migrants = source.best_genomes(3)
+    assert len(migrants) == 3
+    scores = sorted(source.individuals[i].score for i in source.queue)
+    assert fake_fitness(migrants[0]) == scores[0]
+    with_them, without = make(seed=2), make(seed=2)
+    with_them.immigrate(migrants)
+    for eng in (with_them, without):
+        for r in eng.ask(100):
+            eng.tell(r.eval_id, fake(r.genome))
+    asked = [r.genome for r in with_them.ask(100)]
+    assert with_them.stats.immigrants == 3 and without.stats.immigrants == 0
+    assert [g.content for g in asked[:3]] == [g.content for g in migrants]
+    assert with_them.rng.bit_generator.state == without.rng.bit_generator.state
+    born = [ind for ind in with_them.individuals.values() if ind.genome in migrants]
+    assert born and all(ind.parents == () and ind.operators == () for ind in born)
+
+
+def test_a_flood_of_migrants_cannot_replace_the_population():
+    eng = make()
+    eng.immigrate([eng.individuals[0].genome] * 1000)
+    assert len(eng._immigrants) == SMALL.population // 4

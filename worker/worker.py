@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import logging
 import math
 import queue
@@ -22,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from farm.bus import Keys, WorkerIdentity
+from farm.bus import Keys, WorkerIdentity, island_base
 from farm.config import ConfigError, task_from_dict
 from farm.mcap_schemas import encode_trajectory
 from farm.ratelimit import RateLimitedLog
@@ -42,6 +43,7 @@ from farm.wire import (
 )
 
 log = logging.getLogger("farm.worker")
+ISLAND_DWELL = 2.0  # s a worker serves one island of a run of several before it moves to the next
 
 Evaluator = Callable[[EvalTask, WireTask, bool], WireResult]
 
@@ -154,13 +156,17 @@ class Worker:
         self._eval_time = 0.005  # running mean, seconds; sizes the prefetch
         self._rtt = 0.001
         self._batch = 1  # tasks the coordinator wants us to ask for at a time (WorkReply.batch)
+        self._spread = int(hashlib.sha256(self.worker_id.encode()).hexdigest()[:8], 16)  # which island
+        self._rotation = 0  # islands moved on from: every worker serves every island in turn
 
     # -- discovery ----------------------------------------------------------------------------------
     def _on_coordinator(self, sample: zenoh.Sample) -> None:
         run = self.keys.run_of(str(sample.key_expr))
         # --run ID serves that run and its resumed segments (ID-r1, ID-r2: farm/resume.py)
         wanted = self.run_filter
-        if run is None or (wanted is not None and run != wanted and not run.startswith(f"{wanted}-r")):
+        if run is None or (
+            wanted is not None and island_base(run) != wanted and not run.startswith(f"{wanted}-r")
+        ):
             return
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
@@ -170,10 +176,23 @@ class Worker:
         self._runs_changed.set()
 
     def _pick_run(self) -> str | None:
+        """The newest run (run ids sort by start time); of a run of several islands, the next island
+        in this worker's turn (they start at the one its id falls on and move on every ISLAND_DWELL
+        seconds), so that every island still going gets an even share of every worker."""
         now = time.monotonic()
         with self._lock:
             live = [r for r in self._runs if r not in self._finished and self._backoff.get(r, 0.0) <= now]
-        return max(live) if live else None  # run ids sort by start time: the newest run wins
+        if not live:
+            return None
+        newest = island_base(max(live, key=island_base))
+        group = sorted(r for r in live if island_base(r) == newest)
+        return group[(self._spread + self._rotation) % len(group)]
+
+    def _group_alive(self, run: str) -> bool:
+        """Another island of ``run``'s run is still going."""
+        base = island_base(run)
+        with self._lock:
+            return any(island_base(r) == base and r not in self._finished for r in self._runs if r != run)
 
     def _run_alive(self, run: str) -> bool:
         with self._lock:
@@ -209,7 +228,7 @@ class Worker:
                 log.info("worker %s serves run %s", self.worker_id, run)
                 self.stats.runs.append(run)
                 self._serve_run(run, stop)
-                if self.exit_after_run and not self._run_alive(run):
+                if self.exit_after_run and not self._run_alive(run) and not self._group_alive(run):
                     return
         finally:
             sub.undeclare()
@@ -263,11 +282,17 @@ class Worker:
         record = False
         publish = False
         to_publish: list[bytes] = []  # trajectories for the recorder, put before their results go
+        # one island of several: serve it a while, then hand back what is done and move to the next
+        move_at = time.monotonic() + ISLAND_DWELL
         while not stop.is_set() and self._run_alive(run):
-            if pending is None and len(buffer) <= self._low_water():
+            moving = time.monotonic() >= move_at and self._group_alive(run)
+            if moving and pending is None and not buffer and not results and not to_publish:
+                self._rotation += 1
+                return
+            if pending is None and (len(buffer) <= self._low_water() if not moving else not buffer):
                 if to_publish:
                     self._publish(run, to_publish)
-                want = max(1, self._prefetch() - len(buffer))
+                want = 0 if moving else max(1, self._prefetch() - len(buffer))
                 msg = WorkRequest(
                     run, self.worker_id, want, len(buffer), tuple(results), self.key, self.platform
                 )

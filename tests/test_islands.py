@@ -1,0 +1,141 @@
+"""Islands (issue 12, docs/algorithm.md "Islands"): several coordinators in one run, each with its own
+population and file, exchanging their best over the bus; workers serve all of them; a peer that
+sends bad migrants is counted and ignored; an island that dies leaves the others going."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import msgpack
+import zenoh
+
+from farm.bus import Keys, island_base, island_index, island_run_id, session_config
+from farm.runlog import scan
+from farm.wire import PROTOCOL_VERSION
+from tests.farmkit import free_port, wait_until
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _config(tmp_path: Path, tournaments: int) -> Path:
+    cfg = tmp_path / "islands.toml"
+    text = (ROOT / "configs/smoke.toml").read_text()
+    text = text.replace("max_tournaments = 1000", f"max_tournaments = {tournaments}")
+    cfg.write_text(text + "\n[islands]\ncount = 2\nmigration_interval = 40\nmigrants = 2\n")
+    return cfg
+
+
+def _records(path: Path) -> tuple[list[dict], list[dict], dict[str, dict[str, str]]]:
+    s = scan(path)
+    topics = {cid: ch.topic for cid, ch in s.channels.items()}
+    evaluations = [json.loads(m.data) for m in s.messages if topics[m.channel_id] == "/evaluation"]
+    events = [json.loads(m.data) for m in s.messages if topics[m.channel_id] == "/farm/event"]
+    return evaluations, events, {m.name: dict(m.metadata) for m in s.metadata}
+
+
+def test_island_run_ids_name_their_run():
+    run = island_run_id("20261215T011650-d818df", 3)
+    assert island_base(run) == island_base(run + "-r1") == "20261215T011650-d818df"
+    assert (
+        island_index(run) == island_index(run + "-r2") == 3 and island_index("20261215T011650-d818df") is None
+    )
+
+
+def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(tmp_path):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    out = tmp_path / "run.mcap"
+    log = tmp_path / "run.log"
+    with log.open("w") as f:
+        p = subprocess.Popen(
+            [sys.executable, "-m", "farm", "coordinator", "-c", str(_config(tmp_path, 600)),
+             "--listen", endpoint, "--local-workers", "2", "-o", str(out), "-q"],
+            stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    keys = Keys()
+    liar = None
+    sent = 0
+    try:
+        deadline = time.monotonic() + 60
+        while liar is None:
+            try:
+                liar = zenoh.open(session_config("client", connect=[endpoint]))
+            except zenoh.ZError:
+                assert time.monotonic() < deadline, log.read_text()
+                time.sleep(0.2)
+
+        def islands():
+            got = liar.liveliness().get(keys.coordinators, timeout=1.0)
+            return sorted(keys.run_of(str(r.ok.key_expr)) for r in got if r.ok is not None)
+
+        wait_until(lambda: len(islands()) == 2, timeout=60, what="both islands' tokens")
+        first = islands()[0]
+        bad = [
+            b"\xc1 not msgpack",
+            msgpack.packb({"v": PROTOCOL_VERSION, "run": first, "genomes": [{"kind": "nonsense"}]}),
+            msgpack.packb({"v": 1, "run": first, "genomes": []}),
+        ]
+        while p.poll() is None and sent < 30:
+            liar.put(keys.migrants(first), bad[sent % 3])  # island 1 listens to island 0 (a ring)
+            sent += 1
+            time.sleep(0.05)
+    finally:
+        if liar is not None:
+            liar.close()
+    assert p.wait(timeout=240) == 0, log.read_text()
+    text = log.read_text()
+    assert "2 of 2 islands ended cleanly" in text
+    files = [tmp_path / "run-i0.mcap", tmp_path / "run-i1.mcap"]
+    runs = set()
+    for k, path in enumerate(files):
+        evaluations, events, meta = _records(path)
+        assert meta["run"]["island"] == str(k) and meta["run"]["islands"] == "2"
+        runs.add(island_base(meta["run"]["run_id"]))
+        assert max(Counter(e["eval_id"] for e in evaluations).values()) == 1
+        summary = meta["summary"]
+        assert int(summary["migrants_out"]) > 0 and int(summary["migrants_in"]) > 0, summary
+        assert any(e["kind"] == "immigrated" for e in events) and any(
+            e["kind"] == "emigrated" for e in events
+        )
+        workers = {e["worker"] for e in evaluations if not e["cached"]}
+        assert len(workers) == 2  # both workers served both islands
+    assert len(runs) == 1  # one run
+    _, _, meta1 = _records(files[1])
+    assert sent >= 3 and int(meta1["summary"]["bad_messages"]) >= 3  # the liar's, counted and ignored
+    assert "Traceback" not in text
+
+
+def test_an_island_that_dies_leaves_the_others_going(tmp_path):
+    log = tmp_path / "run.log"
+    with log.open("w") as f:
+        p = subprocess.Popen(
+            [sys.executable, "-m", "farm", "coordinator", "-c", str(_config(tmp_path, 1500)),
+             "--local-workers", "2", "-o", str(tmp_path / "run.mcap"), "-q"],
+            stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+
+    def island_one() -> int | None:
+        got = subprocess.run(["pgrep", "-f", "--", "--island 1 --run-base"], capture_output=True, text=True)
+        pids = [int(x) for x in got.stdout.split()]
+        return pids[0] if pids else None
+
+    wait_until(
+        lambda: island_one() is not None and (tmp_path / "run-i1.mcap").exists(), timeout=60, what="island 1"
+    )
+    time.sleep(2.0)
+    pid = island_one()
+    assert pid is not None
+    subprocess.run(["kill", "-KILL", str(pid)], check=True)
+    assert p.wait(timeout=240) == 1, log.read_text()
+    text = log.read_text()
+    assert "island 1 ended with exit code -9; the run went on without it" in text
+    assert "1 of 2 islands ended cleanly" in text
+    evaluations, _, meta = _records(tmp_path / "run-i0.mcap")
+    assert max(Counter(e["eval_id"] for e in evaluations).values()) == 1
+    assert int(meta["summary"]["tournaments"]) == 1500  # the survivor completed
+    assert scan(tmp_path / "run-i1.mcap").messages  # the dead one's recorder closed what came
