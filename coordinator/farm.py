@@ -356,7 +356,9 @@ class Coordinator:
         if not genomes:
             return
         try:
-            self.session.put(self.keys.migrants(self.run_id), encode_migrants(self.run_id, genomes))
+            # under the island's own id, which a resumed segment (RUN-iI-r1) keeps
+            own = island_run_id(island_base(self.run_id), self.island)
+            self.session.put(self.keys.migrants(own), encode_migrants(self.run_id, genomes))
         except zenoh.ZError as exc:
             log.warning("could not send %d migrants: %s", len(genomes), exc)
             return

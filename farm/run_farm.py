@@ -6,6 +6,7 @@ import logging
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
@@ -153,6 +154,7 @@ def run(
     progress: Progress | None = None
     coordinator: Coordinator | None = None
     summary = None
+    cpu_start = 0.0
     try:
         progress = Progress(quiet=quiet, echo=echo)
         endpoints = listening_endpoints(session)
@@ -189,6 +191,7 @@ def run(
         if local_workers:
             workers = start_local_workers(cfg, local_workers, local_endpoint(endpoints), run_id, secure)
             ticks.append(lambda c: _stall_without_workers(c, workers))
+        cpu_start = time.process_time()  # the run's own CPU, not the imports' and the set-up's
         summary = coordinator.run(on_tick=_each(ticks))
     finally:
         if progress is not None:
@@ -213,6 +216,7 @@ def run(
                 local_recorder.stop()
             session.close()
     st, fs = summary.engine.stats, summary.stats
+    cpu = (time.process_time() - cpu_start) / max(1, st.evaluations + st.cache_hits) * 1e6
     echo(
         f"done: {st.evaluations} evaluations, {st.tournaments} tournaments in {summary.wall_time:.1f} s "
         f"({st.evaluations / max(summary.wall_time, 1e-9):.0f}/s) by {len(fs.workers_seen)} workers; "
@@ -221,6 +225,7 @@ def run(
         f"forged results {fs.forged}, impostors {fs.impostors}; verified {fs.verified} of {fs.checks} "
         f"checked results, convicted {fs.convictions}, platform differences {fs.platform_differences}"
         + (f"; migrants sent {fs.migrants_out}, taken {fs.migrants_in}" if island is not None else "")
+        + f"; this process's CPU {cpu:.0f} µs per result"
     )
     rms = cfg.task.rms_mm(st.best_fitness)
     echo(f"best fitness {st.best_fitness:.6f} (complete evaluation; {rms:.2f} mm RMS)")
