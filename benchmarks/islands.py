@@ -84,7 +84,7 @@ def run(tmp: Path, islands: int, slots: int, population: int, evaluations: int) 
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
-        )  # fmt: skip
+        )
         for i in range(0, slots, per_process)
     ]
     out, _ = parent.communicate(timeout=900)
