@@ -40,6 +40,7 @@ bench: $(STAMP)  ## the benchmarks (prints tables; see docs/benchmarks.md)
 	$(BIN)/python benchmarks/engine.py
 	$(BIN)/python benchmarks/farm.py
 	$(BIN)/python benchmarks/checkpoint.py
+	$(BIN)/python benchmarks/islands.py
 	$(BIN)/python benchmarks/termination.py --seeds 5 --seconds 480 --save runs/termination.json
 
 bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep running)
@@ -47,6 +48,7 @@ bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep runnin
 	$(BIN)/python benchmarks/engine.py --tournaments 500
 	$(BIN)/python benchmarks/farm.py --quick
 	$(BIN)/python benchmarks/checkpoint.py --evaluations 300 --every 0.5
+	$(BIN)/python benchmarks/islands.py --quick
 	$(BIN)/python benchmarks/termination.py --config configs/smoke.toml --seeds 1 --seconds 3 --rules off,every-15th,adaptive,bound
 	rm -rf runs/ci-quick-sweep && $(BIN)/farm sweep configs/experiments/termination.toml --quick -o runs/ci-quick-sweep
 	test -s runs/ci-quick-sweep/summary.md && test -s runs/ci-quick-sweep/best_vs_evaluations.png

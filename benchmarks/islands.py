@@ -2,11 +2,17 @@
 population per island, 1, 2 and 4 islands (docs/algorithm.md, "Islands").
 
     python benchmarks/islands.py [--quick] [--slots 100]
+    python benchmarks/islands.py --convergence [--seeds 5] [--evaluations 12000]
 
 Each run is `farm coordinator` with `[islands] count = n` (no record), and worker processes of 50
 slots each that serve every island. Printed: evaluations per second of the whole run, the speed-up
 against one worker slot's 20 a second, and each coordinator process's CPU per result (from its own
 `done:` line), with the capacity that CPU projects for n islands on n cores.
+
+With --convergence: whether islands help or hurt at equal evaluations. Real leg evaluations on two
+local workers, the demo's settings (termination bound at the queue's median), the same total
+population (100, split between the islands) and the same total budget, 1, 2 and 4 islands, several
+seeds; the run's best is the best complete fitness of any island.
 """
 
 from __future__ import annotations
@@ -100,11 +106,58 @@ def run(tmp: Path, islands: int, slots: int, population: int, evaluations: int) 
     return total / wall, [int(m.group(3)) for m in found]
 
 
+BEST = re.compile(r"best fitness ([\d.e+-]+|inf) \(complete")
+
+
+def converge(tmp: Path, islands: int, seed: int, evaluations: int) -> float:
+    text = (ROOT / "configs/demo.toml").read_text()
+    text = text.replace("population = 100", f"population = {100 // islands}")
+    text = text.replace("max_wall_time = 60         # s", f"max_evaluations = {evaluations // islands}")
+    text = text.replace('output = "runs/{name}-{run}.mcap"   # a new file per run, never overwritten', "")
+    text += f"\n[islands]\ncount = {islands}\nmigration_interval = 50\nmigrants = 1\n"
+    cfg = tmp / f"converge-{islands}-{seed}.toml"
+    cfg.write_text(text)
+    done = subprocess.run(
+        [sys.executable, "-m", "farm", "coordinator", "--config", str(cfg), "--seed", str(seed),
+         "--local-workers", "2", "--quiet"],
+        stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=1200,
+    )  # fmt: skip
+    bests = [float(m.group(1)) for m in BEST.finditer(done.stdout)]
+    if done.returncode != 0 or len(bests) != islands:
+        raise RuntimeError(
+            f"islands {islands}, seed {seed}: exit {done.returncode}\n{done.stdout}\n{done.stderr}"
+        )
+    return min(bests)
+
+
+def convergence(seeds: int, evaluations: int) -> None:
+    print(
+        f"\nIslands at equal evaluations: {evaluations} leg evaluations, total population 100, {seeds} seeds"
+    )
+    print("| islands | population each | best fitness per seed | median | median mm RMS |")
+    print("|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        results = {
+            n: [converge(Path(tmp), n, seed, evaluations) for seed in range(1, seeds + 1)] for n in (1, 2, 4)
+        }
+    for n, bests in results.items():
+        median = sorted(bests)[len(bests) // 2]
+        rms = (median / 720) ** 0.5 * 1000
+        each = ", ".join(f"{b:.3f}" for b in bests)
+        print(f"| {n} | {100 // n} | {each} | {median:.3f} | {rms:.1f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--slots", type=int, default=100, help="simulated worker slots (50 per process)")
+    ap.add_argument("--convergence", action="store_true", help="best fitness at equal evaluations instead")
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--evaluations", type=int, default=12000)
     args = ap.parse_args()
+    if args.convergence:
+        convergence(args.seeds, args.evaluations)
+        return
     evaluations = 2000 if args.quick else 12000
     population = 1000
     print(f"\nIslands: {args.slots} simulated 50 ms worker slots, {evaluations} evaluations in all")
