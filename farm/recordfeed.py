@@ -37,7 +37,7 @@ import zenoh
 
 from farm.mcap_schemas import TOPICS
 from farm.runlog import Scan
-from farm.wire import PROTOCOL_VERSION, WireError
+from farm.wire import WireError, pack_message, unpack_message
 
 log = logging.getLogger("farm.recorder")
 
@@ -49,23 +49,6 @@ SEAL_ITEMS = 2000  # items in one batch at most
 
 def digest(payload: bytes) -> bytes:
     return hashlib.sha256(payload).digest()
-
-
-def _pack(obj: dict[str, Any]) -> bytes:
-    obj["v"] = PROTOCOL_VERSION
-    return msgpack.packb(obj, use_bin_type=True)
-
-
-def _unpack(data: bytes, what: str) -> dict[str, Any]:
-    try:
-        obj = msgpack.unpackb(data, raw=False, strict_map_key=False)
-    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:
-        raise WireError(f"{what}: not valid msgpack ({exc})") from None
-    if not isinstance(obj, dict):
-        raise WireError(f"{what}: expected a map, got {type(obj).__name__}")
-    if obj.get("v") != PROTOCOL_VERSION:
-        raise WireError(f"{what}: protocol version {obj.get('v')!r}, this build speaks {PROTOCOL_VERSION}")
-    return obj
 
 
 # -- the coordinator's side -------------------------------------------------------------------------
@@ -206,14 +189,14 @@ class FeedOut:
                 try:
                     q.reply(q.key_expr, self.answer(q.payload.to_bytes() if q.payload is not None else b""))
                 except WireError as exc:
-                    q.reply_err(_pack({"error": str(exc)}))
+                    q.reply_err(pack_message({"error": str(exc)}))
         except zenoh.ZError as exc:
             log.debug("record reply failed: %s", exc)
 
     def answer(self, request: bytes) -> bytes:
         """The reply to a recorder's ``{"next": seq | None, "ack": seq}``: the batches from ``next``
         (from the first one not acknowledged for a recorder that starts afresh, with the start)."""
-        obj = _unpack(request, "record query")
+        obj = unpack_message(request, "record query")
         nxt, ack = obj.get("next"), obj.get("ack")
         if nxt is not None and (isinstance(nxt, bool) or not isinstance(nxt, int) or nxt < 0):
             raise WireError(f"record query: next = {nxt!r} is not a batch number")
@@ -246,7 +229,7 @@ class FeedOut:
                 reply["start"] = self.start
             reply["ended"] = self._ended
             reply["last"] = self._next_seq
-        return _pack(reply)
+        return pack_message(reply)
 
     # views ---------------------------------------------------------------------------------------
     def backlog(self) -> int:
@@ -353,12 +336,12 @@ class TrajectoryMatcher:
 
 
 def encode_trajectories(run: str, worker: str, payloads: list[bytes]) -> bytes:
-    return _pack({"run": run, "worker": worker, "items": payloads})
+    return pack_message({"run": run, "worker": worker, "items": payloads})
 
 
 def decode_trajectories(data: bytes, max_items: int = 1024) -> tuple[str, list[bytes]]:
     what = "trajectory message"
-    obj = _unpack(data, what)
+    obj = unpack_message(data, what)
     run, items = obj.get("run"), obj.get("items")
     if not isinstance(run, str):
         raise WireError(f"{what}: 'run' must be a string")
@@ -368,12 +351,12 @@ def decode_trajectories(data: bytes, max_items: int = 1024) -> tuple[str, list[b
 
 
 def encode_record_query(nxt: int | None, ack: int) -> bytes:
-    return _pack({"next": nxt, "ack": ack})
+    return pack_message({"next": nxt, "ack": ack})
 
 
 def decode_record_reply(data: bytes) -> dict[str, Any]:
     what = "record reply"
-    obj = _unpack(data, what)
+    obj = unpack_message(data, what)
     batches = obj.get("batches")
     if not isinstance(batches, list) or not all(
         isinstance(b, list) and len(b) == 2 and isinstance(b[0], int) and isinstance(b[1], bytes)

@@ -106,12 +106,13 @@ class WorkReply:
     batch: int = 1  # tasks to ask for at a time: a busy coordinator wants fewer, larger requests
 
 
-def _pack(obj: dict[str, Any]) -> bytes:
+def pack_message(obj: dict[str, Any]) -> bytes:
+    """A message of the farm protocol: msgpack, with the version every decoder checks."""
     obj["v"] = PROTOCOL_VERSION
     return msgpack.packb(obj, use_bin_type=True)
 
 
-def _unpack(data: bytes, what: str) -> dict[str, Any]:
+def unpack_message(data: bytes, what: str) -> dict[str, Any]:
     try:
         obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:
@@ -293,7 +294,7 @@ def result_from_list(
 
 
 def encode_work_request(req: WorkRequest) -> bytes:
-    return _pack(
+    return pack_message(
         {
             "run": req.run,
             "worker": req.worker,
@@ -313,7 +314,7 @@ def decode_work_request(
     diverging simulation, say) costs only itself, never the request or the other results. With
     ``n_steps`` (and the channel's ``check_every``) each result's profile is checked against the task."""
     what = "work request"
-    obj = _unpack(data, what)
+    obj = unpack_message(data, what)
     platform = _field(obj, "platform", str, what)[:MAX_PLATFORM]
     results: list[WireResult] = []
     dropped: list[str] = []
@@ -336,7 +337,7 @@ def decode_work_request(
 
 # -- tasks and work replies (coordinator -> worker) -------------------------------------------------
 def encode_work_reply(reply: WorkReply) -> bytes:
-    return _pack(
+    return pack_message(
         {
             "run": reply.run,
             "task": reply.task_hash,
@@ -368,7 +369,7 @@ def decode_work_reply(
     """The reply, and the tasks that were refused as ``(eval_id, attempt, reason, token)``: a task whose
     genome fails validation is dropped on its own, the others in the batch still run."""
     what = "work reply"
-    obj = _unpack(data, what)
+    obj = unpack_message(data, what)
     run = _field(obj, "run", str, what)
     task_hash = _field(obj, "task", str, what)
     done = _field(obj, "done", bool, what)
@@ -405,24 +406,24 @@ def decode_work_reply(
 
 # -- the task description, fetched once per run by content hash ------------------------------------
 def encode_task_reply(run: str, task_hash: str, task: dict[str, Any]) -> bytes:
-    return _pack({"run": run, "hash": task_hash, "task": task})
+    return pack_message({"run": run, "hash": task_hash, "task": task})
 
 
 def decode_task_reply(data: bytes) -> tuple[str, str, dict[str, Any]]:
     what = "task reply"
-    obj = _unpack(data, what)
+    obj = unpack_message(data, what)
     return _field(obj, "run", str, what), _field(obj, "hash", str, what), _field(obj, "task", dict, what)
 
 
 def encode_error(message: str) -> bytes:
-    return _pack({"error": message})
+    return pack_message({"error": message})
 
 
 def decode_error(data: bytes) -> str | None:
     """The farm's error text, or None if the error did not come from a farm peer (Zenoh's own
     errors, such as a query timeout, are plain text)."""
     try:
-        obj = _unpack(data, "error reply")
+        obj = unpack_message(data, "error reply")
     except WireError:
         return None
     return str(obj.get("error"))
@@ -430,14 +431,14 @@ def decode_error(data: bytes) -> str | None:
 
 # -- migrants between islands (docs/algorithm.md, "Islands") ---------------------------------------
 def encode_migrants(run: str, genomes: list[Genome]) -> bytes:
-    return _pack({"run": run, "genomes": [genome_to_dict(g) for g in genomes]})
+    return pack_message({"run": run, "genomes": [genome_to_dict(g) for g in genomes]})
 
 
 def decode_migrants(data: bytes, bounds: GeneBounds, max_genomes: int) -> tuple[str, list[Genome], list[str]]:
     """The sending island's run id, the genomes that pass validation, and why the others did not.
     A migrant is evaluated where it arrives: the worst a sender can do is send poor genomes."""
     what = "migrants"
-    obj = _unpack(data, what)
+    obj = unpack_message(data, what)
     run = _field(obj, "run", str, what)
     items = _field(obj, "genomes", list, what)
     if len(items) > max_genomes:
