@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -461,17 +461,39 @@ RunFile = Annotated[Path, typer.Argument(help="a run's MCAP file", exists=True, 
 
 @app.command()
 def inspect(
-    path: RunFile, as_json: Annotated[bool, typer.Option("--json", help="one JSON object")] = False
+    paths: Annotated[
+        list[Path],
+        typer.Argument(help="a run's MCAP file, or its islands' files", exists=True, dir_okay=False),
+    ],
+    as_json: Annotated[bool, typer.Option("--json", help="one JSON object")] = False,
 ) -> None:
-    """Summarise a recorded run: evaluations, best, terminated fraction, workers, losses."""
+    """Summarise a recorded run: evaluations, best, terminated fraction, workers, losses. Given the
+    files of a run's islands, each one and then the run as a whole."""
     import json
 
-    from farm.runlog import load_run, summary
+    from farm.runlog import load_run, run_summary_of, summary
 
-    info = summary(load_run(path))
-    if as_json:
-        typer.echo(json.dumps(info))
+    infos = [summary(load_run(p)) for p in paths]
+    if len(infos) > 1:
+        whole = run_summary_of(infos)
+        if as_json:
+            typer.echo(json.dumps({"files": infos, "run": whole}))
+            return
+        for info in infos:
+            _print_summary(info)
+            typer.echo("")
+        width = max(map(len, whole))
+        typer.echo("the run as a whole:")
+        for key, value in whole.items():
+            typer.echo(f"{key:<{width}}  {value}")
         return
+    if as_json:
+        typer.echo(json.dumps(infos[0]))
+        return
+    _print_summary(infos[0])
+
+
+def _print_summary(info: dict[str, Any]) -> None:
     if not info["complete_file"]:
         typer.echo(
             f"note: the file is incomplete ({info['problem']}); `farm log recover` writes an indexed copy"

@@ -269,3 +269,23 @@ def summary(run: RunLog) -> dict[str, Any]:
         "duration": float(ev["received_at"].max() - ev["dispatched_at"].min()) if len(run) else 0.0,
         "stalled": run.metadata.get("summary", {}).get("stalled"),
     }
+
+
+def run_summary_of(infos: list[dict[str, Any]]) -> dict[str, Any]:
+    """The run as a whole, from the summaries of its islands' files (docs/algorithm.md, "Islands")."""
+    from farm.bus import island_base
+
+    bases = {island_base(str(i["run_id"])) for i in infos if i.get("run_id")}
+    bests = [(i["best_fitness"], i["run_id"]) for i in infos if i.get("best_fitness") is not None]
+    best = min(bests) if bests else (None, None)
+    return {
+        "run": ", ".join(sorted(bases)),
+        "files": len(infos),
+        "evaluations": sum(i["evaluations"] for i in infos),
+        "cache_hits": sum(i["cache_hits"] for i in infos),
+        "tournaments": sum(i["tournaments"] for i in infos),
+        "best_fitness": best[0],
+        "best_in": best[1],
+        "workers": len(set().union(*(set(i["evaluations_per_worker"]) for i in infos))),
+        "duration": max((i["duration"] for i in infos), default=0.0),
+    }

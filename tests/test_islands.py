@@ -105,6 +105,13 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
         workers = {e["worker"] for e in evaluations if not e["cached"]}
         assert len(workers) == 2  # both workers served both islands
     assert len(runs) == 1  # one run
+    whole = subprocess.run(
+        [sys.executable, "-m", "farm", "inspect", *map(str, files), "--json"], capture_output=True, text=True
+    )
+    run = json.loads(whole.stdout)["run"]
+    per_island = [json.loads(whole.stdout)["files"][k] for k in range(2)]
+    assert run["files"] == 2 and run["evaluations"] == sum(i["evaluations"] for i in per_island)
+    assert run["best_fitness"] == min(i["best_fitness"] for i in per_island) and run["run"] == runs.pop()
     _, _, meta1 = _records(files[1])
     assert sent >= 3 and int(meta1["summary"]["bad_messages"]) >= 3  # the liar's, counted and ignored
     assert "Traceback" not in text
