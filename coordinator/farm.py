@@ -337,6 +337,10 @@ class Coordinator:
             self.stats.bad_messages += 1
             self.bad.warning("bad-migrants", "dropped a migrants message: %s", exc)
             return
+        kind = self.cfg.run.genome
+        for g in [g for g in genomes if g.kind is not kind]:  # a variation operator would fail on it
+            refused.append(f"a {g.kind.value} genome, this run evolves {kind.value} genomes")
+        genomes = [g for g in genomes if g.kind is kind]
         for reason in refused:
             self.stats.bad_messages += 1
             self.bad.warning("bad-migrants", "dropped a migrant from %s: %s", run, reason)

@@ -35,6 +35,7 @@ from farm.recordfeed import (
 from farm.wire import DIGEST_BYTES, WireError, decode_error
 
 log = logging.getLogger("farm.recorder")
+MAX_WAITING = 256 << 20  # bytes of trajectory messages waiting to be read
 
 
 class RecorderError(RuntimeError):
@@ -77,6 +78,8 @@ class RecorderService:
         self.path: Path | None = None
         self.matcher = TrajectoryMatcher(self._write_trajectory, wait=trajectory_wait)
         self._arrivals: deque[bytes] = deque()  # trajectory messages, from Zenoh's thread
+        self._arrival_lock = threading.Lock()
+        self._arrival_bytes = 0  # what waits in _arrivals: past MAX_WAITING new messages are dropped
         self._next: int | None = None  # the next batch wanted (None: start afresh)
         self._durable = 0  # every batch below this is flushed to the file
         self._first = 0
@@ -115,7 +118,7 @@ class RecorderService:
         if others:  # two recorders would split the batches between two files
             raise RecorderError(f"run {run} already has a recorder ({', '.join(others)})")
         sub = self.session.declare_subscriber(
-            self.keys.trajectories(run), lambda s: self._arrivals.append(s.payload.to_bytes())
+            self.keys.trajectories(run), lambda s: self._arrive(s.payload.to_bytes())
         )
         token = self.session.liveliness().declare_token(self.keys.recorder(run, self.name))
         gone = threading.Event()  # the coordinator's token went away: killed, or its host lost
@@ -179,7 +182,13 @@ class RecorderService:
                 continue
             if self.out is None:
                 self._open(run, obj)
-            for seq, packed in obj["batches"]:
+            batches = obj["batches"]
+            if obj["last"] > self._next and (not batches or batches[0][0] > self._next):
+                raise RecorderError(  # acknowledged by someone else: this file would end silently short
+                    f"run {run} no longer holds record batch {self._next} (batches up to {obj['last']} "
+                    "were acknowledged by another recorder?); closing this file"
+                )
+            for seq, packed in batches:
                 if seq != self._next:
                     continue  # a batch already written, or an answer out of order
                 self._apply_batch(seq, packed)
@@ -234,7 +243,7 @@ class RecorderService:
         for item in items if isinstance(items, list) else []:
             try:
                 self._apply(item)
-            except Exception as exc:  # one bad item costs itself only
+            except (ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:  # itself only
                 self.bad_items += 1
                 self.bad.warning("bad-item", "dropped a record item of batch %d: %r", seq, exc)
         self.batches += 1
@@ -277,9 +286,21 @@ class RecorderService:
         assert self.out is not None
         self.out.trajectory(eval_id, payload, t, replay)
 
+    def _arrive(self, data: bytes) -> None:
+        """From Zenoh's thread: queue a trajectory message, unless too much waits already (a recorder
+        that falls behind, or a peer flooding the key): then it is dropped and counted."""
+        with self._arrival_lock:
+            if self._arrival_bytes + len(data) > MAX_WAITING:
+                self.matcher.stats.dropped += 1
+                return
+            self._arrival_bytes += len(data)
+        self._arrivals.append(data)
+
     def _take_arrivals(self, run: str) -> None:
         while self._arrivals:
             data = self._arrivals.popleft()
+            with self._arrival_lock:
+                self._arrival_bytes -= len(data)
             try:
                 got_run, items = decode_trajectories(data)
                 if got_run != run:

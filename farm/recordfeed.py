@@ -33,11 +33,12 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
+import numpy as np
 import zenoh
 
-from farm.mcap_schemas import TOPICS
+from farm.mcap_schemas import TOPICS, decode_trajectory
 from farm.runlog import Scan
-from farm.wire import WireError, pack_message, unpack_message
+from farm.wire import MAX_SAMPLES, WireError, pack_message, unpack_message
 
 log = logging.getLogger("farm.recorder")
 
@@ -310,6 +311,12 @@ class TrajectoryMatcher:
         self._bytes += len(payload)
 
     def _write(self, eval_id: int, payload: bytes, t: float, replay: float | None) -> None:
+        try:  # its digest matched, but the worker that made it may be buggy or lying
+            check_trajectory(payload, eval_id)
+        except ValueError as exc:
+            self.stats.bad += 1
+            log.warning("dropped the trajectory of evaluation %d: %s", eval_id, exc)
+            return
         self.write(eval_id, payload, t, replay)
         self.stats.written += 1
 
@@ -333,6 +340,22 @@ class TrajectoryMatcher:
     @property
     def waiting(self) -> int:
         return len(self._claimed)
+
+
+def check_trajectory(payload: bytes, eval_id: int) -> None:
+    """ValueError unless ``payload`` is a legfarm.Trajectory of ``eval_id``: 1 to MAX_SAMPLES samples
+    in every column, finite (what the viewer and the 3D replay read)."""
+    try:
+        got, cols = decode_trajectory(payload)
+    except (IndexError, ValueError, TypeError) as exc:
+        raise ValueError(f"not a trajectory message ({exc!r})") from None
+    if got != eval_id:
+        raise ValueError(f"it is of evaluation {got}")
+    lengths = {len(c) for c in cols.values()}
+    if len(lengths) != 1 or not 1 <= lengths.pop() <= MAX_SAMPLES:
+        raise ValueError("its columns are empty, too long or of different lengths")
+    if not all(np.isfinite(c).all() for c in cols.values()):
+        raise ValueError("it holds a value that is not finite")
 
 
 def encode_trajectories(run: str, worker: str, payloads: list[bytes]) -> bytes:

@@ -48,6 +48,11 @@ def prepare(resume: Path, cfg: FarmConfig | None, output: Path | None, overwrite
     cp, old = last_in(resume)
     meta = {m.name: dict(m.metadata) for m in old.metadata}
     run = meta.get("run", {})
+    if run.get("continues_at_batch"):  # its checkpoints count its own messages, not the run's
+        raise CheckpointError(
+            f"{resume} holds the run only from record batch {run['continues_at_batch']} (a recorder took "
+            "over mid-run); resume from the file the run began in"
+        )
     if run.get("run_id") != cp.run_id:
         raise CheckpointError(
             f"{resume}: the checkpoint is of run {cp.run_id!r}, the record of {run.get('run_id')!r}"

@@ -12,11 +12,14 @@ from collections import Counter
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import zenoh
 
 from farm.bus import Keys, island_base, island_index, island_run_id, session_config
+from farm.config import load_config
+from farm.genome import Genome, GenomeKind, random_genes
 from farm.runlog import scan
-from farm.wire import PROTOCOL_VERSION
+from farm.wire import PROTOCOL_VERSION, encode_migrants
 from tests.farmkit import free_port, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,13 +78,17 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
 
         wait_until(lambda: len(islands()) == 2, timeout=60, what="both islands' tokens")
         first = islands()[0]
+        bounds = load_config(ROOT / "configs/smoke.toml").task.bounds
+        joints, values = random_genes(GenomeKind.SPLINE, bounds, 3, np.random.default_rng(1))
+        spline = encode_migrants(first, [Genome(GenomeKind.SPLINE, joints, values)])  # valid, wrong kind
         bad = [
             b"\xc1 not msgpack",
             msgpack.packb({"v": PROTOCOL_VERSION, "run": first, "genomes": [{"kind": "nonsense"}]}),
             msgpack.packb({"v": 1, "run": first, "genomes": []}),
+            spline,  # would crash the variation operators of an island of instruction genomes
         ]
-        while p.poll() is None and sent < 30:
-            liar.put(keys.migrants(first), bad[sent % 3])  # island 1 listens to island 0 (a ring)
+        while p.poll() is None and sent < 40:
+            liar.put(keys.migrants(first), bad[sent % 4])  # island 1 listens to island 0 (a ring)
             sent += 1
             time.sleep(0.05)
     finally:
@@ -113,7 +120,7 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
     assert run["files"] == 2 and run["evaluations"] == sum(i["evaluations"] for i in per_island)
     assert run["best_fitness"] == min(i["best_fitness"] for i in per_island) and run["run"] == runs.pop()
     _, _, meta1 = _records(files[1])
-    assert sent >= 3 and int(meta1["summary"]["bad_messages"]) >= 3  # the liar's, counted and ignored
+    assert sent >= 4 and int(meta1["summary"]["bad_messages"]) >= 4  # the liar's, counted and ignored
     assert "Traceback" not in text
 
 

@@ -110,6 +110,18 @@ def test_a_trajectory_is_written_only_under_the_digest_an_accepted_evaluation_cl
     assert st.unclaimed == 2  # the liar's, and the repeat
 
 
+def test_bytes_that_match_a_claimed_digest_but_are_no_trajectory_are_dropped_not_fatal():
+    """A buggy or lying worker reports the digest of garbage (or of another evaluation's trajectory)."""
+    written: list[int] = []
+    m = TrajectoryMatcher(lambda e, p, t, r: written.append(e))
+    for eval_id, payload in ((1, b"\xff\xfe garbage"), (2, _payload(3)), (4, _payload(4, n=0))):
+        m.expect(eval_id, digest(payload), 1.0, 0.5)  # a new best: it would be replayed
+        m.arrive(payload)
+    m.expect(5, digest(_payload(5)), 1.0, None)
+    m.arrive(_payload(5))
+    assert written == [5] and m.stats.bad == 3
+
+
 def test_the_matcher_drops_the_oldest_unclaimed_trajectories_past_its_memory():
     m = TrajectoryMatcher(lambda *a: None, max_bytes=3 * len(_payload(1)))
     for i in range(5):

@@ -165,7 +165,7 @@ class Worker:
         # --run ID serves that run and its resumed segments (ID-r1, ID-r2: farm/resume.py)
         wanted = self.run_filter
         if run is None or (
-            wanted is not None and island_base(run) != wanted and not run.startswith(f"{wanted}-r")
+            wanted is not None and wanted not in (run, island_base(run)) and not run.startswith(f"{wanted}-r")
         ):
             return
         with self._lock:
@@ -273,6 +273,23 @@ class Worker:
 
     def _serve_run_loop(self, run: str, stop: threading.Event, results: list[WireResult]) -> None:
         """``results`` holds the finished results not yet sent; it is changed in place."""
+        to_publish: list[bytes] = []  # trajectories for the recorder, put before their results go
+        # one island of several: serve it a while, then hand back what is done and move to the next
+        move_at = time.monotonic() + ISLAND_DWELL
+        try:
+            self._serve_run_steps(run, stop, results, to_publish, move_at)
+        finally:  # results left for later keep their trajectories' digests: the bytes must go now
+            if to_publish:
+                self._publish(run, to_publish)
+
+    def _serve_run_steps(
+        self,
+        run: str,
+        stop: threading.Event,
+        results: list[WireResult],
+        to_publish: list[bytes],
+        move_at: float,
+    ) -> None:
         buffer: deque[WireTask] = deque()
         in_transit: list[WireResult] = []
         pending = None  # the outstanding work query's reply handler
@@ -281,9 +298,6 @@ class Worker:
         task_hash: str | None = None
         record = False
         publish = False
-        to_publish: list[bytes] = []  # trajectories for the recorder, put before their results go
-        # one island of several: serve it a while, then hand back what is done and move to the next
-        move_at = time.monotonic() + ISLAND_DWELL
         while not stop.is_set() and self._run_alive(run):
             moving = time.monotonic() >= move_at and self._group_alive(run)
             if moving and pending is None and not buffer and not results and not to_publish:
