@@ -17,8 +17,10 @@ COPY coordinator coordinator
 COPY worker worker
 COPY sim sim
 COPY configs configs
-# PyBullet and the rest come as wheels for x86-64 Linux
-RUN python3 -m venv /opt/legfarm/.venv && /opt/legfarm/.venv/bin/pip install --no-cache-dir . \
+# PyBullet and the rest come as wheels for x86-64 Linux; PIP_CERT: a CA bundle for a TLS-inspecting proxy
+ARG PIP_CERT=""
+RUN python3 -m venv /opt/legfarm/.venv \
+    && /opt/legfarm/.venv/bin/pip install --no-cache-dir ${PIP_CERT:+--cert "$PIP_CERT"} . \
     && ln -s /opt/legfarm/.venv/bin/farm /usr/local/bin/farm
 # runs and records go here (mount a volume)
 WORKDIR /data

@@ -16,8 +16,34 @@ if ! podman image exists "$BASE" && ! podman pull "$BASE" 2>/dev/null; then
         rm -rf "$ROOTFS"
     fi
 fi
-podman build --network host --build-arg BASE="$BASE" -f deploy/container/Dockerfile -t legfarm .
-podman run --rm legfarm --help | head -5
+# chroot isolation and no cgroups: enough for a build, and it runs where crun refuses a hybrid cgroup set-up
+BUILD=(podman build --isolation chroot --network host)
+RUN=(podman run --rm --cgroups disabled)
+# a host whose pip trusts a proxy's CA (pip.conf "cert") lends it to the build
+CERT=$(sed -n 's/^cert *= *//p' /etc/pip.conf 2>/dev/null | head -n 1)
+if [ -n "$CERT" ] && [ -f "$CERT" ]; then
+    BUILD+=(--volume "$(dirname "$CERT")":/host-certs:ro --build-arg PIP_CERT="/host-certs/$(basename "$CERT")")
+fi
+"${BUILD[@]}" --build-arg BASE="$BASE" -f deploy/container/Dockerfile -t legfarm .
+
+# Run it with podman where the OCI runtime can; where it cannot (crun refuses a host with hybrid
+# cgroups, as on the machine this was written on), run the image's own files with chroot instead:
+# the same programs and libraries, without the container runtime's isolation.
+MNT=""
+in_image() {
+    if [ -n "$MNT" ]; then
+        chroot "$MNT" /opt/legfarm/.venv/bin/farm "$@"
+    else
+        "${RUN[@]}" --network host legfarm "$@"
+    fi
+}
+if ! "${RUN[@]}" legfarm --help > /dev/null 2>&1; then
+    echo "podman cannot run containers here ($("${RUN[@]}" legfarm --help 2>&1 | tail -n 1)); using chroot into the image"
+    MNT=$(podman image mount legfarm)
+    mount --bind /proc "$MNT/proc" && mount --bind /dev "$MNT/dev" && mount -t tmpfs tmpfs "$MNT/tmp"
+    trap 'umount "$MNT/proc" "$MNT/dev" "$MNT/tmp" 2>/dev/null; podman image unmount legfarm > /dev/null' EXIT
+fi
+in_image --help | head -n 5 || true
 
 # the check: a coordinator here, one worker in the container, over the host's loopback
 PORT=${PORT:-17461}
@@ -25,7 +51,7 @@ LOG=$(mktemp)
 .venv/bin/farm coordinator --config configs/smoke.toml --listen "tcp/127.0.0.1:$PORT" --recorder inline \
     -o "$(mktemp -d)/container-check.mcap" --quiet > "$LOG" 2>&1 &
 COORD=$!
-podman run --rm --network host legfarm worker --connect "tcp/127.0.0.1:$PORT" --procs 1 --exit-after-run --quiet &
+in_image worker --connect "tcp/127.0.0.1:$PORT" --procs 1 --exit-after-run --quiet &
 WORKER=$!
 wait $COORD
 wait $WORKER || true
