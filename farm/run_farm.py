@@ -17,7 +17,7 @@ import zenoh
 from coordinator.engine import RunStalled
 from coordinator.farm import Coordinator, FarmSummary
 from coordinator.recorder import Recorder, record_log, run_metadata, run_summary
-from farm.bus import Keys, listening_endpoints, new_run_id, session_config
+from farm.bus import Keys, island_base, listening_endpoints, new_run_id, session_config
 from farm.config import FarmConfig
 from farm.progress import Progress
 from farm.recordfeed import FeedOut
@@ -450,14 +450,23 @@ def run_islands(
             readers.append(reader)
         if local_workers:
             workers = start_local_workers(cfg, local_workers, endpoint, base, secure)
-        for k, p in enumerate(islands):
-            code = p.wait()
-            if code != 0:
-                failed += 1
-                log.error(
-                    "island %d ended with exit code %d; the run went on without it (resume it with "
-                    "`farm coordinator --resume ITS-FILE.mcap`)", k, code,
-                )  # fmt: skip
+        running = dict(enumerate(islands))
+        while running:  # said as each ends, in the order they end
+            for k, p in list(running.items()):
+                code = p.poll()
+                if code is None:
+                    continue
+                del running[k]
+                if code != 0:
+                    failed += 1
+                    log.error(
+                        "island %d ended with exit code %d; the run went on without it (resume it with "
+                        "`farm coordinator --resume ITS-FILE.mcap --connect %s`)", k, code, endpoint,
+                    )  # fmt: skip
+            time.sleep(0.2)
+        # an island resumed by hand joins through this router and these workers: keep them for it
+        while _islands_alive(session, Keys(cfg.farm.prefix), base):
+            time.sleep(0.5)
     finally:
         stop_processes(islands)
         stop_workers(workers)
@@ -469,3 +478,11 @@ def run_islands(
         session.close()
     echo(f"run {base}: {len(islands) - failed} of {len(islands)} islands ended cleanly")
     return failed
+
+
+def _islands_alive(session: zenoh.Session, keys: Keys, base: str) -> bool:
+    for reply in session.liveliness().get(keys.coordinators, timeout=2.0):
+        run = keys.run_of(str(reply.ok.key_expr)) if reply.ok is not None else None
+        if run is not None and run != base and island_base(run) == base:
+            return True
+    return False

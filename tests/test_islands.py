@@ -153,3 +153,55 @@ def test_an_island_that_dies_leaves_the_others_going(tmp_path):
     assert max(Counter(e["eval_id"] for e in evaluations).values()) == 1
     assert int(meta["summary"]["tournaments"]) == 1500  # the survivor completed
     assert scan(tmp_path / "run-i1.mcap").messages  # the dead one's recorder closed what came
+
+
+def test_a_dead_island_resumed_from_its_checkpoint_rejoins_the_ring(tmp_path):
+    """SIGKILL of island 1, then `farm coordinator --resume` of its file through the run's router:
+    it goes on as island 1 (run id RUN-i1-r1), the run's workers serve it, it takes migrants again,
+    and the run's router waits for it before closing."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    cfg = _config(tmp_path, 2500)
+    cfg.write_text(cfg.read_text() + "\n[record]\ncheckpoint_seconds = 1\n")
+    log = tmp_path / "run.log"
+    with log.open("w") as f:
+        parent = subprocess.Popen(
+            [sys.executable, "-m", "farm", "coordinator", "-c", str(cfg), "--listen", endpoint,
+             "--local-workers", "2", "-o", str(tmp_path / "run.mcap"), "-q"],
+            stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    crashed = tmp_path / "run-i1.mcap"
+
+    def island_one() -> int | None:
+        got = subprocess.run(["pgrep", "-f", "--", "--island 1 --run-base"], capture_output=True, text=True)
+        pids = [int(x) for x in got.stdout.split()]
+        return pids[0] if pids else None
+
+    wait_until(lambda: island_one() is not None and crashed.exists(), timeout=60, what="island 1")
+    time.sleep(4.0)  # a few checkpoints into its file
+    pid = island_one()  # (the test of the death itself, above, kills the same way)
+    assert pid is not None
+    subprocess.run(["kill", "-KILL", str(pid)], check=True)
+    killed_at = time.time()
+    wait_until(lambda: "island 1 ended with exit code -9" in log.read_text(), timeout=30, what="the loss")
+    resumed = subprocess.run(  # at once: the run's local workers stay only while an island runs
+        [sys.executable, "-m", "farm", "coordinator", "--resume", str(crashed), "--connect", endpoint,
+         "--listen", "tcp/127.0.0.1:0", "-q"],
+        stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert parent.wait(timeout=120) == 1, log.read_text()
+    segment = tmp_path / "run-i1-resume1.mcap"
+    evaluations, _, meta = _records(segment)
+    assert meta["run"]["run_id"].endswith("-i1-r1") and meta["run"]["island"] == "1"
+    assert int(meta["summary"]["tournaments"]) == 2500
+    assert max(Counter(e["eval_id"] for e in evaluations).values()) == 1
+    s = scan(segment)
+    topics = {cid: ch.topic for cid, ch in s.channels.items()}
+    later = [
+        json.loads(m.data)
+        for m in s.messages
+        if topics[m.channel_id] == "/farm/event" and m.log_time > killed_at * 1e9
+    ]
+    assert any(e["kind"] == "immigrated" for e in later)  # island 0's migrants reach the resumed one
+    assert any(e["kind"] == "emigrated" for e in later)
