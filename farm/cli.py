@@ -515,15 +515,20 @@ def _print_summary(info: dict[str, Any]) -> None:
 
 @app.command()
 def report(
-    path: RunFile,
+    paths: Annotated[
+        list[Path],
+        typer.Argument(help="a run's MCAP file, or its islands' files", exists=True, dir_okay=False),
+    ],
     out: Annotated[Path, typer.Option("--out", "-o", help="folder for the PNGs and index.md")] = Path(
         "report"
     ),
 ) -> None:
-    """Write PNG plots of a run (convergence, termination, throughput, best trajectory and forces)."""
-    from farm.report import write_report
+    """Write PNG plots of a run (convergence, termination, throughput, best trajectory and forces);
+    of several islands' files, each island's and the run as a whole."""
+    from farm.report import write_islands_report, write_report
 
-    for p in write_report(path, out):
+    written = write_report(paths[0], out) if len(paths) == 1 else write_islands_report(paths, out)
+    for p in written:
         typer.echo(str(p))
 
 

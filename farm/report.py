@@ -134,3 +134,66 @@ def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
     index = out / "index.md"
     index.write_text("\n".join(lines) + "\n")
     return [*written, index]
+
+
+def write_islands_report(paths: list[Path], out_dir: str | Path) -> list[Path]:
+    """The files of a run's islands: each island's report in a folder of its own, and the run as a
+    whole: every island's best against its evaluations, and the run's best against all of them."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from farm.runlog import run_summary_of
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    runs = [load_run(p) for p in paths]
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 6))
+    merged: list[tuple[float, float]] = []  # (time a best came, its fitness), all islands
+    for p, run in zip(paths, runs, strict=True):
+        island = run.metadata.get("run", {}).get("island", p.stem)
+        if run.bests:
+            be = [b["evaluations"] for b in run.bests] + [len(run)]
+            bf = [b["fitness"] for b in run.bests] + [run.bests[-1]["fitness"]]
+            a1.step(be, bf, where="post", label=f"island {island}")
+        times = run.evaluations["received_at"]
+        for b in run.bests:
+            at = times[run.evaluations["eval_id"] == b["eval_id"]]
+            if len(at):
+                merged.append((float(at[0]), b["fitness"]))
+    a1.set_yscale("log")
+    a1.set_xlabel("evaluations of the island")
+    a1.set_ylabel("best fitness")
+    a1.set_title("Each island")
+    a1.legend(fontsize="small")
+    if merged:
+        merged.sort()
+        t0 = min(float(r.evaluations["dispatched_at"].min()) for r in runs if len(r))
+        xs, ys, best = [], [], math.inf
+        for t, f in merged:
+            best = min(best, f)
+            xs.append(t - t0)
+            ys.append(best)
+        a2.step(xs, ys, where="post", color="k")
+        a2.set_yscale("log")
+    a2.set_xlabel("seconds into the run")
+    a2.set_ylabel("best of any island")
+    a2.set_title("The run as a whole")
+    fig.tight_layout()
+    whole = out / "islands.png"
+    fig.savefig(whole, dpi=110)
+    plt.close(fig)
+    written.append(whole)
+    info = run_summary_of([summary(r) for r in runs])
+    lines = [f"# Run {info['run']}: {len(paths)} islands", "", "| | |", "|---|---|"]
+    lines += [f"| {key} | {value} |" for key, value in info.items()]
+    lines += ["", f"![{whole.stem}]({whole.name})", ""]
+    for p in paths:
+        sub = out / p.stem
+        written += write_report(p, sub)
+        lines.append(f"- [{p.stem}]({p.stem}/index.md)")
+    index = out / "index.md"
+    index.write_text("\n".join(lines) + "\n")
+    return [*written, index]

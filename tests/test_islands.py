@@ -119,6 +119,15 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
     per_island = [json.loads(whole.stdout)["files"][k] for k in range(2)]
     assert run["files"] == 2 and run["evaluations"] == sum(i["evaluations"] for i in per_island)
     assert run["best_fitness"] == min(i["best_fitness"] for i in per_island) and run["run"] == runs.pop()
+    report = subprocess.run(
+        [sys.executable, "-m", "farm", "report", *map(str, files), "-o", str(tmp_path / "report")],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert report.returncode == 0, report.stderr
+    index = (tmp_path / "report" / "index.md").read_text()
+    assert "2 islands" in index and "(run-i0/index.md)" in index and "(run-i1/index.md)" in index
+    assert (tmp_path / "report" / "islands.png").stat().st_size > 10_000
+    assert (tmp_path / "report" / "run-i1" / "convergence.png").exists()
     _, _, meta1 = _records(files[1])
     assert sent >= 4 and int(meta1["summary"]["bad_messages"]) >= 4  # the liar's, counted and ignored
     assert "Traceback" not in text
