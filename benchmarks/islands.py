@@ -85,7 +85,6 @@ def run(tmp: Path, islands: int, slots: int, population: int, evaluations: int) 
                 "--slots",
                 str(min(per_process, slots - i)),
                 "--quiet",
-                "--exit-after-run",
             ],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,

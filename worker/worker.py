@@ -188,6 +188,13 @@ class Worker:
         group = sorted(r for r in live if island_base(r) == newest)
         return group[(self._spread + self._rotation) % len(group)]
 
+    def _refresh_runs(self) -> None:
+        """Every live coordinator, asked at once (the subscriber may not have seen each token yet)."""
+        with contextlib.suppress(zenoh.ZError):
+            for reply in self.session.liveliness().get(self.keys.coordinators, timeout=1.0):
+                if reply.ok is not None:
+                    self._on_coordinator(reply.ok)
+
     def _group_alive(self, run: str) -> bool:
         """Another island of ``run``'s run is still going."""
         base = island_base(run)
@@ -214,22 +221,25 @@ class Worker:
         )
         # The subscriber's history arrives one token at a time: ask for all live coordinators at once
         # first, so that the first pick sees every run there is and the newest wins.
-        with contextlib.suppress(zenoh.ZError):
-            for reply in self.session.liveliness().get(self.keys.coordinators, timeout=1.0):
-                if reply.ok is not None:
-                    self._on_coordinator(reply.ok)
+        self._refresh_runs()
+        refreshed = time.monotonic()
         try:
             while not stop.is_set():
                 run = self._pick_run()
                 if run is None:
                     self._runs_changed.wait(0.2)
                     self._runs_changed.clear()
+                    if time.monotonic() - refreshed > 2.0:  # a token the subscriber missed
+                        self._refresh_runs()
+                        refreshed = time.monotonic()
                     continue
                 log.info("worker %s serves run %s", self.worker_id, run)
                 self.stats.runs.append(run)
                 self._serve_run(run, stop)
                 if self.exit_after_run and not self._run_alive(run) and not self._group_alive(run):
-                    return
+                    self._refresh_runs()  # islands whose tokens came by another router's link, late
+                    if not self._group_alive(run):
+                        return
         finally:
             sub.undeclare()
             token.undeclare()
