@@ -338,6 +338,28 @@ def decode_trajectory(data: bytes) -> tuple[int, dict[str, npt.NDArray[np.float3
     return eval_id, cols
 
 
+def canonical_samples(data: bytes, eval_id: int) -> npt.NDArray[np.float32] | None:
+    """Every column's samples in one array if ``data`` is byte for byte what :func:`encode_trajectory`
+    writes for ``eval_id`` (fields in order, all of one length), else None. The recorder checks every
+    trajectory it writes; this costs a tenth of :func:`decode_trajectory` and a check per column."""
+    head = b"\x08" + _varint(eval_id) if eval_id else b""
+    if not data.startswith(head) or len(data) < len(head) + 2 or data[len(head)] != _TAGS[0][0]:
+        return None
+    view = memoryview(data)
+    n4, _ = _read_varint(view, len(head) + 1)
+    size = _varint(n4)
+    field = 1 + len(size) + n4
+    if n4 % 4 or len(data) != len(head) + len(TRAJECTORY_FIELDS) * field:
+        return None
+    skip = 1 + len(size)
+    heads = [tag + size for tag in _TAGS]
+    starts = range(len(head), len(data), field)
+    if any(view[o : o + skip] != h for o, h in zip(starts, heads, strict=True)):
+        return None
+    body = b"".join([view[o + skip : o + field] for o in starts])
+    return np.frombuffer(body, dtype="<f4")
+
+
 def _read_varint(view: memoryview, i: int) -> tuple[int, int]:
     shift = result = 0
     while True:

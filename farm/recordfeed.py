@@ -36,7 +36,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-from farm.mcap_schemas import TOPICS, decode_trajectory
+from farm.mcap_schemas import TOPICS, TRAJECTORY_FIELDS, canonical_samples, decode_trajectory
 from farm.runlog import Scan
 from farm.wire import MAX_SAMPLES, WireError, pack_message, unpack_message
 
@@ -345,6 +345,13 @@ class TrajectoryMatcher:
 def check_trajectory(payload: bytes, eval_id: int) -> None:
     """ValueError unless ``payload`` is a legfarm.Trajectory of ``eval_id``: 1 to MAX_SAMPLES samples
     in every column, finite (what the viewer and the 3D replay read)."""
+    samples = canonical_samples(payload, eval_id)  # what our workers send, checked in one pass
+    if samples is not None:
+        if not 1 <= len(samples) // len(TRAJECTORY_FIELDS) <= MAX_SAMPLES:
+            raise ValueError("its columns are empty, too long or of different lengths")
+        if not np.isfinite(samples).all():
+            raise ValueError("it holds a value that is not finite")
+        return
     try:
         got, cols = decode_trajectory(payload)
     except (IndexError, ValueError, TypeError) as exc:

@@ -21,6 +21,7 @@ member was cut at (``ErrorProfile.covers``), and an adaptive channel cannot bias
 from __future__ import annotations
 
 import bisect
+import itertools
 import math
 from dataclasses import dataclass
 from enum import StrEnum
@@ -152,17 +153,20 @@ def check_profile(p: ErrorProfile, n_steps: int, check_every: int | None = None)
         raise ProfileError(f"error = {p.error!r} is not a finite non-negative number")
     if math.isnan(p.width) or p.width <= 0 or math.isnan(p.bound) or p.bound < 0:
         raise ProfileError(f"width = {p.width!r} and bound = {p.bound!r} must be positive numbers")
-    k, d2, e = (np.asarray(c, dtype=np.float64) for c in (p.record_steps, p.record_d2, p.record_error))
+    # Pure Python on the tuples: records are a handful of entries, and numpy's per-call overhead on
+    # arrays that small made this check 20 µs of every result the coordinator tells.
+    k, d2, e = p.record_steps, p.record_d2, p.record_error
     if not len(k) == len(d2) == len(e):
         raise ProfileError("the record columns have different lengths")
-    if len(k):
-        if k[0] < 0 or k[-1] >= p.steps or np.any(np.diff(k) <= 0):
+    if k:
+        if k[0] < 0 or k[-1] >= p.steps or any(a >= b for a, b in itertools.pairwise(k)):
             raise ProfileError("record steps must increase strictly within the simulated steps")
-        if not (np.isfinite(d2).all() and np.isfinite(e).all()) or d2[0] < 0 or np.any(np.diff(d2) <= 0):
+        finite = all(map(math.isfinite, d2)) and all(map(math.isfinite, e))
+        if not finite or d2[0] < 0 or any(a >= b for a, b in itertools.pairwise(d2)):
             raise ProfileError("record distances must be finite and increase strictly")
-        if e[0] < 0 or np.any(np.diff(e) < 0) or e[-1] > p.error:
+        if e[0] < 0 or any(a > b for a, b in itertools.pairwise(e)) or e[-1] > p.error:
             raise ProfileError("record error sums must grow and stay within the run's error")
-    if check_every is not None and len(k) and (check_every == 0 or np.any((k + 1) % check_every)):
+    if check_every is not None and k and (check_every == 0 or any((s + 1) % check_every for s in k)):
         raise ProfileError(f"records lie off the task's checked steps (every {check_every})")
     if p.cut is Cut.COMPLETE and p.steps != n_steps:
         raise ProfileError(f"a complete run simulates all {n_steps} steps, not {p.steps}")

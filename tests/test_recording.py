@@ -19,7 +19,15 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from coordinator.recorder import Recorder
-from farm.mcap_schemas import JSON_SCHEMAS, TOPICS, decode_trajectory, encode_trajectory, schema_data
+from farm.mcap_schemas import (
+    JSON_SCHEMAS,
+    TOPICS,
+    canonical_samples,
+    decode_trajectory,
+    encode_trajectory,
+    schema_data,
+)
+from farm.recordfeed import check_trajectory
 from farm.runlog import load_run, recover, scan
 
 
@@ -131,6 +139,36 @@ def test_hand_encoded_trajectory_is_byte_identical_to_protobuf(eval_id, n):
     assert data == msg.SerializeToString()
     back_id, cols = decode_trajectory(data)
     assert back_id == eval_id and np.array_equal(cols["tau2"], tau[:, 2].astype(np.float32))
+
+
+@settings(max_examples=40)
+@given(st.integers(0, 2**40), st.integers(0, 50), st.booleans(), st.booleans())
+def test_the_recorders_fast_trajectory_check_agrees_with_the_full_decoder(eval_id, n, reorder, poison):
+    """check_trajectory reads our encoder's layout in one pass and anything else (another producer's
+    field order) through decode_trajectory: both must take and refuse the same payloads."""
+    rng = np.random.default_rng(n)
+    tau = rng.random((n, 3))
+    if poison and n:
+        tau[rng.integers(n), rng.integers(3)] = np.nan
+    data = encode_trajectory(eval_id, rng.random(n), rng.random((n, 3)), rng.random((n, 3)), tau)
+    if reorder and n:  # the same message with its last field first: valid protobuf, not our layout
+        _, cols = decode_trajectory(data)
+        head = encode_trajectory(eval_id, [], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
+        body = data[len(head) :]
+        one = len(body) // 10
+        data = head + body[-one:] + body[:-one]
+        assert canonical_samples(data, eval_id) is None
+        assert np.array_equal(decode_trajectory(data)[1]["tau2"], cols["tau2"], equal_nan=True)
+    elif n:
+        assert canonical_samples(data, eval_id) is not None
+    assert canonical_samples(data, eval_id + 1) is None
+    if (poison and n) or not n:
+        with pytest.raises(ValueError, match="not finite" if n else "empty"):
+            check_trajectory(data, eval_id)
+    else:
+        check_trajectory(data, eval_id)
+    with pytest.raises(ValueError, match="of evaluation"):
+        check_trajectory(data, eval_id + 1)
 
 
 def test_json_schemas_are_valid_schemas():
