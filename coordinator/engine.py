@@ -128,6 +128,12 @@ class RatesAdapted:
 
 
 @dataclass(frozen=True)
+class SigmaAdapted:
+    sigma: float  # micro-mutation's step now
+    success_rate: float  # of the micro-mutated offspring of the window that ended
+
+
+@dataclass(frozen=True)
 class LostReplaced:
     lost: int  # the individual whose evaluation was given up
     replacement: int  # the new individual in its place
@@ -162,6 +168,7 @@ Event = (
     | NewBest
     | ChannelAdapted
     | RatesAdapted
+    | SigmaAdapted
     | LostReplaced
     | Asked
     | Abandoned
@@ -235,6 +242,9 @@ class Engine:
         self._losses_in_a_row = 0
         self._completing: set[int] = set()  # members with a complete run asked (honest best, refresh)
         self._immigrants: deque[Genome] = deque()  # from other islands: they take offspring's places
+        self.sigma = cfg.mutation_sigma  # micro-mutation's step now (the 1/5 rule moves it)
+        self._sigma_trials = 0
+        self._sigma_successes = 0
         for _ in range(cfg.population):
             self._spawn(self._random_genome())
 
@@ -248,6 +258,8 @@ class Engine:
     def __setstate__(self, state: dict[str, object]) -> None:
         self.__dict__.update(state)
         self.__dict__.setdefault("_immigrants", deque())  # a checkpoint of a build without islands
+        for key, value in (("sigma", self.cfg.mutation_sigma), ("_sigma_trials", 0), ("_sigma_successes", 0)):
+            self.__dict__.setdefault(key, value)  # one of a build without step-size adaptation
 
     # -- islands (docs/algorithm.md, "Islands") ------------------------------------------------------
     def immigrate(self, genomes: list[Genome]) -> None:
@@ -446,6 +458,7 @@ class Engine:
         self.stats.bound_cuts += profile.cut is Cut.BOUND and not left
         self._queue_add(ind.ident)
         self._learn_operators(ind)
+        self._adapt_sigma(ind)
         self._adapt_channel(left)
         if profile.cut is Cut.CHANNEL and self._leads(ind):
             self._confirm(ind)
@@ -575,7 +588,12 @@ class Engine:
     # -- selection and variation ---------------------------------------------------------------------
     def _random_genome(self) -> Genome:
         n = int(self.rng.integers(self.cfg.init_length_min, self.cfg.init_length_max + 1))
-        return random_genome(self.kind, self.bounds, n, self.rng)
+        g = random_genome(self.kind, self.bounds, n, self.rng)
+        if self.cfg.init_force == 1.0:
+            return g
+        values = g.values.copy()
+        values[:, -1] *= self.cfg.init_force  # the force (instructions) or value (control points) column
+        return Genome.from_arrays(self.kind, g.joints, values)
 
     def _spawn(
         self,
@@ -676,10 +694,10 @@ class Engine:
         children = []
         for child, ops in ((a, ops_a), (b, ops_b)):
             if rng.random() < rates["micro_mutation"]:
-                child = micro_mutation(child, r, rng, self.cfg.mutation_sigma)
+                child = micro_mutation(child, r, rng, self.sigma, self.cfg.mutation_scale == "range")
                 ops.append("micro_mutation")
             if rng.random() < rates["macro_mutation"]:
-                child = macro_mutation(child, r, rng)
+                child = macro_mutation(child, r, rng, self.cfg.insertion == "split", self.cfg.init_force)
                 ops.append("macro_mutation")
             children.append(child)
         return (children[0], children[1]), (tuple(ops_a), tuple(ops_b))
@@ -703,6 +721,25 @@ class Engine:
         }
         if self.stats.results % 100 == 0:
             self._emit(RatesAdapted(dict(self.rates)))
+
+    def _adapt_sigma(self, ind: Individual) -> None:
+        """Rechenberg's 1/5 rule on micro-mutation: of the last ``sigma_window`` offspring it made,
+        more than a fifth better than their better parent means the steps are too short (grow them by
+        1/0.82), fewer means too long (shrink by 0.82). Success is judged as for the adaptive rates:
+        against the parents' scores now, at the rank width. Only the step of new variation changes;
+        no score does."""
+        if self.cfg.sigma_adaptation != "one_fifth" or "micro_mutation" not in ind.operators:
+            return
+        now = [self.individuals[p].score for p in ind.parents if p in self._queue_pos]
+        self._sigma_trials += 1
+        self._sigma_successes += ind.score < min(now, default=ind.parent_score)
+        if self._sigma_trials < self.cfg.sigma_window:
+            return
+        rate = self._sigma_successes / self._sigma_trials
+        self._sigma_trials = self._sigma_successes = 0
+        top = 1.0 if self.cfg.mutation_scale == "range" else math.inf  # a step of the whole range at most
+        self.sigma = min(top, max(1e-6, self.sigma / 0.82 if rate > 0.2 else self.sigma * 0.82))
+        self._emit(SigmaAdapted(self.sigma, rate))
 
     def _adapt_channel(self, left_channel: bool) -> None:
         if not self.cfg.adaptive_channel or not self.channel.enabled:

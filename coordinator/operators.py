@@ -56,23 +56,43 @@ def _set_element(r: Ranges, joints: IntArray, values: FloatArray, i: int, elemen
         values[i, c] = min(max(x, r.lo[j, c]), r.hi[j, c])
 
 
-def micro_mutation(g: Genome, r: Ranges, rng: np.random.Generator, sigma: float) -> Genome:
+def micro_mutation(
+    g: Genome, r: Ranges, rng: np.random.Generator, sigma: float, relative: bool = False
+) -> Genome:
     """One element of one uniformly chosen gene gets N(0, sigma) noise (in that element's own units;
-    the joint is rounded to the nearest joint). A genome without genes is returned as it is."""
+    the joint is rounded to the nearest joint). With ``relative`` (docs/algorithm.md, "Step sizes"),
+    sigma is a fraction of the element's range (a time's step is then the same share of t_end as a
+    force's of max force) and a joint element moves to another joint chosen uniformly. A genome without
+    genes is returned as it is."""
     n = len(g)
     if n == 0:
         return g
     joints, values = g.joints.copy(), g.values.copy()
     i = int(rng.integers(n))
     element = int(rng.integers(r.columns + 1))
-    old = float(joints[i]) if element == 0 else float(values[i, element - 1])
-    _set_element(r, joints, values, i, element, old + float(rng.normal(0.0, sigma)))
+    if element == 0:
+        old = float(joints[i])
+        if relative:
+            others = r.bounds.n_joints - 1
+            new = old if others == 0 else float((int(old) + 1 + int(rng.integers(others))) % (others + 1))
+        else:
+            new = old + float(rng.normal(0.0, sigma))
+    else:
+        old = float(values[i, element - 1])
+        j, c = int(joints[i]), element - 1
+        step = sigma * (r.hi[j, c] - r.lo[j, c]) if relative else sigma
+        new = old + float(rng.normal(0.0, step))
+    _set_element(r, joints, values, i, element, new)
     return _make(r, joints, values)
 
 
-def macro_mutation(g: Genome, r: Ranges, rng: np.random.Generator) -> Genome:
-    """Delete one uniformly chosen gene, or insert a wholly random one (even odds; a genome without
-    genes always grows, one at ``max_genes`` always shrinks)."""
+def macro_mutation(
+    g: Genome, r: Ranges, rng: np.random.Generator, split: bool = False, init_force: float = 1.0
+) -> Genome:
+    """Delete one uniformly chosen gene, or insert one (even odds; a genome without genes always
+    grows, one at ``max_genes`` always shrinks). The inserted gene is wholly random (its force within
+    ``init_force`` of each joint's limit), or with ``split`` one of the genome's genes cut in two that
+    together act as it did (see :func:`split_gene`)."""
     n = len(g)
     delete = n >= r.bounds.max_genes or (n > 0 and rng.random() < 0.5)
     if delete:
@@ -82,13 +102,42 @@ def macro_mutation(g: Genome, r: Ranges, rng: np.random.Generator) -> Genome:
             np.concatenate((g.joints[:i], g.joints[i + 1 :])),
             np.concatenate((g.values[:i], g.values[i + 1 :])),
         )
+    if split and n > 0:
+        return split_gene(g, r, rng)
     j = int(rng.integers(r.bounds.n_joints))
     lo, hi = r.lo[j], r.hi[j]
     gene = lo + (hi - lo) * rng.random(len(lo))  # Generator.uniform validates its bounds: 5 us more
+    gene[-1] *= init_force  # the force column (instructions) or the value column (control points)
     at = int(rng.integers(n + 1))
     # concatenate, not np.insert: the latter's generality costs 10 us a call
     joints = np.concatenate((g.joints[:at], np.array([j], dtype=np.int64), g.joints[at:]))
     values = np.concatenate((g.values[:at], gene[None, :], g.values[at:]))
+    return _make(r, joints, values)
+
+
+def split_gene(g: Genome, r: Ranges, rng: np.random.Generator) -> Genome:
+    """Growth that does not throw away what a genome does: a uniformly chosen gene becomes two.
+
+    An instruction (start, duration, force) is cut at a uniform point of its duration into two with
+    the same force: forces on a joint add up, so the genome acts exactly as before. A control point
+    gets a new neighbour on its joint, at a uniform time between it and its next point (t_end, where
+    the curve is pinned to zero, if it is the last), valued on the line between the two: the curve
+    hardly changes, and later micro-mutations can bend it there."""
+    i = int(rng.integers(len(g)))
+    j = int(g.joints[i])
+    if r.kind is GenomeKind.INSTRUCTIONS:
+        start, duration, force = g.values[i]
+        u = float(rng.random())
+        pieces = np.array([[start, u * duration, force], [start + u * duration, (1 - u) * duration, force]])
+    else:
+        t, value = g.values[i]
+        later = g.values[(g.joints == j) & (g.values[:, 0] > t)]
+        t_next, v_next = (later[np.argmin(later[:, 0])] if len(later) else (r.bounds.t_end, 0.0))
+        u = float(rng.random())
+        pieces = np.array([[t, value], [t + u * (t_next - t), value + u * (v_next - value)]])
+    pieces = np.clip(pieces, r.lo[j], r.hi[j])
+    joints = np.concatenate((g.joints[:i], np.array([j, j], dtype=np.int64), g.joints[i + 1 :]))
+    values = np.concatenate((g.values[:i], pieces, g.values[i + 1 :]))
     return _make(r, joints, values)
 
 

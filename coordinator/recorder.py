@@ -36,6 +36,7 @@ from coordinator.engine import (
     NewBest,
     RatesAdapted,
     Retracted,
+    SigmaAdapted,
     TournamentDone,
 )
 from coordinator.engine import (
@@ -393,7 +394,7 @@ class Recorder:
             parents = ", ".join(map(str, event.parents)) or "none: a random genome"
             reason = f"individual {event.lost} replaced by {event.replacement} (parents {parents})"
             self._event("replaced", None, "", reason, now)
-        elif isinstance(event, ChannelAdapted | RatesAdapted):
+        elif isinstance(event, ChannelAdapted | RatesAdapted | SigmaAdapted):
             pass  # in /population
 
     def on_farm(self, kind: str, payload: Any) -> None:
@@ -584,6 +585,7 @@ class Recorder:
             "channel_width": eng.channel_width if self.cfg.task.channel.enabled else math.inf,
             "rank_width": eng.rank_width if self.cfg.task.channel.enabled else math.inf,
             "bound_level": eng.bound_level(),
+            "mutation_sigma": getattr(eng, "sigma", math.inf),  # the GP's step (the 1/5 rule moves it)
         }
         population.update({k: v for k, v in known.items() if math.isfinite(v)})
         for name in ("best", "median"):  # plots read these: the viewers have no log scale

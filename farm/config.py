@@ -60,7 +60,13 @@ class EngineConfig:
     p_micro_crossover: float = 0.3
     p_macro_crossover: float = 0.3
     p_homologous_crossover: float = 0.3
-    mutation_sigma: float = 1.0
+    mutation_sigma: float = 1.0  # micro-mutation's step: in the element's units, or see mutation_scale
+    # issue 13, docs/algorithm.md "Step sizes": Table 1 is absolute / none / 1.0 / random
+    mutation_scale: str = "absolute"  # "absolute": in the element's units; "range": a share of its range
+    sigma_adaptation: str = "none"  # "one_fifth": Rechenberg's 1/5 rule on micro-mutation's success
+    sigma_window: int = 50  # micro-mutated offspring between two step-size adaptations
+    init_force: float = 1.0  # initial and inserted genes' forces: uniform within this share of the limit
+    insertion: str = "random"  # macro-mutation's growth: "random" gene, or "split" an existing one
     adaptive_rates: bool = False
     rate_min: float = 0.05
     rate_max: float = 0.95
@@ -198,6 +204,8 @@ RANGES: dict[str, dict[str, Range]] = {
         "p_macro_crossover": (0.0, 1.0, True, True),
         "p_homologous_crossover": (0.0, 1.0, True, True),
         "mutation_sigma": NON_NEGATIVE,
+        "sigma_window": (1, None, True, True),
+        "init_force": (0.0, 1.0, True, True),
         "rate_min": (0.0, 1.0, True, True),
         "rate_max": (0.0, 1.0, True, True),
         "rate_memory": (0.0, 1.0, False, True),
@@ -404,6 +412,13 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
         ld.fail(
             "engine", "init_length_max", f"{engine.init_length_max} exceeds [genome] max_genes {max_genes}"
         )
+    for key, allowed in (
+        ("mutation_scale", ("absolute", "range")),
+        ("sigma_adaptation", ("none", "one_fifth")),
+        ("insertion", ("random", "split")),
+    ):
+        if getattr(engine, key) not in allowed:
+            ld.fail("engine", key, f"{getattr(engine, key)!r} is not one of {', '.join(map(repr, allowed))}")
     if engine.rate_min > engine.rate_max:
         ld.fail("engine", "rate_min", f"{engine.rate_min} exceeds rate_max {engine.rate_max}")
     if not engine.channel_min <= channel.width <= engine.channel_max:

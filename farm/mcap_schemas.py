@@ -164,6 +164,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "rank_width": _NUMBER,
             "bound_level": _NUMBER,
             "rates": RATES,
+            "mutation_sigma": _NUMBER,
             "workers": _INT,
             "in_flight": _INT,
         },
@@ -177,6 +178,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "log10_median",
             "rank_width",
             "bound_level",
+            "mutation_sigma",
         ),
     ),
     "legfarm.Best": _object(

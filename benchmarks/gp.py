@@ -1,0 +1,174 @@
+"""Does the GP compete? Its variants against CMA-ES, same evaluate(), same budget, same seeds (issue 13).
+
+    python benchmarks/gp.py [--evaluations 24000] [--seeds 5] [--jobs 2] [--variants a,b,...]
+                            [--save FILE] [--resume] [--load FILE]
+
+Every variant is `configs/leg.toml` with a few keys changed (VARIANTS below, each line a config a user
+can write), run in process for the same number of simulated evaluations (cache hits are free, as in
+a real run), one core per run, ``--jobs`` runs at a time so that all variants share the machine alike.
+CMA-ES runs in the same benchmark: the `cma` package over 8 fixed-time B-spline values a joint
+(coordinator/cmaes.py), every evaluation complete. The table gives the best complete fitness (median
+and range over the seeds), in mm RMS too, and the evaluations each run took to reach a few levels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import statistics
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
+
+from farm.config import FarmConfig, config_from_dict  # noqa: E402
+from farm.sweep import apply  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+LEVELS = (1.0, 0.3, 0.1, 0.0614)
+
+# What each variant changes in configs/leg.toml (Table 1, population 600, the median bound).
+SMALL = {"engine.population": 100, "engine.init_length_min": 3, "engine.init_length_max": 20}
+STEPS = {
+    "engine.mutation_scale": "range",
+    "engine.mutation_sigma": 0.1,
+    "engine.sigma_adaptation": "one_fifth",
+}
+GROWTH = {"engine.init_force": 0.1, "engine.insertion": "split"}
+VARIANTS: dict[str, dict[str, Any]] = {
+    "table1": {},
+    "pop100": SMALL,
+    "pop100+steps": {**SMALL, **STEPS},
+    "pop100+steps+growth": {**SMALL, **STEPS, **GROWTH},
+    "pop100+steps+growth+spline": {**SMALL, **STEPS, **GROWTH, "run.genome": "spline"},
+    "pop100+growth": {**SMALL, **GROWTH},
+    "cmaes": {
+        "run.optimizer": "cmaes",
+        "run.genome": "spline",
+        "channel.enabled": False,
+        "engine.bound": False,
+    },
+}
+
+
+def build(name: str, overrides: dict[str, Any], evaluations: int) -> FarmConfig:
+    base = tomllib.loads((ROOT / "configs" / "leg.toml").read_text())
+    data = apply(base, {**overrides, "engine.max_tournaments": 10**12, "engine.max_evaluations": evaluations})
+    return config_from_dict(data, f"benchmarks/gp.py variant {name!r}")
+
+
+def one_run(job: tuple[str, FarmConfig, int]) -> dict[str, Any]:
+    from coordinator.engine import NewBest
+    from coordinator.inprocess import run_inprocess
+
+    name, cfg, seed = job
+    t0 = time.perf_counter()
+    bests: list[tuple[float, int, float]] = []  # (seconds, evaluations, fitness)
+    genes: list[int] = [0]
+
+    def listen(event: Any) -> None:
+        if isinstance(event, NewBest):
+            bests.append((time.perf_counter() - t0, event.evaluations, event.fitness))
+            genes[0] = len(event.genome)
+
+    summary = run_inprocess(cfg.with_seed(seed), listener=listen)
+    st = summary.engine.stats
+    return {
+        "variant": name,
+        "seed": seed,
+        "seconds": summary.wall_time,
+        "evaluations": st.evaluations,
+        "steps": st.steps,
+        "best": summary.best_fitness,
+        "bests": bests,
+        "best_genes": genes[0],
+        "sigma": getattr(summary.engine, "sigma", None),
+    }
+
+
+def _median_range(values: list[float], fmt: str) -> str:
+    if not values:
+        return "-"
+    med = statistics.median(values)
+    return f"{med:{fmt}} ({min(values):{fmt}} to {max(values):{fmt}})" if len(values) > 1 else f"{med:{fmt}}"
+
+
+def report(runs: list[dict[str, Any]], n_steps: int) -> None:
+    order = list(VARIANTS)
+    names = sorted(
+        dict.fromkeys(r["variant"] for r in runs), key=lambda n: order.index(n) if n in order else 99
+    )
+    by = {n: sorted((r for r in runs if r["variant"] == n), key=lambda r: r["seed"]) for n in names}
+    evals = max(r["evaluations"] for r in runs)
+    print(f"\nBest complete fitness after {evals:,} simulated evaluations, median (range) over the seeds")
+    levels = " | ".join(f"evals to {lv:g}" for lv in LEVELS)
+    print(f"| variant | seeds | best fitness | best, mm RMS | per seed | s a run | {levels} |")
+    print("|---|---|---|---|---|---|" + "---|" * len(LEVELS))
+    for name, rs in by.items():
+        bests = [r["best"] for r in rs]
+        rms = [(b / n_steps) ** 0.5 * 1e3 for b in bests]
+        cells = []
+        for lv in LEVELS:
+            hits = [next((e for _, e, f in r["bests"] if f <= lv), None) for r in rs]
+            got = [float(h) for h in hits if h is not None]
+            note = "" if len(got) == len(rs) else f" [{len(got)}/{len(rs)}]"
+            cells.append((f"{statistics.median(got):,.0f}" if got else "never") + note)
+        per_seed = ", ".join(f"{b:.3g}" for b in bests)
+        secs = statistics.median(r["seconds"] for r in rs)
+        print(
+            f"| {name} | {len(rs)} | {_median_range(bests, '.3g')} | {_median_range(rms, '.1f')} "
+            f"| {per_seed} | {secs:.0f} | " + " | ".join(cells) + " |"
+        )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--evaluations", type=int, default=24_000, help="simulated evaluations per run")
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--jobs", type=int, default=2, help="runs at a time (one core each)")
+    ap.add_argument(
+        "--variants", default=",".join(VARIANTS), help=f"comma-separated, of: {', '.join(VARIANTS)}"
+    )
+    ap.add_argument("--save", default=None, help="write every run to this JSON file as it ends")
+    ap.add_argument("--resume", action="store_true", help="keep the runs already in --save, run the rest")
+    ap.add_argument("--load", default=None, help="print the table of a saved file instead of running")
+    args = ap.parse_args()
+    n_steps = build("table1", {}, 1).task.sim.n_steps
+    if args.load:
+        report(json.loads(Path(args.load).read_text()), n_steps)
+        return
+    names = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in names if v not in VARIANTS]
+    if unknown:
+        ap.error(f"unknown variant(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)}")
+    runs: list[dict[str, Any]] = []
+    if args.resume and args.save and Path(args.save).exists():
+        runs = [r for r in json.loads(Path(args.save).read_text()) if r["evaluations"] >= args.evaluations]
+    done = {(r["variant"], r["seed"]) for r in runs}
+    # seed-major order: the variants of one seed run side by side, so they share the machine alike
+    jobs = [
+        (name, build(name, VARIANTS[name], args.evaluations), seed)
+        for seed in range(1, args.seeds + 1)
+        for name in names
+        if (name, seed) not in done
+    ]
+    print(f"{len(jobs)} runs of {args.evaluations:,} evaluations, {args.jobs} at a time", flush=True)
+    with multiprocessing.get_context("spawn").Pool(args.jobs, maxtasksperchild=1) as pool:
+        for r in pool.imap_unordered(one_run, jobs):
+            runs.append(r)
+            print(
+                f"  {r['variant']} seed {r['seed']}: best {r['best']:.4g} after {r['evaluations']} "
+                f"evaluations in {r['seconds']:.0f} s",
+                flush=True,
+            )
+            if args.save:
+                Path(args.save).write_text(json.dumps(runs))
+    report(runs, n_steps)
+
+
+if __name__ == "__main__":
+    main()
