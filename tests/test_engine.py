@@ -1,7 +1,9 @@
 """The engine's contract with fakes (pure logic), and a seeded run through real PyBullet."""
 
 import dataclasses
+import itertools
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -373,3 +375,81 @@ def test_a_flood_of_migrants_cannot_replace_the_population():
     eng = make()
     eng.immigrate([eng.individuals[0].genome] * 1000)
     assert len(eng._immigrants) == SMALL.population // 4
+
+
+# -- issue 13: the 1/5 rule and small initial forces (docs/algorithm.md, "Step sizes and growth") --
+
+
+def _run_with(cfg, profile_of_genome, kind=GenomeKind.INSTRUCTIONS):
+    eng = make(cfg, kind=kind)
+    sigmas = []
+    eng.subscribe(lambda e: sigmas.append(e.sigma) if type(e).__name__ == "SigmaAdapted" else None)
+    while not eng.done():
+        for r in eng.ask(4):
+            eng.tell(r.eval_id, profile_of_genome(r.genome))
+    return eng, sigmas
+
+
+def test_the_one_fifth_rule_shrinks_steps_that_fail_and_grows_steps_that_succeed():
+    cfg = dataclasses.replace(
+        SMALL, mutation_scale="range", mutation_sigma=0.1, sigma_adaptation="one_fifth", sigma_window=10,
+        max_tournaments=600,
+    )  # fmt: skip
+    # every genome scores alike: no offspring beats its parent, so every window shrinks the step
+    flat, shrinking = _run_with(cfg, lambda g: complete_profile(1.0, N))
+    assert len(shrinking) >= 5 and all(b < a for a, b in itertools.pairwise(shrinking))
+    assert flat.sigma == pytest.approx(0.1 * 0.82 ** len(shrinking))
+    # each result better than every earlier one: every offspring beats its parents, so steps grow
+    told = iter(range(10**6))
+    lucky, growing = _run_with(cfg, lambda g: complete_profile(1.0 / (2 + next(told)), N))
+    assert growing[0] > 0.1 and all(b >= a for a, b in itertools.pairwise(growing))
+    assert lucky.sigma == 1.0  # grown to the cap: a step of the whole range at most
+
+
+def test_table_1_leaves_the_step_alone_and_small_initial_forces_stay_small():
+    eng, sigmas = _run_with(SMALL, fake)
+    assert sigmas == [] and eng.sigma == SMALL.mutation_sigma
+    cfg = dataclasses.replace(SMALL, init_force=0.05)
+    eng = make(cfg)
+    first = [eng.individuals[i].genome for i in sorted(eng.individuals)]
+    forces = np.concatenate([g.values[:, 2] for g in first])
+    assert len(forces) > 20 and np.abs(forces).max() <= 0.05 * 3.0 + 1e-12
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [("mutation_scale", "percent"), ("sigma_adaptation", "cma"), ("insertion", "copy"), ("init_force", 1.5)],
+)
+def test_a_bad_step_or_growth_setting_is_a_config_error_naming_it(tmp_path, key, value):
+    from farm.config import ConfigError
+
+    path = tmp_path / "bad.toml"
+    path.write_text(f"[engine]\n{key} = {json.dumps(value)}\n")
+    with pytest.raises(ConfigError, match=rf"\[engine\] {key}"):
+        load_config(path)
+
+
+def test_the_improved_gp_evolves_the_real_leg_and_records_its_step(tmp_path):
+    """Through the real parts: PyBullet evaluations in process, the run recorded to MCAP and read back,
+    the 1/5 rule moving the step that /population reports."""
+    from mcap.reader import make_reader
+
+    from farm.run_inprocess import run as run_here
+
+    cfg = load_config(ROOT / "configs" / "demo.toml")
+    engine = dataclasses.replace(
+        cfg.engine, population=24, init_length_min=2, init_length_max=6, max_evaluations=240,
+        max_wall_time=0.0, mutation_scale="range", mutation_sigma=0.1, sigma_adaptation="one_fifth",
+        sigma_window=10, init_force=0.1, insertion="split",
+    )  # fmt: skip
+    cfg = dataclasses.replace(cfg, engine=engine)
+    out = tmp_path / "run.mcap"
+    summary = run_here(cfg, echo=lambda _l: None, quiet=True, output=out, overwrite=True)
+    assert summary.engine.stats.evaluations >= 240 and math.isfinite(summary.best_fitness)
+    with out.open("rb") as f:
+        steps = [
+            json.loads(m.data)["mutation_sigma"]
+            for _, ch, m in make_reader(f).iter_messages(topics=["/population"])
+        ]
+    assert summary.engine.sigma != 0.1  # the rule moved it
+    assert steps and all(0 < s <= 1 for s in steps)  # and /population shows it (written on ticks)

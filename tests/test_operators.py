@@ -84,3 +84,90 @@ def test_micro_mutation_clamps_into_range():
     values = np.vstack([o.values for o in outs])
     assert values.max() <= 3.0 and values.min() >= -3.0
     assert (values == 3.0).any() and (values == 0.0).any()  # clamped, not reflected
+
+
+# -- issue 13: step sizes and growth (docs/algorithm.md, "Step sizes and growth") ------------------
+
+
+@settings(max_examples=60)
+@given(st.data(), seeds)
+def test_splitting_an_instruction_leaves_the_force_table_exactly_as_it_was(data, seed):
+    from coordinator.operators import split_gene
+    from farm.forces import force_table
+
+    r = Ranges.of(GenomeKind.INSTRUCTIONS, BOUNDS)
+    a = data.draw(genomes(GenomeKind.INSTRUCTIONS))
+    if len(a) == 0 or len(a) >= BOUNDS.max_genes:
+        return
+    out = split_gene(a, r, np.random.default_rng(seed))
+    validate(out, BOUNDS)
+    assert len(out) == len(a) + 1
+    dt, n = 1 / 240, 720
+
+    def table(g):
+        return force_table(g, dt, n, BOUNDS.t_end, BOUNDS.max_force)
+
+    assert np.allclose(table(out), table(a), atol=1e-12)
+
+
+@settings(max_examples=60)
+@given(st.data(), seeds)
+def test_splitting_a_control_point_adds_a_neighbour_on_the_line_to_the_next_point(data, seed):
+    from coordinator.operators import split_gene
+
+    r = Ranges.of(GenomeKind.SPLINE, BOUNDS)
+    a = data.draw(genomes(GenomeKind.SPLINE))
+    if len(a) == 0 or len(a) >= BOUNDS.max_genes:
+        return
+    out = split_gene(a, r, np.random.default_rng(seed))
+    validate(out, BOUNDS)
+    assert len(out) == len(a) + 1
+    old = {(int(j), float(t), float(v)) for j, (t, v) in zip(a.joints, a.values, strict=True)}
+    new = [(int(j), float(t), float(v)) for j, (t, v) in zip(out.joints, out.values, strict=True)]
+    added = [p for p in new if p not in old]
+    assert len(added) <= 1  # none if it landed exactly on an existing point
+    if added:  # from some point of its joint at or before it, on the line to that point's next one
+        j, t, v = added[0]
+
+        def on_line(t0, v0):  # to the next point (any of them if several share its time)
+            later = [(tt, vv) for jj, tt, vv in old if jj == j and tt > t0]
+            first = min((tt for tt, _ in later), default=None)
+            ends = [(tt, vv) for tt, vv in later if tt == first] or [(BOUNDS.t_end, 0.0)]
+            for t1, v1 in ends:
+                u = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
+                if t0 <= t <= t1 and abs(v - (v0 + u * (v1 - v0))) < 1e-9:
+                    return True
+            return False
+
+        assert any(on_line(t0, v0) for jj, t0, v0 in old if jj == j and t0 <= t)
+
+
+@given(st.data(), seeds)
+def test_relative_steps_are_a_share_of_each_elements_range_and_move_joints_to_another(data, seed):
+    r = Ranges.of(GenomeKind.INSTRUCTIONS, BOUNDS)
+    a = data.draw(genomes(GenomeKind.INSTRUCTIONS))
+    if len(a) == 0:
+        return
+    rng = np.random.default_rng(seed)
+    for _ in range(20):
+        out = micro_mutation(a, r, rng, 1e-3, relative=True)
+        validate(out, BOUNDS)
+        moved = out.joints != a.joints
+        if moved.any():  # a joint element: another joint, never the same one
+            assert moved.sum() == 1
+            continue
+        delta = np.abs(out.values - a.values)
+        span = r.hi[a.joints] - r.lo[a.joints]
+        assert np.all(delta <= 6e-3 * span + 1e-12)  # six sigma of 0.1 % of the range
+
+
+def test_inserted_genes_keep_their_force_within_the_share_given():
+    r = Ranges.of(GenomeKind.INSTRUCTIONS, BOUNDS)
+    rng = np.random.default_rng(3)
+    empty = instruction_genome([])  # an empty genome always grows: each call inserts one gene
+    genes = [macro_mutation(empty, r, rng, init_force=0.1) for _ in range(200)]
+    joints = np.array([g.joints[0] for g in genes])
+    forces = np.array([g.values[0, 2] for g in genes])
+    limit = np.asarray(BOUNDS.max_force)[joints]
+    assert np.all(np.abs(forces) <= 0.1 * limit + 1e-12)
+    assert np.abs(forces / limit).max() > 0.08  # spread over the share, not squeezed to zero
