@@ -36,10 +36,13 @@ def stand_in(error: float, width: float, cut: bool) -> ErrorProfile:
     return ErrorProfile(N, 100, error, Cut.CHANNEL, width, np.inf, (99,), (d2,), (error,))
 
 
-def run(kind: GenomeKind, tournaments: int, adaptive: bool, bound: bool) -> tuple[float, int, int]:
+def run(
+    kind: GenomeKind, tournaments: int, adaptive: bool, bound: bool, population: int = 600
+) -> tuple[float, int, int]:
     cfg = FarmConfig()
     engine_cfg = dataclasses.replace(
         cfg.engine,
+        population=population,
         max_tournaments=tournaments,
         adaptive_rates=adaptive,
         adaptive_channel=adaptive,
@@ -60,14 +63,15 @@ def run(kind: GenomeKind, tournaments: int, adaptive: bool, bound: bool) -> tupl
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tournaments", type=int, default=20_000)
+    ap.add_argument("--population", type=int, default=600)
     args = ap.parse_args()
-    print(f"\nEngine cost per result, population 600, {args.tournaments} tournaments")
+    print(f"\nEngine cost per result, population {args.population}, {args.tournaments} tournaments")
     head = f"| {'genome':<13} | {'adaptive':<8} | {'bound':<5} | {'results':>8} | {'cache hits':>10} |"
     print(f"{head} {'us/result':>9} |")
     print(f"|{'-' * 15}|{'-' * 10}|{'-' * 7}|{'-' * 10}|{'-' * 12}|{'-' * 11}|")
     for kind in GenomeKind:
         for adaptive, bound in ((False, False), (True, False), (True, True)):
-            elapsed, results, hits = run(kind, args.tournaments, adaptive, bound)
+            elapsed, results, hits = run(kind, args.tournaments, adaptive, bound, args.population)
             print(
                 f"| {kind.value:<13} | {adaptive!s:<8} | {bound!s:<5} | {results:>8} | {hits:>10} | "
                 f"{elapsed / results * 1e6:>9.2f} |"

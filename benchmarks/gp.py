@@ -38,6 +38,8 @@ STEPS = {
     "engine.mutation_sigma": 0.1,
     "engine.sigma_adaptation": "one_fifth",
 }
+SELF = {"engine.mutation_scale": "range", "engine.mutation_sigma": 0.1, "engine.sigma_adaptation": "self"}
+RANGE = {"engine.mutation_scale": "range", "engine.mutation_sigma": 0.05}
 GROWTH = {"engine.init_force": 0.1, "engine.insertion": "split"}
 VARIANTS: dict[str, dict[str, Any]] = {
     "table1": {},
@@ -46,6 +48,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "pop100+steps+growth": {**SMALL, **STEPS, **GROWTH},
     "pop100+steps+growth+spline": {**SMALL, **STEPS, **GROWTH, "run.genome": "spline"},
     "pop100+growth": {**SMALL, **GROWTH},
+    "pop100+range": {**SMALL, **RANGE},
+    "pop100+self": {**SMALL, **SELF},
+    "pop100+self+growth": {**SMALL, **SELF, **GROWTH},
+    "pop100+self+growth+spline": {**SMALL, **SELF, **GROWTH, "run.genome": "spline"},
     "cmaes": {
         "run.optimizer": "cmaes",
         "run.genome": "spline",
@@ -86,7 +92,7 @@ def one_run(job: tuple[str, FarmConfig, int]) -> dict[str, Any]:
         "best": summary.best_fitness,
         "bests": bests,
         "best_genes": genes[0],
-        "sigma": getattr(summary.engine, "sigma", None),
+        "sigma": summary.engine.mutation_step() if hasattr(summary.engine, "mutation_step") else None,
     }
 
 

@@ -51,6 +51,9 @@ class EvalRequest:
     bound: float = math.inf
 
 
+SELF_ADAPTATION_TAU = 0.3  # the learning rate of a self-adapted step: exp(tau N(0, 1)) per generation
+
+
 @dataclass
 class Individual:
     ident: int
@@ -61,6 +64,7 @@ class Individual:
     profile: ErrorProfile | None = None  # what its evaluation told (None: not evaluated yet)
     source: int = -1  # the eval id whose run that profile is (a cached one's original run)
     score: float = math.inf  # at the engine's rank width, while in the queue
+    sigma: float = 0.0  # its own micro-mutation step ([engine] sigma_adaptation "self"); 0: the engine's
 
 
 def _answers_more(new: ErrorProfile, old: ErrorProfile) -> bool:
@@ -601,10 +605,11 @@ class Engine:
         parents: tuple[int, ...] = (),
         ops: tuple[str, ...] = (),
         parent_score: float = math.inf,
+        sigma: float = 0.0,
     ) -> int:
         ident = self._next_individual
         self._next_individual += 1
-        self.individuals[ident] = Individual(ident, genome, parents, ops, parent_score)
+        self.individuals[ident] = Individual(ident, genome, parents, ops, parent_score, sigma=sigma)
         self._request(ident, genome, complete=False)
         return ident
 
@@ -635,7 +640,8 @@ class Engine:
             self._queue_remove(ident)
             del self.individuals[ident]
             self._completing.discard(ident)
-        (a, b), (ops_a, ops_b) = self._vary(mother.genome, father.genome)
+        sigmas = (self._inherit(mother), self._inherit(father))
+        (a, b), (ops_a, ops_b) = self._vary(mother.genome, father.genome, sigmas)
         score = min(mother.score, father.score)
         parents = (mother.ident, father.ident)
         parents_a: tuple[int, ...] = parents
@@ -646,8 +652,8 @@ class Engine:
         if self._immigrants:
             b, ops_b, parents_b = self._immigrants.popleft(), (), ()
             self.stats.immigrants += 1
-        ca = self._spawn(a, parents_a, ops_a, score)
-        cb = self._spawn(b, parents_b, ops_b, score)
+        ca = self._spawn(a, parents_a, ops_a, score, sigmas[0] if parents_a else 0.0)
+        cb = self._spawn(b, parents_b, ops_b, score, sigmas[1] if parents_b else 0.0)
         self.stats.tournaments += 1
         self._emit(TournamentDone(self.stats.tournaments, tuple(ranked), parents, worst, (ca, cb)))
 
@@ -658,9 +664,10 @@ class Engine:
         if len(self.queue) >= self.cfg.tournament_size:
             ranked = self._ranked_picks()
             mother, father = self.individuals[ranked[0]], self.individuals[ranked[1]]
-            (child, _), (ops, _) = self._vary(mother.genome, father.genome)
+            sigmas = (self._inherit(mother), self._inherit(father))
+            (child, _), (ops, _) = self._vary(mother.genome, father.genome, sigmas)
             parents: tuple[int, ...] = (mother.ident, father.ident)
-            new = self._spawn(child, parents, ops, min(mother.score, father.score))
+            new = self._spawn(child, parents, ops, min(mother.score, father.score), sigmas[0])
         else:
             parents = ()
             new = self._spawn(self._random_genome())
@@ -676,8 +683,19 @@ class Engine:
                     picks.append(i)
         return picks
 
+    def _inherit(self, parent: Individual) -> float:
+        """An offspring's own step under self-adaptation: its parent's, times exp(0.3 N(0, 1)) (the
+        log-normal rule of evolution strategies; selection keeps the steps whose offspring do well).
+        Otherwise 0: the engine's step. Draws from the stream only when self-adapting, so Table 1's
+        runs stay what they were."""
+        if self.cfg.sigma_adaptation != "self":
+            return 0.0
+        own = parent.sigma or self.cfg.mutation_sigma
+        top = 1.0 if self.cfg.mutation_scale == "range" else math.inf
+        return min(top, max(1e-6, own * math.exp(SELF_ADAPTATION_TAU * float(self.rng.normal()))))
+
     def _vary(
-        self, a: Genome, b: Genome
+        self, a: Genome, b: Genome, sigmas: tuple[float, float] = (0.0, 0.0)
     ) -> tuple[tuple[Genome, Genome], tuple[tuple[str, ...], tuple[str, ...]]]:
         r, rng, rates = self.ranges, self.rng, self.rates
         ops_a: list[str] = []
@@ -692,9 +710,10 @@ class Engine:
                 ops_a.append(name)
                 ops_b.append(name)
         children = []
-        for child, ops in ((a, ops_a), (b, ops_b)):
+        for child, ops, sigma in ((a, ops_a, sigmas[0]), (b, ops_b, sigmas[1])):
             if rng.random() < rates["micro_mutation"]:
-                child = micro_mutation(child, r, rng, self.sigma, self.cfg.mutation_scale == "range")
+                step = sigma or self.sigma
+                child = micro_mutation(child, r, rng, step, self.cfg.mutation_scale == "range")
                 ops.append("micro_mutation")
             if rng.random() < rates["macro_mutation"]:
                 child = macro_mutation(child, r, rng, self.cfg.insertion == "split", self.cfg.init_force)
@@ -721,6 +740,13 @@ class Engine:
         }
         if self.stats.results % 100 == 0:
             self._emit(RatesAdapted(dict(self.rates)))
+
+    def mutation_step(self) -> float:
+        """Micro-mutation's step now: the engine's, or under self-adaptation the median of the queue's."""
+        if self.cfg.sigma_adaptation == "self" and self.queue:
+            own = [self.individuals[i].sigma or self.cfg.mutation_sigma for i in self.queue]
+            return float(np.median(own))
+        return self.sigma
 
     def _adapt_sigma(self, ind: Individual) -> None:
         """Rechenberg's 1/5 rule on micro-mutation: of the last ``sigma_window`` offspring it made,

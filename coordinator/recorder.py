@@ -585,7 +585,7 @@ class Recorder:
             "channel_width": eng.channel_width if self.cfg.task.channel.enabled else math.inf,
             "rank_width": eng.rank_width if self.cfg.task.channel.enabled else math.inf,
             "bound_level": eng.bound_level(),
-            "mutation_sigma": getattr(eng, "sigma", math.inf),  # the GP's step (the 1/5 rule moves it)
+            "mutation_sigma": step() if (step := getattr(eng, "mutation_step", None)) else math.inf,
         }
         population.update({k: v for k, v in known.items() if math.isfinite(v)})
         for name in ("best", "median"):  # plots read these: the viewers have no log scale

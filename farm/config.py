@@ -63,7 +63,8 @@ class EngineConfig:
     mutation_sigma: float = 1.0  # micro-mutation's step: in the element's units, or see mutation_scale
     # issue 13, docs/algorithm.md "Step sizes": Table 1 is absolute / none / 1.0 / random
     mutation_scale: str = "absolute"  # "absolute": in the element's units; "range": a share of its range
-    sigma_adaptation: str = "none"  # "one_fifth": Rechenberg's 1/5 rule on micro-mutation's success
+    # "one_fifth": Rechenberg's 1/5 rule on micro-mutation's success; "self": each individual's own step
+    sigma_adaptation: str = "none"
     sigma_window: int = 50  # micro-mutated offspring between two step-size adaptations
     init_force: float = 1.0  # initial and inserted genes' forces: uniform within this share of the limit
     insertion: str = "random"  # macro-mutation's growth: "random" gene, or "split" an existing one
@@ -414,7 +415,7 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
         )
     for key, allowed in (
         ("mutation_scale", ("absolute", "range")),
-        ("sigma_adaptation", ("none", "one_fifth")),
+        ("sigma_adaptation", ("none", "one_fifth", "self")),
         ("insertion", ("random", "split")),
     ):
         if getattr(engine, key) not in allowed:
