@@ -453,3 +453,19 @@ def test_the_improved_gp_evolves_the_real_leg_and_records_its_step(tmp_path):
         ]
     assert summary.engine.sigma != 0.1  # the rule moved it
     assert steps and all(0 < s <= 1 for s in steps)  # and /population shows it (written on ticks)
+
+
+def test_self_adapted_steps_are_inherited_with_log_normal_noise_and_selected_with_their_genomes():
+    cfg = dataclasses.replace(
+        SMALL, mutation_scale="range", mutation_sigma=0.1, sigma_adaptation="self", max_tournaments=400
+    )
+    eng, _ = _run_with(cfg, fake)
+    made = [ind for ind in eng.individuals.values() if ind.parents]
+    assert made and all(1e-6 <= ind.sigma <= 1.0 for ind in made)
+    assert len({round(ind.sigma, 12) for ind in made}) > 5  # each its own step, not one for all
+    assert 0 < eng.mutation_step() <= 1.0 and eng.mutation_step() != 0.1
+    # a child's step is its parent's times exp(0.3 N(0, 1)): from one parent, the log-steps spread
+    # with a standard deviation of 0.3
+    parent = dataclasses.replace(made[0], sigma=0.05)  # far from the floor and the cap
+    logs = [math.log(eng._inherit(parent) / parent.sigma) for _ in range(4000)]
+    assert abs(float(np.mean(logs))) < 0.03 and abs(float(np.std(logs)) - 0.3) < 0.03
