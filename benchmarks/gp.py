@@ -49,8 +49,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "pop100+steps+growth+spline": {**SMALL, **STEPS, **GROWTH, "run.genome": "spline"},
     "pop100+growth": {**SMALL, **GROWTH},
     "pop50": {**SMALL, "engine.population": 50},
-    "pop100, tournament 8": {**SMALL, "engine.tournament_size": 8},
-    "pop100, no crossover": {
+    "pop100 tournament8": {**SMALL, "engine.tournament_size": 8},
+    "pop100 no-crossover": {
         **SMALL,
         "engine.p_micro_crossover": 0.0,
         "engine.p_macro_crossover": 0.0,
