@@ -4,7 +4,7 @@ Each joint's force curve is a B-spline (farm/forces.py) through ``control_points
 spaced fixed times, plus the paper's fixed zeros at 0 and t_end; CMA-ES (the ``cma`` package) searches
 those values, each scaled to its joint's max force and bounded to it. A candidate travels to the
 workers as a spline genome, so workers cannot tell which optimiser asked. Evaluations are complete
-(the config refuses a channel or a bound with this optimiser): CMA-ES ranks a generation by fitness.
+(the config refuses a channel with this optimiser and never bounds it): CMA-ES ranks a generation by fitness.
 
 The farm is asynchronous and CMA-ES is generational: a generation's candidates are handed out as
 they are asked for, and the next generation is sampled once all of them are told. A lost candidate

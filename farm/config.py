@@ -443,8 +443,9 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
         run = dataclasses.replace(run, genome=GenomeKind.SPLINE)
         if channel.enabled:
             ld.fail("channel", "enabled", "the CMA-ES baseline evaluates completely: set it to false")
-        if engine.bound:
-            ld.fail("engine", "bound", "the CMA-ES baseline evaluates completely: set it to false")
+        # the bound is the GP's (the queue's level): CMA-ES ranks complete runs, so it never bounds,
+        # and a config switches between the two by its [run] optimizer line alone
+        engine = dataclasses.replace(engine, bound=False)
     islands = ld.build(IslandSettings, data.get("islands", {}), "islands")
     if islands.topology not in ("ring", "all"):
         ld.fail("islands", "topology", f"{islands.topology!r} is not one of 'ring', 'all'")

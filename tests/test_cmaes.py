@@ -23,17 +23,19 @@ CMA = {
 }
 
 
-def test_the_config_refuses_cma_es_with_a_channel_or_a_bound():
+def test_the_config_refuses_cma_es_with_a_channel_and_never_bounds_it():
     with pytest.raises(ConfigError, match=r"\[channel\] enabled: the CMA-ES baseline evaluates completely"):
         config_from_dict({"run": {"optimizer": "cmaes"}})
     with pytest.raises(ConfigError, match=r"\[run\] genome: the CMA-ES baseline searches B-spline"):
         config_from_dict(
             {"run": {"optimizer": "cmaes", "genome": "instructions"}, "channel": {"enabled": False}}
         )
-    with pytest.raises(ConfigError, match=r"\[engine\] bound"):
-        config_from_dict(
-            {"run": {"optimizer": "cmaes"}, "channel": {"enabled": False}, "engine": {"bound": True}}
-        )
+    # the GP's bound is not CMA-ES's: it evaluates completely, whatever [engine] bound says, so a
+    # config switches optimiser by its [run] optimizer line alone
+    both = {"run": {"optimizer": "cmaes"}, "channel": {"enabled": False}, "engine": {"bound": True}}
+    assert config_from_dict(both).engine.bound is False
+    both["run"]["optimizer"] = "gp"
+    assert config_from_dict(both).engine.bound is True
 
 
 def test_candidates_are_fixed_time_spline_genomes_and_generations_turn_over():

@@ -436,7 +436,7 @@ def test_the_improved_gp_evolves_the_real_leg_and_records_its_step(tmp_path):
 
     from farm.run_inprocess import run as run_here
 
-    cfg = load_config(ROOT / "configs" / "demo.toml")
+    cfg = load_config(ROOT / "configs" / "leg.toml")
     engine = dataclasses.replace(
         cfg.engine, population=24, init_length_min=2, init_length_max=6, max_evaluations=240,
         max_wall_time=0.0, mutation_scale="range", mutation_sigma=0.1, sigma_adaptation="one_fifth",
