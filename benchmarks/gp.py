@@ -29,7 +29,7 @@ from farm.config import FarmConfig, config_from_dict  # noqa: E402
 from farm.sweep import apply  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-LEVELS = (1.0, 0.3, 0.1, 0.0614)
+LEVELS = (1.0, 0.3, 0.1, 0.0615)  # the last: what CMA-ES reaches here (0.06140)
 
 # What each variant changes in configs/leg.toml (Table 1, population 600, the median bound).
 SMALL = {"engine.population": 100, "engine.init_length_min": 3, "engine.init_length_max": 20}
