@@ -111,6 +111,12 @@ def _median_range(values: list[float], fmt: str) -> str:
     return f"{med:{fmt}} ({min(values):{fmt}} to {max(values):{fmt}})" if len(values) > 1 else f"{med:{fmt}}"
 
 
+def _ordered(runs: list[dict[str, Any]]) -> list[str]:
+    """The variants of ``runs`` in the order of VARIANTS (unknown ones last)."""
+    order = list(VARIANTS)
+    return sorted({r["variant"] for r in runs}, key=lambda n: order.index(n) if n in order else len(order))
+
+
 def report(runs: list[dict[str, Any]], n_steps: int) -> None:
     order = list(VARIANTS)
     names = sorted(
@@ -139,6 +145,43 @@ def report(runs: list[dict[str, Any]], n_steps: int) -> None:
         )
 
 
+def plot(runs: list[dict[str, Any]], path: Path, variants: list[str] | None = None) -> None:
+    """Median best-so-far against simulated evaluations, one line per variant (log scale)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    order = list(VARIANTS)
+    names = variants or sorted(
+        {r["variant"] for r in runs}, key=lambda n: order.index(n) if n in order else 99
+    )
+    evals = max(r["evaluations"] for r in runs)
+    xs = np.linspace(evals / 100, evals, 100)
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for i, name in enumerate(names):
+        rs = [r for r in runs if r["variant"] == name]
+        if not rs:
+            continue
+        style = ("-", "--", "-.")[i // 10 % 3]  # the colour cycle has ten colours
+        curves = []
+        for r in rs:
+            at = np.array([e for _, e, _ in r["bests"]] or [evals])
+            best = np.minimum.accumulate(np.array([f for _, _, f in r["bests"]] or [np.inf]))
+            idx = np.searchsorted(at, xs, side="right") - 1
+            curves.append(np.where(idx >= 0, best[np.maximum(idx, 0)], np.nan))
+        ax.plot(xs, np.nanmedian(np.array(curves), axis=0), style, label=f"{name} ({len(rs)} seeds)")
+    ax.set_yscale("log")
+    ax.set_xlabel("simulated evaluations")
+    ax.set_ylabel("best complete fitness (m², median over seeds)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--evaluations", type=int, default=24_000, help="simulated evaluations per run")
@@ -150,10 +193,16 @@ def main() -> None:
     ap.add_argument("--save", default=None, help="write every run to this JSON file as it ends")
     ap.add_argument("--resume", action="store_true", help="keep the runs already in --save, run the rest")
     ap.add_argument("--load", default=None, help="print the table of a saved file instead of running")
+    ap.add_argument("--plot", default=None, help="also draw the median best against evaluations (PNG)")
+    ap.add_argument("--plot-variants", default=None, help="comma-separated: only these in the plot")
     args = ap.parse_args()
     n_steps = build("table1", {}, 1).task.sim.n_steps
     if args.load:
-        report(json.loads(Path(args.load).read_text()), n_steps)
+        saved = json.loads(Path(args.load).read_text())
+        report(saved, n_steps)
+        if args.plot:
+            only = [v.strip() for v in args.plot_variants.split(",")] if args.plot_variants else None
+            plot(saved, Path(args.plot), only)
         return
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in names if v not in VARIANTS]
@@ -182,6 +231,8 @@ def main() -> None:
             if args.save:
                 Path(args.save).write_text(json.dumps(runs))
     report(runs, n_steps)
+    if args.plot:
+        plot(runs, Path(args.plot))
 
 
 if __name__ == "__main__":
