@@ -118,10 +118,10 @@ def _ordered(runs: list[dict[str, Any]]) -> list[str]:
 
 
 def report(runs: list[dict[str, Any]], n_steps: int) -> None:
-    order = list(VARIANTS)
-    names = sorted(
-        dict.fromkeys(r["variant"] for r in runs), key=lambda n: order.index(n) if n in order else 99
-    )
+    if not runs:
+        print("no runs")
+        return
+    names = _ordered(runs)
     by = {n: sorted((r for r in runs if r["variant"] == n), key=lambda r: r["seed"]) for n in names}
     evals = max(r["evaluations"] for r in runs)
     print(f"\nBest complete fitness after {evals:,} simulated evaluations, median (range) over the seeds")
@@ -153,10 +153,7 @@ def plot(runs: list[dict[str, Any]], path: Path, variants: list[str] | None = No
     import matplotlib.pyplot as plt
     import numpy as np
 
-    order = list(VARIANTS)
-    names = variants or sorted(
-        {r["variant"] for r in runs}, key=lambda n: order.index(n) if n in order else 99
-    )
+    names = variants or _ordered(runs)
     evals = max(r["evaluations"] for r in runs)
     xs = np.linspace(evals / 100, evals, 100)
     fig, ax = plt.subplots(figsize=(8, 5))
@@ -210,7 +207,7 @@ def main() -> None:
         ap.error(f"unknown variant(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)}")
     runs: list[dict[str, Any]] = []
     if args.resume and args.save and Path(args.save).exists():
-        runs = [r for r in json.loads(Path(args.save).read_text()) if r["evaluations"] >= args.evaluations]
+        runs = [r for r in json.loads(Path(args.save).read_text()) if r["evaluations"] == args.evaluations]
     done = {(r["variant"], r["seed"]) for r in runs}
     # seed-major order: the variants of one seed run side by side, so they share the machine alike
     jobs = [

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import zstandard
 
-from farm.config import FarmConfig
+from farm.config import CmaesConfig, EngineConfig, FarmConfig
 from farm.runlog import Scan, scan
 
 ATTACHMENT = "legfarm-checkpoint"
@@ -192,6 +192,15 @@ def settings_of(cfg: FarmConfig) -> str:
     )
 
 
+def _with_defaults(settings: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's settings with the keys its build did not have yet at their defaults: a key added
+    later (issue 13's step sizes, say) is what that build did, so such a checkpoint still resumes."""
+    for section, defaults in (("engine", EngineConfig()), ("cmaes", CmaesConfig())):
+        if isinstance(settings.get(section), dict):
+            settings[section] = {**json.loads(json.dumps(defaults.__dict__)), **settings[section]}
+    return settings
+
+
 def check_matches(cp: Checkpoint, cfg: FarmConfig, where: str) -> None:
     """Refuse a checkpoint that was not taken under ``cfg`` (the task or the optimiser differ)."""
     if cp.task_hash != cfg.task.content_hash():
@@ -199,8 +208,8 @@ def check_matches(cp: Checkpoint, cfg: FarmConfig, where: str) -> None:
             f"{where}: the checkpoint's task (hash {cp.task_hash}) is not the configuration's "
             f"({cfg.task.content_hash()}); resume with the run's own configuration"
         )
-    if cp.settings != settings_of(cfg):
-        theirs, ours = json.loads(cp.settings), json.loads(settings_of(cfg))
+    theirs, ours = _with_defaults(json.loads(cp.settings)), json.loads(settings_of(cfg))
+    if theirs != ours:
         diff = sorted(
             f"{section}.{key}"
             for section in ours

@@ -60,10 +60,10 @@ def micro_mutation(
     g: Genome, r: Ranges, rng: np.random.Generator, sigma: float, relative: bool = False
 ) -> Genome:
     """One element of one uniformly chosen gene gets N(0, sigma) noise (in that element's own units;
-    the joint is rounded to the nearest joint). With ``relative`` (docs/algorithm.md, "Step sizes"),
-    sigma is a fraction of the element's range (a time's step is then the same share of t_end as a
-    force's of max force) and a joint element moves to another joint chosen uniformly. A genome without
-    genes is returned as it is."""
+    the joint is rounded to the nearest joint). With ``relative`` (docs/algorithm.md, "Step sizes and
+    growth"), sigma is a fraction of the element's range (t_end for a time, 2 x max force for a force),
+    so one sigma means the same for both, and a joint element moves to another joint chosen
+    uniformly. A genome without genes is returned as it is."""
     n = len(g)
     if n == 0:
         return g
@@ -119,10 +119,11 @@ def split_gene(g: Genome, r: Ranges, rng: np.random.Generator) -> Genome:
     """Growth that does not throw away what a genome does: a uniformly chosen gene becomes two.
 
     An instruction (start, duration, force) is cut at a uniform point of its duration into two with
-    the same force: forces on a joint add up, so the genome acts exactly as before. A control point
-    gets a new neighbour on its joint, at a uniform time between it and its next point (t_end, where
-    the curve is pinned to zero, if it is the last), valued on the line between the two: the curve
-    hardly changes, and later micro-mutations can bend it there."""
+    the same force: forces on a joint add up, so the genome acts as before (the same steps, the same
+    torques to rounding). A control point gets a new neighbour on its joint, at a uniform time between
+    it and its next point (t_end, where the curve is pinned to zero, if it is the last), valued on the
+    line between the two: not a knot insertion, so the curve moves near it (and two points of a joint
+    become a cubic where they were a quadratic), but by less than a random point would move it."""
     i = int(rng.integers(len(g)))
     j = int(g.joints[i])
     if r.kind is GenomeKind.INSTRUCTIONS:
@@ -132,7 +133,7 @@ def split_gene(g: Genome, r: Ranges, rng: np.random.Generator) -> Genome:
     else:
         t, value = g.values[i]
         later = g.values[(g.joints == j) & (g.values[:, 0] > t)]
-        t_next, v_next = (later[np.argmin(later[:, 0])] if len(later) else (r.bounds.t_end, 0.0))
+        t_next, v_next = later[np.argmin(later[:, 0])] if len(later) else (r.bounds.t_end, 0.0)
         u = float(rng.random())
         pieces = np.array([[t, value], [t + u * (t_next - t), value + u * (v_next - value)]])
     pieces = np.clip(pieces, r.lo[j], r.hi[j])

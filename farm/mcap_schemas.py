@@ -348,7 +348,10 @@ def canonical_samples(data: bytes, eval_id: int) -> npt.NDArray[np.float32] | No
     if not data.startswith(head) or len(data) < len(head) + 2 or data[len(head)] != _TAGS[0][0]:
         return None
     view = memoryview(data)
-    n4, _ = _read_varint(view, len(head) + 1)
+    try:
+        n4, _ = _read_varint(view, len(head) + 1)
+    except IndexError:  # a length cut off: not our layout (the full decoder says what is wrong)
+        return None
     size = _varint(n4)
     field = 1 + len(size) + n4
     if n4 % 4 or len(data) != len(head) + len(TRAJECTORY_FIELDS) * field:

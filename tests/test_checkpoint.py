@@ -84,6 +84,23 @@ def test_a_checkpoint_of_another_configuration_is_refused_naming_the_difference(
             checkpoint.check_matches(cp, moved, "run.mcap")
 
 
+def test_a_checkpoint_of_a_build_without_a_newer_setting_resumes_where_that_setting_is_at_its_default():
+    """Issue 13 added [engine] step-size keys: a checkpoint written before them knows nothing of
+    them, and did what their defaults do, so it resumes; a config that sets one does not match it."""
+    import json
+
+    cfg = smoke()
+    cp = a_checkpoint(cfg)
+    old = json.loads(cp.settings)
+    for key in ("mutation_scale", "sigma_adaptation", "sigma_window", "init_force", "insertion"):
+        del old["engine"][key]
+    cp = dataclasses.replace(cp, settings=json.dumps(old, sort_keys=True))
+    checkpoint.check_matches(cp, cfg, "run.mcap")
+    tuned = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, insertion="split"))
+    with pytest.raises(CheckpointError, match=r"other settings \(engine.insertion\)"):
+        checkpoint.check_matches(cp, tuned, "run.mcap")
+
+
 class _Crash(Exception):
     pass
 

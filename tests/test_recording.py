@@ -336,3 +336,9 @@ def test_every_log_line_of_a_quiet_run_with_local_workers_lands_in_the_log_chann
     assert len(joined) == 2 and all(m.level == 2 and m.name == "farm.coordinator" for m in joined)
     run = load_run(path)
     assert run.events["worker_joined"] == 2  # the same two, as farm events
+
+
+@pytest.mark.parametrize("payload", [b"\x12\x80", b"\x08\x05\x12\x80\x80", b"\x08", b"\x12"])
+def test_a_truncated_trajectory_is_refused_with_a_reason_not_a_crash(payload):
+    with pytest.raises(ValueError, match=r"not a trajectory message|empty"):
+        check_trajectory(payload, 5 if payload.startswith(b"\x08\x05") else 0)
