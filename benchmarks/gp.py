@@ -126,8 +126,11 @@ def report(runs: list[dict[str, Any]], n_steps: int) -> None:
     evals = max(r["evaluations"] for r in runs)
     print(f"\nBest complete fitness after {evals:,} simulated evaluations, median (range) over the seeds")
     levels = " | ".join(f"evals to {lv:g}" for lv in LEVELS)
-    print(f"| variant | seeds | best fitness | best, mm RMS | per seed | s a run | {levels} |")
-    print("|---|---|---|---|---|---|" + "---|" * len(LEVELS))
+    print(
+        f"| variant | seeds | best fitness | best, mm RMS | per seed | genes of the best | steps / eval "
+        f"| {levels} |"
+    )
+    print("|---|---|---|---|---|---|---|" + "---|" * len(LEVELS))
     for name, rs in by.items():
         bests = [r["best"] for r in rs]
         rms = [(b / n_steps) ** 0.5 * 1e3 for b in bests]
@@ -138,10 +141,11 @@ def report(runs: list[dict[str, Any]], n_steps: int) -> None:
             note = "" if len(got) == len(rs) else f" [{len(got)}/{len(rs)}]"
             cells.append((f"{statistics.median(got):,.0f}" if got else "never") + note)
         per_seed = ", ".join(f"{b:.3g}" for b in bests)
-        secs = statistics.median(r["seconds"] for r in rs)
+        genes = statistics.median(r["best_genes"] for r in rs)
+        steps = statistics.median(r["steps"] / r["evaluations"] for r in rs)
         print(
             f"| {name} | {len(rs)} | {_median_range(bests, '.3g')} | {_median_range(rms, '.1f')} "
-            f"| {per_seed} | {secs:.0f} | " + " | ".join(cells) + " |"
+            f"| {per_seed} | {genes:.0f} | {steps:.0f} | " + " | ".join(cells) + " |"
         )
 
 
