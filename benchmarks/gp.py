@@ -33,7 +33,7 @@ LEVELS = (1.0, 0.3, 0.1, 0.0615)  # the last: what CMA-ES reaches here (0.06140)
 
 # What each variant changes in configs/leg.toml (Table 1, population 600, the median bound).
 SMALL = {"engine.population": 100, "engine.init_length_min": 3, "engine.init_length_max": 20}
-STEPS = {
+ONE_FIFTH = {
     "engine.mutation_scale": "range",
     "engine.mutation_sigma": 0.1,
     "engine.sigma_adaptation": "one_fifth",
@@ -44,9 +44,8 @@ GROWTH = {"engine.init_force": 0.1, "engine.insertion": "split"}
 VARIANTS: dict[str, dict[str, Any]] = {
     "table1": {},
     "pop100": SMALL,
-    "pop100+steps": {**SMALL, **STEPS},
-    "pop100+steps+growth": {**SMALL, **STEPS, **GROWTH},
-    "pop100+steps+growth+spline": {**SMALL, **STEPS, **GROWTH, "run.genome": "spline"},
+    "pop100+one-fifth": {**SMALL, **ONE_FIFTH},
+    "pop100+one-fifth+growth": {**SMALL, **ONE_FIFTH, **GROWTH},
     "pop100+growth": {**SMALL, **GROWTH},
     "pop50": {**SMALL, "engine.population": 50},
     "pop100 tournament8": {**SMALL, "engine.tournament_size": 8},
