@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: help demo test soak lint bench bench-smoke experiments experiments-quick clean
 
-EXPERIMENTS := termination representation queue rates bias speedup cmaes-evaluations cmaes-time
+EXPERIMENTS := termination representation queue rates bias speedup cmaes-evaluations cmaes-time gp-time
 
 help:  ## list the targets
 	@grep -E '^[a-z]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
@@ -42,6 +42,7 @@ bench: $(STAMP)  ## the benchmarks (prints tables; see docs/benchmarks.md)
 	$(BIN)/python benchmarks/checkpoint.py
 	$(BIN)/python benchmarks/islands.py
 	$(BIN)/python benchmarks/termination.py --seeds 5 --seconds 480 --save runs/termination.json
+	$(BIN)/python benchmarks/gp.py --evaluations 24000 --seeds 5 --save runs/gp24k.json
 
 bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep running)
 	$(BIN)/python benchmarks/sim.py --repeats 1 --genomes 20
@@ -49,6 +50,7 @@ bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep runnin
 	$(BIN)/python benchmarks/farm.py --quick
 	$(BIN)/python benchmarks/checkpoint.py --evaluations 300 --every 0.5
 	$(BIN)/python benchmarks/islands.py --quick
+	$(BIN)/python benchmarks/gp.py --evaluations 300 --seeds 1 --variants pop100+self+growth,cmaes
 	$(BIN)/python benchmarks/termination.py --config configs/smoke.toml --seeds 1 --seconds 3 --rules off,every-15th,adaptive,bound
 	rm -rf runs/ci-quick-sweep && $(BIN)/farm sweep configs/experiments/termination.toml --quick -o runs/ci-quick-sweep
 	test -s runs/ci-quick-sweep/summary.md && test -s runs/ci-quick-sweep/best_vs_evaluations.png
