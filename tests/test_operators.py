@@ -134,7 +134,11 @@ def test_splitting_a_control_point_adds_a_neighbour_on_the_line_to_the_next_poin
             first = min((tt for tt, _ in later), default=None)
             ends = [(tt, vv) for tt, vv in later if tt == first] or [(BOUNDS.t_end, 0.0)]
             for t1, v1 in ends:
-                u = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
+                if t1 == t0:  # a zero-length segment (a point at t_end): anywhere on it in value
+                    if t == t0 and min(v0, v1) - 1e-9 <= v <= max(v0, v1) + 1e-9:
+                        return True
+                    continue
+                u = (t - t0) / (t1 - t0)
                 if t0 <= t <= t1 and abs(v - (v0 + u * (v1 - v0))) < 1e-9:
                     return True
             return False
@@ -171,3 +175,17 @@ def test_inserted_genes_keep_their_force_within_the_share_given():
     limit = np.asarray(BOUNDS.max_force)[joints]
     assert np.all(np.abs(forces) <= 0.1 * limit + 1e-12)
     assert np.abs(forces / limit).max() > 0.08  # spread over the share, not squeezed to zero
+
+
+def test_splitting_the_last_control_point_at_t_end_stays_there_between_it_and_the_pinned_zero():
+    """CI found this one: a point at t_end has no room after it; its new neighbour sits at t_end too,
+    valued between it and the curve's fixed zero there."""
+    from coordinator.operators import split_gene
+    from farm.genome import Genome
+
+    r = Ranges.of(GenomeKind.SPLINE, BOUNDS)
+    last = Genome.from_arrays(GenomeKind.SPLINE, [0], [[BOUNDS.t_end, 1.0]])
+    out = split_gene(last, r, np.random.default_rng(0))
+    validate(out, BOUNDS)
+    assert len(out) == 2 and np.all(out.values[:, 0] == BOUNDS.t_end)
+    assert 0.0 <= out.values[1, 1] <= 1.0
