@@ -89,19 +89,28 @@ def test_micro_mutation_clamps_into_range():
 # -- issue 13: step sizes and growth (docs/algorithm.md, "Step sizes and growth") ------------------
 
 
-@settings(max_examples=60)
-@given(st.data(), seeds)
-def test_splitting_an_instruction_leaves_the_force_table_exactly_as_it_was(data, seed):
+def _split(data, kind, seed):
+    """A drawn genome and the same with one gene split (None for one that cannot split), checked
+    valid and one gene longer."""
     from coordinator.operators import split_gene
-    from farm.forces import force_table
 
-    r = Ranges.of(GenomeKind.INSTRUCTIONS, BOUNDS)
-    a = data.draw(genomes(GenomeKind.INSTRUCTIONS))
+    a = data.draw(genomes(kind))
     if len(a) == 0 or len(a) >= BOUNDS.max_genes:
-        return
-    out = split_gene(a, r, np.random.default_rng(seed))
+        return None
+    out = split_gene(a, Ranges.of(kind, BOUNDS), np.random.default_rng(seed))
     validate(out, BOUNDS)
     assert len(out) == len(a) + 1
+    return a, out
+
+
+@settings(max_examples=60)
+@given(st.data(), seeds)
+def test_splitting_an_instruction_leaves_the_force_table_as_it_was(data, seed):
+    from farm.forces import force_table
+
+    if (pair := _split(data, GenomeKind.INSTRUCTIONS, seed)) is None:
+        return
+    a, out = pair
     dt, n = 1 / 240, 720
 
     def table(g):
@@ -113,15 +122,9 @@ def test_splitting_an_instruction_leaves_the_force_table_exactly_as_it_was(data,
 @settings(max_examples=60)
 @given(st.data(), seeds)
 def test_splitting_a_control_point_adds_a_neighbour_on_the_line_to_the_next_point(data, seed):
-    from coordinator.operators import split_gene
-
-    r = Ranges.of(GenomeKind.SPLINE, BOUNDS)
-    a = data.draw(genomes(GenomeKind.SPLINE))
-    if len(a) == 0 or len(a) >= BOUNDS.max_genes:
+    if (pair := _split(data, GenomeKind.SPLINE, seed)) is None:
         return
-    out = split_gene(a, r, np.random.default_rng(seed))
-    validate(out, BOUNDS)
-    assert len(out) == len(a) + 1
+    a, out = pair
     old = {(int(j), float(t), float(v)) for j, (t, v) in zip(a.joints, a.values, strict=True)}
     new = [(int(j), float(t), float(v)) for j, (t, v) in zip(out.joints, out.values, strict=True)]
     added = [p for p in new if p not in old]
