@@ -1,0 +1,86 @@
+"""What the farm does per evaluation besides the engine: checks and bytes (issue 12, docs/benchmarks.md 7).
+
+    python benchmarks/checks.py [--record runs/demo-RUN.mcap]
+
+Times, with timeit on this process alone: decoding and checking a result's error profile (what the
+coordinator does with every result), the recorder's check of a 720-sample trajectory and its SHA-256;
+with ``--record``, chunk compression of real trajectories from that file (zstd at the mcap writer's
+level and at level 1, lz4) and the chunk CRC, per trajectory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import sys
+import timeit
+import zlib
+from pathlib import Path
+
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
+
+import numpy as np  # noqa: E402
+
+from farm.mcap_schemas import encode_trajectory  # noqa: E402
+from farm.recordfeed import check_trajectory  # noqa: E402
+from farm.termination import Cut, ErrorProfile  # noqa: E402
+from farm.wire import profile_from_dict, profile_to_dict  # noqa: E402
+
+
+def per_call(f: object, number: int = 5000) -> float:
+    return min(timeit.repeat(f, number=number, repeat=5)) / number * 1e6  # type: ignore[arg-type]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--record", default=None, help="an MCAP record whose trajectories to compress")
+    args = ap.parse_args()
+    steps = (9, 49, 89, 129, 169, 209, 249, 289, 329, 399)  # a run cut by its channel: ten records
+    d2 = tuple((i + 1) ** 3 * 1e-5 for i in range(len(steps)))
+    err = tuple(i * 1e-3 for i in range(len(steps)))
+    profile = ErrorProfile(720, 400, err[-1], Cut.CHANNEL, 0.0101, float("inf"), steps, d2, err)
+    wire = profile_to_dict(profile)
+    rng = np.random.default_rng(0)
+    traj = encode_trajectory(
+        7, np.arange(720) / 240, rng.random((720, 3)), rng.random((720, 3)), rng.random((720, 3))
+    )
+    rows = [
+        (
+            "decode and check a result's error profile (ten records)",
+            per_call(lambda: profile_from_dict(wire, 720, "r", 10)),
+        ),
+        ("check a 720-sample trajectory (the recorder)", per_call(lambda: check_trajectory(traj, 7))),
+        (f"SHA-256 of it ({len(traj):,} bytes)", per_call(lambda: hashlib.sha256(traj).digest())),
+    ]
+    if args.record:
+        import lz4.frame
+        import zstandard
+        from mcap.reader import make_reader
+
+        with open(args.record, "rb") as f:
+            msgs = [
+                m.data
+                for _, ch, m in make_reader(f).iter_messages(topics=["/trajectory"])
+                if len(m.data) > 28_000
+            ]
+            msgs = msgs[:36]
+        chunk, n = b"".join(msgs), len(msgs)
+        for name, fn in (
+            ("zstd, the mcap writer's level (3)", zstandard.ZstdCompressor(level=3).compress),
+            ("zstd, level 1", zstandard.ZstdCompressor(level=1).compress),
+            ("lz4", lz4.frame.compress),
+        ):
+            rows.append(
+                (
+                    f"compress a real trajectory: {name}, size {len(fn(chunk)) / len(chunk):.0%}",
+                    per_call(lambda fn=fn: fn(chunk), 5) / n,
+                )
+            )
+        rows.append(("CRC-32 of a real trajectory", per_call(lambda: zlib.crc32(chunk), 20) / n))
+    print("| what | µs |\n|---|---|")
+    for what, us in rows:
+        print(f"| {what} | {us:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
