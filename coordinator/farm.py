@@ -399,7 +399,7 @@ class Coordinator:
         try:
             task = self.cfg.task
             check_every = task.channel_check_steps if task.channel.enabled else 0
-            req, dropped = decode_work_request(payload, task.sim.n_steps, check_every)
+            req, dropped = decode_work_request(payload, task.sim.n_steps, check_every, task.signed_fitness)
             if req.run != self.run_id:
                 raise WireError(
                     f"work request names run {req.run!r}; this coordinator serves {self.run_id!r}"
@@ -458,7 +458,7 @@ class Coordinator:
             if d is not None and d.attempt == r.attempt and not d.expired:
                 self._put_back(d, "refused")
             return
-        n_joints = self.cfg.task.leg.n_joints
+        n_joints = self.cfg.task.n_joints
         if r.trajectory is not None and (got := r.trajectory.joint_angles.shape[1]) != n_joints:
             self.stats.bad_messages += 1
             msg = "dropped the trajectory of evaluation %d from %s: %d joints, the task has %d"

@@ -58,15 +58,14 @@ from farm.mcap_schemas import (
     PROFILE,
     TOPICS,
     decode_trajectory,
-    encode_trajectory,
     schema_data,
     schema_encoding,
 )
 from farm.runlog import Scan, scan
-from farm.task import LegSpec
+from farm.task import LegSpec, WalkTask
 from farm.termination import Cut, ErrorProfile
 from farm.trajectory import ideal_path
-from farm.wire import WireResult, WireTrajectory
+from farm.wire import WireResult, WireTrajectory, trajectory_of_columns
 
 REPLAY_GAP = 0.5  # s of timeline between two replayed evaluations
 REPLAY_RATE = 60.0  # Hz of the replayed transforms (the simulation runs at 240)
@@ -195,13 +194,7 @@ class McapOut:
         self.trajectories += 1
         if replay_fitness is not None:
             _, cols = decode_trajectory(payload)
-            tr = WireTrajectory(
-                cols["t"],
-                np.stack([cols[k] for k in ("tcp_x", "tcp_y", "tcp_z")], axis=1),
-                np.stack([cols[k] for k in ("q0", "q1", "q2")], axis=1),
-                np.stack([cols[k] for k in ("tau0", "tau1", "tau2")], axis=1),
-            )
-            self.replay(eval_id, replay_fitness, tr, t)
+            self.replay(eval_id, replay_fitness, trajectory_of_columns(cols, self.cfg.task.n_joints), t)
 
     def expect_trajectory(self, eval_id: int, digest: bytes, t: float, replay_fitness: float | None) -> None:
         raise RuntimeError("a trajectory published on the bus reaches a file through farm/recordfeed.py")
@@ -248,14 +241,25 @@ class McapOut:
         when the evaluation came in, or after the previous replay, whichever is later."""
         start = max(now, self._replay_free)
         self._replay_free = start + float(tr.t[-1]) + REPLAY_GAP
-        leg = self.cfg.task.leg
+        task = self.cfg.task
+        step = max(1, round(1.0 / (REPLAY_RATE * float(task.sim.dt * task.sim.record_every))))
+        if isinstance(task, WalkTask):
+            from coordinator.replay_scene import walker_frame_transforms, walker_scene
+
+            if tr.body_orientation is None:
+                return  # a walk's trajectory without its body pose cannot be drawn
+            spec = task.hexapod  # the first robot's: the one whose walk is recorded
+            self.write("/replay/scene", walker_scene(spec, tr, eval_id, fitness, start), start, now)
+            for k in range(0, len(tr), step):
+                t = start + float(tr.t[k])
+                tf = walker_frame_transforms(spec, tr.tcp[k], tr.body_orientation[k], tr.joint_angles[k], t)
+                self.write("/replay/tf", tf, t, now)
+            return
+        leg = task.leg
         from coordinator.replay_scene import frame_transforms, scene_update
 
         ideal = ideal_path(self.cfg.task.trajectory, rest_tcp(leg), tr.t.astype(np.float64))
         self.write("/replay/scene", scene_update(leg, tr, ideal, eval_id, fitness, start), start, now)
-        step = max(
-            1, round(1.0 / (REPLAY_RATE * float(self.cfg.task.sim.dt * self.cfg.task.sim.record_every)))
-        )
         for k in range(0, len(tr), step):
             t = start + float(tr.t[k])
             self.write("/replay/tf", frame_transforms(leg, tr.joint_angles[k], t), t, now)
@@ -524,7 +528,7 @@ class Recorder:
             replay = r.fitness(self.cfg.task.channel.penalty)
         tr = r.trajectory
         if tr is not None:
-            payload = encode_trajectory(r.eval_id, tr.t, tr.tcp, tr.joint_angles, tr.torques)
+            payload = tr.protobuf(r.eval_id)
             self.out.trajectory(r.eval_id, payload, now, replay)
             self.trajectories += 1
         elif r.trajectory_digest:  # published straight to a recorder (farm/recordfeed.py)

@@ -16,7 +16,18 @@ from pathlib import Path
 from typing import Any
 
 from farm.genome import GenomeKind
-from farm.task import ChannelSpec, EvalTask, LegSpec, SimSettings, TrajectorySpec
+from farm.task import (
+    ChannelSpec,
+    EvalTask,
+    HexapodSpec,
+    LegSpec,
+    SimSettings,
+    Task,
+    TaskKind,
+    TrajectorySpec,
+    WalkSpec,
+    WalkTask,
+)
 
 
 class ConfigError(ValueError):
@@ -148,7 +159,7 @@ class IslandSettings:
 @dataclass(frozen=True)
 class FarmConfig:
     run: RunSettings = field(default_factory=RunSettings)
-    task: EvalTask = field(default_factory=EvalTask)
+    task: Task = field(default_factory=EvalTask)
     engine: EngineConfig = field(default_factory=EngineConfig)
     farm: FarmSettings = field(default_factory=FarmSettings)
     record: RecordSettings = field(default_factory=RecordSettings)
@@ -187,6 +198,22 @@ RANGES: dict[str, dict[str, Range]] = {
         "decel": NON_NEGATIVE,
     },
     "channel": {"width": POSITIVE, "check_interval": NON_NEGATIVE},
+    "hexapod": {
+        "tolerance": (0.0, 0.5, True, False),
+        "body_size": POSITIVE,
+        "body_mass": POSITIVE,
+        "robot_seed": (0, 2**31 - 1, True, True),
+    },
+    "walk": {
+        "direction": (-360.0, 360.0, True, True),
+        "robots": (1, 64, True, True),
+        "min_height": NON_NEGATIVE,
+        "max_tilt": (0.0, 180.0, False, True),
+        "fall_penalty": NON_NEGATIVE,
+        "energy_weight": NON_NEGATIVE,
+        "period_min": (0.01, 60.0, True, True),
+        "period_max": (0.01, 60.0, True, True),
+    },
     "sim": {
         "dt": (0.0, 0.1, False, True),
         "t_end": (0.0, 600.0, False, True),
@@ -340,21 +367,43 @@ def load_config(path: str | Path) -> FarmConfig:
 
 
 SECTIONS = (
-    "run", "leg", "trajectory", "channel", "sim", "genome", "engine", "farm", "record", "cmaes", "islands",
+    "run", "task", "leg", "trajectory", "channel", "hexapod", "walk", "sim", "genome", "engine", "farm",
+    "record", "cmaes", "islands",
 )  # fmt: skip
+LEG_ONLY = ("trajectory", "channel")  # sections a walk has no use for
+WALK_ONLY = ("hexapod", "walk")
 
 
 MAX_STEPS = 1_000_000  # steps of one evaluation: a bound on what a task may ask a worker to simulate
 
 
-def _task(ld: _Loader, data: dict[str, Any]) -> EvalTask:
-    leg = ld.build(LegSpec, data.get("leg", {}), "leg")
-    for i, (lo, hi) in enumerate(zip(leg.joint_lower, leg.joint_upper, strict=True)):
-        if lo >= hi:
-            ld.fail("leg", "joint_lower", f"joint {i}: lower limit {lo} must be below upper limit {hi}")
-    trajectory = ld.build(TrajectorySpec, data.get("trajectory", {}), "trajectory")
-    channel = ld.build(ChannelSpec, data.get("channel", {}), "channel")
-    sim = ld.build(SimSettings, data.get("sim", {}), "sim")
+def _task_kind(ld: _Loader, data: dict[str, Any]) -> TaskKind:
+    table = data.get("task", {})
+    if not isinstance(table, dict):
+        ld.fail("task", None, "must be a table")
+    unknown = sorted(set(table) - {"kind"})
+    if unknown:
+        ld.fail("task", unknown[0], "unknown key; known keys are kind")
+    kind: TaskKind = ld.coerce("task", "kind", table.get("kind", TaskKind.LEG_TRAJECTORY.value), TaskKind)
+    wrong = LEG_ONLY if kind is TaskKind.HEXAPOD_WALK else WALK_ONLY
+    for section in wrong:
+        if section in data:
+            ld.fail(section, None, f"has no meaning for a {kind.value} task ([task] kind)")
+    return kind
+
+
+def _task(ld: _Loader, data: dict[str, Any]) -> Task:
+    if _task_kind(ld, data) is TaskKind.HEXAPOD_WALK:
+        return _walk_task(ld, data)
+    return _leg_task(ld, data)
+
+
+def _sim(ld: _Loader, data: dict[str, Any], default: SimSettings) -> SimSettings:
+    table = data.get("sim", {})
+    if not isinstance(table, dict):
+        ld.fail("sim", None, "must be a table")
+    given = ld.build(SimSettings, table, "sim")
+    sim = dataclasses.replace(default, **{k: getattr(given, k) for k in table})
     if sim.t_end < sim.dt:
         ld.fail("sim", "t_end", f"{sim.t_end} must be at least one step (dt = {sim.dt})")
     if sim.n_steps > MAX_STEPS:
@@ -363,31 +412,82 @@ def _task(ld: _Loader, data: dict[str, Any]) -> EvalTask:
             "dt",
             f"t_end / dt = {sim.n_steps} steps, more than the {MAX_STEPS:,} an evaluation may take",
         )
+    return sim
+
+
+def _max_genes(ld: _Loader, data: dict[str, Any], default: int) -> int:
     genome = data.get("genome", {})
     if not isinstance(genome, dict):
         ld.fail("genome", None, "must be a table")
     unknown_genome = sorted(set(genome) - {"max_genes"})
     if unknown_genome:
         ld.fail("genome", unknown_genome[0], "unknown key; known keys are max_genes")
-    max_genes = ld.coerce("genome", "max_genes", genome.get("max_genes", EvalTask().max_genes), int)
+    max_genes: int = ld.coerce("genome", "max_genes", genome.get("max_genes", default), int)
+    return max_genes
+
+
+def _leg_spec(ld: _Loader, data: dict[str, Any]) -> LegSpec:
+    leg: LegSpec = ld.build(LegSpec, data.get("leg", {}), "leg")
+    for i, (lo, hi) in enumerate(zip(leg.joint_lower, leg.joint_upper, strict=True)):
+        if lo >= hi:
+            ld.fail("leg", "joint_lower", f"joint {i}: lower limit {lo} must be below upper limit {hi}")
+    return leg
+
+
+def _walk_task(ld: _Loader, data: dict[str, Any]) -> WalkTask:
+    defaults = WalkTask()
+    hexapod = ld.build(HexapodSpec, data.get("hexapod", {}), "hexapod", skip=("leg",))
+    hexapod = dataclasses.replace(hexapod, leg=_leg_spec(ld, data))
+    walk: WalkSpec = ld.build(WalkSpec, data.get("walk", {}), "walk")
+    if walk.period_min > walk.period_max:
+        ld.fail("walk", "period_min", f"{walk.period_min} exceeds period_max {walk.period_max}")
+    sim = _sim(ld, data, defaults.sim)
+    return WalkTask(hexapod=hexapod, walk=walk, sim=sim, max_genes=_max_genes(ld, data, defaults.max_genes))
+
+
+def _leg_task(ld: _Loader, data: dict[str, Any]) -> EvalTask:
+    leg = ld.build(LegSpec, data.get("leg", {}), "leg")
+    for i, (lo, hi) in enumerate(zip(leg.joint_lower, leg.joint_upper, strict=True)):
+        if lo >= hi:
+            ld.fail("leg", "joint_lower", f"joint {i}: lower limit {lo} must be below upper limit {hi}")
+    trajectory = ld.build(TrajectorySpec, data.get("trajectory", {}), "trajectory")
+    channel = ld.build(ChannelSpec, data.get("channel", {}), "channel")
+    sim = _sim(ld, data, SimSettings())
+    max_genes = _max_genes(ld, data, EvalTask().max_genes)
     return EvalTask(leg=leg, trajectory=trajectory, channel=channel, sim=sim, max_genes=max_genes)
 
 
-def task_from_dict(d: Any, source: str) -> EvalTask:
-    """A task description as it travels (``EvalTask.to_dict``), checked with the config's own ranges;
+def task_from_dict(d: Any, source: str) -> Task:
+    """A task description as it travels (``to_dict`` of a task), checked with the config's own ranges;
     :class:`ConfigError` names what is wrong (workers get theirs from the bus)."""
     if not isinstance(d, dict):
         raise ConfigError(f"{source}: a task description must be a map")
-    unknown = sorted(set(d) - {"leg", "trajectory", "channel", "sim", "max_genes"})
+    kind = d.get("kind", TaskKind.LEG_TRAJECTORY.value)
+    ld = _Loader(source)
+    if kind == TaskKind.HEXAPOD_WALK.value:
+        parts: tuple[str, ...] = ("hexapod", "walk", "sim")
+    elif kind == TaskKind.LEG_TRAJECTORY.value and "kind" not in d:
+        parts = ("leg", "trajectory", "channel", "sim")
+    else:
+        allowed = ", ".join(repr(k.value) for k in TaskKind if k is not TaskKind.LEG_TRAJECTORY)
+        raise ConfigError(f"{source}: task kind {kind!r} is unknown; known: {allowed} or none (the leg)")
+    unknown = sorted(set(d) - set(parts) - {"max_genes", "kind"})
     if unknown:
         raise ConfigError(f"{source}: unknown part {unknown[0]!r}")
-    data = {k: d[k] for k in ("leg", "trajectory", "channel", "sim") if k in d}
+    data: dict[str, Any] = {k: d[k] for k in parts if k in d}
     if "max_genes" in d:
         data["genome"] = {"max_genes": d["max_genes"]}
-    ld = _Loader(source)
     for section in data:
         if not isinstance(data[section], dict):
             ld.fail(section, None, "must be a table")
+    if kind == TaskKind.HEXAPOD_WALK.value:
+        hexapod = dict(data.get("hexapod", {}))
+        if "leg" in hexapod:
+            data["leg"] = hexapod.pop("leg")
+            if not isinstance(data["leg"], dict):
+                ld.fail("hexapod", "leg", "must be a table")
+        data["hexapod"] = hexapod
+        data["task"] = {"kind": kind}
     return _task(ld, data)
 
 
@@ -403,6 +503,23 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
     channel = task.channel
     max_genes = task.max_genes
     engine = ld.build(EngineConfig, data.get("engine", {}), "engine")
+    kinds = task.bounds.kinds
+    if "genome" not in data.get("run", {}) and run.genome not in kinds:
+        run = dataclasses.replace(run, genome=kinds[0])  # a walk's genome is a gait unless said
+    if run.genome not in kinds and run.optimizer is Optimizer.GP:
+        allowed = " or ".join(repr(k.value) for k in kinds)
+        ld.fail(
+            "run",
+            "genome",
+            f"{run.genome.value!r} does not fit a {task.kind.value} task, which takes {allowed}",
+        )
+    if isinstance(task, WalkTask):
+        if run.optimizer is not Optimizer.GP:
+            ld.fail(
+                "run", "optimizer", "the CMA-ES baseline searches the leg's force curves; a walk needs 'gp'"
+            )
+        # a walk's score is final when it ends (complete or fallen): there is no error sum to bound
+        engine = dataclasses.replace(engine, bound=False)
     if engine.init_length_min > engine.init_length_max:
         ld.fail(
             "engine",

@@ -3,7 +3,10 @@
 Both representations are a variable-length table of *genes*, one row per gene:
 
 - ``instructions`` (paper Fig. 2): a gene is an ``Instruction(joint, start, duration, force)``;
-- ``spline``: a gene is a ``ControlPoint(joint, time, value)`` of one joint's force curve.
+- ``spline``: a gene is a ``ControlPoint(joint, time, value)`` of one joint's force curve;
+- ``gait``: a gene is a ``GaitPoint(joint, phase, value)``, a control point of a periodic force curve
+  over one gait period, or (for the gene ids past the joints) a parameter of the gait: its period or a
+  leg's phase offset (farm/gait.py).
 
 A genome stores the integer joint column and the real columns as separate read-only numpy arrays, so
 that validation, variation and encoding work on whole columns. Genomes are data, never code: anything
@@ -27,15 +30,18 @@ DEFAULT_MAX_GENES = 10_000
 class GenomeKind(StrEnum):
     INSTRUCTIONS = "instructions"
     SPLINE = "spline"
+    GAIT = "gait"
 
 
 COLUMNS: dict[GenomeKind, tuple[str, ...]] = {
     GenomeKind.INSTRUCTIONS: ("start", "duration", "force"),
     GenomeKind.SPLINE: ("time", "value"),
+    GenomeKind.GAIT: ("phase", "value"),
 }
 GENE_NAME: dict[GenomeKind, str] = {
     GenomeKind.INSTRUCTIONS: "instruction",
     GenomeKind.SPLINE: "control point",
+    GenomeKind.GAIT: "gait point",
 }
 
 
@@ -52,18 +58,27 @@ class ControlPoint(NamedTuple):
     value: float
 
 
+class GaitPoint(NamedTuple):
+    joint: int
+    phase: float
+    value: float
+
+
 class GenomeError(ValueError):
     """A genome that breaks the contract; the message names the field and the allowed range."""
 
 
 @dataclass(frozen=True)
 class GeneBounds:
-    """The valid range of every gene column, per joint (force limits differ between joints)."""
+    """The valid range of every gene column, per joint (force limits differ between joints), and the
+    genome kinds a task can run. A gait task's "joints" are gene ids: its pattern's joints, then its
+    parameters, whose value column has the range [0, 0] (farm/gait.py)."""
 
     n_joints: int
     t_end: float
     max_force: tuple[float, ...]
     max_genes: int = DEFAULT_MAX_GENES
+    kinds: tuple[GenomeKind, ...] = (GenomeKind.INSTRUCTIONS, GenomeKind.SPLINE)
 
     def __post_init__(self) -> None:
         if len(self.max_force) != self.n_joints:
@@ -134,7 +149,9 @@ class Genome:
         return hash(self.content)
 
     def genes(self) -> Iterator[Instruction | ControlPoint]:
-        gene = Instruction if self.kind is GenomeKind.INSTRUCTIONS else ControlPoint
+        gene = {GenomeKind.INSTRUCTIONS: Instruction, GenomeKind.SPLINE: ControlPoint}.get(
+            self.kind, GaitPoint
+        )
         return (gene(int(j), *map(float, row)) for j, row in zip(self.joints, self.values, strict=True))
 
     def __repr__(self) -> str:
@@ -163,6 +180,11 @@ def validate(genome: Genome, bounds: GeneBounds) -> Genome:
     The error names the first offending gene, its field, the value and the allowed range.
     """
     what = GENE_NAME[genome.kind]
+    if genome.kind not in bounds.kinds:
+        allowed = " or ".join(k.value for k in bounds.kinds)
+        raise GenomeError(
+            f"a {genome.kind.value} genome does not fit this task, which takes {allowed} genomes"
+        )
     n = len(genome)
     if n > bounds.max_genes:
         raise GenomeError(f"genome has {n} {what}s, more than the allowed maximum of {bounds.max_genes}")

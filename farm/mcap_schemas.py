@@ -215,6 +215,16 @@ TOPICS: dict[str, tuple[str, str]] = {
 
 # legfarm.Trajectory: one message per evaluation, float32 columns (Plot panel: /trajectory.tcp_z[:]).
 TRAJECTORY_FIELDS = ("t", "tcp_x", "tcp_y", "tcp_z", "q0", "q1", "q2", "tau0", "tau1", "tau2")
+# A walk's trajectory (docs/tasks.md) adds, from field number 12 on: the other 15 joints, the body's
+# orientation (its "TCP" is the body's position) and which feet touch the ground. A leg's message has
+# none of them, so its bytes are what they were before walks.
+WALK_FIELDS = (
+    *(f"q{j}" for j in range(3, 18)),
+    *(f"tau{j}" for j in range(3, 18)),
+    "body_qx", "body_qy", "body_qz", "body_qw",
+    *(f"foot{leg}" for leg in range(6)),
+)  # fmt: skip
+ALL_TRAJECTORY_FIELDS = TRAJECTORY_FIELDS + WALK_FIELDS
 
 
 def trajectory_file_descriptor() -> descriptor_pb2.FileDescriptorProto:
@@ -223,7 +233,7 @@ def trajectory_file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     )
     msg = fd.message_type.add(name="Trajectory")
     msg.field.add(name="eval_id", number=1, type=descriptor_pb2.FieldDescriptorProto.TYPE_UINT64)
-    for i, name in enumerate(TRAJECTORY_FIELDS, start=2):
+    for i, name in enumerate(ALL_TRAJECTORY_FIELDS, start=2):
         msg.field.add(
             name=name,
             number=i,
@@ -287,26 +297,43 @@ def _varint(n: int) -> bytes:
             return bytes(out)
 
 
-_TAGS = [_varint((number + 2) << 3 | 2) for number in range(len(TRAJECTORY_FIELDS))]
+_TAGS = [_varint((number + 2) << 3 | 2) for number in range(len(ALL_TRAJECTORY_FIELDS))]
 
 
 def encode_trajectory(
-    eval_id: int, t: npt.ArrayLike, tcp: npt.ArrayLike, joint_angles: npt.ArrayLike, torques: npt.ArrayLike
+    eval_id: int,
+    t: npt.ArrayLike,
+    tcp: npt.ArrayLike,
+    joint_angles: npt.ArrayLike,
+    torques: npt.ArrayLike,
+    body_orientation: npt.ArrayLike | None = None,
+    contacts: npt.ArrayLike | None = None,
 ) -> bytes:
-    """The protobuf bytes of legfarm.Trajectory; byte-identical to the protobuf library's output."""
-    # one transposing copy into rows (10, n), then each row's bytes: column slices of (n, 3) arrays
-    # are strided, and copying them one by one cost four times as much
+    """The protobuf bytes of legfarm.Trajectory; byte-identical to the protobuf library's output.
+    Three joints and no body: the leg's ten fields; 18 joints, body orientation and contacts: a walk's."""
+    # one transposing copy into rows (fields, n), then each row's bytes: column slices of (n, 3)
+    # arrays are strided, and copying them one by one cost four times as much
     t_a = np.asarray(t, dtype="<f4")
     n = len(t_a)
-    rows = np.empty((len(TRAJECTORY_FIELDS), n), dtype="<f4")
+    q = np.asarray(joint_angles, dtype="<f4").reshape(n, -1)
+    tau = np.asarray(torques, dtype="<f4").reshape(n, -1)
+    walk = q.shape[1] > 3 or body_orientation is not None or contacts is not None
+    rows = np.zeros((len(ALL_TRAJECTORY_FIELDS) if walk else len(TRAJECTORY_FIELDS), n), dtype="<f4")
     rows[0] = t_a
     rows[1:4] = np.asarray(tcp, dtype="<f4").T
-    rows[4:7] = np.asarray(joint_angles, dtype="<f4").T[:3]
-    rows[7:10] = np.asarray(torques, dtype="<f4").T[:3]
+    rows[4:7] = q.T[:3]
+    rows[7:10] = tau.T[:3]
+    if walk:
+        rows[10 : 10 + q.shape[1] - 3] = q.T[3:18]
+        rows[25 : 25 + tau.shape[1] - 3] = tau.T[3:18]
+        if body_orientation is not None:
+            rows[40:44] = np.asarray(body_orientation, dtype="<f4").T
+        if contacts is not None:
+            rows[44:50] = np.asarray(contacts, dtype="<f4").T
     parts = [b"\x08" + _varint(eval_id)] if eval_id else []
     if n:
         size = _varint(4 * n)
-        for number in range(len(TRAJECTORY_FIELDS)):
+        for number in range(len(rows)):
             parts.append(_TAGS[number] + size + rows[number].tobytes())
     return b"".join(parts)
 
@@ -315,7 +342,7 @@ def decode_trajectory(data: bytes) -> tuple[int, dict[str, npt.NDArray[np.float3
     """Inverse of :func:`encode_trajectory` (zero-copy columns); tolerant of field order."""
     eval_id = 0
     cols: dict[str, npt.NDArray[np.float32]] = {
-        name: np.zeros(0, dtype=np.float32) for name in TRAJECTORY_FIELDS
+        name: np.zeros(0, dtype=np.float32) for name in ALL_TRAJECTORY_FIELDS
     }
     view = memoryview(data)
     i = 0
@@ -328,8 +355,8 @@ def decode_trajectory(data: bytes) -> tuple[int, dict[str, npt.NDArray[np.float3
                 eval_id = value
         elif wire == 2:
             length, i = _read_varint(view, i)
-            if 2 <= number < 2 + len(TRAJECTORY_FIELDS):
-                cols[TRAJECTORY_FIELDS[number - 2]] = np.frombuffer(view[i : i + length], dtype="<f4")
+            if 2 <= number < 2 + len(ALL_TRAJECTORY_FIELDS):
+                cols[ALL_TRAJECTORY_FIELDS[number - 2]] = np.frombuffer(view[i : i + length], dtype="<f4")
             i += length
         elif wire == 5:
             i += 4
@@ -359,7 +386,7 @@ def canonical_samples(data: bytes, eval_id: int) -> npt.NDArray[np.float32] | No
     skip = 1 + len(size)
     heads = [tag + size for tag in _TAGS]
     starts = range(len(head), len(data), field)
-    if any(view[o : o + skip] != h for o, h in zip(starts, heads, strict=True)):
+    if any(view[o : o + skip] != h for o, h in zip(starts, heads[: len(TRAJECTORY_FIELDS)], strict=True)):
         return None
     body = b"".join([view[o + skip : o + field] for o in starts])
     return np.frombuffer(body, dtype="<f4")

@@ -111,7 +111,7 @@ class Progress:
         st, fs, eng, task = c.engine.stats, c.stats, c.engine, c.cfg.task
         told = max(1, st.results - st.reevaluations)
         best = (
-            f"{st.best_fitness:.6g}  ({task.rms_mm(st.best_fitness):.1f} mm RMS)"
+            f"{st.best_fitness:.6g}  ({task.describe(st.best_fitness)})"
             if st.best_fitness < math.inf
             else "-"
         )

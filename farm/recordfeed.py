@@ -36,7 +36,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-from farm.mcap_schemas import TOPICS, TRAJECTORY_FIELDS, canonical_samples, decode_trajectory
+from farm.mcap_schemas import TOPICS, TRAJECTORY_FIELDS, WALK_FIELDS, canonical_samples, decode_trajectory
 from farm.runlog import Scan
 from farm.wire import MAX_SAMPLES, WireError, pack_message, unpack_message
 
@@ -358,9 +358,13 @@ def check_trajectory(payload: bytes, eval_id: int) -> None:
         raise ValueError(f"not a trajectory message ({exc!r})") from None
     if got != eval_id:
         raise ValueError(f"it is of evaluation {got}")
-    lengths = {len(c) for c in cols.values()}
-    if len(lengths) != 1 or not 1 <= lengths.pop() <= MAX_SAMPLES:
+    # a leg's message has no walk columns; a walk's has them all, each as long as the others
+    lengths = {len(cols[name]) for name in TRAJECTORY_FIELDS}
+    walk_lengths = {len(cols[name]) for name in WALK_FIELDS}
+    if len(lengths) != 1 or not 1 <= (n := lengths.pop()) <= MAX_SAMPLES or walk_lengths - {0, n}:
         raise ValueError("its columns are empty, too long or of different lengths")
+    if len(walk_lengths) != 1:
+        raise ValueError("it has some of a walk's columns but not all")
     if not all(np.isfinite(c).all() for c in cols.values()):
         raise ValueError("it holds a value that is not finite")
 

@@ -30,7 +30,7 @@ from farm.config import (
 from farm.genome import GenomeKind
 from farm.mcap_schemas import ORDER_ABANDON, ORDER_ASK, ORDER_HANDED_OUT, ORDER_RETRACT, ORDER_TELL
 from farm.runlog import iter_messages, metadata
-from farm.task import EvalTask
+from farm.task import task_of
 from farm.termination import Cut, ErrorProfile
 
 
@@ -66,7 +66,7 @@ def config_of(meta: dict[str, dict[str, str]]) -> FarmConfig:
                 genome=GenomeKind(run["genome"]),
                 optimizer=Optimizer(config.get("optimizer", "gp")),
             ),
-            task=EvalTask.from_dict(json.loads(config["task"])),
+            task=task_of(json.loads(config["task"])),
             engine=EngineConfig(**json.loads(config["engine"])),
             farm=FarmSettings(**json.loads(config.get("farm", "{}"))),
             cmaes=CmaesConfig(**json.loads(config.get("cmaes", "{}"))),

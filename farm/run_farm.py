@@ -227,8 +227,7 @@ def run(
         + (f"; migrants sent {fs.migrants_out}, taken {fs.migrants_in}" if island is not None else "")
         + f"; this process's CPU {cpu:.0f} µs per result"
     )
-    rms = cfg.task.rms_mm(st.best_fitness)
-    echo(f"best fitness {st.best_fitness:.6f} (complete evaluation; {rms:.2f} mm RMS)")
+    echo(f"best fitness {st.best_fitness:.6f} (complete evaluation; {cfg.task.describe(st.best_fitness)})")
     if recorder is not None and feed is None:
         size = path.stat().st_size if path is not None else 0
         echo(f"recorded {recorder.evaluations} evaluations, {recorder.trajectories} trajectories to {path} "

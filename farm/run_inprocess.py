@@ -81,7 +81,7 @@ def run(
     )
     echo(
         f"best fitness {summary.best_fitness:.6f} (complete evaluation; "
-        f"{cfg.task.rms_mm(summary.best_fitness):.2f} mm RMS)"
+        f"{cfg.task.describe(summary.best_fitness)})"
     )
     if recorder is not None:
         echo(f"recorded {recorder.evaluations} evaluations, {recorder.trajectories} trajectories to {path}")

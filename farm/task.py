@@ -3,6 +3,11 @@
 ``evaluate(task, genome) -> EvalResult`` (in :mod:`sim`) is a pure function of these values: the task
 holds the robot, the ideal trajectory, the fitness channel and the simulation settings, so a stateless
 worker needs nothing else.
+
+A task has a kind (docs/tasks.md): :class:`EvalTask` is the paper's leg following an ideal trajectory
+("leg-trajectory"), :class:`WalkTask` the hexapod walking ("hexapod-walk"). Both travel as
+``to_dict()`` and are named by :meth:`content_hash`; the leg task's dictionary has no ``kind`` key, so
+its hash, and every record that names it, is what it was before there were kinds.
 """
 
 from __future__ import annotations
@@ -12,12 +17,12 @@ import json
 import math
 from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import numpy.typing as npt
 
-from farm.genome import DEFAULT_MAX_GENES, GeneBounds
+from farm.genome import DEFAULT_MAX_GENES, GeneBounds, GenomeKind
 
 if TYPE_CHECKING:
     from farm.termination import ErrorProfile
@@ -97,9 +102,16 @@ class SimSettings:
         return round(self.t_end / self.dt)
 
 
+class TaskKind(StrEnum):
+    LEG_TRAJECTORY = "leg-trajectory"
+    HEXAPOD_WALK = "hexapod-walk"
+
+
 @dataclass(frozen=True)
 class EvalTask:
     """Everything one evaluation needs. Travels to workers; :meth:`content_hash` names it for caching."""
+
+    kind: ClassVar[TaskKind] = TaskKind.LEG_TRAJECTORY
 
     leg: LegSpec = field(default_factory=LegSpec)
     trajectory: TrajectorySpec = field(default_factory=TrajectorySpec)
@@ -115,6 +127,19 @@ class EvalTask:
         """A fitness as the RMS TCP distance from x_s in millimetres: fitness is a sum of squared
         metres over the N steps of a complete run, so RMS = sqrt(fitness / N)."""
         return math.sqrt(fitness / self.sim.n_steps) * 1e3 if fitness >= 0 else math.nan
+
+    @property
+    def n_joints(self) -> int:
+        return self.leg.n_joints
+
+    def describe(self, fitness: float) -> str:
+        """A fitness in the units a reader can judge."""
+        return f"{self.rms_mm(fitness):.1f} mm RMS"
+
+    @property
+    def signed_fitness(self) -> bool:
+        """Whether a fitness may be negative (a leg's is a sum of squares)."""
+        return False
 
     @property
     def channel_check_steps(self) -> int:
@@ -156,12 +181,15 @@ def _tuples(d: dict[str, Any]) -> dict[str, Any]:
 @dataclass(frozen=True, eq=False)
 class Trajectory:
     """Recorded samples (every ``record_every``-th step): time after the step, TCP position, joint
-    angles and the torques applied during the step."""
+    angles and the torques applied during the step. A walk records the body's position as its "TCP",
+    and also the body's orientation and which feet touch the ground."""
 
     t: FloatArray  # (n,)
     tcp: FloatArray  # (n, 3)
     joint_angles: FloatArray  # (n, n_joints)
     torques: FloatArray  # (n, n_joints)
+    body_orientation: FloatArray | None = None  # (n, 4) quaternion x, y, z, w (walks only)
+    contacts: FloatArray | None = None  # (n, 6) 1.0 where a foot touches the ground (walks only)
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -196,3 +224,121 @@ class HexapodSpec:
     robot_seed: int = 0
     body_size: tuple[float, float, float] = (0.24, 0.36, 0.06)
     body_mass: float = 1.5
+
+
+class FallRule(StrEnum):
+    """How the robots of a walk combine into one fitness."""
+
+    WORST = "worst"
+    MEAN = "mean"
+
+
+class GaitMode(StrEnum):
+    SHARED = "shared"  # one leg's pattern, copied onto six legs with phase offsets, mirrored left/right
+    FULL = "full"  # each of the 18 joints its own periodic curve
+
+
+@dataclass(frozen=True)
+class WalkSpec:
+    """The walk's fitness (docs/tasks.md): lower is better,
+
+    ``-distance + energy_weight * energy + fall cost``,
+
+    with ``distance`` the body's displacement in ``direction`` (degrees in the ground plane from +x;
+    90 is the robot's forward, +y) in metres, ``energy`` the mechanical work sum |torque x joint speed|
+    x dt in joules, and, for a robot that falls (its body lower than ``min_height`` or tilted more than
+    ``max_tilt`` degrees), the run ends there and costs ``fall_penalty x (1 + the share of t_end not
+    walked)``. Each genome walks on ``robots`` fuzzy robots (manufacturing seeds ``robot_seed``,
+    ``robot_seed + 1``, ...) and scores their ``aggregate``: the worst or the mean."""
+
+    direction: float = 90.0
+    robots: int = 3
+    aggregate: FallRule = FallRule.WORST
+    min_height: float = 0.15
+    max_tilt: float = 40.0
+    fall_penalty: float = 1.0
+    energy_weight: float = 0.0
+    gait: GaitMode = GaitMode.SHARED
+    period_min: float = 0.3
+    period_max: float = 2.0
+
+
+@dataclass(frozen=True)
+class WalkTask:
+    """The hexapod of Fig. 1 (right) walking on flat ground under a periodic gait genome (farm/gait.py).
+
+    It answers the same questions as :class:`EvalTask` where the farm asks them: it has no fitness
+    channel (its early stop is the fall) and no bound, so the engine ranks complete scores."""
+
+    kind: ClassVar[TaskKind] = TaskKind.HEXAPOD_WALK
+
+    hexapod: HexapodSpec = field(default_factory=lambda: HexapodSpec())
+    walk: WalkSpec = field(default_factory=WalkSpec)
+    sim: SimSettings = field(default_factory=lambda: SimSettings(t_end=10.0, record_every=8))
+    max_genes: int = 1000
+
+    channel: ClassVar[ChannelSpec] = ChannelSpec(enabled=False)
+    channel_check_steps: ClassVar[int] = 1
+
+    @property
+    def n_joints(self) -> int:
+        return 18
+
+    @property
+    def pattern_joints(self) -> int:
+        """The joints the genome's curves drive: one leg's three, or all eighteen."""
+        return 3 if self.walk.gait is GaitMode.SHARED else 18
+
+    @property
+    def gene_ids(self) -> int:
+        """Pattern joints, then the period, then (shared) one phase offset per leg."""
+        return self.pattern_joints + 1 + (6 if self.walk.gait is GaitMode.SHARED else 0)
+
+    @property
+    def bounds(self) -> GeneBounds:
+        forces = tuple(self.hexapod.leg.max_force) * (self.pattern_joints // 3)
+        params = (0.0,) * (self.gene_ids - self.pattern_joints)
+        return GeneBounds(self.gene_ids, 1.0, forces + params, self.max_genes, (GenomeKind.GAIT,))
+
+    def rms_mm(self, fitness: float) -> float:
+        return math.nan
+
+    def describe(self, fitness: float) -> str:
+        return f"{-fitness:+.3f} m walked (less costs)" if math.isfinite(fitness) else "nothing walked"
+
+    @property
+    def signed_fitness(self) -> bool:
+        return True
+
+    def with_channel_width(self, width: float) -> WalkTask:
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind.value, **asdict(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> WalkTask:
+        hexapod = dict(d["hexapod"])
+        hexapod["leg"] = LegSpec(**_tuples(hexapod["leg"]))
+        walk = dict(d["walk"])
+        walk["aggregate"], walk["gait"] = FallRule(walk["aggregate"]), GaitMode(walk["gait"])
+        return cls(
+            hexapod=HexapodSpec(**_tuples(hexapod)),
+            walk=WalkSpec(**walk),
+            sim=SimSettings(**d["sim"]),
+            max_genes=int(d["max_genes"]),
+        )
+
+    def content_hash(self) -> str:
+        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":")).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+Task = EvalTask | WalkTask
+
+
+def task_of(d: dict[str, Any]) -> Task:
+    """A task from its travelling dictionary (unchecked: farm/config.py ``task_from_dict`` checks)."""
+    if d.get("kind", TaskKind.LEG_TRAJECTORY.value) == TaskKind.HEXAPOD_WALK.value:
+        return WalkTask.from_dict(d)
+    return EvalTask.from_dict(d)

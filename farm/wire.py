@@ -55,11 +55,32 @@ class WireTrajectory:
     tcp: npt.NDArray[np.float32]
     joint_angles: npt.NDArray[np.float32]
     torques: npt.NDArray[np.float32]
+    body_orientation: npt.NDArray[np.float32] | None = None  # (n, 4), walks only
+    contacts: npt.NDArray[np.float32] | None = None  # (n, 6), walks only
 
     @classmethod
     def of(cls, tr: Trajectory) -> WireTrajectory:
         f4 = np.float32
-        return cls(tr.t.astype(f4), tr.tcp.astype(f4), tr.joint_angles.astype(f4), tr.torques.astype(f4))
+        return cls(
+            tr.t.astype(f4),
+            tr.tcp.astype(f4),
+            tr.joint_angles.astype(f4),
+            tr.torques.astype(f4),
+            tr.body_orientation.astype(f4) if tr.body_orientation is not None else None,
+            tr.contacts.astype(f4) if tr.contacts is not None else None,
+        )
+
+    def columns(self) -> tuple[npt.NDArray[np.float32], ...]:
+        extra = tuple(c for c in (self.body_orientation, self.contacts) if c is not None)
+        return (self.t, self.tcp, self.joint_angles, self.torques, *extra)
+
+    def protobuf(self, eval_id: int) -> bytes:
+        """The legfarm.Trajectory message of this trajectory (farm/mcap_schemas.py)."""
+        from farm.mcap_schemas import encode_trajectory
+
+        return encode_trajectory(
+            eval_id, self.t, self.tcp, self.joint_angles, self.torques, self.body_orientation, self.contacts
+        )
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -166,14 +187,37 @@ def _batch(obj: dict[str, Any], key: str, what: str) -> list[Any]:
 _F4 = np.dtype("<f4")
 
 
+def trajectory_of_columns(cols: dict[str, npt.NDArray[np.float32]], n_joints: int) -> WireTrajectory:
+    """A decoded legfarm.Trajectory message (farm/mcap_schemas.py) as columns of ``n_joints`` joints;
+    a walk's body pose and contacts where the message has them."""
+
+    def stack(names: list[str]) -> npt.NDArray[np.float32]:
+        return np.stack([cols[k] for k in names], axis=1)
+
+    walk = len(cols.get("body_qw", ())) > 0
+    return WireTrajectory(
+        cols["t"],
+        stack(["tcp_x", "tcp_y", "tcp_z"]),
+        stack([f"q{j}" for j in range(n_joints)]),
+        stack([f"tau{j}" for j in range(n_joints)]),
+        stack(["body_qx", "body_qy", "body_qz", "body_qw"]) if walk else None,
+        stack([f"foot{i}" for i in range(6)]) if walk else None,
+    )
+
+
 def trajectory_to_dict(tr: WireTrajectory) -> dict[str, Any]:
-    return {
+    out = {
         "n_joints": int(tr.joint_angles.shape[1]),
         "t": tr.t.astype(_F4).tobytes(),
         "tcp": tr.tcp.astype(_F4).tobytes(),
         "q": tr.joint_angles.astype(_F4).tobytes(),
         "tau": tr.torques.astype(_F4).tobytes(),
     }
+    if tr.body_orientation is not None:  # a walk's; a leg's map keeps its four columns
+        out["quat"] = tr.body_orientation.astype(_F4).tobytes()
+    if tr.contacts is not None:
+        out["feet"] = tr.contacts.astype(_F4).tobytes()
+    return out
 
 
 def trajectory_from_dict(obj: Any, what: str) -> WireTrajectory:
@@ -181,8 +225,10 @@ def trajectory_from_dict(obj: Any, what: str) -> WireTrajectory:
         raise WireError(f"{what}: trajectory must be a map")
     n_joints = _int(obj.get("n_joints"), "n_joints", what, 1, 64)
     cols = {}
-    for key in ("t", "tcp", "q", "tau"):
+    for key in ("t", "tcp", "q", "tau", "quat", "feet"):
         raw = obj.get(key)
+        if raw is None and key in ("quat", "feet"):
+            continue
         if not isinstance(raw, bytes) or len(raw) % 4:
             raise WireError(f"{what}: trajectory '{key}' must be float32 bytes")
         cols[key] = np.frombuffer(raw, dtype=_F4)
@@ -194,12 +240,17 @@ def trajectory_from_dict(obj: Any, what: str) -> WireTrajectory:
             raise WireError(f"{what}: trajectory '{key}' holds a value that is not finite")
     if cols["t"].min() < 0 or cols["t"].max() > 1e6:
         raise WireError(f"{what}: trajectory times must lie in [0, 1e6] s")
-    shapes = {"tcp": 3, "q": n_joints, "tau": n_joints}
+    shapes = {"tcp": 3, "q": n_joints, "tau": n_joints, "quat": 4, "feet": 6}
     for key, width in shapes.items():
-        if len(cols[key]) != n * width:
+        if key in cols and len(cols[key]) != n * width:
             raise WireError(f"{what}: trajectory '{key}' has {len(cols[key])} values, expected {n} x {width}")
     return WireTrajectory(
-        cols["t"], cols["tcp"].reshape(n, 3), cols["q"].reshape(n, n_joints), cols["tau"].reshape(n, n_joints)
+        cols["t"],
+        cols["tcp"].reshape(n, 3),
+        cols["q"].reshape(n, n_joints),
+        cols["tau"].reshape(n, n_joints),
+        cols["quat"].reshape(n, 4) if "quat" in cols else None,
+        cols["feet"].reshape(n, 6) if "feet" in cols else None,
     )
 
 
@@ -222,9 +273,10 @@ def profile_to_dict(p: ErrorProfile) -> dict[str, Any]:
 
 
 def profile_from_dict(
-    obj: Any, n_steps: int | None, what: str, check_every: int | None = None
+    obj: Any, n_steps: int | None, what: str, check_every: int | None = None, signed: bool = False
 ) -> ErrorProfile:
-    """Decode, and with ``n_steps`` check against the task (farm/termination.py, ``check_profile``)."""
+    """Decode, and with ``n_steps`` check against the task (farm/termination.py, ``check_profile``);
+    ``signed``: the task's scores may be negative (a walk's)."""
     if not isinstance(obj, dict):
         raise WireError(f"{what}: profile must be a map")
     try:
@@ -244,7 +296,7 @@ def profile_from_dict(
     profile = ErrorProfile(
         n_steps=n,
         steps=_int(obj.get("steps"), "profile steps", what, 0, n),
-        error=_real(obj.get("error"), "profile error", what, 0.0, math.inf),
+        error=_real(obj.get("error"), "profile error", what, -math.inf if signed else 0.0, math.inf),
         cut=cut,
         width=_real(obj.get("width"), "profile width", what, 0.0, math.inf),
         bound=_real(obj.get("bound"), "profile bound", what, 0.0, math.inf),
@@ -253,7 +305,7 @@ def profile_from_dict(
         record_error=cols["e"],
     )
     try:
-        return check_profile(profile, n if n_steps is None else n_steps, check_every)
+        return check_profile(profile, n if n_steps is None else n_steps, check_every, signed)
     except ProfileError as exc:
         raise WireError(f"{what}: {exc}") from None
 
@@ -270,6 +322,7 @@ def result_from_list(
     n_steps: int | None = None,
     check_every: int | None = None,
     platform: str = "",
+    signed: bool = False,
 ) -> WireResult:
     if not isinstance(item, list) or len(item) != 8:
         raise WireError(f"{what}: expected a list of 8 fields")
@@ -285,7 +338,7 @@ def result_from_list(
     return WireResult(
         _int(eval_id, "eval id", what),
         _int(attempt, "attempt", what, 0, 1_000_000),
-        profile_from_dict(profile, n_steps, what, check_every) if profile is not None else None,
+        profile_from_dict(profile, n_steps, what, check_every, signed) if profile is not None else None,
         _real(wall, "wall time", what, 0.0, 1e6),
         error[:500] if error is not None else None,
         trajectory_from_dict(traj, what) if traj is not None else None,
@@ -310,7 +363,7 @@ def encode_work_request(req: WorkRequest) -> bytes:
 
 
 def decode_work_request(
-    data: bytes, n_steps: int | None = None, check_every: int | None = None
+    data: bytes, n_steps: int | None = None, check_every: int | None = None, signed: bool = False
 ) -> tuple[WorkRequest, list[str]]:
     """The request, and the reasons for the results that were dropped: one bad result (a NaN from a
     diverging simulation, say) costs only itself, never the request or the other results. With
@@ -322,7 +375,9 @@ def decode_work_request(
     dropped: list[str] = []
     for i, item in enumerate(_batch(obj, "results", what)):
         try:
-            results.append(result_from_list(item, f"{what} result {i}", n_steps, check_every, platform))
+            results.append(
+                result_from_list(item, f"{what} result {i}", n_steps, check_every, platform, signed)
+            )
         except WireError as exc:
             dropped.append(str(exc))
     request = WorkRequest(

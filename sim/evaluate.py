@@ -14,7 +14,7 @@ import numpy as np
 
 from farm.forces import force_table
 from farm.genome import Genome, validate
-from farm.task import EvalResult, EvalTask, FloatArray, LegSpec, Trajectory
+from farm.task import EvalResult, EvalTask, FloatArray, LegSpec, Task, Trajectory, WalkTask
 from farm.termination import Cut, profile_of
 from farm.trajectory import ideal_path
 from sim.leg import LegWorld, gc_paused
@@ -57,7 +57,7 @@ def ideal_for(world: LegWorld, task: EvalTask) -> tuple[FloatArray, FloatArray, 
 
 
 def evaluate(
-    task: EvalTask, genome: Genome, *, record: bool = True, check: bool = True, bound: float = math.inf
+    task: Task, genome: Genome, *, record: bool = True, check: bool = True, bound: float = math.inf
 ) -> EvalResult:
     """Simulate ``genome`` on the task's leg for ``t_end`` seconds and score it (lower is better).
 
@@ -66,6 +66,10 @@ def evaluate(
     ``record=False`` skips building the trajectory. Raises :class:`~farm.genome.GenomeError` for an
     invalid genome; a run whose fitness is not finite (a diverged simulation) comes back ``refused``.
     """
+    if isinstance(task, WalkTask):  # no channel and no bound: a walk's early stop is its fall
+        from sim.walk import evaluate_walk
+
+        return evaluate_walk(task, genome, record=record)
     t0 = time.perf_counter()
     validate(genome, task.bounds)
     sim = task.sim

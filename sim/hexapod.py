@@ -13,7 +13,7 @@ from sim.urdf import LegGeometry, leg_links
 FloatArray = npt.NDArray[np.float64]
 
 # Three legs a side, coxae pointing outwards (+x on the right, -x on the left).
-_MOUNTS_Y = (0.14, 0.0, -0.14)
+MOUNTS_Y = (0.14, 0.0, -0.14)
 
 
 def fuzzy_legs(spec: HexapodSpec) -> list[LegGeometry]:
@@ -43,7 +43,7 @@ def hexapod_urdf(spec: HexapodSpec) -> str:
     legs = []
     for i, geometry in enumerate(fuzzy_legs(spec)):
         side = 1.0 if i < 3 else -1.0
-        mount = f"{side * bx / 2!r} {_MOUNTS_Y[i % 3]!r} 0"
+        mount = f"{side * bx / 2!r} {MOUNTS_Y[i % 3]!r} 0"
         yaw = 0.0 if side > 0 else float(np.pi)
         legs.append(leg_links(f"leg{i}_", "body", mount, yaw, geometry, spec.leg))
     return f'<?xml version="1.0"?><robot name="hexapod">{body}{"".join(legs)}</robot>'

@@ -25,10 +25,9 @@ import zenoh
 
 from farm.bus import Keys, WorkerIdentity, island_base
 from farm.config import ConfigError, task_from_dict
-from farm.mcap_schemas import encode_trajectory
 from farm.ratelimit import RateLimitedLog
 from farm.recordfeed import digest, encode_trajectories
-from farm.task import EvalTask
+from farm.task import Task
 from farm.termination import Cut, complete_profile
 from farm.wire import (
     WireError,
@@ -45,10 +44,10 @@ from farm.wire import (
 log = logging.getLogger("farm.worker")
 ISLAND_DWELL = 2.0  # s a worker serves one island of a run of several before it moves to the next
 
-Evaluator = Callable[[EvalTask, WireTask, bool], WireResult]
+Evaluator = Callable[[Task, WireTask, bool], WireResult]
 
 
-def simulate(task: EvalTask, t: WireTask, record: bool) -> WireResult:
+def simulate(task: Task, t: WireTask, record: bool) -> WireResult:
     """The real evaluation: PyBullet, with the channel width and the bound that travelled with the
     task; with ``record`` the trajectory comes back too."""
     from sim import evaluate
@@ -65,7 +64,7 @@ def fixed_time(seconds: float) -> Evaluator:
     asked to record, it returns a synthetic trajectory of a complete run's length."""
     synthetic: dict[int, WireTrajectory] = {}
 
-    def run(task: EvalTask, t: WireTask, record: bool) -> WireResult:
+    def run(task: Task, t: WireTask, record: bool) -> WireResult:
         t0 = time.perf_counter()
         if seconds > 0:
             time.sleep(seconds)
@@ -151,7 +150,7 @@ class Worker:
         self._strikes: dict[str, int] = {}
         self._runs_changed = threading.Event()
         self._lock = threading.Lock()
-        self._tasks: dict[str, EvalTask] = {}  # task hash -> description
+        self._tasks: dict[str, Task] = {}  # task hash -> description
         self._unsent: dict[str, list[WireResult]] = {}  # results of a run left for a while
         self._eval_time = 0.005  # running mean, seconds; sizes the prefetch
         self._rtt = 0.001
@@ -244,7 +243,7 @@ class Worker:
             sub.undeclare()
             token.undeclare()
 
-    def _task_for(self, run: str, task_hash: str) -> EvalTask | None:
+    def _task_for(self, run: str, task_hash: str) -> Task | None:
         if task_hash in self._tasks:
             return self._tasks[task_hash]
         for reply in self.session.get(self.keys.task(run), timeout=self.request_timeout):
@@ -304,7 +303,7 @@ class Worker:
         in_transit: list[WireResult] = []
         pending = None  # the outstanding work query's reply handler
         sent_at = 0.0
-        task: EvalTask | None = None
+        task: Task | None = None
         task_hash: str | None = None
         record = False
         publish = False
@@ -335,7 +334,7 @@ class Worker:
                 r = self._evaluate(task, t, record)
                 tr = r.trajectory
                 if publish and tr is not None:
-                    payload = encode_trajectory(r.eval_id, tr.t, tr.tcp, tr.joint_angles, tr.torques)
+                    payload = tr.protobuf(r.eval_id)
                     to_publish.append(payload)
                     r = dataclasses.replace(r, trajectory=None, trajectory_digest=digest(payload))
                 results.append(r)
@@ -409,7 +408,7 @@ class Worker:
             log.warning("could not publish %d trajectories: %s", len(payloads), exc)
         payloads.clear()
 
-    def _evaluate(self, task: EvalTask, t: WireTask, record: bool) -> WireResult:
+    def _evaluate(self, task: Task, t: WireTask, record: bool) -> WireResult:
         """The answer to ``t``, carrying its token (the coordinator takes no answer without it)."""
         try:
             r = dataclasses.replace(self.evaluator(task, t, record), token=t.token)
@@ -420,10 +419,7 @@ class Worker:
         self._eval_time += (r.wall_time - self._eval_time) * 0.1
         if r.error is not None:  # a diverged simulation: reported as refused, never sent as a number
             return WireResult(r.eval_id, r.attempt, None, r.wall_time, r.error, token=r.token)
-        if r.trajectory is not None and not all(
-            np.isfinite(col).all()
-            for col in (r.trajectory.tcp, r.trajectory.joint_angles, r.trajectory.torques)
-        ):
+        if r.trajectory is not None and not all(np.isfinite(col).all() for col in r.trajectory.columns()):
             self.bad.warning("bad-trajectory", "evaluation %d: trajectory not finite, not sent", t.eval_id)
             r = dataclasses.replace(r, trajectory=None)
         return r

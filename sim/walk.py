@@ -1,0 +1,149 @@
+"""``evaluate_walk(task, genome) -> EvalResult``: the hexapod walking under a gait genome (docs/tasks.md).
+
+A pure function of its arguments, as :func:`sim.evaluate.evaluate` is for the leg: each fuzzy robot's
+world is cached per process and restored to its saved state before every run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from farm.gait import walk_torques
+from farm.genome import Genome, validate
+from farm.task import EvalResult, FallRule, FloatArray, HexapodSpec, SimSettings, Trajectory, WalkTask
+from farm.termination import complete_profile
+from sim._pybullet import pb
+from sim.hexapod import HexapodWorld
+from sim.leg import gc_paused
+
+_WORLDS: OrderedDict[tuple[HexapodSpec, float, float], HexapodWorld] = OrderedDict()
+_MAX_WORLDS = 8
+
+
+def robot_specs(task: WalkTask) -> list[HexapodSpec]:
+    """The fuzzy robots a genome walks on: manufacturing seeds robot_seed, robot_seed + 1, ..."""
+    base = task.hexapod
+    return [replace(base, robot_seed=base.robot_seed + r) for r in range(task.walk.robots)]
+
+
+def world_for(spec: HexapodSpec, sim: SimSettings) -> HexapodWorld:
+    key = (spec, sim.dt, sim.gravity)
+    world = _WORLDS.get(key)
+    if world is None:
+        world = HexapodWorld(spec, sim)
+        _WORLDS[key] = world
+        if len(_WORLDS) > _MAX_WORLDS:
+            _WORLDS.popitem(last=False)[1].close()
+    else:
+        _WORLDS.move_to_end(key)
+    return world
+
+
+def _discard(spec: HexapodSpec, sim: SimSettings) -> None:
+    world = _WORLDS.pop((spec, sim.dt, sim.gravity), None)
+    if world is not None:
+        world.close()
+
+
+@dataclass(frozen=True)
+class Walk:
+    """One robot's run."""
+
+    fitness: float
+    distance: float  # metres along the task's direction, to the end or to the fall
+    energy: float  # joules of mechanical work
+    fell_at: float | None  # seconds, or None if it stayed up
+    steps: int
+    trajectory: Trajectory | None
+
+
+def walk_once(world: HexapodWorld, task: WalkTask, torques: FloatArray, record: bool) -> Walk:
+    """Run ``torques`` (one row a step) on ``world`` from its saved state; stop at a fall."""
+    world.reset()
+    sim, spec = task.sim, task.walk
+    client, body, joints = world.client, world.body, world.joints
+    heading = math.radians(spec.direction)
+    ux, uy = math.cos(heading), math.sin(heading)
+    min_up = math.cos(math.radians(spec.max_tilt))
+    start = pb.getBasePositionAndOrientation(body, physicsClientId=client)[0]
+    n = sim.n_steps
+    every = sim.record_every
+    shins = [joints[3 * leg + 2] for leg in range(6)]  # the knee joint's child link is the shin
+    rows: list[list[float]] = torques.tolist()
+    samples: list[tuple[int, tuple, tuple, tuple, tuple[float, ...]]] = []
+    energy = 0.0
+    fell_at = None
+    k = 0
+    pos: tuple = start
+    with gc_paused():
+        for k in range(n):
+            row = rows[k]
+            pb.setJointMotorControlArray(body, joints, pb.TORQUE_CONTROL, forces=row, physicsClientId=client)
+            pb.stepSimulation(physicsClientId=client)
+            states = pb.getJointStates(body, joints, physicsClientId=client)
+            energy += sum(abs(tau * s[1]) for tau, s in zip(row, states, strict=True)) * sim.dt
+            pos, quat = pb.getBasePositionAndOrientation(body, physicsClientId=client)
+            # the body's up axis in the world: the rotation matrix's last column, z component
+            up = 1.0 - 2.0 * (quat[0] * quat[0] + quat[1] * quat[1])
+            fallen = pos[2] < spec.min_height or up < min_up
+            if record and (k % every == every - 1 or fallen or k == n - 1):
+                touching = {c[3] for c in pb.getContactPoints(bodyA=body, physicsClientId=client)}
+                feet = tuple(1.0 if s in touching else 0.0 for s in shins)
+                samples.append((k, pos, quat, tuple(s[0] for s in states), feet))
+            if fallen:
+                fell_at = (k + 1) * sim.dt
+                break
+        del rows
+    steps = k + 1
+    distance = (pos[0] - start[0]) * ux + (pos[1] - start[1]) * uy
+    fitness = -distance + spec.energy_weight * energy
+    if fell_at is not None:
+        fitness += spec.fall_penalty * (1.0 + (sim.t_end - fell_at) / sim.t_end)
+    trajectory = None
+    if record and samples:
+        idx = np.array([s[0] for s in samples])
+        trajectory = Trajectory(
+            t=(idx + 1) * sim.dt,
+            tcp=np.array([s[1] for s in samples], dtype=np.float64),
+            joint_angles=np.array([s[3] for s in samples], dtype=np.float64),
+            torques=torques[idx],
+            body_orientation=np.array([s[2] for s in samples], dtype=np.float64),
+            contacts=np.array([s[4] for s in samples], dtype=np.float64),
+        )
+    return Walk(fitness, distance, energy, fell_at, steps, trajectory)
+
+
+def evaluate_walk(task: WalkTask, genome: Genome, *, record: bool = True) -> EvalResult:
+    """Walk ``genome`` on the task's fuzzy robots and score their worst (or mean) walk; lower is
+    better. The recorded trajectory is the first robot's (seed ``robot_seed``). Raises
+    :class:`~farm.genome.GenomeError` for a genome that does not fit the task."""
+    t0 = time.perf_counter()
+    validate(genome, task.bounds)
+    torques = walk_torques(genome, task)
+    walks = []
+    for r, spec in enumerate(robot_specs(task)):
+        walk = walk_once(world_for(spec, task.sim), task, torques, record and r == 0)
+        if not math.isfinite(walk.fitness):
+            _discard(spec, task.sim)  # a diverged solver keeps state restoreState does not reset
+        walks.append(walk)
+    scores = [w.fitness for w in walks]
+    fitness = max(scores) if task.walk.aggregate is FallRule.WORST else float(np.mean(scores))
+    falls = [w.fell_at for w in walks if w.fell_at is not None]
+    finite = math.isfinite(fitness)
+    n = task.sim.n_steps
+    return EvalResult(
+        fitness=fitness,
+        steps=sum(w.steps for w in walks),
+        terminated=bool(falls),
+        terminated_at=min(falls) if falls else None,
+        wall_time=time.perf_counter() - t0,
+        trajectory=walks[0].trajectory,
+        error_so_far=fitness,
+        profile=complete_profile(fitness, n) if finite else None,
+        refused=None if finite else f"the simulation diverged: fitness {fitness!r}",
+    )
