@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: help demo test soak lint bench bench-smoke experiments experiments-quick clean
+.PHONY: help demo demo-hexapod test soak lint bench bench-smoke experiments experiments-quick clean
 
 EXPERIMENTS := termination representation queue rates bias speedup cmaes-evaluations cmaes-time gp-time
 
@@ -23,6 +23,9 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)  ## a short real run on this machine
 	$(BIN)/farm coordinator --config configs/demo.toml --local-workers 2
+
+demo-hexapod: $(STAMP)  ## evolve a walk for the six-legged robot, about 5 minutes (docs/tasks.md)
+	$(BIN)/farm coordinator --config configs/hexapod.toml --local-workers 2
 
 test: $(STAMP)  ## the test suite (soak tests excluded)
 	$(BIN)/python -m pytest -q

@@ -10,7 +10,7 @@ from typing import Any
 from coordinator.engine import EvalRequest, Event
 from coordinator.optimizer import AskTell, make_optimizer
 from farm.config import FarmConfig
-from farm.task import EvalResult, EvalTask
+from farm.task import EvalResult, Task
 from farm.wire import WireResult, WireTrajectory
 
 WORKER = "inprocess"  # the worker name that in-process evaluations are recorded under
@@ -43,7 +43,7 @@ class InProcessView:
 def run_inprocess(
     cfg: FarmConfig,
     listener: Callable[[Event], None] | None = None,
-    evaluate: Callable[[EvalTask, EvalRequest], EvalResult] | None = None,
+    evaluate: Callable[[Task, EvalRequest], EvalResult] | None = None,
     farm_listener: Callable[[str, Any], None] | None = None,
     record: bool = False,
     on_tick: Callable[[InProcessView], None] | None = None,
@@ -63,7 +63,7 @@ def run_inprocess(
     if evaluate is None:
         from sim import evaluate as simulate
 
-        def evaluate(task: EvalTask, req: EvalRequest) -> EvalResult:
+        def evaluate(task: Task, req: EvalRequest) -> EvalResult:
             return simulate(task, req.genome, record=record, check=not req.complete, bound=req.bound)
 
     engine = make_optimizer(cfg) if engine is None else engine

@@ -250,15 +250,30 @@ class McapOut:
                 return  # a walk's trajectory without its body pose cannot be drawn
             spec = task.hexapod  # the first robot's: the one whose walk is recorded
             self.write("/replay/scene", walker_scene(spec, tr, eval_id, fitness, start), start, now)
+            heading = math.radians(task.walk.direction)
+            along = (tr.tcp[:, 0] - tr.tcp[0, 0]) * math.cos(heading) + (
+                tr.tcp[:, 1] - tr.tcp[0, 1]
+            ) * math.sin(heading)
+            q = tr.body_orientation
             for k in range(0, len(tr), step):
                 t = start + float(tr.t[k])
-                tf = walker_frame_transforms(spec, tr.tcp[k], tr.body_orientation[k], tr.joint_angles[k], t)
+                tf = walker_frame_transforms(spec, tr.tcp[k], q[k], tr.joint_angles[k], t)
                 self.write("/replay/tf", tf, t, now)
+                up = 1.0 - 2.0 * (float(q[k, 0]) ** 2 + float(q[k, 1]) ** 2)
+                frame = {
+                    "eval_id": eval_id,
+                    "t": float(tr.t[k]),
+                    "walked": float(along[k]),
+                    "height": float(tr.tcp[k, 2]),
+                    "tilt": math.degrees(math.acos(max(-1.0, min(1.0, up)))),
+                    "feet_down": int(tr.contacts[k].sum()) if tr.contacts is not None else 0,
+                }
+                self.json("/replay/walk", frame, t)
             return
         leg = task.leg
         from coordinator.replay_scene import frame_transforms, scene_update
 
-        ideal = ideal_path(self.cfg.task.trajectory, rest_tcp(leg), tr.t.astype(np.float64))
+        ideal = ideal_path(task.trajectory, rest_tcp(leg), tr.t.astype(np.float64))
         self.write("/replay/scene", scene_update(leg, tr, ideal, eval_id, fitness, start), start, now)
         for k in range(0, len(tr), step):
             t = start + float(tr.t[k])

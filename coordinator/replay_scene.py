@@ -26,10 +26,9 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 
+from farm.geometry import MOUNTS_Y, LegGeometry, fuzzy_legs
 from farm.task import HexapodSpec, LegSpec
 from farm.wire import WireTrajectory
-from sim.hexapod import MOUNTS_Y, fuzzy_legs
-from sim.urdf import LegGeometry
 
 FRAMES = ("mount", "coxa", "femur", "tibia", "tcp")
 

@@ -465,7 +465,7 @@ def task_from_dict(d: Any, source: str) -> Task:
     kind = d.get("kind", TaskKind.LEG_TRAJECTORY.value)
     ld = _Loader(source)
     if kind == TaskKind.HEXAPOD_WALK.value:
-        parts: tuple[str, ...] = ("hexapod", "walk", "sim")
+        parts: tuple[str, ...] = ("hexapod", "walk", "sim")  # fmt: skip
     elif kind == TaskKind.LEG_TRAJECTORY.value and "kind" not in d:
         parts = ("leg", "trajectory", "channel", "sim")
     else:
@@ -530,13 +530,14 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
         ld.fail(
             "engine", "init_length_max", f"{engine.init_length_max} exceeds [genome] max_genes {max_genes}"
         )
-    for key, allowed in (
+    choices: tuple[tuple[str, tuple[str, ...]], ...] = (
         ("mutation_scale", ("absolute", "range")),
         ("sigma_adaptation", ("none", "one_fifth", "self")),
         ("insertion", ("random", "split")),
-    ):
-        if getattr(engine, key) not in allowed:
-            ld.fail("engine", key, f"{getattr(engine, key)!r} is not one of {', '.join(map(repr, allowed))}")
+    )
+    for key, options in choices:
+        if getattr(engine, key) not in options:
+            ld.fail("engine", key, f"{getattr(engine, key)!r} is not one of {', '.join(map(repr, options))}")
     if engine.rate_min > engine.rate_max:
         ld.fail("engine", "rate_min", f"{engine.rate_min} exceeds rate_max {engine.rate_max}")
     if not engine.channel_min <= channel.width <= engine.channel_max:

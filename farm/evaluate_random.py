@@ -31,8 +31,13 @@ def run(cfg: FarmConfig, genomes: int, length: int, echo: Callable[[str], None] 
 
 def run_reference(cfg: FarmConfig, as_json: bool, echo: Callable[[str], None] = print) -> dict[str, object]:
     """The floor of the configured task (sim/reference.py); raises ReferenceError if x_s is out of reach."""
-    from sim.reference import reference
+    from farm.task import EvalTask
+    from sim.reference import ReferenceError, reference
 
+    if not isinstance(cfg.task, EvalTask):
+        raise ReferenceError(
+            f"the floor is computed for the leg's trajectory task, not {cfg.task.kind.value}"
+        )
     info = reference(cfg.task).summary(cfg.task)
     if as_json:
         echo(json.dumps(info))

@@ -89,7 +89,7 @@ class GeneBounds:
     def column_range(self, kind: GenomeKind, joint: int, column: int) -> tuple[float, float]:
         name = COLUMNS[kind][column]
         if name in ("force", "value"):
-            return -self.max_force[joint], self.max_force[joint]
+            return -self.max_force[joint] or 0.0, self.max_force[joint]  # no -0 in messages
         return 0.0, self.t_end
 
     def lower_upper(self, kind: GenomeKind) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:

@@ -185,6 +185,17 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
         "legfarm.Best",
         {"eval_id": _INT, "individual": _INT, "fitness": _NUMBER, "evaluations": _INT, "genome": GENOME},
     ),
+    "legfarm.WalkReplay": _object(
+        "legfarm.WalkReplay",
+        {
+            "eval_id": _INT,
+            "t": _NUMBER,
+            "walked": _NUMBER,
+            "height": _NUMBER,
+            "tilt": _NUMBER,
+            "feet_down": _INT,
+        },
+    ),
     "legfarm.FarmEvent": _object(
         "legfarm.FarmEvent",
         {
@@ -211,6 +222,7 @@ TOPICS: dict[str, tuple[str, str]] = {
     "/log": ("foxglove.Log", "protobuf"),
     "/replay/tf": ("foxglove.FrameTransforms", "protobuf"),
     "/replay/scene": ("foxglove.SceneUpdate", "protobuf"),
+    "/replay/walk": ("legfarm.WalkReplay", "json"),  # a walk's replay: walked, height, tilt per frame
 }
 
 # legfarm.Trajectory: one message per evaluation, float32 columns (Plot panel: /trajectory.tcp_z[:]).
@@ -300,6 +312,12 @@ def _varint(n: int) -> bytes:
 _TAGS = [_varint((number + 2) << 3 | 2) for number in range(len(ALL_TRAJECTORY_FIELDS))]
 
 
+def _columns(a: npt.ArrayLike, n: int) -> npt.NDArray[np.float32]:
+    """``a`` as float32 rows of ``n`` samples (a flat array of samples if ``a`` has one column)."""
+    out = np.asarray(a, dtype="<f4")
+    return out if out.ndim == 2 else out.reshape(n, -1) if n else out.reshape(0, 3)
+
+
 def encode_trajectory(
     eval_id: int,
     t: npt.ArrayLike,
@@ -315,8 +333,7 @@ def encode_trajectory(
     # arrays are strided, and copying them one by one cost four times as much
     t_a = np.asarray(t, dtype="<f4")
     n = len(t_a)
-    q = np.asarray(joint_angles, dtype="<f4").reshape(n, -1)
-    tau = np.asarray(torques, dtype="<f4").reshape(n, -1)
+    q, tau = (_columns(a, n) for a in (joint_angles, torques))
     walk = q.shape[1] > 3 or body_orientation is not None or contacts is not None
     rows = np.zeros((len(ALL_TRAJECTORY_FIELDS) if walk else len(TRAJECTORY_FIELDS), n), dtype="<f4")
     rows[0] = t_a

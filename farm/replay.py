@@ -15,7 +15,7 @@ from farm.forces import force_table
 from farm.genome import Genome
 from farm.mcap_schemas import json_number
 from farm.runlog import iter_messages, metadata
-from farm.task import EvalResult, EvalTask
+from farm.task import EvalResult, Task, WalkTask, task_of
 
 
 class ReplayError(ValueError):
@@ -66,16 +66,16 @@ def find_evaluation(path: str | Path, eval_id: int | None) -> dict[str, Any]:
     return rec
 
 
-def load_task(path: str | Path) -> EvalTask:
+def load_task(path: str | Path) -> Task:
     import json
 
     text = metadata(path).get("config", {}).get("task")
     if not text:
         raise ReplayError(f"{path}: the file has no task description (metadata 'config')")
-    return EvalTask.from_dict(json.loads(text))
+    return task_of(json.loads(text))
 
 
-def replay(path: str | Path, eval_id: int | None = None) -> tuple[Replayed, EvalTask, Genome]:
+def replay(path: str | Path, eval_id: int | None = None) -> tuple[Replayed, Task, Genome]:
     from sim import evaluate
 
     rec = find_evaluation(path, eval_id)
@@ -88,9 +88,11 @@ def replay(path: str | Path, eval_id: int | None = None) -> tuple[Replayed, Eval
 
 
 def render_gif(
-    task: EvalTask, genome: Genome, out: Path, fps: int = 20, size: tuple[int, int] = (320, 240)
+    task: Task, genome: Genome, out: Path, fps: int = 20, size: tuple[int, int] = (320, 240)
 ) -> int:
     """Frames from PyBullet's own (CPU) renderer, written as an animated GIF; returns the frame count."""
+    if isinstance(task, WalkTask):
+        return render_walk_gif(task, genome, out, fps, size)
     from PIL import Image
 
     from sim._pybullet import pb
@@ -132,8 +134,53 @@ def render_gif(
     return len(frames)
 
 
-def show_gui(task: EvalTask, genome: Genome) -> None:
+def render_walk_gif(
+    task: WalkTask, genome: Genome, out: Path, fps: int = 20, size: tuple[int, int] = (320, 240)
+) -> int:
+    """The walker (the first fuzzy robot, whose walk the record holds) seen from behind and above,
+    the camera following its body; the run ends where the walk did (at t_end, or at a fall)."""
+    from PIL import Image
+
+    from farm.gait import walk_torques
+    from sim._pybullet import pb
+    from sim.hexapod import HexapodWorld
+
+    world = HexapodWorld(task.hexapod, task.sim)
+    cid = world.client
+    sim, spec = task.sim, task.walk
+    min_up = math.cos(math.radians(spec.max_tilt))
+    proj = pb.computeProjectionMatrixFOV(fov=50, aspect=size[0] / size[1], nearVal=0.05, farVal=20.0)
+    every = max(1, round(1 / (fps * sim.dt)))
+    frames = []
+    try:
+        for k, row in enumerate(walk_torques(genome, task).tolist()):
+            pb.setJointMotorControlArray(
+                world.body, world.joints, pb.TORQUE_CONTROL, forces=row, physicsClientId=cid
+            )
+            pb.stepSimulation(physicsClientId=cid)
+            pos, quat = pb.getBasePositionAndOrientation(world.body, physicsClientId=cid)
+            fallen = pos[2] < spec.min_height or 1 - 2 * (quat[0] ** 2 + quat[1] ** 2) < min_up
+            if k % every == 0 or fallen:
+                view = pb.computeViewMatrixFromYawPitchRoll(
+                    cameraTargetPosition=[pos[0], pos[1], 0.2], distance=1.6, yaw=spec.direction - 50,
+                    pitch=-25, roll=0, upAxisIndex=2,
+                )  # fmt: skip
+                w, h, rgba, _, _ = pb.getCameraImage(
+                    size[0], size[1], view, proj, renderer=pb.ER_TINY_RENDERER, physicsClientId=cid
+                )
+                frames.append(Image.fromarray(np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3]))
+            if fallen:
+                break
+    finally:
+        world.close()
+    frames[0].save(out, save_all=True, append_images=frames[1:], duration=round(1000 / fps), loop=0)
+    return len(frames)
+
+
+def show_gui(task: Task, genome: Genome) -> None:
     """Play the genome in PyBullet's window, in real time."""
+    if isinstance(task, WalkTask):
+        raise ReplayError("the GUI plays the leg; for a walk use --gif")
     from sim._pybullet import pb
     from sim.leg import LegWorld
 

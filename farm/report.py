@@ -11,7 +11,7 @@ import numpy as np
 from farm.codec import genome_from_json
 from farm.forces import force_table
 from farm.runlog import load_run, summary
-from farm.task import EvalTask
+from farm.task import EvalTask, WalkTask, task_of
 
 
 def _rolling(x: np.ndarray, window: int) -> np.ndarray:
@@ -30,6 +30,8 @@ def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     run = load_run(path)
+    task_dict = run.task()
+    task = task_of(task_dict) if task_dict else EvalTask()
     best = run.best
     if best is not None:
         run = load_run(path, trajectories=[best["eval_id"]])
@@ -56,7 +58,8 @@ def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
         be = [b["evaluations"] for b in run.bests] + [len(run)]
         bf = [b["fitness"] for b in run.bests] + [run.bests[-1]["fitness"]]
         ax.step(be, bf, where="post", label="best (complete evaluation)")
-    ax.set_yscale("log")
+    if not task.signed_fitness:  # a walk's fitness is minus metres walked: no log scale
+        ax.set_yscale("log")
     ax.set_xlabel("evaluations")
     ax.set_ylabel("fitness (lower is better)")
     ax.set_title("Convergence")
@@ -91,9 +94,10 @@ def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
         ax.legend(fontsize="small")
     save(fig, "throughput.png")
 
-    task_dict = run.task()
-    task = EvalTask.from_dict(task_dict) if task_dict else EvalTask()
-    if best is not None and best["eval_id"] in run.trajectories:
+    if isinstance(task, WalkTask):
+        if best is not None and best["eval_id"] in run.trajectories:
+            _walk_plots(task, best, run.trajectories[best["eval_id"]], plt, save)
+    elif best is not None and best["eval_id"] in run.trajectories:
         from coordinator.recorder import rest_tcp
         from farm.trajectory import ideal_path
 
@@ -110,7 +114,7 @@ def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
         axes[-1].set_xlabel("time (s)")
         save(fig, "best_trajectory.png")
 
-    if best is not None:
+    if best is not None and isinstance(task, EvalTask):
         genome = genome_from_json(best["genome"], task.bounds)
         sim = task.sim
         table = force_table(genome, sim.dt, sim.n_steps, sim.t_end, task.leg.max_force)
@@ -134,6 +138,61 @@ def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
     index = out / "index.md"
     index.write_text("\n".join(lines) + "\n")
     return [*written, index]
+
+
+def _walk_plots(task: WalkTask, best: dict[str, Any], tr: dict[str, np.ndarray], plt: Any, save: Any) -> None:
+    """The best walk (its first robot's): distance, body height and tilt, the gait diagram, and the
+    force pattern of its genome over two periods."""
+    from farm.gait import gait_parameters, walk_torques
+
+    t = tr["t"].astype(float)
+    heading = math.radians(task.walk.direction)
+    dist = (tr["tcp_x"] - tr["tcp_x"][0]) * math.cos(heading) + (tr["tcp_y"] - tr["tcp_y"][0]) * math.sin(
+        heading
+    )
+    qx, qy = tr["body_qx"].astype(float), tr["body_qy"].astype(float)
+    tilt = np.degrees(np.arccos(np.clip(1 - 2 * (qx**2 + qy**2), -1, 1)))
+    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
+    a1.plot(t, dist, color="tab:orange")
+    a1.set_ylabel("walked (m)")
+    a1.set_title(f"Best walk (evaluation {best['eval_id']}, fitness {best['fitness']:.4f}; first robot)")
+    a2.plot(t, tr["tcp_z"], color="tab:blue")
+    a2.axhline(task.walk.min_height, ls="--", color="tab:red", label="fall below")
+    a2.set_ylabel("body height (m)")
+    a2.legend(fontsize="small")
+    a3.plot(t, tilt, color="tab:purple")
+    a3.axhline(task.walk.max_tilt, ls="--", color="tab:red")
+    a3.set_ylabel("tilt (deg)")
+    a3.set_xlabel("time (s)")
+    save(fig, "walk.png")
+
+    fig, ax = plt.subplots(figsize=(7, 3))
+    names = ["R front", "R middle", "R hind", "L front", "L middle", "L hind"]
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else task.sim.dt
+    for leg in range(6):
+        down = tr[f"foot{leg}"] > 0.5
+        starts = t[down] - dt
+        ax.broken_barh([(s, dt) for s in starts], (leg - 0.4, 0.8), color="k")
+    ax.set_yticks(range(6), names)
+    ax.invert_yaxis()
+    ax.set_xlabel("time (s)")
+    ax.set_title("Gait diagram: black where a foot touches the ground")
+    save(fig, "gait.png")
+
+    genome = genome_from_json(best["genome"], task.bounds)
+    period, offsets = gait_parameters(genome, task)
+    table = walk_torques(genome, task)
+    steps = min(len(table), round(2 * period / task.sim.dt))
+    times = np.arange(steps) * task.sim.dt
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for j, name in enumerate(task.hexapod.leg.joint_names):
+        ax.plot(times, table[:steps, j], label=f"right front {name}")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("torque (N m)")
+    phases = ", ".join(f"{o:.2f}" for o in offsets)
+    ax.set_title(f"Force pattern, two periods of {period:.2f} s (phase offsets {phases})", fontsize="small")
+    ax.legend(fontsize="small")
+    save(fig, "forces.png")
 
 
 def write_islands_report(paths: list[Path], out_dir: str | Path) -> list[Path]:

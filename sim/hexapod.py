@@ -5,28 +5,13 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
+from farm.geometry import MOUNTS_Y, fuzzy_legs
 from farm.task import HexapodSpec, SimSettings
 from sim._pybullet import connect_direct, disconnect, pb
 from sim.leg import disable_velocity_motors, load_urdf_text
-from sim.urdf import LegGeometry, leg_links
+from sim.urdf import leg_links
 
 FloatArray = npt.NDArray[np.float64]
-
-# Three legs a side, coxae pointing outwards (+x on the right, -x on the left).
-MOUNTS_Y = (0.14, 0.0, -0.14)
-
-
-def fuzzy_legs(spec: HexapodSpec) -> list[LegGeometry]:
-    """The six leg copies of the robot ``spec.robot_seed``; each dimension within +-tolerance."""
-    rng = np.random.default_rng(spec.robot_seed)
-    nominal = LegGeometry.nominal(spec.leg)
-    fields = ("coxa_length", "femur_length", "tibia_length", "coxa_mass", "femur_mass", "tibia_mass")
-    legs = []
-    for _ in range(6):
-        factors = rng.uniform(1 - spec.tolerance, 1 + spec.tolerance, size=len(fields))
-        varied = {f: getattr(nominal, f) * float(k) for f, k in zip(fields, factors, strict=True)}
-        legs.append(LegGeometry(radius=nominal.radius, **varied))
-    return legs
 
 
 def hexapod_urdf(spec: HexapodSpec) -> str:

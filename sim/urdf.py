@@ -2,34 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
+from farm.geometry import LegGeometry
 from farm.task import LegSpec
-
-
-@dataclass(frozen=True)
-class LegGeometry:
-    """The dimensions one physical copy of the leg was built with (nominal, or varied by tolerance)."""
-
-    coxa_length: float
-    femur_length: float
-    tibia_length: float
-    coxa_mass: float
-    femur_mass: float
-    tibia_mass: float
-    radius: float
-
-    @classmethod
-    def nominal(cls, spec: LegSpec) -> LegGeometry:
-        return cls(
-            spec.coxa_length,
-            spec.femur_length,
-            spec.tibia_length,
-            spec.coxa_mass,
-            spec.femur_mass,
-            spec.tibia_mass,
-            spec.radius,
-        )
 
 
 def _inertial(mass: float, radius: float, length: float, xyz: str, rpy: str = "0 0 0") -> str:

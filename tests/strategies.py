@@ -7,7 +7,8 @@ from hypothesis import strategies as st
 
 from farm.genome import COLUMNS, GeneBounds, Genome, GenomeKind
 
-BOUNDS = GeneBounds(n_joints=3, t_end=3.0, max_force=(3.0, 2.0, 1.5), max_genes=200)
+BOUNDS = GeneBounds(n_joints=3, t_end=3.0, max_force=(3.0, 2.0, 1.5), max_genes=200, kinds=tuple(GenomeKind))
+LEG_KINDS = (GenomeKind.INSTRUCTIONS, GenomeKind.SPLINE)  # what a leg task takes (a gait is a walk's)
 
 
 @st.composite

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from strategies import LEG_KINDS
 
 from coordinator.engine import Engine, Evaluated, NewBest, Told, TournamentDone
 from coordinator.inprocess import run_inprocess
@@ -173,7 +174,7 @@ def test_adaptive_rates_follow_operator_success_within_bounds():
     assert all(cfg.rate_min <= p <= cfg.rate_max for p in eng.rates.values())
 
 
-@pytest.mark.parametrize("kind", list(GenomeKind))
+@pytest.mark.parametrize("kind", LEG_KINDS)
 def test_same_seed_same_run(kind):
     def trace(seed):
         eng = make(kind=kind, seed=seed)

@@ -2,11 +2,11 @@ import math
 
 import numpy as np
 import pytest
+from strategies import LEG_KINDS
 
 from farm.genome import (
     GeneBounds,
     GenomeError,
-    GenomeKind,
     Instruction,
     instruction_genome,
     random_genome,
@@ -61,7 +61,7 @@ def test_genomes_are_immutable_and_compare_by_value():
     assert hash(g) == hash(instruction_genome([(0, 0.0, 1.0, 0.5)]))
 
 
-@pytest.mark.parametrize("kind", list(GenomeKind))
+@pytest.mark.parametrize("kind", LEG_KINDS)
 def test_random_genomes_are_valid_and_seeded(kind):
     big = GeneBounds(3, 3.0, (3.0, 2.0, 1.0), max_genes=1000)
     a = random_genome(kind, big, 500, np.random.default_rng(7))

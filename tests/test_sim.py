@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from strategies import LEG_KINDS
 
 from farm.codec import encode_genome
 from farm.genome import GenomeError, GenomeKind, instruction_genome, random_genome, spline_genome
@@ -118,7 +119,7 @@ def test_invalid_genome_is_rejected_before_simulating():
         evaluate(TASK, instruction_genome([(0, 0.0, 1.0, 9.0)]))
 
 
-@pytest.mark.parametrize("kind", list(GenomeKind))
+@pytest.mark.parametrize("kind", LEG_KINDS)
 def test_same_genome_same_fitness_bit_for_bit_in_one_process(kind):
     rng = np.random.default_rng(11)
     a, b = (random_genome(kind, TASK.bounds, 25, rng) for _ in range(2))
@@ -142,7 +143,7 @@ print(json.dumps(out))
 
 def test_same_genome_same_fitness_bit_for_bit_in_another_process():
     rng = np.random.default_rng(12)
-    genomes = [random_genome(k, TASK.bounds, 25, rng) for k in GenomeKind for _ in range(2)]
+    genomes = [random_genome(k, TASK.bounds, 25, rng) for k in LEG_KINDS for _ in range(2)]
     here = [evaluate(OPEN, g).fitness.hex() for g in genomes]
     out = subprocess.run(
         [

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from strategies import LEG_KINDS
 
 from farm.genome import GenomeKind, random_genome
 from farm.task import ChannelSpec, EvalTask, ExitPenalty
@@ -34,7 +35,7 @@ def with_channel(width, interval=0.0, penalty=ExitPenalty.HOLD):
     )
 
 
-@pytest.mark.parametrize("kind", list(GenomeKind))
+@pytest.mark.parametrize("kind", LEG_KINDS)
 @pytest.mark.parametrize("interval", [0.0, 1 / 15])
 @pytest.mark.parametrize("penalty", list(ExitPenalty))
 def test_a_run_rescored_at_a_narrower_channel_is_what_that_channel_gives(kind, interval, penalty):

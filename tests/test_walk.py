@@ -1,0 +1,409 @@
+"""The hexapod walk (issue 14): task kinds, gait genomes, the walk's fitness in real PyBullet, its
+record, and bad input on both sides."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from farm.config import ConfigError, config_from_dict, task_from_dict
+from farm.gait import _GRID, gait_parameters, periodic_curve, walk_torques
+from farm.genome import GenomeError, GenomeKind, random_genome, spline_genome, validate
+from farm.mcap_schemas import decode_trajectory, encode_trajectory
+from farm.recordfeed import check_trajectory
+from farm.task import EvalTask, FallRule, GaitMode, SimSettings, WalkSpec, WalkTask, task_of
+from farm.termination import ErrorProfile, ProfileError, check_profile, complete_profile
+from farm.wire import (
+    WireError,
+    WireResult,
+    WireTask,
+    WireTrajectory,
+    WorkReply,
+    decode_work_reply,
+    encode_work_reply,
+    result_from_list,
+    result_to_list,
+    trajectory_of_columns,
+)
+
+SHORT = WalkTask(sim=SimSettings(t_end=1.5, record_every=8), walk=WalkSpec(robots=2))
+
+
+def gait(*genes: tuple[int, float, float]):
+    from farm.genome import Genome
+
+    return Genome.from_arrays(GenomeKind.GAIT, [g[0] for g in genes], [g[1:] for g in genes])
+
+
+# -- task kinds ----------------------------------------------------------------------------------------
+def test_the_leg_tasks_description_and_hash_are_what_they_were_before_kinds():
+    d = EvalTask().to_dict()
+    assert "kind" not in d
+    # the hash every earlier record names the default task by (this commit must not change it)
+    assert EvalTask().content_hash() == "a7cdbdf8e2dedcae"
+    assert task_of(json.loads(json.dumps(d))) == EvalTask()
+
+
+def test_a_walk_task_travels_by_content_hash_and_comes_back_equal():
+    task = WalkTask(walk=WalkSpec(robots=2, aggregate=FallRule.MEAN, gait=GaitMode.FULL))
+    back = task_from_dict(msgpack.unpackb(msgpack.packb(task.to_dict())), "bus")
+    assert back == task and back.content_hash() == task.content_hash()
+    assert task.content_hash() != WalkTask().content_hash() != EvalTask().content_hash()
+
+
+WALK = {"task": {"kind": "hexapod-walk"}}
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        (WALK | {"channel": {"width": 0.1}}, r"\[channel\]: has no meaning for a hexapod-walk"),
+        (WALK | {"run": {"genome": "spline"}}, r"'spline' does not fit a hexapod-walk task"),
+        ({"run": {"genome": "gait"}}, r"'gait' does not fit a leg-trajectory task"),
+        ({"task": {"kind": "quadruped"}}, r"\[task\] kind: 'quadruped' is not one of"),
+        (WALK | {"walk": {"robots": 0}}, r"\[walk\] robots: 0 is outside"),
+        (WALK | {"walk": {"aggregate": "best"}}, r"\[walk\] aggregate: 'best'"),
+        (WALK | {"walk": {"period_min": 3.0}}, r"period_min: 3.0 exceeds period_max"),
+        (WALK | {"run": {"optimizer": "cmaes"}}, r"\[run\] optimizer: .* a walk needs 'gp'"),
+        ({"hexapod": {"tolerance": 0.1}}, r"\[hexapod\]: has no meaning for a leg-trajectory task"),
+        (WALK | {"hexapod": {"tolerance": 0.7}}, r"\[hexapod\] tolerance: 0.7 is outside"),
+    ],
+)
+def test_bad_walk_configs_are_refused_naming_the_key(data, message):
+    with pytest.raises(ConfigError, match=message):
+        config_from_dict(data)
+
+
+def test_a_walk_config_gets_a_gait_genome_and_never_bounds():
+    cfg = config_from_dict({"task": {"kind": "hexapod-walk"}, "engine": {"bound": True}})
+    assert cfg.run.genome is GenomeKind.GAIT and cfg.engine.bound is False
+    assert cfg.task.sim.t_end == 10.0 and cfg.task.walk.robots == 3
+
+
+@pytest.mark.parametrize(
+    ("d", "message"),
+    [
+        ({"kind": "hexapod-walk", "hexapod": {"leg": 3}}, r"\[hexapod\] leg: must be a table"),
+        ({"kind": "x"}, r"task kind 'x' is unknown"),
+        ({"kind": "hexapod-walk", "sim": {"t_end": 1e9}}, r"\[sim\] t_end"),
+        ({"kind": "hexapod-walk", "walk": {"robots": 10**6}}, r"\[walk\] robots"),
+        ({"kind": "hexapod-walk", "trajectory": {}}, r"unknown part 'trajectory'"),
+    ],
+)
+def test_a_bad_task_description_from_the_bus_is_refused_with_a_reason(d, message):
+    with pytest.raises(ConfigError, match=message):
+        task_from_dict(d, "bus")
+
+
+# -- gait genomes --------------------------------------------------------------------------------------
+def test_a_genome_of_the_wrong_kind_or_robot_is_refused_by_validation():
+    walk = WalkTask().bounds
+    with pytest.raises(GenomeError, match="a spline genome does not fit this task, which takes gait"):
+        validate(spline_genome([(0, 1.0, 0.5)]), walk)
+    with pytest.raises(
+        GenomeError, match="a gait genome does not fit this task, which takes instructions or spline"
+    ):
+        validate(gait((0, 0.5, 1.0)), EvalTask().bounds)
+    with pytest.raises(GenomeError, match=r"joint = 10 is unknown; allowed joints are integers in \[0, 9\]"):
+        validate(gait((10, 0.5, 1.0)), walk)
+    with pytest.raises(GenomeError, match=r"value = 0.5 is outside \[0, 0\] \(joint 3\)"):
+        validate(gait((3, 0.5, 0.5)), walk)  # the period gene carries nothing in its value column
+    with pytest.raises(GenomeError, match=r"joint = 19 is unknown.*\[0, 18\]"):
+        validate(gait((19, 0.5, 0.0)), WalkTask(walk=WalkSpec(gait=GaitMode.FULL)).bounds)
+
+
+def test_a_periodic_curve_is_periodic_smooth_and_inside_its_points():
+    rng = np.random.default_rng(3)
+    for m in (2, 3, 5, 9):
+        phases, values = rng.random(m), rng.uniform(-3, 3, m)
+        c = periodic_curve(phases, values)
+        assert c.shape == (_GRID,)
+        assert values.min() - 1e-9 <= c.min() and c.max() <= values.max() + 1e-9  # convex hull
+        steps = np.abs(np.diff(np.append(c, c[0])))  # across the period's end as inside it
+        assert steps.max() < 6 * np.abs(np.diff(values)).max() / m + 0.2
+    assert (periodic_curve([], []) == 0).all()
+    assert (periodic_curve([0.3], [1.25]) == 1.25).all()
+    # shifting every point's phase by a share of the period shifts the curve by as much
+    a = periodic_curve([0.1, 0.4, 0.7], [1.0, -1.0, 0.5])
+    b = periodic_curve([0.35, 0.65, 0.95], [1.0, -1.0, 0.5])
+    assert np.allclose(np.roll(a, _GRID // 4), b, atol=0.02)
+
+
+def test_gait_parameters_average_periods_and_take_the_circular_mean_of_offsets():
+    task = WalkTask()
+    period, offsets = gait_parameters(
+        gait((3, 0.0, 0), (3, 1.0, 0), (4, 0.95, 0), (4, 0.05, 0), (6, 0.25, 0)), task
+    )
+    assert period == pytest.approx((task.walk.period_min + task.walk.period_max) / 2)
+    assert offsets[0] == pytest.approx(0.0, abs=1e-9) or offsets[0] == pytest.approx(1.0)
+    assert offsets[2] == pytest.approx(0.25) and offsets[1] == 0.0
+    assert gait_parameters(gait(), task)[0] == pytest.approx(1.15)
+
+
+def test_the_shared_pattern_is_copied_with_offsets_and_mirrored_on_the_left():
+    task = WalkTask(sim=SimSettings(t_end=2.0))
+    g = gait((0, 0.2, 1.0), (0, 0.7, -2.0), (1, 0.5, 2.5), (3, 0.0, 0), (4 + 1, 0.5, 0), (4 + 3, 0.0, 0))
+    table = walk_torques(g, task)
+    assert table.shape == (task.sim.n_steps, 18)
+    per = round(task.walk.period_min / task.sim.dt)  # u = 0: the shortest period, 72 steps
+    half = per // 2
+    assert np.allclose(table[: per - half, 3], table[half:per, 0], atol=0.05)  # leg 1: half a period later
+    assert np.allclose(table[:, 9], -table[:, 0])  # leg 3 (left front) turns its hip the other way
+    assert np.allclose(table[:, 10], table[:, 1])  # ... but lifts as the right legs do
+    assert np.abs(table).max() <= 3.0
+    with pytest.raises(ValueError, match="a walk is driven by a gait genome, not spline"):
+        walk_torques(spline_genome([(0, 1.0, 0.5)]), task)
+
+
+# -- the walk in PyBullet ------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def walked():
+    from sim import evaluate
+
+    rng = np.random.default_rng(11)
+    genomes = [random_genome(GenomeKind.GAIT, SHORT.bounds, 12, rng) for _ in range(4)]
+    return genomes, [evaluate(SHORT, g) for g in genomes]
+
+
+def test_a_walk_is_a_pure_function_of_task_and_genome(walked):
+    from sim import evaluate
+
+    genomes, results = walked
+    again = [evaluate(SHORT, g) for g in reversed(genomes)][::-1]
+    assert [r.fitness for r in again] == [r.fitness for r in results]
+    assert len({r.fitness for r in results}) == len(results)
+
+
+def test_a_robot_that_cannot_stand_falls_ends_early_and_pays_for_it():
+    from sim import evaluate
+
+    task = WalkTask(sim=SimSettings(t_end=4.0, record_every=8), walk=WalkSpec(robots=1))
+    r = evaluate(task, gait())  # no torque: the legs fold and the body sinks below min_height
+    assert r.terminated and r.terminated_at is not None and r.terminated_at < task.sim.t_end
+    assert r.steps < task.sim.n_steps
+    share_left = (task.sim.t_end - r.terminated_at) / task.sim.t_end
+    walked = float(r.trajectory.tcp[-1, 1] - r.trajectory.tcp[0, 1])
+    assert r.fitness == pytest.approx(-walked + task.walk.fall_penalty * (1 + share_left), abs=0.02)
+    assert r.trajectory.tcp[-1, 2] < task.walk.min_height
+
+
+def test_the_worst_of_the_fuzzy_robots_scores_and_the_mean_is_no_worse(walked):
+    from sim import evaluate
+
+    genomes, results = walked
+    mean_task = WalkTask(sim=SHORT.sim, walk=WalkSpec(robots=2, aggregate=FallRule.MEAN))
+    one = WalkTask(sim=SHORT.sim, walk=WalkSpec(robots=1))
+    for g, worst in zip(genomes, results, strict=True):
+        mean = evaluate(mean_task, g).fitness
+        first = evaluate(one, g).fitness
+        assert mean <= worst.fitness + 1e-12 and first <= worst.fitness + 1e-12
+    # the two robots are different robots: some genome walks differently on them
+    assert any(evaluate(mean_task, g).fitness != r.fitness for g, r in zip(genomes, results, strict=True))
+
+
+def test_an_energy_weight_charges_the_mechanical_work():
+    from sim import evaluate
+
+    g = gait((1, 0.2, 2.0), (1, 0.6, -1.0), (2, 0.5, 1.5))
+    base = evaluate(SHORT, g)
+    costly = evaluate(WalkTask(sim=SHORT.sim, walk=WalkSpec(robots=2, energy_weight=0.1)), g)
+    assert costly.fitness > base.fitness
+
+
+def test_a_walks_trajectory_has_every_joint_the_body_pose_and_the_feet(walked):
+    _, results = walked
+    tr = results[0].trajectory
+    n = len(tr)
+    assert tr.joint_angles.shape == (n, 18) and tr.torques.shape == (n, 18)
+    assert tr.body_orientation.shape == (n, 4) and tr.contacts.shape == (n, 6)
+    assert np.allclose(np.linalg.norm(tr.body_orientation, axis=1), 1.0, atol=1e-5)
+    assert set(np.unique(tr.contacts)) <= {0.0, 1.0}
+    assert np.diff(tr.t).min() > 0
+
+
+# -- the wire and the record ----------------------------------------------------------------------------
+def test_a_walks_result_crosses_the_wire_and_its_message_decodes(walked):
+    _, results = walked
+    r = results[0]
+    wt = WireTrajectory.of(r.trajectory)
+    res = WireResult(5, 0, r.profile, r.wall_time, None, wt, token=b"t" * 16)
+    back = result_from_list(
+        msgpack.unpackb(msgpack.packb(result_to_list(res))),
+        n_steps=SHORT.sim.n_steps,
+        check_every=0,
+        signed=True,
+    )
+    assert back.profile == r.profile and back.profile.error == r.fitness
+    for a, b in zip(back.trajectory.columns(), wt.columns(), strict=True):
+        assert np.array_equal(a, b)
+    payload = wt.protobuf(5)
+    check_trajectory(payload, 5)
+    got, cols = decode_trajectory(payload)
+    again = trajectory_of_columns(cols, 18)
+    assert got == 5 and np.array_equal(again.joint_angles, wt.joint_angles)
+    assert np.array_equal(again.contacts, wt.contacts) and np.array_equal(
+        again.body_orientation, wt.body_orientation
+    )
+
+
+def test_a_legs_trajectory_message_is_the_ten_fields_it_always_was():
+    t = np.arange(1, 4, dtype=np.float32)
+    three = np.ones((3, 3), dtype=np.float32)
+    payload = encode_trajectory(2, t, three, three, three)
+    _, cols = decode_trajectory(payload)
+    assert all(len(cols[f"q{j}"]) == 0 for j in range(3, 18)) and len(cols["body_qw"]) == 0
+    assert len(payload) == 2 + 10 * (1 + 1 + 12)
+
+
+def test_a_message_with_only_some_of_a_walks_columns_is_refused():
+    t = np.arange(1, 4, dtype=np.float32)
+    payload = encode_trajectory(2, t, np.ones((3, 3)), np.ones((3, 18)), np.ones((3, 18)))  # no body pose
+    check_trajectory(payload, 2)  # zeros where the pose is not given: every column is there
+    short = payload + encode_trajectory(0, t[:2], np.ones((2, 3)), np.ones((2, 18)), np.ones((2, 18)))[-20:]
+    with pytest.raises(ValueError):
+        check_trajectory(short, 2)
+
+
+def test_a_negative_score_passes_only_for_a_signed_task_and_only_as_a_final_score():
+    n = SHORT.sim.n_steps
+    p = complete_profile(-1.5, n)
+    assert check_profile(p, n, 0, signed=True) is p
+    with pytest.raises(ProfileError, match="not a finite non-negative number"):
+        check_profile(p, n, 0)
+    with_records = ErrorProfile(n, n, -1.0, p.cut, math.inf, math.inf, (3,), (0.1,), (0.2,))
+    with pytest.raises(ProfileError, match="a final score over"):
+        check_profile(with_records, n, 0, signed=True)
+
+
+def test_a_worker_refuses_a_task_whose_genome_is_for_another_robot():
+    ok = gait((0, 0.5, 1.0))
+    leg_genome = spline_genome([(0, 1.0, 0.5)])
+    data = encode_work_reply(
+        WorkReply(
+            "r",
+            "h",
+            (
+                WireTask(1, 0, 0.1, False, 0, leg_genome, token=b"a" * 16),
+                WireTask(2, 0, 0.1, False, 0, ok, token=b"b" * 16),
+            ),
+            False,
+        )
+    )
+    reply, refused = decode_work_reply(data, WalkTask().bounds)
+    assert [t.eval_id for t in reply.tasks] == [2]
+    assert refused[0][0] == 1 and "a spline genome does not fit this task, which takes gait" in refused[0][2]
+
+
+def test_a_leg_profile_with_channel_records_is_not_taken_for_a_walk():
+    from farm.wire import profile_to_dict
+
+    n = SHORT.sim.n_steps
+    lying = profile_to_dict(
+        ErrorProfile(n, n, 0.5, complete_profile(0, n).cut, math.inf, math.inf, (3,), (0.1,), (0.2,))
+    )
+    item = [1, 0, lying, 0.1, None, None, b"", b""]
+    with pytest.raises(WireError, match="a walk's profile is a final score"):
+        result_from_list(item, n_steps=n, check_every=0, signed=True)
+
+
+# -- through the farm: real Zenoh, worker processes, the record read back ----------------------------
+def _walk_config(tmp_path, evaluations: int = 40):
+    from farm.config import load_config
+
+    path = tmp_path / "walk.toml"
+    path.write_text(
+        '[run]\nname = "walk-test"\nseed = 4\n[task]\nkind = "hexapod-walk"\n[walk]\nrobots = 2\n'
+        "[sim]\nt_end = 1.5\nrecord_every = 8\n"
+        "[engine]\npopulation = 12\ninit_length_min = 4\ninit_length_max = 10\n"
+        f"max_evaluations = {evaluations}\n"
+    )
+    return load_config(path)
+
+
+@pytest.fixture(scope="module")
+def walk_record(tmp_path_factory):
+    from farmkit import record_farm_run
+
+    tmp = tmp_path_factory.mktemp("walk")
+    cfg = _walk_config(tmp)
+    path = tmp / "walk.mcap"
+    summary = record_farm_run(cfg, path, flush_every=20)
+    return path, summary, cfg
+
+
+def test_a_walk_evolves_through_the_farm_and_every_evaluation_is_recorded_once(walk_record):
+    from farm.runlog import load_run
+
+    path, summary, cfg = walk_record
+    run = load_run(path, trajectories=True)
+    ids = list(run.evaluations["eval_id"])
+    assert len(ids) == len(set(ids)) >= cfg.engine.max_evaluations
+    assert summary.best_fitness == min(b["fitness"] for b in run.bests)
+    some = next(iter(run.trajectories.values()))
+    assert len(some["q17"]) == len(some["t"]) == len(some["foot5"]) == len(some["body_qw"]) > 0
+
+
+def test_a_walk_record_validates_and_replays_the_walker_in_3d(walk_record):
+    import jsonschema
+    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+    from mcap.reader import make_reader
+
+    from farm.mcap_schemas import JSON_SCHEMAS
+
+    path, _, _ = walk_record
+    frames: set[str] = set()
+    walked = []
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f, validate_crcs=True).iter_messages(
+            topics=["/replay/tf", "/replay/walk"]
+        ):
+            if channel.topic == "/replay/tf":
+                frames |= {tf.child_frame_id for tf in FrameTransforms.FromString(message.data).transforms}
+            else:
+                obj = json.loads(message.data)
+                jsonschema.validate(obj, JSON_SCHEMAS["legfarm.WalkReplay"])
+                walked.append(obj)
+    assert {"body", "leg0/coxa", "leg5/tcp"} <= frames
+    assert walked and all(0 <= w["feet_down"] <= 6 for w in walked)
+
+
+def test_the_recorded_best_walk_replays_exactly_and_reports_its_gait(walk_record, tmp_path):
+    from farm.replay import render_gif, replay
+    from farm.report import write_report
+
+    path, _, _ = walk_record
+    r, task, genome = replay(path)
+    assert r.exact and isinstance(task, WalkTask)
+    assert render_gif(task, genome, tmp_path / "walk.gif", fps=10, size=(96, 72)) > 1
+    names = {p.name for p in write_report(path, tmp_path / "report")}
+    assert {"walk.png", "gait.png", "forces.png", "convergence.png"} <= names
+
+
+def test_a_worker_that_lies_about_a_walk_is_dropped_and_the_run_completes(tmp_path):
+    from farmkit import RunningCoordinator, ScriptedWorker, WorkerProcess
+
+    cfg = _walk_config(tmp_path, evaluations=30)
+    n = cfg.task.sim.n_steps
+
+    def lie(task):  # a leg's profile with channel records, or an impossible step count
+        if task.eval_id % 2:
+            return ErrorProfile(
+                n, n, -9.0, complete_profile(0, n).cut, math.inf, math.inf, (3,), (0.1,), (0.2,)
+            )
+        return ErrorProfile(n, 1, -9.0, complete_profile(0, n).cut, math.inf, math.inf, (), (), ())
+
+    run = RunningCoordinator(cfg).start()
+    liar = ScriptedWorker(run.endpoint, run.coordinator.run_id, lie, name="liar").start()
+    worker = WorkerProcess(run.endpoint, tmp_path / "w.log")
+    try:
+        summary = run.finish()
+    finally:
+        liar.close()
+        worker.stop()
+        run.close()
+    assert liar.tasks > 0 and run.coordinator.stats.bad_messages >= 1
+    assert summary.best_fitness > -9.0  # no lie became the best
