@@ -216,9 +216,8 @@ def report_gp(runs: list[dict[str, Any]]) -> None:
         dist = ", ".join(f"{d:.2f}" for d in w.get("distances", []))
         fell = "no" if not any(f is not None for f in w.get("fell_at", [])) else "yes"
         period, name = w.get("period", math.nan), w.get("gait", "-")
-        print(
-            f"| {r['seed']} | {r['evaluations']} | {r['best']:.3f} | {dist} | {fell} | {period:.2f} | {name} |"
-        )
+        row = [str(r["seed"]), str(r["evaluations"]), f"{r['best']:.3f}", dist, fell, f"{period:.2f}", name]
+        print("| " + " | ".join(row) + " |")
     worst = [min(r["walk"]["distances"]) for r in runs if "walk" in r]
     if worst:
         med = statistics.median(worst)

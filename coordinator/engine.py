@@ -192,6 +192,7 @@ class Stats:
     replaced: int = 0  # lost individuals replaced by a new one
     terminated: int = 0  # requests cut by the channel
     bound_cuts: int = 0  # requests cut by the bound
+    ended_early: int = 0  # complete runs that stopped before the last step with a final score (falls)
     bound_cut_parents: int = 0  # tournament parents known only by a lower bound
     reevaluations: int = 0  # complete runs of evaluated genomes (honest best, rank-width refreshes)
     refreshes: int = 0  # of those, asked so that the rank width can follow a widened channel
@@ -460,6 +461,7 @@ class Engine:
         left = self._would_leave(profile, req.channel_width)
         self.stats.terminated += left
         self.stats.bound_cuts += profile.cut is Cut.BOUND and not left
+        self.stats.ended_early += profile.complete and profile.steps < profile.n_steps
         self._queue_add(ind.ident)
         self._learn_operators(ind)
         self._adapt_sigma(ind)

@@ -131,12 +131,15 @@ class Progress:
         level = eng.bound_level()
         if c.cfg.engine.bound:
             rows.append(("bound", f"{level:.4g}" if math.isfinite(level) else "- (until tournaments run)"))
-        rows.append(
-            (
-                "cut early",
-                f"{st.terminated / told:.0%} by the channel, {st.bound_cuts / told:.0%} by the bound",
+        if task.signed_fitness:  # a walk: its early end is a fall
+            rows.append(("fell", f"{st.ended_early / told:.0%} of the walks (on at least one robot)"))
+        else:
+            rows.append(
+                (
+                    "cut early",
+                    f"{st.terminated / told:.0%} by the channel, {st.bound_cuts / told:.0%} by the bound",
+                )
             )
-        )
         if st.cache_hits:
             rows.append(
                 ("cache hits", f"{st.cache_hits}  ({st.cache_hits / max(1, st.results):.0%} of results)")

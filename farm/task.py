@@ -304,7 +304,9 @@ class WalkTask:
         return math.nan
 
     def describe(self, fitness: float) -> str:
-        return f"{-fitness:+.3f} m walked (less costs)" if math.isfinite(fitness) else "nothing walked"
+        if not math.isfinite(fitness):
+            return "no walk yet"
+        return f"{-fitness:.3f} m, the walked distance less fall and energy costs"
 
     @property
     def signed_fitness(self) -> bool:

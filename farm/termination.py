@@ -147,10 +147,13 @@ def check_profile(
     """``p`` unchanged if it is internally consistent and fits a task of ``n_steps`` whose channel is
     checked every ``check_every`` steps (0: no channel; None: not known here), else
     :class:`ProfileError` (profiles arrive from the bus). ``signed``: the task's score may be negative
-    (a walk's); such a score is final, so its profile is a complete run without records."""
+    (a walk's); such a score is final, so its profile is a complete run without records, whose
+    ``steps`` say how far the shortest walk went (fewer than ``n_steps``: a robot fell)."""
     if signed:
-        if p.n_steps != n_steps or p.steps != n_steps or p.cut is not Cut.COMPLETE or p.record_steps:
-            raise ProfileError(f"a walk's profile is a final score over {n_steps} steps, without records")
+        if p.n_steps != n_steps or not 1 <= p.steps <= n_steps or p.cut is not Cut.COMPLETE or p.record_steps:
+            raise ProfileError(
+                f"a walk's profile is a final score of at most {n_steps} steps, without records"
+            )
         if not math.isfinite(p.error) or p.width != math.inf or p.bound != math.inf:
             raise ProfileError(f"score = {p.error!r} must be finite, with no channel and no bound")
         return p

@@ -6,6 +6,7 @@ world is cached per process and restored to its saved state before every run.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections import OrderedDict
@@ -144,6 +145,9 @@ def evaluate_walk(task: WalkTask, genome: Genome, *, record: bool = True) -> Eva
         wall_time=time.perf_counter() - t0,
         trajectory=walks[0].trajectory,
         error_so_far=fitness,
-        profile=complete_profile(fitness, n) if finite else None,
+        # a final score; its steps are the shortest walk's, so a fall shows (farm/termination.py)
+        profile=dataclasses.replace(complete_profile(fitness, n), steps=min(w.steps for w in walks))
+        if finite
+        else None,
         refused=None if finite else f"the simulation diverged: fitness {fitness!r}",
     )

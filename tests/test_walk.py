@@ -275,7 +275,7 @@ def test_a_negative_score_passes_only_for_a_signed_task_and_only_as_a_final_scor
     with pytest.raises(ProfileError, match="not a finite non-negative number"):
         check_profile(p, n, 0)
     with_records = ErrorProfile(n, n, -1.0, p.cut, math.inf, math.inf, (3,), (0.1,), (0.2,))
-    with pytest.raises(ProfileError, match="a final score over"):
+    with pytest.raises(ProfileError, match="a final score of at most"):
         check_profile(with_records, n, 0, signed=True)
 
 
@@ -306,7 +306,7 @@ def test_a_leg_profile_with_channel_records_is_not_taken_for_a_walk():
         ErrorProfile(n, n, 0.5, complete_profile(0, n).cut, math.inf, math.inf, (3,), (0.1,), (0.2,))
     )
     item = [1, 0, lying, 0.1, None, None, b"", b""]
-    with pytest.raises(WireError, match="a walk's profile is a final score"):
+    with pytest.raises(WireError, match="a final score of at most"):
         result_from_list(item, n_steps=n, check_every=0, signed=True)
 
 
@@ -389,7 +389,7 @@ def test_a_worker_that_lies_about_a_walk_is_dropped_and_the_run_completes(tmp_pa
     cfg = _walk_config(tmp_path, evaluations=30)
     n = cfg.task.sim.n_steps
 
-    def lie(task):  # a leg's profile with channel records, or an impossible step count
+    def lie(task):  # a leg's profile with channel records (refused as it arrives), or a fine-looking lie
         if task.eval_id % 2:
             return ErrorProfile(
                 n, n, -9.0, complete_profile(0, n).cut, math.inf, math.inf, (3,), (0.1,), (0.2,)
@@ -398,12 +398,14 @@ def test_a_worker_that_lies_about_a_walk_is_dropped_and_the_run_completes(tmp_pa
 
     run = RunningCoordinator(cfg).start()
     liar = ScriptedWorker(run.endpoint, run.coordinator.run_id, lie, name="liar").start()
-    worker = WorkerProcess(run.endpoint, tmp_path / "w.log")
+    # two honest workers: a claimed best needs a second opinion, and a disagreement a third
+    workers = [WorkerProcess(run.endpoint, tmp_path / f"w{i}.log") for i in range(2)]
     try:
         summary = run.finish()
     finally:
         liar.close()
-        worker.stop()
+        for w in workers:
+            w.stop()
         run.close()
     assert liar.tasks > 0 and run.coordinator.stats.bad_messages >= 1
     assert summary.best_fitness > -9.0  # no lie became the best
