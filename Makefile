@@ -55,6 +55,8 @@ bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep runnin
 	$(BIN)/python benchmarks/islands.py --quick
 	$(BIN)/python benchmarks/gp.py --evaluations 300 --seeds 1 --variants pop100+self+growth,cmaes
 	$(BIN)/python benchmarks/checks.py
+	$(BIN)/python benchmarks/sim.py --hexapod --repeats 1
+	$(BIN)/python benchmarks/walk.py --gp --evaluations 20 --seeds 1 --jobs 1 --tripod --generations 1
 	$(BIN)/python benchmarks/termination.py --config configs/smoke.toml --seeds 1 --seconds 3 --rules off,every-15th,adaptive,bound
 	rm -rf runs/ci-quick-sweep && $(BIN)/farm sweep configs/experiments/termination.toml --quick -o runs/ci-quick-sweep
 	test -s runs/ci-quick-sweep/summary.md && test -s runs/ci-quick-sweep/best_vs_evaluations.png

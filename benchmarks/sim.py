@@ -1,6 +1,7 @@
 """Simulation speed on one core, and how premature termination reorders genomes.
 
     python benchmarks/sim.py [--repeats 5] [--genomes 300]
+    python benchmarks/sim.py --hexapod      # a walk evaluation against bare stepping of the same robot
 
 Table 1: microseconds per integration step for a 3 s leg run at 240 Hz, side by side in this run:
 bare ``stepSimulation``; the minimal torque loop (set three torques, step, read the TCP); a complete
@@ -165,7 +166,14 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--genomes", type=int, default=300, help="genomes per family in table 2")
     ap.add_argument("--width", type=float, default=None, help="channel width for table 2 (default: config)")
+    ap.add_argument("--hexapod", action="store_true", help="the walk instead (walk.py --cost)")
     args = ap.parse_args()
+    if args.hexapod:
+        sys.path.insert(0, str(Path(__file__).parent))
+        from walk import cost
+
+        cost(args.repeats)
+        return
     task = EvalTask()
     speed_table(task, args.repeats)
     if args.width is not None:

@@ -4,7 +4,7 @@ and what the GP reaches through the same fitness.
     python benchmarks/walk.py --cost                       # one evaluation against bare stepping
     python benchmarks/walk.py --tripod --generations 40    # the structured baseline (CMA-ES, 9 numbers)
     python benchmarks/walk.py --gp --evaluations 3000 --seeds 1 2 3 4 5 --save benchmarks/results/walk-gp.json
-    python benchmarks/walk.py --load benchmarks/results/walk-gp.json
+    python benchmarks/walk.py --load benchmarks/results/walk-gp.json [--describe]
 
 All on ``configs/hexapod.toml`` (the full task: 10 s, the worst of 3 fuzzy robots). In-process GP runs
 depend only on their seed and evaluation budget, not on the machine's load.
@@ -54,7 +54,7 @@ def cost(repeats: int) -> None:
 
     task = _task()
     # a genome that stands for the whole run, so that every step is simulated: constant torques
-    standing = Genome.from_arrays(GenomeKind.GAIT, [1, 2], [[0.0, 1.2], [0.0, -0.3]])
+    standing = Genome.from_arrays(GenomeKind.GAIT, [1, 2], [[0.0, -1.0], [0.0, 1.0]])
     worlds = [world_for(s, task.sim) for s in robot_specs(task)]
     table = walk_torques(standing, task).tolist()
     rows: list[tuple[str, float, float]] = []
@@ -167,12 +167,14 @@ def gp_run(job: tuple[FarmConfig, int]) -> dict[str, Any]:
 
 
 def describe_walk(task: WalkTask, genome: Any) -> dict[str, Any]:
-    """Each robot's walk of ``genome``, its period and offsets, and the gait its feet make."""
+    """Each robot's walk of ``genome``, its period and offsets, and the gait its legs make."""
     from farm.gait import gait_parameters, walk_torques
     from sim.walk import robot_specs, walk_once, world_for
 
     table = walk_torques(genome, task)
-    walks = [walk_once(world_for(s, task.sim), task, table, True) for s in robot_specs(task)]
+    walks = [
+        walk_once(world_for(s, task.sim), task, table, True, meter_energy=True) for s in robot_specs(task)
+    ]
     period, offsets = gait_parameters(genome, task)
     first = walks[0].trajectory
     return {
@@ -193,7 +195,7 @@ def gait_name(contacts: np.ndarray | None) -> str:
         return "-"
     c = contacts[len(contacts) // 5 :]  # past the first steps
     if c.std(axis=0).max() == 0:
-        return "no steps (feet never lift)" if c.mean() > 0.5 else "no contact"
+        return "no steps (legs never lift)" if c.mean() > 0.5 else "no contact"
     corr = np.corrcoef(c.T + 1e-9 * np.random.default_rng(0).random(c.T.shape))
     a, b = [0, 2, 4], [1, 3, 5]
     within = np.mean([corr[i, j] for g in (a, b) for i in g for j in g if i < j])
@@ -237,6 +239,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--save", type=Path)
     ap.add_argument("--load", type=Path)
+    ap.add_argument("--describe", action="store_true", help="with --load: walk the best genomes again")
     a = ap.parse_args()
     if a.cost:
         cost(a.repeats)
@@ -263,6 +266,15 @@ def main() -> None:
     if a.load:
         data = json.loads(a.load.read_text())
         if "gp" in data:
+            if a.describe:  # the best genomes' walks again, with this code's gait detection
+                from farm.codec import genome_from_json
+
+                task = _task()
+                for r in data["gp"]:
+                    if "genome" in r:
+                        r["walk"] = describe_walk(task, genome_from_json(r["genome"], task.bounds))
+                if a.save:
+                    a.save.write_text(json.dumps(data, indent=1))
             report_gp(data["gp"])
         if "tripod" in data:
             for r in data["tripod"]:

@@ -266,7 +266,7 @@ class McapOut:
                     "walked": float(along[k]),
                     "height": float(tr.tcp[k, 2]),
                     "tilt": math.degrees(math.acos(max(-1.0, min(1.0, up)))),
-                    "feet_down": int(tr.contacts[k].sum()) if tr.contacts is not None else 0,
+                    "legs_down": int(tr.contacts[k].sum()) if tr.contacts is not None else 0,
                 }
                 self.json("/replay/walk", frame, t)
             return

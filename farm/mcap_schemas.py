@@ -193,7 +193,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "walked": _NUMBER,
             "height": _NUMBER,
             "tilt": _NUMBER,
-            "feet_down": _INT,
+            "legs_down": _INT,
         },
     ),
     "legfarm.FarmEvent": _object(
@@ -228,13 +228,13 @@ TOPICS: dict[str, tuple[str, str]] = {
 # legfarm.Trajectory: one message per evaluation, float32 columns (Plot panel: /trajectory.tcp_z[:]).
 TRAJECTORY_FIELDS = ("t", "tcp_x", "tcp_y", "tcp_z", "q0", "q1", "q2", "tau0", "tau1", "tau2")
 # A walk's trajectory (docs/tasks.md) adds, from field number 12 on: the other 15 joints, the body's
-# orientation (its "TCP" is the body's position) and which feet touch the ground. A leg's message has
+# orientation (its "TCP" is the body's position) and which legs touch the ground. A leg's message has
 # none of them, so its bytes are what they were before walks.
 WALK_FIELDS = (
     *(f"q{j}" for j in range(3, 18)),
     *(f"tau{j}" for j in range(3, 18)),
     "body_qx", "body_qy", "body_qz", "body_qw",
-    *(f"foot{leg}" for leg in range(6)),
+    *(f"contact{leg}" for leg in range(6)),
 )  # fmt: skip
 ALL_TRAJECTORY_FIELDS = TRAJECTORY_FIELDS + WALK_FIELDS
 

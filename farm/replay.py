@@ -148,6 +148,10 @@ def render_walk_gif(
     world = HexapodWorld(task.hexapod, task.sim)
     cid = world.client
     sim, spec = task.sim, task.walk
+    # colours as in the 3D replay (the default white vanishes against the checkered ground)
+    pb.changeVisualShape(world.body, -1, rgbaColor=[0.3, 0.45, 0.8, 1], physicsClientId=cid)
+    for link in range(pb.getNumJoints(world.body, physicsClientId=cid)):
+        pb.changeVisualShape(world.body, link, rgbaColor=[0.35, 0.35, 0.4, 1], physicsClientId=cid)
     min_up = math.cos(math.radians(spec.max_tilt))
     proj = pb.computeProjectionMatrixFOV(fov=50, aspect=size[0] / size[1], nearVal=0.05, farVal=20.0)
     every = max(1, round(1 / (fps * sim.dt)))
@@ -162,8 +166,8 @@ def render_walk_gif(
             fallen = pos[2] < spec.min_height or 1 - 2 * (quat[0] ** 2 + quat[1] ** 2) < min_up
             if k % every == 0 or fallen:
                 view = pb.computeViewMatrixFromYawPitchRoll(
-                    cameraTargetPosition=[pos[0], pos[1], 0.2], distance=1.6, yaw=spec.direction - 50,
-                    pitch=-25, roll=0, upAxisIndex=2,
+                    cameraTargetPosition=[pos[0], pos[1], 0.2], distance=1.3, yaw=spec.direction - 50,
+                    pitch=-30, roll=0, upAxisIndex=2,
                 )  # fmt: skip
                 w, h, rgba, _, _ = pb.getCameraImage(
                     size[0], size[1], view, proj, renderer=pb.ER_TINY_RENDERER, physicsClientId=cid

@@ -170,13 +170,13 @@ def _walk_plots(task: WalkTask, best: dict[str, Any], tr: dict[str, np.ndarray],
     names = ["R front", "R middle", "R hind", "L front", "L middle", "L hind"]
     dt = float(np.median(np.diff(t))) if len(t) > 1 else task.sim.dt
     for leg in range(6):
-        down = tr[f"foot{leg}"] > 0.5
+        down = tr[f"contact{leg}"] > 0.5
         starts = t[down] - dt
         ax.broken_barh([(s, dt) for s in starts], (leg - 0.4, 0.8), color="k")
     ax.set_yticks(range(6), names)
     ax.invert_yaxis()
     ax.set_xlabel("time (s)")
-    ax.set_title("Gait diagram: black where a foot touches the ground")
+    ax.set_title("Gait diagram: black where a leg touches the ground")
     save(fig, "gait.png")
 
     genome = genome_from_json(best["genome"], task.bounds)

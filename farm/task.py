@@ -189,7 +189,7 @@ class Trajectory:
     joint_angles: FloatArray  # (n, n_joints)
     torques: FloatArray  # (n, n_joints)
     body_orientation: FloatArray | None = None  # (n, 4) quaternion x, y, z, w (walks only)
-    contacts: FloatArray | None = None  # (n, 6) 1.0 where a foot touches the ground (walks only)
+    contacts: FloatArray | None = None  # (n, 6) 1.0 where a leg touches the ground (walks only)
 
     def __len__(self) -> int:
         return int(self.t.shape[0])

@@ -201,7 +201,7 @@ def trajectory_of_columns(cols: dict[str, npt.NDArray[np.float32]], n_joints: in
         stack([f"q{j}" for j in range(n_joints)]),
         stack([f"tau{j}" for j in range(n_joints)]),
         stack(["body_qx", "body_qy", "body_qz", "body_qw"]) if walk else None,
-        stack([f"foot{i}" for i in range(6)]) if walk else None,
+        stack([f"contact{i}" for i in range(6)]) if walk else None,
     )
 
 

@@ -57,14 +57,17 @@ class Walk:
 
     fitness: float
     distance: float  # metres along the task's direction, to the end or to the fall
-    energy: float  # joules of mechanical work
+    energy: float  # joules of mechanical work (NaN: not measured)
     fell_at: float | None  # seconds, or None if it stayed up
     steps: int
     trajectory: Trajectory | None
 
 
-def walk_once(world: HexapodWorld, task: WalkTask, torques: FloatArray, record: bool) -> Walk:
-    """Run ``torques`` (one row a step) on ``world`` from its saved state; stop at a fall."""
+def walk_once(
+    world: HexapodWorld, task: WalkTask, torques: FloatArray, record: bool, meter_energy: bool = False
+) -> Walk:
+    """Run ``torques`` (one row a step) on ``world`` from its saved state; stop at a fall. The
+    energy is measured when the fitness charges it or ``meter_energy`` asks (else NaN)."""
     world.reset()
     sim, spec = task.sim, task.walk
     client, body, joints = world.client, world.body, world.joints
@@ -74,10 +77,13 @@ def walk_once(world: HexapodWorld, task: WalkTask, torques: FloatArray, record: 
     start = pb.getBasePositionAndOrientation(body, physicsClientId=client)[0]
     n = sim.n_steps
     every = sim.record_every
-    shins = [joints[3 * leg + 2] for leg in range(6)]  # the knee joint's child link is the shin
+    # a leg touches the ground with any of its links (a crouching gait kneels on its femurs):
+    # link index -> leg, the three revolute joints' child links and the fixed tip of each leg
+    leg_of = {link: leg for leg in range(6) for link in (*joints[3 * leg : 3 * leg + 3], world.feet[leg])}
     rows: list[list[float]] = torques.tolist()
     samples: list[tuple[int, tuple, tuple, tuple, tuple[float, ...]]] = []
-    energy = 0.0
+    metered = spec.energy_weight > 0 or meter_energy
+    energy = 0.0 if metered else math.nan
     fell_at = None
     k = 0
     pos: tuple = start
@@ -86,15 +92,18 @@ def walk_once(world: HexapodWorld, task: WalkTask, torques: FloatArray, record: 
             row = rows[k]
             pb.setJointMotorControlArray(body, joints, pb.TORQUE_CONTROL, forces=row, physicsClientId=client)
             pb.stepSimulation(physicsClientId=client)
-            states = pb.getJointStates(body, joints, physicsClientId=client)
-            energy += sum(abs(tau * s[1]) for tau, s in zip(row, states, strict=True)) * sim.dt
             pos, quat = pb.getBasePositionAndOrientation(body, physicsClientId=client)
             # the body's up axis in the world: the rotation matrix's last column, z component
             up = 1.0 - 2.0 * (quat[0] * quat[0] + quat[1] * quat[1])
             fallen = pos[2] < spec.min_height or up < min_up
-            if record and (k % every == every - 1 or fallen or k == n - 1):
-                touching = {c[3] for c in pb.getContactPoints(bodyA=body, physicsClientId=client)}
-                feet = tuple(1.0 if s in touching else 0.0 for s in shins)
+            sample = record and (k % every == every - 1 or fallen or k == n - 1)
+            if metered or sample:  # joint states cost 5 % of a step: read only when needed
+                states = pb.getJointStates(body, joints, physicsClientId=client)
+                if metered:
+                    energy += sum(abs(tau * s[1]) for tau, s in zip(row, states, strict=True)) * sim.dt
+            if sample:
+                down = {leg_of.get(c[3]) for c in pb.getContactPoints(bodyA=body, physicsClientId=client)}
+                feet = tuple(1.0 if leg in down else 0.0 for leg in range(6))
                 samples.append((k, pos, quat, tuple(s[0] for s in states), feet))
             if fallen:
                 fell_at = (k + 1) * sim.dt
@@ -102,7 +111,7 @@ def walk_once(world: HexapodWorld, task: WalkTask, torques: FloatArray, record: 
         del rows
     steps = k + 1
     distance = (pos[0] - start[0]) * ux + (pos[1] - start[1]) * uy
-    fitness = -distance + spec.energy_weight * energy
+    fitness = -distance + (spec.energy_weight * energy if metered else 0.0)
     if fell_at is not None:
         fitness += spec.fall_penalty * (1.0 + (sim.t_end - fell_at) / sim.t_end)
     trajectory = None

@@ -344,7 +344,7 @@ def test_a_walk_evolves_through_the_farm_and_every_evaluation_is_recorded_once(w
     assert len(ids) == len(set(ids)) >= cfg.engine.max_evaluations
     assert summary.best_fitness == min(b["fitness"] for b in run.bests)
     some = next(iter(run.trajectories.values()))
-    assert len(some["q17"]) == len(some["t"]) == len(some["foot5"]) == len(some["body_qw"]) > 0
+    assert len(some["q17"]) == len(some["t"]) == len(some["contact5"]) == len(some["body_qw"]) > 0
 
 
 def test_a_walk_record_validates_and_replays_the_walker_in_3d(walk_record):
@@ -368,7 +368,7 @@ def test_a_walk_record_validates_and_replays_the_walker_in_3d(walk_record):
                 jsonschema.validate(obj, JSON_SCHEMAS["legfarm.WalkReplay"])
                 walked.append(obj)
     assert {"body", "leg0/coxa", "leg5/tcp"} <= frames
-    assert walked and all(0 <= w["feet_down"] <= 6 for w in walked)
+    assert walked and all(0 <= w["legs_down"] <= 6 for w in walked)
 
 
 def test_the_recorded_best_walk_replays_exactly_and_reports_its_gait(walk_record, tmp_path):
