@@ -46,6 +46,7 @@ from farm.wire import (
     encode_migrants,
     encode_task_reply,
     encode_work_reply,
+    trajectory_problem,
 )
 
 log = logging.getLogger("farm.coordinator")
@@ -458,11 +459,15 @@ class Coordinator:
             if d is not None and d.attempt == r.attempt and not d.expired:
                 self._put_back(d, "refused")
             return
-        n_joints = self.cfg.task.n_joints
-        if r.trajectory is not None and (got := r.trajectory.joint_angles.shape[1]) != n_joints:
+        if r.trajectory is not None and (problem := trajectory_problem(r.trajectory, self.cfg.task)):
             self.stats.bad_messages += 1
-            msg = "dropped the trajectory of evaluation %d from %s: %d joints, the task has %d"
-            self.bad.warning("bad-trajectory", msg, r.eval_id, worker, got, n_joints)
+            self.bad.warning(
+                "bad-trajectory",
+                "dropped the trajectory of evaluation %d from %s: %s",
+                r.eval_id,
+                worker,
+                problem,
+            )
             r = dataclasses.replace(r, trajectory=None)
         assert r.profile is not None  # decoded results carry a profile or an error
         asked = self.engine.request(r.eval_id)

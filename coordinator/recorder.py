@@ -69,6 +69,7 @@ from farm.wire import WireResult, WireTrajectory, trajectory_of_columns
 
 REPLAY_GAP = 0.5  # s of timeline between two replayed evaluations
 REPLAY_RATE = 60.0  # Hz of the replayed transforms (the simulation runs at 240)
+log = logging.getLogger("farm.recorder")
 MAX_FORGED_EVENTS = 1000  # forged results recorded one by one; the rest only counted
 
 
@@ -194,7 +195,14 @@ class McapOut:
         self.trajectories += 1
         if replay_fitness is not None:
             _, cols = decode_trajectory(payload)
-            self.replay(eval_id, replay_fitness, trajectory_of_columns(cols, self.cfg.task.n_joints), t)
+            try:
+                tr = trajectory_of_columns(cols, self.cfg.task.n_joints)
+            except (KeyError, ValueError) as exc:  # checked before, so a bug: the record goes on
+                log.warning(
+                    "evaluation %d is not replayed: its trajectory does not fit the task (%r)", eval_id, exc
+                )
+                return
+            self.replay(eval_id, replay_fitness, tr, t)
 
     def expect_trajectory(self, eval_id: int, digest: bytes, t: float, replay_fitness: float | None) -> None:
         raise RuntimeError("a trajectory published on the bus reaches a file through farm/recordfeed.py")
@@ -266,7 +274,9 @@ class McapOut:
                     "walked": float(along[k]),
                     "height": float(tr.tcp[k, 2]),
                     "tilt": math.degrees(math.acos(max(-1.0, min(1.0, up)))),
-                    "legs_down": int(tr.contacts[k].sum()) if tr.contacts is not None else 0,
+                    "legs_down": int(np.count_nonzero(tr.contacts[k] > 0.5))
+                    if tr.contacts is not None
+                    else 0,
                 }
                 self.json("/replay/walk", frame, t)
             return

@@ -84,7 +84,7 @@ def evaluate(
     ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="with --reference: one JSON object")] = False,
 ) -> None:
-    """Evaluate random genomes on the leg and print their fitness (or the reference controller's)."""
+    """Evaluate random genomes on the task and print their fitness (or the reference controller's)."""
     from farm.evaluate_random import run, run_reference
 
     cfg = _config(config)

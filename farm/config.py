@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from farm.genome import GenomeKind
+from farm.geometry import MOUNTS_Y
 from farm.task import (
     ChannelSpec,
     EvalTask,
@@ -200,8 +201,8 @@ RANGES: dict[str, dict[str, Range]] = {
     "channel": {"width": POSITIVE, "check_interval": NON_NEGATIVE},
     "hexapod": {
         "tolerance": (0.0, 0.5, True, False),
-        "body_size": POSITIVE,
-        "body_mass": POSITIVE,
+        "body_size": (0.01, 2.0, True, True),
+        "body_mass": (0.01, 1000.0, True, True),
         "robot_seed": (0, 2**31 - 1, True, True),
     },
     "walk": {
@@ -209,8 +210,8 @@ RANGES: dict[str, dict[str, Range]] = {
         "robots": (1, 64, True, True),
         "min_height": NON_NEGATIVE,
         "max_tilt": (0.0, 180.0, False, True),
-        "fall_penalty": NON_NEGATIVE,
-        "energy_weight": NON_NEGATIVE,
+        "fall_penalty": (0.0, 1e6, True, True),
+        "energy_weight": (0.0, 1e6, True, True),
         "period_min": (0.01, 60.0, True, True),
         "period_max": (0.01, 60.0, True, True),
     },
@@ -438,10 +439,23 @@ def _walk_task(ld: _Loader, data: dict[str, Any]) -> WalkTask:
     defaults = WalkTask()
     hexapod = ld.build(HexapodSpec, data.get("hexapod", {}), "hexapod", skip=("leg",))
     hexapod = dataclasses.replace(hexapod, leg=_leg_spec(ld, data))
+    if hexapod.body_size[1] < 2 * (MOUNTS_Y[0] + hexapod.leg.radius):
+        ld.fail(
+            "hexapod", "body_size", f"its length (y) must hold the legs mounted at y = 0, +-{MOUNTS_Y[0]} m"
+        )
     walk: WalkSpec = ld.build(WalkSpec, data.get("walk", {}), "walk")
     if walk.period_min > walk.period_max:
         ld.fail("walk", "period_min", f"{walk.period_min} exceeds period_max {walk.period_max}")
+    standing = hexapod.leg.femur_length + hexapod.leg.tibia_length
+    if walk.min_height >= standing:
+        ld.fail("walk", "min_height", f"{walk.min_height} m: the robot stands at most {standing:g} m high")
     sim = _sim(ld, data, defaults.sim)
+    if sim.n_steps * walk.robots > MAX_STEPS:
+        ld.fail(
+            "walk",
+            "robots",
+            f"{walk.robots} robots x {sim.n_steps} steps, more than the {MAX_STEPS:,} an evaluation may take",
+        )
     return WalkTask(hexapod=hexapod, walk=walk, sim=sim, max_genes=_max_genes(ld, data, defaults.max_genes))
 
 
@@ -514,6 +528,10 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
             f"{run.genome.value!r} does not fit a {task.kind.value} task, which takes {allowed}",
         )
     if isinstance(task, WalkTask):
+        if engine.target_fitness >= 0:  # a walk's fitness is signed: a target there would mean little
+            ld.fail(
+                "engine", "target_fitness", "a walk's fitness is minus metres walked: no target for walks"
+            )
         if run.optimizer is not Optimizer.GP:
             ld.fail(
                 "run", "optimizer", "the CMA-ES baseline searches the leg's force curves; a walk needs 'gp'"

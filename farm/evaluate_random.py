@@ -16,7 +16,10 @@ def run(cfg: FarmConfig, genomes: int, length: int, echo: Callable[[str], None] 
 
     task = cfg.task
     rng = np.random.default_rng(cfg.run.seed)
-    echo(f"{genomes} random {cfg.run.genome.value} genomes of {length} genes on the leg ({cfg.source})")
+    echo(
+        f"{genomes} random {cfg.run.genome.value} genomes of {length} genes, "
+        f"{cfg.task.kind.value} task ({cfg.source})"
+    )
     echo(f"{'#':>3} {'fitness':>14} {'steps':>6} {'terminated at':>14} {'ms':>7}")
     fitnesses = []
     for i in range(genomes):

@@ -16,7 +16,9 @@ adds or removes a point or a parameter gene, crossovers exchange genes.
 
 A joint's curve is the uniform cubic B-spline of its points, as in farm/forces.py, drawn through both
 coordinates and made periodic: the points, sorted by phase, repeat one period earlier and later, so the
-curve is C2 across the period's end as well. No points: no torque; one point: a constant torque.
+curve is C2 across the period's end as well. It is sampled at 512 phases a period and each integration
+step takes the sample at or just before its phase (a hold finer than the steps: the shortest period,
+0.3 s, has 72 steps). No points: no torque; one point: a constant torque.
 Left legs (3-5) are mirror images of right ones: their hip yaw turns the other way for the same
 forward swing, so the shared pattern's hip yaw torque is negated on them.
 """
@@ -33,7 +35,7 @@ from farm.task import GaitMode, WalkTask
 
 FloatArray = npt.NDArray[np.float64]
 
-_GRID = 512  # samples of one period: the table interpolates between them
+_GRID = 512  # samples of one period; each step takes the sample at or just before its phase
 _PER_SEGMENT = 24
 _CUBIC = (
     np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]])

@@ -212,6 +212,7 @@ class RecorderService:
             cfg = config_of(metadata)
         except RerunError as exc:
             raise RecorderError(f"run {run}: {exc}") from None
+        self.matcher.walk = cfg.task.signed_fitness  # a walk's trajectories have a walk's columns
         first = int(obj["first"])
         path = self.output if self.output is not None else Path(str(start.get("path") or f"runs/{run}.mcap"))
         if first > 0 and self.output is None:  # an earlier recorder wrote the batches before
@@ -243,7 +244,7 @@ class RecorderService:
         for item in items if isinstance(items, list) else []:
             try:
                 self._apply(item)
-            except (ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:  # itself only
+            except Exception as exc:  # an item that cannot be applied costs itself only
                 self.bad_items += 1
                 self.bad.warning("bad-item", "dropped a record item of batch %d: %r", seq, exc)
         self.batches += 1
@@ -313,7 +314,11 @@ class RecorderService:
                 self.matcher.stats.unclaimed += len(items)
                 continue
             for payload in items:
-                self.matcher.arrive(payload)
+                try:
+                    self.matcher.arrive(payload)
+                except Exception as exc:  # a trajectory that cannot be written costs itself only
+                    self.matcher.stats.bad += 1
+                    self.bad.warning("bad-trajectory", "dropped a trajectory: %r", exc)
 
     def _close(self, run: str) -> None:
         if self.out is None:

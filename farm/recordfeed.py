@@ -34,6 +34,7 @@ from typing import Any
 
 import msgpack
 import numpy as np
+import numpy.typing as npt
 import zenoh
 
 from farm.mcap_schemas import TOPICS, TRAJECTORY_FIELDS, WALK_FIELDS, canonical_samples, decode_trajectory
@@ -275,8 +276,10 @@ class TrajectoryMatcher:
         wait: float = 30.0,
         max_bytes: int = 256 << 20,
         clock: Callable[[], float] = time.monotonic,
+        walk: bool | None = None,
     ) -> None:
         self.write = write
+        self.walk = walk  # the run's layout once known: a walk's columns exactly when it is a walk
         self.wait = wait
         self.max_bytes = max_bytes
         self.clock = clock
@@ -312,7 +315,7 @@ class TrajectoryMatcher:
 
     def _write(self, eval_id: int, payload: bytes, t: float, replay: float | None) -> None:
         try:  # its digest matched, but the worker that made it may be buggy or lying
-            check_trajectory(payload, eval_id)
+            check_trajectory(payload, eval_id, self.walk)
         except ValueError as exc:
             self.stats.bad += 1
             log.warning("dropped the trajectory of evaluation %d: %s", eval_id, exc)
@@ -342,11 +345,14 @@ class TrajectoryMatcher:
         return len(self._claimed)
 
 
-def check_trajectory(payload: bytes, eval_id: int) -> None:
+def check_trajectory(payload: bytes, eval_id: int, walk: bool | None = None) -> None:
     """ValueError unless ``payload`` is a legfarm.Trajectory of ``eval_id``: 1 to MAX_SAMPLES samples
-    in every column, finite (what the viewer and the 3D replay read)."""
+    in every column, finite (what the viewer and the 3D replay read); with ``walk`` known, a walk's
+    columns (unit body quaternions, contacts 0 or 1) exactly when the run is a walk."""
     samples = canonical_samples(payload, eval_id)  # what our workers send, checked in one pass
     if samples is not None:
+        if walk:
+            raise ValueError("it is a leg's trajectory; this run is a walk")
         if not 1 <= len(samples) // len(TRAJECTORY_FIELDS) <= MAX_SAMPLES:
             raise ValueError("its columns are empty, too long or of different lengths")
         if not np.isfinite(samples).all():
@@ -365,8 +371,31 @@ def check_trajectory(payload: bytes, eval_id: int) -> None:
         raise ValueError("its columns are empty, too long or of different lengths")
     if len(walk_lengths) != 1:
         raise ValueError("it has some of a walk's columns but not all")
+    has_walk = walk_lengths != {0}
+    if walk is not None and has_walk != walk:
+        raise ValueError(
+            "it is a walk's trajectory; this run is a leg's"
+            if has_walk
+            else "it is a leg's trajectory; this run is a walk"
+        )
+    if has_walk:
+        problem = walk_problem(
+            np.stack([cols[f"body_q{c}"] for c in "xyzw"], axis=1),
+            np.stack([cols[f"contact{i}"] for i in range(6)], axis=1),
+        )
+        if problem:
+            raise ValueError(problem)
     if not all(np.isfinite(c).all() for c in cols.values()):
         raise ValueError("it holds a value that is not finite")
+
+
+def walk_problem(quaternions: npt.NDArray[np.float32], contacts: npt.NDArray[np.float32]) -> str | None:
+    """What is wrong with a walk's body orientations and contacts, or None (the 3D replay reads them)."""
+    if not (np.abs(np.linalg.norm(quaternions.astype(np.float64), axis=1) - 1.0) < 1e-3).all():
+        return "its body orientations are not unit quaternions"
+    if not np.isin(contacts, (0.0, 1.0)).all():
+        return "its contacts are not 0 or 1"
+    return None
 
 
 def encode_trajectories(run: str, worker: str, payloads: list[bytes]) -> bytes:

@@ -17,7 +17,7 @@ import numpy.typing as npt
 
 from farm.codec import genome_from_dict, genome_to_dict
 from farm.genome import GeneBounds, Genome, GenomeError
-from farm.task import ExitPenalty, Trajectory
+from farm.task import ExitPenalty, Task, Trajectory
 from farm.termination import Cut, ErrorProfile, ProfileError, check_profile
 
 PROTOCOL_VERSION = 5  # 3: dispatch tokens, worker keys (docs/protocol.md, "Threats"); 4: platform;
@@ -185,6 +185,28 @@ def _batch(obj: dict[str, Any], key: str, what: str) -> list[Any]:
 
 # -- results and work requests (worker -> coordinator) ----------------------------------------------
 _F4 = np.dtype("<f4")
+
+
+def trajectory_problem(tr: WireTrajectory, task: Task) -> str | None:
+    """What makes a trajectory from the bus unfit for ``task``'s record and replay, or None: its
+    joint count, and a walk's body pose and contacts exactly when the task is a walk."""
+    from farm.recordfeed import walk_problem
+
+    got = tr.joint_angles.shape[1]
+    if got != task.n_joints:
+        return f"{got} joints, the task has {task.n_joints}"
+    if (tr.body_orientation is None) != (tr.contacts is None):
+        return "only some of a walk's columns"
+    walk = tr.body_orientation is not None
+    if walk != task.signed_fitness:
+        return (
+            "a walk's columns on a leg's run"
+            if walk
+            else "a walk's trajectory without its body pose and contacts"
+        )
+    if tr.body_orientation is None or tr.contacts is None:
+        return None
+    return walk_problem(tr.body_orientation, tr.contacts)
 
 
 def trajectory_of_columns(cols: dict[str, npt.NDArray[np.float32]], n_joints: int) -> WireTrajectory:

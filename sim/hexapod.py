@@ -31,7 +31,10 @@ def hexapod_urdf(spec: HexapodSpec) -> str:
         mount = f"{side * bx / 2!r} {MOUNTS_Y[i % 3]!r} 0"
         yaw = 0.0 if side > 0 else float(np.pi)
         legs.append(leg_links(f"leg{i}_", "body", mount, yaw, geometry, spec.leg))
-    return f'<?xml version="1.0"?><robot name="hexapod">{body}{"".join(legs)}</robot>'
+    text = f'<?xml version="1.0"?><robot name="hexapod">{body}{"".join(legs)}</robot>'
+    # one element a line: PyBullet's URDF reader misparses some one-line texts this long (about a
+    # quarter of the manufacturing seeds failed to load as one 17 KB line)
+    return text.replace("><", ">\n<")
 
 
 class HexapodWorld:
@@ -40,6 +43,13 @@ class HexapodWorld:
     def __init__(self, spec: HexapodSpec, sim: SimSettings) -> None:
         self.spec = spec
         self.client = connect_direct()
+        try:
+            self._build(spec, sim)
+        except Exception:
+            disconnect(self.client)  # a robot that cannot be built must not leak its client
+            raise
+
+    def _build(self, spec: HexapodSpec, sim: SimSettings) -> None:
         pb.setGravity(0, 0, sim.gravity, physicsClientId=self.client)
         pb.setTimeStep(sim.dt, physicsClientId=self.client)
         plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=self.client)

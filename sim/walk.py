@@ -32,13 +32,13 @@ def robot_specs(task: WalkTask) -> list[HexapodSpec]:
     return [replace(base, robot_seed=base.robot_seed + r) for r in range(task.walk.robots)]
 
 
-def world_for(spec: HexapodSpec, sim: SimSettings) -> HexapodWorld:
+def world_for(spec: HexapodSpec, sim: SimSettings, robots: int = 1) -> HexapodWorld:
     key = (spec, sim.dt, sim.gravity)
     world = _WORLDS.get(key)
     if world is None:
         world = HexapodWorld(spec, sim)
         _WORLDS[key] = world
-        if len(_WORLDS) > _MAX_WORLDS:
+        if len(_WORLDS) > max(_MAX_WORLDS, robots):  # never evict a robot of the walk in progress
             _WORLDS.popitem(last=False)[1].close()
     else:
         _WORLDS.move_to_end(key)
@@ -80,7 +80,7 @@ def walk_once(
     # a leg touches the ground with any of its links (a crouching gait kneels on its femurs):
     # link index -> leg, the three revolute joints' child links and the fixed tip of each leg
     leg_of = {link: leg for leg in range(6) for link in (*joints[3 * leg : 3 * leg + 3], world.feet[leg])}
-    rows: list[list[float]] = torques.tolist()
+    # a row a step from the array: under a microsecond, and no list of a million rows for a long walk
     samples: list[tuple[int, tuple, tuple, tuple, tuple[float, ...]]] = []
     metered = spec.energy_weight > 0 or meter_energy
     energy = 0.0 if metered else math.nan
@@ -89,7 +89,7 @@ def walk_once(
     pos: tuple = start
     with gc_paused():
         for k in range(n):
-            row = rows[k]
+            row = torques[k].tolist()
             pb.setJointMotorControlArray(body, joints, pb.TORQUE_CONTROL, forces=row, physicsClientId=client)
             pb.stepSimulation(physicsClientId=client)
             pos, quat = pb.getBasePositionAndOrientation(body, physicsClientId=client)
@@ -108,7 +108,6 @@ def walk_once(
             if fallen:
                 fell_at = (k + 1) * sim.dt
                 break
-        del rows
     steps = k + 1
     distance = (pos[0] - start[0]) * ux + (pos[1] - start[1]) * uy
     fitness = -distance + (spec.energy_weight * energy if metered else 0.0)
@@ -137,7 +136,7 @@ def evaluate_walk(task: WalkTask, genome: Genome, *, record: bool = True) -> Eva
     torques = walk_torques(genome, task)
     walks = []
     for r, spec in enumerate(robot_specs(task)):
-        walk = walk_once(world_for(spec, task.sim), task, torques, record and r == 0)
+        walk = walk_once(world_for(spec, task.sim, task.walk.robots), task, torques, record and r == 0)
         if not math.isfinite(walk.fitness):
             _discard(spec, task.sim)  # a diverged solver keeps state restoreState does not reset
         walks.append(walk)

@@ -71,6 +71,24 @@ WALK = {"task": {"kind": "hexapod-walk"}}
         (WALK | {"run": {"optimizer": "cmaes"}}, r"\[run\] optimizer: .* a walk needs 'gp'"),
         ({"hexapod": {"tolerance": 0.1}}, r"\[hexapod\]: has no meaning for a leg-trajectory task"),
         (WALK | {"hexapod": {"tolerance": 0.7}}, r"\[hexapod\] tolerance: 0.7 is outside"),
+        (
+            WALK | {"hexapod": {"body_size": [1e200, 0.36, 0.06]}},
+            r"\[hexapod\] body_size: 1e\+200 is outside",
+        ),
+        (
+            WALK | {"hexapod": {"body_size": [0.24, 0.2, 0.06]}},
+            r"body_size: its length \(y\) must hold the legs",
+        ),
+        (WALK | {"walk": {"energy_weight": 1e308}}, r"\[walk\] energy_weight: 1e\+308 is outside"),
+        (
+            WALK | {"walk": {"min_height": 0.5}},
+            r"\[walk\] min_height: 0.5 m: the robot stands at most 0.45 m",
+        ),
+        (
+            WALK | {"walk": {"robots": 64}, "sim": {"t_end": 100.0}},
+            r"\[walk\] robots: 64 robots x 24000 steps",
+        ),
+        (WALK | {"engine": {"target_fitness": 0.0}}, r"\[engine\] target_fitness: .* no target for walks"),
     ],
 )
 def test_bad_walk_configs_are_refused_naming_the_key(data, message):
@@ -262,7 +280,8 @@ def test_a_legs_trajectory_message_is_the_ten_fields_it_always_was():
 def test_a_message_with_only_some_of_a_walks_columns_is_refused():
     t = np.arange(1, 4, dtype=np.float32)
     payload = encode_trajectory(2, t, np.ones((3, 3)), np.ones((3, 18)), np.ones((3, 18)))  # no body pose
-    check_trajectory(payload, 2)  # zeros where the pose is not given: every column is there
+    with pytest.raises(ValueError, match="not unit quaternions"):  # zeros where the pose is not given
+        check_trajectory(payload, 2)
     short = payload + encode_trajectory(0, t[:2], np.ones((2, 3)), np.ones((2, 18)), np.ones((2, 18)))[-20:]
     with pytest.raises(ValueError):
         check_trajectory(short, 2)
@@ -409,3 +428,102 @@ def test_a_worker_that_lies_about_a_walk_is_dropped_and_the_run_completes(tmp_pa
         run.close()
     assert liar.tasks > 0 and run.coordinator.stats.bad_messages >= 1
     assert summary.best_fitness > -9.0  # no lie became the best
+
+
+def test_full_mode_gives_every_joint_its_own_curve_without_mirroring():
+    task = WalkTask(sim=SimSettings(t_end=1.0), walk=WalkSpec(gait=GaitMode.FULL))
+    g = gait((0, 0.3, 2.0), (9, 0.3, 2.0), (17, 0.6, -1.5), (18, 1.0, 0.0))
+    table = walk_torques(g, task)
+    assert np.allclose(table[:, 0], table[:, 9])  # the same curve on a right and a left hip: no mirror
+    assert np.allclose(table[:, 17], -1.5) and (table[:, [1, 2, 3, 10]] == 0).all()
+    assert gait_parameters(g, task)[0] == pytest.approx(task.walk.period_max)
+
+
+@pytest.mark.parametrize("mode", list(GaitMode))
+def test_the_existing_operators_keep_gait_genomes_valid_for_the_walk(mode):
+    from coordinator.operators import (
+        Ranges,
+        homologous_crossover,
+        macro_crossover,
+        macro_mutation,
+        micro_crossover,
+        micro_mutation,
+        split_gene,
+    )
+
+    task = WalkTask(walk=WalkSpec(gait=mode))
+    r = Ranges.of(GenomeKind.GAIT, task.bounds)
+    rng = np.random.default_rng(5)
+    a, b = (random_genome(GenomeKind.GAIT, task.bounds, 12, rng) for _ in range(2))
+    for i in range(400):
+        a = micro_mutation(a, r, rng, 0.2, relative=bool(i % 2))
+        b = macro_mutation(b, r, rng, split=bool(i % 3))
+        if len(a) and i % 5 == 0:
+            a = split_gene(a, r, rng)
+        a, b = (micro_crossover, macro_crossover, homologous_crossover)[i % 3](a, b, r, rng)
+        for g in (a, b):
+            validate(g, task.bounds)
+            params = g.joints >= task.pattern_joints
+            assert (g.values[params, 1] == 0).all()  # a parameter gene never carries a torque
+            assert ((g.values[:, 0] >= 0) & (g.values[:, 0] <= 1)).all()
+    assert walk_torques(a, task).shape == (task.sim.n_steps, 18)
+
+
+def test_every_manufacturing_seed_builds_a_robot_that_pybullet_loads():
+    from farm.task import HexapodSpec
+    from sim.hexapod import HexapodWorld
+
+    for seed in range(40):  # a quarter of them failed while the URDF was one long line
+        world = HexapodWorld(HexapodSpec(robot_seed=seed), SimSettings())
+        assert world.n_joints == 18 and len(world.feet) == 6
+        world.close()
+
+
+def _walk_payload(n: int = 4, quat=None, contacts=None) -> bytes:
+    t = np.arange(1, n + 1, dtype=np.float32)
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)) if quat is None else quat
+    c = np.ones((n, 6)) if contacts is None else contacts
+    return encode_trajectory(3, t, np.ones((n, 3)), np.ones((n, 18)), np.ones((n, 18)), q, c)
+
+
+@pytest.mark.parametrize(
+    ("payload", "walk", "message"),
+    [
+        (_walk_payload(), False, "it is a walk's trajectory; this run is a leg's"),
+        (
+            encode_trajectory(3, np.ones(2), np.ones((2, 3)), np.ones((2, 3)), np.ones((2, 3))),
+            True,
+            "this run is a walk",
+        ),
+        (_walk_payload(contacts=np.full((4, 6), 3e38)), True, "contacts are not 0 or 1"),
+        (_walk_payload(quat=np.ones((4, 4))), True, "not unit quaternions"),
+    ],
+)
+def test_the_recorder_takes_only_trajectories_that_fit_the_runs_task(payload, walk, message):
+    from farm.recordfeed import TrajectoryMatcher, digest
+
+    with pytest.raises(ValueError, match=message):
+        check_trajectory(payload, 3, walk)
+    written = []
+    matcher = TrajectoryMatcher(lambda *a: written.append(a), walk=walk)
+    matcher.expect(3, digest(payload), 1.0, -0.5)  # a new best's: it would be replayed in 3D
+    matcher.arrive(payload)
+    assert written == [] and matcher.stats.bad == 1
+    check_trajectory(_walk_payload(), 3, True)  # a walk's own passes
+
+
+def test_the_coordinator_drops_a_trajectory_that_does_not_fit_its_task():
+    from farm.wire import trajectory_problem
+
+    n = 3
+    leg = WireTrajectory(*(np.ones((n, k), np.float32) for k in (1, 3, 3, 3)))
+    leg = WireTrajectory(np.ones(n, np.float32), leg.tcp, leg.joint_angles, leg.torques)
+    walk_cols = (np.ones((n, 18), np.float32), np.ones((n, 18), np.float32))
+    unit = np.tile(np.float32([0, 0, 0, 1]), (n, 1))
+    walk = WireTrajectory(leg.t, leg.tcp, *walk_cols, unit, np.ones((n, 6), np.float32))
+    assert trajectory_problem(leg, EvalTask()) is None and trajectory_problem(walk, WalkTask()) is None
+    assert trajectory_problem(leg, WalkTask()) == "3 joints, the task has 18"
+    no_pose = WireTrajectory(leg.t, leg.tcp, *walk_cols)
+    assert "without its body pose" in trajectory_problem(no_pose, WalkTask())
+    big = WireTrajectory(leg.t, leg.tcp, *walk_cols, unit, np.full((n, 6), 3e38, np.float32))
+    assert trajectory_problem(big, WalkTask()) == "its contacts are not 0 or 1"
