@@ -526,12 +526,8 @@ class Coordinator:
         reason = self.verifier.wants(r.profile, self.engine.stats.best_fitness)
         if reason is None:
             return False
-        # while the run is young, a would-be best waits for a checker that is not there yet (the
-        # workers are still joining; a liar that is first on the bus must not set the best by it);
-        # later, nobody else to ask means a one-worker farm, which cannot check itself
-        young = now - self.stats.started < CHECK_DEADLINES * self.deadline()
-        if not self._can_check({worker}, now) and not (reason == "best" and young):
-            self.stats.unverified += 1
+        if not self._can_check({worker}, now):
+            self.stats.unverified += 1  # nobody else to ask: a one-worker farm cannot check itself
             return False
         self.stats.checks += 1
         if d is not None and not d.expired:

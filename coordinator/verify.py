@@ -16,10 +16,7 @@
   that an analyst can tell the two apart.
 - **No other worker.** Checkers are workers in good standing (not quarantined, not on probation:
   a worker that lets its tasks expire must not hold checks up). A sampled result is not held while no
-  such other worker is there (a one-worker farm cannot check itself; counted as unverified), except a
-  would-be best in the run's first ``CHECK_DEADLINES`` deadlines, which waits for a checker that may
-  still be joining (a liar that is first on the bus must not set the best before anyone can
-  contradict it). A check that
+  such other worker is there (a one-worker farm cannot check itself; counted as unverified). A check that
   no other worker answered within its time is settled without it once nobody else is there to ask
   (checkers that let it expire are quarantined by then): one answer is accepted unverified; two that
   disagree flag the first (the spec's rule).
