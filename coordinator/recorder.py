@@ -257,12 +257,13 @@ class McapOut:
             if tr.body_orientation is None:
                 return  # a walk's trajectory without its body pose cannot be drawn
             spec = task.hexapod  # the first robot's: the one whose walk is recorded
-            self.write("/replay/scene", walker_scene(spec, tr, eval_id, fitness, start), start, now)
             heading = math.radians(task.walk.direction)
             along = (tr.tcp[:, 0] - tr.tcp[0, 0]) * math.cos(heading) + (
                 tr.tcp[:, 1] - tr.tcp[0, 1]
             ) * math.sin(heading)
             q = tr.body_orientation
+            scene = walker_scene(spec, tr, float(along[-1]), eval_id, fitness, start)
+            self.write("/replay/scene", scene, start, now)
             for k in range(0, len(tr), step):
                 t = start + float(tr.t[k])
                 tf = walker_frame_transforms(spec, tr.tcp[k], q[k], tr.joint_angles[k], t)

@@ -165,7 +165,9 @@ def _leg_cylinders(g: LegGeometry, color: Color) -> dict[str, CylinderPrimitive]
     }
 
 
-def walker_scene(spec: HexapodSpec, tr: WireTrajectory, eval_id: int, fitness: float, t: float) -> bytes:
+def walker_scene(
+    spec: HexapodSpec, tr: WireTrajectory, walked: float, eval_id: int, fitness: float, t: float
+) -> bytes:
     """The body box and the six legs locked to their frames, the body's path (orange) and a label."""
     grey = Color(r=0.6, g=0.65, b=0.7, a=1.0)
     ns = int(t * 1e9)
@@ -189,8 +191,7 @@ def walker_scene(spec: HexapodSpec, tr: WireTrajectory, eval_id: int, fitness: f
     ground[:, 2] = 0.002  # the body's track on the ground
     paths.lines.append(_line(ground, Color(r=1.0, g=0.55, b=0.1, a=1.0), 3.0))
     label = TextPrimitive(billboard=True, font_size=14, scale_invariant=True, color=Color(r=1, g=1, b=1, a=1))
-    walked = float(tr.tcp[-1, 1] - tr.tcp[0, 1])
-    label.text = f"evaluation {eval_id}: fitness {fitness:.4f} ({walked:+.2f} m in y)"
+    label.text = f"evaluation {eval_id}: fitness {fitness:.4f} ({walked:+.2f} m walked)"
     label.pose.position.x, label.pose.position.y = float(tr.tcp[0, 0]), float(tr.tcp[0, 1])
     label.pose.position.z = 0.8
     label.pose.orientation.w = 1.0

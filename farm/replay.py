@@ -152,7 +152,6 @@ def render_walk_gif(
     pb.changeVisualShape(world.body, -1, rgbaColor=[0.3, 0.45, 0.8, 1], physicsClientId=cid)
     for link in range(pb.getNumJoints(world.body, physicsClientId=cid)):
         pb.changeVisualShape(world.body, link, rgbaColor=[0.35, 0.35, 0.4, 1], physicsClientId=cid)
-    min_up = math.cos(math.radians(spec.max_tilt))
     proj = pb.computeProjectionMatrixFOV(fov=50, aspect=size[0] / size[1], nearVal=0.05, farVal=20.0)
     every = max(1, round(1 / (fps * sim.dt)))
     frames = []
@@ -163,7 +162,7 @@ def render_walk_gif(
             )
             pb.stepSimulation(physicsClientId=cid)
             pos, quat = pb.getBasePositionAndOrientation(world.body, physicsClientId=cid)
-            fallen = pos[2] < spec.min_height or 1 - 2 * (quat[0] ** 2 + quat[1] ** 2) < min_up
+            fallen = spec.fallen(pos[2], quat)
             if k % every == 0 or fallen:
                 view = pb.computeViewMatrixFromYawPitchRoll(
                     cameraTargetPosition=[pos[0], pos[1], 0.2], distance=1.3, yaw=spec.direction - 50,

@@ -262,6 +262,14 @@ class WalkSpec:
     period_min: float = 0.3
     period_max: float = 2.0
 
+    def fallen(self, height: float, quaternion: tuple[float, ...]) -> bool:
+        """Whether a body at ``height`` with orientation ``quaternion`` (x, y, z, w) has fallen: the
+        z component of its up axis (the rotation matrix's last column) below cos(max_tilt)."""
+        qx, qy = quaternion[0], quaternion[1]
+        return height < self.min_height or 1.0 - 2.0 * (qx * qx + qy * qy) < math.cos(
+            math.radians(self.max_tilt)
+        )
+
 
 @dataclass(frozen=True)
 class WalkTask:

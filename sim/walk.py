@@ -73,7 +73,6 @@ def walk_once(
     client, body, joints = world.client, world.body, world.joints
     heading = math.radians(spec.direction)
     ux, uy = math.cos(heading), math.sin(heading)
-    min_up = math.cos(math.radians(spec.max_tilt))
     start = pb.getBasePositionAndOrientation(body, physicsClientId=client)[0]
     n = sim.n_steps
     every = sim.record_every
@@ -93,9 +92,7 @@ def walk_once(
             pb.setJointMotorControlArray(body, joints, pb.TORQUE_CONTROL, forces=row, physicsClientId=client)
             pb.stepSimulation(physicsClientId=client)
             pos, quat = pb.getBasePositionAndOrientation(body, physicsClientId=client)
-            # the body's up axis in the world: the rotation matrix's last column, z component
-            up = 1.0 - 2.0 * (quat[0] * quat[0] + quat[1] * quat[1])
-            fallen = pos[2] < spec.min_height or up < min_up
+            fallen = spec.fallen(pos[2], quat)
             sample = record and (k % every == every - 1 or fallen or k == n - 1)
             if metered or sample:  # joint states cost 5 % of a step: read only when needed
                 states = pb.getJointStates(body, joints, physicsClientId=client)
