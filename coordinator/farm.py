@@ -595,9 +595,10 @@ class Coordinator:
         answered = {a.worker for a in check.answers}
         issued = self._issued.get(eval_id, {})
         self._issued[eval_id] = {k: v for k, v in issued.items() if v[0] not in answered}
-        self._redispatch.append(eval_id)
         why = "no other worker checked it in time" if len(check.answers) == 1 else "no answers agreed"
-        self._emit("redispatched", (eval_id, check.answers[0].worker, f"{why}: {answers}"))
+        # a failed check uses up an attempt: two workers on different platforms that disagree cannot be
+        # told apart, and an eager liar would take the evaluation again and again
+        self._retry_or_give_up(eval_id, check.answers[0].worker, f"{why}: {answers}")
 
     def _can_check(self, answered: set[str], now: float) -> bool:
         """Whether a worker other than these is there to check a result: alive, and neither in
@@ -699,19 +700,24 @@ class Coordinator:
                 check.waiting = True
                 self._check_queue.append(d.eval_id)
             return
-        if self._attempts[d.eval_id] - self._check_dispatches[d.eval_id] >= self.cfg.farm.max_attempts:
-            log.warning(
-                "evaluation %d given up after %d attempts (%s)", d.eval_id, self._attempts[d.eval_id], reason
-            )
-            self.engine.abandon(d.eval_id)
-            self._inflight.pop(d.eval_id, None)
-            self._check_dispatches.pop(d.eval_id, None)
-            self._issued.pop(d.eval_id, None)
-            self._emit("lost", (d.eval_id, d.worker, reason))
+        self._retry_or_give_up(d.eval_id, d.worker, reason)
+
+    def _retry_or_give_up(self, eval_id: int, worker: str, reason: str) -> None:
+        """Dispatch the evaluation again, or give it up as lost once its attempts (checks aside) are
+        used up; the engine then replaces its individual."""
+        attempts = self._attempts[eval_id] - self._check_dispatches[eval_id]
+        if attempts >= self.cfg.farm.max_attempts:
+            log.warning("evaluation %d given up after %d attempts (%s)", eval_id, attempts, reason)
+            self.engine.abandon(eval_id)
+            self._inflight.pop(eval_id, None)
+            self._attempts.pop(eval_id, None)
+            self._check_dispatches.pop(eval_id, None)
+            self._issued.pop(eval_id, None)
+            self._emit("lost", (eval_id, worker, reason))
             return
         self.stats.redispatched += 1
-        self._redispatch.append(d.eval_id)
-        self._emit("redispatched", (d.eval_id, d.worker, reason))
+        self._redispatch.append(eval_id)
+        self._emit("redispatched", (eval_id, worker, reason))
 
     def deadline(self) -> float:
         return max(self.cfg.farm.min_deadline, self.cfg.farm.deadline_factor * self.stats.eval_wall)

@@ -166,3 +166,40 @@ def test_each_recorded_result_names_its_platform_and_who_verified_it(tmp_path):
     assert checked and {r["checked"] for r in checked} <= {"best", "sample"}
     agreed = [r for r in checked if r["verified_by"]]
     assert agreed and all(r["verified_by"] != r["worker"] for r in agreed)
+
+
+def test_a_liar_on_another_platform_beside_one_honest_worker_cannot_hold_an_evaluation_forever(tmp_path):
+    """Two workers on different platforms that disagree cannot be told apart, so their check fails and
+    the evaluation goes out again, and the eager liar takes it again. Each failed check is an attempt:
+    after ``max_attempts`` the evaluation is given up (lost, replaced), not re-dispatched for ever."""
+    from collections import Counter
+
+    cfg = small_config(60, verify_fraction=0.0, max_attempts=2, min_deadline=0.3, deadline_factor=1.0)
+    run = RunningCoordinator(cfg)
+    failed: Counter[int] = Counter()  # failed checks per evaluation
+    lost: list[int] = []
+
+    def on_event(kind, p):
+        if kind == "redispatched" and "no answers agreed" in p[2]:
+            failed[p[0]] += 1
+        elif kind == "lost":
+            lost.append(p[0])
+
+    run.coordinator.subscribe(on_event)
+    run.start()
+    honest = WorkerProcess(run.endpoint, tmp_path / "w.log")
+    alive = run.coordinator.stats.workers_alive
+    wait_until(lambda: len(alive) >= 1, what="the honest worker")
+    liar = ScriptedWorker(run.endpoint, run.coordinator.run_id, lying_answer, "liar", "Plan9-vax python 0.1")
+    liar.start()
+    try:
+        summary = run.finish(timeout=240)
+        assert summary.best_fitness > 1e-6  # no fake best was accepted
+        assert failed, "the liar's bests were checked and failed (else this test tests nothing)"
+        assert max(failed.values()) <= cfg.farm.max_attempts
+        assert set(failed) & set(lost)  # given up, not sent out again for ever
+        assert summary.stats.platform_differences >= 1 and summary.stats.convictions == 0
+    finally:
+        liar.close()
+        honest.stop()
+        run.close()
