@@ -52,7 +52,7 @@ _ALLOWED: dict[str, frozenset[str]] = {
     "copyreg": frozenset({"_reconstructor"}),
     "coordinator.checkpoint": frozenset({"Checkpoint"}),
     "coordinator.cmaes": frozenset({"CmaEs"}),
-    "coordinator.engine": frozenset({"Engine", "EvalRequest", "Individual", "Stats"}),
+    "coordinator.engine": frozenset({"Best", "Engine", "EvalRequest", "Individual", "Stats"}),
     "coordinator.farm": frozenset({"FarmStats"}),
     "coordinator.operators": frozenset({"Ranges"}),
     "farm.config": frozenset({"CmaesConfig", "EngineConfig"}),

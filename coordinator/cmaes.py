@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import hashlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 
 from coordinator.engine import (
     Abandoned,
     Asked,
+    Best,
     EvalRequest,
     Evaluated,
     Event,
@@ -29,6 +30,7 @@ from coordinator.engine import (
     Retracted,
     Stats,
     Told,
+    retract_best,
 )
 from farm.config import CmaesConfig, EngineConfig
 from farm.genome import GeneBounds, Genome, GenomeKind
@@ -56,6 +58,7 @@ class CmaEs:
         self.rank_width = math.inf
         self.rates: dict[str, float] = {}
         self.stats = Stats()
+        self._bests: list[Best] = []  # every best in turn, the latest last
         k = cfg.control_points
         self._times = np.linspace(0.0, bounds.t_end, k + 2)[1:-1]
         self._joints = np.repeat(np.arange(bounds.n_joints), k)
@@ -83,6 +86,10 @@ class CmaEs:
         state = self.__dict__.copy()
         state["_listeners"] = []
         return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        self.__dict__.setdefault("_bests", [])  # a checkpoint of a build that could not take a best back
 
     def subscribe(self, listener: Callable[[Event], None]) -> None:
         self._listeners.append(listener)
@@ -137,6 +144,7 @@ class CmaEs:
         if fitness < st.best_fitness:
             st.best_fitness, st.best_individual, st.best_genome = fitness, eval_id, req.genome
             st.history.append((st.evaluations, fitness))
+            self._bests.append(Best(eval_id, eval_id, req.genome, fitness))
             self._emit(NewBest(eval_id, eval_id, req.genome, fitness, st.evaluations, st.steps))
         self._told[eval_id] = fitness
         self._requests.pop(eval_id, None)
@@ -154,11 +162,20 @@ class CmaEs:
 
     def retract(self, eval_id: int) -> int:
         """A told result proved false: CMA-ES has folded its generation into the distribution, so
-        nothing can be taken back; it is counted and recorded (bests and sampled results are checked
-        before they are told, coordinator/verify.py)."""
+        nothing can be taken back but the best it may have been; it is counted and recorded (bests
+        and sampled results are checked before they are told, coordinator/verify.py)."""
         self.stats.retracted += 1
-        self._emit(Retracted(eval_id, ()))
+        self._emit(Retracted(eval_id, (), retract_best(self.stats, self._bests, eval_id)))
         return 0
+
+    def retract_many(self, eval_ids: Iterable[int]) -> int:
+        for eval_id in dict.fromkeys(eval_ids):
+            self.retract(eval_id)
+        return 0
+
+    def sources_in_use(self) -> set[int]:
+        """The told results it still uses: only its bests (its generations are folded in)."""
+        return {b.eval_id for b in self._bests}
 
     def abandon(self, eval_id: int) -> bool:
         if self._outstanding.pop(eval_id, None) is None:

@@ -15,7 +15,7 @@ import bisect
 import hashlib
 import math
 from collections import Counter, OrderedDict, deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -164,6 +164,34 @@ class Retracted:
 
     eval_id: int
     individuals: tuple[int, ...]  # the queue members it scored, now evaluated again
+    best_fitness: float | None = None  # the run's best once it is gone, if it was the best (else None)
+
+
+@dataclass(frozen=True)
+class Best:
+    """One of the run's bests, kept so that a best proved false gives way to the one before it."""
+
+    eval_id: int
+    individual: int
+    genome: Genome
+    fitness: float
+
+
+def retract_best(stats: Stats, bests: list[Best], eval_id: int) -> float | None:
+    """Forget the best ``eval_id`` gave, if any; the run's best becomes the best before it. Returns
+    the run's best after that if it changed, else None."""
+    if not any(b.eval_id == eval_id for b in bests):
+        return None
+    was = stats.best_fitness
+    bests[:] = [b for b in bests if b.eval_id != eval_id]
+    last = bests[-1] if bests else None
+    stats.best_fitness = last.fitness if last else math.inf
+    stats.best_individual = last.individual if last else None
+    stats.best_genome = last.genome if last else None
+    if stats.best_fitness == was:
+        return None
+    stats.history.append((stats.evaluations, stats.best_fitness))
+    return stats.best_fitness
 
 
 Event = (
@@ -228,6 +256,7 @@ class Engine:
         self._base_rates = dict(self.rates)
         self._success = dict.fromkeys(OPERATORS, 0.2)
         self.stats = Stats()
+        self._bests: list[Best] = []  # every best in turn, the latest last
         self.individuals: dict[int, Individual] = {}
         self.queue: list[int] = []  # evaluated individuals eligible for tournaments
         self._queue_pos: dict[int, int] = {}
@@ -263,6 +292,7 @@ class Engine:
     def __setstate__(self, state: dict[str, object]) -> None:
         self.__dict__.update(state)
         self.__dict__.setdefault("_immigrants", deque())  # a checkpoint of a build without islands
+        self.__dict__.setdefault("_bests", [])  # one of a build that could not take a best back
         for key, value in (("sigma", self.cfg.mutation_sigma), ("_sigma_trials", 0), ("_sigma_successes", 0)):
             self.__dict__.setdefault(key, value)  # one of a build without step-size adaptation
 
@@ -352,20 +382,42 @@ class Engine:
     def retract(self, eval_id: int) -> int:
         """Take back a told result (its worker was proved to lie): it leaves the cache, and the queue
         members it scored (itself, and any that reused it from the cache) leave the queue and are
-        evaluated again, first in line. What selection already did with it stays done. Returns how
-        many members it still scored."""
-        for genome, (_, source) in list(self._cache.items()):
-            if source == eval_id:
-                del self._cache[genome]
-        scored = [self.individuals[i] for i in self.queue if self.individuals[i].source == eval_id]
-        self.stats.retracted += 1
-        self._emit(Retracted(eval_id, tuple(ind.ident for ind in scored)))
-        for ind in scored:
-            self._queue_remove(ind.ident)
-            ind.profile, ind.score, ind.source = None, math.inf, -1
-            self._completing.discard(ind.ident)
-            self._request(ind.ident, ind.genome, complete=False, front=True)
-        return len(scored)
+        evaluated again, first in line; if it was the run's best, the best before it is the best again.
+        What selection already did with it stays done. Returns how many members it still scored."""
+        return self.retract_many([eval_id])
+
+    def retract_many(self, eval_ids: Iterable[int]) -> int:
+        """:meth:`retract` of each in turn, with one pass over the cache and the queue."""
+        ids = list(dict.fromkeys(eval_ids))
+        gone = set(ids)
+        for genome in [g for g, (_, source) in self._cache.items() if source in gone]:
+            del self._cache[genome]
+        scored_by: dict[int, list[Individual]] = {}
+        for i in self.queue:
+            ind = self.individuals[i]
+            if ind.source in gone:
+                scored_by.setdefault(ind.source, []).append(ind)
+        total = 0
+        for eval_id in ids:  # in queue order as it is then, as one retract after another would find them
+            scored = sorted(scored_by.get(eval_id, []), key=lambda ind: self._queue_pos[ind.ident])
+            self.stats.retracted += 1
+            best = retract_best(self.stats, self._bests, eval_id)
+            self._emit(Retracted(eval_id, tuple(ind.ident for ind in scored), best))
+            for ind in scored:
+                self._queue_remove(ind.ident)
+                ind.profile, ind.score, ind.source = None, math.inf, -1
+                self._completing.discard(ind.ident)
+                self._request(ind.ident, ind.genome, complete=False, front=True)
+            total += len(scored)
+        return total
+
+    def sources_in_use(self) -> set[int]:
+        """The told results the engine still uses: those its cache and queue hold, and its bests (what a
+        conviction must take back; older results are gone from here already)."""
+        used = {source for _, source in self._cache.values()}
+        used.update(self.individuals[i].source for i in self.queue)
+        used.update(b.eval_id for b in self._bests)
+        return used
 
     def done(self, elapsed: float | None = None) -> bool:
         cfg, st = self.cfg, self.stats
@@ -496,6 +548,7 @@ class Engine:
             st = self.stats
             st.best_fitness, st.best_individual, st.best_genome = fitness, ident, genome
             st.history.append((st.evaluations, fitness))
+            self._bests.append(Best(eval_id, ident, genome, fitness))
             self._emit(NewBest(eval_id, ident, genome, fitness, st.evaluations, st.steps))
 
     # -- the cache -----------------------------------------------------------------------------------

@@ -50,7 +50,9 @@ from farm.wire import (
 )
 
 log = logging.getLogger("farm.coordinator")
+LATE = "late"  # a check's reason: a best accepted unverified, checked once another worker is there
 CHECK_DEADLINES = 3  # deadlines a held result waits for its checkers before it is settled without them
+TELLERS_PRUNE = 10_000  # results told between two prunings of who told what
 
 
 @dataclass
@@ -150,8 +152,14 @@ class Coordinator:
         self._checks: dict[int, Check] = {}  # held results, by eval id, until another worker agrees
         self._check_queue: deque[int] = deque()  # checks waiting for a checker
         self._check_dispatches: Counter[int] = Counter()  # not attempts: they do not use up max_attempts
-        # recent told results of each worker: taken back if it is convicted of lying
-        self._told_from: dict[str, deque[int]] = {}
+        # the run's best while it was accepted unverified (nobody else could check it), with its request:
+        # checked late once another worker is there, and taken back if it was a lie
+        self._unverified_best: tuple[Answer, EvalRequest] | None = None
+        self._late_requests: dict[int, EvalRequest] = {}  # late checks' requests (no longer outstanding)
+        # who told each result the engine may still use: a convicted worker's are taken back. Pruned to
+        # what the engine uses (its cache, queue and bests) every TELLERS_PRUNE results
+        self._tellers: dict[int, str] = {}
+        self._tellers_pruned_at = 0
         self._declared: list[object] = []
         self._listeners: list[Callable[[str, object], None]] = []
         self.want_trajectories = False  # ask workers to send trajectories back (a recorder listens)
@@ -286,6 +294,7 @@ class Coordinator:
                 if now >= next_sweep:
                     self._sweep_deadlines(now)
                     self._adapt_batch(now)
+                    self._check_late(now)
                     next_sweep = now + 0.1
                 if on_tick is not None and now >= next_tick:
                     self.call_guarded(on_tick, "tick")
@@ -470,7 +479,7 @@ class Coordinator:
             )
             r = dataclasses.replace(r, trajectory=None)
         assert r.profile is not None  # decoded results carry a profile or an error
-        asked = self.engine.request(r.eval_id)
+        asked = self.engine.request(r.eval_id) or self._late_requests.get(r.eval_id)  # a late check's
         if asked is not None:
             try:
                 check_answers(
@@ -495,6 +504,11 @@ class Coordinator:
         assert r.profile is not None
         told = self.engine.tell(r.eval_id, r.profile)
         if told is Told.ACCEPTED:
+            self._tellers[r.eval_id] = worker
+            if len(self._tellers) - self._tellers_pruned_at >= TELLERS_PRUNE:
+                used = self.engine.sources_in_use()
+                self._tellers = {e: w for e, w in self._tellers.items() if e in used}
+                self._tellers_pruned_at = len(self._tellers)
             if d is not None and not d.expired:
                 self.quota.released(d.worker)  # whoever holds its current dispatch holds it no more
             self.quota.returned(worker, now)
@@ -503,10 +517,6 @@ class Coordinator:
             self._attempts.pop(r.eval_id, None)
             self._check_dispatches.pop(r.eval_id, None)
             self._issued.pop(r.eval_id, None)
-            told_from = self._told_from.get(worker)
-            if told_from is None:
-                told_from = self._told_from[worker] = deque(maxlen=self.cfg.engine.population)
-            told_from.append(r.eval_id)
             n = self.engine.stats.evaluations
             self.stats.eval_wall += (r.wall_time - self.stats.eval_wall) / min(n, 100)
         elif told is Told.DUPLICATE:
@@ -528,6 +538,8 @@ class Coordinator:
             return False
         if not self._can_check({worker}, now):
             self.stats.unverified += 1  # nobody else to ask: a one-worker farm cannot check itself
+            if reason == "best":
+                self._remember_unverified_best(r.eval_id, Answer(worker, r.platform, r.profile, r))
             return False
         self.stats.checks += 1
         if d is not None and not d.expired:
@@ -576,10 +588,15 @@ class Coordinator:
                 a.platform,
             )
             self._emit("mismatch", (eval_id, a.worker, f"platform difference on {a.platform!r}: {answers}"))
+        if check.reason == LATE:
+            self._settle_late(check, j, answers, now)
+            return
         for a in j.convicted:
             self._convict(a.worker, eval_id, answers, now)
         if j.accepted is not None:
             agreed = j.outcome is Outcome.AGREED
+            if not agreed and check.reason == "best":
+                self._remember_unverified_best(eval_id, j.accepted)
             self.stats.verified += agreed
             self.stats.unverified += not agreed
             disagreed = {a.worker for a in (*j.convicted, *j.platform_differences)}
@@ -600,6 +617,50 @@ class Coordinator:
         # told apart, and an eager liar would take the evaluation again and again
         self._retry_or_give_up(eval_id, check.answers[0].worker, f"{why}: {answers}")
 
+    def _remember_unverified_best(self, eval_id: int, answer: Answer) -> None:
+        req = self.engine.request(eval_id)
+        if req is not None:  # still outstanding: it is told just after this
+            self._unverified_best = (answer, req)
+
+    def _check_late(self, now: float) -> None:
+        """A best accepted unverified (no other worker was there: a liar first on the bus looks like
+        a one-worker farm) is checked as soon as another worker can check it, while it is the best."""
+        if self._unverified_best is None:
+            return
+        answer, req = self._unverified_best
+        if answer.profile.error > self.engine.stats.best_fitness:
+            self._unverified_best = None  # a better best has been found (and checked) since
+            return
+        if not self._can_check({answer.worker}, now):
+            return
+        self._unverified_best = None
+        self.stats.checks += 1
+        self._late_requests[req.eval_id] = req
+        self._checks[req.eval_id] = Check(req.eval_id, LATE, now, [answer], waiting=True)
+        self._check_queue.append(req.eval_id)
+
+    def _settle_late(self, check: Check, j: Judgement, answers: str, now: float) -> None:
+        """A told best checked late: agreed, it stands; out-voted, it is taken back (the run's best
+        goes back to the one before it); with no agreement it stands, unverified, as it was."""
+        eval_id = check.eval_id
+        first = check.answers[0]
+        for key in (self._late_requests, self._issued, self._attempts, self._check_dispatches):
+            key.pop(eval_id, None)
+        if j.accepted is not None and j.outcome is Outcome.AGREED:
+            if j.accepted is first or j.accepted.worker == first.worker:
+                self.stats.verified += 1
+                self._emit("late_checked", (eval_id, first.worker, f"verified late: {answers}"))
+            else:
+                self._tellers.pop(eval_id, None)  # taken back here, not again if its worker is convicted
+                self.engine.retract(eval_id)
+                why = f"proved wrong late, taken back: {answers}"
+                self._emit("late_checked", (eval_id, first.worker, why))
+            for a in j.convicted:
+                self._convict(a.worker, eval_id, answers, now)
+            return
+        self.stats.failed_checks += 1
+        self._emit("late_checked", (eval_id, first.worker, f"no agreement, stands unverified: {answers}"))
+
     def _can_check(self, answered: set[str], now: float) -> bool:
         """Whether a worker other than these is there to check a result: alive, and neither in
         quarantine nor on probation (a worker that lets its tasks expire must not hold checks up)."""
@@ -617,12 +678,17 @@ class Coordinator:
         take back its results the engine still uses, and give its work to others."""
         self.stats.convictions += 1
         self.stats.quarantines += 1
+        if self._unverified_best is not None and self._unverified_best[0].worker == worker:
+            self._unverified_best = None  # taken back below with everything else it told
         length = self.quota.convicted(worker, now)
         why = f"its answer to evaluation {eval_id} was proved wrong ({answers})"
         log.warning("worker %s quarantined for %.0f s: %s", worker, length, why)
         self._emit("quarantined", (worker, length, why))
-        for told in self._told_from.pop(worker, ()):
-            self.engine.retract(told)
+        told = [e for e, w in self._tellers.items() if w == worker]
+        for e in told:
+            del self._tellers[e]
+        if told:  # all it told that the engine still uses: cached, compared or a best, however old
+            self.engine.retract_many(told)
         for other in list(self._checks.values()):  # its answers to other checks count no more
             if other.answered_by(worker):
                 other.answers = [a for a in other.answers if a.worker != worker]
@@ -652,7 +718,7 @@ class Coordinator:
                 if check.answered_by(worker):
                     skipped.append(eval_id)  # a check must come from another worker
                     continue
-                req = self.engine.request(eval_id)
+                req = self.engine.request(eval_id) or self._late_requests.get(eval_id)
                 if req is not None:
                     check.waiting = False
                     self._check_dispatches[eval_id] += 1

@@ -7,7 +7,7 @@ declares, so the seed paper's GP (:class:`coordinator.engine.Engine`) and the CM
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Protocol
 
 import numpy as np
@@ -43,6 +43,14 @@ class AskTell(Protocol):
 
     def retract(self, eval_id: int) -> int:
         """Take back a told result proved false; how many compared members it still scored."""
+        ...
+
+    def retract_many(self, eval_ids: Iterable[int]) -> int:
+        """:meth:`retract` of each in turn."""
+        ...
+
+    def sources_in_use(self) -> set[int]:
+        """The eval ids of the told results it still uses (cached, compared, bests)."""
         ...
 
     def done(self, elapsed: float | None = None) -> bool: ...

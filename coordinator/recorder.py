@@ -419,6 +419,8 @@ class Recorder:
             self._order.append((ORDER_RETRACT, event.eval_id))
             members = ", ".join(map(str, event.individuals)) or "none still in the queue"
             reason = f"a verification proved it wrong; re-evaluating {members}"
+            if event.best_fitness is not None:
+                reason += f"; it was the run's best, which goes back to {event.best_fitness:.6g}"
             self._event("retracted", event.eval_id, "", reason, now)
         elif isinstance(event, LostReplaced):
             parents = ", ".join(map(str, event.parents)) or "none: a random genome"
@@ -466,6 +468,9 @@ class Recorder:
         elif kind == "mismatch":
             eval_id, worker, why = payload
             self._event("mismatch", eval_id, worker, why, now)
+        elif kind == "late_checked":  # a best accepted unverified, checked once a checker came
+            eval_id, worker, why = payload
+            self._event("late_check", eval_id, worker, why, now)
         elif kind == "worker":
             worker, joined = payload
             self._event("worker_joined" if joined else "worker_left", None, worker, "", now)

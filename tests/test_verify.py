@@ -96,7 +96,9 @@ def test_a_retracted_result_leaves_the_queue_and_the_cache_and_its_member_is_eva
     assert liar.individual in eng.queue and liar.genome in eng._cache
     assert eng.retract(liar.eval_id) == 1
     assert liar.individual not in eng.queue and liar.genome not in eng._cache
-    assert eng.stats.retracted == 1 and seen == [Retracted(liar.eval_id, (liar.individual,))]
+    assert eng.stats.retracted == 1 and [(e.eval_id, e.individuals) for e in seen] == [
+        (liar.eval_id, (liar.individual,))
+    ]
     again = eng.ask(1)[0]  # first in line, the same individual and genome
     assert again.individual == liar.individual and again.genome == liar.genome
     assert again.eval_id != liar.eval_id
@@ -104,6 +106,40 @@ def test_a_retracted_result_leaves_the_queue_and_the_cache_and_its_member_is_eva
     assert liar.individual in eng.queue
     assert eng.retract(10_000) == 0  # a result that scores nothing any more is only counted
     assert SMALL.queue_capacity > len(eng.queue)
+
+
+def test_a_retracted_best_gives_way_to_the_best_before_it_in_both_optimisers():
+    from test_cmaes import CMA
+    from test_engine import fake, make
+
+    from coordinator.cmaes import CmaEs
+    from farm.config import config_from_dict
+
+    eng = make()
+    seen = []
+    eng.subscribe(lambda e: seen.append(e) if isinstance(e, Retracted) else None)
+    reqs = eng.ask(4)
+    errors = [5.0, 3.0, 1e-9, 4.0]  # the third is a liar's best
+    for r, e in zip(reqs, errors, strict=True):
+        eng.tell(r.eval_id, complete_profile(e, N))
+    assert eng.stats.best_fitness == 1e-9
+    eng.retract(reqs[3].eval_id)  # not a best: the best stays
+    assert eng.stats.best_fitness == 1e-9 and seen[-1].best_fitness is None
+    eng.retract(reqs[2].eval_id)
+    assert eng.stats.best_fitness == 3.0 and eng.stats.best_genome == reqs[1].genome
+    assert seen[-1].best_fitness == 3.0 and eng.stats.history[-1][1] == 3.0
+    assert eng.stats.best_individual == reqs[1].individual
+    later = eng.ask(1)[0]
+    eng.tell(later.eval_id, fake(later.genome))
+    assert eng.stats.best_fitness == min(3.0, fake(later.genome).error)
+
+    cfg = config_from_dict(CMA)
+    es = CmaEs(cfg.cmaes, cfg.engine, cfg.task.bounds, cfg.task.channel, seed=1)
+    reqs = es.ask(3)
+    for r, e in zip(reqs, (2.0, 1e-9, 3.0), strict=True):
+        es.tell(r.eval_id, complete_profile(e, N))
+    es.retract(reqs[1].eval_id)
+    assert es.stats.best_fitness == 2.0 and es.stats.best_genome == reqs[0].genome
 
 
 def lying_answer(task):
@@ -203,3 +239,84 @@ def test_a_liar_on_another_platform_beside_one_honest_worker_cannot_hold_an_eval
         liar.close()
         honest.stop()
         run.close()
+
+
+def test_a_liar_alone_on_the_bus_first_has_its_fake_best_checked_late_and_taken_back(tmp_path):
+    """A liar that is on the bus before anyone else looks like a one-worker farm: its would-be best is
+    accepted unverified. Once honest workers come, that best is checked late; two agree against it,
+    so it is taken back, the liar convicted, and the run's best (and the record's) is an honest one."""
+    from coordinator.recorder import Recorder
+    from farm.run_farm import attach, summary_metadata
+    from farm.runlog import load_run
+    from worker.worker import platform_description
+
+    cfg = small_config(1000)  # the defaults: every would-be best and 2 % of the rest checked
+    run = RunningCoordinator(cfg)
+    path = tmp_path / "run.mcap"
+    recorder = Recorder(path, cfg, run.coordinator.run_id)
+    attach(recorder, run.coordinator, cfg)
+    run.start()
+
+    answered = [0]
+
+    def lie(task):  # its first batch; then it keeps what it takes, so only the late check can catch it
+        answered[0] += 1
+        return lying_answer(task) if answered[0] <= 8 else None
+
+    liar = ScriptedWorker(run.endpoint, run.coordinator.run_id, lie, "liar", platform_description())
+    liar.start()
+    engine = run.coordinator.engine
+    wait_until(lambda: engine.stats.best_fitness <= 1e-9, what="the liar's unverified best")
+    assert run.coordinator.stats.unverified >= 1
+    honest = [WorkerProcess(run.endpoint, tmp_path / f"w{i}.log") for i in range(2)]
+    summary = None
+    try:
+        summary = run.finish(timeout=240)
+        assert summary.best_fitness > 1e-6  # the fake best was taken back
+        assert summary.stats.convictions >= 1 and summary.stats.per_worker[liar.name] > 0
+        assert engine.stats.retracted >= 1
+    finally:
+        liar.close()
+        for w in honest:
+            w.stop()
+        run.close()
+        recorder.close(summary_metadata(summary) if summary is not None else None)
+    log = load_run(path)
+    assert log.events["late_check"] >= 1 and log.events["retracted"] >= 1
+    assert log.best is not None and log.best["fitness"] == summary.best_fitness > 1e-6
+
+
+def test_taking_back_many_results_at_once_is_taking_them_back_one_by_one():
+    """A conviction takes back all of a worker's results in one pass; `farm rerun` replays the record's
+    retractions one by one (op 4), so the two must leave the engine in the same state."""
+    from collections import Counter
+
+    from test_engine import fake, make
+
+    def engine_after_tells():
+        eng = make()
+        for _ in range(30):
+            for r in eng.ask(8):
+                eng.tell(r.eval_id, fake(r.genome))
+        return eng
+
+    batch, single = engine_after_tells(), engine_after_tells()
+    assert batch.digest() == single.digest()
+    members = Counter(batch.individuals[i].source for i in batch.queue)
+    shared = [e for e, n in members.items() if n >= 2]  # results that score several members (the cache)
+    assert shared, "no result scores two queue members: the order of their re-evaluation is untested"
+    liar = [*shared, *[e for e, n in members.items() if n == 1][:5], 10**6]  # 10**6: never used
+    batch.retract_many(liar)
+    for e in liar:
+        single.retract(e)
+    assert batch.digest() == single.digest() and batch.stats.retracted == single.stats.retracted
+    assert not set(liar) & batch.sources_in_use()
+    for _ in range(5):  # the queue's order and the re-evaluations' order show in what follows
+        a, b = batch.ask(8), single.ask(8)
+        assert [(r.eval_id, r.individual, r.genome) for r in a] == [
+            (r.eval_id, r.individual, r.genome) for r in b
+        ]
+        for ra, rb in zip(a, b, strict=True):
+            batch.tell(ra.eval_id, fake(ra.genome))
+            single.tell(rb.eval_id, fake(rb.genome))
+    assert batch.digest() == single.digest()
