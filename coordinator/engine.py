@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
+import numpy.typing as npt
 
 from coordinator.operators import (
     Ranges,
@@ -242,11 +243,20 @@ class Engine:
     """Steady-state tournaments over a result queue of ``queue_fraction`` of the population."""
 
     def __init__(
-        self, cfg: EngineConfig, kind: GenomeKind, bounds: GeneBounds, channel: ChannelSpec, seed: int
+        self,
+        cfg: EngineConfig,
+        kind: GenomeKind,
+        bounds: GeneBounds,
+        channel: ChannelSpec,
+        seed: int,
+        initial_genes: tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]] | None = None,
     ) -> None:
         self.cfg = cfg
         self.kind = kind
         self.bounds = bounds
+        # genes every random initial genome carries in place of its own genes of those ids (a walk's
+        # phase offsets under [engine] init_gait); drawn after the random genome, so the stream is as before
+        self.initial_genes = initial_genes
         self.ranges = Ranges.of(kind, bounds)
         self.rng = np.random.default_rng(seed)
         self.channel = channel
@@ -293,6 +303,7 @@ class Engine:
         self.__dict__.update(state)
         self.__dict__.setdefault("_immigrants", deque())  # a checkpoint of a build without islands
         self.__dict__.setdefault("_bests", [])  # one of a build that could not take a best back
+        self.__dict__.setdefault("initial_genes", None)  # one of a build without [engine] init_gait
         for key, value in (("sigma", self.cfg.mutation_sigma), ("_sigma_trials", 0), ("_sigma_successes", 0)):
             self.__dict__.setdefault(key, value)  # one of a build without step-size adaptation
 
@@ -648,11 +659,16 @@ class Engine:
     def _random_genome(self) -> Genome:
         n = int(self.rng.integers(self.cfg.init_length_min, self.cfg.init_length_max + 1))
         g = random_genome(self.kind, self.bounds, n, self.rng)
-        if self.cfg.init_force == 1.0:
-            return g
-        values = g.values.copy()
-        values[:, -1] *= self.cfg.init_force  # the force (instructions) or value (control points) column
-        return Genome.from_arrays(self.kind, g.joints, values)
+        if self.cfg.init_force != 1.0:
+            values = g.values.copy()
+            values[:, -1] *= self.cfg.init_force  # the force (instructions) or value (control points)
+            g = Genome.from_arrays(self.kind, g.joints, values)
+        if self.initial_genes is not None:
+            ids, fixed = self.initial_genes
+            keep = ~np.isin(g.joints, ids)
+            joints = np.concatenate([g.joints[keep], ids])
+            g = Genome.from_arrays(self.kind, joints, np.concatenate([g.values[keep], fixed]))
+        return g
 
     def _spawn(
         self,

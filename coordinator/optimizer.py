@@ -14,6 +14,7 @@ import numpy as np
 
 from coordinator.engine import Engine, EvalRequest, Event, Stats, Told
 from farm.config import FarmConfig, Optimizer
+from farm.task import WalkTask
 from farm.termination import ErrorProfile
 
 
@@ -85,4 +86,9 @@ def make_optimizer(cfg: FarmConfig) -> AskTell:
         from coordinator.cmaes import CmaEs
 
         return CmaEs(cfg.cmaes, cfg.engine, cfg.task.bounds, cfg.task.channel, cfg.run.seed)
-    return Engine(cfg.engine, cfg.run.genome, cfg.task.bounds, cfg.task.channel, cfg.run.seed)
+    initial = None
+    if isinstance(cfg.task, WalkTask):
+        from farm.gait import initial_offset_genes
+
+        initial = initial_offset_genes(cfg.task, cfg.engine.init_gait)
+    return Engine(cfg.engine, cfg.run.genome, cfg.task.bounds, cfg.task.channel, cfg.run.seed, initial)

@@ -15,11 +15,13 @@ from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Any
 
+from farm.gait import INIT_GAITS
 from farm.genome import GenomeKind
 from farm.geometry import MOUNTS_Y
 from farm.task import (
     ChannelSpec,
     EvalTask,
+    GaitMode,
     HexapodSpec,
     LegSpec,
     SimSettings,
@@ -80,6 +82,8 @@ class EngineConfig:
     sigma_window: int = 50  # micro-mutated offspring between two step-size adaptations
     init_force: float = 1.0  # initial and inserted genes' forces: uniform within this share of the limit
     insertion: str = "random"  # macro-mutation's growth: "random" gene, or "split" an existing one
+    # a shared-gait walk's initial phase offsets: "random", or a "tripod" / "wave" pattern (docs/tasks.md)
+    init_gait: str = "random"
     adaptive_rates: bool = False
     rate_min: float = 0.05
     rate_max: float = 0.95
@@ -538,6 +542,9 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
             )
         # a walk's score is final when it ends (complete or fallen): there is no error sum to bound
         engine = dataclasses.replace(engine, bound=False)
+    shared_gait = isinstance(task, WalkTask) and task.walk.gait is GaitMode.SHARED
+    if engine.init_gait != "random" and not shared_gait:
+        ld.fail("engine", "init_gait", "sets phase offsets: only a walk with [walk] gait = 'shared' has them")
     if engine.init_length_min > engine.init_length_max:
         ld.fail(
             "engine",
@@ -552,6 +559,7 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
         ("mutation_scale", ("absolute", "range")),
         ("sigma_adaptation", ("none", "one_fifth", "self")),
         ("insertion", ("random", "split")),
+        ("init_gait", tuple(INIT_GAITS)),
     )
     for key, options in choices:
         if getattr(engine, key) not in options:

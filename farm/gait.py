@@ -44,6 +44,25 @@ _CUBIC = (
 _U = np.linspace(0.0, 1.0, _PER_SEGMENT, endpoint=False)
 _POWERS = np.stack([_U**0, _U, _U**2, _U**3], axis=1)  # (samples, 4)
 LEFT_LEGS = (3, 4, 5)
+# ``[engine] init_gait``: the phase offsets (fractions of a period, legs 0-2 right front to hind, 3-5
+# left) an initial genome of a shared-gait walk starts from; evolution moves them from there. A leg's
+# phase is the gait's plus its offset, so a larger offset is further ahead in the cycle.
+INIT_GAITS: dict[str, tuple[float, ...] | None] = {
+    "random": None,  # as random as every other gene
+    "tripod": (0.0, 0.5, 0.0, 0.5, 0.0, 0.5),  # legs 0, 2, 4 against 1, 3, 5, half a period apart
+    # a wave from hind to front on each side, the left side half a period behind the right
+    "wave": (0.0, 1 / 3, 2 / 3, 0.5, 5 / 6, 1 / 6),
+}
+
+
+def initial_offset_genes(task: WalkTask, init_gait: str) -> tuple[npt.NDArray[np.int64], FloatArray] | None:
+    """The genes (ids, values) that replace an initial genome's phase-offset genes under ``init_gait``
+    (one gene per leg), or None to leave them random."""
+    offsets = INIT_GAITS[init_gait]
+    if offsets is None or task.walk.gait is not GaitMode.SHARED:
+        return None
+    ids = np.arange(task.pattern_joints + 1, task.pattern_joints + 7, dtype=np.int64)
+    return ids, np.array([[u, 0.0] for u in offsets], dtype=np.float64)
 
 
 def periodic_curve(phases: npt.ArrayLike, values: npt.ArrayLike) -> FloatArray:

@@ -89,11 +89,39 @@ WALK = {"task": {"kind": "hexapod-walk"}}
             r"\[walk\] robots: 64 robots x 24000 steps",
         ),
         (WALK | {"engine": {"target_fitness": 0.0}}, r"\[engine\] target_fitness: .* no target for walks"),
+        ({"engine": {"init_gait": "tripod"}}, r"\[engine\] init_gait: sets phase offsets"),
+        (
+            WALK | {"walk": {"gait": "full"}, "engine": {"init_gait": "wave"}},
+            r"\[engine\] init_gait: sets phase offsets: only a walk with \[walk\] gait = 'shared'",
+        ),
+        (WALK | {"engine": {"init_gait": "trot"}}, r"\[engine\] init_gait: 'trot' is not one of"),
     ],
 )
 def test_bad_walk_configs_are_refused_naming_the_key(data, message):
     with pytest.raises(ConfigError, match=message):
         config_from_dict(data)
+
+
+@pytest.mark.parametrize("init_gait", ["tripod", "wave"])
+def test_initial_genomes_start_from_the_chosen_gait_and_are_otherwise_as_random_as_before(init_gait):
+    from coordinator.optimizer import make_optimizer
+    from farm.gait import INIT_GAITS
+
+    seeded = config_from_dict(WALK | {"engine": {"init_gait": init_gait}})
+    plain = config_from_dict(WALK)
+    task = seeded.task
+    p = task.pattern_joints
+    asked = make_optimizer(seeded).ask(30)
+    before = make_optimizer(plain).ask(30)
+    for a, b in zip(asked, before, strict=True):
+        offset_ids = a.genome.joints[a.genome.joints > p]
+        assert sorted(offset_ids.tolist()) == list(range(p + 1, p + 7))  # one gene per leg
+        _, offsets = gait_parameters(a.genome, task)
+        assert np.allclose(offsets, INIT_GAITS[init_gait], atol=1e-12)
+        mine, theirs = a.genome.joints <= p, b.genome.joints <= p  # pattern and period: untouched
+        assert np.array_equal(a.genome.joints[mine], b.genome.joints[theirs])
+        assert np.array_equal(a.genome.values[mine], b.genome.values[theirs])
+    assert len({tuple(gait_parameters(r.genome, task)[1]) for r in before}) == len(before)  # random
 
 
 def test_a_walk_config_gets_a_gait_genome_and_never_bounds():
@@ -337,7 +365,7 @@ def _walk_config(tmp_path, evaluations: int = 40):
     path.write_text(
         '[run]\nname = "walk-test"\nseed = 4\n[task]\nkind = "hexapod-walk"\n[walk]\nrobots = 2\n'
         "[sim]\nt_end = 1.5\nrecord_every = 8\n"
-        "[engine]\npopulation = 12\ninit_length_min = 4\ninit_length_max = 10\n"
+        '[engine]\npopulation = 12\ninit_length_min = 4\ninit_length_max = 10\ninit_gait = "tripod"\n'
         f"max_evaluations = {evaluations}\n"
     )
     return load_config(path)
@@ -364,6 +392,12 @@ def test_a_walk_evolves_through_the_farm_and_every_evaluation_is_recorded_once(w
     assert summary.best_fitness == min(b["fitness"] for b in run.bests)
     some = next(iter(run.trajectories.values()))
     assert len(some["q17"]) == len(some["t"]) == len(some["contact5"]) == len(some["body_qw"]) > 0
+    from farm.codec import genome_from_json
+    from farm.gait import INIT_GAITS
+
+    first = [genome_from_json(g) for i, g in zip(ids, run.genomes, strict=True) if i < cfg.engine.population]
+    assert len(first) == cfg.engine.population  # [engine] init_gait = "tripod": they start as tripods
+    assert all(np.allclose(gait_parameters(g, cfg.task)[1], INIT_GAITS["tripod"]) for g in first)
 
 
 def test_a_walk_record_validates_and_replays_the_walker_in_3d(walk_record):
