@@ -37,6 +37,8 @@ from farm.genome import GeneBounds, Genome, GenomeKind
 from farm.task import ChannelSpec
 from farm.termination import Cut, ErrorProfile
 
+LOWEST_KEPT = 256
+
 
 class CmaEs:
     """The same ask/tell contract as :class:`coordinator.engine.Engine` (docs/algorithm.md)."""
@@ -59,6 +61,7 @@ class CmaEs:
         self.rates: dict[str, float] = {}
         self.stats = Stats()
         self._bests: list[Best] = []  # every best in turn, the latest last
+        self._lowest: list[Best] = []  # the lowest results told (at most 2 x LOWEST_KEPT)
         k = cfg.control_points
         self._times = np.linspace(0.0, bounds.t_end, k + 2)[1:-1]
         self._joints = np.repeat(np.arange(bounds.n_joints), k)
@@ -89,7 +92,10 @@ class CmaEs:
 
     def __setstate__(self, state: dict[str, object]) -> None:
         self.__dict__.update(state)
-        self.__dict__.setdefault("_bests", [])  # a checkpoint of a build that could not take a best back
+        if "_bests" not in self.__dict__:  # a checkpoint of a build that could not take a best back
+            st = self.stats
+            self._bests = [Best(-1, -1, st.best_genome, st.best_fitness)] if st.best_genome else []
+        self.__dict__.setdefault("_lowest", list(self._bests))
 
     def subscribe(self, listener: Callable[[Event], None]) -> None:
         self._listeners.append(listener)
@@ -145,6 +151,10 @@ class CmaEs:
             st.best_fitness, st.best_individual, st.best_genome = fitness, eval_id, req.genome
             st.history.append((st.evaluations, fitness))
             self._bests.append(Best(eval_id, eval_id, req.genome, fitness))
+        if fitness < math.inf:  # the lowest results told: where the best goes if a better one was false
+            self._lowest.append(Best(eval_id, eval_id, req.genome, fitness))
+            if len(self._lowest) > 2 * LOWEST_KEPT:
+                self._lowest = sorted(self._lowest, key=lambda b: b.fitness)[:LOWEST_KEPT]
             self._emit(NewBest(eval_id, eval_id, req.genome, fitness, st.evaluations, st.steps))
         self._told[eval_id] = fitness
         self._requests.pop(eval_id, None)
@@ -165,13 +175,19 @@ class CmaEs:
         nothing can be taken back but the best it may have been; it is counted and recorded (bests
         and sampled results are checked before they are told, coordinator/verify.py)."""
         self.stats.retracted += 1
-        self._emit(Retracted(eval_id, (), retract_best(self.stats, self._bests, eval_id)))
+        best = retract_best(self.stats, self._bests, eval_id, self._lowest)
+        self._lowest = [b for b in self._lowest if b.eval_id != eval_id]
+        self._emit(Retracted(eval_id, (), best, None if best is None else best.fitness))
         return 0
 
     def retract_many(self, eval_ids: Iterable[int]) -> int:
         for eval_id in dict.fromkeys(eval_ids):
             self.retract(eval_id)
         return 0
+
+    def best_result(self) -> int | None:
+        """The eval id whose result is the run's best, or None."""
+        return self._bests[-1].eval_id if self._bests and self._bests[-1].fitness < math.inf else None
 
     def sources_in_use(self) -> set[int]:
         """The told results it still uses: only its bests (its generations are folded in)."""

@@ -15,7 +15,7 @@ import bisect
 import hashlib
 import math
 from collections import Counter, OrderedDict, deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -119,6 +119,7 @@ class NewBest:
     fitness: float  # from a complete evaluation
     evaluations: int  # simulated so far
     steps: int = 0  # integration steps simulated so far (the cost)
+    source: int | None = None  # a cached result's original run (None: this evaluation's own)
 
 
 @dataclass(frozen=True)
@@ -165,34 +166,39 @@ class Retracted:
 
     eval_id: int
     individuals: tuple[int, ...]  # the queue members it scored, now evaluated again
-    best_fitness: float | None = None  # the run's best once it is gone, if it was the best (else None)
+    best: Best | None = None  # the run's best once it is gone, if it was the best (else None)
+    best_fitness: float | None = None  # that best's fitness (inf: none is left)
 
 
 @dataclass(frozen=True)
 class Best:
-    """One of the run's bests, kept so that a best proved false gives way to the one before it."""
+    """One of the run's bests, kept so that a best proved false gives way to the best still true."""
 
-    eval_id: int
+    eval_id: int  # the run whose result it is (a cached result's original run): what a retraction names
     individual: int
     genome: Genome
     fitness: float
 
 
-def retract_best(stats: Stats, bests: list[Best], eval_id: int) -> float | None:
-    """Forget the best ``eval_id`` gave, if any; the run's best becomes the best before it. Returns
-    the run's best after that if it changed, else None."""
+def retract_best(stats: Stats, bests: list[Best], eval_id: int, others: Iterable[Best] = ()) -> Best | None:
+    """Forget the bests whose result is ``eval_id``. If the run's best was one, the best becomes the
+    lowest of the earlier bests and ``others`` (results told while the false one stood, which were no
+    best then); returns it (fitness inf: none is left). Else None: the run's best is unchanged."""
     if not any(b.eval_id == eval_id for b in bests):
         return None
-    was = stats.best_fitness
+    current = bests[-1]
     bests[:] = [b for b in bests if b.eval_id != eval_id]
-    last = bests[-1] if bests else None
-    stats.best_fitness = last.fitness if last else math.inf
-    stats.best_individual = last.individual if last else None
-    stats.best_genome = last.genome if last else None
-    if stats.best_fitness == was:
+    if current.eval_id != eval_id:
         return None
-    stats.history.append((stats.evaluations, stats.best_fitness))
-    return stats.best_fitness
+    candidates = [b for b in (*bests, *others) if b.eval_id != eval_id]
+    new = min(candidates, key=lambda b: b.fitness, default=None)
+    if new is None:
+        stats.best_fitness, stats.best_individual, stats.best_genome = math.inf, None, None
+        return Best(-1, -1, current.genome, math.inf)
+    bests.append(new)  # the latest best again: a retraction of its result moves the best on from here
+    stats.best_fitness, stats.best_individual, stats.best_genome = new.fitness, new.individual, new.genome
+    stats.history.append((stats.evaluations, new.fitness))
+    return new
 
 
 Event = (
@@ -302,7 +308,11 @@ class Engine:
     def __setstate__(self, state: dict[str, object]) -> None:
         self.__dict__.update(state)
         self.__dict__.setdefault("_immigrants", deque())  # a checkpoint of a build without islands
-        self.__dict__.setdefault("_bests", [])  # one of a build that could not take a best back
+        if "_bests" not in self.__dict__:  # a checkpoint of a build that could not take a best back
+            st, self._bests = self.stats, []
+            if st.best_genome is not None:
+                ident = -1 if st.best_individual is None else st.best_individual
+                self._bests.append(Best(-1, ident, st.best_genome, st.best_fitness))
         self.__dict__.setdefault("initial_genes", None)  # one of a build without [engine] init_gait
         for key, value in (("sigma", self.cfg.mutation_sigma), ("_sigma_trials", 0), ("_sigma_successes", 0)):
             self.__dict__.setdefault(key, value)  # one of a build without step-size adaptation
@@ -412,8 +422,9 @@ class Engine:
         for eval_id in ids:  # in queue order as it is then, as one retract after another would find them
             scored = sorted(scored_by.get(eval_id, []), key=lambda ind: self._queue_pos[ind.ident])
             self.stats.retracted += 1
-            best = retract_best(self.stats, self._bests, eval_id)
-            self._emit(Retracted(eval_id, tuple(ind.ident for ind in scored), best))
+            best = retract_best(self.stats, self._bests, eval_id, self._complete_cached())
+            fitness = None if best is None else best.fitness
+            self._emit(Retracted(eval_id, tuple(ind.ident for ind in scored), best, fitness))
             for ind in scored:
                 self._queue_remove(ind.ident)
                 ind.profile, ind.score, ind.source = None, math.inf, -1
@@ -421,6 +432,17 @@ class Engine:
                 self._request(ind.ident, ind.genome, complete=False, front=True)
             total += len(scored)
         return total
+
+    def _complete_cached(self) -> Iterator[Best]:
+        """The cache's complete results, as bests-to-be: the results told while a false best stood."""
+        member = {self.individuals[i].genome: i for i in self.queue}
+        for genome, (profile, source) in self._cache.items():
+            if profile.complete:
+                yield Best(source, member.get(genome, -1), genome, profile.error)
+
+    def best_result(self) -> int | None:
+        """The eval id whose result is the run's best (a cached one's original run), or None."""
+        return self._bests[-1].eval_id if self._bests and self._bests[-1].fitness < math.inf else None
 
     def sources_in_use(self) -> set[int]:
         """The told results the engine still uses: those its cache and queue hold, and its bests (what a
@@ -504,7 +526,8 @@ class Engine:
             self.stats.cache_hits += 1
         self._emit(Evaluated(req, profile, profile.score(profile.width, self.channel.penalty), cached_from))
         if profile.complete:
-            self._offer_best(req.eval_id, req.individual, req.genome, profile.error)
+            source = req.eval_id if cached_from is None else cached_from
+            self._offer_best(req.eval_id, req.individual, req.genome, profile.error, source)
         if req.complete:
             self.stats.reevaluations += 1
             self._completing.discard(req.individual)
@@ -554,13 +577,14 @@ class Engine:
             self._completing.add(ind.ident)
             self._request(ind.ident, ind.genome, complete=True, front=True)
 
-    def _offer_best(self, eval_id: int, ident: int, genome: Genome, fitness: float) -> None:
+    def _offer_best(self, eval_id: int, ident: int, genome: Genome, fitness: float, source: int) -> None:
         if fitness < self.stats.best_fitness:
             st = self.stats
             st.best_fitness, st.best_individual, st.best_genome = fitness, ident, genome
             st.history.append((st.evaluations, fitness))
-            self._bests.append(Best(eval_id, ident, genome, fitness))
-            self._emit(NewBest(eval_id, ident, genome, fitness, st.evaluations, st.steps))
+            self._bests.append(Best(source, ident, genome, fitness))
+            cached = None if source == eval_id else source
+            self._emit(NewBest(eval_id, ident, genome, fitness, st.evaluations, st.steps, cached))
 
     # -- the cache -----------------------------------------------------------------------------------
     def _cache_lookup(self, req: EvalRequest) -> tuple[ErrorProfile, int] | None:

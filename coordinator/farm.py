@@ -53,6 +53,19 @@ log = logging.getLogger("farm.coordinator")
 LATE = "late"  # a check's reason: a best accepted unverified, checked once another worker is there
 CHECK_DEADLINES = 3  # deadlines a held result waits for its checkers before it is settled without them
 TELLERS_PRUNE = 10_000  # results told between two prunings of who told what
+MAX_UNVERIFIED_BESTS = 64  # bests accepted unverified that are remembered for a late check
+
+
+@dataclass
+class UnverifiedBest:
+    """A best accepted with nobody else there to check it, kept for a late check."""
+
+    answer: Answer
+    request: EvalRequest
+    answers: list[Answer] = field(default_factory=list)  # its own, then checkers' that did not decide
+
+    def __post_init__(self) -> None:
+        self.answers = self.answers or [self.answer]
 
 
 @dataclass
@@ -92,6 +105,7 @@ class FarmStats:
     verified: int = 0  # of those, agreed
     unverified: int = 0  # accepted unchecked: no other worker came in time
     failed_checks: int = 0  # no two answers agreed: evaluated afresh
+    late_checks: int = 0  # of the checks, of bests accepted unverified, once a checker came
     convictions: int = 0  # answers proved wrong on the platform of an agreeing worker
     platform_differences: int = 0  # disagreements between platforms: dropped, not punished
     lost_workers: int = 0
@@ -152,9 +166,9 @@ class Coordinator:
         self._checks: dict[int, Check] = {}  # held results, by eval id, until another worker agrees
         self._check_queue: deque[int] = deque()  # checks waiting for a checker
         self._check_dispatches: Counter[int] = Counter()  # not attempts: they do not use up max_attempts
-        # the run's best while it was accepted unverified (nobody else could check it), with its request:
-        # checked late once another worker is there, and taken back if it was a lie
-        self._unverified_best: tuple[Answer, EvalRequest] | None = None
+        # bests accepted unverified (nobody else could check them), by eval id, with their requests:
+        # the run's best among them is checked late once another worker is there, taken back if a lie
+        self._unverified: dict[int, UnverifiedBest] = {}
         self._late_requests: dict[int, EvalRequest] = {}  # late checks' requests (no longer outstanding)
         # who told each result the engine may still use: a convicted worker's are taken back. Pruned to
         # what the engine uses (its cache, queue and bests) every TELLERS_PRUNE results
@@ -449,8 +463,9 @@ class Coordinator:
         return issued is not None and issued[0] == worker and hmac.compare_digest(issued[1], r.token)
 
     def _on_result(self, worker: str, r: WireResult, now: float) -> None:
-        if r.eval_id in self._inflight and not self._dispatched_to(worker, r):
-            # outstanding, but not given to this sender with this token: a stranger or a liar
+        if (r.eval_id in self._inflight or r.eval_id in self._checks) and not self._dispatched_to(worker, r):
+            # outstanding or held, but not given to this sender with this token: a stranger or a liar (a
+            # check's answer counts only from a worker it went to, else a second worker id could vote)
             self.stats.forged += 1
             self.bad.warning(
                 "forged",
@@ -619,47 +634,64 @@ class Coordinator:
 
     def _remember_unverified_best(self, eval_id: int, answer: Answer) -> None:
         req = self.engine.request(eval_id)
-        if req is not None:  # still outstanding: it is told just after this
-            self._unverified_best = (answer, req)
+        if req is None:  # it is told just after this, so still outstanding: defensive
+            return
+        self._unverified[eval_id] = UnverifiedBest(answer, req)
+        while len(self._unverified) > MAX_UNVERIFIED_BESTS:
+            del self._unverified[next(iter(self._unverified))]
 
     def _check_late(self, now: float) -> None:
-        """A best accepted unverified (no other worker was there: a liar first on the bus looks like
-        a one-worker farm) is checked as soon as another worker can check it, while it is the best."""
-        if self._unverified_best is None:
+        """The run's best, if it was accepted unverified (no other worker was there: a liar first on
+        the bus looks like a one-worker farm), is checked as soon as a worker that has not answered it
+        can check it. After a retraction the best may be an earlier unverified one: it is next."""
+        eval_id = self.engine.best_result()
+        u = self._unverified.get(eval_id) if eval_id is not None else None
+        if u is None or eval_id in self._checks or not self._can_check({a.worker for a in u.answers}, now):
             return
-        answer, req = self._unverified_best
-        if answer.profile.error > self.engine.stats.best_fitness:
-            self._unverified_best = None  # a better best has been found (and checked) since
-            return
-        if not self._can_check({answer.worker}, now):
-            return
-        self._unverified_best = None
+        assert eval_id is not None
         self.stats.checks += 1
-        self._late_requests[req.eval_id] = req
-        self._checks[req.eval_id] = Check(req.eval_id, LATE, now, [answer], waiting=True)
-        self._check_queue.append(req.eval_id)
+        self.stats.late_checks += 1
+        self._late_requests[eval_id] = u.request
+        # with the earlier checkers' answers: a newcomer that agrees with one of them decides
+        self._checks[eval_id] = Check(eval_id, LATE, now, list(u.answers), waiting=True)
+        self._check_queue.append(eval_id)
+
+    def _drop_late(self, eval_id: int) -> None:
+        """Forget a late check and its dispatches (its evaluation is told; nothing goes out again)."""
+        self._checks.pop(eval_id, None)
+        d = self._inflight.pop(eval_id, None)
+        if d is not None and not d.expired:
+            self.quota.released(d.worker)
+        for table in (self._late_requests, self._issued, self._attempts, self._check_dispatches):
+            table.pop(eval_id, None)
 
     def _settle_late(self, check: Check, j: Judgement, answers: str, now: float) -> None:
-        """A told best checked late: agreed, it stands; out-voted, it is taken back (the run's best
-        goes back to the one before it); with no agreement it stands, unverified, as it was."""
+        """A told best checked late. Agreed with, it stands, verified. Out-voted, or disagreed with by a
+        worker of its platform with nobody else to ask (the first-answer rule of any check), it is taken
+        back: the run's best goes to the best result still true. Disagreed with from another platform,
+        or not answered, it stands unverified until a worker that has not answered it can check it."""
         eval_id = check.eval_id
         first = check.answers[0]
-        for key in (self._late_requests, self._issued, self._attempts, self._check_dispatches):
-            key.pop(eval_id, None)
-        if j.accepted is not None and j.outcome is Outcome.AGREED:
-            if j.accepted is first or j.accepted.worker == first.worker:
-                self.stats.verified += 1
-                self._emit("late_checked", (eval_id, first.worker, f"verified late: {answers}"))
-            else:
-                self._tellers.pop(eval_id, None)  # taken back here, not again if its worker is convicted
-                self.engine.retract(eval_id)
-                why = f"proved wrong late, taken back: {answers}"
-                self._emit("late_checked", (eval_id, first.worker, why))
-            for a in j.convicted:
-                self._convict(a.worker, eval_id, answers, now)
-            return
-        self.stats.failed_checks += 1
-        self._emit("late_checked", (eval_id, first.worker, f"no agreement, stands unverified: {answers}"))
+        self._drop_late(eval_id)
+        agreed = j.outcome is Outcome.AGREED and j.accepted is not None
+        if agreed and j.accepted is not None and j.accepted.worker == first.worker:
+            self._unverified.pop(eval_id, None)
+            self.stats.verified += 1
+            self._emit("late_checked", (eval_id, first.worker, f"verified late: {answers}"))
+        elif agreed or first in j.convicted:
+            self._unverified.pop(eval_id, None)
+            self._tellers.pop(eval_id, None)  # taken back here, not again when its worker is convicted
+            self.engine.retract(eval_id)
+            self._emit("late_checked", (eval_id, first.worker, f"proved wrong late, taken back: {answers}"))
+        else:
+            u = self._unverified.get(eval_id)
+            if u is not None:
+                u.answers = list(check.answers)
+            self.stats.failed_checks += j.outcome is Outcome.FAILED
+            why = "no agreement" if len(check.answers) > 1 else "nobody answered in time"
+            self._emit("late_checked", (eval_id, first.worker, f"{why}, stands unverified: {answers}"))
+        for a in j.convicted:
+            self._convict(a.worker, eval_id, answers, now)
 
     def _can_check(self, answered: set[str], now: float) -> bool:
         """Whether a worker other than these is there to check a result: alive, and neither in
@@ -678,8 +710,6 @@ class Coordinator:
         take back its results the engine still uses, and give its work to others."""
         self.stats.convictions += 1
         self.stats.quarantines += 1
-        if self._unverified_best is not None and self._unverified_best[0].worker == worker:
-            self._unverified_best = None  # taken back below with everything else it told
         length = self.quota.convicted(worker, now)
         why = f"its answer to evaluation {eval_id} was proved wrong ({answers})"
         log.warning("worker %s quarantined for %.0f s: %s", worker, length, why)
@@ -688,8 +718,14 @@ class Coordinator:
         for e in told:
             del self._tellers[e]
         if told:  # all it told that the engine still uses: cached, compared or a best, however old
-            self.engine.retract_many(told)
+            used = self.engine.sources_in_use()
+            self.engine.retract_many(e for e in told if e in used)
+        for e in [e for e, u in self._unverified.items() if u.answer.worker == worker]:
+            del self._unverified[e]  # taken back just now
         for other in list(self._checks.values()):  # its answers to other checks count no more
+            if other.reason == LATE and other.answers[0].worker == worker:
+                self._drop_late(other.eval_id)  # its told best was taken back with the rest
+                continue
             if other.answered_by(worker):
                 other.answers = [a for a in other.answers if a.worker != worker]
                 if not other.answers:

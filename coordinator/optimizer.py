@@ -50,6 +50,10 @@ class AskTell(Protocol):
         """:meth:`retract` of each in turn."""
         ...
 
+    def best_result(self) -> int | None:
+        """The eval id whose result is the run's best, or None."""
+        ...
+
     def sources_in_use(self) -> set[int]:
         """The eval ids of the told results it still uses (cached, compared, bests)."""
         ...

@@ -403,7 +403,8 @@ class Recorder:
                     "fitness": event.fitness,
                     "evaluations": event.evaluations,
                     "genome": genome_to_json(event.genome),
-                },
+                }
+                | ({} if event.source is None else {"source": event.source}),
                 now,
             )
             self._replay_wanted.add(event.eval_id)
@@ -419,8 +420,14 @@ class Recorder:
             self._order.append((ORDER_RETRACT, event.eval_id))
             members = ", ".join(map(str, event.individuals)) or "none still in the queue"
             reason = f"a verification proved it wrong; re-evaluating {members}"
-            if event.best_fitness is not None:
-                reason += f"; it was the run's best, which goes back to {event.best_fitness:.6g}"
+            if event.best is not None:
+                reason += f"; it was the run's best, which goes back to {event.best.fitness:.6g}"
+                if math.isfinite(event.best.fitness):  # the best again: inspect and report read it
+                    b = event.best
+                    best: dict[str, Any] = {"eval_id": b.eval_id, "individual": b.individual}
+                    best |= {"fitness": b.fitness, "evaluations": self.evaluations}
+                    best |= {"genome": genome_to_json(b.genome), "restored": True}
+                    self._json("/best", best, now)
             self._event("retracted", event.eval_id, "", reason, now)
         elif isinstance(event, LostReplaced):
             parents = ", ".join(map(str, event.parents)) or "none: a random genome"

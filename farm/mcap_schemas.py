@@ -183,7 +183,16 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
     ),
     "legfarm.Best": _object(
         "legfarm.Best",
-        {"eval_id": _INT, "individual": _INT, "fitness": _NUMBER, "evaluations": _INT, "genome": GENOME},
+        {
+            "eval_id": _INT,
+            "individual": _INT,
+            "fitness": _NUMBER,
+            "evaluations": _INT,
+            "genome": GENOME,
+            "restored": _BOOL,  # the best again after a better one was proved false (docs/protocol.md)
+            "source": _INT,  # a best answered from the cache: the evaluation whose run it is
+        },
+        ("restored", "source"),
     ),
     "legfarm.WalkReplay": _object(
         "legfarm.WalkReplay",

@@ -177,7 +177,7 @@ def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> Ru
     population: list[dict[str, Any]] = []
     bests: list[dict[str, Any]] = []
     events: Counter[str] = Counter()
-    retracted: set[int | None] = set()  # results a verification proved false: not bests any more
+    retracted: set[int] = set()  # results a verification proved false: not bests any more
     trajs: dict[int, dict[str, npt.NDArray[np.float32]]] = {}
     tournaments = traj_count = 0
     times = [m.log_time for m in s.messages]
@@ -200,8 +200,8 @@ def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> Ru
         elif topic == "/farm/event":
             event = json.loads(m.data)
             events[event["kind"]] += 1
-            if event["kind"] == "retracted":
-                retracted.add(event.get("eval_id"))
+            if event["kind"] == "retracted" and isinstance(event.get("eval_id"), int):
+                retracted.add(event["eval_id"])
     evaluations = {
         name: np.array([r[name] if missing is None else r.get(name, missing) for r in rows], dtype=dtype)
         for name, (dtype, missing) in EVAL_FIELDS.items()
@@ -218,7 +218,7 @@ def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> Ru
         genomes=[r["genome"] for r in rows],
         tournaments=tournaments,
         population=population,
-        bests=[b for b in bests if b["eval_id"] not in retracted],
+        bests=[b for b in bests if b["eval_id"] not in retracted and b.get("source") not in retracted],
         events=events,
         trajectories=trajs,
         trajectory_count=traj_count,

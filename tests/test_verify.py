@@ -320,3 +320,131 @@ def test_taking_back_many_results_at_once_is_taking_them_back_one_by_one():
             batch.tell(ra.eval_id, fake(ra.genome))
             single.tell(rb.eval_id, fake(rb.genome))
     assert batch.digest() == single.digest()
+
+
+# -- the coordinator's late checks, driven by hand: no bus, a clock of our own ----------------------------
+class HandDriven:
+    """A coordinator with no session: work is taken and answered by calling it, as its loop would."""
+
+    def __init__(self, **farm):
+        from coordinator.farm import Coordinator
+
+        self.now = 100.0
+        self.c = Coordinator(small_config(10_000, **farm), None, "run-by-hand", clock=lambda: self.now)
+
+    def join(self, *workers):
+        self.c.stats.workers_alive.update(workers)
+
+    def take(self, worker, want=1):
+        return self.c._take(worker, want, self.now)
+
+    def answer(self, worker, task, error, platform=HERE, token=None):
+        from farm.wire import WireResult
+
+        width = np.inf if task.complete else task.channel_width  # a complete run inside the channel
+        profile = complete_profile(error, N, width, np.inf if task.complete else task.bound)
+        r = WireResult(task.eval_id, task.attempt, profile, 0.001, None, None,
+                       task.token if token is None else token, platform)  # fmt: skip
+        self.c._on_result(worker, r, self.now)
+
+    def tick(self, seconds=0.0):
+        self.now += seconds
+        self.c._sweep_deadlines(self.now)
+        self.c._check_late(self.now)
+
+
+def test_a_best_accepted_alone_is_checked_late_and_a_check_answer_counts_only_with_its_token():
+    h = HandDriven()
+    h.join("liar")
+    fake = h.take("liar")[0]
+    h.answer("liar", fake, 1e-9)  # nobody else there: accepted unverified
+    assert h.c.engine.stats.best_fitness == 1e-9 and h.c.stats.unverified == 1
+    h.join("a", "b")
+    h.tick()
+    assert h.c.stats.late_checks == 1
+    # a second id of the liar's answers the held check, which nobody has been given yet: forged, no vote
+    h.answer("liar-2", fake, 1e-9, token=b"\0" * 16)
+    assert h.c.stats.forged == 1 and len(h.c._checks[fake.eval_id].answers) == 1
+    check = h.take("a")[0]
+    assert check.eval_id == fake.eval_id  # checks go first
+    h.answer("a", check, 7.0)  # the honest answer disagrees: a third worker decides
+    third = h.take("b")[0]
+    assert third.eval_id == fake.eval_id
+    h.answer("b", third, 7.0)
+    assert h.c.engine.stats.best_fitness > 1e-6 and h.c.stats.convictions == 1  # taken back
+    assert fake.eval_id not in h.c._checks and fake.eval_id not in h.c._late_requests
+    assert fake.eval_id not in h.c._inflight and fake.eval_id not in h.c._issued
+
+
+def test_a_late_check_that_another_platform_disagrees_with_waits_for_a_worker_that_has_not_answered():
+    h = HandDriven()
+    h.join("liar")
+    fake = h.take("liar")[0]
+    h.answer("liar", fake, 1e-9)
+    h.join("far")
+    h.tick()
+    check = h.take("far")[0]
+    h.answer("far", check, 7.0, platform="Plan9-vax python 0.1")  # disagrees, from another platform
+    h.tick(60.0)  # nobody else comes: the check times out without a decision
+    assert h.c.engine.stats.best_fitness == 1e-9 and h.c.stats.convictions == 0
+    assert fake.eval_id not in h.c._checks and h.c.stats.late_checks == 1
+    h.tick()
+    assert h.c.stats.late_checks == 1  # "far" has answered it: it is not asked again
+    h.join("near")
+    h.tick()
+    assert h.c.stats.late_checks == 2
+    again = h.take("near")[0]
+    assert again.eval_id == fake.eval_id
+    h.answer("near", again, 7.0)  # agrees with "far", on the liar's platform: out-voted, convicted
+    assert h.c.engine.stats.best_fitness > 1e-6 and h.c.stats.convictions == 1
+
+
+def test_a_conviction_elsewhere_drops_the_late_check_of_the_liars_best_without_blaming_its_checker():
+    from coordinator.quota import Standing
+
+    h = HandDriven(verify_fraction=0.0)
+    h.join("liar")
+    fake = h.take("liar")[0]
+    h.answer("liar", fake, 1e-9)
+    h.join("a", "b")
+    h.tick()
+    check = h.take("a")[0]  # "a" holds the late check when the liar is convicted of something else
+    h.c._convict("liar", 999, "a test's conviction", h.now)
+    assert h.c.engine.stats.best_fitness > 1e-6  # taken back with all it told
+    assert fake.eval_id not in h.c._checks and fake.eval_id not in h.c._inflight
+    assert fake.eval_id not in h.c._late_requests and fake.eval_id not in h.c._issued
+    h.answer("a", check, 7.0)  # its late answer is a duplicate, not a fresh result nor a deadline miss
+    h.tick(60.0)
+    assert h.c.stats.deadline_misses == 0 and h.c.quota.standing("a", h.now) is Standing.GOOD
+
+
+def test_a_retracted_best_gives_way_to_the_best_result_told_while_it_stood():
+    from test_engine import make
+
+    eng = make()
+    reqs = eng.ask(3)
+    for r, e in zip(reqs, (5.0, 1e-9, 3.0), strict=True):  # the 3.0 was no best when it came
+        eng.tell(r.eval_id, complete_profile(e, N))
+    eng.retract(reqs[1].eval_id)
+    assert eng.stats.best_fitness == 3.0 and eng.stats.best_genome == reqs[2].genome
+    assert eng.best_result() == reqs[2].eval_id
+    eng.retract(reqs[2].eval_id)  # and a retraction of that one moves it on again
+    assert eng.stats.best_fitness == 5.0 and eng.best_result() == reqs[0].eval_id
+
+
+def test_an_engine_resumed_from_a_checkpoint_without_bests_keeps_its_best_when_a_later_one_is_false():
+    import pickle
+
+    from test_engine import make
+
+    eng = make()
+    reqs = eng.ask(2)
+    eng.tell(reqs[0].eval_id, complete_profile(0.5, N))
+    state = eng.__getstate__()
+    del state["_bests"]  # as a checkpoint of the build before bests could be taken back
+    old = type(eng).__new__(type(eng))
+    old.__setstate__(pickle.loads(pickle.dumps(state)))
+    liar = old.ask(1)[0]
+    old.tell(liar.eval_id, complete_profile(1e-9, N))
+    old.retract(liar.eval_id)
+    assert old.stats.best_fitness == 0.5 and old.stats.best_genome == reqs[0].genome
