@@ -240,6 +240,9 @@ def main() -> None:
     ap.add_argument("--save", type=Path)
     ap.add_argument("--load", type=Path)
     ap.add_argument("--describe", action="store_true", help="with --load: walk the best genomes again")
+    ap.add_argument(
+        "--init-gait", choices=("random", "tripod", "wave"), help="with --gp: this [engine] init_gait"
+    )
     a = ap.parse_args()
     if a.cost:
         cost(a.repeats)
@@ -257,12 +260,17 @@ def main() -> None:
 
         cfg = load_config(CONFIG)
         engine = dataclasses.replace(cfg.engine, max_evaluations=a.evaluations, max_wall_time=0.0)
+        if a.init_gait:
+            engine = dataclasses.replace(engine, init_gait=a.init_gait)
         cfg = dataclasses.replace(cfg, engine=engine)
+        runs = []
         with ProcessPoolExecutor(a.jobs) as pool:
-            runs = list(pool.map(gp_run, [(cfg, s) for s in a.seeds]))
+            for run in pool.map(gp_run, [(cfg, s) for s in a.seeds]):
+                runs.append(run)
+                if a.save:  # after every seed: a long benchmark cut short keeps what it did
+                    meta = {"evaluations": a.evaluations, "init_gait": engine.init_gait}
+                    a.save.write_text(json.dumps(meta | {"gp": runs}, indent=1))
         report_gp(runs)
-        if a.save:
-            a.save.write_text(json.dumps({"evaluations": a.evaluations, "gp": runs}, indent=1))
     if a.load:
         data = json.loads(a.load.read_text())
         if "gp" in data:
