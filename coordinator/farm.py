@@ -506,6 +506,14 @@ class Coordinator:
                     "bad-profile", "dropped the result of evaluation %d from %s: %s", r.eval_id, worker, exc
                 )
                 return
+            if r.profile.error < self.cfg.task.min_fitness:  # a walk no robot of these legs can make
+                self.stats.bad_messages += 1
+                self.bad.warning(
+                    "bad-profile", "dropped the result of evaluation %d from %s: score %g is below "
+                    "the task's lowest possible, %g", r.eval_id, worker, r.profile.error,
+                    self.cfg.task.min_fitness,
+                )  # fmt: skip
+                return
             check = self._checks.get(r.eval_id)
             if check is not None:
                 self._check_answer(check, worker, r, d, now)

@@ -142,6 +142,11 @@ class EvalTask:
         return False
 
     @property
+    def min_fitness(self) -> float:
+        """The lowest fitness this task can give: a lower one from the bus is a lie or a bug."""
+        return 0.0
+
+    @property
     def channel_check_steps(self) -> int:
         """Steps between channel checks (1 = every step)."""
         if self.channel.check_interval <= 0:
@@ -271,6 +276,12 @@ class WalkSpec:
         )
 
 
+# No robot of these legs (0.45 m, torque-limited) walks 5 m/s: that is a Froude number v^2 / (g L)
+# of 5.7, and legged animals change from walking to running near 0.5. The best walks here make
+# 0.1-0.2 m/s (docs/benchmarks.md, "The walk"); the limit only stops claims no robot can make.
+MAX_WALK_SPEED = 5.0  # m/s
+
+
 @dataclass(frozen=True)
 class WalkTask:
     """The hexapod of Fig. 1 (right) walking on flat ground under a periodic gait genome (farm/gait.py).
@@ -319,6 +330,12 @@ class WalkTask:
     @property
     def signed_fitness(self) -> bool:
         return True
+
+    @property
+    def min_fitness(self) -> float:
+        """Minus the farthest walk this robot could make in ``t_end``: at MAX_WALK_SPEED (energy and
+        falls only add). A lower score claimed on the bus is refused before anyone checks it."""
+        return -MAX_WALK_SPEED * self.sim.t_end
 
     def with_channel_width(self, width: float) -> WalkTask:
         return self

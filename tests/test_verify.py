@@ -326,11 +326,12 @@ def test_taking_back_many_results_at_once_is_taking_them_back_one_by_one():
 class HandDriven:
     """A coordinator with no session: work is taken and answered by calling it, as its loop would."""
 
-    def __init__(self, **farm):
+    def __init__(self, cfg=None, **farm):
         from coordinator.farm import Coordinator
 
         self.now = 100.0
-        self.c = Coordinator(small_config(10_000, **farm), None, "run-by-hand", clock=lambda: self.now)
+        cfg = cfg or small_config(10_000, **farm)
+        self.c = Coordinator(cfg, None, "run-by-hand", clock=lambda: self.now)
 
     def join(self, *workers):
         self.c.stats.workers_alive.update(workers)
@@ -341,8 +342,10 @@ class HandDriven:
     def answer(self, worker, task, error, platform=HERE, token=None):
         from farm.wire import WireResult
 
-        width = np.inf if task.complete else task.channel_width  # a complete run inside the channel
-        profile = complete_profile(error, N, width, np.inf if task.complete else task.bound)
+        whole = task.complete or self.c.cfg.task.signed_fitness  # a walk has no channel and no bound
+        width = np.inf if whole else task.channel_width  # else a complete run inside the channel
+        n = self.c.cfg.task.sim.n_steps
+        profile = complete_profile(error, n, width, np.inf if whole else task.bound)
         r = WireResult(task.eval_id, task.attempt, profile, 0.001, None, None,
                        task.token if token is None else token, platform)  # fmt: skip
         self.c._on_result(worker, r, self.now)

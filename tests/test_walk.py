@@ -345,6 +345,21 @@ def test_a_worker_refuses_a_task_whose_genome_is_for_another_robot():
     assert refused[0][0] == 1 and "a spline genome does not fit this task, which takes gait" in refused[0][2]
 
 
+def test_a_walk_no_robot_of_these_legs_could_make_is_refused_before_anyone_checks_it():
+    from test_verify import HandDriven
+
+    from farm.task import MAX_WALK_SPEED
+
+    h = HandDriven(config_from_dict(WALK))
+    h.join("liar")
+    far, fair = h.take("liar", 2)
+    t_end = h.c.cfg.task.sim.t_end
+    h.answer("liar", far, -1.01 * MAX_WALK_SPEED * t_end)  # 50.5 m in 10 s
+    assert h.c.stats.bad_messages == 1 and h.c.engine.stats.evaluations == 0
+    h.answer("liar", fair, -0.5)  # half a metre: a walk these legs can make
+    assert h.c.stats.bad_messages == 1 and h.c.engine.stats.best_fitness == -0.5
+
+
 def test_a_leg_profile_with_channel_records_is_not_taken_for_a_walk():
     from farm.wire import profile_to_dict
 
