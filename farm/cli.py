@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -473,14 +474,15 @@ def inspect(
 
     from farm.runlog import load_run, run_summary_of, summary
 
-    infos = [summary(load_run(p)) for p in paths]
+    runs = [load_run(p) for p in paths]
+    infos = [summary(r) for r in runs]
     if len(infos) > 1:
         whole = run_summary_of(infos)
         if as_json:
             typer.echo(json.dumps({"files": infos, "run": whole}))
             return
-        for info in infos:
-            _print_summary(info)
+        for info, r in zip(infos, runs, strict=True):
+            _print_summary(info, r.task())
             typer.echo("")
         width = max(map(len, whole))
         typer.echo("the run as a whole:")
@@ -490,10 +492,10 @@ def inspect(
     if as_json:
         typer.echo(json.dumps(infos[0]))
         return
-    _print_summary(infos[0])
+    _print_summary(infos[0], runs[0].task())
 
 
-def _print_summary(info: dict[str, Any]) -> None:
+def _print_summary(info: dict[str, Any], task: dict[str, Any] | None = None) -> None:
     if not info["complete_file"]:
         typer.echo(
             f"note: the file is incomplete ({info['problem']}); `farm log recover` writes an indexed copy"
@@ -509,8 +511,27 @@ def _print_summary(info: dict[str, Any]) -> None:
         typer.echo(f"best genome ({genome['kind']}, {len(genome['joints'])} genes):")
         from farm.codec import genome_rows
 
+        name = _gene_namer(genome["kind"], task)
         for j, row in zip(genome["joints"], genome_rows(genome), strict=True):
-            typer.echo(f"  joint {j}: " + ", ".join(f"{v:.6g}" for v in row))
+            typer.echo(f"  {name(j)}: " + ", ".join(f"{v:.6g}" for v in row))
+
+
+def _gene_namer(kind: str, task: dict[str, Any] | None) -> Callable[[int], str]:
+    """How ``farm inspect`` names a gene: a gait gene by what it drives, any other by its joint."""
+    if kind == "gait" and task is not None:
+        from farm.config import ConfigError, task_from_dict
+        from farm.gait import gene_name
+        from farm.task import WalkTask
+
+        try:
+            walk = task_from_dict(task, "the record")
+        except ConfigError:
+            walk = None
+        if isinstance(walk, WalkTask):
+            return lambda j: (
+                f"gene {j}, {gene_name(j, walk)}" if 0 <= j < walk.bounds.n_joints else f"gene {j}"
+            )
+    return lambda j: f"joint {j}"
 
 
 @app.command()

@@ -55,6 +55,22 @@ INIT_GAITS: dict[str, tuple[float, ...] | None] = {
 }
 
 
+JOINT_NAMES = ("hip yaw", "hip pitch", "knee")
+LEG_NAMES = ("right front", "right middle", "right hind", "left front", "left middle", "left hind")
+
+
+def gene_name(gene_id: int, task: WalkTask) -> str:
+    """What a gait gene of this id is, in words (``farm inspect`` prints genomes with it)."""
+    p = task.pattern_joints
+    if gene_id < p:
+        if task.walk.gait is GaitMode.SHARED:
+            return f"{JOINT_NAMES[gene_id]} point (phase, torque)"
+        return f"{LEG_NAMES[gene_id // 3]} {JOINT_NAMES[gene_id % 3]} point (phase, torque)"
+    if gene_id == p:
+        return "period (u)"
+    return f"{LEG_NAMES[gene_id - p - 1]} phase offset (u)"
+
+
 def initial_offset_genes(task: WalkTask, init_gait: str) -> tuple[npt.NDArray[np.int64], FloatArray] | None:
     """The genes (ids, values) that replace an initial genome's phase-offset genes under ``init_gait``
     (one gene per leg), or None to leave them random."""

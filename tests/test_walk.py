@@ -415,6 +415,19 @@ def test_a_walk_evolves_through_the_farm_and_every_evaluation_is_recorded_once(w
     assert all(np.allclose(gait_parameters(g, cfg.task)[1], INIT_GAITS["tripod"]) for g in first)
 
 
+def test_inspect_names_a_walks_genes_by_what_they_drive(walk_record):
+    from typer.testing import CliRunner
+
+    from farm.cli import app
+
+    path, _, _ = walk_record
+    out = CliRunner().invoke(app, ["inspect", str(path)])
+    assert out.exit_code == 0, out.output
+    genes = [line for line in out.output.splitlines() if line.startswith("  gene ")]
+    assert genes and any("phase offset (u)" in g for g in genes)  # tripod starts: every leg has one
+    assert all(("point (phase, torque)" in g) or ("(u)" in g) for g in genes)
+
+
 def test_a_walk_record_validates_and_replays_the_walker_in_3d(walk_record):
     import jsonschema
     from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
