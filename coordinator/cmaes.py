@@ -94,7 +94,9 @@ class CmaEs:
         self.__dict__.update(state)
         if "_bests" not in self.__dict__:  # a checkpoint of a build that could not take a best back
             st = self.stats
-            self._bests = [Best(-1, -1, st.best_genome, st.best_fitness)] if st.best_genome else []
+            self._bests = (
+                [Best(-1, -1, st.best_genome, st.best_fitness)] if st.best_genome is not None else []
+            )
         self.__dict__.setdefault("_lowest", list(self._bests))
 
     def subscribe(self, listener: Callable[[Event], None]) -> None:
@@ -190,8 +192,9 @@ class CmaEs:
         return self._bests[-1].eval_id if self._bests and self._bests[-1].fitness < math.inf else None
 
     def sources_in_use(self) -> set[int]:
-        """The told results it still uses: only its bests (its generations are folded in)."""
-        return {b.eval_id for b in self._bests}
+        """The told results it still uses: its bests and the lowest results a retracted best would
+        give way to (its generations are folded in)."""
+        return {b.eval_id for b in self._bests} | {b.eval_id for b in self._lowest}
 
     def abandon(self, eval_id: int) -> bool:
         if self._outstanding.pop(eval_id, None) is None:

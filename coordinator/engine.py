@@ -408,18 +408,23 @@ class Engine:
         return self.retract_many([eval_id])
 
     def retract_many(self, eval_ids: Iterable[int]) -> int:
-        """:meth:`retract` of each in turn, with one pass over the cache and the queue."""
+        """:meth:`retract` of each in turn (a repeated id counts once), with one pass over the cache
+        and the queue to find what each one scored."""
         ids = list(dict.fromkeys(eval_ids))
         gone = set(ids)
-        for genome in [g for g, (_, source) in self._cache.items() if source in gone]:
-            del self._cache[genome]
+        cached_by: dict[int, list[Genome]] = {}
+        for genome, (_, source) in self._cache.items():
+            if source in gone:
+                cached_by.setdefault(source, []).append(genome)
         scored_by: dict[int, list[Individual]] = {}
         for i in self.queue:
             ind = self.individuals[i]
             if ind.source in gone:
                 scored_by.setdefault(ind.source, []).append(ind)
         total = 0
-        for eval_id in ids:  # in queue order as it is then, as one retract after another would find them
+        for eval_id in ids:  # as one retract after another: the later ones' results are still cached here
+            for genome in cached_by.get(eval_id, []):
+                del self._cache[genome]
             scored = sorted(scored_by.get(eval_id, []), key=lambda ind: self._queue_pos[ind.ident])
             self.stats.retracted += 1
             best = retract_best(self.stats, self._bests, eval_id, self._complete_cached())

@@ -53,7 +53,12 @@ log = logging.getLogger("farm.coordinator")
 LATE = "late"  # a check's reason: a best accepted unverified, checked once another worker is there
 CHECK_DEADLINES = 3  # deadlines a held result waits for its checkers before it is settled without them
 TELLERS_PRUNE = 10_000  # results told between two prunings of who told what
-MAX_UNVERIFIED_BESTS = 64  # bests accepted unverified that are remembered for a late check
+MAX_UNVERIFIED_BESTS = 1000  # bests accepted unverified that are remembered for a late check
+
+
+def _bare(a: Answer) -> Answer:
+    """An answer without its wire result (its trajectory may be large): what a late check keeps."""
+    return dataclasses.replace(a, payload=None)
 
 
 @dataclass
@@ -463,9 +468,10 @@ class Coordinator:
         return issued is not None and issued[0] == worker and hmac.compare_digest(issued[1], r.token)
 
     def _on_result(self, worker: str, r: WireResult, now: float) -> None:
-        if (r.eval_id in self._inflight or r.eval_id in self._checks) and not self._dispatched_to(worker, r):
-            # outstanding or held, but not given to this sender with this token: a stranger or a liar (a
-            # check's answer counts only from a worker it went to, else a second worker id could vote)
+        waiting = r.eval_id in self._checks or self.engine.request(r.eval_id) is not None
+        if waiting and not self._dispatched_to(worker, r):
+            # outstanding or held, but not given to this sender with this token: a stranger, or a liar (a
+            # second id voting on a held check, a rejected answer sent again while it waits to go out)
             self.stats.forged += 1
             self.bad.warning(
                 "forged",
@@ -480,6 +486,9 @@ class Coordinator:
             self.stats.rejected += 1
             self.bad.warning("rejected", "worker %s refused evaluation %d: %s", worker, r.eval_id, r.error)
             self._emit("refused", (r.eval_id, worker, r.error))
+            check = self._checks.get(r.eval_id)
+            if check is not None:  # not offered to it again: a refuser must not hold a check for ever
+                check.declined.add(worker)
             if d is not None and d.attempt == r.attempt and not d.expired:
                 self._put_back(d, "refused")
             return
@@ -601,19 +610,10 @@ class Coordinator:
         answers = ", ".join(
             f"{a.worker}: {a.profile.error:.6g} in {a.profile.steps} steps" for a in check.answers
         )
-        for a in j.platform_differences:
-            self.stats.platform_differences += 1
-            log.warning(
-                "evaluation %d differs between platforms (%s); dropped %s's answer on %r, nobody punished",
-                eval_id,
-                answers,
-                a.worker,
-                a.platform,
-            )
-            self._emit("mismatch", (eval_id, a.worker, f"platform difference on {a.platform!r}: {answers}"))
         if check.reason == LATE:
             self._settle_late(check, j, answers, now)
             return
+        self._count_platform_differences(eval_id, j, answers)
         for a in j.convicted:
             self._convict(a.worker, eval_id, answers, now)
         if j.accepted is not None:
@@ -640,11 +640,23 @@ class Coordinator:
         # told apart, and an eager liar would take the evaluation again and again
         self._retry_or_give_up(eval_id, check.answers[0].worker, f"{why}: {answers}")
 
+    def _count_platform_differences(self, eval_id: int, j: Judgement, answers: str) -> None:
+        for a in j.platform_differences:
+            self.stats.platform_differences += 1
+            log.warning(
+                "evaluation %d differs between platforms (%s); dropped %s's answer on %r, nobody punished",
+                eval_id,
+                answers,
+                a.worker,
+                a.platform,
+            )
+            self._emit("mismatch", (eval_id, a.worker, f"platform difference on {a.platform!r}: {answers}"))
+
     def _remember_unverified_best(self, eval_id: int, answer: Answer) -> None:
         req = self.engine.request(eval_id)
         if req is None:  # it is told just after this, so still outstanding: defensive
             return
-        self._unverified[eval_id] = UnverifiedBest(answer, req)
+        self._unverified[eval_id] = UnverifiedBest(_bare(answer), req)
         while len(self._unverified) > MAX_UNVERIFIED_BESTS:
             del self._unverified[next(iter(self._unverified))]
 
@@ -674,32 +686,48 @@ class Coordinator:
             table.pop(eval_id, None)
 
     def _settle_late(self, check: Check, j: Judgement, answers: str, now: float) -> None:
-        """A told best checked late. Agreed with, it stands, verified. Out-voted, or disagreed with by a
-        worker of its platform with nobody else to ask (the first-answer rule of any check), it is taken
-        back: the run's best goes to the best result still true. Disagreed with from another platform,
-        or not answered, it stands unverified until a worker that has not answered it can check it."""
+        """A told best checked late. Agreed with, it stands, verified. Out-voted by two that agree, it
+        is taken back, and with it everything its worker told that the engine still uses (its other
+        results were never checked either); the run's best goes to the best result left. Undecided
+        (two that disagree, or no answer in time), nobody is punished: a late check holds nothing up,
+        so it waits for a worker that has not answered it (no first-answer rule, which would let one
+        newcomer claiming the platform of a lone honest worker frame it)."""
         eval_id = check.eval_id
         first = check.answers[0]
         self._drop_late(eval_id)
-        agreed = j.outcome is Outcome.AGREED and j.accepted is not None
-        if agreed and j.accepted is not None and j.accepted.worker == first.worker:
-            self._unverified.pop(eval_id, None)
-            self.stats.verified += 1
-            self._emit("late_checked", (eval_id, first.worker, f"verified late: {answers}"))
-        elif agreed or first in j.convicted:
-            self._unverified.pop(eval_id, None)
-            self._tellers.pop(eval_id, None)  # taken back here, not again when its worker is convicted
-            self.engine.retract(eval_id)
-            self._emit("late_checked", (eval_id, first.worker, f"proved wrong late, taken back: {answers}"))
-        else:
+        if j.outcome is not Outcome.AGREED or j.accepted is None:
             u = self._unverified.get(eval_id)
             if u is not None:
-                u.answers = list(check.answers)
+                u.answers = [_bare(a) for a in check.answers]
             self.stats.failed_checks += j.outcome is Outcome.FAILED
             why = "no agreement" if len(check.answers) > 1 else "nobody answered in time"
             self._emit("late_checked", (eval_id, first.worker, f"{why}, stands unverified: {answers}"))
+            return
+        self._count_platform_differences(eval_id, j, answers)
+        if j.accepted.worker == first.worker:
+            self._unverified.pop(eval_id, None)
+            self.stats.verified += 1
+            self._emit("late_checked", (eval_id, first.worker, f"verified late: {answers}"))
+        else:
+            self._take_back_from(first.worker, eval_id)
+            self._emit("late_checked", (eval_id, first.worker, f"proved wrong late, taken back: {answers}"))
         for a in j.convicted:
             self._convict(a.worker, eval_id, answers, now)
+
+    def _take_back_from(self, worker: str, first: int | None = None) -> None:
+        """Retract everything ``worker`` told that the engine still uses (``first`` before the rest),
+        however old: cached, compared or a best."""
+        told = [e for e, w in self._tellers.items() if w == worker]
+        for e in told:
+            del self._tellers[e]
+        used = self.engine.sources_in_use()
+        ids = [e for e in told if e in used and e != first]
+        if first is not None:
+            ids.insert(0, first)
+        if ids:
+            self.engine.retract_many(ids)
+        for e in [e for e, u in self._unverified.items() if u.answer.worker == worker]:
+            del self._unverified[e]
 
     def _can_check(self, answered: set[str], now: float) -> bool:
         """Whether a worker other than these is there to check a result: alive, and neither in
@@ -710,7 +738,7 @@ class Coordinator:
         )
 
     def _judge_late(self, check: Check, now: float) -> Judgement:
-        alone = not self._can_check({a.worker for a in check.answers}, now)
+        alone = not self._can_check({a.worker for a in check.answers} | check.declined, now)
         return self.verifier.judge(check, timed_out=True, alone=alone)
 
     def _convict(self, worker: str, eval_id: int, answers: str, now: float) -> None:
@@ -722,14 +750,9 @@ class Coordinator:
         why = f"its answer to evaluation {eval_id} was proved wrong ({answers})"
         log.warning("worker %s quarantined for %.0f s: %s", worker, length, why)
         self._emit("quarantined", (worker, length, why))
-        told = [e for e, w in self._tellers.items() if w == worker]
-        for e in told:
-            del self._tellers[e]
-        if told:  # all it told that the engine still uses: cached, compared or a best, however old
-            used = self.engine.sources_in_use()
-            self.engine.retract_many(e for e in told if e in used)
-        for e in [e for e, u in self._unverified.items() if u.answer.worker == worker]:
-            del self._unverified[e]  # taken back just now
+        self._take_back_from(worker)
+        for u in self._unverified.values():  # its answers to them count no more
+            u.answers = [a for a in u.answers if a.worker != worker]
         for other in list(self._checks.values()):  # its answers to other checks count no more
             if other.reason == LATE and other.answers[0].worker == worker:
                 self._drop_late(other.eval_id)  # its told best was taken back with the rest

@@ -55,9 +55,10 @@ class Check:
     opened: float  # when the first answer was held (a check that waits too long is settled without)
     answers: list[Answer] = field(default_factory=list)
     waiting: bool = True  # queued for a checker; False while a checker has it
+    declined: set[str] = field(default_factory=set)  # workers that refused it: not asked again
 
     def answered_by(self, worker: str) -> bool:
-        return any(a.worker == worker for a in self.answers)
+        return worker in self.declined or any(a.worker == worker for a in self.answers)
 
 
 @dataclass(frozen=True)

@@ -482,7 +482,7 @@ def inspect(
             typer.echo(json.dumps({"files": infos, "run": whole}))
             return
         for info, r in zip(infos, runs, strict=True):
-            _print_summary(info, r.task())
+            _print_summary(info, _recorded_task(r))
             typer.echo("")
         width = max(map(len, whole))
         typer.echo("the run as a whole:")
@@ -492,7 +492,7 @@ def inspect(
     if as_json:
         typer.echo(json.dumps(infos[0]))
         return
-    _print_summary(infos[0], runs[0].task())
+    _print_summary(infos[0], _recorded_task(runs[0]))
 
 
 def _print_summary(info: dict[str, Any], task: dict[str, Any] | None = None) -> None:
@@ -516,6 +516,14 @@ def _print_summary(info: dict[str, Any], task: dict[str, Any] | None = None) -> 
             typer.echo(f"  {name(j)}: " + ", ".join(f"{v:.6g}" for v in row))
 
 
+def _recorded_task(run: Any) -> dict[str, Any] | None:
+    try:
+        task = run.task()
+    except ValueError:  # damaged metadata: the summary still prints, genes by plain id
+        return None
+    return task if isinstance(task, dict) else None
+
+
 def _gene_namer(kind: str, task: dict[str, Any] | None) -> Callable[[int], str]:
     """How ``farm inspect`` names a gene: a gait gene by what it drives, any other by its joint."""
     if kind == "gait" and task is not None:
@@ -525,7 +533,7 @@ def _gene_namer(kind: str, task: dict[str, Any] | None) -> Callable[[int], str]:
 
         try:
             walk = task_from_dict(task, "the record")
-        except ConfigError:
+        except (ConfigError, ValueError, TypeError, KeyError):  # a damaged description: plain ids
             walk = None
         if isinstance(walk, WalkTask):
             return lambda j: (

@@ -555,6 +555,13 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
         ld.fail(
             "engine", "init_length_max", f"{engine.init_length_max} exceeds [genome] max_genes {max_genes}"
         )
+    if engine.init_gait != "random" and engine.init_length_max + 6 > max_genes:  # its six offset genes
+        ld.fail(
+            "engine",
+            "init_gait",
+            f"adds an offset gene per leg: init_length_max {engine.init_length_max} + 6 exceeds "
+            f"the walk's max_genes {max_genes}",
+        )
     choices: tuple[tuple[str, tuple[str, ...]], ...] = (
         ("mutation_scale", ("absolute", "range")),
         ("sigma_adaptation", ("none", "one_fifth", "self")),

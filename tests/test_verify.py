@@ -451,3 +451,88 @@ def test_an_engine_resumed_from_a_checkpoint_without_bests_keeps_its_best_when_a
     old.tell(liar.eval_id, complete_profile(1e-9, N))
     old.retract(liar.eval_id)
     assert old.stats.best_fitness == 0.5 and old.stats.best_genome == reqs[0].genome
+
+
+def test_an_answer_sent_again_after_its_check_failed_is_forged_and_opens_no_new_check():
+    h = HandDriven()
+    h.join("liar", "far")
+    task = h.take("liar")[0]
+    h.answer("liar", task, 1e-9)  # a would-be best: held for a check
+    check = h.take("far")[0]
+    h.answer("far", check, 7.0, platform="Plan9-vax python 0.1")  # disagrees, from another platform
+    h.tick(60.0)  # nobody else: the check fails and the evaluation waits to go out again
+    assert h.c.stats.failed_checks == 1 and task.eval_id not in h.c._checks
+    checks, forged = h.c.stats.checks, h.c.stats.forged
+    h.answer("liar", task, 1e-9)  # its rejected answer once more, with its old token
+    assert h.c.stats.forged == forged + 1 and h.c.stats.checks == checks
+    assert h.c.engine.stats.best_fitness > 1e-6
+
+
+def test_a_best_outvoted_late_takes_back_everything_its_worker_told_though_its_platform_differs():
+    h = HandDriven(verify_fraction=0.0)
+    h.join("liar")
+    best, second = h.take("liar", 2)
+    elsewhere = "Plan9-vax python 0.1"
+    h.answer("liar", best, 1e-9, platform=elsewhere)  # a best, unverified
+    h.answer("liar", second, 1e-6, platform=elsewhere)  # no best: never checked
+    assert h.c.engine.stats.best_fitness == 1e-9
+    h.join("a", "b")
+    h.tick()
+    h.answer("a", h.take("a")[0], 7.0)
+    h.answer("b", h.take("b")[0], 7.0)  # two agree against it
+    assert h.c.stats.convictions == 0  # another platform: nobody is punished...
+    assert h.c.engine.stats.best_fitness > 1e-6  # ...but its 1e-6, never checked, is no best either
+    assert not {best.eval_id, second.eval_id} & h.c.engine.sources_in_use()
+
+
+def test_a_newcomer_claiming_a_lone_honest_workers_platform_cannot_frame_it_in_a_late_check():
+    h = HandDriven(verify_fraction=0.0)
+    h.join("honest")
+    task = h.take("honest")[0]
+    h.answer("honest", task, 3.0)  # alone: its best is accepted unverified
+    h.join("liar")
+    h.tick()
+    h.answer("liar", h.take("liar")[0], 1e-9)  # disagrees, on the honest worker's platform
+    h.tick(60.0)  # nobody else comes: undecided, and nobody is punished for it
+    assert h.c.stats.convictions == 0 and h.c.engine.stats.best_fitness == 3.0
+    h.join("third")
+    h.tick()
+    third = h.take("third")[0]
+    assert third.eval_id == task.eval_id  # a worker that has not answered it decides
+    h.answer("third", third, 3.0)
+    assert h.c.engine.stats.best_fitness == 3.0 and h.c.stats.convictions == 1
+    assert h.c.quota.standing("honest", h.now).value == "alive"
+
+
+def test_a_worker_that_refuses_a_check_is_not_offered_it_again():
+    h = HandDriven()
+    h.join("liar")
+    fake = h.take("liar")[0]
+    h.answer("liar", fake, 1e-9)
+    h.join("refuser")
+    h.tick()
+    check = h.take("refuser")[0]
+    assert check.eval_id == fake.eval_id
+    from farm.wire import WireResult
+
+    refusal = WireResult(check.eval_id, check.attempt, None, 0.0, "no", None, check.token, HERE)
+    h.c._on_result("refuser", refusal, h.now)
+    again = h.take("refuser")
+    assert again and all(t.eval_id != fake.eval_id for t in again)
+
+
+def test_cmaes_takes_back_a_liars_results_below_its_best_too():
+    from test_cmaes import CMA
+
+    from coordinator.cmaes import CmaEs
+    from farm.config import config_from_dict
+
+    cfg = config_from_dict(CMA)
+    es = CmaEs(cfg.cmaes, cfg.engine, cfg.task.bounds, cfg.task.channel, seed=1)
+    honest, fake, other = es.ask(3)
+    for r, e in ((honest, 5.0), (fake, 1e-9), (other, 1e-6)):
+        es.tell(r.eval_id, complete_profile(e, N))
+    used = es.sources_in_use()
+    assert {fake.eval_id, other.eval_id} <= used  # what a conviction must take back
+    es.retract_many([fake.eval_id, other.eval_id])
+    assert es.stats.best_fitness == 5.0 and es.best_result() == honest.eval_id

@@ -95,6 +95,10 @@ WALK = {"task": {"kind": "hexapod-walk"}}
             r"\[engine\] init_gait: sets phase offsets: only a walk with \[walk\] gait = 'shared'",
         ),
         (WALK | {"engine": {"init_gait": "trot"}}, r"\[engine\] init_gait: 'trot' is not one of"),
+        (
+            WALK | {"genome": {"max_genes": 12}, "engine": {"init_gait": "tripod", "init_length_max": 8}},
+            r"\[engine\] init_gait: adds an offset gene per leg: init_length_max 8 \+ 6 exceeds",
+        ),
     ],
 )
 def test_bad_walk_configs_are_refused_naming_the_key(data, message):
