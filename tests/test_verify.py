@@ -536,3 +536,30 @@ def test_cmaes_takes_back_a_liars_results_below_its_best_too():
     assert {fake.eval_id, other.eval_id} <= used  # what a conviction must take back
     es.retract_many([fake.eval_id, other.eval_id])
     assert es.stats.best_fitness == 5.0 and es.best_result() == honest.eval_id
+
+
+def test_the_record_marks_a_restored_best_and_inspect_leaves_the_retracted_one_out(tmp_path):
+    import jsonschema
+
+    from coordinator.engine import Best, NewBest
+    from coordinator.recorder import Recorder
+    from farm.genome import GenomeKind, random_genome
+    from farm.mcap_schemas import JSON_SCHEMAS
+    from farm.runlog import iter_messages, load_run
+
+    cfg = small_config(10)
+    path = tmp_path / "run.mcap"
+    rec = Recorder(path, cfg, "run-x", overwrite=True)
+    honest, fake = (
+        random_genome(GenomeKind.INSTRUCTIONS, cfg.task.bounds, 5, np.random.default_rng(s)) for s in (1, 2)
+    )
+    rec.on_engine(NewBest(1, 1, honest, 0.5, 10, 100, source=0))  # a best answered from the cache of run 0
+    rec.on_engine(NewBest(2, 2, fake, 1e-9, 11, 110))
+    rec.on_engine(Retracted(2, (), Best(0, 1, honest, 0.5), 0.5))
+    rec.close(None)
+    bests = [json.loads(d) for _, _, d in iter_messages(path, ["/best"])]
+    for b in bests:
+        jsonschema.validate(b, JSON_SCHEMAS["legfarm.Best"])
+    assert [b.get("restored", False) for b in bests] == [False, False, True] and bests[0]["source"] == 0
+    run = load_run(path)
+    assert run.best is not None and run.best["fitness"] == 0.5 and 2 not in {b["eval_id"] for b in run.bests}
