@@ -43,6 +43,8 @@ from farm.wire import (
 
 log = logging.getLogger("farm.worker")
 ISLAND_DWELL = 2.0  # s a worker serves one island of a run of several before it moves to the next
+# s without an answer to a work query before a worker asks whether the run's coordinator is still there
+RUN_SILENT_LIMIT = 5.0
 
 Evaluator = Callable[[Task, WireTask, bool], WireResult]
 
@@ -200,6 +202,14 @@ class Worker:
         with self._lock:
             return any(island_base(r) == base and r not in self._finished for r in self._runs if r != run)
 
+    def _coordinator_there(self, run: str) -> bool:
+        """Whether ``run``'s coordinator token answers a liveliness query now."""
+        try:
+            replies = self.session.liveliness().get(self.keys.coordinator(run), timeout=1.0)
+            return any(r.ok is not None for r in replies)
+        except zenoh.ZError:
+            return False
+
     def _run_alive(self, run: str) -> bool:
         with self._lock:
             return run in self._runs and run not in self._finished
@@ -307,6 +317,7 @@ class Worker:
         task_hash: str | None = None
         record = False
         publish = False
+        silent_since: float | None = None  # since when no work query of this run was answered
         while not stop.is_set() and self._run_alive(run):
             moving = time.monotonic() >= move_at and self._group_alive(run)
             if moving and pending is None and not buffer and not results and not to_publish:
@@ -345,16 +356,24 @@ class Worker:
                 continue
             pending = None
             reply, arrived = got
-            if reply is None:  # no answer: the coordinator is gone or slow; resend later
+            if reply is None or (
+                reply.err is not None and decode_error(reply.err.payload.to_bytes()) is None
+            ):
+                # no answer, or Zenoh's own error (a timeout): the coordinator is gone or slow; resend
                 results[:0] = in_transit
+                if reply is not None and reply.err is not None:
+                    log.info("run %s did not answer: %s", run, reply.err.payload.to_bytes()[:100])
+                silent_since = silent_since or time.monotonic()
+                if time.monotonic() - silent_since > RUN_SILENT_LIMIT and not self._coordinator_there(run):
+                    log.info("run %s is silent and its coordinator's token gone: leaving it", run)
+                    with self._lock:  # its token's deletion never reached us (a router that died)
+                        self._runs.discard(run)
+                    return
                 time.sleep(0.05)
                 continue
+            silent_since = None
             if reply.err is not None:
                 message = decode_error(reply.err.payload.to_bytes())
-                if message is None:  # Zenoh's own error (a timeout): as if there was no answer
-                    log.info("run %s did not answer: %s", run, reply.err.payload.to_bytes()[:100])
-                    results[:0] = in_transit
-                    continue
                 self.stats.bad_messages += 1
                 # the request as a whole was refused: sending its results again would be refused again
                 self.bad.warning("refused", "run %s refused our request: %s", run, message)
