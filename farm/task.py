@@ -278,7 +278,7 @@ class WalkSpec:
 
 # No robot of these legs (0.45 m, torque-limited) walks 5 m/s: that is a Froude number v^2 / (g L)
 # of 5.7, and legged animals change from walking to running near 0.5. The best walks here make
-# 0.1-0.2 m/s (docs/benchmarks.md, "The walk"); the limit only stops claims no robot can make.
+# 0.1-0.25 m/s (docs/benchmarks.md, "The walk"); the limit only stops claims no robot can make.
 MAX_WALK_SPEED = 5.0  # m/s
 
 
