@@ -468,7 +468,8 @@ class Coordinator:
         return issued is not None and issued[0] == worker and hmac.compare_digest(issued[1], r.token)
 
     def _on_result(self, worker: str, r: WireResult, now: float) -> None:
-        waiting = r.eval_id in self._checks or self.engine.request(r.eval_id) is not None
+        outstanding = self.engine.request(r.eval_id)  # one lookup per result, used twice below
+        waiting = outstanding is not None or r.eval_id in self._checks
         if waiting and not self._dispatched_to(worker, r):
             # outstanding or held, but not given to this sender with this token: a stranger, or a liar (a
             # second id voting on a held check, a rejected answer sent again while it waits to go out)
@@ -503,7 +504,7 @@ class Coordinator:
             )
             r = dataclasses.replace(r, trajectory=None)
         assert r.profile is not None  # decoded results carry a profile or an error
-        asked = self.engine.request(r.eval_id) or self._late_requests.get(r.eval_id)  # a late check's
+        asked = outstanding or self._late_requests.get(r.eval_id)  # a late check's
         if asked is not None:
             try:
                 check_answers(
