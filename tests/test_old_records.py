@@ -1,7 +1,11 @@
 """Files of earlier formats stay readable: nested gene tables, nulls and 1.8e308 placeholders."""
 
 import json
+import subprocess
 import sys
+from pathlib import Path
+
+import pytest
 
 from mcap.writer import Writer
 from typer.testing import CliRunner
@@ -9,10 +13,12 @@ from typer.testing import CliRunner
 from farm.cli import app
 from farm.codec import genome_rows
 from farm.genome import instruction_genome
-from farm.runlog import load_run
+from coordinator.checkpoint import last_in
+from farm.runlog import iter_messages, load_run, metadata
 from farm.task import EvalTask
 from sim import evaluate
 
+FARM = "farm"  # the package whose __main__ is the farm command
 TASK = EvalTask()
 GENOME = instruction_genome([(1, 0.0, 0.4, 1.5), (2, 0.2, 0.5, -1.0), (0, 0.1, 1.0, 0.3)])
 
@@ -84,3 +90,31 @@ def test_a_format_2_file_is_read_inspected_reported_and_replayed(tmp_path):
     assert replay.exit_code == 0 and "matches the recorded" in replay.output
     rerun = CliRunner().invoke(app, ["rerun", str(path)])
     assert rerun.exit_code == 1 and "before runs kept their order" in rerun.output
+
+
+# Records made by the build before the layout of issue 21 (tests/fixtures/README.md): killed mid-run
+# after a checkpoint, so they hold the pickled state of that build's classes under its module paths.
+FIXTURES = Path(__file__).parent / "fixtures"
+
+
+@pytest.mark.parametrize("name", ["gp-farm-killed.mcap", "cmaes-inprocess-killed.mcap"])
+def test_a_record_and_checkpoint_of_the_build_before_the_move_load_inspect_and_resume(tmp_path, name):
+    old = FIXTURES / name
+    info = CliRunner().invoke(app, ["inspect", str(old), "--json"])
+    assert info.exit_code == 0, info.output
+    recorded = json.loads(info.output)
+    assert recorded["evaluations"] > 0 and not recorded["complete_file"]
+    cp, _ = last_in(old)  # every class it pickled is found under today's names
+    assert cp.engine.stats.evaluations > 0
+    resumed = tmp_path / "resumed.mcap"
+    done = subprocess.run(
+        [sys.executable, "-m", FARM, "coordinator", "-q", "--resume", str(old), "--inprocess", "-o",
+         str(resumed)],
+        capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    summary = metadata(resumed)["summary"]
+    assert int(summary["evaluations"]) == 600 > cp.engine.stats.evaluations  # the run's budget, reached
+    ids = [json.loads(d)["eval_id"] for _, _, d in iter_messages(resumed, ["/evaluation"])]
+    assert len(ids) == len(set(ids))  # the old segment's evaluations and the new ones, each once
+    assert len(load_run(resumed)) == len(ids)
