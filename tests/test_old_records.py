@@ -6,14 +6,13 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from mcap.writer import Writer
 from typer.testing import CliRunner
 
+from coordinator.checkpoint import last_in
 from farm.cli import app
 from farm.codec import genome_rows
 from farm.genome import instruction_genome
-from coordinator.checkpoint import last_in
 from farm.runlog import iter_messages, load_run, metadata
 from farm.task import EvalTask
 from sim import evaluate
