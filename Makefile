@@ -41,7 +41,7 @@ lint: $(STAMP)  ## ruff and mypy
 bench: $(STAMP)  ## the benchmarks (prints tables; see docs/benchmarks.md)
 	$(BIN)/python benchmarks/sim.py
 	$(BIN)/python benchmarks/engine.py
-	$(BIN)/python benchmarks/farm.py
+	$(BIN)/python benchmarks/throughput.py
 	$(BIN)/python benchmarks/checkpoint.py
 	$(BIN)/python benchmarks/islands.py
 	$(BIN)/python benchmarks/termination.py --seeds 5 --seconds 480 --save runs/termination.json
@@ -50,7 +50,7 @@ bench: $(STAMP)  ## the benchmarks (prints tables; see docs/benchmarks.md)
 bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep running)
 	$(BIN)/python benchmarks/sim.py --repeats 1 --genomes 20
 	$(BIN)/python benchmarks/engine.py --tournaments 500
-	$(BIN)/python benchmarks/farm.py --quick
+	$(BIN)/python benchmarks/throughput.py --quick
 	$(BIN)/python benchmarks/checkpoint.py --evaluations 300 --every 0.5
 	$(BIN)/python benchmarks/islands.py --quick
 	$(BIN)/python benchmarks/gp.py --evaluations 300 --seeds 1 --variants pop100+self+growth,cmaes

@@ -21,10 +21,10 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 import numpy as np  # noqa: E402
 
-from farm.mcap_schemas import encode_trajectory  # noqa: E402
-from farm.recordfeed import check_trajectory  # noqa: E402
 from farm.termination import Cut, ErrorProfile  # noqa: E402
 from farm.wire import profile_from_dict, profile_to_dict  # noqa: E402
+from record.feed import check_trajectory  # noqa: E402
+from record.schemas import encode_trajectory  # noqa: E402
 
 
 def per_call(f: object, number: int = 5000) -> float:

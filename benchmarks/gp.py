@@ -25,8 +25,8 @@ from typing import Any
 
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
 
+from app.sweep import apply  # noqa: E402
 from farm.config import FarmConfig, config_from_dict  # noqa: E402
-from farm.sweep import apply  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 LEVELS = (1.0, 0.3, 0.1, 0.0615)  # the last: what CMA-ES reaches here (0.06140)

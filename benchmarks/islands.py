@@ -64,7 +64,7 @@ migrants = 2
 
 def run(tmp: Path, islands: int, slots: int, population: int, evaluations: int) -> tuple[float, list[int]]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    farm = [sys.executable, "-m", "farm"]
+    farm = [sys.executable, "-m", "app"]
     cfg = config(tmp, islands, population, evaluations)
     parent = subprocess.Popen(
         [*farm, "coordinator", "--config", str(cfg), "--listen", endpoint, "--quiet"],
@@ -117,7 +117,7 @@ def converge(tmp: Path, islands: int, seed: int, evaluations: int) -> float:
     cfg = tmp / f"converge-{islands}-{seed}.toml"
     cfg.write_text(text)
     done = subprocess.run(
-        [sys.executable, "-m", "farm", "coordinator", "--config", str(cfg), "--seed", str(seed),
+        [sys.executable, "-m", "app", "coordinator", "--config", str(cfg), "--seed", str(seed),
          "--local-workers", "2", "--quiet"],
         stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=1200,
     )  # fmt: skip

@@ -1,1 +1,2 @@
-"""The coordinator: the evolution engine and the farm around it."""
+"""The coordinator: the optimisers (pure ask/tell objects) and the coordinator role that serves them to
+workers over the bus."""

@@ -30,7 +30,7 @@ import numpy as np
 import zstandard
 
 from farm.config import CmaesConfig, EngineConfig, FarmConfig
-from farm.runlog import Scan, scan
+from record.reader import Scan, scan
 
 ATTACHMENT = "legfarm-checkpoint"
 MEDIA_TYPE = "application/x-legfarm-checkpoint"
@@ -53,7 +53,7 @@ _ALLOWED: dict[str, frozenset[str]] = {
     "coordinator.checkpoint": frozenset({"Checkpoint"}),
     "coordinator.cmaes": frozenset({"CmaEs"}),
     "coordinator.engine": frozenset({"Best", "Engine", "EvalRequest", "Individual", "Stats"}),
-    "coordinator.farm": frozenset({"FarmStats"}),
+    "coordinator.coordinator": frozenset({"FarmStats"}),
     "coordinator.operators": frozenset({"Ranges"}),
     "farm.config": frozenset({"CmaesConfig", "EngineConfig"}),
     "farm.genome": frozenset({"GeneBounds", "Genome", "GenomeKind"}),
@@ -95,8 +95,16 @@ class Checkpoint:
     recorder: dict[str, Any]  # the recorder's counters
 
 
+# Classes that moved since a checkpoint was taken: (module, name) then -> (module, name) now. A
+# checkpoint names each class by its module path, so every move of a pickled class adds a line here.
+_MOVED: dict[tuple[str, str], tuple[str, str]] = {
+    ("coordinator.farm", "FarmStats"): ("coordinator.coordinator", "FarmStats"),  # issue 21's layout
+}
+
+
 class _Unpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str) -> Any:
+        module, name = _MOVED.get((module, name), (module, name))
         if module == "builtins" and name == "getattr":
             return _random_method
         if name in _ALLOWED.get(module, ()):

@@ -47,7 +47,12 @@ from farm.bus import island_index
 from farm.codec import genome_to_json
 from farm.config import FarmConfig
 from farm.genome import Genome
-from farm.mcap_schemas import (
+from farm.task import LegSpec, WalkTask
+from farm.termination import Cut, ErrorProfile
+from farm.trajectory import ideal_path
+from farm.wire import WireResult, WireTrajectory, trajectory_of_columns
+from record.reader import Scan, scan
+from record.schemas import (
     CACHE_WORKER,
     FORMAT_VERSION,
     ORDER_ABANDON,
@@ -61,11 +66,6 @@ from farm.mcap_schemas import (
     schema_data,
     schema_encoding,
 )
-from farm.runlog import Scan, scan
-from farm.task import LegSpec, WalkTask
-from farm.termination import Cut, ErrorProfile
-from farm.trajectory import ideal_path
-from farm.wire import WireResult, WireTrajectory, trajectory_of_columns
 
 REPLAY_GAP = 0.5  # s of timeline between two replayed evaluations
 REPLAY_RATE = 60.0  # Hz of the replayed transforms (the simulation runs at 240)
@@ -91,7 +91,7 @@ def run_metadata(
     cfg: FarmConfig, run_id: str, lineage: dict[str, str] | None, clock: Callable[[], float] = time.time
 ) -> dict[str, dict[str, str]]:
     """The record's ``run`` and ``config`` metadata: made where the run is (its host and pid), written
-    by whichever process holds the file; ``farm.rerun.config_of`` reads the configuration back."""
+    by whichever process holds the file; ``app.rerun.config_of`` reads the configuration back."""
     versions = {"legfarm_format": FORMAT_VERSION, "python": platform.python_version()}
     for package in ("legfarm", "numpy", "pybullet", "eclipse-zenoh", "mcap"):
         try:
@@ -128,7 +128,7 @@ def run_metadata(
 
 class RecordOut(Protocol):
     """Where a :class:`Recorder`'s messages go: an MCAP file here (:class:`McapOut`), or the bus to a
-    ``farm recorder`` process (farm/recordfeed.py)."""
+    ``farm recorder`` process (record/feed.py)."""
 
     def json(self, topic: str, obj: dict[str, Any], t: float) -> None: ...
     def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None: ...
@@ -189,7 +189,7 @@ class McapOut:
         self.write(topic, data, t)
 
     def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None:
-        """``payload``: legfarm.Trajectory protobuf bytes (farm/mcap_schemas.py); with a fitness, the
+        """``payload``: legfarm.Trajectory protobuf bytes (record/schemas.py); with a fitness, the
         evaluation was a new best and is replayed in 3D."""
         self.write("/trajectory", payload, t)
         self.trajectories += 1
@@ -205,7 +205,7 @@ class McapOut:
             self.replay(eval_id, replay_fitness, tr, t)
 
     def expect_trajectory(self, eval_id: int, digest: bytes, t: float, replay_fitness: float | None) -> None:
-        raise RuntimeError("a trajectory published on the bus reaches a file through farm/recordfeed.py")
+        raise RuntimeError("a trajectory published on the bus reaches a file through record/feed.py")
 
     def log(self, data: bytes, t: float) -> None:
         self.write("/log", data, t)
@@ -252,7 +252,7 @@ class McapOut:
         task = self.cfg.task
         step = max(1, round(1.0 / (REPLAY_RATE * float(task.sim.dt * task.sim.record_every))))
         if isinstance(task, WalkTask):
-            from coordinator.replay_scene import walker_frame_transforms, walker_scene
+            from record.scene import walker_frame_transforms, walker_scene
 
             if tr.body_orientation is None:
                 return  # a walk's trajectory without its body pose cannot be drawn
@@ -282,7 +282,7 @@ class McapOut:
                 self.json("/replay/walk", frame, t)
             return
         leg = task.leg
-        from coordinator.replay_scene import frame_transforms, scene_update
+        from record.scene import frame_transforms, scene_update
 
         ideal = ideal_path(task.trajectory, rest_tcp(leg), tr.t.astype(np.float64))
         self.write("/replay/scene", scene_update(leg, tr, ideal, eval_id, fitness, start), start, now)
@@ -316,7 +316,7 @@ class Recorder:
         self.flush_every = flush_every
         self.flush_seconds = flush_seconds
         self.clock = clock
-        self.lineage = lineage or {}  # a resumed run: the segment before it (farm/resume.py)
+        self.lineage = lineage or {}  # a resumed run: the segment before it (app/resume.py)
         self.metadata = run_metadata(cfg, run_id, lineage, clock)
         if out is None:
             if path is None:
@@ -569,7 +569,7 @@ class Recorder:
             payload = tr.protobuf(r.eval_id)
             self.out.trajectory(r.eval_id, payload, now, replay)
             self.trajectories += 1
-        elif r.trajectory_digest:  # published straight to a recorder (farm/recordfeed.py)
+        elif r.trajectory_digest:  # published straight to a recorder (record/feed.py)
             self.out.expect_trajectory(r.eval_id, r.trajectory_digest, now, replay)
             self.trajectories += 1
         self._maybe_flush()

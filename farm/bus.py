@@ -7,7 +7,7 @@ Keys, under a configurable prefix (default ``farm``):
   for more tasks, the reply carries tasks (pull-based: faster workers ask more often);
 - ``{prefix}/runs/{run}/task``: queryable; the run's task description, fetched once by content hash;
 - ``{prefix}/runs/{run}/record``: queryable; the record's batches, pulled by a recorder
-  (farm/recordfeed.py), whose liveliness token is ``{prefix}/runs/{run}/recorders/{name}``;
+  (record/feed.py), whose liveliness token is ``{prefix}/runs/{run}/recorders/{name}``;
 - ``{prefix}/runs/{run}/trajectories/{worker}``: puts; a worker's trajectories, for the recorder;
 - ``{prefix}/runs/{run}/migrants``: puts; an island's emigrants, for the islands it sends to;
 - ``{prefix}/workers/{worker}``: liveliness token of a worker (the coordinator notices it leave).

@@ -127,7 +127,7 @@ class FarmSettings:
     max_attempts: int = 5  # dispatches of one evaluation before it is given up as lost
     worker_lease_ms: int = 3000  # lease local workers announce: a silent one is dropped after this
     # results a second above which workers are asked to take tasks in batches (one query for several
-    # evaluations): what one coordinator answers comfortably (benchmarks/farm.py, section 3)
+    # evaluations): what one coordinator answers comfortably (benchmarks/throughput.py, section 3)
     query_rate: float = 2000.0
     # verification (coordinator/verify.py): results evaluated again by another worker before use
     verify_bests: bool = True  # every result that would be a new best
@@ -146,7 +146,7 @@ class RecordSettings:
     overwrite: bool = False
     compression: str = "zstd"  # chunk compression: "zstd" (smallest), "lz4" (twice as fast), "none"
     checkpoint_seconds: float = 30.0  # s between checkpoints of the whole state (--resume); 0: only at exit
-    # a recorder process (farm/recordfeed.py): record items it may fall behind by before no new work
+    # a recorder process (record/feed.py): record items it may fall behind by before no new work
     # goes out (back-pressure; about 0.4 KB each, so the default holds about 80 MB)
     max_backlog: int = 200_000
 

@@ -27,7 +27,7 @@ MAX_BATCH_HINT = 64  # tasks a coordinator may ask a worker to take at a time
 MAX_SAMPLES = 1_000_000  # samples in one trajectory
 MAX_PLATFORM = 200  # characters of a worker's platform description
 TOKEN_BYTES = 16  # a dispatch token, and a worker's key: unguessable, from secrets.token_bytes
-DIGEST_BYTES = 32  # SHA-256 of a trajectory published to the recorder (farm/recordfeed.py)
+DIGEST_BYTES = 32  # SHA-256 of a trajectory published to the recorder (record/feed.py)
 
 
 class WireError(ValueError):
@@ -75,8 +75,8 @@ class WireTrajectory:
         return (self.t, self.tcp, self.joint_angles, self.torques, *extra)
 
     def protobuf(self, eval_id: int) -> bytes:
-        """The legfarm.Trajectory message of this trajectory (farm/mcap_schemas.py)."""
-        from farm.mcap_schemas import encode_trajectory
+        """The legfarm.Trajectory message of this trajectory (record/schemas.py)."""
+        from record.schemas import encode_trajectory
 
         return encode_trajectory(
             eval_id, self.t, self.tcp, self.joint_angles, self.torques, self.body_orientation, self.contacts
@@ -190,7 +190,7 @@ _F4 = np.dtype("<f4")
 def trajectory_problem(tr: WireTrajectory, task: Task) -> str | None:
     """What makes a trajectory from the bus unfit for ``task``'s record and replay, or None: its
     joint count, and a walk's body pose and contacts exactly when the task is a walk."""
-    from farm.recordfeed import walk_problem
+    from record.feed import walk_problem
 
     got = tr.joint_angles.shape[1]
     if got != task.n_joints:
@@ -210,7 +210,7 @@ def trajectory_problem(tr: WireTrajectory, task: Task) -> str | None:
 
 
 def trajectory_of_columns(cols: dict[str, npt.NDArray[np.float32]], n_joints: int) -> WireTrajectory:
-    """A decoded legfarm.Trajectory message (farm/mcap_schemas.py) as columns of ``n_joints`` joints;
+    """A decoded legfarm.Trajectory message (record/schemas.py) as columns of ``n_joints`` joints;
     a walk's body pose and contacts where the message has them."""
 
     def stack(names: list[str]) -> npt.NDArray[np.float32]:

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import zenoh
 
-from coordinator.farm import Coordinator, FarmSummary
+from app.run_bus import local_endpoint
+from coordinator.coordinator import Coordinator, FarmSummary
 from farm.bus import listening_endpoints, new_run_id, session_config
 from farm.config import FarmConfig, load_config
-from farm.run_farm import local_endpoint
 
 ROOT = Path(__file__).parent.parent
 
@@ -88,7 +88,7 @@ class WorkerProcess:
         self.log = log
         with log.open("w") as stderr:  # the child keeps its own copy of the descriptor
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "farm", "worker", "--connect", endpoint, "--procs", "1", *extra],
+                [sys.executable, "-m", "app", "worker", "--connect", endpoint, "--procs", "1", *extra],
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
                 stderr=stderr,
@@ -173,8 +173,8 @@ class ScriptedWorker:
 
 def record_farm_run(cfg: FarmConfig, path: Path, n_workers: int = 2, **recorder_options) -> FarmSummary:
     """A whole run through the farm, recorded to ``path``: coordinator, worker processes, recorder."""
+    from app.run_bus import attach, summary_metadata
     from coordinator.recorder import Recorder
-    from farm.run_farm import attach, summary_metadata
 
     run = RunningCoordinator(cfg)
     recorder = Recorder(path, cfg, run.coordinator.run_id, **recorder_options)

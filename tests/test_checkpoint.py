@@ -1,4 +1,4 @@
-"""Checkpoints and resume (coordinator/checkpoint.py, farm/resume.py): the encoding refuses damaged and
+"""Checkpoints and resume (coordinator/checkpoint.py, app/resume.py): the encoding refuses damaged and
 crafted files; a seeded in-process run interrupted and resumed is the run left alone; a farm whose
 coordinator is SIGKILLed mid-run is resumed and completes, each evaluation recorded once."""
 
@@ -20,7 +20,7 @@ from coordinator import checkpoint
 from coordinator.checkpoint import MAGIC, Checkpoint, CheckpointError, decode, encode, seal, take
 from coordinator.inprocess import run_inprocess
 from coordinator.optimizer import make_optimizer
-from farm.runlog import iter_messages, metadata, scan
+from record.reader import iter_messages, metadata, scan
 
 ROOT = Path(__file__).parent.parent
 
@@ -138,7 +138,7 @@ def _config_file(tmp_path, tournaments, checkpoint_seconds):
 
 def _farm(*args, log):
     return subprocess.Popen(
-        [sys.executable, "-m", "farm", "coordinator", "-q", *args],
+        [sys.executable, "-m", "app", "coordinator", "-q", *args],
         stdin=subprocess.DEVNULL,
         stdout=log,
         stderr=subprocess.STDOUT,
@@ -184,7 +184,7 @@ def test_an_inprocess_run_killed_and_resumed_from_its_record_ends_as_the_run_lef
     assert got["best_fitness"] == want["best_fitness"]
     ids = [r["eval_id"] for r in _evaluations(resumed)]
     assert len(ids) == len(set(ids)) == len(_evaluations(alone_file))  # every evaluation once
-    from farm.runlog import load_run, summary  # what `farm inspect` reads: the run as one
+    from record.reader import load_run, summary  # what `farm inspect` reads: the run as one
 
     seen, whole = summary(load_run(resumed)), summary(load_run(alone_file))
     for key in ("evaluations", "cache_hits", "tournaments", "best_fitness", "trajectories"):
@@ -240,7 +240,7 @@ def test_a_running_worker_carries_on_into_the_resumed_segment_without_a_restart(
 def test_resuming_a_damaged_or_foreign_record_is_a_clear_error(tmp_path):
     from typer.testing import CliRunner
 
-    from farm.cli import app
+    from app.cli import app
 
     runner = CliRunner()
     empty = tmp_path / "none.mcap"

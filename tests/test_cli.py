@@ -6,7 +6,7 @@ from pathlib import Path
 
 from typer.testing import CliRunner
 
-from farm.cli import app
+from app.cli import app
 
 ROOT = Path(__file__).parent.parent
 
@@ -32,7 +32,7 @@ def test_bad_config_is_a_clear_error_not_a_traceback(tmp_path):
 
 def test_farm_command_runs_as_a_subprocess():
     out = subprocess.run(
-        [sys.executable, "-m", "farm", "evaluate", "-n", "2", "--length", "5"],
+        [sys.executable, "-m", "app", "evaluate", "-n", "2", "--length", "5"],
         capture_output=True,
         text=True,
         timeout=120,
@@ -50,7 +50,7 @@ def test_coordinator_with_local_workers_runs_a_whole_evolution(tmp_path):
         [
             sys.executable,
             "-m",
-            "farm",
+            "app",
             "coordinator",
             "--config",
             str(cfg),
@@ -80,7 +80,7 @@ def test_a_farm_run_whose_tasks_are_all_refused_ends_with_a_clear_error(tmp_path
     cfg.write_text((ROOT / "configs/smoke.toml").read_text() + "\n[farm]\nmax_attempts = 1\n")
     port = free_port()
     coordinator = subprocess.Popen(
-        [sys.executable, "-m", "farm", "coordinator", "--config", str(cfg),
+        [sys.executable, "-m", "app", "coordinator", "--config", str(cfg),
          "--listen", f"tcp/127.0.0.1:{port}", "-o", str(tmp_path / "stall.mcap"), "--quiet"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
@@ -101,7 +101,7 @@ def test_a_farm_run_whose_tasks_are_all_refused_ends_with_a_clear_error(tmp_path
     assert coordinator.returncode == 1, err
     assert "error: the run stalled and was stopped: the last 60 evaluations were all lost" in err
     assert "Traceback" not in err
-    from farm.runlog import load_run, summary
+    from record.reader import load_run, summary
 
     info = summary(load_run(tmp_path / "stall.mcap"))  # the record is complete, and says why
     assert info["complete_file"] and "all lost or refused" in info["stalled"]
@@ -122,7 +122,7 @@ def test_an_inprocess_run_of_diverging_simulations_ends_with_a_clear_error(tmp_p
     )
     assert result.exit_code == 1
     assert "the run stalled and was stopped: the last 60 evaluations were all lost" in result.output
-    from farm.runlog import load_run
+    from record.reader import load_run
 
     run = load_run(path)
     assert len(run) == 0 and run.events["refused"] == 60 and run.events["lost"] == 60

@@ -7,12 +7,12 @@ import pytest
 from farmkit import ROOT, record_farm_run
 from typer.testing import CliRunner
 
+from app.cli import app
+from app.rerun import rerun
 from coordinator.cmaes import CmaEs
 from coordinator.inprocess import run_inprocess
-from farm.cli import app
 from farm.config import ConfigError, config_from_dict, load_config
 from farm.genome import GenomeKind
-from farm.rerun import rerun
 from farm.termination import complete_profile
 
 CMA = {

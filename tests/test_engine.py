@@ -435,7 +435,7 @@ def test_the_improved_gp_evolves_the_real_leg_and_records_its_step(tmp_path):
     the 1/5 rule moving the step that /population reports."""
     from mcap.reader import make_reader
 
-    from farm.run_inprocess import run as run_here
+    from app.run_inprocess import run as run_here
 
     cfg = load_config(ROOT / "configs" / "leg.toml")
     engine = dataclasses.replace(

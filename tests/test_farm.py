@@ -305,13 +305,13 @@ def test_the_live_panel_on_a_terminal_screen(caplog):
     import pyte
     from rich.console import Console
 
-    from farm.progress import Progress
+    from app.progress import Progress
 
     cfg = small_config(40)
     cfg = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, max_evaluations=60))
     session = zenoh.open(session_config("peer", ["tcp/127.0.0.1:0"]))
     try:
-        from coordinator.farm import Coordinator
+        from coordinator.coordinator import Coordinator
 
         c = Coordinator(cfg, session, "run-x")
         out = io.StringIO()
@@ -344,12 +344,12 @@ def test_the_live_panel_on_a_terminal_screen(caplog):
 
 
 def test_without_a_terminal_the_panel_is_a_status_line():
-    from farm.progress import Progress
+    from app.progress import Progress
 
     cfg = small_config(40)
     session = zenoh.open(session_config("peer", ["tcp/127.0.0.1:0"]))
     try:
-        from coordinator.farm import Coordinator
+        from coordinator.coordinator import Coordinator
 
         c = Coordinator(cfg, session, "run-x")
         eng = c.engine
@@ -486,8 +486,8 @@ def test_a_stranger_cannot_fake_results_or_speak_as_another_worker(workers):
 def test_a_late_answer_to_an_earlier_dispatch_still_counts_and_a_swapped_token_does_not():
     """Tokens of earlier attempts stay valid, so a slow worker's answer is not taken for a forgery
     once its task was sent elsewhere too; a token only answers the dispatch to the worker it went to."""
+    from coordinator.coordinator import Coordinator
     from coordinator.engine import Told
-    from coordinator.farm import Coordinator
 
     cfg = small_config(50, verify_bests=False, verify_fraction=0.0)  # no result held for a check here
     session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
@@ -541,7 +541,7 @@ def test_a_worker_that_takes_tasks_and_never_answers_is_quarantined_and_the_run_
 
 def test_a_quarantined_workers_waiting_query_does_not_hold_up_the_others():
     """Held queries are served in order; one whose worker may take nothing is passed over."""
-    from coordinator.farm import Coordinator, HeldQuery
+    from coordinator.coordinator import Coordinator, HeldQuery
     from coordinator.quota import STRIKES
 
     class Query:  # what _reply uses of a zenoh.Query

@@ -18,8 +18,8 @@ import zenoh
 from farm.bus import Keys, island_base, island_index, island_run_id, session_config
 from farm.config import load_config
 from farm.genome import Genome, GenomeKind, random_genes
-from farm.runlog import scan
 from farm.wire import PROTOCOL_VERSION, encode_migrants
+from record.reader import scan
 from tests.farmkit import free_port, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,7 +56,7 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
     log = tmp_path / "run.log"
     with log.open("w") as f:
         p = subprocess.Popen(
-            [sys.executable, "-m", "farm", "coordinator", "-c", str(_config(tmp_path, 600)),
+            [sys.executable, "-m", "app", "coordinator", "-c", str(_config(tmp_path, 600)),
              "--listen", endpoint, "--local-workers", "2", "-o", str(out), "-q"],
             stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
         )  # fmt: skip
@@ -113,14 +113,14 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
         assert len(workers) == 2  # both workers served both islands
     assert len(runs) == 1  # one run
     whole = subprocess.run(
-        [sys.executable, "-m", "farm", "inspect", *map(str, files), "--json"], capture_output=True, text=True
+        [sys.executable, "-m", "app", "inspect", *map(str, files), "--json"], capture_output=True, text=True
     )
     run = json.loads(whole.stdout)["run"]
     per_island = [json.loads(whole.stdout)["files"][k] for k in range(2)]
     assert run["files"] == 2 and run["evaluations"] == sum(i["evaluations"] for i in per_island)
     assert run["best_fitness"] == min(i["best_fitness"] for i in per_island) and run["run"] == runs.pop()
     report = subprocess.run(
-        [sys.executable, "-m", "farm", "report", *map(str, files), "-o", str(tmp_path / "report")],
+        [sys.executable, "-m", "app", "report", *map(str, files), "-o", str(tmp_path / "report")],
         capture_output=True, text=True,
     )  # fmt: skip
     assert report.returncode == 0, report.stderr
@@ -137,7 +137,7 @@ def test_an_island_that_dies_leaves_the_others_going(tmp_path):
     log = tmp_path / "run.log"
     with log.open("w") as f:
         p = subprocess.Popen(
-            [sys.executable, "-m", "farm", "coordinator", "-c", str(_config(tmp_path, 1500)),
+            [sys.executable, "-m", "app", "coordinator", "-c", str(_config(tmp_path, 1500)),
              "--local-workers", "2", "-o", str(tmp_path / "run.mcap"), "-q"],
             stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
         )  # fmt: skip
@@ -175,7 +175,7 @@ def test_a_dead_island_resumed_from_its_checkpoint_rejoins_the_ring(tmp_path):
     log = tmp_path / "run.log"
     with log.open("w") as f:
         parent = subprocess.Popen(
-            [sys.executable, "-m", "farm", "coordinator", "-c", str(cfg), "--listen", endpoint,
+            [sys.executable, "-m", "app", "coordinator", "-c", str(cfg), "--listen", endpoint,
              "--local-workers", "2", "-o", str(tmp_path / "run.mcap"), "-q"],
             stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
         )  # fmt: skip
@@ -194,7 +194,7 @@ def test_a_dead_island_resumed_from_its_checkpoint_rejoins_the_ring(tmp_path):
     killed_at = time.time()
     wait_until(lambda: "island 1 ended with exit code -9" in log.read_text(), timeout=30, what="the loss")
     resumed = subprocess.run(  # at once: the run's local workers stay only while an island runs
-        [sys.executable, "-m", "farm", "coordinator", "--resume", str(crashed), "--connect", endpoint,
+        [sys.executable, "-m", "app", "coordinator", "--resume", str(crashed), "--connect", endpoint,
          "--listen", "tcp/127.0.0.1:0", "-q"],
         stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=240,
     )  # fmt: skip

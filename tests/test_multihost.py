@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from farm.runlog import scan
+from record.reader import scan
 from tests import netns
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,7 +22,7 @@ pytestmark = pytest.mark.skipif(why_not is not None, reason=f"network namespaces
 
 
 def _farm(*args: str) -> list[str]:
-    return [sys.executable, "-m", "farm", *args]
+    return [sys.executable, "-m", "app", *args]
 
 
 def test_two_sites_meshed_by_routers_run_one_farm_recorded_on_the_recorder_host(tmp_path):

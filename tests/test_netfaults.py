@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from farmkit import ROOT, wait_until
 
-from farm.runlog import iter_messages, metadata, scan
+from record.reader import iter_messages, metadata, scan
 
 pytestmark = pytest.mark.soak
 
@@ -88,7 +88,7 @@ class TwoHosts:
     def run(self, ns: str, args: list[str], log: Path) -> subprocess.Popen[bytes]:
         with log.open("w") as out:
             return subprocess.Popen(
-                ["ip", "netns", "exec", ns, sys.executable, "-m", "farm", *args],
+                ["ip", "netns", "exec", ns, sys.executable, "-m", "app", *args],
                 stdin=subprocess.DEVNULL,
                 stdout=out,
                 stderr=subprocess.STDOUT,

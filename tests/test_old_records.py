@@ -9,15 +9,15 @@ import pytest
 from mcap.writer import Writer
 from typer.testing import CliRunner
 
+from app.cli import app
 from coordinator.checkpoint import last_in
-from farm.cli import app
 from farm.codec import genome_rows
 from farm.genome import instruction_genome
-from farm.runlog import iter_messages, load_run, metadata
 from farm.task import EvalTask
+from record.reader import iter_messages, load_run, metadata
 from sim import evaluate
 
-FARM = "farm"  # the package whose __main__ is the farm command
+FARM = "app"  # the package whose __main__ is the farm command
 TASK = EvalTask()
 GENOME = instruction_genome([(1, 0.0, 0.4, 1.5), (2, 0.2, 0.5, -1.0), (0, 0.1, 1.0, 0.3)])
 

@@ -1,4 +1,4 @@
-"""The recorder role (issue 12, farm/recordfeed.py): the MCAP written by a `farm recorder` process from
+"""The recorder role (issue 12, record/feed.py): the MCAP written by a `farm recorder` process from
 the bus, exactly once per evaluation, with trajectories taken only by digest; a recorder that dies is
 replaced and the record goes on; no recorder means no new work (back-pressure)."""
 
@@ -20,10 +20,10 @@ import zenoh
 
 from coordinator.checkpoint import last_in
 from farm.bus import Keys, session_config
-from farm.mcap_schemas import decode_trajectory, encode_trajectory
-from farm.recordfeed import FeedOut, TrajectoryMatcher, digest, encode_record_query, encode_trajectories
-from farm.runlog import scan
 from farm.wire import WireError
+from record.feed import FeedOut, TrajectoryMatcher, digest, encode_record_query, encode_trajectories
+from record.reader import scan
+from record.schemas import decode_trajectory, encode_trajectory
 from tests.farmkit import free_port, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -140,7 +140,7 @@ def _config(tmp_path: Path, tournaments: int, extra: str = "") -> Path:
 def _farm(*args: str, log: Path) -> subprocess.Popen[bytes]:
     with log.open("w") as out:
         return subprocess.Popen(
-            [sys.executable, "-m", "farm", *args],
+            [sys.executable, "-m", "app", *args],
             stdin=subprocess.DEVNULL,
             stdout=out,
             stderr=subprocess.STDOUT,
@@ -275,7 +275,7 @@ def test_a_killed_coordinator_leaves_a_complete_file_written_by_its_recorder(tmp
     out = tmp_path / "killed.mcap"
     cfg = _config(tmp_path, 100_000, "\n[record]\nflush_every = 50\nflush_seconds = 0.5\n")
     p = subprocess.Popen(
-        [sys.executable, "-m", "farm", "coordinator", "-c", str(cfg), "--local-workers", "2",
+        [sys.executable, "-m", "app", "coordinator", "-c", str(cfg), "--local-workers", "2",
          "-o", str(out), "-q"],
         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         start_new_session=True,

@@ -19,7 +19,9 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from coordinator.recorder import Recorder
-from farm.mcap_schemas import (
+from record.feed import check_trajectory
+from record.reader import load_run, recover, scan
+from record.schemas import (
     JSON_SCHEMAS,
     TOPICS,
     canonical_samples,
@@ -27,8 +29,6 @@ from farm.mcap_schemas import (
     encode_trajectory,
     schema_data,
 )
-from farm.recordfeed import check_trajectory
-from farm.runlog import load_run, recover, scan
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +70,7 @@ def test_every_evaluation_is_recorded_exactly_once_with_its_trajectory(recorded_
 
 
 def _evaluation_rows(path):
-    from farm.runlog import iter_messages
+    from record.reader import iter_messages
 
     return iter_messages(path, ["/evaluation"])
 
@@ -183,7 +183,7 @@ def test_an_existing_file_is_never_overwritten_unless_asked(tmp_path):
         Recorder(path, small_config(), "r")
     assert path.read_bytes() == b"precious"
     out = subprocess.run(
-        [sys.executable, "-m", "farm", "coordinator", "-c", str(ROOT / "configs/smoke.toml"), "-o", path],
+        [sys.executable, "-m", "app", "coordinator", "-c", str(ROOT / "configs/smoke.toml"), "-o", path],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert out.returncode == 2 and "exists" in out.stderr and path.read_bytes() == b"precious"
@@ -201,7 +201,7 @@ def test_killed_coordinator_with_its_own_writer_leaves_a_readable_file_that_reco
     )
     path = tmp_path / "killed.mcap"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "farm", "coordinator", "-c", cfg, "--local-workers", "2", "-o", path, "-q",
+        [sys.executable, "-m", "app", "coordinator", "-c", cfg, "--local-workers", "2", "-o", path, "-q",
          "--recorder", "inline"],
         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
     )  # fmt: skip
@@ -223,7 +223,7 @@ def test_killed_coordinator_with_its_own_writer_leaves_a_readable_file_that_reco
     broken = scan(path)
     assert not broken.complete and len(broken.messages) > 100
     fixed = tmp_path / "fixed.mcap"
-    out = subprocess.run([sys.executable, "-m", "farm", "log", "recover", str(path), str(fixed)],
+    out = subprocess.run([sys.executable, "-m", "app", "log", "recover", str(path), str(fixed)],
                          capture_output=True, text=True, timeout=60)  # fmt: skip
     assert out.returncode == 0, out.stderr
     assert re.search(r"was incomplete .* wrote \d+ messages", out.stdout)
@@ -246,7 +246,7 @@ def _group_alive(pgid):
 
 def test_report_writes_its_plots(recorded_run, tmp_path):
     path, _, _ = recorded_run
-    out = subprocess.run([sys.executable, "-m", "farm", "report", str(path), "-o", str(tmp_path / "rep")],
+    out = subprocess.run([sys.executable, "-m", "app", "report", str(path), "-o", str(tmp_path / "rep")],
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert out.returncode == 0, out.stderr
     names = {"convergence.png", "termination.png", "throughput.png", "best_trajectory.png", "forces.png"}
@@ -260,7 +260,7 @@ def test_report_writes_its_plots(recorded_run, tmp_path):
 def test_replay_reproduces_the_recorded_fitness_and_writes_a_gif(recorded_run, tmp_path):
     path, summary, _ = recorded_run
     gif = tmp_path / "best.gif"
-    out = subprocess.run([sys.executable, "-m", "farm", "replay", str(path), "--best", "--gif", str(gif)],
+    out = subprocess.run([sys.executable, "-m", "app", "replay", str(path), "--best", "--gif", str(gif)],
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert out.returncode == 0, out.stdout + out.stderr
     assert f"matches the recorded {summary.best_fitness!r}" in out.stdout
@@ -269,7 +269,7 @@ def test_replay_reproduces_the_recorded_fitness_and_writes_a_gif(recorded_run, t
 
 def test_inspect_json_has_the_promised_keys(recorded_run):
     path, summary, _ = recorded_run
-    out = subprocess.run([sys.executable, "-m", "farm", "inspect", str(path), "--json"],
+    out = subprocess.run([sys.executable, "-m", "app", "inspect", str(path), "--json"],
                          capture_output=True, text=True, timeout=60)  # fmt: skip
     assert out.returncode == 0, out.stderr
     info = json.loads(out.stdout)
@@ -290,7 +290,7 @@ def test_rest_tcp_from_geometry_equals_pybullet():
 
 def test_the_coordinator_does_not_load_pybullet():
     # its stdout is for people and scripts: PyBullet prints a banner once loaded
-    code = "import sys, farm.run_farm, coordinator.recorder, farm.runlog; print('pybullet' in sys.modules)"
+    code = "import sys, app.run_bus, coordinator.recorder, record.reader; print('pybullet' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.stdout.strip() == "False", out.stdout + out.stderr
 
@@ -302,7 +302,7 @@ def test_an_inprocess_run_is_recorded_the_same_way(tmp_path):
     )
     path = tmp_path / "inprocess.mcap"
     out = subprocess.run(
-        [sys.executable, "-m", "farm", "coordinator", "-c", cfg, "--inprocess", "-o", path, "-q"],
+        [sys.executable, "-m", "app", "coordinator", "-c", cfg, "--inprocess", "-o", path, "-q"],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
@@ -318,7 +318,7 @@ def test_an_inprocess_run_is_recorded_the_same_way(tmp_path):
 def test_every_log_line_of_a_quiet_run_with_local_workers_lands_in_the_log_channel(tmp_path):
     from foxglove_schemas_protobuf.Log_pb2 import Log
 
-    from farm.runlog import iter_messages
+    from record.reader import iter_messages
 
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(
@@ -326,7 +326,7 @@ def test_every_log_line_of_a_quiet_run_with_local_workers_lands_in_the_log_chann
     )
     path = tmp_path / "quiet.mcap"
     out = subprocess.run(
-        [sys.executable, "-m", "farm", "coordinator", "-c", cfg, "--local-workers", "2", "-o", path, "-q"],
+        [sys.executable, "-m", "app", "coordinator", "-c", cfg, "--local-workers", "2", "-o", path, "-q"],
         capture_output=True, text=True, timeout=180,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr

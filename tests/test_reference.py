@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from farm.cli import app
+from app.cli import app
 from farm.genome import instruction_genome
 from farm.task import ChannelSpec, EvalTask, TrajectorySpec
 from farm.trajectory import ideal_path

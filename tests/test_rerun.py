@@ -9,9 +9,9 @@ from farmkit import ROOT, record_farm_run, small_config
 from mcap.writer import Writer
 from typer.testing import CliRunner
 
-from farm.cli import app
-from farm.rerun import RerunError, rerun
-from farm.runlog import scan
+from app.cli import app
+from app.rerun import RerunError, rerun
+from record.reader import scan
 
 
 def tampered_copy(src, dst, eval_id, factor):
@@ -43,7 +43,7 @@ def tampered_copy(src, dst, eval_id, factor):
 def test_an_inprocess_run_is_driven_again_to_the_same_state_bit_for_bit(tmp_path):
     path = tmp_path / "run.mcap"
     done = subprocess.run(
-        [sys.executable, "-m", "farm", "coordinator", "-c", str(ROOT / "configs/smoke.toml"), "--inprocess",
+        [sys.executable, "-m", "app", "coordinator", "-c", str(ROOT / "configs/smoke.toml"), "--inprocess",
          "-o", str(path), "-q"],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
@@ -76,7 +76,7 @@ def test_a_farm_run_with_real_workers_is_driven_again_in_process(tmp_path):
 
 
 def test_a_record_without_the_order_is_refused_clearly(tmp_path):
-    from farm.runlog import recover
+    from record.reader import recover
 
     path = tmp_path / "run.mcap"
     CliRunner().invoke(

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from farm.mcap_schemas import JSON_SCHEMAS
+from record.schemas import JSON_SCHEMAS
 
 PLAIN = {"boolean", "string", "number", "integer", "object", "array"}
 VIEWER = Path("/work/shared/viewer")

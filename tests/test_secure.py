@@ -1,4 +1,4 @@
-"""The secure deployment (farm/secure.py) over loopback: real Zenoh with mutual TLS and the ACL that
+"""The secure deployment (app/secure.py) over loopback: real Zenoh with mutual TLS and the ACL that
 `farm secure init` writes, a real coordinator and worker processes."""
 
 import json
@@ -8,8 +8,8 @@ import pytest
 import zenoh
 from farmkit import RunningCoordinator, WorkerProcess, small_config
 
+from app.secure import SecureError, config_file, init
 from farm.bus import Keys, session_config
-from farm.secure import SecureError, config_file, init
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +109,7 @@ def test_a_secure_directory_that_is_incomplete_or_not_ours_is_a_clear_error(tmp_
 def test_the_secure_commands_explain_what_is_wrong(tmp_path):
     from typer.testing import CliRunner
 
-    from farm.cli import app
+    from app.cli import app
 
     runner = CliRunner()
     made = runner.invoke(app, ["secure", "init", str(tmp_path / "s"), "--host", "coord.lan"])

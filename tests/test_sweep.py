@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from farm.cli import app
-from farm.sweep import SweepError, finished, grid, load_sweep, parse_value, run_sweep
+from app.cli import app
+from app.sweep import SweepError, finished, grid, load_sweep, parse_value, run_sweep
 
 ROOT = Path(__file__).parent.parent
 SMOKE = ROOT / "configs" / "smoke.toml"
@@ -142,7 +142,7 @@ def test_a_sweep_runs_through_the_real_farm(tmp_path):
     paths = run_sweep(sweep, out, echo=lines.append)
     assert [p.relative_to(out).as_posix() for p in paths] == ["bound=false/1.mcap", "bound=true/1.mcap"]
     assert all(finished(p) for p in paths) and "[2/2]" in lines[-1]
-    from farm.runlog import load_run
+    from record.reader import load_run
 
     run = load_run(paths[1])
     assert set(run.workers) - {"cache"} and "inprocess" not in run.workers  # a real worker evaluated them
@@ -151,7 +151,7 @@ def test_a_sweep_runs_through_the_real_farm(tmp_path):
 
 def test_farm_sweep_is_a_command(tmp_path):
     out = subprocess.run(
-        [sys.executable, "-m", "farm", "sweep", str(SMOKE), "--seeds", "1", "--budget-evaluations", "60",
+        [sys.executable, "-m", "app", "sweep", str(SMOKE), "--seeds", "1", "--budget-evaluations", "60",
          "--inprocess", "-o", str(tmp_path / "s")],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip

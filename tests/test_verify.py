@@ -189,7 +189,7 @@ def test_a_worker_that_fakes_bests_is_caught_by_the_honest_workers_and_its_resul
 def test_each_recorded_result_names_its_platform_and_who_verified_it(tmp_path):
     from farmkit import record_farm_run
 
-    from farm.runlog import iter_messages
+    from record.reader import iter_messages
     from worker.worker import platform_description
 
     cfg = small_config(60, verify_fraction=0.5)
@@ -245,9 +245,9 @@ def test_a_liar_alone_on_the_bus_first_has_its_fake_best_checked_late_and_taken_
     """A liar that is on the bus before anyone else looks like a one-worker farm: its would-be best is
     accepted unverified. Once honest workers come, that best is checked late; two agree against it,
     so it is taken back, the liar convicted, and the run's best (and the record's) is an honest one."""
+    from app.run_bus import attach, summary_metadata
     from coordinator.recorder import Recorder
-    from farm.run_farm import attach, summary_metadata
-    from farm.runlog import load_run
+    from record.reader import load_run
     from worker.worker import platform_description
 
     cfg = small_config(1000)  # the defaults: every would-be best and 2 % of the rest checked
@@ -327,7 +327,7 @@ class HandDriven:
     """A coordinator with no session: work is taken and answered by calling it, as its loop would."""
 
     def __init__(self, cfg=None, **farm):
-        from coordinator.farm import Coordinator
+        from coordinator.coordinator import Coordinator
 
         self.now = 100.0
         cfg = cfg or small_config(10_000, **farm)
@@ -544,8 +544,8 @@ def test_the_record_marks_a_restored_best_and_inspect_leaves_the_retracted_one_o
     from coordinator.engine import Best, NewBest
     from coordinator.recorder import Recorder
     from farm.genome import GenomeKind, random_genome
-    from farm.mcap_schemas import JSON_SCHEMAS
-    from farm.runlog import iter_messages, load_run
+    from record.reader import iter_messages, load_run
+    from record.schemas import JSON_SCHEMAS
 
     cfg = small_config(10)
     path = tmp_path / "run.mcap"

@@ -13,8 +13,6 @@ import pytest
 from farm.config import ConfigError, config_from_dict, task_from_dict
 from farm.gait import _GRID, gait_parameters, periodic_curve, walk_torques
 from farm.genome import GenomeError, GenomeKind, random_genome, spline_genome, validate
-from farm.mcap_schemas import decode_trajectory, encode_trajectory
-from farm.recordfeed import check_trajectory
 from farm.task import EvalTask, FallRule, GaitMode, SimSettings, WalkSpec, WalkTask, task_of
 from farm.termination import ErrorProfile, ProfileError, check_profile, complete_profile
 from farm.wire import (
@@ -29,6 +27,8 @@ from farm.wire import (
     result_to_list,
     trajectory_of_columns,
 )
+from record.feed import check_trajectory
+from record.schemas import decode_trajectory, encode_trajectory
 
 SHORT = WalkTask(sim=SimSettings(t_end=1.5, record_every=8), walk=WalkSpec(robots=2))
 
@@ -402,7 +402,7 @@ def walk_record(tmp_path_factory):
 
 
 def test_a_walk_evolves_through_the_farm_and_every_evaluation_is_recorded_once(walk_record):
-    from farm.runlog import load_run
+    from record.reader import load_run
 
     path, summary, cfg = walk_record
     run = load_run(path, trajectories=True)
@@ -422,7 +422,7 @@ def test_a_walk_evolves_through_the_farm_and_every_evaluation_is_recorded_once(w
 def test_inspect_names_a_walks_genes_by_what_they_drive(walk_record):
     from typer.testing import CliRunner
 
-    from farm.cli import app
+    from app.cli import app
 
     path, _, _ = walk_record
     out = CliRunner().invoke(app, ["inspect", str(path)])
@@ -437,7 +437,7 @@ def test_a_walk_record_validates_and_replays_the_walker_in_3d(walk_record):
     from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
     from mcap.reader import make_reader
 
-    from farm.mcap_schemas import JSON_SCHEMAS
+    from record.schemas import JSON_SCHEMAS
 
     path, _, _ = walk_record
     frames: set[str] = set()
@@ -457,8 +457,8 @@ def test_a_walk_record_validates_and_replays_the_walker_in_3d(walk_record):
 
 
 def test_the_recorded_best_walk_replays_exactly_and_reports_its_gait(walk_record, tmp_path):
-    from farm.replay import render_gif, replay
-    from farm.report import write_report
+    from app.replay import render_gif, replay
+    from app.report import write_report
 
     path, _, _ = walk_record
     r, task, genome = replay(path)
@@ -570,7 +570,7 @@ def _walk_payload(n: int = 4, quat=None, contacts=None) -> bytes:
     ],
 )
 def test_the_recorder_takes_only_trajectories_that_fit_the_runs_task(payload, walk, message):
-    from farm.recordfeed import TrajectoryMatcher, digest
+    from record.feed import TrajectoryMatcher, digest
 
     with pytest.raises(ValueError, match=message):
         check_trajectory(payload, 3, walk)

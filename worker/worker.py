@@ -26,7 +26,6 @@ import zenoh
 from farm.bus import Keys, WorkerIdentity, island_base
 from farm.config import ConfigError, task_from_dict
 from farm.ratelimit import RateLimitedLog
-from farm.recordfeed import digest, encode_trajectories
 from farm.task import Task
 from farm.termination import Cut, complete_profile
 from farm.wire import (
@@ -40,6 +39,7 @@ from farm.wire import (
     decode_work_reply,
     encode_work_request,
 )
+from record.feed import digest, encode_trajectories
 
 log = logging.getLogger("farm.worker")
 ISLAND_DWELL = 2.0  # s a worker serves one island of a run of several before it moves to the next
@@ -163,7 +163,7 @@ class Worker:
     # -- discovery ----------------------------------------------------------------------------------
     def _on_coordinator(self, sample: zenoh.Sample) -> None:
         run = self.keys.run_of(str(sample.key_expr))
-        # --run ID serves that run and its resumed segments (ID-r1, ID-r2: farm/resume.py)
+        # --run ID serves that run and its resumed segments (ID-r1, ID-r2: app/resume.py)
         wanted = self.run_filter
         if run is None or (
             wanted is not None and wanted not in (run, island_base(run)) and not run.startswith(f"{wanted}-r")

@@ -22,7 +22,7 @@ from rich.panel import Panel
 from rich.progress_bar import ProgressBar
 from rich.table import Table
 
-from coordinator.farm import Coordinator
+from coordinator.coordinator import Coordinator
 
 TITLE = "legfarm coordinator"
 

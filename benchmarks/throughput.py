@@ -1,6 +1,6 @@
 """The farm's throughput, side by side in one run.
 
-    python benchmarks/farm.py [--quick]
+    python benchmarks/throughput.py [--quick]
 
 1. Efficiency: evaluations per second of the farm with W local worker processes (real PyBullet,
    channel off so every evaluation is a complete 3 s run) against multiprocessing.Pool(W).imap_unordered
@@ -19,7 +19,7 @@
    recorder process, with no-op workers sending 720-sample trajectories: no record, the coordinator
    writing the file itself (inline), and a `farm recorder` process (the default).
 
-    python benchmarks/farm.py --only 5     # one section
+    python benchmarks/throughput.py --only 5     # one section
 """
 
 from __future__ import annotations
@@ -41,7 +41,8 @@ import zenoh  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent.parent / "tests"))  # the tests' hostile peers
 from farmkit import Garbler, ScriptedWorker, free_port  # noqa: E402
 
-from coordinator.farm import Coordinator, FarmSummary  # noqa: E402
+from app.run_bus import LocalRecorder, attach, local_endpoint, open_feed, stop_processes  # noqa: E402
+from coordinator.coordinator import Coordinator, FarmSummary  # noqa: E402
 from coordinator.recorder import Recorder  # noqa: E402
 from farm.bus import (  # noqa: E402
     Keys,
@@ -51,7 +52,6 @@ from farm.bus import (  # noqa: E402
 )
 from farm.config import FarmConfig  # noqa: E402
 from farm.genome import Genome  # noqa: E402
-from farm.run_farm import LocalRecorder, attach, local_endpoint, open_feed, stop_processes  # noqa: E402
 from farm.task import ChannelSpec, EvalTask  # noqa: E402
 
 
@@ -85,7 +85,7 @@ def farm_rate(
         port = free_port()
         endpoint = f"tcp/127.0.0.1:{port}"
         router = subprocess.Popen(
-            [sys.executable, "-m", "farm", "router", "--listen", endpoint, "--no-scouting", "--quiet"],
+            [sys.executable, "-m", "app", "router", "--listen", endpoint, "--no-scouting", "--quiet"],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
         )  # fmt: skip
         session = _open_retrying(session_config("peer", [], [endpoint]))
@@ -96,7 +96,7 @@ def farm_rate(
     cmd = [
         sys.executable,
         "-m",
-        "farm",
+        "app",
         "worker",
         "--connect",
         endpoint,
@@ -293,7 +293,7 @@ def projection(q: bool, query_rates: tuple[float, ...] = (2000.0, 1e9)) -> None:
         n = max(100, workers * 20 * (2 if q else 8))  # 2 or 8 s of work at full speed
         for query_rate in query_rates if workers > 1 else query_rates[:1]:
             # the engine keeps population - queue (20 %) evaluations in flight: four for every worker,
-            # so that a busy coordinator may ask for batches ([farm] query_rate, coordinator/farm.py)
+            # so that a busy coordinator may ask for batches ([farm] query_rate, coordinator/coordinator.py)
             cfg = config(population=max(200, 20 * workers), evaluations=n)
             cfg = dataclasses.replace(cfg, farm=dataclasses.replace(cfg.farm, query_rate=query_rate))
             cpu: dict[str, float] = {}

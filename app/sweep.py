@@ -10,7 +10,7 @@ Runs go one after another, in process or through the real coordinator with local
 recorded to ``DIR/<setting>/<seed>.mcap``. A finished run (its file complete, with its summary) is
 never run again, so re-running the same command picks an interrupted sweep up where it stopped; a file
 an interruption left half written is run again. ``DIR/sweep.json`` keeps the plan, and a different
-plan in the same folder is refused. The comparison (farm/compare.py) is written at the end.
+plan in the same folder is refused. The comparison (app/compare.py) is written at the end.
 """
 
 from __future__ import annotations
@@ -400,7 +400,7 @@ def _check_plan(out: Path, sweep: Sweep) -> None:
 def made_with(path: Path, cfg: FarmConfig) -> str | None:
     """Why a finished run's file was not made with ``cfg`` (the configuration as its record keeps
     it: task, engine, optimiser and seed), or None if it was."""
-    from farm.runlog import metadata
+    from record.reader import metadata
 
     meta = metadata(path)
     run, recorded = meta.get("run", {}), meta.get("config", {})
@@ -470,10 +470,10 @@ def _run_one(runner: str, workers: int, cfg: FarmConfig, path: Path) -> float:
     quiet: Callable[[str], None] = lambda _line: None  # noqa: E731
     try:
         if runner == "inprocess":
-            from farm.run_inprocess import run as run_here
+            from app.run_inprocess import run as run_here
 
             return run_here(cfg, echo=quiet, quiet=True, output=path, overwrite=True).best_fitness
-        from farm.run_farm import run as run_farm
+        from app.run_bus import run as run_farm
 
         return run_farm(cfg, [], [], None, workers, True, quiet, path, True).best_fitness
     except RunStalled:

@@ -37,9 +37,9 @@ import numpy as np
 import numpy.typing as npt
 import zenoh
 
-from farm.mcap_schemas import TOPICS, TRAJECTORY_FIELDS, WALK_FIELDS, canonical_samples, decode_trajectory
-from farm.runlog import Scan
 from farm.wire import MAX_SAMPLES, WireError, pack_message, unpack_message
+from record.reader import Scan
+from record.schemas import TOPICS, TRAJECTORY_FIELDS, WALK_FIELDS, canonical_samples, decode_trajectory
 
 log = logging.getLogger("farm.recorder")
 

@@ -1,4 +1,4 @@
-"""``farm recorder``: the process that writes a run's MCAP from the bus (farm/recordfeed.py).
+"""``farm recorder``: the process that writes a run's MCAP from the bus (record/feed.py).
 
 It finds a run (``--run`` or the newest), announces itself, pulls the coordinator's feed batch by
 batch, takes the workers' trajectories by digest, and writes everything with the same writer a
@@ -25,14 +25,14 @@ import zenoh
 from coordinator.recorder import McapOut
 from farm.bus import Keys
 from farm.ratelimit import RateLimitedLog
-from farm.recordfeed import (
+from farm.wire import DIGEST_BYTES, WireError, decode_error
+from record.feed import (
     JSON_TOPICS,
     TrajectoryMatcher,
     decode_record_reply,
     decode_trajectories,
     encode_record_query,
 )
-from farm.wire import DIGEST_BYTES, WireError, decode_error
 
 log = logging.getLogger("farm.recorder")
 MAX_WAITING = 256 << 20  # bytes of trajectory messages waiting to be read
@@ -202,7 +202,7 @@ class RecorderService:
             pass
 
     def _open(self, run: str, obj: dict[str, Any]) -> None:
-        from farm.rerun import RerunError, config_of
+        from app.rerun import RerunError, config_of
 
         start = obj.get("start")
         if not isinstance(start, dict) or not isinstance(start.get("metadata"), dict):

@@ -1,4 +1,4 @@
-"""Compare the runs of a sweep (farm/sweep.py): a table and plots from their MCAP records.
+"""Compare the runs of a sweep (app/sweep.py): a table and plots from their MCAP records.
 
 For every run: the honest best over simulated evaluations and over wall time (from the ``/best``
 records and the time their evaluation came in), the evaluations and seconds to reach given fitness
@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from farm.runlog import load_run
+from record.reader import load_run
 
 FloatArray = npt.NDArray[np.float64]
 

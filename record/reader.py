@@ -21,7 +21,7 @@ from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, M
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from farm.mcap_schemas import CACHE_WORKER, decode_trajectory
+from record.schemas import CACHE_WORKER, decode_trajectory
 
 
 @dataclass

@@ -110,7 +110,7 @@ def acl(prefix: str = "farm") -> dict[str, object]:
                 "messages": ["query"],
                 "key_exprs": [f"{runs}/*/work", f"{runs}/*/task"],
             },
-            {  # from a worker: its trajectories, for the recorder (farm/recordfeed.py)
+            {  # from a worker: its trajectories, for the recorder (record/feed.py)
                 "id": "worker-trajectories",
                 "permission": "allow",
                 "flows": ["ingress"],

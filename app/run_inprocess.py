@@ -6,13 +6,13 @@ import logging
 from collections.abc import Callable
 from pathlib import Path
 
+from app.resume import Resumed, open_record, target
 from coordinator.checkpoint import take
 from coordinator.engine import Event, NewBest, RunStalled
 from coordinator.inprocess import RunSummary, run_inprocess
 from coordinator.optimizer import AskTell
 from coordinator.recorder import record_log, run_summary
 from farm.config import FarmConfig
-from farm.resume import Resumed, open_record, target
 
 
 def run(

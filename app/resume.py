@@ -19,7 +19,7 @@ from coordinator.checkpoint import Checkpoint, CheckpointError, check_matches, l
 from coordinator.recorder import McapOut, Recorder, open_recorder, output_path
 from farm.bus import island_index, new_run_id
 from farm.config import FarmConfig
-from farm.runlog import Scan
+from record.reader import Scan
 
 log = logging.getLogger("farm.coordinator")
 
@@ -41,7 +41,7 @@ def segment_run_id(first: str, segment: int) -> str:
 def prepare(resume: Path, cfg: FarmConfig | None, output: Path | None, overwrite: bool) -> Resumed:
     """Read ``resume``'s last intact checkpoint and decide the new segment (CheckpointError if the
     file or its checkpoint cannot be used, or ``cfg`` is not the run's configuration)."""
-    from farm.rerun import RerunError, config_of
+    from app.rerun import RerunError, config_of
 
     if not resume.is_file():
         raise CheckpointError(f"{resume}: no such file")

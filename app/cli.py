@@ -39,7 +39,7 @@ def _zenoh_config(zenoh_config: Path | None, secure: Path | None, role: str) -> 
     if zenoh_config is not None:
         typer.echo("error: give --zenoh-config or --secure, not both", err=True)
         raise typer.Exit(2)
-    from farm.secure import SecureError, config_file
+    from app.secure import SecureError, config_file
 
     try:
         return config_file(secure, role)
@@ -86,7 +86,7 @@ def evaluate(
     as_json: Annotated[bool, typer.Option("--json", help="with --reference: one JSON object")] = False,
 ) -> None:
     """Evaluate random genomes on the task and print their fitness (or the reference controller's)."""
-    from farm.evaluate_random import run, run_reference
+    from app.evaluate import run, run_reference
 
     cfg = _config(config)
     if seed is not None:
@@ -146,7 +146,7 @@ def coordinator(
     if config is None and resume is None:
         typer.echo("error: give --config FILE (or --resume RUN.mcap)", err=True)
         raise typer.Exit(2)
-    from farm.run_farm import RecorderMode
+    from app.run_bus import RecorderMode
 
     try:
         recorder_mode = RecorderMode(recorder)
@@ -159,9 +159,9 @@ def coordinator(
     if seed is not None:
         cfg = cfg.with_seed(seed)
     _logging(quiet)
+    from app.resume import prepare
     from coordinator.checkpoint import CheckpointError
     from coordinator.engine import RunStalled
-    from farm.resume import prepare
 
     resumed = None
     if resume is not None:
@@ -173,7 +173,7 @@ def coordinator(
         typer.echo(f"resuming {resume} as run {resumed.run_id}, recording to {resumed.path}")
 
     if inprocess:
-        from farm.run_inprocess import run as run_here
+        from app.run_inprocess import run as run_here
 
         try:
             run_here(cfg, echo=typer.echo, quiet=quiet, output=output, overwrite=overwrite, resumed=resumed)
@@ -186,10 +186,10 @@ def coordinator(
         return
     import zenoh
 
+    from app.resume import island_of
+    from app.run_bus import run as run_farm
+    from app.run_bus import run_islands
     from farm.bus import island_run_id
-    from farm.resume import island_of
-    from farm.run_farm import run as run_farm
-    from farm.run_farm import run_islands
 
     count = (resumed.cfg if resumed is not None else cfg).islands.count
     run_id = None
@@ -320,7 +320,7 @@ def recorder(
     import zenoh
 
     from farm.bus import Keys, session_config
-    from farm.recorder_service import RecorderError, RecorderService
+    from record.recorder import RecorderError, RecorderService
 
     stop = threading.Event()
     import signal as _signal
@@ -430,8 +430,8 @@ def sweep(
     import shlex
     import sys
 
-    from farm.compare import write_comparison
-    from farm.sweep import SweepError, load_sweep, run_sweep
+    from app.compare import write_comparison
+    from app.sweep import SweepError, load_sweep, run_sweep
 
     if inprocess and workers is not None:
         typer.echo("error: give --workers N or --inprocess, not both", err=True)
@@ -472,7 +472,7 @@ def inspect(
     files of a run's islands, each one and then the run as a whole."""
     import json
 
-    from farm.runlog import load_run, run_summary_of, summary
+    from record.reader import load_run, run_summary_of, summary
 
     runs = [load_run(p) for p in paths]
     infos = [summary(r) for r in runs]
@@ -554,7 +554,7 @@ def report(
 ) -> None:
     """Write PNG plots of a run (convergence, termination, throughput, best trajectory and forces);
     of several islands' files, each island's and the run as a whole."""
-    from farm.report import write_islands_report, write_report
+    from app.report import write_islands_report, write_report
 
     written = write_report(paths[0], out) if len(paths) == 1 else write_islands_report(paths, out)
     for p in written:
@@ -572,8 +572,8 @@ def replay(
     ] = False,
 ) -> None:
     """Re-simulate a recorded genome, check that its fitness matches the log, and show it moving."""
-    from farm.replay import ReplayError, render_gif, show_gui
-    from farm.replay import replay as run_replay
+    from app.replay import ReplayError, render_gif, show_gui
+    from app.replay import replay as run_replay
 
     if best and eval_id is not None:
         typer.echo("error: give --best or --eval, not both", err=True)
@@ -608,8 +608,8 @@ def rerun(
     simulate: Annotated[bool, typer.Option("--simulate", help="simulate every result again")] = False,
 ) -> None:
     """Drive a fresh engine through a recorded run, call by call, and check it ends the same."""
-    from farm.rerun import RerunError
-    from farm.rerun import rerun as run_rerun
+    from app.rerun import RerunError
+    from app.rerun import rerun as run_rerun
 
     try:
         r = run_rerun(path, simulate)
@@ -635,7 +635,7 @@ def log_recover(
     fixed: Annotated[Path, typer.Argument(help="where to write the complete, indexed copy")],
 ) -> None:
     """Write a complete, indexed MCAP file from what is readable in a damaged or unfinished one."""
-    from farm.runlog import recover
+    from record.reader import recover
 
     if fixed.exists():
         typer.echo(f"error: {fixed} exists; choose another name", err=True)
@@ -662,7 +662,7 @@ def secure_init(
 ) -> None:
     """Make a CA, router/coordinator/worker certificates and Zenoh configs for mutual TLS with an ACL;
     then `farm coordinator --secure DIR` and `farm worker --secure DIR` (deploy/README.md)."""
-    from farm.secure import SecureError, init
+    from app.secure import SecureError, init
 
     try:
         written = init(directory, host or ["localhost"], port, days, prefix)

@@ -14,21 +14,21 @@ from pathlib import Path
 
 import zenoh
 
+from app.progress import Progress
+from app.resume import Resumed, checkpoints, open_record, start_segment, target
+from coordinator.coordinator import Coordinator, FarmSummary
 from coordinator.engine import RunStalled
-from coordinator.farm import Coordinator, FarmSummary
 from coordinator.recorder import Recorder, record_log, run_metadata, run_summary
 from farm.bus import Keys, island_base, listening_endpoints, new_run_id, session_config
 from farm.config import FarmConfig
-from farm.progress import Progress
-from farm.recordfeed import FeedOut
-from farm.resume import Resumed, checkpoints, open_record, start_segment, target
+from record.feed import FeedOut
 
 log = logging.getLogger("farm.coordinator")
 
 
 def local_endpoint(endpoints: list[str]) -> str:
     """The endpoint a worker on this host should connect to: plain tcp, or TLS to ``localhost`` (the
-    name the router's certificate carries, farm/secure.py)."""
+    name the router's certificate carries, app/secure.py)."""
     tcp = [e for e in endpoints if e.startswith("tcp/")]
     for e in tcp:
         if "127.0.0.1" in e:
@@ -45,7 +45,7 @@ def start_local_workers(
     cfg: FarmConfig, n: int, endpoint: str, run_id: str, secure: Path | None = None
 ) -> list[LocalWorker]:
     cmd = [
-        sys.executable, "-m", "farm", "worker", "--connect", endpoint, "--run", run_id,
+        sys.executable, "-m", "app", "worker", "--connect", endpoint, "--run", run_id,
         "--prefix", cfg.farm.prefix, "--lease-ms", str(cfg.farm.worker_lease_ms), "--procs", "1",
         "--exit-after-run", "--quiet",
     ]  # fmt: skip
@@ -135,7 +135,7 @@ def run(
     run_id: str | None = None,
     island: int | None = None,
 ) -> FarmSummary:
-    """A run through the farm; with ``resumed`` (farm/resume.py) the next segment of a crashed one;
+    """A run through the farm; with ``resumed`` (app/resume.py) the next segment of a crashed one;
     with ``island`` one island of a run of several (``run_id`` its island run id, run_islands)."""
     if (local_workers or recorder_mode is RecorderMode.LOCAL) and not listen and zenoh_config is None:
         listen = ["tcp/127.0.0.1:0"]
@@ -241,7 +241,7 @@ def run(
 
 
 def open_feed(cfg: FarmConfig, path: Path, run_id: str, resumed: Resumed | None) -> tuple[Recorder, FeedOut]:
-    """The run's recorder writing to the bus: a recorder process takes the feed (farm/recordfeed.py)."""
+    """The run's recorder writing to the bus: a recorder process takes the feed (record/feed.py)."""
     lineage = resumed.lineage if resumed is not None else None
     rec = cfg.record
     feed = FeedOut(run_id, run_metadata(cfg, run_id, lineage), str(path), rec.compression, rec.max_backlog)
@@ -277,7 +277,7 @@ class LocalRecorder:
 
     def __init__(self, cfg: FarmConfig, endpoint: str, run_id: str, path: Path, secure: Path | None) -> None:
         self.cmd = [
-            sys.executable, "-m", "farm", "recorder", "--connect", endpoint, "--run", run_id,
+            sys.executable, "-m", "app", "recorder", "--connect", endpoint, "--run", run_id,
             "--prefix", cfg.farm.prefix, "--quiet", "--overwrite",
         ]  # fmt: skip
         if secure is not None:
@@ -428,7 +428,7 @@ def run_islands(
         )
         for k in range(isl.count):
             cmd = [
-                sys.executable, "-m", "farm", "coordinator", "--config", cfg.source, "--island", str(k),
+                sys.executable, "-m", "app", "coordinator", "--config", cfg.source, "--island", str(k),
                 "--run-base", base, "--seed", str(cfg.run.seed + k), "--connect", endpoint,
                 "--listen", "tcp/127.0.0.1:0", "--recorder", recorder_mode.value,
             ]  # fmt: skip

@@ -10,8 +10,8 @@ import numpy as np
 
 from farm.codec import genome_from_json
 from farm.forces import force_table
-from farm.runlog import load_run, summary
 from farm.task import EvalTask, WalkTask, task_of
+from record.reader import load_run, summary
 
 
 def _rolling(x: np.ndarray, window: int) -> np.ndarray:
@@ -203,7 +203,7 @@ def write_islands_report(paths: list[Path], out_dir: str | Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from farm.runlog import run_summary_of
+    from record.reader import run_summary_of
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -28,10 +28,10 @@ from farm.config import (
     RunSettings,
 )
 from farm.genome import GenomeKind
-from farm.mcap_schemas import ORDER_ABANDON, ORDER_ASK, ORDER_HANDED_OUT, ORDER_RETRACT, ORDER_TELL
-from farm.runlog import iter_messages, metadata
 from farm.task import task_of
 from farm.termination import Cut, ErrorProfile
+from record.reader import iter_messages, metadata
+from record.schemas import ORDER_ABANDON, ORDER_ASK, ORDER_HANDED_OUT, ORDER_RETRACT, ORDER_TELL
 
 
 class RerunError(ValueError):

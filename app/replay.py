@@ -13,9 +13,9 @@ import numpy as np
 from farm.codec import genome_from_json
 from farm.forces import force_table
 from farm.genome import Genome
-from farm.mcap_schemas import json_number
-from farm.runlog import iter_messages, metadata
 from farm.task import EvalResult, Task, WalkTask, task_of
+from record.reader import iter_messages, metadata
+from record.schemas import json_number
 
 
 class ReplayError(ValueError):

@@ -1,3 +1,0 @@
-from farm.cli import app
-
-app(prog_name="farm")
