@@ -161,7 +161,7 @@ def coordinator(
     _logging(quiet)
     from app.resume import prepare
     from coordinator.checkpoint import CheckpointError
-    from coordinator.engine import RunStalled
+    from coordinator.events import RunStalled
 
     resumed = None
     if resume is not None:

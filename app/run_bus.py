@@ -17,7 +17,7 @@ import zenoh
 from app.progress import Progress
 from app.resume import Resumed, checkpoints, open_record, start_segment, target
 from coordinator.coordinator import Coordinator, FarmSummary
-from coordinator.engine import RunStalled
+from coordinator.events import RunStalled
 from coordinator.recorder import Recorder, record_log, run_metadata, run_summary
 from farm.bus import Keys, island_base, listening_endpoints, new_run_id, session_config
 from farm.config import FarmConfig

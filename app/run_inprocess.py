@@ -8,7 +8,7 @@ from pathlib import Path
 
 from app.resume import Resumed, open_record, target
 from coordinator.checkpoint import take
-from coordinator.engine import Event, NewBest, RunStalled
+from coordinator.events import Event, NewBest, RunStalled
 from coordinator.inprocess import RunSummary, run_inprocess
 from coordinator.optimizer import AskTell
 from coordinator.recorder import record_log, run_summary

@@ -465,7 +465,7 @@ def _clock(seconds: float) -> str:
 
 
 def _run_one(runner: str, workers: int, cfg: FarmConfig, path: Path) -> float:
-    from coordinator.engine import RunStalled
+    from coordinator.events import RunStalled
 
     quiet: Callable[[str], None] = lambda _line: None  # noqa: E731
     try:

@@ -75,7 +75,7 @@ def build(name: str, overrides: dict[str, Any], evaluations: int) -> FarmConfig:
 
 
 def one_run(job: tuple[str, FarmConfig, int]) -> dict[str, Any]:
-    from coordinator.engine import NewBest
+    from coordinator.events import NewBest
     from coordinator.inprocess import run_inprocess
 
     name, cfg, seed = job

@@ -62,7 +62,7 @@ def rules(base: FarmConfig) -> dict[str, FarmConfig]:
 
 def one_run(job: tuple[str, FarmConfig, int]) -> dict[str, Any]:
     """One seeded run in this process: its trace of bests and its steps per evaluation over time."""
-    from coordinator.engine import Evaluated, NewBest
+    from coordinator.events import Evaluated, NewBest
     from coordinator.inprocess import run_inprocess
 
     name, cfg, seed = job

@@ -141,7 +141,7 @@ def tripod(job: tuple[int, int]) -> dict[str, Any]:
 
 
 def gp_run(job: tuple[FarmConfig, int]) -> dict[str, Any]:
-    from coordinator.engine import NewBest
+    from coordinator.events import NewBest
     from coordinator.inprocess import run_inprocess
 
     cfg, seed = job

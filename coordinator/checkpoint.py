@@ -52,7 +52,8 @@ _ALLOWED: dict[str, frozenset[str]] = {
     "copyreg": frozenset({"_reconstructor"}),
     "coordinator.checkpoint": frozenset({"Checkpoint"}),
     "coordinator.cmaes": frozenset({"CmaEs"}),
-    "coordinator.engine": frozenset({"Best", "Engine", "EvalRequest", "Individual", "Stats"}),
+    "coordinator.engine": frozenset({"Engine", "Individual"}),
+    "coordinator.events": frozenset({"Best", "EvalRequest", "Stats"}),
     "coordinator.coordinator": frozenset({"FarmStats"}),
     "coordinator.operators": frozenset({"Ranges"}),
     "farm.config": frozenset({"CmaesConfig", "EngineConfig"}),
@@ -99,6 +100,9 @@ class Checkpoint:
 # checkpoint names each class by its module path, so every move of a pickled class adds a line here.
 _MOVED: dict[tuple[str, str], tuple[str, str]] = {
     ("coordinator.farm", "FarmStats"): ("coordinator.coordinator", "FarmStats"),  # issue 21's layout
+    ("coordinator.engine", "Best"): ("coordinator.events", "Best"),
+    ("coordinator.engine", "EvalRequest"): ("coordinator.events", "EvalRequest"),
+    ("coordinator.engine", "Stats"): ("coordinator.events", "Stats"),
 }
 
 

@@ -19,7 +19,7 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
-from coordinator.engine import (
+from coordinator.events import (
     Abandoned,
     Asked,
     Best,
@@ -30,6 +30,7 @@ from coordinator.engine import (
     Retracted,
     Stats,
     Told,
+    budget_spent,
     retract_best,
 )
 from farm.config import CmaesConfig, EngineConfig
@@ -214,14 +215,7 @@ class CmaEs:
         return True
 
     def done(self, elapsed: float | None = None) -> bool:
-        cfg, st = self.limits, self.stats
-        return (
-            st.tournaments >= cfg.max_tournaments
-            or (cfg.max_evaluations > 0 and st.evaluations >= cfg.max_evaluations)
-            or (cfg.target_fitness >= 0 and st.best_fitness <= cfg.target_fitness)
-            or (cfg.max_wall_time > 0 and elapsed is not None and elapsed >= cfg.max_wall_time)
-            or st.stalled is not None
-        )
+        return budget_spent(self.limits, self.stats, elapsed)
 
     @property
     def in_flight(self) -> int:

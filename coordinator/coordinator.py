@@ -25,7 +25,7 @@ from typing import Any
 import zenoh
 
 from coordinator.checkpoint import Checkpoint, CheckpointError, take
-from coordinator.engine import EvalRequest, Told
+from coordinator.events import EvalRequest, Told
 from coordinator.optimizer import AskTell, make_optimizer
 from coordinator.quota import Standing, WorkerQuota
 from coordinator.verify import Answer, Check, Judgement, Outcome, Verifier

@@ -7,7 +7,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from coordinator.engine import EvalRequest, Event
+from coordinator.events import EvalRequest, Event
 from coordinator.optimizer import AskTell, make_optimizer
 from farm.config import FarmConfig
 from farm.task import EvalResult, Task

@@ -12,7 +12,8 @@ from typing import Protocol
 
 import numpy as np
 
-from coordinator.engine import Engine, EvalRequest, Event, Stats, Told
+from coordinator.engine import Engine
+from coordinator.events import EvalRequest, Event, Stats, Told
 from farm.config import FarmConfig, Optimizer
 from farm.task import WalkTask
 from farm.termination import ErrorProfile

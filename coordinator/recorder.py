@@ -27,7 +27,7 @@ import orjson
 from mcap.writer import CompressionType, Writer
 
 from coordinator import checkpoint
-from coordinator.engine import (
+from coordinator.events import (
     Abandoned,
     Asked,
     ChannelAdapted,
@@ -39,9 +39,7 @@ from coordinator.engine import (
     SigmaAdapted,
     TournamentDone,
 )
-from coordinator.engine import (
-    Evaluated as EngineEvaluated,
-)
+from coordinator.events import Evaluated as EngineEvaluated
 from coordinator.optimizer import AskTell
 from farm.bus import island_index
 from farm.codec import genome_to_json

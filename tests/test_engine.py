@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from strategies import LEG_KINDS
 
-from coordinator.engine import Engine, Evaluated, NewBest, Told, TournamentDone
+from coordinator.engine import Engine
+from coordinator.events import Evaluated, NewBest, Told, TournamentDone
 from coordinator.inprocess import run_inprocess
 from farm.config import EngineConfig, FarmConfig, load_config
 from farm.genome import GeneBounds, GenomeKind, validate
@@ -326,7 +327,7 @@ def test_a_clone_is_answered_from_the_cache_only_when_the_cached_run_covers_the_
     eng.subscribe(lambda e: seen.append(e) if isinstance(e, Evaluated) else None)
 
     def req(width, bound=np.inf, complete=False):
-        from coordinator.engine import EvalRequest
+        from coordinator.events import EvalRequest
 
         return EvalRequest(999, 0, g, width, complete, 0, bound)
 

@@ -487,7 +487,7 @@ def test_a_late_answer_to_an_earlier_dispatch_still_counts_and_a_swapped_token_d
     """Tokens of earlier attempts stay valid, so a slow worker's answer is not taken for a forgery
     once its task was sent elsewhere too; a token only answers the dispatch to the worker it went to."""
     from coordinator.coordinator import Coordinator
-    from coordinator.engine import Told
+    from coordinator.events import Told
 
     cfg = small_config(50, verify_bests=False, verify_fraction=0.0)  # no result held for a check here
     session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from farmkit import RunningCoordinator, ScriptedWorker, WorkerProcess, small_config, wait_until
 
-from coordinator.engine import Retracted
+from coordinator.events import Retracted
 from coordinator.verify import Answer, Check, Outcome, Verifier, agree
 from farm.termination import Cut, complete_profile
 
@@ -541,7 +541,7 @@ def test_cmaes_takes_back_a_liars_results_below_its_best_too():
 def test_the_record_marks_a_restored_best_and_inspect_leaves_the_retracted_one_out(tmp_path):
     import jsonschema
 
-    from coordinator.engine import Best, NewBest
+    from coordinator.events import Best, NewBest
     from coordinator.recorder import Recorder
     from farm.genome import GenomeKind, random_genome
     from record.reader import iter_messages, load_run
