@@ -98,7 +98,7 @@ def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
         if best is not None and best["eval_id"] in run.trajectories:
             _walk_plots(task, best, run.trajectories[best["eval_id"]], plt, save)
     elif best is not None and best["eval_id"] in run.trajectories:
-        from coordinator.recorder import rest_tcp
+        from farm.geometry import rest_tcp
         from farm.trajectory import ideal_path
 
         tr = run.trajectories[best["eval_id"]]

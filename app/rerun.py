@@ -18,17 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from farm.config import (
-    CmaesConfig,
-    EngineConfig,
-    FarmConfig,
-    FarmSettings,
-    IslandSettings,
-    Optimizer,
-    RunSettings,
-)
-from farm.genome import GenomeKind
-from farm.task import task_of
+from farm.config import ConfigError, FarmConfig, config_of
 from farm.termination import Cut, ErrorProfile
 from record.reader import iter_messages, metadata
 from record.schemas import ORDER_ABANDON, ORDER_ASK, ORDER_HANDED_OUT, ORDER_RETRACT, ORDER_TELL
@@ -51,29 +41,6 @@ class RerunReport:
     @property
     def same(self) -> bool:
         return self.digest == self.recorded_digest and self.best_fitness == self.recorded_best
-
-
-def config_of(meta: dict[str, dict[str, str]]) -> FarmConfig:
-    """The run's configuration, from its ``run`` and ``config`` metadata."""
-    run, config = meta.get("run", {}), meta.get("config", {})
-    if "task" not in config or "engine" not in config:
-        raise RerunError("the record has no configuration metadata (not a legfarm run?)")
-    try:
-        return FarmConfig(
-            run=RunSettings(
-                name=run.get("name", "rerun"),
-                seed=int(run["seed"]),
-                genome=GenomeKind(run["genome"]),
-                optimizer=Optimizer(config.get("optimizer", "gp")),
-            ),
-            task=task_of(json.loads(config["task"])),
-            engine=EngineConfig(**json.loads(config["engine"])),
-            farm=FarmSettings(**json.loads(config.get("farm", "{}"))),
-            cmaes=CmaesConfig(**json.loads(config.get("cmaes", "{}"))),
-            islands=IslandSettings(**json.loads(config.get("islands", "{}"))),
-        )
-    except (KeyError, TypeError, ValueError) as exc:
-        raise RerunError(f"the record's configuration cannot be read: {exc!r}") from None
 
 
 def _profile(record: dict[str, Any], cfg: FarmConfig) -> ErrorProfile:
@@ -99,7 +66,10 @@ def rerun(path: str | Path, simulate: bool = False) -> RerunReport:
     version = meta.get("run", {}).get("legfarm_format", "0")
     if not version.isdigit() or int(version) < 3:
         raise RerunError("the record was written before runs kept their order (format 3); it cannot be rerun")
-    cfg = config_of(meta)
+    try:
+        cfg = config_of(meta)
+    except ConfigError as exc:
+        raise RerunError(str(exc)) from None
     if cfg.islands.count > 1:
         raise RerunError(
             "an island of a run of several takes genomes from the others, which its record does not keep "

@@ -18,7 +18,7 @@ from pathlib import Path
 from coordinator.checkpoint import Checkpoint, CheckpointError, check_matches, last_in
 from coordinator.recorder import McapOut, Recorder, open_recorder, output_path
 from farm.bus import island_index, new_run_id
-from farm.config import FarmConfig
+from farm.config import ConfigError, FarmConfig, config_of
 from record.reader import Scan
 
 log = logging.getLogger("farm.coordinator")
@@ -41,8 +41,6 @@ def segment_run_id(first: str, segment: int) -> str:
 def prepare(resume: Path, cfg: FarmConfig | None, output: Path | None, overwrite: bool) -> Resumed:
     """Read ``resume``'s last intact checkpoint and decide the new segment (CheckpointError if the
     file or its checkpoint cannot be used, or ``cfg`` is not the run's configuration)."""
-    from app.rerun import RerunError, config_of
-
     if not resume.is_file():
         raise CheckpointError(f"{resume}: no such file")
     cp, old = last_in(resume)
@@ -60,7 +58,7 @@ def prepare(resume: Path, cfg: FarmConfig | None, output: Path | None, overwrite
     if cfg is None:
         try:
             cfg = config_of(meta)
-        except RerunError as exc:
+        except ConfigError as exc:
             raise CheckpointError(f"{resume}: {exc}") from None
     check_matches(cp, cfg, str(resume))
     segment = int(run.get("segment", "0")) + 1

@@ -28,7 +28,8 @@ import numpy as np  # noqa: E402
 
 from farm.forces import force_table  # noqa: E402
 from farm.genome import GenomeKind, instruction_genome, random_genome  # noqa: E402
-from farm.task import ChannelSpec, EvalTask, ExitPenalty  # noqa: E402
+from farm.task import ChannelSpec, EvalTask  # noqa: E402
+from farm.termination import ExitPenalty  # noqa: E402
 from sim import evaluate, world_for  # noqa: E402
 from sim._pybullet import pb  # noqa: E402
 from sim.reference import reference as reference_controller  # noqa: E402

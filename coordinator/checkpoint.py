@@ -58,8 +58,8 @@ _ALLOWED: dict[str, frozenset[str]] = {
     "coordinator.operators": frozenset({"Ranges"}),
     "farm.config": frozenset({"CmaesConfig", "EngineConfig"}),
     "farm.genome": frozenset({"GeneBounds", "Genome", "GenomeKind"}),
-    "farm.task": frozenset({"ChannelSpec", "ExitPenalty"}),
-    "farm.termination": frozenset({"Cut", "ErrorProfile"}),
+    "farm.task": frozenset({"ChannelSpec"}),
+    "farm.termination": frozenset({"Cut", "ErrorProfile", "ExitPenalty"}),
     "numpy": frozenset({"dtype", "ndarray"}),
     "numpy.linalg": frozenset({"eigh"}),  # cma keeps the function it decomposes with
     "numpy.random._mt19937": frozenset({"MT19937"}),
@@ -103,6 +103,7 @@ _MOVED: dict[tuple[str, str], tuple[str, str]] = {
     ("coordinator.engine", "Best"): ("coordinator.events", "Best"),
     ("coordinator.engine", "EvalRequest"): ("coordinator.events", "EvalRequest"),
     ("coordinator.engine", "Stats"): ("coordinator.events", "Stats"),
+    ("farm.task", "ExitPenalty"): ("farm.termination", "ExitPenalty"),
 }
 
 

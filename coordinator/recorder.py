@@ -45,7 +45,8 @@ from farm.bus import island_index
 from farm.codec import genome_to_json
 from farm.config import FarmConfig
 from farm.genome import Genome
-from farm.task import LegSpec, WalkTask
+from farm.geometry import rest_tcp
+from farm.task import WalkTask
 from farm.termination import Cut, ErrorProfile
 from farm.trajectory import ideal_path
 from farm.wire import WireResult, WireTrajectory, trajectory_of_columns
@@ -703,12 +704,6 @@ def open_recorder(
         compression=rec.compression,
         lineage=lineage,
     )
-
-
-def rest_tcp(leg: LegSpec) -> np.ndarray:
-    """The TCP of the hanging leg (zero angles), from the geometry of sim/urdf.py; equal to what
-    PyBullet reports to float32 precision (tests/test_recording.py)."""
-    return np.array([leg.coxa_length, 0.0, leg.mount_height - leg.femur_length - leg.tibia_length])
 
 
 class _McapLogHandler(logging.Handler):

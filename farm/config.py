@@ -7,6 +7,7 @@ copy (:func:`dataclasses.replace`), never by mutation.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 import typing
@@ -30,6 +31,7 @@ from farm.task import (
     TrajectorySpec,
     WalkSpec,
     WalkTask,
+    task_of,
 )
 
 
@@ -614,3 +616,27 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
         islands=islands,
         source=source,
     )
+
+
+def config_of(meta: dict[str, dict[str, str]]) -> FarmConfig:
+    """The run's configuration, from a record's ``run`` and ``config`` metadata (what
+    record/writer.py's ``run_metadata`` wrote); ConfigError if it cannot be read."""
+    run, config = meta.get("run", {}), meta.get("config", {})
+    if "task" not in config or "engine" not in config:
+        raise ConfigError("the record has no configuration metadata (not a legfarm run?)")
+    try:
+        return FarmConfig(
+            run=RunSettings(
+                name=run.get("name", "rerun"),
+                seed=int(run["seed"]),
+                genome=GenomeKind(run["genome"]),
+                optimizer=Optimizer(config.get("optimizer", "gp")),
+            ),
+            task=task_of(json.loads(config["task"])),
+            engine=EngineConfig(**json.loads(config["engine"])),
+            farm=FarmSettings(**json.loads(config.get("farm", "{}"))),
+            cmaes=CmaesConfig(**json.loads(config.get("cmaes", "{}"))),
+            islands=IslandSettings(**json.loads(config.get("islands", "{}"))),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"the record's configuration cannot be read: {exc!r}") from None

@@ -1,4 +1,4 @@
-"""Robot dimensions without PyBullet: what the URDF builders (sim/) and the 3D replay (coordinator/)
+"""Robot dimensions without PyBullet: what the URDF builders (sim/) and the 3D replay (record/)
 both need, so that the coordinator and the recorder never load the simulator."""
 
 from __future__ import annotations
@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from farm.task import HexapodSpec, LegSpec
 
@@ -33,6 +34,12 @@ class LegGeometry:
             spec.tibia_mass,
             spec.radius,
         )
+
+
+def rest_tcp(leg: LegSpec) -> npt.NDArray[np.float64]:
+    """The TCP of the hanging leg (zero angles), from the geometry of sim/urdf.py alone; PyBullet
+    reports the same to float32 precision (tests/test_reference.py)."""
+    return np.array([leg.coxa_length, 0.0, leg.mount_height - leg.femur_length - leg.tibia_length])
 
 
 # Three legs a side, coxae pointing outwards (+x on the right, -x on the left).

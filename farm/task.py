@@ -17,15 +17,13 @@ import json
 import math
 from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import numpy.typing as npt
 
 from farm.genome import DEFAULT_MAX_GENES, GeneBounds, GenomeKind
-
-if TYPE_CHECKING:
-    from farm.termination import ErrorProfile
+from farm.termination import ErrorProfile, ExitPenalty
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -67,13 +65,6 @@ class TrajectorySpec:
     accel: float = 0.3
     cruise: float = 0.6
     decel: float = 0.3
-
-
-class ExitPenalty(StrEnum):
-    """How a prematurely terminated evaluation is scored over the steps it did not simulate."""
-
-    HOLD = "hold"  # each remaining step costs the squared distance at the moment the TCP left
-    CHANNEL = "channel"  # each remaining step costs the channel width squared
 
 
 @dataclass(frozen=True)

@@ -29,9 +29,14 @@ from enum import StrEnum
 import numpy as np
 import numpy.typing as npt
 
-from farm.task import ExitPenalty
-
 FloatArray = npt.NDArray[np.float64]
+
+
+class ExitPenalty(StrEnum):
+    """How a prematurely terminated evaluation is scored over the steps it did not simulate."""
+
+    HOLD = "hold"  # each remaining step costs the squared distance at the moment the TCP left
+    CHANNEL = "channel"  # each remaining step costs the channel width squared
 
 
 class Cut(StrEnum):

@@ -17,8 +17,8 @@ import numpy.typing as npt
 
 from farm.codec import genome_from_dict, genome_to_dict
 from farm.genome import GeneBounds, Genome, GenomeError
-from farm.task import ExitPenalty, Task, Trajectory
-from farm.termination import Cut, ErrorProfile, ProfileError, check_profile
+from farm.task import Task, Trajectory
+from farm.termination import Cut, ErrorProfile, ExitPenalty, ProfileError, check_profile
 
 PROTOCOL_VERSION = 5  # 3: dispatch tokens, worker keys (docs/protocol.md, "Threats"); 4: platform;
 # 5: trajectories published to a recorder, their digest in the result
@@ -187,11 +187,18 @@ def _batch(obj: dict[str, Any], key: str, what: str) -> list[Any]:
 _F4 = np.dtype("<f4")
 
 
+def walk_problem(quaternions: npt.NDArray[np.float32], contacts: npt.NDArray[np.float32]) -> str | None:
+    """What is wrong with a walk's body orientations and contacts, or None (the 3D replay reads them)."""
+    if not (np.abs(np.linalg.norm(quaternions.astype(np.float64), axis=1) - 1.0) < 1e-3).all():
+        return "its body orientations are not unit quaternions"
+    if not np.isin(contacts, (0.0, 1.0)).all():
+        return "its contacts are not 0 or 1"
+    return None
+
+
 def trajectory_problem(tr: WireTrajectory, task: Task) -> str | None:
     """What makes a trajectory from the bus unfit for ``task``'s record and replay, or None: its
     joint count, and a walk's body pose and contacts exactly when the task is a walk."""
-    from record.feed import walk_problem
-
     got = tr.joint_angles.shape[1]
     if got != task.n_joints:
         return f"{got} joints, the task has {task.n_joints}"

@@ -34,10 +34,9 @@ from typing import Any
 
 import msgpack
 import numpy as np
-import numpy.typing as npt
 import zenoh
 
-from farm.wire import MAX_SAMPLES, WireError, pack_message, unpack_message
+from farm.wire import MAX_SAMPLES, WireError, pack_message, unpack_message, walk_problem
 from record.reader import Scan
 from record.schemas import TOPICS, TRAJECTORY_FIELDS, WALK_FIELDS, canonical_samples, decode_trajectory
 
@@ -387,15 +386,6 @@ def check_trajectory(payload: bytes, eval_id: int, walk: bool | None = None) -> 
             raise ValueError(problem)
     if not all(np.isfinite(c).all() for c in cols.values()):
         raise ValueError("it holds a value that is not finite")
-
-
-def walk_problem(quaternions: npt.NDArray[np.float32], contacts: npt.NDArray[np.float32]) -> str | None:
-    """What is wrong with a walk's body orientations and contacts, or None (the 3D replay reads them)."""
-    if not (np.abs(np.linalg.norm(quaternions.astype(np.float64), axis=1) - 1.0) < 1e-3).all():
-        return "its body orientations are not unit quaternions"
-    if not np.isin(contacts, (0.0, 1.0)).all():
-        return "its contacts are not 0 or 1"
-    return None
 
 
 def encode_trajectories(run: str, worker: str, payloads: list[bytes]) -> bytes:

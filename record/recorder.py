@@ -24,6 +24,7 @@ import zenoh
 
 from coordinator.recorder import McapOut
 from farm.bus import Keys
+from farm.config import ConfigError, config_of
 from farm.ratelimit import RateLimitedLog
 from farm.wire import DIGEST_BYTES, WireError, decode_error
 from record.feed import (
@@ -202,15 +203,13 @@ class RecorderService:
             pass
 
     def _open(self, run: str, obj: dict[str, Any]) -> None:
-        from app.rerun import RerunError, config_of
-
         start = obj.get("start")
         if not isinstance(start, dict) or not isinstance(start.get("metadata"), dict):
             raise RecorderError(f"run {run}'s first record reply carries no start (an older build?)")
         metadata = start["metadata"]
         try:
             cfg = config_of(metadata)
-        except RerunError as exc:
+        except ConfigError as exc:
             raise RecorderError(f"run {run}: {exc}") from None
         self.matcher.walk = cfg.task.signed_fitness  # a walk's trajectories have a walk's columns
         first = int(obj["first"])

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from farm.genome import Genome, instruction_genome
+from farm.geometry import rest_tcp
 from farm.task import EvalResult, EvalTask, FloatArray, LegSpec
 from farm.trajectory import ideal_path
 from sim._pybullet import pb
@@ -58,11 +59,6 @@ def leg_ik(leg: LegSpec, points: FloatArray) -> FloatArray:
     knee = np.arccos(np.clip(cos_knee, -1.0, 1.0))
     pitch = np.arctan2(rho, -h) + np.arctan2(l2 * np.sin(knee), l1 + l2 * np.cos(knee))
     return np.column_stack([yaw, pitch, knee])
-
-
-def geometric_rest_tcp(leg: LegSpec) -> FloatArray:
-    """The TCP of the hanging leg from the geometry alone (PyBullet reports it rounded to float32)."""
-    return np.array([leg.coxa_length, 0.0, leg.mount_height - leg.femur_length - leg.tibia_length])
 
 
 @dataclass(frozen=True)
@@ -115,7 +111,7 @@ def reference(task: EvalTask, shrink: float = DEFAULT_SHRINK) -> Reference:
     _, ideal, _ = ideal_for(world, task)
     # the path in the geometry's own frame: PyBullet's rest TCP is rounded to float32, and near the
     # straight knee arccos turns that rounding into a visible angle
-    offset = geometric_rest_tcp(leg) - world.rest_tcp
+    offset = rest_tcp(leg) - world.rest_tcp
     start = ideal_path(task.trajectory, world.rest_tcp, np.zeros(1))
     targets = leg_ik(leg, np.vstack([start, ideal]) + offset)  # q_s at t_0 .. t_N
     lower, upper = np.asarray(leg.joint_lower), np.asarray(leg.joint_upper)

@@ -280,7 +280,7 @@ def test_inspect_json_has_the_promised_keys(recorded_run):
 
 
 def test_rest_tcp_from_geometry_equals_pybullet():
-    from coordinator.recorder import rest_tcp
+    from farm.geometry import rest_tcp
     from farm.task import EvalTask
     from sim import world_for
 

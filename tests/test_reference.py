@@ -9,10 +9,11 @@ from typer.testing import CliRunner
 
 from app.cli import app
 from farm.genome import instruction_genome
+from farm.geometry import rest_tcp
 from farm.task import ChannelSpec, EvalTask, TrajectorySpec
 from farm.trajectory import ideal_path
 from sim import evaluate, world_for
-from sim.reference import ReferenceError, geometric_rest_tcp, leg_ik, reference
+from sim.reference import ReferenceError, leg_ik, reference
 
 TASK = EvalTask()
 OPEN = dataclasses.replace(TASK, channel=ChannelSpec(enabled=False))
@@ -32,8 +33,8 @@ def test_closed_form_ik_inverts_the_legs_geometry_and_pybullet_agrees():
     q = rng.uniform([-1.0, -0.5, 0.05], [1.0, 2.0, 2.5], size=(400, 3))
     q = q[forward_kinematics(leg, q)[:, 0] / np.cos(q[:, 0]) > 0]  # the foot outward of the yaw axis
     assert len(q) > 200 and np.allclose(leg_ik(leg, forward_kinematics(leg, q)), q, atol=1e-9)
-    assert np.allclose(forward_kinematics(leg, np.zeros((1, 3)))[0], geometric_rest_tcp(leg))
-    assert np.allclose(world_for(TASK).rest_tcp, geometric_rest_tcp(leg), atol=1e-6)
+    assert np.allclose(forward_kinematics(leg, np.zeros((1, 3)))[0], rest_tcp(leg))
+    assert np.allclose(world_for(TASK).rest_tcp, rest_tcp(leg), atol=1e-6)
     with pytest.raises(ReferenceError, match="leaves the leg's reach"):
         leg_ik(leg, np.array([[0.05, 0.0, 0.0]]))
 

@@ -11,7 +11,8 @@ from strategies import LEG_KINDS
 
 from farm.codec import encode_genome
 from farm.genome import GenomeError, GenomeKind, instruction_genome, random_genome, spline_genome
-from farm.task import ChannelSpec, EvalTask, ExitPenalty, HexapodSpec, SimSettings
+from farm.task import ChannelSpec, EvalTask, HexapodSpec, SimSettings
+from farm.termination import ExitPenalty
 from farm.trajectory import ideal_path
 from sim import evaluate, world_for
 from sim._pybullet import pb

@@ -9,8 +9,16 @@ import pytest
 from strategies import LEG_KINDS
 
 from farm.genome import GenomeKind, random_genome
-from farm.task import ChannelSpec, EvalTask, ExitPenalty
-from farm.termination import Cut, ErrorProfile, ProfileError, check_profile, complete_profile, profile_of
+from farm.task import ChannelSpec, EvalTask
+from farm.termination import (
+    Cut,
+    ErrorProfile,
+    ExitPenalty,
+    ProfileError,
+    check_profile,
+    complete_profile,
+    profile_of,
+)
 from sim import evaluate
 
 TASK = EvalTask()
