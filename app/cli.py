@@ -320,7 +320,7 @@ def recorder(
     import zenoh
 
     from farm.bus import Keys, session_config
-    from record.recorder import RecorderError, RecorderService
+    from record.recorder import Recorder, RecorderError
 
     stop = threading.Event()
     import signal as _signal
@@ -335,7 +335,7 @@ def recorder(
         typer.echo(f"error: zenoh: {exc}", err=True)
         raise typer.Exit(1) from None
     try:
-        service = RecorderService(session, Keys(prefix), run, output, overwrite, find_timeout=wait)
+        service = Recorder(session, Keys(prefix), run, output, overwrite, find_timeout=wait)
         got = service.serve(stop)
     except (RecorderError, FileExistsError) as exc:
         typer.echo(f"error: {exc}", err=True)

@@ -16,10 +16,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from coordinator.checkpoint import Checkpoint, CheckpointError, check_matches, last_in
-from coordinator.recorder import McapOut, Recorder, open_recorder, output_path
+from coordinator.listener import RecordListener, output_path, record_to_file
 from farm.bus import island_index, new_run_id
 from farm.config import ConfigError, FarmConfig, config_of
 from record.reader import Scan
+from record.writer import McapOut
 
 log = logging.getLogger("farm.coordinator")
 
@@ -96,15 +97,15 @@ def island_of(resumed: Resumed) -> int | None:
 
 def open_record(
     cfg: FarmConfig, path: Path, run_id: str, overwrite: bool, resumed: Resumed | None
-) -> Recorder:
+) -> RecordListener:
     """The run's recorder; a resumed segment's starts with what its checkpoint covers."""
-    recorder = open_recorder(cfg, path, run_id, overwrite, resumed.lineage if resumed is not None else None)
+    recorder = record_to_file(cfg, path, run_id, overwrite, resumed.lineage if resumed is not None else None)
     if resumed is not None:
         start_segment(recorder, resumed)
     return recorder
 
 
-def start_segment(recorder: Recorder, resumed: Resumed) -> None:
+def start_segment(recorder: RecordListener, resumed: Resumed) -> None:
     """The new file begins with what the checkpoint covers."""
     cp = resumed.checkpoint
     # a file written here starts from the scan made already; a recorder elsewhere reads the old file
@@ -122,7 +123,7 @@ def start_segment(recorder: Recorder, resumed: Resumed) -> None:
 
 
 def checkpoints(
-    recorder: Recorder, state: Callable[[dict[str, int]], bytes], every: float
+    recorder: RecordListener, state: Callable[[dict[str, int]], bytes], every: float
 ) -> Callable[[object], None]:
     """A tick that attaches a checkpoint to the record every ``every`` seconds (0: never; the caller
     takes one at exit)."""

@@ -18,10 +18,11 @@ from app.progress import Progress
 from app.resume import Resumed, checkpoints, open_record, start_segment, target
 from coordinator.coordinator import Coordinator, FarmSummary
 from coordinator.events import RunStalled
-from coordinator.recorder import Recorder, record_log, run_metadata, run_summary
+from coordinator.listener import RecordListener, record_log, run_summary
 from farm.bus import Keys, island_base, listening_endpoints, new_run_id, session_config
 from farm.config import FarmConfig
 from record.feed import FeedOut
+from record.writer import run_metadata
 
 log = logging.getLogger("farm.coordinator")
 
@@ -240,12 +241,14 @@ def run(
     return summary
 
 
-def open_feed(cfg: FarmConfig, path: Path, run_id: str, resumed: Resumed | None) -> tuple[Recorder, FeedOut]:
+def open_feed(
+    cfg: FarmConfig, path: Path, run_id: str, resumed: Resumed | None
+) -> tuple[RecordListener, FeedOut]:
     """The run's recorder writing to the bus: a recorder process takes the feed (record/feed.py)."""
     lineage = resumed.lineage if resumed is not None else None
     rec = cfg.record
     feed = FeedOut(run_id, run_metadata(cfg, run_id, lineage), str(path), rec.compression, rec.max_backlog)
-    recorder = Recorder(
+    recorder = RecordListener(
         None,
         cfg,
         run_id,
@@ -335,7 +338,7 @@ class LocalRecorder:
                     stream.close()
 
 
-def attach(recorder: Recorder, coordinator: Coordinator, cfg: FarmConfig) -> None:
+def attach(recorder: RecordListener, coordinator: Coordinator, cfg: FarmConfig) -> None:
     coordinator.engine.subscribe(coordinator.guard(recorder.on_engine))
     coordinator.subscribe(recorder.on_farm)
     coordinator.want_trajectories = cfg.record.trajectories

@@ -10,8 +10,8 @@ from app.resume import Resumed, open_record, target
 from coordinator.checkpoint import take
 from coordinator.events import Event, NewBest, RunStalled
 from coordinator.inprocess import RunSummary, run_inprocess
+from coordinator.listener import record_log, run_summary
 from coordinator.optimizer import AskTell
-from coordinator.recorder import record_log, run_summary
 from farm.config import FarmConfig
 
 

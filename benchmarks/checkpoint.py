@@ -17,9 +17,10 @@ from pathlib import Path
 
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
 
-from coordinator.checkpoint import decode, seal, take  # noqa: E402
+from coordinator.checkpoint import decode, take  # noqa: E402
 from coordinator.inprocess import run_inprocess  # noqa: E402
 from farm.config import load_config  # noqa: E402
+from record.schemas import seal_checkpoint  # noqa: E402
 
 
 def main() -> None:
@@ -36,7 +37,7 @@ def main() -> None:
 
     def checkpoint(engine: object, elapsed: float) -> None:
         t0 = time.perf_counter()
-        blob = seal(take("bench", cfg, engine, elapsed, {}), 0)
+        blob = seal_checkpoint(take("bench", cfg, engine, elapsed, {}), 0)
         t1 = time.perf_counter()
         decode(blob)
         t2 = time.perf_counter()

@@ -43,7 +43,7 @@ from farmkit import Garbler, ScriptedWorker, free_port  # noqa: E402
 
 from app.run_bus import LocalRecorder, attach, local_endpoint, open_feed, stop_processes  # noqa: E402
 from coordinator.coordinator import Coordinator, FarmSummary  # noqa: E402
-from coordinator.recorder import Recorder  # noqa: E402
+from coordinator.listener import RecordListener  # noqa: E402
 from farm.bus import (  # noqa: E402
     Keys,
     listening_endpoints,
@@ -131,7 +131,7 @@ def farm_rate(
     feed = None
     local = None
     if record is not None and record_mode == "inline":
-        recorder = Recorder(record, cfg, run_id, overwrite=True, compression=cfg.record.compression)
+        recorder = RecordListener(record, cfg, run_id, overwrite=True, compression=cfg.record.compression)
     elif record is not None:  # a recorder process, as `farm coordinator` starts by default
         record.unlink(missing_ok=True)
         recorder, feed = open_feed(cfg, record, run_id, None)

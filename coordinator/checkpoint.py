@@ -17,11 +17,9 @@ damaged one; the run id, task hash and optimiser settings must match the record'
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import json
 import pickle
-import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,16 +29,10 @@ import zstandard
 
 from farm.config import CmaesConfig, EngineConfig, FarmConfig
 from record.reader import Scan, scan
-
-ATTACHMENT = "legfarm-checkpoint"
-MEDIA_TYPE = "application/x-legfarm-checkpoint"
-MAGIC = b"LEGFARM-CHECKPOINT\n"
-VERSION = 2  # 2: the message count outside the compressed state, sealed in by the record's writer
-_HEADER = struct.Struct("<H32s")  # version, sha256 of (count and) the compressed state
-_COUNT = struct.Struct("<Q")  # messages the checkpoint covers
+from record.schemas import CHECKPOINT_ATTACHMENT, seal_checkpoint, unseal_checkpoint
 
 # What a checkpoint may contain, by name: the classes of our optimisers' state, NumPy's arrays and
-# generators, cma's classes, plain containers. Anything else (os.system, builtins.eval, a Recorder that
+# generators, cma's classes, plain containers. Anything else (os.system, builtins.eval, a RecordListener that
 # would open a file) is refused on load. An allow-list narrows what a crafted file can do; it is not a
 # sandbox: resume only from records you trust as you trust your configs.
 _ALLOWED: dict[str, frozenset[str]] = {
@@ -122,39 +114,21 @@ class _Unpickler(pickle.Unpickler):
 
 
 def state_body(cp: Checkpoint) -> bytes:
-    """The compressed state; how many messages it covers is added by :func:`seal`, where the record is
-    written (a recorder on another host knows that count, the coordinator does not)."""
+    """The compressed state; how many messages it covers is added where the record is written
+    (record/schemas.py, ``seal_checkpoint``: a recorder on another host knows that count, the
+    coordinator does not)."""
     return zstandard.ZstdCompressor(level=3).compress(pickle.dumps(cp, protocol=pickle.HIGHEST_PROTOCOL))
 
 
-def seal(body: bytes, messages: int) -> bytes:
-    """The attachment: ``body`` (:func:`state_body`) covering the record's first ``messages`` messages."""
-    digest = hashlib.sha256(_COUNT.pack(messages) + body).digest()
-    return MAGIC + _HEADER.pack(VERSION, digest) + _COUNT.pack(messages) + body
-
-
 def encode(cp: Checkpoint) -> bytes:
-    return seal(state_body(cp), cp.messages)
+    return seal_checkpoint(state_body(cp), cp.messages)
 
 
 def decode(data: bytes) -> Checkpoint:
-    if not data.startswith(MAGIC):
-        raise CheckpointError("not a legfarm checkpoint (its first bytes are wrong)")
-    head = data[len(MAGIC) : len(MAGIC) + _HEADER.size]
-    if len(head) < _HEADER.size:
-        raise CheckpointError("the checkpoint is cut short")
-    version, digest = _HEADER.unpack(head)
-    rest = data[len(MAGIC) + _HEADER.size :]
-    if version == 1:  # the count inside the state (records of the first checkpointing build)
-        count, body, hashed = None, rest, rest
-    elif version == VERSION:
-        if len(rest) < _COUNT.size:
-            raise CheckpointError("the checkpoint is cut short")
-        (count,), body, hashed = _COUNT.unpack(rest[: _COUNT.size]), rest[_COUNT.size :], rest
-    else:
-        raise CheckpointError(f"checkpoint format {version}; this build reads 1 and {VERSION}")
-    if hashlib.sha256(hashed).digest() != digest:
-        raise CheckpointError("the checkpoint is damaged: its SHA-256 does not match")
+    try:
+        count, body = unseal_checkpoint(data)
+    except ValueError as exc:
+        raise CheckpointError(str(exc)) from None
     try:
         raw = zstandard.ZstdDecompressor().decompress(body)
         cp = _Unpickler(io.BytesIO(raw)).load()
@@ -176,7 +150,7 @@ def take(
     farm: dict[str, Any] | None = None,
 ) -> bytes:
     """A checkpoint of ``engine`` (and the coordinator's ``farm`` counters), as a :func:`state_body`
-    for the record's writer to :func:`seal`."""
+    for the record's writer to seal (record/schemas.py)."""
     return state_body(
         Checkpoint(
             run_id=run_id,
@@ -237,7 +211,7 @@ def last_in(path: Path) -> tuple[Checkpoint, Scan]:
     """The newest intact checkpoint in a run's file (complete, or left by a killed coordinator), and
     everything readable in the file."""
     s = scan(path)
-    found = [(n, a) for n, a in s.attachments if a.name == ATTACHMENT]
+    found = [(n, a) for n, a in s.attachments if a.name == CHECKPOINT_ATTACHMENT]
     if not found:
         why = f"; reading stopped at {s.problem}" if s.problem else ""
         raise CheckpointError(

@@ -74,14 +74,6 @@ class WireTrajectory:
         extra = tuple(c for c in (self.body_orientation, self.contacts) if c is not None)
         return (self.t, self.tcp, self.joint_angles, self.torques, *extra)
 
-    def protobuf(self, eval_id: int) -> bytes:
-        """The legfarm.Trajectory message of this trajectory (record/schemas.py)."""
-        from record.schemas import encode_trajectory
-
-        return encode_trajectory(
-            eval_id, self.t, self.tcp, self.joint_angles, self.torques, self.body_orientation, self.contacts
-        )
-
     def __len__(self) -> int:
         return int(self.t.shape[0])
 

@@ -2,7 +2,7 @@
 
 Two streams reach the recorder (docs/recording.md, "The recorder role"):
 
-- **The feed**, coordinator to recorder. The coordinator's :class:`~coordinator.recorder.Recorder`
+- **The feed**, coordinator to recorder. The coordinator's :class:`~coordinator.listener.RecordListener`
   writes to a :class:`FeedOut`: each message it would write becomes a compact item, and items go out in
   numbered batches. The recorder pulls them with a query on ``{prefix}/runs/{run}/record`` that says
   the next batch it wants and the batches it has flushed to its file; the coordinator forgets only
@@ -63,7 +63,7 @@ class FeedStats:
 
 
 class FeedOut:
-    """A :class:`~coordinator.recorder.RecordOut` that queues the record's messages for a recorder.
+    """A :class:`~record.writer.RecordOut` that queues the record's messages for a recorder.
 
     Written from the coordinator's thread, read from Zenoh's (the recorder's queries): a lock guards
     the batches, and a query costs the coordinator's loop nothing."""

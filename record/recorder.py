@@ -2,7 +2,7 @@
 
 It finds a run (``--run`` or the newest), announces itself, pulls the coordinator's feed batch by
 batch, takes the workers' trajectories by digest, and writes everything with the same writer a
-coordinator uses for a file of its own (coordinator/recorder.py, :class:`McapOut`). It acknowledges a
+coordinator uses for a file of its own (record/writer.py, :class:`McapOut`). It acknowledges a
 batch only once it is flushed to the file, so a recorder killed at any moment leaves a readable file
 (``farm log recover``) and a new recorder takes over from the first batch not flushed.
 """
@@ -22,7 +22,6 @@ from typing import Any
 import msgpack
 import zenoh
 
-from coordinator.recorder import McapOut
 from farm.bus import Keys
 from farm.config import ConfigError, config_of
 from farm.ratelimit import RateLimitedLog
@@ -34,6 +33,7 @@ from record.feed import (
     decode_trajectories,
     encode_record_query,
 )
+from record.writer import McapOut
 
 log = logging.getLogger("farm.recorder")
 MAX_WAITING = 256 << 20  # bytes of trajectory messages waiting to be read
@@ -54,7 +54,7 @@ class RecordingSummary:
     ended: bool  # the coordinator's end arrived (else it vanished, or we were stopped)
 
 
-class RecorderService:
+class Recorder:
     def __init__(
         self,
         session: zenoh.Session,

@@ -8,15 +8,20 @@ library) and for the Foxglove types (``foxglove.FrameTransforms``, ``foxglove.Sc
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import struct
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import FileDescriptor
+
+if TYPE_CHECKING:
+    from farm.wire import WireTrajectory
 
 PROFILE = "legfarm"
 CACHE_WORKER = "cache"  # the worker that cached results are recorded under
@@ -364,6 +369,13 @@ def encode_trajectory(
     return b"".join(parts)
 
 
+def encode_wire_trajectory(eval_id: int, tr: WireTrajectory) -> bytes:
+    """The legfarm.Trajectory message of a trajectory as a worker sends it (farm/wire.py)."""
+    return encode_trajectory(
+        eval_id, tr.t, tr.tcp, tr.joint_angles, tr.torques, tr.body_orientation, tr.contacts
+    )
+
+
 def decode_trajectory(data: bytes) -> tuple[int, dict[str, npt.NDArray[np.float32]]]:
     """Inverse of :func:`encode_trajectory` (zero-copy columns); tolerant of field order."""
     eval_id = 0
@@ -427,3 +439,45 @@ def _read_varint(view: memoryview, i: int) -> tuple[int, int]:
         if not byte & 0x80:
             return result, i
         shift += 7
+
+
+# -- checkpoints: attachments of the record ----------------------------------------------------------
+# The coordinator's state (coordinator/checkpoint.py) travels sealed: a magic line, a format version, a
+# SHA-256 over the count of messages it covers and the compressed state, the count, the state. Who
+# writes the file seals it, since only the writer knows how many messages the file holds.
+CHECKPOINT_ATTACHMENT = "legfarm-checkpoint"
+CHECKPOINT_MEDIA_TYPE = "application/x-legfarm-checkpoint"
+CHECKPOINT_MAGIC = b"LEGFARM-CHECKPOINT\n"
+CHECKPOINT_VERSION = 2  # 2: the message count outside the compressed state, sealed in by the writer
+_HEADER = struct.Struct("<H32s")  # version, sha256 of (count and) the compressed state
+_COUNT = struct.Struct("<Q")  # messages the checkpoint covers
+
+
+def seal_checkpoint(body: bytes, messages: int) -> bytes:
+    """The attachment: ``body`` (the compressed state) covering the record's first ``messages``."""
+    digest = hashlib.sha256(_COUNT.pack(messages) + body).digest()
+    return CHECKPOINT_MAGIC + _HEADER.pack(CHECKPOINT_VERSION, digest) + _COUNT.pack(messages) + body
+
+
+def unseal_checkpoint(data: bytes) -> tuple[int | None, bytes]:
+    """(messages covered, compressed state) of a sealed checkpoint; ValueError naming what is wrong.
+    Format 1 (the first checkpointing build) kept the count inside the state: None."""
+    if not data.startswith(CHECKPOINT_MAGIC):
+        raise ValueError("not a legfarm checkpoint (its first bytes are wrong)")
+    head = data[len(CHECKPOINT_MAGIC) : len(CHECKPOINT_MAGIC) + _HEADER.size]
+    if len(head) < _HEADER.size:
+        raise ValueError("the checkpoint is cut short")
+    version, digest = _HEADER.unpack(head)
+    rest = data[len(CHECKPOINT_MAGIC) + _HEADER.size :]
+    count: int | None
+    if version == 1:
+        count, body = None, rest
+    elif version == CHECKPOINT_VERSION:
+        if len(rest) < _COUNT.size:
+            raise ValueError("the checkpoint is cut short")
+        (count,), body = _COUNT.unpack(rest[: _COUNT.size]), rest[_COUNT.size :]
+    else:
+        raise ValueError(f"checkpoint format {version}; this build reads 1 and {CHECKPOINT_VERSION}")
+    if hashlib.sha256(rest).digest() != digest:
+        raise ValueError("the checkpoint is damaged: its SHA-256 does not match")
+    return count, body

@@ -174,10 +174,10 @@ class ScriptedWorker:
 def record_farm_run(cfg: FarmConfig, path: Path, n_workers: int = 2, **recorder_options) -> FarmSummary:
     """A whole run through the farm, recorded to ``path``: coordinator, worker processes, recorder."""
     from app.run_bus import attach, summary_metadata
-    from coordinator.recorder import Recorder
+    from coordinator.listener import RecordListener
 
     run = RunningCoordinator(cfg)
-    recorder = Recorder(path, cfg, run.coordinator.run_id, **recorder_options)
+    recorder = RecordListener(path, cfg, run.coordinator.run_id, **recorder_options)
     attach(recorder, run.coordinator, cfg)
     run.start()
     workers = [WorkerProcess(run.endpoint, path.parent / f"{path.stem}-w{i}.log") for i in range(n_workers)]

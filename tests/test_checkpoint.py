@@ -17,10 +17,11 @@ import zstandard
 from farmkit import small_config, wait_until
 
 from coordinator import checkpoint
-from coordinator.checkpoint import MAGIC, Checkpoint, CheckpointError, decode, encode, seal, take
+from coordinator.checkpoint import Checkpoint, CheckpointError, decode, encode, take
 from coordinator.inprocess import run_inprocess
 from coordinator.optimizer import make_optimizer
 from record.reader import iter_messages, metadata, scan
+from record.schemas import CHECKPOINT_MAGIC, seal_checkpoint
 
 ROOT = Path(__file__).parent.parent
 
@@ -47,11 +48,11 @@ def test_a_checkpoint_round_trips_and_damage_is_named():
     with pytest.raises(CheckpointError, match="not a legfarm checkpoint"):
         decode(b"PK\x03\x04 a zip file")
     with pytest.raises(CheckpointError, match="cut short"):
-        decode(MAGIC + b"\x01")
+        decode(CHECKPOINT_MAGIC + b"\x01")
 
 
 def _signed(payload: bytes) -> bytes:
-    return checkpoint.seal(zstandard.ZstdCompressor().compress(payload), 0)
+    return seal_checkpoint(zstandard.ZstdCompressor().compress(payload), 0)
 
 
 class _Exploit:  # unpickling this would run a shell command
@@ -63,9 +64,9 @@ def test_a_crafted_checkpoint_cannot_run_code():
     with pytest.raises(CheckpointError, match="may not contain"):
         decode(_signed(pickle.dumps(_Exploit())))
     with pytest.raises(CheckpointError, match="may not contain"):  # a class of ours that opens files
-        from coordinator.recorder import Recorder
+        from coordinator.listener import RecordListener
 
-        decode(_signed(pickle.dumps(Recorder)))
+        decode(_signed(pickle.dumps(RecordListener)))
     assert not Path("/tmp/legfarm-pwned").exists()
     with pytest.raises(CheckpointError, match="not a checkpoint"):
         decode(_signed(pickle.dumps({"engine": 1})))
@@ -111,7 +112,7 @@ def test_a_seeded_run_interrupted_at_a_checkpoint_and_resumed_is_the_run_left_al
     saved: list[bytes] = []
 
     def crash_at_the_fifth(engine, elapsed):
-        saved.append(seal(take("r", cfg, engine, elapsed, {}), 0))
+        saved.append(seal_checkpoint(take("r", cfg, engine, elapsed, {}), 0))
         if len(saved) == 5:
             raise _Crash
 

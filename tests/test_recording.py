@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from coordinator.recorder import Recorder
+from coordinator.listener import RecordListener
 from record.feed import check_trajectory
 from record.reader import load_run, recover, scan
 from record.schemas import (
@@ -180,7 +180,7 @@ def test_an_existing_file_is_never_overwritten_unless_asked(tmp_path):
     path = tmp_path / "run.mcap"
     path.write_bytes(b"precious")
     with pytest.raises(FileExistsError, match="pass --overwrite"):
-        Recorder(path, small_config(), "r")
+        RecordListener(path, small_config(), "r")
     assert path.read_bytes() == b"precious"
     out = subprocess.run(
         [sys.executable, "-m", "app", "coordinator", "-c", str(ROOT / "configs/smoke.toml"), "-o", path],
@@ -290,7 +290,8 @@ def test_rest_tcp_from_geometry_equals_pybullet():
 
 def test_the_coordinator_does_not_load_pybullet():
     # its stdout is for people and scripts: PyBullet prints a banner once loaded
-    code = "import sys, app.run_bus, coordinator.recorder, record.reader; print('pybullet' in sys.modules)"
+    modules = "app.run_bus, coordinator.listener, record.writer, record.reader"
+    code = f"import sys, {modules}; print('pybullet' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.stdout.strip() == "False", out.stdout + out.stderr
 

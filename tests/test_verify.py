@@ -246,14 +246,14 @@ def test_a_liar_alone_on_the_bus_first_has_its_fake_best_checked_late_and_taken_
     accepted unverified. Once honest workers come, that best is checked late; two agree against it,
     so it is taken back, the liar convicted, and the run's best (and the record's) is an honest one."""
     from app.run_bus import attach, summary_metadata
-    from coordinator.recorder import Recorder
+    from coordinator.listener import RecordListener
     from record.reader import load_run
     from worker.worker import platform_description
 
     cfg = small_config(1000)  # the defaults: every would-be best and 2 % of the rest checked
     run = RunningCoordinator(cfg)
     path = tmp_path / "run.mcap"
-    recorder = Recorder(path, cfg, run.coordinator.run_id)
+    recorder = RecordListener(path, cfg, run.coordinator.run_id)
     attach(recorder, run.coordinator, cfg)
     run.start()
 
@@ -542,14 +542,14 @@ def test_the_record_marks_a_restored_best_and_inspect_leaves_the_retracted_one_o
     import jsonschema
 
     from coordinator.events import Best, NewBest
-    from coordinator.recorder import Recorder
+    from coordinator.listener import RecordListener
     from farm.genome import GenomeKind, random_genome
     from record.reader import iter_messages, load_run
     from record.schemas import JSON_SCHEMAS
 
     cfg = small_config(10)
     path = tmp_path / "run.mcap"
-    rec = Recorder(path, cfg, "run-x", overwrite=True)
+    rec = RecordListener(path, cfg, "run-x", overwrite=True)
     honest, fake = (
         random_genome(GenomeKind.INSTRUCTIONS, cfg.task.bounds, 5, np.random.default_rng(s)) for s in (1, 2)
     )

@@ -28,7 +28,7 @@ from farm.wire import (
     trajectory_of_columns,
 )
 from record.feed import check_trajectory
-from record.schemas import decode_trajectory, encode_trajectory
+from record.schemas import decode_trajectory, encode_trajectory, encode_wire_trajectory
 
 SHORT = WalkTask(sim=SimSettings(t_end=1.5, record_every=8), walk=WalkSpec(robots=2))
 
@@ -290,7 +290,7 @@ def test_a_walks_result_crosses_the_wire_and_its_message_decodes(walked):
     assert back.profile == r.profile and back.profile.error == r.fitness
     for a, b in zip(back.trajectory.columns(), wt.columns(), strict=True):
         assert np.array_equal(a, b)
-    payload = wt.protobuf(5)
+    payload = encode_wire_trajectory(5, wt)
     check_trajectory(payload, 5)
     got, cols = decode_trajectory(payload)
     again = trajectory_of_columns(cols, 18)

@@ -40,6 +40,7 @@ from farm.wire import (
     encode_work_request,
 )
 from record.feed import digest, encode_trajectories
+from record.schemas import encode_wire_trajectory
 
 log = logging.getLogger("farm.worker")
 ISLAND_DWELL = 2.0  # s a worker serves one island of a run of several before it moves to the next
@@ -345,7 +346,7 @@ class Worker:
                 r = self._evaluate(task, t, record)
                 tr = r.trajectory
                 if publish and tr is not None:
-                    payload = tr.protobuf(r.eval_id)
+                    payload = encode_wire_trajectory(r.eval_id, tr)
                     to_publish.append(payload)
                     r = dataclasses.replace(r, trajectory=None, trajectory_digest=digest(payload))
                 results.append(r)

@@ -1,32 +1,27 @@
-"""Records a run to one MCAP file: a listener on the engine's and the farm's events (docs/recording.md).
+"""The record's listener: turns the engine's and the coordinator's events into the record's messages
+(docs/recording.md). The algorithm never calls it; it subscribes (STYLE.md, "Logging is a listener").
 
-The algorithm never calls it. Everything goes through one writer in the coordinator's thread, flushed
-every ``flush_every`` evaluations or ``flush_seconds``, so a killed coordinator loses at most that.
-(A writer thread was tried: on two cores shared with workers it lowered the throughput, 4.5k against
-6.6k evaluations a second with trajectories, as the GIL made the two threads take turns.)
+Its messages go to a :class:`~record.writer.RecordOut`: the run's MCAP file in this process
+(:class:`~record.writer.McapOut`), or the feed that a ``farm recorder`` process pulls
+(:class:`~record.feed.FeedOut`). Either way it runs in the coordinator's thread and is flushed every
+``flush_every`` evaluations or ``flush_seconds``, so a killed coordinator loses at most that. (A writer
+thread was tried: on two cores shared with workers it lowered the throughput, 4.5k against 6.6k
+evaluations a second with trajectories, as the GIL made the two threads take turns.)
 """
 
 from __future__ import annotations
 
-import importlib.metadata
-import json
 import logging
 import math
-import os
-import platform
 import queue
-import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, ClassVar, Protocol
+from typing import Any, ClassVar
 
 import numpy as np
-import orjson
-from mcap.writer import CompressionType, Writer
 
-from coordinator import checkpoint
 from coordinator.events import (
     Abandoned,
     Asked,
@@ -41,39 +36,24 @@ from coordinator.events import (
 )
 from coordinator.events import Evaluated as EngineEvaluated
 from coordinator.optimizer import AskTell
-from farm.bus import island_index
 from farm.codec import genome_to_json
 from farm.config import FarmConfig
 from farm.genome import Genome
-from farm.geometry import rest_tcp
-from farm.task import WalkTask
 from farm.termination import Cut, ErrorProfile
-from farm.trajectory import ideal_path
-from farm.wire import WireResult, WireTrajectory, trajectory_of_columns
-from record.reader import Scan, scan
+from farm.wire import WireResult
 from record.schemas import (
     CACHE_WORKER,
-    FORMAT_VERSION,
     ORDER_ABANDON,
     ORDER_ASK,
     ORDER_HANDED_OUT,
     ORDER_RETRACT,
     ORDER_TELL,
-    PROFILE,
-    TOPICS,
-    decode_trajectory,
-    schema_data,
-    schema_encoding,
+    encode_wire_trajectory,
 )
+from record.writer import McapOut, RecordOut, run_metadata
 
-REPLAY_GAP = 0.5  # s of timeline between two replayed evaluations
-REPLAY_RATE = 60.0  # Hz of the replayed transforms (the simulation runs at 240)
 log = logging.getLogger("farm.recorder")
 MAX_FORGED_EVENTS = 1000  # forged results recorded one by one; the rest only counted
-
-
-def _ns(t: float) -> int:
-    return int(t * 1e9)
 
 
 @dataclass
@@ -86,216 +66,9 @@ class _Dispatch:
     bound: float
 
 
-def run_metadata(
-    cfg: FarmConfig, run_id: str, lineage: dict[str, str] | None, clock: Callable[[], float] = time.time
-) -> dict[str, dict[str, str]]:
-    """The record's ``run`` and ``config`` metadata: made where the run is (its host and pid), written
-    by whichever process holds the file; ``app.rerun.config_of`` reads the configuration back."""
-    versions = {"legfarm_format": FORMAT_VERSION, "python": platform.python_version()}
-    for package in ("legfarm", "numpy", "pybullet", "eclipse-zenoh", "mcap"):
-        try:
-            versions[package] = importlib.metadata.version(package)
-        except importlib.metadata.PackageNotFoundError:
-            versions[package] = "unknown"
-    run = {
-        "run_id": run_id,
-        "name": cfg.run.name,
-        "seed": str(cfg.run.seed),
-        "genome": cfg.run.genome.value,
-        "source": cfg.source,
-        "host": socket.gethostname(),
-        "pid": str(os.getpid()),
-        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(clock())),
-        **versions,
-        **(lineage or {}),
-    }
-    island = island_index(run_id) if cfg.islands.count > 1 else None
-    if island is not None:  # one file per island (docs/algorithm.md, "Islands")
-        run["islands"] = str(cfg.islands.count)
-        run["island"] = str(island)
-    config = {
-        "task": json.dumps(cfg.task.to_dict()),
-        "engine": json.dumps(cfg.engine.__dict__),
-        "optimizer": cfg.run.optimizer.value,
-        "cmaes": json.dumps(cfg.cmaes.__dict__),
-        "farm": json.dumps(cfg.farm.__dict__),
-        "islands": json.dumps(cfg.islands.__dict__),
-        "task_hash": cfg.task.content_hash(),
-    }
-    return {"run": run, "config": config}
-
-
-class RecordOut(Protocol):
-    """Where a :class:`Recorder`'s messages go: an MCAP file here (:class:`McapOut`), or the bus to a
-    ``farm recorder`` process (record/feed.py)."""
-
-    def json(self, topic: str, obj: dict[str, Any], t: float) -> None: ...
-    def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None: ...
-    def expect_trajectory(
-        self, eval_id: int, digest: bytes, t: float, replay_fitness: float | None
-    ) -> None: ...
-    def log(self, data: bytes, t: float) -> None: ...
-    def flush(self) -> None: ...
-    def checkpoint(self, body: bytes, t: float) -> int: ...
-    def resume_from(self, old: Scan | Path, messages: int) -> None: ...
-    def close(self, summary: dict[str, str] | None) -> None: ...
-
-
-class McapOut:
-    """The run's MCAP file: channels, messages, the 3D replay of new bests, checkpoints."""
-
-    def __init__(
-        self,
-        path: Path,
-        cfg: FarmConfig,
-        metadata: dict[str, dict[str, str]],
-        overwrite: bool = False,
-        compression: str = "zstd",
-        clock: Callable[[], float] = time.time,
-    ) -> None:
-        if path.exists() and not overwrite:
-            raise FileExistsError(f"{path} exists; choose another --output or pass --overwrite")
-        if compression not in _COMPRESSION:
-            raise ValueError(f"compression {compression!r}: choose one of {', '.join(_COMPRESSION)}")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.path = path
-        self.cfg = cfg
-        self.clock = clock
-        self._file: IO[bytes] = path.open("wb")
-        self.writer = Writer(self._file, chunk_size=1 << 20, compression=_COMPRESSION[compression])
-        self.writer.start(profile=PROFILE, library="legfarm")
-        self._channels: dict[str, int] = {}
-        for topic, (schema, encoding) in TOPICS.items():
-            sid = self.writer.register_schema(schema, schema_encoding(encoding), schema_data(schema))
-            self._channels[topic] = self.writer.register_channel(topic, encoding, sid)
-        for name in ("run", "config"):
-            self.writer.add_metadata(name, metadata[name])
-        self._replay_free = 0.0  # wall time at which the replay timeline is free again
-        self.messages = 0  # written so far: a checkpoint says how many a resumed record keeps
-        self.trajectories = 0
-
-    def write(self, topic: str, payload: bytes, log_time: float, publish_time: float | None = None) -> None:
-        t = _ns(log_time)
-        pub = _ns(publish_time) if publish_time is not None else t
-        self.writer.add_message(self._channels[topic], log_time=t, data=payload, publish_time=pub)
-        self.messages += 1
-
-    def json(self, topic: str, obj: dict[str, Any], t: float) -> None:
-        try:
-            data = orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
-        except TypeError:  # something orjson does not know: the standard library's rules
-            data = json.dumps(obj, separators=(",", ":")).encode()
-        self.write(topic, data, t)
-
-    def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None:
-        """``payload``: legfarm.Trajectory protobuf bytes (record/schemas.py); with a fitness, the
-        evaluation was a new best and is replayed in 3D."""
-        self.write("/trajectory", payload, t)
-        self.trajectories += 1
-        if replay_fitness is not None:
-            _, cols = decode_trajectory(payload)
-            try:
-                tr = trajectory_of_columns(cols, self.cfg.task.n_joints)
-            except (KeyError, ValueError) as exc:  # checked before, so a bug: the record goes on
-                log.warning(
-                    "evaluation %d is not replayed: its trajectory does not fit the task (%r)", eval_id, exc
-                )
-                return
-            self.replay(eval_id, replay_fitness, tr, t)
-
-    def expect_trajectory(self, eval_id: int, digest: bytes, t: float, replay_fitness: float | None) -> None:
-        raise RuntimeError("a trajectory published on the bus reaches a file through record/feed.py")
-
-    def log(self, data: bytes, t: float) -> None:
-        self.write("/log", data, t)
-
-    def flush(self) -> None:
-        self.writer.flush()
-        self._file.flush()
-
-    def checkpoint(self, body: bytes, t: float) -> int:
-        """Attach the state ``body`` (coordinator/checkpoint.py), sealed with every message so far."""
-        self.flush()
-        blob = checkpoint.seal(body, self.messages)
-        self.writer.add_attachment(_ns(t), _ns(t), checkpoint.ATTACHMENT, checkpoint.MEDIA_TYPE, blob)
-        self._file.flush()
-        return len(blob)
-
-    def resume_from(self, old: Scan | Path, messages: int) -> None:
-        """Start with the first ``messages`` messages of a crashed record (all that its checkpoint
-        covers, in their order and with their times)."""
-        if isinstance(old, Path):
-            old = scan(old)
-        topics = {cid: ch.topic for cid, ch in old.channels.items()}
-        for m in old.messages[:messages]:
-            topic = topics.get(m.channel_id)
-            if topic in self._channels:
-                self.writer.add_message(
-                    self._channels[topic], log_time=m.log_time, data=m.data, publish_time=m.publish_time
-                )
-                self.messages += 1
-        self.flush()
-
-    def close(self, summary: dict[str, str] | None) -> None:
-        if summary:
-            self.writer.add_metadata("summary", summary)
-        self.writer.finish()
-        self._file.close()
-
-    # -- 3D replay ------------------------------------------------------------------------------------
-    def replay(self, eval_id: int, fitness: float, tr: WireTrajectory, now: float) -> None:
-        """The leg moving along its recorded trajectory, in its own window of the timeline: it starts
-        when the evaluation came in, or after the previous replay, whichever is later."""
-        start = max(now, self._replay_free)
-        self._replay_free = start + float(tr.t[-1]) + REPLAY_GAP
-        task = self.cfg.task
-        step = max(1, round(1.0 / (REPLAY_RATE * float(task.sim.dt * task.sim.record_every))))
-        if isinstance(task, WalkTask):
-            from record.scene import walker_frame_transforms, walker_scene
-
-            if tr.body_orientation is None:
-                return  # a walk's trajectory without its body pose cannot be drawn
-            spec = task.hexapod  # the first robot's: the one whose walk is recorded
-            heading = math.radians(task.walk.direction)
-            along = (tr.tcp[:, 0] - tr.tcp[0, 0]) * math.cos(heading) + (
-                tr.tcp[:, 1] - tr.tcp[0, 1]
-            ) * math.sin(heading)
-            q = tr.body_orientation
-            scene = walker_scene(spec, tr, float(along[-1]), eval_id, fitness, start)
-            self.write("/replay/scene", scene, start, now)
-            for k in range(0, len(tr), step):
-                t = start + float(tr.t[k])
-                tf = walker_frame_transforms(spec, tr.tcp[k], q[k], tr.joint_angles[k], t)
-                self.write("/replay/tf", tf, t, now)
-                up = 1.0 - 2.0 * (float(q[k, 0]) ** 2 + float(q[k, 1]) ** 2)
-                frame = {
-                    "eval_id": eval_id,
-                    "t": float(tr.t[k]),
-                    "walked": float(along[k]),
-                    "height": float(tr.tcp[k, 2]),
-                    "tilt": math.degrees(math.acos(max(-1.0, min(1.0, up)))),
-                    "legs_down": int(np.count_nonzero(tr.contacts[k] > 0.5))
-                    if tr.contacts is not None
-                    else 0,
-                }
-                self.json("/replay/walk", frame, t)
-            return
-        leg = task.leg
-        from record.scene import frame_transforms, scene_update
-
-        ideal = ideal_path(task.trajectory, rest_tcp(leg), tr.t.astype(np.float64))
-        self.write("/replay/scene", scene_update(leg, tr, ideal, eval_id, fitness, start), start, now)
-        for k in range(0, len(tr), step):
-            t = start + float(tr.t[k])
-            self.write("/replay/tf", frame_transforms(leg, tr.joint_angles[k], t), t, now)
-
-
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-
-
-class Recorder:
+class RecordListener:
     """Turns the engine's and the farm's events into the record's messages, for an :class:`RecordOut`.
-    ``Recorder(path, cfg, run_id)`` writes the file itself; :meth:`to` feeds another out."""
+    ``RecordListener(path, cfg, run_id)`` writes the file itself; with ``out`` it writes there."""
 
     def __init__(
         self,
@@ -565,7 +338,7 @@ class Recorder:
             replay = r.fitness(self.cfg.task.channel.penalty)
         tr = r.trajectory
         if tr is not None:
-            payload = tr.protobuf(r.eval_id)
+            payload = encode_wire_trajectory(r.eval_id, tr)
             self.out.trajectory(r.eval_id, payload, now, replay)
             self.trajectories += 1
         elif r.trajectory_digest:  # published straight to a recorder (record/feed.py)
@@ -676,7 +449,7 @@ def run_summary(
     return summary
 
 
-def record_log(recorder: Recorder) -> None:
+def record_log(recorder: RecordListener) -> None:
     """INFO and up of the farm's loggers into the record, whatever the console shows."""
     farm_log = logging.getLogger("farm")
     if farm_log.getEffectiveLevel() > logging.INFO:
@@ -690,11 +463,11 @@ def output_path(cfg: FarmConfig, output: Path | None, run_id: str) -> Path | Non
     return Path(template.format(name=cfg.run.name, run=run_id)) if template else None
 
 
-def open_recorder(
+def record_to_file(
     cfg: FarmConfig, path: Path, run_id: str, overwrite: bool = False, lineage: dict[str, str] | None = None
-) -> Recorder:
+) -> RecordListener:
     rec = cfg.record
-    return Recorder(
+    return RecordListener(
         path,
         cfg,
         run_id,
@@ -717,7 +490,7 @@ class _McapLogHandler(logging.Handler):
         logging.CRITICAL: 5,
     }
 
-    def __init__(self, recorder: Recorder) -> None:
+    def __init__(self, recorder: RecordListener) -> None:
         super().__init__(logging.INFO)
         self.recorder = recorder
         # Records come from any thread (the local workers' stderr readers, Zenoh's); the MCAP writer
@@ -735,7 +508,7 @@ class _McapLogHandler(logging.Handler):
                 file=record.pathname,
                 line=record.lineno,
             )
-            msg.timestamp.FromNanoseconds(_ns(record.created))
+            msg.timestamp.FromNanoseconds(int(record.created * 1e9))
             self.waiting.put((msg.SerializeToString(), record.created))
         except Exception:  # logging must never take the run down
             self.handleError(record)
