@@ -16,9 +16,10 @@ import zenoh
 
 from app.progress import Progress
 from app.resume import Resumed, checkpoints, open_record, start_segment, target
-from coordinator.coordinator import Coordinator, FarmSummary
+from coordinator.coordinator import Coordinator
 from coordinator.events import RunStalled
 from coordinator.listener import RecordListener, record_log, run_summary
+from coordinator.stats import CoordinatorSummary
 from farm.bus import Keys, island_base, listening_endpoints, new_run_id, session_config
 from farm.config import FarmConfig
 from record.feed import FeedOut
@@ -135,7 +136,7 @@ def run(
     recorder_mode: RecorderMode = RecorderMode.LOCAL,
     run_id: str | None = None,
     island: int | None = None,
-) -> FarmSummary:
+) -> CoordinatorSummary:
     """A run through the farm; with ``resumed`` (app/resume.py) the next segment of a crashed one;
     with ``island`` one island of a run of several (``run_id`` its island run id, run_islands)."""
     if (local_workers or recorder_mode is RecorderMode.LOCAL) and not listen and zenoh_config is None:
@@ -369,7 +370,7 @@ def _stall_without_workers(c: Coordinator, workers: list[LocalWorker]) -> None:
         )
 
 
-def summary_metadata(summary: FarmSummary) -> dict[str, str]:
+def summary_metadata(summary: CoordinatorSummary) -> dict[str, str]:
     fs = summary.stats
     return run_summary(
         summary.engine,

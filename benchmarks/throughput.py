@@ -42,8 +42,9 @@ sys.path.insert(0, str(Path(__file__).parent.parent / "tests"))  # the tests' ho
 from farmkit import Garbler, ScriptedWorker, free_port  # noqa: E402
 
 from app.run_bus import LocalRecorder, attach, local_endpoint, open_feed, stop_processes  # noqa: E402
-from coordinator.coordinator import Coordinator, FarmSummary  # noqa: E402
+from coordinator.coordinator import Coordinator  # noqa: E402
 from coordinator.listener import RecordListener  # noqa: E402
+from coordinator.stats import CoordinatorSummary  # noqa: E402
 from farm.bus import (  # noqa: E402
     Keys,
     listening_endpoints,
@@ -71,7 +72,7 @@ def farm_rate(
     worker_args: list[str],
     skip: int,
     record: Path | None = None,
-    summaries: list[FarmSummary] | None = None,
+    summaries: list[CoordinatorSummary] | None = None,
     hostile: bool = False,
     record_mode: str = "inline",
     cpu: dict[str, float] | None = None,
@@ -297,7 +298,7 @@ def projection(q: bool, query_rates: tuple[float, ...] = (2000.0, 1e9)) -> None:
             cfg = config(population=max(200, 20 * workers), evaluations=n)
             cfg = dataclasses.replace(cfg, farm=dataclasses.replace(cfg.farm, query_rate=query_rate))
             cpu: dict[str, float] = {}
-            summaries: list[FarmSummary] = []
+            summaries: list[CoordinatorSummary] = []
             args = ["--fake-eval-time", "0.05", "--slots", str(slots)]
             rate, _ = farm_rate(cfg, procs, args, skip=n // 5, cpu=cpu, summaries=summaries)
             base = base or rate
@@ -355,7 +356,7 @@ def verification(q: bool, w: int) -> None:
         ("bests + 10 %", True, 0.10),
     )
     rates: dict[str, list[float]] = {name: [] for name, _, _ in settings}
-    runs: dict[str, list[FarmSummary]] = {name: [] for name, _, _ in settings}
+    runs: dict[str, list[CoordinatorSummary]] = {name: [] for name, _, _ in settings}
     for _ in range(2):
         for name, bests, fraction in settings:
             farm = dataclasses.replace(base_cfg.farm, verify_bests=bests, verify_fraction=fraction)
@@ -382,7 +383,7 @@ def load(q: bool) -> None:
     cfg = config(population=10 * workers, evaluations=n)
     args = ["--fake-eval-time", "0.05", "--slots", str(workers // procs)]
     rates: dict[bool, list[float]] = {False: [], True: []}
-    runs: dict[bool, list[FarmSummary]] = {False: [], True: []}
+    runs: dict[bool, list[CoordinatorSummary]] = {False: [], True: []}
     for _ in range(2):
         for hostile in (False, True):
             rate, _ = farm_rate(cfg, procs, args, skip=n // 5, summaries=runs[hostile], hostile=hostile)

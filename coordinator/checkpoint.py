@@ -46,7 +46,7 @@ _ALLOWED: dict[str, frozenset[str]] = {
     "coordinator.cmaes": frozenset({"CmaEs"}),
     "coordinator.engine": frozenset({"Engine", "Individual"}),
     "coordinator.events": frozenset({"Best", "EvalRequest", "Stats"}),
-    "coordinator.coordinator": frozenset({"FarmStats"}),
+    "coordinator.stats": frozenset({"CoordinatorStats"}),
     "coordinator.operators": frozenset({"Ranges"}),
     "farm.config": frozenset({"CmaesConfig", "EngineConfig"}),
     "farm.genome": frozenset({"GeneBounds", "Genome", "GenomeKind"}),
@@ -91,7 +91,7 @@ class Checkpoint:
 # Classes that moved since a checkpoint was taken: (module, name) then -> (module, name) now. A
 # checkpoint names each class by its module path, so every move of a pickled class adds a line here.
 _MOVED: dict[tuple[str, str], tuple[str, str]] = {
-    ("coordinator.farm", "FarmStats"): ("coordinator.coordinator", "FarmStats"),  # issue 21's layout
+    ("coordinator.farm", "FarmStats"): ("coordinator.stats", "CoordinatorStats"),  # issue 21's layout
     ("coordinator.engine", "Best"): ("coordinator.events", "Best"),
     ("coordinator.engine", "EvalRequest"): ("coordinator.events", "EvalRequest"),
     ("coordinator.engine", "Stats"): ("coordinator.events", "Stats"),

@@ -28,6 +28,7 @@ from coordinator.checkpoint import Checkpoint, CheckpointError, take
 from coordinator.events import EvalRequest, Told
 from coordinator.optimizer import AskTell, make_optimizer
 from coordinator.quota import Standing, WorkerQuota
+from coordinator.stats import CoordinatorStats, CoordinatorSummary
 from coordinator.verify import Answer, Check, Judgement, Outcome, Verifier
 from farm.bus import Keys, island_base, island_run_id, owns
 from farm.config import FarmConfig
@@ -90,48 +91,6 @@ class HeldQuery:
     until: float
 
 
-@dataclass
-class FarmStats:
-    started: float = 0.0
-    dispatched: int = 0
-    redispatched: int = 0
-    duplicates: int = 0
-    unknown_results: int = 0
-    rejected: int = 0  # tasks a worker refused (their genome failed its validation)
-    bad_messages: int = 0
-    queries: int = 0  # work requests answered or held
-    migrants_out: int = 0  # genomes this island sent to others (docs/algorithm.md, "Islands")
-    migrants_in: int = 0  # genomes it took from others
-    forged: int = 0  # results for an outstanding evaluation without the token its dispatch carried
-    impostors: int = 0  # requests whose worker id is not made from the key they carry
-    quarantines: int = 0  # workers sent to quarantine (coordinator/quota.py), counted each time
-    # verification (coordinator/verify.py)
-    checks: int = 0  # results held until another worker evaluated them again
-    verified: int = 0  # of those, agreed
-    unverified: int = 0  # accepted unchecked: no other worker came in time
-    failed_checks: int = 0  # no two answers agreed: evaluated afresh
-    late_checks: int = 0  # of the checks, of bests accepted unverified, once a checker came
-    convictions: int = 0  # answers proved wrong on the platform of an agreeing worker
-    platform_differences: int = 0  # disagreements between platforms: dropped, not punished
-    lost_workers: int = 0
-    deadline_misses: int = 0
-    workers_seen: set[str] = field(default_factory=set)
-    workers_alive: set[str] = field(default_factory=set)
-    per_worker: Counter[str] = field(default_factory=Counter)  # accepted results by worker
-    eval_wall: float = 0.0  # running mean of the workers' evaluation time, seconds
-
-
-@dataclass(frozen=True)
-class FarmSummary:
-    run: str
-    evaluations: int
-    tournaments: int
-    best_fitness: float
-    wall_time: float
-    stats: FarmStats
-    engine: AskTell
-
-
 class Coordinator:
     def __init__(
         self,
@@ -151,7 +110,7 @@ class Coordinator:
         self.engine: AskTell = make_optimizer(cfg)
         self.task_dict = cfg.task.to_dict()
         self.task_hash = cfg.task.content_hash()
-        self.stats = FarmStats()
+        self.stats = CoordinatorStats()
         self.bad = RateLimitedLog(log)
         self._events: queue.SimpleQueue[tuple[str, object]] = queue.SimpleQueue()
         self._inflight: dict[int, Dispatch] = {}
@@ -205,7 +164,7 @@ class Coordinator:
     def _resume(self, cp: Checkpoint) -> None:
         self.engine = cp.engine
         stats = cp.farm["stats"]
-        if not isinstance(stats, FarmStats):
+        if not isinstance(stats, CoordinatorStats):
             raise CheckpointError(f"the checkpoint's farm statistics are a {type(stats).__name__}")
         stats.workers_alive = set()  # they announce themselves again
         self.stats = stats
@@ -290,7 +249,9 @@ class Coordinator:
         self._declared = []
 
     # -- the loop -----------------------------------------------------------------------------------
-    def run(self, on_tick: Callable[[Coordinator], None] | None = None, tick: float = 0.25) -> FarmSummary:
+    def run(
+        self, on_tick: Callable[[Coordinator], None] | None = None, tick: float = 0.25
+    ) -> CoordinatorSummary:
         """Serve workers until the engine is done; ``on_tick`` is called every ``tick`` seconds."""
         self.open()
         start = self.stats.started = self.clock() - self._elapsed_before
@@ -323,7 +284,7 @@ class Coordinator:
         if on_tick is not None:
             self.call_guarded(on_tick, "tick")
         st = self.engine.stats
-        return FarmSummary(
+        return CoordinatorSummary(
             self.run_id,
             st.evaluations,
             st.tournaments,

@@ -15,7 +15,8 @@ from pathlib import Path
 import zenoh
 
 from app.run_bus import local_endpoint
-from coordinator.coordinator import Coordinator, FarmSummary
+from coordinator.coordinator import Coordinator
+from coordinator.stats import CoordinatorSummary
 from farm.bus import listening_endpoints, new_run_id, session_config
 from farm.config import FarmConfig, load_config
 
@@ -53,7 +54,7 @@ class RunningCoordinator:
         self.session = zenoh.open(session_config("router", [listen], config_file=zenoh_config))
         self.endpoint = local_endpoint(listening_endpoints(self.session))
         self.coordinator = Coordinator(cfg, self.session, new_run_id())
-        self.summary: FarmSummary | None = None
+        self.summary: CoordinatorSummary | None = None
         self.error: BaseException | None = None
         self.thread = threading.Thread(target=self._run, daemon=True)
 
@@ -71,7 +72,7 @@ class RunningCoordinator:
     def evaluations(self) -> int:
         return self.coordinator.engine.stats.evaluations
 
-    def finish(self, timeout: float = 120.0) -> FarmSummary:
+    def finish(self, timeout: float = 120.0) -> CoordinatorSummary:
         self.thread.join(timeout)
         assert not self.thread.is_alive(), "the run did not complete"
         if self.error is not None:
@@ -171,7 +172,9 @@ class ScriptedWorker:
         self.session.close()
 
 
-def record_farm_run(cfg: FarmConfig, path: Path, n_workers: int = 2, **recorder_options) -> FarmSummary:
+def record_farm_run(
+    cfg: FarmConfig, path: Path, n_workers: int = 2, **recorder_options
+) -> CoordinatorSummary:
     """A whole run through the farm, recorded to ``path``: coordinator, worker processes, recorder."""
     from app.run_bus import attach, summary_metadata
     from coordinator.listener import RecordListener
