@@ -496,7 +496,7 @@ def test_a_late_answer_to_an_earlier_dispatch_still_counts_and_a_swapped_token_d
         told = []
         c.subscribe(lambda kind, payload: told.append(payload[2]) if kind == "result" else None)
         (first,) = c._take("slow-worker", 1, 0.0)
-        c._put_back(c._inflight[first.eval_id], "deadline")
+        c._put_back(c.dispatch.inflight[first.eval_id], "deadline")
         (again,) = c._take("fast-worker", 1, 1.0)
         assert (again.eval_id, again.attempt) == (first.eval_id, 1) and again.token != first.token
 
@@ -589,7 +589,7 @@ def test_a_busy_coordinator_asks_workers_for_batches_and_queries_drop(workers):
         try:
             w = workers(run.endpoint, "--fake-eval-time", "0.01", "--slots", "4")
             summary = run.finish(timeout=120)
-            counts[rate] = (summary.stats.queries, summary.evaluations, run.coordinator.batch)
+            counts[rate] = (summary.stats.queries, summary.evaluations, run.coordinator.dispatch.batch)
         finally:
             run.close()
         assert "Traceback" not in w.stop()

@@ -353,7 +353,7 @@ class HandDriven:
     def tick(self, seconds=0.0):
         self.now += seconds
         self.c._sweep_deadlines(self.now)
-        self.c._check_late(self.now)
+        self.c.checks.check_late(self.now)
 
 
 def test_a_best_accepted_alone_is_checked_late_and_a_check_answer_counts_only_with_its_token():
@@ -367,7 +367,7 @@ def test_a_best_accepted_alone_is_checked_late_and_a_check_answer_counts_only_wi
     assert h.c.stats.late_checks == 1
     # a second id of the liar's answers the held check, which nobody has been given yet: forged, no vote
     h.answer("liar-2", fake, 1e-9, token=b"\0" * 16)
-    assert h.c.stats.forged == 1 and len(h.c._checks[fake.eval_id].answers) == 1
+    assert h.c.stats.forged == 1 and len(h.c.checks.held[fake.eval_id].answers) == 1
     check = h.take("a")[0]
     assert check.eval_id == fake.eval_id  # checks go first
     h.answer("a", check, 7.0)  # the honest answer disagrees: a third worker decides
@@ -375,8 +375,8 @@ def test_a_best_accepted_alone_is_checked_late_and_a_check_answer_counts_only_wi
     assert third.eval_id == fake.eval_id
     h.answer("b", third, 7.0)
     assert h.c.engine.stats.best_fitness > 1e-6 and h.c.stats.convictions == 1  # taken back
-    assert fake.eval_id not in h.c._checks and fake.eval_id not in h.c._late_requests
-    assert fake.eval_id not in h.c._inflight and fake.eval_id not in h.c._issued
+    assert fake.eval_id not in h.c.checks.held and fake.eval_id not in h.c.checks.late_requests
+    assert fake.eval_id not in h.c.dispatch.inflight and fake.eval_id not in h.c.dispatch.issued
 
 
 def test_a_late_check_that_another_platform_disagrees_with_waits_for_a_worker_that_has_not_answered():
@@ -390,7 +390,7 @@ def test_a_late_check_that_another_platform_disagrees_with_waits_for_a_worker_th
     h.answer("far", check, 7.0, platform="Plan9-vax python 0.1")  # disagrees, from another platform
     h.tick(60.0)  # nobody else comes: the check times out without a decision
     assert h.c.engine.stats.best_fitness == 1e-9 and h.c.stats.convictions == 0
-    assert fake.eval_id not in h.c._checks and h.c.stats.late_checks == 1
+    assert fake.eval_id not in h.c.checks.held and h.c.stats.late_checks == 1
     h.tick()
     assert h.c.stats.late_checks == 1  # "far" has answered it: it is not asked again
     h.join("near")
@@ -412,10 +412,10 @@ def test_a_conviction_elsewhere_drops_the_late_check_of_the_liars_best_without_b
     h.join("a", "b")
     h.tick()
     check = h.take("a")[0]  # "a" holds the late check when the liar is convicted of something else
-    h.c._convict("liar", 999, "a test's conviction", h.now)
+    h.c.checks.convict("liar", 999, "a test's conviction", h.now)
     assert h.c.engine.stats.best_fitness > 1e-6  # taken back with all it told
-    assert fake.eval_id not in h.c._checks and fake.eval_id not in h.c._inflight
-    assert fake.eval_id not in h.c._late_requests and fake.eval_id not in h.c._issued
+    assert fake.eval_id not in h.c.checks.held and fake.eval_id not in h.c.dispatch.inflight
+    assert fake.eval_id not in h.c.checks.late_requests and fake.eval_id not in h.c.dispatch.issued
     h.answer("a", check, 7.0)  # its late answer is a duplicate, not a fresh result nor a deadline miss
     h.tick(60.0)
     assert h.c.stats.deadline_misses == 0 and h.c.quota.standing("a", h.now) is Standing.GOOD
@@ -461,7 +461,7 @@ def test_an_answer_sent_again_after_its_check_failed_is_forged_and_opens_no_new_
     check = h.take("far")[0]
     h.answer("far", check, 7.0, platform="Plan9-vax python 0.1")  # disagrees, from another platform
     h.tick(60.0)  # nobody else: the check fails and the evaluation waits to go out again
-    assert h.c.stats.failed_checks == 1 and task.eval_id not in h.c._checks
+    assert h.c.stats.failed_checks == 1 and task.eval_id not in h.c.checks.held
     checks, forged = h.c.stats.checks, h.c.stats.forged
     h.answer("liar", task, 1e-9)  # its rejected answer once more, with its old token
     assert h.c.stats.forged == forged + 1 and h.c.stats.checks == checks
