@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import OrderedDict
 
 import numpy as np
 
@@ -18,30 +17,18 @@ from farm.task import EvalResult, EvalTask, FloatArray, LegSpec, Task, Trajector
 from farm.termination import Cut, profile_of
 from farm.trajectory import ideal_path
 from sim.leg import LegWorld, gc_paused
+from sim.worlds import WorldCache
 
-_WORLDS: OrderedDict[tuple[LegSpec, float, float], LegWorld] = OrderedDict()
-_MAX_WORLDS = 4
+_WORLDS: WorldCache[tuple[LegSpec, float, float], LegWorld] = WorldCache(size=4)
 
 
 def world_for(task: EvalTask) -> LegWorld:
-    key = (task.leg, task.sim.dt, task.sim.gravity)
-    world = _WORLDS.get(key)
-    if world is None:
-        world = LegWorld(task.leg, task.sim)
-        _WORLDS[key] = world
-        if len(_WORLDS) > _MAX_WORLDS:
-            _WORLDS.popitem(last=False)[1].close()
-    else:
-        _WORLDS.move_to_end(key)
-    return world
+    return _WORLDS.get((task.leg, task.sim.dt, task.sim.gravity), lambda: LegWorld(task.leg, task.sim))
 
 
 def discard_world(task: EvalTask) -> None:
-    """Close the task's cached world: after a diverged run its solver keeps non-finite state that
-    restoreState does not reset, and later runs on it would differ (the next call builds a new one)."""
-    world = _WORLDS.pop((task.leg, task.sim.dt, task.sim.gravity), None)
-    if world is not None:
-        world.close()
+    """Close the task's cached world (after a diverged run: sim/worlds.py)."""
+    _WORLDS.discard((task.leg, task.sim.dt, task.sim.gravity))
 
 
 def ideal_for(world: LegWorld, task: EvalTask) -> tuple[FloatArray, FloatArray, list[list[float]]]:

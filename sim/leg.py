@@ -161,7 +161,10 @@ class LegWorld:
         bound: float,
     ) -> RunOutcome:
         """:meth:`run` with the error summed every step (about 0.4 us a step more), in the order of
-        :func:`farm.termination.profile_of`'s sum, so that both agree on where the bound was passed."""
+        :func:`farm.termination.profile_of`'s sum, so that both agree on where the bound was passed.
+
+        The loop of :meth:`run` is copied here on purpose: it is the hot loop of every evaluation, and
+        one loop with a branch for the sum would cost the unbounded runs that branch at every step."""
         pb.restoreState(self.state, physicsClientId=self.client)
         cid, body, joints, tcp = self.client, self.body, self.joints, self.tcp_link
         set_torques, step, link_state, torque_mode = (

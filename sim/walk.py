@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections import OrderedDict
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -21,9 +20,9 @@ from farm.termination import complete_profile
 from sim._pybullet import pb
 from sim.hexapod import HexapodWorld
 from sim.leg import gc_paused
+from sim.worlds import WorldCache
 
-_WORLDS: OrderedDict[tuple[HexapodSpec, float, float], HexapodWorld] = OrderedDict()
-_MAX_WORLDS = 8
+_WORLDS: WorldCache[tuple[HexapodSpec, float, float], HexapodWorld] = WorldCache(size=8)
 
 
 def robot_specs(task: WalkTask) -> list[HexapodSpec]:
@@ -33,22 +32,11 @@ def robot_specs(task: WalkTask) -> list[HexapodSpec]:
 
 
 def world_for(spec: HexapodSpec, sim: SimSettings, robots: int = 1) -> HexapodWorld:
-    key = (spec, sim.dt, sim.gravity)
-    world = _WORLDS.get(key)
-    if world is None:
-        world = HexapodWorld(spec, sim)
-        _WORLDS[key] = world
-        if len(_WORLDS) > max(_MAX_WORLDS, robots):  # never evict a robot of the walk in progress
-            _WORLDS.popitem(last=False)[1].close()
-    else:
-        _WORLDS.move_to_end(key)
-    return world
+    return _WORLDS.get((spec, sim.dt, sim.gravity), lambda: HexapodWorld(spec, sim), keep=robots)
 
 
 def _discard(spec: HexapodSpec, sim: SimSettings) -> None:
-    world = _WORLDS.pop((spec, sim.dt, sim.gravity), None)
-    if world is not None:
-        world.close()
+    _WORLDS.discard((spec, sim.dt, sim.gravity))
 
 
 @dataclass(frozen=True)
