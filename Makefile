@@ -33,10 +33,11 @@ test: $(STAMP)  ## the test suite (soak tests excluded)
 soak: $(STAMP)  ## the long soak tests only
 	$(BIN)/python -m pytest -q -m soak
 
-lint: $(STAMP)  ## ruff and mypy
+lint: $(STAMP)  ## ruff, mypy and the import rules (import-linter; docs/architecture.md)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
+	$(BIN)/lint-imports
 
 bench: $(STAMP)  ## the benchmarks (prints tables; see docs/benchmarks.md)
 	$(BIN)/python benchmarks/sim.py
