@@ -15,6 +15,7 @@ import numpy as np
 from coordinator.engine import Engine
 from coordinator.events import EvalRequest, Event, Stats, Told
 from farm.config import FarmConfig, Optimizer
+from farm.gait import initial_offset_genes
 from farm.task import WalkTask
 from farm.termination import ErrorProfile
 
@@ -88,12 +89,10 @@ class AskTell(Protocol):
 def make_optimizer(cfg: FarmConfig) -> AskTell:
     """The optimiser ``[run] optimizer`` names, seeded from ``[run] seed``."""
     if cfg.run.optimizer is Optimizer.CMAES:
-        from coordinator.cmaes import CmaEs
+        from coordinator.cmaes import CmaEs  # here: importing cma takes 0.6 s, which a GP run need not pay
 
         return CmaEs(cfg.cmaes, cfg.engine, cfg.task.bounds, cfg.task.channel, cfg.run.seed)
     initial = None
     if isinstance(cfg.task, WalkTask):
-        from farm.gait import initial_offset_genes
-
         initial = initial_offset_genes(cfg.task, cfg.engine.init_gait)
     return Engine(cfg.engine, cfg.run.genome, cfg.task.bounds, cfg.task.channel, cfg.run.seed, initial)

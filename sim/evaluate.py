@@ -17,6 +17,7 @@ from farm.task import EvalResult, EvalTask, FloatArray, LegSpec, Task, Trajector
 from farm.termination import Cut, profile_of
 from farm.trajectory import ideal_path
 from sim.leg import LegWorld, gc_paused
+from sim.walk import evaluate_walk
 from sim.worlds import WorldCache
 
 _WORLDS: WorldCache[tuple[LegSpec, float, float], LegWorld] = WorldCache(size=4)
@@ -54,8 +55,6 @@ def evaluate(
     invalid genome; a run whose fitness is not finite (a diverged simulation) comes back ``refused``.
     """
     if isinstance(task, WalkTask):  # no channel and no bound: a walk's early stop is its fall
-        from sim.walk import evaluate_walk
-
         return evaluate_walk(task, genome, record=record)
     t0 = time.perf_counter()
     validate(genome, task.bounds)
