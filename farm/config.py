@@ -182,6 +182,7 @@ class FarmConfig:
 Range = tuple[float | None, float | None, bool, bool]
 POSITIVE: Range = (0.0, None, False, True)
 NON_NEGATIVE: Range = (0.0, None, True, True)
+UNIT: Range = (0.0, 1.0, True, True)  # probabilities and shares
 
 RANGES: dict[str, dict[str, Range]] = {
     "run": {"seed": (0, 2**63 - 1, True, True)},
@@ -233,18 +234,18 @@ RANGES: dict[str, dict[str, Range]] = {
         "tournament_size": (4, 1000, True, True),  # 2 parents and 2 replaced must be different
         "init_length_min": (0, None, True, True),
         "init_length_max": (0, None, True, True),
-        "p_micro_mutation": (0.0, 1.0, True, True),
-        "p_macro_mutation": (0.0, 1.0, True, True),
-        "p_micro_crossover": (0.0, 1.0, True, True),
-        "p_macro_crossover": (0.0, 1.0, True, True),
-        "p_homologous_crossover": (0.0, 1.0, True, True),
+        "p_micro_mutation": UNIT,
+        "p_macro_mutation": UNIT,
+        "p_micro_crossover": UNIT,
+        "p_macro_crossover": UNIT,
+        "p_homologous_crossover": UNIT,
         "mutation_sigma": NON_NEGATIVE,
         "sigma_window": (1, None, True, True),
-        "init_force": (0.0, 1.0, True, True),
-        "rate_min": (0.0, 1.0, True, True),
-        "rate_max": (0.0, 1.0, True, True),
+        "init_force": UNIT,
+        "rate_min": UNIT,
+        "rate_max": UNIT,
         "rate_memory": (0.0, 1.0, False, True),
-        "target_terminated": (0.0, 1.0, True, True),
+        "target_terminated": UNIT,
         "channel_min": POSITIVE,
         "channel_max": POSITIVE,
         "channel_step": (0.0, 1.0, False, False),
@@ -263,8 +264,8 @@ RANGES: dict[str, dict[str, Range]] = {
         "max_attempts": (1, 1000, True, True),
         "worker_lease_ms": (500, 600_000, True, True),
         "query_rate": (1.0, None, True, True),
-        "verify_fraction": (0.0, 1.0, True, True),
-        "verify_tolerance": (0.0, 1.0, True, True),
+        "verify_fraction": UNIT,
+        "verify_tolerance": UNIT,
     },
     "record": {
         "flush_every": (1, None, True, True),
@@ -358,6 +359,16 @@ class _Loader:
         kwargs = {k: self.coerce(section, k, v, hints[k]) for k, v in table.items()}
         return cls(**kwargs)
 
+    def only_key(self, data: dict[str, Any], section: str, key: str, default: Any, hint: Any) -> Any:
+        """The value of ``key`` in a section that has no other key (``default`` where it is not given)."""
+        table = data.get(section, {})
+        if not isinstance(table, dict):
+            self.fail(section, None, "must be a table")
+        unknown = sorted(set(table) - {key})
+        if unknown:
+            self.fail(section, unknown[0], f"unknown key; known keys are {key}")
+        return self.coerce(section, key, table.get(key, default), hint)
+
 
 def load_config(path: str | Path) -> FarmConfig:
     """Read and validate a TOML run configuration; raises :class:`ConfigError` naming what is wrong."""
@@ -385,13 +396,7 @@ MAX_STEPS = 1_000_000  # steps of one evaluation: a bound on what a task may ask
 
 
 def _task_kind(ld: _Loader, data: dict[str, Any]) -> TaskKind:
-    table = data.get("task", {})
-    if not isinstance(table, dict):
-        ld.fail("task", None, "must be a table")
-    unknown = sorted(set(table) - {"kind"})
-    if unknown:
-        ld.fail("task", unknown[0], "unknown key; known keys are kind")
-    kind: TaskKind = ld.coerce("task", "kind", table.get("kind", TaskKind.LEG_TRAJECTORY.value), TaskKind)
+    kind: TaskKind = ld.only_key(data, "task", "kind", TaskKind.LEG_TRAJECTORY.value, TaskKind)
     wrong = LEG_ONLY if kind is TaskKind.HEXAPOD_WALK else WALK_ONLY
     for section in wrong:
         if section in data:
@@ -423,13 +428,7 @@ def _sim(ld: _Loader, data: dict[str, Any], default: SimSettings) -> SimSettings
 
 
 def _max_genes(ld: _Loader, data: dict[str, Any], default: int) -> int:
-    genome = data.get("genome", {})
-    if not isinstance(genome, dict):
-        ld.fail("genome", None, "must be a table")
-    unknown_genome = sorted(set(genome) - {"max_genes"})
-    if unknown_genome:
-        ld.fail("genome", unknown_genome[0], "unknown key; known keys are max_genes")
-    max_genes: int = ld.coerce("genome", "max_genes", genome.get("max_genes", default), int)
+    max_genes: int = ld.only_key(data, "genome", "max_genes", default, int)
     return max_genes
 
 
@@ -466,10 +465,7 @@ def _walk_task(ld: _Loader, data: dict[str, Any]) -> WalkTask:
 
 
 def _leg_task(ld: _Loader, data: dict[str, Any]) -> EvalTask:
-    leg = ld.build(LegSpec, data.get("leg", {}), "leg")
-    for i, (lo, hi) in enumerate(zip(leg.joint_lower, leg.joint_upper, strict=True)):
-        if lo >= hi:
-            ld.fail("leg", "joint_lower", f"joint {i}: lower limit {lo} must be below upper limit {hi}")
+    leg = _leg_spec(ld, data)
     trajectory = ld.build(TrajectorySpec, data.get("trajectory", {}), "trajectory")
     channel = ld.build(ChannelSpec, data.get("channel", {}), "channel")
     sim = _sim(ld, data, SimSettings())
@@ -512,6 +508,8 @@ def task_from_dict(d: Any, source: str) -> Task:
 
 
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig:
+    """A parsed TOML configuration (its tables as dictionaries) checked and turned into a
+    :class:`FarmConfig`; :class:`ConfigError` names ``source``, the ``[section] key`` and what is allowed."""
     ld = _Loader(source)
     unknown = sorted(set(data) - set(SECTIONS))
     if unknown:
@@ -520,9 +518,34 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
         )
     run = ld.build(RunSettings, data.get("run", {}), "run")
     task = _task(ld, data)
-    channel = task.channel
-    max_genes = task.max_genes
     engine = ld.build(EngineConfig, data.get("engine", {}), "engine")
+    run = _fitting_genome(ld, data, run, task)
+    if isinstance(task, WalkTask):
+        engine = _walk_engine(ld, run, engine)
+    _check_initial_genomes(ld, engine, task)
+    _check_engine(ld, engine, task.channel)
+    farm = _farm_settings(ld, data)
+    record = _record_settings(ld, data)
+    cmaes = ld.build(CmaesConfig, data.get("cmaes", {}), "cmaes")
+    if run.optimizer is Optimizer.CMAES:
+        run, engine = _cmaes_baseline(ld, data, run, engine, task.channel)
+    islands = _island_settings(ld, data, run, engine)
+    return FarmConfig(
+        run=run,
+        task=task,
+        engine=engine,
+        farm=farm,
+        record=record,
+        cmaes=cmaes,
+        islands=islands,
+        source=source,
+    )
+
+
+def _fitting_genome(ld: _Loader, data: dict[str, Any], run: RunSettings, task: Task) -> RunSettings:
+    """``run`` with the task's first genome kind where ``[run] genome`` is not given and the default
+    does not fit; fails where the GP would search a genome the task does not take (the CMA-ES baseline
+    sets its own)."""
     kinds = task.bounds.kinds
     if "genome" not in data.get("run", {}) and run.genome not in kinds:
         run = dataclasses.replace(run, genome=kinds[0])  # a walk's genome is a gait unless said
@@ -533,17 +556,22 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
             "genome",
             f"{run.genome.value!r} does not fit a {task.kind.value} task, which takes {allowed}",
         )
-    if isinstance(task, WalkTask):
-        if engine.target_fitness >= 0:  # a walk's fitness is signed: a target there would mean little
-            ld.fail(
-                "engine", "target_fitness", "a walk's fitness is minus metres walked: no target for walks"
-            )
-        if run.optimizer is not Optimizer.GP:
-            ld.fail(
-                "run", "optimizer", "the CMA-ES baseline searches the leg's force curves; a walk needs 'gp'"
-            )
-        # a walk's score is final when it ends (complete or fallen): there is no error sum to bound
-        engine = dataclasses.replace(engine, bound=False)
+    return run
+
+
+def _walk_engine(ld: _Loader, run: RunSettings, engine: EngineConfig) -> EngineConfig:
+    """A walk's engine: no fitness target, the GP, and no bound."""
+    if engine.target_fitness >= 0:  # a walk's fitness is signed: a target there would mean little
+        ld.fail("engine", "target_fitness", "a walk's fitness is minus metres walked: no target for walks")
+    if run.optimizer is not Optimizer.GP:
+        ld.fail("run", "optimizer", "the CMA-ES baseline searches the leg's force curves; a walk needs 'gp'")
+    # a walk's score is final when it ends (complete or fallen): there is no error sum to bound
+    return dataclasses.replace(engine, bound=False)
+
+
+def _check_initial_genomes(ld: _Loader, engine: EngineConfig, task: Task) -> None:
+    """The initial genomes' gait and lengths fit the task and its ``[genome] max_genes``."""
+    max_genes = task.max_genes
     shared_gait = isinstance(task, WalkTask) and task.walk.gait is GaitMode.SHARED
     if engine.init_gait != "random" and not shared_gait:
         ld.fail("engine", "init_gait", "sets phase offsets: only a walk with [walk] gait = 'shared' has them")
@@ -564,13 +592,20 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
             f"adds an offset gene per leg: init_length_max {engine.init_length_max} + 6 exceeds "
             f"the walk's max_genes {max_genes}",
         )
-    choices: tuple[tuple[str, tuple[str, ...]], ...] = (
-        ("mutation_scale", ("absolute", "range")),
-        ("sigma_adaptation", ("none", "one_fifth", "self")),
-        ("insertion", ("random", "split")),
-        ("init_gait", tuple(INIT_GAITS)),
-    )
-    for key, options in choices:
+
+
+# engine keys whose value is a string naming one of a few ways (the loader checks only its type)
+ENGINE_CHOICES: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("mutation_scale", ("absolute", "range")),
+    ("sigma_adaptation", ("none", "one_fifth", "self")),
+    ("insertion", ("random", "split")),
+    ("init_gait", tuple(INIT_GAITS)),
+)
+
+
+def _check_engine(ld: _Loader, engine: EngineConfig, channel: ChannelSpec) -> None:
+    """The engine's named choices, its rate and channel-width limits and its queue's capacity."""
+    for key, options in ENGINE_CHOICES:
         if getattr(engine, key) not in options:
             ld.fail("engine", key, f"{getattr(engine, key)!r} is not one of {', '.join(map(repr, options))}")
     if engine.rate_min > engine.rate_max:
@@ -579,43 +614,51 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> FarmConfig
         ld.fail("channel", "width", f"{channel.width} must lie in [engine] channel_min..channel_max")
     if engine.queue_capacity > engine.population:
         ld.fail("engine", "queue_fraction", "the result queue cannot hold more than the population")
-    farm = ld.build(FarmSettings, data.get("farm", {}), "farm")
+
+
+def _farm_settings(ld: _Loader, data: dict[str, Any]) -> FarmSettings:
+    farm: FarmSettings = ld.build(FarmSettings, data.get("farm", {}), "farm")
     if not farm.prefix or any(c in farm.prefix for c in "*$?#") or farm.prefix.strip("/") != farm.prefix:
         ld.fail("farm", "prefix", f"{farm.prefix!r} must be a Zenoh key without wildcards or edge slashes")
-    record = ld.build(RecordSettings, data.get("record", {}), "record")
+    return farm
+
+
+def _record_settings(ld: _Loader, data: dict[str, Any]) -> RecordSettings:
+    record: RecordSettings = ld.build(RecordSettings, data.get("record", {}), "record")
     if record.compression not in ("zstd", "lz4", "none"):
         ld.fail("record", "compression", f"{record.compression!r} is not one of 'zstd', 'lz4', 'none'")
     try:
         record.output.format(name="x", run="x")
     except (KeyError, IndexError, ValueError) as exc:
         ld.fail("record", "output", f"{record.output!r} may only use {{name}} and {{run}} ({exc})")
-    cmaes = ld.build(CmaesConfig, data.get("cmaes", {}), "cmaes")
-    if run.optimizer is Optimizer.CMAES:
-        if data.get("run", {}).get("genome", "spline") != "spline":
-            ld.fail("run", "genome", "the CMA-ES baseline searches B-spline force curves: 'spline'")
-        run = dataclasses.replace(run, genome=GenomeKind.SPLINE)
-        if channel.enabled:
-            ld.fail("channel", "enabled", "the CMA-ES baseline evaluates completely: set it to false")
-        # the bound is the GP's (the queue's level): CMA-ES ranks complete runs, so it never bounds,
-        # and a config switches between the two by its [run] optimizer line alone
-        engine = dataclasses.replace(engine, bound=False)
-    islands = ld.build(IslandSettings, data.get("islands", {}), "islands")
+    return record
+
+
+def _cmaes_baseline(
+    ld: _Loader, data: dict[str, Any], run: RunSettings, engine: EngineConfig, channel: ChannelSpec
+) -> tuple[RunSettings, EngineConfig]:
+    """The run and the engine of the CMA-ES baseline: a spline genome, complete evaluations, no bound."""
+    if data.get("run", {}).get("genome", "spline") != "spline":
+        ld.fail("run", "genome", "the CMA-ES baseline searches B-spline force curves: 'spline'")
+    run = dataclasses.replace(run, genome=GenomeKind.SPLINE)
+    if channel.enabled:
+        ld.fail("channel", "enabled", "the CMA-ES baseline evaluates completely: set it to false")
+    # the bound is the GP's (the queue's level): CMA-ES ranks complete runs, so it never bounds,
+    # and a config switches between the two by its [run] optimizer line alone
+    return run, dataclasses.replace(engine, bound=False)
+
+
+def _island_settings(
+    ld: _Loader, data: dict[str, Any], run: RunSettings, engine: EngineConfig
+) -> IslandSettings:
+    islands: IslandSettings = ld.build(IslandSettings, data.get("islands", {}), "islands")
     if islands.topology not in ("ring", "all"):
         ld.fail("islands", "topology", f"{islands.topology!r} is not one of 'ring', 'all'")
     if islands.migrants > engine.population // 4:
         ld.fail("islands", "migrants", f"{islands.migrants} is more than a quarter of the population")
     if islands.count > 1 and run.optimizer is not Optimizer.GP:
         ld.fail("islands", "count", "islands exchange genomes between GP populations: [run] optimizer = 'gp'")
-    return FarmConfig(
-        run=run,
-        task=task,
-        engine=engine,
-        farm=farm,
-        record=record,
-        cmaes=cmaes,
-        islands=islands,
-        source=source,
-    )
+    return islands
 
 
 def config_of(meta: dict[str, dict[str, str]]) -> FarmConfig:

@@ -166,12 +166,18 @@ class EvalTask:
         )
 
     def content_hash(self) -> str:
-        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":")).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        return _content_hash(self.to_dict())
 
 
 def _tuples(d: dict[str, Any]) -> dict[str, Any]:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+def _content_hash(d: dict[str, Any]) -> str:
+    """A task's name: the first 64 bits of the SHA-256 of its dictionary as compact, sorted JSON (records
+    and workers' caches name tasks by it, so it must never change)."""
+    blob = json.dumps(d, sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
 
 
 @dataclass(frozen=True, eq=False)
@@ -348,8 +354,7 @@ class WalkTask:
         )
 
     def content_hash(self) -> str:
-        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":")).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        return _content_hash(self.to_dict())
 
 
 Task = EvalTask | WalkTask

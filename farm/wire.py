@@ -108,6 +108,9 @@ class WorkRequest:
     platform: str = ""  # OS, CPU, Python and library versions: what a deterministic result depends on
 
 
+RefusedTask = tuple[int, int, str, bytes]  # a task whose genome failed: (eval_id, attempt, reason, token)
+
+
 @dataclass(frozen=True)
 class WorkReply:
     run: str
@@ -441,9 +444,7 @@ def encode_work_reply(reply: WorkReply) -> bytes:
     )
 
 
-def decode_work_reply(
-    data: bytes, bounds: GeneBounds | None = None
-) -> tuple[WorkReply, list[tuple[int, int, str, bytes]]]:
+def decode_work_reply(data: bytes, bounds: GeneBounds | None = None) -> tuple[WorkReply, list[RefusedTask]]:
     """The reply, and the tasks that were refused as ``(eval_id, attempt, reason, token)``: a task whose
     genome fails validation is dropped on its own, the others in the batch still run."""
     what = "work reply"
@@ -460,7 +461,7 @@ def decode_work_reply(
         raise WireError(f"{what}: 'publish' has type {type(publish).__name__}")
     batch = _int(obj.get("batch", 1), "batch", what, 1, MAX_BATCH_HINT)
     tasks: list[WireTask] = []
-    refused: list[tuple[int, int, str, bytes]] = []
+    refused: list[RefusedTask] = []
     for i, item in enumerate(_batch(obj, "tasks", what)):
         where = f"{what} task {i}"
         if not isinstance(item, list) or len(item) != 8:

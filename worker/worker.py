@@ -29,10 +29,12 @@ from farm.ratelimit import RateLimitedLog
 from farm.task import Task
 from farm.termination import Cut, complete_profile
 from farm.wire import (
+    RefusedTask,
     WireError,
     WireResult,
     WireTask,
     WireTrajectory,
+    WorkReply,
     WorkRequest,
     decode_error,
     decode_task_reply,
@@ -48,6 +50,7 @@ ISLAND_DWELL = 2.0  # s a worker serves one island of a run of several before it
 RUN_SILENT_LIMIT = 5.0
 
 Evaluator = Callable[[Task, WireTask, bool], WireResult]
+_DecodedReply = tuple[WorkReply, list[RefusedTask]]
 
 
 def simulate(task: Task, t: WireTask, record: bool) -> WireResult:
@@ -310,110 +313,147 @@ class Worker:
         to_publish: list[bytes],
         move_at: float,
     ) -> None:
-        buffer: deque[WireTask] = deque()
-        in_transit: list[WireResult] = []
-        pending = None  # the outstanding work query's reply handler
-        sent_at = 0.0
-        task: Task | None = None
-        task_hash: str | None = None
-        record = False
-        publish = False
-        silent_since: float | None = None  # since when no work query of this run was answered
+        """Serves ``run`` until it is over for this worker: done, gone, misbehaving, or (``move_at``
+        passed, another island still going) handed back to move on. Each pass sends the next work query
+        if one is due, then simulates a buffered task while the query travels, then acts on its reply."""
+        s = _RunSession(run, results, to_publish)
         while not stop.is_set() and self._run_alive(run):
             moving = time.monotonic() >= move_at and self._group_alive(run)
-            if moving and pending is None and not buffer and not results and not to_publish:
+            if moving and s.pending is None and not s.buffer and not s.results and not s.to_publish:
                 self._rotation += 1
                 return
-            if pending is None and (len(buffer) <= self._low_water() if not moving else not buffer):
-                if to_publish:
-                    self._publish(run, to_publish)
-                want = 0 if moving else max(1, self._prefetch() - len(buffer))
-                msg = WorkRequest(
-                    run, self.worker_id, want, len(buffer), tuple(results), self.key, self.platform
-                )
-                in_transit = results[:]
-                results.clear()
-                sent_at = time.perf_counter()
-                pending = _PendingQuery()
-                self.session.get(
-                    self.keys.work(run),
-                    zenoh.handlers.Callback(pending.on_reply, pending.on_drop, indirect=False),
-                    payload=encode_work_request(msg),
-                    timeout=self.request_timeout,
-                )
-            if buffer and task is not None:
-                t = buffer.popleft()
-                r = self._evaluate(task, t, record)
-                tr = r.trajectory
-                if publish and tr is not None:
-                    payload = encode_wire_trajectory(r.eval_id, tr)
-                    to_publish.append(payload)
-                    r = dataclasses.replace(r, trajectory=None, trajectory_digest=digest(payload))
-                results.append(r)
-                got = pending.poll() if pending is not None else None
+            if s.pending is None and (len(s.buffer) <= self._low_water() if not moving else not s.buffer):
+                self._send_work_request(s, moving)
+            if s.buffer and s.task is not None:
+                self._evaluate_buffered(s, s.task)
+                got = s.pending.poll() if s.pending is not None else None
             else:
-                got = pending.wait() if pending is not None else None
+                got = s.pending.wait() if s.pending is not None else None
             if got is None:
                 continue
-            pending = None
-            reply, arrived = got
-            if reply is None or (
-                reply.err is not None and decode_error(reply.err.payload.to_bytes()) is None
-            ):
-                # no answer, or Zenoh's own error (a timeout): the coordinator is gone or slow; resend
-                results[:0] = in_transit
-                if reply is not None and reply.err is not None:
-                    log.info("run %s did not answer: %s", run, reply.err.payload.to_bytes()[:100])
-                silent_since = silent_since or time.monotonic()
-                if time.monotonic() - silent_since > RUN_SILENT_LIMIT and not self._coordinator_there(run):
-                    log.info("run %s is silent and its coordinator's token gone: leaving it", run)
-                    with self._lock:  # its token's deletion never reached us (a router that died)
-                        self._runs.discard(run)
-                    return
-                time.sleep(0.05)
-                continue
-            silent_since = None
-            if reply.err is not None:
-                message = decode_error(reply.err.payload.to_bytes())
-                self.stats.bad_messages += 1
-                # the request as a whole was refused: sending its results again would be refused again
-                self.bad.warning("refused", "run %s refused our request: %s", run, message)
-                self._penalise(run)
+            s.pending = None
+            if not self._take_reply(s, *got):
                 return
-            payload = reply.ok.payload.to_bytes() if reply.ok is not None else b""
-            try:
-                work, refused = decode_work_reply(payload, task.bounds if task else None)
-                if work.run != run:
-                    raise WireError(f"work reply names run {work.run!r}, we asked {run!r}")
-            except WireError as exc:
-                self.stats.bad_messages += 1
-                self.bad.warning("bad-reply", "dropped a bad work reply from run %s: %s", run, exc)
-                results[:0] = in_transit
-                self._penalise(run)
-                return
-            if not work.held and not work.done:  # a held query measured the wait for work, not the network
-                self._rtt += (arrived - sent_at - self._rtt) * 0.2
-            if work.done:
-                log.info("run %s is done", run)
-                with self._lock:
-                    self._finished.add(run)
-                return
-            if work.task_hash != task_hash:
-                task = self._task_for(run, work.task_hash)
-                if task is None:
-                    self._penalise(run)
-                    return
-                task_hash = work.task_hash
-                # genomes were validated against no bounds before the task was known: check them now
-                work, refused = decode_work_reply(payload, task.bounds)
-            for eval_id, attempt, reason, token in refused:
-                self.stats.refused += 1
-                self.bad.warning("bad-genome", "refused evaluation %d: %s", eval_id, reason)
-                results.append(WireResult(eval_id, attempt, None, 0.0, reason, token=token))
-            record = work.trajectories
-            publish = work.publish
-            self._batch = work.batch
-            buffer.extend(work.tasks)
+
+    def _send_work_request(self, s: _RunSession, moving: bool) -> None:
+        """Sends the finished results with a request for more tasks (none when ``moving`` on); its
+        reply is taken later (``s.pending``), so that the query travels while a task is simulated."""
+        if s.to_publish:
+            self._publish(s.run, s.to_publish)
+        want = 0 if moving else max(1, self._prefetch() - len(s.buffer))
+        msg = WorkRequest(
+            s.run, self.worker_id, want, len(s.buffer), tuple(s.results), self.key, self.platform
+        )
+        s.in_transit = s.results[:]
+        s.results.clear()
+        s.sent_at = time.perf_counter()
+        pending = _PendingQuery()
+        s.pending = pending
+        self.session.get(
+            self.keys.work(s.run),
+            zenoh.handlers.Callback(pending.on_reply, pending.on_drop, indirect=False),
+            payload=encode_work_request(msg),
+            timeout=self.request_timeout,
+        )
+
+    def _evaluate_buffered(self, s: _RunSession, task: Task) -> None:
+        """Simulates the next buffered task; a trajectory for the recorder waits in ``s.to_publish``
+        and its result carries only the trajectory's digest."""
+        t = s.buffer.popleft()
+        r = self._evaluate(task, t, s.record)
+        tr = r.trajectory
+        if s.publish and tr is not None:
+            payload = encode_wire_trajectory(r.eval_id, tr)
+            s.to_publish.append(payload)
+            r = dataclasses.replace(r, trajectory=None, trajectory_digest=digest(payload))
+        s.results.append(r)
+
+    def _take_reply(self, s: _RunSession, reply: zenoh.Reply | None, arrived: float) -> bool:
+        """Acts on the work query's ``reply`` (None: the query ended unanswered), which arrived at
+        ``arrived``; False when serving the run is over (done, gone, refused or misbehaving)."""
+        if reply is None or (reply.err is not None and decode_error(reply.err.payload.to_bytes()) is None):
+            return self._unanswered(s, reply)
+        s.silent_since = None
+        if reply.err is not None:
+            message = decode_error(reply.err.payload.to_bytes())
+            self.stats.bad_messages += 1
+            # the request as a whole was refused: sending its results again would be refused again
+            self.bad.warning("refused", "run %s refused our request: %s", s.run, message)
+            self._penalise(s.run)
+            return False
+        payload = reply.ok.payload.to_bytes() if reply.ok is not None else b""
+        decoded = self._decode_reply(s, payload)
+        if decoded is None:
+            return False
+        work, refused = decoded
+        if not work.held and not work.done:  # a held query measured the wait for work, not the network
+            self._rtt += (arrived - s.sent_at - self._rtt) * 0.2
+        if work.done:
+            log.info("run %s is done", s.run)
+            with self._lock:
+                self._finished.add(s.run)
+            return False
+        if work.task_hash != s.task_hash:
+            decoded = self._switch_task(s, work.task_hash, payload)
+            if decoded is None:
+                return False
+            work, refused = decoded
+        self._take_work(s, work, refused)
+        return True
+
+    def _unanswered(self, s: _RunSession, reply: zenoh.Reply | None) -> bool:
+        """The query's results go again with the next one; False when the run has been silent for
+        RUN_SILENT_LIMIT and its coordinator's token no longer answers (the run is left)."""
+        # no answer, or Zenoh's own error (a timeout): the coordinator is gone or slow; resend
+        s.results[:0] = s.in_transit
+        if reply is not None and reply.err is not None:
+            log.info("run %s did not answer: %s", s.run, reply.err.payload.to_bytes()[:100])
+        s.silent_since = s.silent_since or time.monotonic()
+        if time.monotonic() - s.silent_since > RUN_SILENT_LIMIT and not self._coordinator_there(s.run):
+            log.info("run %s is silent and its coordinator's token gone: leaving it", s.run)
+            with self._lock:  # its token's deletion never reached us (a router that died)
+                self._runs.discard(s.run)
+            return False
+        time.sleep(0.05)
+        return True
+
+    def _decode_reply(self, s: _RunSession, payload: bytes) -> _DecodedReply | None:
+        """The reply, its genomes checked against the task known so far; None if it cannot be used
+        (its query's results then go again, and the run is left alone for a while)."""
+        try:
+            work, refused = decode_work_reply(payload, s.task.bounds if s.task else None)
+            if work.run != s.run:
+                raise WireError(f"work reply names run {work.run!r}, we asked {s.run!r}")
+        except WireError as exc:
+            self.stats.bad_messages += 1
+            self.bad.warning("bad-reply", "dropped a bad work reply from run %s: %s", s.run, exc)
+            s.results[:0] = s.in_transit
+            self._penalise(s.run)
+            return None
+        return work, refused
+
+    def _switch_task(self, s: _RunSession, task_hash: str, payload: bytes) -> _DecodedReply | None:
+        """Takes the run's task named ``task_hash`` (fetched unless cached) and decodes the reply again
+        against it; None, and the run left alone for a while, if the task cannot be had."""
+        task = self._task_for(s.run, task_hash)
+        if task is None:
+            self._penalise(s.run)
+            return None
+        s.task = task
+        s.task_hash = task_hash
+        # genomes were validated against no bounds before the task was known: check them now
+        return decode_work_reply(payload, task.bounds)
+
+    def _take_work(self, s: _RunSession, work: WorkReply, refused: list[RefusedTask]) -> None:
+        """Buffers the reply's tasks and answers its refused ones as refused results."""
+        for eval_id, attempt, reason, token in refused:
+            self.stats.refused += 1
+            self.bad.warning("bad-genome", "refused evaluation %d: %s", eval_id, reason)
+            s.results.append(WireResult(eval_id, attempt, None, 0.0, reason, token=token))
+        s.record = work.trajectories
+        s.publish = work.publish
+        self._batch = work.batch
+        s.buffer.extend(work.tasks)
 
     def _publish(self, run: str, payloads: list[bytes]) -> None:
         """The trajectories to the run's recorder, in one put (BLOCK: a recorder that falls behind
@@ -485,3 +525,21 @@ class _PendingQuery:
 
     def wait(self) -> tuple[zenoh.Reply | None, float]:
         return self._box.get()
+
+
+@dataclass
+class _RunSession:
+    """What serving one run holds from one work query to the next (Worker._serve_run_steps)."""
+
+    run: str
+    results: list[WireResult]  # finished and not yet sent: the caller's list, changed in place
+    to_publish: list[bytes]  # trajectories for the recorder, put before their results go
+    buffer: deque[WireTask] = field(default_factory=deque)  # tasks given and not yet simulated
+    in_transit: list[WireResult] = field(default_factory=list)  # the results the pending query carries
+    pending: _PendingQuery | None = None  # the outstanding work query's reply handler
+    sent_at: float = 0.0  # when it was sent (perf_counter)
+    task: Task | None = None  # the run's task, as last named by a reply
+    task_hash: str | None = None
+    record: bool = False  # trajectories wanted back (WorkReply.trajectories)
+    publish: bool = False  # and put on the bus for the recorder (WorkReply.publish)
+    silent_since: float | None = None  # since when no work query of this run was answered
