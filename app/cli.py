@@ -4,13 +4,21 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 
 import typer
 
 from farm.config import ConfigError, FarmConfig, load_config
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from app.bus_options import BusRunOptions, RecorderMode
+    from app.resume import Resumed
 
 app = typer.Typer(
     add_completion=False, no_args_is_help=True, help="legfarm: evolve walking-robot leg movements."
@@ -33,19 +41,49 @@ SecureDir = Annotated[
 ]
 
 
+ExceptionKinds = type[BaseException] | tuple[type[BaseException], ...]
+# what ends a command, and how: (exit code, message on stderr; "{exc}" stands for the exception's text)
+ExitRules = dict[ExceptionKinds, tuple[int, str]]
+ERROR = "error: {exc}"
+INTERRUPTED = (130, "interrupted")
+ZENOH_FAILED = (1, "error: zenoh: {exc}")
+
+
+@contextmanager
+def _exits(rules: ExitRules) -> Iterator[None]:
+    """Where an expected failure ends a command: an exception of a rule's kinds (the first rule that
+    matches) prints the rule's message on stderr and exits with its code; any other goes on."""
+    try:
+        yield
+    except BaseException as exc:
+        for kinds, (code, message) in rules.items():
+            if isinstance(exc, kinds):
+                typer.echo(message.format(exc=exc), err=True)
+                raise typer.Exit(code) from None
+        raise
+
+
+def _fail(message: str, code: int = 2) -> NoReturn:
+    """End the command: ``message`` on stderr, exit code ``code`` (2: it was called wrongly)."""
+    typer.echo(message, err=True)
+    raise typer.Exit(code)
+
+
+def _not_both(option: str, given: bool, other: str, other_given: bool) -> None:
+    """Refuse two options that exclude each other (exit code 2)."""
+    if given and other_given:
+        _fail(f"error: give {option} or {other}, not both")
+
+
 def _zenoh_config(zenoh_config: Path | None, secure: Path | None, role: str) -> Path | None:
     if secure is None:
         return zenoh_config
-    if zenoh_config is not None:
-        typer.echo("error: give --zenoh-config or --secure, not both", err=True)
-        raise typer.Exit(2)
+    _not_both("--zenoh-config", zenoh_config is not None, "--secure", True)
     from app.secure import SecureError, config_file
 
-    try:
-        return config_file(secure, role)
-    except SecureError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+    with _exits({SecureError: (2, ERROR)}):
+        path = config_file(secure, role)
+    return path
 
 
 @app.callback()
@@ -53,14 +91,14 @@ def _root() -> None:
     """legfarm: evolve walking-robot leg movements in PyBullet, on one machine or many."""
 
 
-def _config(path: Path | None) -> FarmConfig:
+def _config(path: Path | None, seed: int | None = None) -> FarmConfig:
+    """The run configuration of ``path`` (the defaults without one), with ``seed`` if given."""
     if path is None:
-        return FarmConfig()
-    try:
-        return load_config(path)
-    except ConfigError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        cfg = FarmConfig()
+    else:
+        with _exits({ConfigError: (2, ERROR)}):
+            cfg = load_config(path)
+    return cfg if seed is None else cfg.with_seed(seed)
 
 
 def _logging(quiet: bool) -> None:
@@ -88,17 +126,12 @@ def evaluate(
     """Evaluate random genomes on the task and print their fitness (or the reference controller's)."""
     from app.evaluate import run, run_reference
 
-    cfg = _config(config)
-    if seed is not None:
-        cfg = cfg.with_seed(seed)
+    cfg = _config(config, seed)
     if reference:
         from sim.reference import ReferenceError
 
-        try:
+        with _exits({ReferenceError: (2, ERROR)}):
             run_reference(cfg, as_json, echo=typer.echo)
-        except ReferenceError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2) from None
         return
     run(cfg, genomes, length, echo=typer.echo)
 
@@ -144,51 +177,86 @@ def coordinator(
 ) -> None:
     """Run an evolution: hand genomes to workers over Zenoh (or --inprocess) and report the best."""
     if config is None and resume is None:
-        typer.echo("error: give --config FILE (or --resume RUN.mcap)", err=True)
-        raise typer.Exit(2)
-    from app.run_bus import RecorderMode
+        _fail("error: give --config FILE (or --resume RUN.mcap)")
+    recorder_mode = _recorder_mode(recorder)
+    zenoh_config = _zenoh_config(zenoh_config, secure, "coordinator")
+    cfg = _config(config, seed)
+    _logging(quiet)
+    resumed = (
+        None if resume is None else _resumed(resume, cfg if config is not None else None, output, overwrite)
+    )
+    from app.bus_options import BusRunOptions
+
+    opts = BusRunOptions(
+        listen=tuple(listen or ()),
+        connect=tuple(connect or ()),
+        zenoh_config=zenoh_config,
+        local_workers=local_workers,
+        quiet=quiet,
+        echo=typer.echo,
+        output=output,
+        overwrite=overwrite,
+        secure=secure,
+        recorder_mode=recorder_mode,
+    )
+    if inprocess:
+        _run_inprocess(cfg, opts, resumed)
+    else:
+        _run_through_farm(cfg, opts, resumed, island, run_base)
+
+
+def _recorder_mode(recorder: str) -> RecorderMode:
+    """The --recorder value (exit code 2 for one that is not a mode)."""
+    from app.bus_options import RecorderMode
 
     try:
-        recorder_mode = RecorderMode(recorder)
+        return RecorderMode(recorder)
     except ValueError:
         modes = ", ".join(m.value for m in RecorderMode)
-        typer.echo(f"error: --recorder {recorder!r}: choose one of {modes}", err=True)
-        raise typer.Exit(2) from None
-    zenoh_config = _zenoh_config(zenoh_config, secure, "coordinator")
-    cfg = _config(config)
-    if seed is not None:
-        cfg = cfg.with_seed(seed)
-    _logging(quiet)
+        _fail(f"error: --recorder {recorder!r}: choose one of {modes}")
+
+
+def _resumed(resume: Path, cfg: FarmConfig | None, output: Path | None, overwrite: bool) -> Resumed:
+    """The next segment of the run recorded in ``resume`` (``cfg``: the configuration given with it)."""
     from app.resume import prepare
     from coordinator.checkpoint import CheckpointError
+
+    with _exits({(CheckpointError, FileExistsError): (2, "error: cannot resume: {exc}")}):
+        resumed = prepare(resume, cfg, output, overwrite)
+    typer.echo(f"resuming {resume} as run {resumed.run_id}, recording to {resumed.path}")
+    return resumed
+
+
+def _run_failures() -> ExitRules:
+    """How a run's expected failures end `farm coordinator`, in process or through the farm."""
     from coordinator.events import RunStalled
 
-    resumed = None
-    if resume is not None:
-        try:
-            resumed = prepare(resume, cfg if config is not None else None, output, overwrite)
-        except (CheckpointError, FileExistsError) as exc:
-            typer.echo(f"error: cannot resume: {exc}", err=True)
-            raise typer.Exit(2) from None
-        typer.echo(f"resuming {resume} as run {resumed.run_id}, recording to {resumed.path}")
+    return {FileExistsError: (2, ERROR), RunStalled: (1, "error: the run stalled and was stopped: {exc}")}
 
-    if inprocess:
-        from app.run_inprocess import run as run_here
 
-        try:
-            run_here(cfg, echo=typer.echo, quiet=quiet, output=output, overwrite=overwrite, resumed=resumed)
-        except FileExistsError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2) from None
-        except RunStalled as exc:
-            typer.echo(f"error: the run stalled and was stopped: {exc}", err=True)
-            raise typer.Exit(1) from None
-        return
+def _run_inprocess(cfg: FarmConfig, opts: BusRunOptions, resumed: Resumed | None) -> None:
+    """The run evaluated in this process (of the options, only what it prints and where it records)."""
+    from app.run_inprocess import run
+
+    with _exits(_run_failures()):
+        run(
+            cfg,
+            echo=opts.echo,
+            quiet=opts.quiet,
+            output=opts.output,
+            overwrite=opts.overwrite,
+            resumed=resumed,
+        )
+
+
+def _run_through_farm(
+    cfg: FarmConfig, opts: BusRunOptions, resumed: Resumed | None, island: int | None, run_base: str | None
+) -> None:
+    """One coordinator (a resumed one, or one island of a run of several), or every island's."""
     import zenoh
 
     from app.resume import island_of
     from app.run_bus import run as run_farm
-    from app.run_bus import run_islands
     from farm.bus import island_run_id
 
     count = (resumed.cfg if resumed is not None else cfg).islands.count
@@ -197,56 +265,44 @@ def coordinator(
         island = island_of(resumed)
     elif island is not None:
         if count < 2 or island >= count or not run_base:
-            typer.echo(
-                f"error: --island {island} needs --run-base RUN and [islands] count above it (it is {count})",
-                err=True,
+            _fail(
+                f"error: --island {island} needs --run-base RUN and [islands] count above it (it is {count})"
             )
-            raise typer.Exit(2)
         run_id = island_run_id(run_base, island)
     elif count > 1:
-        try:
-            failed = run_islands(
-                cfg, listen or [], connect or [], zenoh_config, local_workers, quiet, typer.echo, output,
-                overwrite, secure, recorder_mode,
-            )  # fmt: skip
-        except (ValueError, zenoh.ZError) as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2) from None
-        except KeyboardInterrupt:
-            typer.echo("interrupted", err=True)
-            raise typer.Exit(130) from None
-        if failed:
-            raise typer.Exit(1)
+        _run_every_island(cfg, opts)
         return
-    try:
-        run_farm(
-            cfg,
-            listen or [],
-            connect or [],
-            zenoh_config,
-            local_workers,
-            quiet,
-            typer.echo,
-            output,
-            overwrite,
-            resumed,
-            secure,
-            recorder_mode,
-            run_id,
-            island,
-        )
-    except FileExistsError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
-    except RunStalled as exc:
-        typer.echo(f"error: the run stalled and was stopped: {exc}", err=True)
-        raise typer.Exit(1) from None
-    except zenoh.ZError as exc:
-        typer.echo(f"error: zenoh: {exc}", err=True)
-        raise typer.Exit(1) from None
-    except KeyboardInterrupt:
-        typer.echo("interrupted", err=True)
-        raise typer.Exit(130) from None
+    with _exits({**_run_failures(), zenoh.ZError: ZENOH_FAILED, KeyboardInterrupt: INTERRUPTED}):
+        run_farm(cfg, opts, resumed, run_id, island)
+
+
+def _run_every_island(cfg: FarmConfig, opts: BusRunOptions) -> None:
+    import zenoh
+
+    from app.run_islands import run_islands
+
+    with _exits({(ValueError, zenoh.ZError): (2, ERROR), KeyboardInterrupt: INTERRUPTED}):
+        failed = run_islands(cfg, opts)
+    if failed:
+        raise typer.Exit(1)
+
+
+def _stop_on_signals() -> threading.Event:
+    """An event SIGTERM and SIGINT set: a serving command's clean stop."""
+    import signal
+
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def _open_session(cfg: zenoh.Config) -> zenoh.Session:
+    import zenoh
+
+    with _exits({zenoh.ZError: ZENOH_FAILED}):
+        session = zenoh.open(cfg)
+    return session
 
 
 @app.command()
@@ -264,11 +320,6 @@ def router(
     with other sites' routers by --connect. Runs until stopped."""
     zenoh_config = _zenoh_config(zenoh_config, secure, "router")
     _logging(quiet)
-    import signal as _signal
-    import threading
-
-    import zenoh
-
     from farm.bus import listening_endpoints, session_config
 
     if not listen and zenoh_config is None:
@@ -276,14 +327,8 @@ def router(
     cfg = session_config("router", listen or [], connect or [], zenoh_config)
     if scouting and zenoh_config is None:  # explicit endpoints turn it off: a LAN router wants it
         cfg.insert_json5("scouting/multicast/enabled", "true")
-    stop = threading.Event()
-    for sig in (_signal.SIGTERM, _signal.SIGINT):
-        _signal.signal(sig, lambda *_: stop.set())
-    try:
-        session = zenoh.open(cfg)
-    except zenoh.ZError as exc:
-        typer.echo(f"error: zenoh: {exc}", err=True)
-        raise typer.Exit(1) from None
+    stop = _stop_on_signals()
+    session = _open_session(cfg)
     try:
         typer.echo(
             f"router {session.zid()} listening on {', '.join(listening_endpoints(session)) or '(nothing)'}"
@@ -315,31 +360,16 @@ def recorder(
     # secured, it connects as a coordinator does to a separate router: with the coordinator's certificate
     zenoh_config = _zenoh_config(zenoh_config, secure, "coordinator-client")
     _logging(quiet)
-    import threading
-
-    import zenoh
-
     from farm.bus import Keys, session_config
     from record.recorder import Recorder, RecorderError
 
-    stop = threading.Event()
-    import signal as _signal
-
-    for sig in (_signal.SIGTERM, _signal.SIGINT):
-        _signal.signal(sig, lambda *_: stop.set())
+    stop = _stop_on_signals()
+    session = _open_session(
+        session_config("client" if connect else "peer", listen or [], connect or [], zenoh_config)
+    )
     try:
-        session = zenoh.open(
-            session_config("client" if connect else "peer", listen or [], connect or [], zenoh_config)
-        )
-    except zenoh.ZError as exc:
-        typer.echo(f"error: zenoh: {exc}", err=True)
-        raise typer.Exit(1) from None
-    try:
-        service = Recorder(session, Keys(prefix), run, output, overwrite, find_timeout=wait)
-        got = service.serve(stop)
-    except (RecorderError, FileExistsError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        with _exits({(RecorderError, FileExistsError): (2, ERROR)}):
+            got = Recorder(session, Keys(prefix), run, output, overwrite, find_timeout=wait).serve(stop)
     finally:
         session.close()
     ts = got.trajectories
@@ -349,8 +379,7 @@ def recorder(
         f"missing {ts['missing']}, dropped {ts['dropped']}, unclaimed {ts['unclaimed']}"
     )
     if not got.ended:
-        typer.echo(f"warning: run {got.run} did not end while recording; the file holds what came", err=True)
-        raise typer.Exit(1)
+        _fail(f"warning: run {got.run} did not end while recording; the file holds what came", 1)
 
 
 @app.command()
@@ -384,8 +413,7 @@ def worker(
 
     _logging(quiet)
     if slots > 1 and fake_eval_time is None:
-        typer.echo("error: --slots needs --fake-eval-time (physics runs one at a time per process)", err=True)
-        raise typer.Exit(2)
+        _fail("error: --slots needs --fake-eval-time (physics runs one at a time per process)")
     opts = WorkerOptions(
         connect=tuple(connect or ()),
         listen=tuple(listen or ()),
@@ -433,24 +461,17 @@ def sweep(
     from app.compare import write_comparison
     from app.sweep import SweepError, load_sweep, run_sweep
 
-    if inprocess and workers is not None:
-        typer.echo("error: give --workers N or --inprocess, not both", err=True)
-        raise typer.Exit(2)
-    if budget_evaluations is not None and budget_seconds is not None:
-        typer.echo("error: give --budget-evaluations or --budget-seconds, not both", err=True)
-        raise typer.Exit(2)
+    _not_both("--workers N", workers is not None, "--inprocess", inprocess)
+    _not_both(
+        "--budget-evaluations", budget_evaluations is not None, "--budget-seconds", budget_seconds is not None
+    )
     runner = "farm" if workers is not None else ("inprocess" if inprocess else None)
-    try:
+    stopped = (130, "interrupted: run the same command again to go on where it stopped")
+    with _exits({SweepError: (2, ERROR), KeyboardInterrupt: stopped}):
         plan = load_sweep(
             config, set_ or [], seeds, budget_evaluations, budget_seconds, runner, workers, quick
         )
         run_sweep(plan, out, echo=typer.echo)
-    except SweepError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
-    except KeyboardInterrupt:
-        typer.echo("interrupted: run the same command again to go on where it stopped", err=True)
-        raise typer.Exit(130) from None
     command = "farm " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["sweep"] else ""
     path, md = write_comparison(out, [s.name for s in plan.settings], list(plan.seeds), plan.levels, command)
     typer.echo(md)
@@ -575,14 +596,9 @@ def replay(
     from app.replay import ReplayError, render_gif, show_gui
     from app.replay import replay as run_replay
 
-    if best and eval_id is not None:
-        typer.echo("error: give --best or --eval, not both", err=True)
-        raise typer.Exit(2)
-    try:
+    _not_both("--best", best, "--eval", eval_id is not None)
+    with _exits({ReplayError: (2, ERROR)}):
         r, task, genome = run_replay(path, eval_id)
-    except ReplayError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
     if eval_id is not None and r.eval_id != eval_id:
         typer.echo(f"evaluation {eval_id} was answered from the cache with evaluation {r.eval_id}'s result")
     verdict = "matches" if r.exact else "DIFFERS from"
@@ -591,8 +607,7 @@ def replay(
     )
     if gui:
         if not os.environ.get("DISPLAY"):
-            typer.echo("error: --gui needs a display (DISPLAY is not set); use --gif", err=True)
-            raise typer.Exit(2)
+            _fail("error: --gui needs a display (DISPLAY is not set); use --gif")
         show_gui(task, genome)
     out = gif if gif is not None else (None if gui else path.with_suffix(f".eval{r.eval_id}.gif"))
     if out is not None:
@@ -611,11 +626,8 @@ def rerun(
     from app.rerun import RerunError
     from app.rerun import rerun as run_rerun
 
-    try:
+    with _exits({RerunError: (1, ERROR)}):
         r = run_rerun(path, simulate)
-    except RerunError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
     how = f"{r.simulated} simulated again" if simulate else "with the recorded results"
     typer.echo(f"replayed {r.calls} engine calls ({r.tells} results told, {how})")
     typer.echo(f"best fitness {r.best_fitness!r}; the run recorded {r.recorded_best!r}")
@@ -638,8 +650,7 @@ def log_recover(
     from record.reader import recover
 
     if fixed.exists():
-        typer.echo(f"error: {fixed} exists; choose another name", err=True)
-        raise typer.Exit(2)
+        _fail(f"error: {fixed} exists; choose another name")
     r = recover(broken, fixed)
     state = "was complete" if r.was_complete else f"was incomplete ({r.problem})"
     typer.echo(f"{broken} {state}: wrote {r.messages} messages and {r.metadata} metadata records to {fixed}")
@@ -664,11 +675,8 @@ def secure_init(
     then `farm coordinator --secure DIR` and `farm worker --secure DIR` (deploy/README.md)."""
     from app.secure import SecureError, init
 
-    try:
+    with _exits({SecureError: (2, ERROR)}):
         written = init(directory, host or ["localhost"], port, days, prefix)
-    except SecureError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
     typer.echo(f"wrote {len(written)} files to {directory}:")
     for path in written:
         typer.echo(f"  {path.name}")

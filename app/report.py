@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -10,8 +11,8 @@ import numpy as np
 
 from farm.codec import genome_from_json
 from farm.forces import force_table
-from farm.task import EvalTask, WalkTask, task_of
-from record.reader import load_run, summary
+from farm.task import EvalTask, Task, WalkTask, task_of
+from record.reader import RunLog, load_run, summary
 
 
 def _rolling(x: np.ndarray, window: int) -> np.ndarray:
@@ -23,12 +24,44 @@ def _rolling(x: np.ndarray, window: int) -> np.ndarray:
     return np.concatenate([np.full(window - 1, np.nan), out])
 
 
-def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
+def _pyplot() -> Any:
+    """matplotlib's pyplot, drawing to files only (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+Save = Callable[[Any, str], None]
+
+
+class _Figures:
+    """The report's PNG files, written into ``out`` in the order they are made."""
+
+    def __init__(self, out: Path, plt: Any) -> None:
+        self.out = out
+        self.plt = plt
+        self.written: list[Path] = []
+
+    def save(self, fig: Any, name: str) -> None:
+        p = self.out / name
+        fig.tight_layout()
+        fig.savefig(p, dpi=110)
+        self.plt.close(fig)
+        self.written.append(p)
+
+
+def _write_index(out: Path, lines: list[str]) -> Path:
+    index = out / "index.md"
+    index.write_text("\n".join(lines) + "\n")
+    return index
+
+
+def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
+    """Write a run's plots and an index.md showing them into ``out_dir``; the files, index.md last."""
+    plt = _pyplot()
     run = load_run(path)
     task_dict = run.task()
     task = task_of(task_dict) if task_dict else EvalTask()
@@ -37,27 +70,37 @@ def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
         run = load_run(path, trajectories=[best["eval_id"]])
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    ev = run.evaluations
-    n = np.arange(1, len(run) + 1)
-    written: list[Path] = []
+    figures = _Figures(out, plt)
+    _convergence(run, task, plt, figures.save)
+    _termination(run, plt, figures.save)
+    _throughput(run, plt, figures.save)
+    if best is not None and best["eval_id"] in run.trajectories:
+        trajectory = run.trajectories[best["eval_id"]]
+        if isinstance(task, WalkTask):
+            _walk_plots(task, best, trajectory, plt, figures.save)
+        else:
+            _best_trajectory(task, best, trajectory, plt, figures.save)
+    if best is not None and isinstance(task, EvalTask):
+        _forces(task, best, plt, figures.save)
+    return [*figures.written, _write_index(out, _index_lines(run, figures.written))]
 
-    def save(fig: Any, name: str) -> None:
-        p = out / name
-        fig.tight_layout()
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        written.append(p)
 
-    # Convergence, as the paper's Fig. 4 and Fig. 6 right
+def _step_bests(ax: Any, run: RunLog, label: str) -> None:
+    """The best fitness against the evaluations, held to the run's last evaluation."""
+    be = [b["evaluations"] for b in run.bests] + [len(run)]
+    bf = [b["fitness"] for b in run.bests] + [run.bests[-1]["fitness"]]
+    ax.step(be, bf, where="post", label=label)
+
+
+def _convergence(run: RunLog, task: Task, plt: Any, save: Save) -> None:
+    """As the paper's Fig. 4 and Fig. 6 right."""
     fig, ax = plt.subplots(figsize=(7, 4))
     # the median is left out (format 4), or a huge placeholder (older), before the queue holds anything
     stats = [p for p in run.population if p.get("median", math.inf) < 1e300]
     if stats:
         ax.plot([p["evaluations"] for p in stats], [p["median"] for p in stats], label="median of the queue")
     if run.bests:
-        be = [b["evaluations"] for b in run.bests] + [len(run)]
-        bf = [b["fitness"] for b in run.bests] + [run.bests[-1]["fitness"]]
-        ax.step(be, bf, where="post", label="best (complete evaluation)")
+        _step_bests(ax, run, "best (complete evaluation)")
     if not task.signed_fitness:  # a walk's fitness is minus metres walked: no log scale
         ax.set_yscale("log")
     ax.set_xlabel("evaluations")
@@ -66,7 +109,11 @@ def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
     ax.legend()
     save(fig, "convergence.png")
 
-    # Premature termination and simulated steps over the run (section 4.1)
+
+def _termination(run: RunLog, plt: Any, save: Save) -> None:
+    """Premature termination and simulated steps over the run (section 4.1)."""
+    ev = run.evaluations
+    n = np.arange(1, len(run) + 1)
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     estimates = ~ev["complete"]
     a1.plot(n[estimates], _rolling(ev["terminated"][estimates], 200), color="tab:red")
@@ -79,7 +126,10 @@ def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
     a2.legend()
     save(fig, "termination.png")
 
-    # Worker throughput over time
+
+def _throughput(run: RunLog, plt: Any, save: Save) -> None:
+    """Each worker's evaluations per second over the run."""
+    ev = run.evaluations
     fig, ax = plt.subplots(figsize=(7, 4))
     t0 = ev["dispatched_at"].min() if len(run) else 0.0
     workers = np.array(run.workers)
@@ -94,40 +144,42 @@ def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
         ax.legend(fontsize="small")
     save(fig, "throughput.png")
 
-    if isinstance(task, WalkTask):
-        if best is not None and best["eval_id"] in run.trajectories:
-            _walk_plots(task, best, run.trajectories[best["eval_id"]], plt, save)
-    elif best is not None and best["eval_id"] in run.trajectories:
-        from farm.geometry import rest_tcp
-        from farm.trajectory import ideal_path
 
-        tr = run.trajectories[best["eval_id"]]
-        t = tr["t"].astype(float)
-        ideal = ideal_path(task.trajectory, rest_tcp(task.leg), t)
-        fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
-        for i, (a, name) in enumerate(zip(axes, ("x", "y", "z"), strict=True)):
-            a.plot(t, ideal[:, i], "--", color="tab:green", label="ideal x_s(t)")
-            a.plot(t, tr[f"tcp_{name}"], color="tab:orange", label="TCP")
-            a.set_ylabel(f"{name} (m)")
-        axes[0].legend()
-        axes[0].set_title(f"Best trajectory (evaluation {best['eval_id']}, fitness {best['fitness']:.4f})")
-        axes[-1].set_xlabel("time (s)")
-        save(fig, "best_trajectory.png")
+def _best_trajectory(task: EvalTask, best: dict[str, Any], tr: dict[str, Any], plt: Any, save: Save) -> None:
+    """The best evaluation's tool centre point against the ideal path, axis by axis."""
+    from farm.geometry import rest_tcp
+    from farm.trajectory import ideal_path
 
-    if best is not None and isinstance(task, EvalTask):
-        genome = genome_from_json(best["genome"], task.bounds)
-        sim = task.sim
-        table = force_table(genome, sim.dt, sim.n_steps, sim.t_end, task.leg.max_force)
-        fig, ax = plt.subplots(figsize=(7, 4))
-        times = np.arange(sim.n_steps) * sim.dt
-        for j, name in enumerate(task.leg.joint_names):
-            ax.plot(times, table[:, j], label=name)
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel("torque (N m)")
-        ax.set_title(f"Force curves of the best individual ({genome.kind.value}, {len(genome)} genes)")
-        ax.legend()
-        save(fig, "forces.png")
+    t = tr["t"].astype(float)
+    ideal = ideal_path(task.trajectory, rest_tcp(task.leg), t)
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
+    for i, (a, name) in enumerate(zip(axes, ("x", "y", "z"), strict=True)):
+        a.plot(t, ideal[:, i], "--", color="tab:green", label="ideal x_s(t)")
+        a.plot(t, tr[f"tcp_{name}"], color="tab:orange", label="TCP")
+        a.set_ylabel(f"{name} (m)")
+    axes[0].legend()
+    axes[0].set_title(f"Best trajectory (evaluation {best['eval_id']}, fitness {best['fitness']:.4f})")
+    axes[-1].set_xlabel("time (s)")
+    save(fig, "best_trajectory.png")
 
+
+def _forces(task: EvalTask, best: dict[str, Any], plt: Any, save: Save) -> None:
+    """The torque curves the best genome drives each joint with."""
+    genome = genome_from_json(best["genome"], task.bounds)
+    sim = task.sim
+    table = force_table(genome, sim.dt, sim.n_steps, sim.t_end, task.leg.max_force)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    times = np.arange(sim.n_steps) * sim.dt
+    for j, name in enumerate(task.leg.joint_names):
+        ax.plot(times, table[:, j], label=name)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("torque (N m)")
+    ax.set_title(f"Force curves of the best individual ({genome.kind.value}, {len(genome)} genes)")
+    ax.legend()
+    save(fig, "forces.png")
+
+
+def _index_lines(run: RunLog, written: list[Path]) -> list[str]:
     info = summary(run)
     lines = [f"# Run {info['run_id']} ({info['name']})", "", "| | |", "|---|---|"]
     for key in ("evaluations", "tournaments", "best_fitness", "terminated_fraction", "workers", "lost",
@@ -135,12 +187,12 @@ def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
         lines.append(f"| {key} | {info[key]} |")
     lines.append("")
     lines += [f"![{p.stem}]({p.name})" for p in written]
-    index = out / "index.md"
-    index.write_text("\n".join(lines) + "\n")
-    return [*written, index]
+    return lines
 
 
-def _walk_plots(task: WalkTask, best: dict[str, Any], tr: dict[str, np.ndarray], plt: Any, save: Any) -> None:
+def _walk_plots(
+    task: WalkTask, best: dict[str, Any], tr: dict[str, np.ndarray], plt: Any, save: Save
+) -> None:
     """The best walk (its first robot's): distance, body height and tilt, the gait diagram, and the
     force pattern of its genome over two periods."""
     from farm.gait import gait_parameters, walk_torques
@@ -198,25 +250,34 @@ def _walk_plots(task: WalkTask, best: dict[str, Any], tr: dict[str, np.ndarray],
 def write_islands_report(paths: list[Path], out_dir: str | Path) -> list[Path]:
     """The files of a run's islands: each island's report in a folder of its own, and the run as a
     whole: every island's best against its evaluations, and the run's best against all of them."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from record.reader import run_summary_of
 
+    plt = _pyplot()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    written: list[Path] = []
     runs = [load_run(p) for p in paths]
+    figures = _Figures(out, plt)
+    _islands_plot(paths, runs, plt, figures.save)
+    written = list(figures.written)
+    whole = written[0]
+    info = run_summary_of([summary(r) for r in runs])
+    lines = [f"# Run {info['run']}: {len(paths)} islands", "", "| | |", "|---|---|"]
+    lines += [f"| {key} | {value} |" for key, value in info.items()]
+    lines += ["", f"![{whole.stem}]({whole.name})", ""]
+    for p in paths:
+        sub = out / p.stem
+        written += write_report(p, sub)
+        lines.append(f"- [{p.stem}]({p.stem}/index.md)")
+    return [*written, _write_index(out, lines)]
+
+
+def _islands_plot(paths: list[Path], runs: list[RunLog], plt: Any, save: Save) -> None:
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 6))
     merged: list[tuple[float, float]] = []  # (time a best came, its fitness), all islands
     for p, run in zip(paths, runs, strict=True):
         island = run.metadata.get("run", {}).get("island", p.stem)
         if run.bests:
-            be = [b["evaluations"] for b in run.bests] + [len(run)]
-            bf = [b["fitness"] for b in run.bests] + [run.bests[-1]["fitness"]]
-            a1.step(be, bf, where="post", label=f"island {island}")
+            _step_bests(a1, run, f"island {island}")
         times = run.evaluations["received_at"]
         for b in run.bests:
             at = times[run.evaluations["eval_id"] == b["eval_id"]]
@@ -240,19 +301,4 @@ def write_islands_report(paths: list[Path], out_dir: str | Path) -> list[Path]:
     a2.set_xlabel("seconds into the run")
     a2.set_ylabel("best of any island")
     a2.set_title("The run as a whole")
-    fig.tight_layout()
-    whole = out / "islands.png"
-    fig.savefig(whole, dpi=110)
-    plt.close(fig)
-    written.append(whole)
-    info = run_summary_of([summary(r) for r in runs])
-    lines = [f"# Run {info['run']}: {len(paths)} islands", "", "| | |", "|---|---|"]
-    lines += [f"| {key} | {value} |" for key, value in info.items()]
-    lines += ["", f"![{whole.stem}]({whole.name})", ""]
-    for p in paths:
-        sub = out / p.stem
-        written += write_report(p, sub)
-        lines.append(f"- [{p.stem}]({p.stem}/index.md)")
-    index = out / "index.md"
-    index.write_text("\n".join(lines) + "\n")
-    return [*written, index]
+    save(fig, "islands.png")

@@ -98,21 +98,22 @@ def island_of(resumed: Resumed) -> int | None:
 def open_record(
     cfg: FarmConfig, path: Path, run_id: str, overwrite: bool, resumed: Resumed | None
 ) -> RecordListener:
-    """The run's recorder; a resumed segment's starts with what its checkpoint covers."""
-    recorder = record_to_file(cfg, path, run_id, overwrite, resumed.lineage if resumed is not None else None)
+    """The run's record listener, writing the file in this process; a resumed segment's starts with
+    what its checkpoint covers."""
+    listener = record_to_file(cfg, path, run_id, overwrite, resumed.lineage if resumed is not None else None)
     if resumed is not None:
-        start_segment(recorder, resumed)
-    return recorder
+        start_segment(listener, resumed)
+    return listener
 
 
-def start_segment(recorder: RecordListener, resumed: Resumed) -> None:
+def start_segment(listener: RecordListener, resumed: Resumed) -> None:
     """The new file begins with what the checkpoint covers."""
     cp = resumed.checkpoint
     # a file written here starts from the scan made already; a recorder elsewhere reads the old file
-    old = resumed.old if isinstance(recorder.out, McapOut) else Path(resumed.lineage["resumed_from"])
-    recorder.out.resume_from(old, cp.messages)
-    recorder.resume_counters(cp.recorder)
-    recorder.flush()
+    old = resumed.old if isinstance(listener.out, McapOut) else Path(resumed.lineage["resumed_from"])
+    listener.out.resume_from(old, cp.messages)
+    listener.resume_counters(cp.recorder)
+    listener.flush()
     log.info(
         "resuming %s at %.1f s of run time: %d messages kept, %d evaluations done",
         cp.run_id,
@@ -123,7 +124,7 @@ def start_segment(recorder: RecordListener, resumed: Resumed) -> None:
 
 
 def checkpoints(
-    recorder: RecordListener, state: Callable[[dict[str, int]], bytes], every: float
+    listener: RecordListener, state: Callable[[dict[str, int]], bytes], every: float
 ) -> Callable[[object], None]:
     """A tick that attaches a checkpoint to the record every ``every`` seconds (0: never; the caller
     takes one at exit)."""
@@ -134,6 +135,6 @@ def checkpoints(
         now = time.monotonic()
         if every > 0 and now - last >= every:
             last = now
-            recorder.checkpoint(state)
+            listener.checkpoint(state)
 
     return tick

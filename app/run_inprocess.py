@@ -24,7 +24,7 @@ def run(
     resumed: Resumed | None = None,
 ) -> RunSummary:
     cfg, run_id, path = target(cfg, output, resumed)
-    recorder = open_record(cfg, path, run_id, overwrite, resumed) if path is not None else None
+    listener = open_record(cfg, path, run_id, overwrite, resumed) if path is not None else None
     engine = resumed.checkpoint.engine if resumed is not None else None
     elapsed = resumed.checkpoint.elapsed if resumed is not None else 0.0
     e = cfg.engine
@@ -40,36 +40,36 @@ def run(
                 f"({len(event.genome)} genes)"
             )
 
-    if recorder is None:
+    if listener is None:
         summary = run_inprocess(cfg, listener=on_event, engine=engine, elapsed=elapsed)
     else:
         echo(f"recording to {path}")
 
         def both(event: Event) -> None:
             on_event(event)
-            recorder.on_engine(event)
+            listener.on_engine(event)
 
-        record_log(recorder)
+        record_log(listener)
         finished = None
 
         def checkpoint(eng: AskTell, at: float) -> None:
-            recorder.checkpoint(lambda counters: take(run_id, cfg, eng, at, counters))
+            listener.checkpoint(lambda counters: take(run_id, cfg, eng, at, counters))
 
         try:
             finished = summary = run_inprocess(
-                cfg, listener=both, farm_listener=recorder.on_farm, record=cfg.record.trajectories,
-                on_tick=recorder.tick, engine=engine, elapsed=elapsed, checkpoint=checkpoint,
+                cfg, listener=both, farm_listener=listener.on_farm, record=cfg.record.trajectories,
+                on_tick=listener.tick, engine=engine, elapsed=elapsed, checkpoint=checkpoint,
                 checkpoint_seconds=cfg.record.checkpoint_seconds,
             )  # fmt: skip
         finally:
-            logging.getLogger("farm").removeHandler(recorder.log_handler)
+            logging.getLogger("farm").removeHandler(listener.log_handler)
             metadata = None
             try:
                 if finished is not None:  # the state at the end (an interrupted run keeps its last)
                     checkpoint(finished.engine, finished.wall_time)
                 metadata = run_summary(finished.engine, finished.wall_time, 1) if finished else None
             finally:  # the record is closed (and readable) even if the summary cannot be made
-                recorder.close(metadata)
+                listener.close(metadata)
 
     st = summary.engine.stats
     echo(
@@ -83,8 +83,8 @@ def run(
         f"best fitness {summary.best_fitness:.6f} (complete evaluation; "
         f"{cfg.task.describe(summary.best_fitness)})"
     )
-    if recorder is not None:
-        echo(f"recorded {recorder.evaluations} evaluations, {recorder.trajectories} trajectories to {path}")
+    if listener is not None:
+        echo(f"recorded {listener.evaluations} evaluations, {listener.trajectories} trajectories to {path}")
     if st.stalled is not None:
         raise RunStalled(st.stalled)
     return summary

@@ -219,73 +219,18 @@ def load_sweep(
     two seeds, its first two settings, and the file's ``[sweep.quick]`` overrides (by default a
     population of 60 and 400 evaluations a run)."""
     path = Path(path)
-    data = _read_toml(path)
-    spec = data.get("sweep")
-    sets = list(sets)
-    if spec is None:
-        base, base_source, settings = data, str(path), grid(sets)
-        spec = {}
-    else:
-        if not isinstance(spec, dict):
-            raise SweepError(f"{path}: [sweep] must be a table")
-        known = {
-            "base",
-            "seeds",
-            "budget_evaluations",
-            "budget_seconds",
-            "runner",
-            "workers",
-            "levels",
-            "settings",
-            "quick",
-        }
-        unknown = sorted(set(spec) - known)
-        if unknown:
-            raise SweepError(
-                f"{path}: [sweep] {unknown[0]}: unknown key; known keys are {', '.join(sorted(known))}"
-            )
-        base_path = (path.parent / str(spec.get("base", ""))).resolve()
-        if "base" not in spec or not base_path.is_file():
-            raise SweepError(
-                f"{path}: [sweep] base must name a run configuration file (got {spec.get('base')!r})"
-            )
-        base, base_source = _read_toml(base_path), str(base_path)
-        settings = _file_settings(path, spec.get("settings", []))
-        if sets:
-            settings = tuple(
-                dataclasses.replace(
-                    s,
-                    name=f"{s.name},{g.name}" if g.name != "base" else s.name,
-                    overrides={**s.overrides, **g.overrides},
-                )
-                for s in settings
-                for g in grid(sets)
-            )
+    spec, base, base_source, settings = _sources(path, list(sets))
+    evaluations, seconds = _chosen_budget(spec, budget_evaluations, budget_seconds)
     sweep = Sweep(
         source=str(path),
         base=base,
         base_source=base_source,
         settings=settings,
-        seeds=tuple(
-            range(1, _count(seeds if seeds is not None else spec.get("seeds", 5), "seeds", path) + 1)
-        ),
-        # a budget on the command line replaces the file's, whichever kind it is
-        budget_evaluations=_count(
-            budget_evaluations
-            if budget_evaluations is not None
-            else (0 if budget_seconds is not None else spec.get("budget_evaluations", 0)),
-            "budget_evaluations",
-            path,
-            zero=True,
-        ),
-        budget_seconds=_seconds(
-            budget_seconds
-            if budget_seconds is not None
-            else (0.0 if budget_evaluations is not None else spec.get("budget_seconds", 0.0)),
-            path,
-        ),
-        runner=_runner(runner if runner is not None else spec.get("runner", "inprocess"), path),
-        workers=_count(workers if workers is not None else spec.get("workers", 2), "workers", path),
+        seeds=tuple(range(1, _count(_chosen(seeds, spec, "seeds", 5), "seeds", path) + 1)),
+        budget_evaluations=_count(evaluations, "budget_evaluations", path, zero=True),
+        budget_seconds=_seconds(seconds, path),
+        runner=_runner(_chosen(runner, spec, "runner", "inprocess"), path),
+        workers=_count(_chosen(workers, spec, "workers", 2), "workers", path),
         levels=_levels(spec.get("levels", list(DEFAULT_LEVELS)), path),
     )
     if sweep.budget_evaluations and sweep.budget_seconds:
@@ -293,6 +238,61 @@ def load_sweep(
     if quick:
         sweep = _quick(sweep, spec.get("quick", {}), path)
     return build(sweep)
+
+
+# the keys a [sweep] table may have
+SWEEP_KEYS = ("base", "seeds", "budget_evaluations", "budget_seconds", "runner", "workers", "levels",
+              "settings", "quick")  # fmt: skip
+
+
+def _sources(path: Path, sets: list[str]) -> tuple[dict[str, Any], dict[str, Any], str, tuple[Setting, ...]]:
+    """(the file's [sweep] table, the base configuration, the base's file, the settings) of a run
+    configuration (no [sweep]: its table is empty) or of an experiment file; ``sets``: --set options."""
+    data = _read_toml(path)
+    spec = data.get("sweep")
+    if spec is None:
+        return {}, data, str(path), grid(sets)
+    if not isinstance(spec, dict):
+        raise SweepError(f"{path}: [sweep] must be a table")
+    unknown = sorted(set(spec) - set(SWEEP_KEYS))
+    if unknown:
+        raise SweepError(
+            f"{path}: [sweep] {unknown[0]}: unknown key; known keys are {', '.join(sorted(SWEEP_KEYS))}"
+        )
+    base_path = (path.parent / str(spec.get("base", ""))).resolve()
+    if "base" not in spec or not base_path.is_file():
+        raise SweepError(
+            f"{path}: [sweep] base must name a run configuration file (got {spec.get('base')!r})"
+        )
+    base = _read_toml(base_path)
+    settings = _file_settings(path, spec.get("settings", []))
+    return spec, base, str(base_path), (_crossed(settings, grid(sets)) if sets else settings)
+
+
+def _crossed(settings: tuple[Setting, ...], grid_settings: tuple[Setting, ...]) -> tuple[Setting, ...]:
+    """Every setting of the file with every one of the --set grid's, the grid's overrides on top."""
+    return tuple(
+        dataclasses.replace(
+            s,
+            name=f"{s.name},{g.name}" if g.name != "base" else s.name,
+            overrides={**s.overrides, **g.overrides},
+        )
+        for s in settings
+        for g in grid_settings
+    )
+
+
+def _chosen(given: Any, spec: dict[str, Any], key: str, default: Any) -> Any:
+    """The command line's value if given, else the file's, else ``default`` (checked by the caller)."""
+    return given if given is not None else spec.get(key, default)
+
+
+def _chosen_budget(spec: dict[str, Any], evaluations: int | None, seconds: float | None) -> tuple[Any, Any]:
+    """(evaluations, seconds), unchecked: a budget on the command line replaces the file's, whichever
+    kind it is."""
+    if evaluations is None and seconds is None:
+        return spec.get("budget_evaluations", 0), spec.get("budget_seconds", 0.0)
+    return (0 if evaluations is None else evaluations), (0.0 if seconds is None else seconds)
 
 
 QUICK = {"engine.population": 60}
@@ -473,8 +473,10 @@ def _run_one(runner: str, workers: int, cfg: FarmConfig, path: Path) -> float:
             from app.run_inprocess import run as run_here
 
             return run_here(cfg, echo=quiet, quiet=True, output=path, overwrite=True).best_fitness
+        from app.bus_options import BusRunOptions
         from app.run_bus import run as run_farm
 
-        return run_farm(cfg, [], [], None, workers, True, quiet, path, True).best_fitness
+        opts = BusRunOptions(local_workers=workers, quiet=True, echo=quiet, output=path, overwrite=True)
+        return run_farm(cfg, opts).best_fitness
     except RunStalled:
         return math.inf  # recorded, with the reason in its summary

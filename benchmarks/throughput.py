@@ -32,6 +32,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
@@ -41,7 +43,8 @@ import zenoh  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent.parent / "tests"))  # the tests' hostile peers
 from farmkit import Garbler, ScriptedWorker, free_port  # noqa: E402
 
-from app.run_bus import LocalRecorder, attach, local_endpoint, open_feed, stop_processes  # noqa: E402
+from app.local_processes import LocalRecorder, local_endpoint, stop_processes  # noqa: E402
+from app.run_bus import attach, open_feed  # noqa: E402
 from coordinator.coordinator import Coordinator  # noqa: E402
 from coordinator.listener import RecordListener  # noqa: E402
 from coordinator.stats import CoordinatorSummary  # noqa: E402
@@ -54,6 +57,7 @@ from farm.bus import (  # noqa: E402
 from farm.config import FarmConfig  # noqa: E402
 from farm.genome import Genome  # noqa: E402
 from farm.task import ChannelSpec, EvalTask  # noqa: E402
+from record.feed import FeedOut  # noqa: E402
 
 
 def config(population: int, evaluations: int, channel: bool = False) -> FarmConfig:
@@ -81,36 +85,9 @@ def farm_rate(
     with ``record`` the run is recorded there (every trajectory), by this process (``record_mode``
     "inline") or by a recorder process ("process"); ``cpu`` receives the CPU seconds per evaluation of
     the coordinator's process and of the recorder's."""
-    router = None
-    if record_mode == "process-router":  # a `farm router` carries the workers' trajectories instead
-        port = free_port()
-        endpoint = f"tcp/127.0.0.1:{port}"
-        router = subprocess.Popen(
-            [sys.executable, "-m", "app", "router", "--listen", endpoint, "--no-scouting", "--quiet"],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-        )  # fmt: skip
-        session = _open_retrying(session_config("peer", [], [endpoint]))
-    else:
-        session = zenoh.open(session_config("router", ["tcp/127.0.0.1:0"]))
-        endpoint = local_endpoint(listening_endpoints(session))
+    session, endpoint, router = _bus(record_mode)
     run_id = new_run_id()
-    cmd = [
-        sys.executable,
-        "-m",
-        "app",
-        "worker",
-        "--connect",
-        endpoint,
-        "--run",
-        run_id,
-        "--procs",
-        "1",
-        "--quiet",
-    ]
-    workers = [
-        subprocess.Popen([*cmd, *worker_args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
-        for _ in range(procs)
-    ]
+    workers = _start_workers(endpoint, run_id, procs, worker_args)
     marks: dict[str, float] = {}
     genomes: list[Genome] = []
     coordinator = Coordinator(cfg, session, run_id)
@@ -128,20 +105,8 @@ def farm_rate(
             ScriptedWorker(endpoint, run_id, lambda task: None, name="hole").start(),
             Garbler(endpoint, run_id).start(),
         ]
-    recorder = None
-    feed = None
-    local = None
-    if record is not None and record_mode == "inline":
-        recorder = RecordListener(record, cfg, run_id, overwrite=True, compression=cfg.record.compression)
-    elif record is not None:  # a recorder process, as `farm coordinator` starts by default
-        record.unlink(missing_ok=True)
-        recorder, feed = open_feed(cfg, record, run_id, None)
-        feed.open(session, Keys(cfg.farm.prefix))
-        coordinator.publish_trajectories = True
-        coordinator.dispatch_gate = feed.may_dispatch
-        local = LocalRecorder(cfg, endpoint, run_id, record, None)
-    if recorder is not None:
-        attach(recorder, coordinator, cfg)
+    recording = _Recording.open(cfg, coordinator, session, endpoint, run_id, record, record_mode)
+    local = recording.local
 
     def on_cpu_mark(kind: str, payload: object) -> None:
         if kind == "result" and coordinator.engine.stats.evaluations == skip:
@@ -152,7 +117,7 @@ def farm_rate(
 
     coordinator.subscribe(on_cpu_mark)
     try:
-        summary = coordinator.run(on_tick=recorder.tick if recorder is not None else None)
+        summary = coordinator.run(on_tick=recording.listener.tick if recording.listener is not None else None)
         end = time.perf_counter()
         cpu_end = time.process_time()
         thread_end = time.thread_time()
@@ -160,16 +125,9 @@ def farm_rate(
         for peer in peers:
             peer.close()
         stop_processes(workers)
-        if recorder is not None:
-            recorder.close()
-        if feed is not None and local is not None and local.proc is not None:
-            feed.wait_drained(120.0)
-            _, _, usage = os.wait4(local.proc.pid, 0)  # the recorder's own CPU, not its siblings'
-            local.proc.returncode = 0
-            recorder_cpu = usage.ru_utime + usage.ru_stime - marks.get("recorder_cpu", 0.0)
-            if cpu is not None:
-                cpu["recorder"] = recorder_cpu / (summary.evaluations - skip)
-            feed.undeclare()
+        recorder_cpu = recording.close()
+        if recorder_cpu is not None and cpu is not None:
+            cpu["recorder"] = (recorder_cpu - marks.get("recorder_cpu", 0.0)) / (summary.evaluations - skip)
         session.close()
         if router is not None:
             stop_processes([router])
@@ -179,6 +137,97 @@ def farm_rate(
         cpu["coordinator"] = (cpu_end - marks["cpu"]) / (summary.evaluations - skip)
         cpu["thread"] = (thread_end - marks["thread_cpu"]) / (summary.evaluations - skip)
     return (summary.evaluations - skip) / (end - marks["start"]), genomes
+
+
+def _bus(record_mode: str) -> tuple[zenoh.Session, str, subprocess.Popen[bytes] | None]:
+    """This process's Zenoh session and the endpoint the workers connect to; with "process-router"
+    a `farm router` process (returned, to be stopped) is the hub, otherwise this session is."""
+    if record_mode == "process-router":  # a `farm router` carries the workers' trajectories instead
+        port = free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        router = subprocess.Popen(
+            [sys.executable, "-m", "app", "router", "--listen", endpoint, "--no-scouting", "--quiet"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+        )  # fmt: skip
+        return _open_retrying(session_config("peer", [], [endpoint])), endpoint, router
+    session = zenoh.open(session_config("router", ["tcp/127.0.0.1:0"]))
+    return session, local_endpoint(listening_endpoints(session)), None
+
+
+def _start_workers(
+    endpoint: str, run_id: str, procs: int, worker_args: list[str]
+) -> list[subprocess.Popen[bytes]]:
+    """``procs`` `farm worker` processes of one slot each (unless ``worker_args`` say otherwise)."""
+    cmd = [
+        sys.executable,
+        "-m",
+        "app",
+        "worker",
+        "--connect",
+        endpoint,
+        "--run",
+        run_id,
+        "--procs",
+        "1",
+        "--quiet",
+    ]
+    return [
+        subprocess.Popen([*cmd, *worker_args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        for _ in range(procs)
+    ]
+
+
+@dataclass
+class _Recording:
+    """How farm_rate's run is recorded: by the coordinator itself (``listener`` alone), or by a
+    recorder process (``local``) that the coordinator's ``feed`` serves over the bus; or not at all."""
+
+    listener: RecordListener | None = None
+    feed: FeedOut | None = None
+    local: LocalRecorder | None = None
+
+    @classmethod
+    def open(
+        cls,
+        cfg: FarmConfig,
+        coordinator: Coordinator,
+        session: zenoh.Session,
+        endpoint: str,
+        run_id: str,
+        record: Path | None,
+        record_mode: str,
+    ) -> _Recording:
+        """The recording of ``record_mode`` into ``record`` (none without a path), attached to
+        ``coordinator``."""
+        recording = cls()
+        if record is not None and record_mode == "inline":
+            recording.listener = RecordListener(
+                record, cfg, run_id, overwrite=True, compression=cfg.record.compression
+            )
+        elif record is not None:  # a recorder process, as `farm coordinator` starts by default
+            record.unlink(missing_ok=True)
+            listener, feed = open_feed(cfg, record, run_id, None)
+            feed.open(session, Keys(cfg.farm.prefix))
+            coordinator.publish_trajectories = True
+            coordinator.dispatch_gate = feed.may_dispatch
+            recording.listener, recording.feed = listener, feed
+            recording.local = LocalRecorder(cfg, endpoint, run_id, record, None)
+        if recording.listener is not None:
+            attach(recording.listener, coordinator, cfg)
+        return recording
+
+    def close(self) -> float | None:
+        """Closes the record; a recorder process is let drain its feed and end: the CPU seconds it used
+        in all (None without one)."""
+        if self.listener is not None:
+            self.listener.close()
+        if self.feed is None or self.local is None or self.local.proc is None:
+            return None
+        self.feed.wait_drained(120.0)
+        _, _, usage = os.wait4(self.local.proc.pid, 0)  # the recorder's own CPU, not its siblings'
+        self.local.proc.returncode = 0
+        self.feed.undeclare()
+        return usage.ru_utime + usage.ru_stime
 
 
 def _open_retrying(conf: zenoh.Config, timeout: float = 30.0) -> zenoh.Session:
@@ -349,28 +398,25 @@ def verification(q: bool, w: int) -> None:
     print("| verification | evals/s (runs) | against none | checks | simulations per told result |")
     print("|---|---|---|---|---|")
     base_cfg = config(population=100, evaluations=n)
-    settings = (
-        ("none", False, 0.0),
-        ("every new best", True, 0.0),
-        ("bests + 2 % (default)", True, 0.02),
-        ("bests + 10 %", True, 0.10),
-    )
-    rates: dict[str, list[float]] = {name: [] for name, _, _ in settings}
-    runs: dict[str, list[CoordinatorSummary]] = {name: [] for name, _, _ in settings}
-    for _ in range(2):
-        for name, bests, fraction in settings:
-            farm = dataclasses.replace(base_cfg.farm, verify_bests=bests, verify_fraction=fraction)
-            cfg = dataclasses.replace(base_cfg, farm=farm)
-            rates[name].append(farm_rate(cfg, w, [], skip=n // 10, summaries=runs[name])[0])
+    settings = {
+        "none": (False, 0.0),
+        "every new best": (True, 0.0),
+        "bests + 2 % (default)": (True, 0.02),
+        "bests + 10 %": (True, 0.10),
+    }
+
+    def run(name: str, summaries: list[CoordinatorSummary]) -> float:
+        bests, fraction = settings[name]
+        farm = dataclasses.replace(base_cfg.farm, verify_bests=bests, verify_fraction=fraction)
+        cfg = dataclasses.replace(base_cfg, farm=farm)
+        return farm_rate(cfg, w, [], skip=n // 10, summaries=summaries)[0]
+
+    rates, runs = alternating(list(settings), run)
     none = sum(rates["none"]) / 2
-    for name, _, _ in settings:
-        r = sum(rates[name]) / 2
+    for name in settings:
         checks = sum(s.stats.checks for s in runs[name]) / 2
         sims = sum(s.stats.dispatched for s in runs[name]) / sum(s.evaluations for s in runs[name])
-        print(
-            f"| {name} | {r:.1f} ({rates[name][0]:.0f}, {rates[name][1]:.0f}) | {r / none:.1%} "
-            f"| {checks:.0f} | {sims:.3f} |"
-        )
+        print(f"| {name} | {rates_against(rates[name], '.1f', none)} | {checks:.0f} | {sims:.3f} |")
 
 
 def load(q: bool) -> None:
@@ -382,22 +428,38 @@ def load(q: bool) -> None:
     print("|---|---|---|---|---|")
     cfg = config(population=10 * workers, evaluations=n)
     args = ["--fake-eval-time", "0.05", "--slots", str(workers // procs)]
-    rates: dict[bool, list[float]] = {False: [], True: []}
-    runs: dict[bool, list[CoordinatorSummary]] = {False: [], True: []}
+
+    def run(label: str, summaries: list[CoordinatorSummary]) -> float:
+        hostile = label == "hostile"
+        return farm_rate(cfg, procs, args, skip=n // 5, summaries=summaries, hostile=hostile)[0]
+
+    rates, runs = alternating(["clean", "hostile"], run)
+    clean = sum(rates["clean"]) / 2
+    for label in ("clean", "hostile"):
+        quarantines = sum(s.stats.quarantines for s in runs[label]) / 2
+        bad = sum(s.stats.bad_messages for s in runs[label]) / 2
+        print(f"| {label} | {rates_against(rates[label], '.0f', clean)} | {quarantines:.0f} | {bad:.0f} |")
+
+
+def alternating(
+    settings: list[str], run: Callable[[str, list[CoordinatorSummary]], float]
+) -> tuple[dict[str, list[float]], dict[str, list[CoordinatorSummary]]]:
+    """Two farm runs of each setting, the settings in turn (so that drifts of the shared machine hit
+    all alike): each setting's rates and summaries. ``run(setting, summaries)`` is one run's rate
+    and adds its summary to ``summaries``."""
+    rates: dict[str, list[float]] = {s: [] for s in settings}
+    summaries: dict[str, list[CoordinatorSummary]] = {s: [] for s in settings}
     for _ in range(2):
-        for hostile in (False, True):
-            rate, _ = farm_rate(cfg, procs, args, skip=n // 5, summaries=runs[hostile], hostile=hostile)
-            rates[hostile].append(rate)
-    clean = sum(rates[False]) / 2
-    for hostile in (False, True):
-        r = sum(rates[hostile]) / 2
-        quarantines = sum(s.stats.quarantines for s in runs[hostile]) / 2
-        bad = sum(s.stats.bad_messages for s in runs[hostile]) / 2
-        label = "hostile" if hostile else "clean"
-        print(
-            f"| {label} | {r:.0f} ({rates[hostile][0]:.0f}, {rates[hostile][1]:.0f}) | {r / clean:.1%} "
-            f"| {quarantines:.0f} | {bad:.0f} |"
-        )
+        for setting in settings:
+            rates[setting].append(run(setting, summaries[setting]))
+    return rates, summaries
+
+
+def rates_against(rates: list[float], spec: str, base: float) -> str:
+    """Two table cells: the mean of two runs' ``rates`` (in format ``spec``) with each run's, and the
+    mean as a share of ``base``."""
+    mean = sum(rates) / 2
+    return f"{mean:{spec}} ({rates[0]:.0f}, {rates[1]:.0f}) | {mean / base:.1%}"
 
 
 def recording_cpu(q: bool, w: int) -> None:

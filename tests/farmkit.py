@@ -14,7 +14,7 @@ from pathlib import Path
 
 import zenoh
 
-from app.run_bus import local_endpoint
+from app.local_processes import local_endpoint
 from coordinator.coordinator import Coordinator
 from coordinator.stats import CoordinatorSummary
 from farm.bus import listening_endpoints, new_run_id, session_config

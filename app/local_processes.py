@@ -1,0 +1,163 @@
+"""The processes a run starts on this host (workers, a recorder, islands' coordinators): how they are
+started, how their stderr reaches this process's log, and how they are stopped."""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+from coordinator.coordinator import Coordinator
+from farm.config import FarmConfig
+
+log = logging.getLogger("farm.coordinator")
+
+
+def local_endpoint(endpoints: list[str]) -> str:
+    """The endpoint a worker on this host should connect to: plain tcp, or TLS to ``localhost`` (the
+    name the router's certificate carries, app/secure.py)."""
+    tcp = [e for e in endpoints if e.startswith("tcp/")]
+    for e in tcp:
+        if "127.0.0.1" in e:
+            return e
+    if tcp:
+        return tcp[0]
+    tls = [e for e in endpoints if e.startswith("tls/")]
+    if tls:
+        return f"tls/localhost:{tls[0].rsplit(':', 1)[1]}"
+    raise RuntimeError(f"the coordinator listens on no tcp or tls endpoint ({endpoints}); give --listen")
+
+
+def farm_command(*args: str, secure: Path | None = None) -> list[str]:
+    """The command line of a `farm` process run by this Python; with ``secure``, it runs secured."""
+    return [sys.executable, "-m", "app", *args, *(["--secure", str(secure)] if secure is not None else [])]
+
+
+@dataclass
+class LocalProcess:
+    proc: subprocess.Popen[str]
+    reader: threading.Thread  # logs the process's stderr lines
+
+
+def start_local_process(cmd: list[str], name: str, stdout: int | None = subprocess.DEVNULL) -> LocalProcess:
+    """Start ``cmd``; its stderr lines are logged here as ``name``'s (``stdout``: as Popen takes it)."""
+    proc = subprocess.Popen(
+        cmd,
+        stdin=subprocess.DEVNULL,
+        stdout=stdout,
+        stderr=subprocess.PIPE,
+        text=True,
+        errors="replace",  # a stray byte must not end the reader and block the process on a full pipe
+    )
+    reader = threading.Thread(target=_forward, args=(proc, name), daemon=True)
+    reader.start()
+    return LocalProcess(proc, reader)
+
+
+def start_local_workers(
+    cfg: FarmConfig, n: int, endpoint: str, run_id: str, secure: Path | None = None
+) -> list[LocalProcess]:
+    cmd = farm_command(
+        "worker", "--connect", endpoint, "--run", run_id, "--prefix", cfg.farm.prefix,
+        "--lease-ms", str(cfg.farm.worker_lease_ms), "--procs", "1", "--exit-after-run", "--quiet",
+        secure=secure,
+    )  # fmt: skip
+    # Nothing of theirs goes to the terminal directly: raw lines there tear the coordinator's live
+    # panel. What they print on stderr (warnings) is logged here, above the panel and into /log.
+    return [start_local_process(cmd, f"local worker {i}") for i in range(n)]
+
+
+def _forward(proc: subprocess.Popen[str], name: str) -> None:
+    worker_log = logging.getLogger("farm.worker.local")
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        line = line.rstrip()
+        if not line or line.startswith("pybullet build time"):  # PyBullet's banner at exit
+            continue
+        # the worker's own format is "time name LEVEL message": keep its level
+        level = next(
+            (lv for lv in (logging.ERROR, logging.CRITICAL) if f" {logging.getLevelName(lv)} " in line),
+            logging.WARNING,
+        )
+        worker_log.log(level, "%s: %s", name, line)
+
+
+def stop_processes(procs: list[subprocess.Popen[str]] | list[subprocess.Popen[bytes]]) -> None:
+    """SIGTERM (a worker's clean stop), then SIGKILL for any that has not ended after 10 s."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def stop_local(processes: list[LocalProcess]) -> None:
+    """Stop them (stop_processes) and log their last lines; a stderr still being read stays open."""
+    stop_processes([p.proc for p in processes])
+    for p in processes:  # their last lines, before the record closes
+        p.reader.join(timeout=5)
+        if p.proc.stderr is not None and not p.reader.is_alive():
+            p.proc.stderr.close()
+
+
+class LocalRecorder:
+    """A `farm recorder` process beside the coordinator, started again into a new file if it dies."""
+
+    def __init__(self, cfg: FarmConfig, endpoint: str, run_id: str, path: Path, secure: Path | None) -> None:
+        self.cmd = farm_command(
+            "recorder", "--connect", endpoint, "--run", run_id, "--prefix", cfg.farm.prefix, "--quiet",
+            "--overwrite", secure=secure,
+        )  # fmt: skip
+        self.path = path
+        self.parts = 0
+        self.reports: list[str] = []
+        self.proc: subprocess.Popen[str] | None = None
+        self.reader: threading.Thread | None = None
+        self._start(path)
+
+    def _start(self, path: Path) -> None:
+        self.parts += 1
+        started = start_local_process([*self.cmd, "--output", str(path)], "local recorder", subprocess.PIPE)
+        self.proc, self.reader = started.proc, started.reader
+
+    def watch(self, c: Coordinator) -> None:
+        """A tick: a recorder that died is started again, into the next part of the file."""
+        if self.proc is None or self.proc.poll() is None:
+            return
+        part = self.path.with_name(f"{self.path.stem}-part{self.parts + 1}{self.path.suffix}")
+        log.error(
+            "the local recorder exited (code %s); starting another into %s (the record goes on from "
+            "the first batch not in the earlier part)", self.proc.returncode, part,
+        )  # fmt: skip
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        self._start(part)
+
+    def wait_exit(self, timeout: float = 30.0) -> None:
+        if self.proc is None:
+            return
+        try:
+            self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            log.error("the local recorder did not exit after the end of the record")
+            return
+        if self.proc.stdout is not None:  # its closing lines (a few): what it wrote, where
+            self.reports = [line for line in self.proc.stdout.read().splitlines() if line.strip()]
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            stop_processes([self.proc])
+        if self.reader is not None:
+            self.reader.join(timeout=5)
+        if self.proc is not None:
+            reader_done = self.reader is None or not self.reader.is_alive()
+            for stream in (self.proc.stdout, self.proc.stderr if reader_done else None):
+                if stream is not None:
+                    stream.close()
