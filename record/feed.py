@@ -1,4 +1,5 @@
-"""The recorder role (issue 12): the run's MCAP written by ``farm recorder``, off the coordinator's path.
+"""The record's feed (issue 12): what reaches ``farm recorder``, which writes the run's MCAP off the
+coordinator's path. Both ends are here: the coordinator's (:class:`FeedOut`) and the recorder's.
 
 Two streams reach the recorder (docs/recording.md, "The recorder role"):
 
