@@ -26,6 +26,7 @@ from coordinator.events import (
     EvalRequest,
     Evaluated,
     Event,
+    EventSource,
     NewBest,
     Retracted,
     Stats,
@@ -41,7 +42,7 @@ from farm.termination import Cut, ErrorProfile
 LOWEST_KEPT = 256
 
 
-class CmaEs:
+class CmaEs(EventSource):
     """The same ask/tell contract as :class:`coordinator.engine.Engine` (docs/algorithm.md)."""
 
     def __init__(
@@ -84,13 +85,6 @@ class CmaEs:
         self._last_fitness: list[float] = []
 
     # -- the seam ------------------------------------------------------------------------------------
-    def __getstate__(self) -> dict[str, object]:
-        """What a checkpoint keeps (coordinator/checkpoint.py): everything but the listeners, which
-        belong to the process (a recorder, a display) and subscribe again on resume."""
-        state = self.__dict__.copy()
-        state["_listeners"] = []
-        return state
-
     def __setstate__(self, state: dict[str, object]) -> None:
         self.__dict__.update(state)
         if "_bests" not in self.__dict__:  # a checkpoint of a build that could not take a best back
@@ -99,13 +93,6 @@ class CmaEs:
                 [Best(-1, -1, st.best_genome, st.best_fitness)] if st.best_genome is not None else []
             )
         self.__dict__.setdefault("_lowest", list(self._bests))
-
-    def subscribe(self, listener: Callable[[Event], None]) -> None:
-        self._listeners.append(listener)
-
-    def _emit(self, event: Event) -> None:
-        for listener in self._listeners:
-            listener(event)
 
     def genome(self, x: np.ndarray) -> Genome:
         """A candidate as the spline genome the workers simulate."""

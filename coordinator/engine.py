@@ -29,6 +29,7 @@ from coordinator.events import (
     EvalRequest,
     Evaluated,
     Event,
+    EventSource,
     LostReplaced,
     NewBest,
     RatesAdapted,
@@ -81,7 +82,7 @@ def _answers_more(new: ErrorProfile, old: ErrorProfile) -> bool:
     return True  # a channel cut and a bound cut: neither answers all the other does; keep the newer
 
 
-class Engine:
+class Engine(EventSource):
     """Steady-state tournaments over a result queue of ``queue_fraction`` of the population."""
 
     def __init__(
@@ -134,13 +135,6 @@ class Engine:
         for _ in range(cfg.population):
             self._spawn(self._random_genome())
 
-    def __getstate__(self) -> dict[str, object]:
-        """What a checkpoint keeps (coordinator/checkpoint.py): everything but the listeners, which
-        belong to the process (a recorder, a display) and subscribe again on resume."""
-        state = self.__dict__.copy()
-        state["_listeners"] = []
-        return state
-
     def __setstate__(self, state: dict[str, object]) -> None:
         self.__dict__.update(state)
         self.__dict__.setdefault("_immigrants", deque())  # a checkpoint of a build without islands
@@ -166,14 +160,6 @@ class Engine:
         """The ``k`` best evaluated genomes of the queue (emigrants), best first."""
         ranked = sorted(self.queue, key=lambda i: (self.individuals[i].score, i))
         return [self.individuals[i].genome for i in ranked[:k]]
-
-    # -- listeners -----------------------------------------------------------------------------------
-    def subscribe(self, listener: Callable[[Event], None]) -> None:
-        self._listeners.append(listener)
-
-    def _emit(self, event: Event) -> None:
-        for listener in self._listeners:
-            listener(event)
 
     # -- ask / tell ----------------------------------------------------------------------------------
     def ask(self, n: int = 1) -> list[EvalRequest]:

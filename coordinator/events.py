@@ -7,7 +7,7 @@ I/O, no optimiser.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -206,3 +206,23 @@ def budget_spent(limits: EngineConfig, stats: Stats, elapsed: float | None = Non
         or (limits.max_wall_time > 0 and elapsed is not None and elapsed >= limits.max_wall_time)
         or stats.stalled is not None
     )
+
+
+class EventSource:
+    """What both optimisers have of their listeners: subscribing, emitting, and leaving them out of a
+    checkpoint, since listeners belong to the process (a recorder, a display) and subscribe again on
+    resume (coordinator/checkpoint.py)."""
+
+    _listeners: list[Callable[[Event], None]]
+
+    def subscribe(self, listener: Callable[[Event], None]) -> None:
+        self._listeners.append(listener)
+
+    def _emit(self, event: Event) -> None:
+        for listener in self._listeners:
+            listener(event)
+
+    def __getstate__(self) -> dict[str, object]:
+        state = self.__dict__.copy()
+        state["_listeners"] = []
+        return state

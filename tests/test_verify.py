@@ -355,6 +355,16 @@ class HandDriven:
         self.c._sweep_deadlines(self.now)
         self.c.checks.check_late(self.now)
 
+    def fake_best_alone(self, *checkers):
+        """A liar alone on the bus makes a fake best (accepted unverified); then ``checkers`` join
+        and its late check opens. Returns the liar's task."""
+        self.join("liar")
+        fake = self.take("liar")[0]
+        self.answer("liar", fake, 1e-9)
+        self.join(*checkers)
+        self.tick()
+        return fake
+
 
 def test_a_best_accepted_alone_is_checked_late_and_a_check_answer_counts_only_with_its_token():
     h = HandDriven()
@@ -381,11 +391,7 @@ def test_a_best_accepted_alone_is_checked_late_and_a_check_answer_counts_only_wi
 
 def test_a_late_check_that_another_platform_disagrees_with_waits_for_a_worker_that_has_not_answered():
     h = HandDriven()
-    h.join("liar")
-    fake = h.take("liar")[0]
-    h.answer("liar", fake, 1e-9)
-    h.join("far")
-    h.tick()
+    fake = h.fake_best_alone("far")
     check = h.take("far")[0]
     h.answer("far", check, 7.0, platform="Plan9-vax python 0.1")  # disagrees, from another platform
     h.tick(60.0)  # nobody else comes: the check times out without a decision
@@ -406,11 +412,7 @@ def test_a_conviction_elsewhere_drops_the_late_check_of_the_liars_best_without_b
     from coordinator.quota import Standing
 
     h = HandDriven(verify_fraction=0.0)
-    h.join("liar")
-    fake = h.take("liar")[0]
-    h.answer("liar", fake, 1e-9)
-    h.join("a", "b")
-    h.tick()
+    fake = h.fake_best_alone("a", "b")
     check = h.take("a")[0]  # "a" holds the late check when the liar is convicted of something else
     h.c.checks.convict("liar", 999, "a test's conviction", h.now)
     assert h.c.engine.stats.best_fitness > 1e-6  # taken back with all it told
@@ -506,11 +508,7 @@ def test_a_newcomer_claiming_a_lone_honest_workers_platform_cannot_frame_it_in_a
 
 def test_a_worker_that_refuses_a_check_is_not_offered_it_again():
     h = HandDriven()
-    h.join("liar")
-    fake = h.take("liar")[0]
-    h.answer("liar", fake, 1e-9)
-    h.join("refuser")
-    h.tick()
+    fake = h.fake_best_alone("refuser")
     check = h.take("refuser")[0]
     assert check.eval_id == fake.eval_id
     from farm.wire import WireResult
