@@ -32,3 +32,12 @@ def test_the_record_loader_has_its_documented_home():
 
     assert load_run is in_its_module
     assert "record.load_run" in (ROOT / "README.md").read_text()
+
+
+def test_the_container_image_copies_every_package_the_build_installs():
+    import tomllib
+
+    packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    dockerfile = (ROOT / "deploy" / "container" / "Dockerfile").read_text()
+    copied = set(re.findall(r"^COPY (\w+) \1$", dockerfile, re.M))
+    assert set(packages) <= copied, f"the Dockerfile does not copy {sorted(set(packages) - copied)}"

@@ -13,9 +13,11 @@ RUN command -v python3 >/dev/null && python3 -m venv --help >/dev/null 2>&1 \
 WORKDIR /opt/legfarm
 COPY pyproject.toml README.md ./
 COPY farm farm
+COPY sim sim
+COPY record record
 COPY coordinator coordinator
 COPY worker worker
-COPY sim sim
+COPY app app
 COPY configs configs
 # PyBullet and the rest come as wheels for x86-64 Linux; PIP_CERT: a CA bundle for a TLS-inspecting proxy
 ARG PIP_CERT=""
