@@ -141,11 +141,11 @@ class CmaEs(EventSource):
             st.best_fitness, st.best_individual, st.best_genome = fitness, eval_id, req.genome
             st.history.append((st.evaluations, fitness))
             self._bests.append(Best(eval_id, eval_id, req.genome, fitness))
+            self._emit(NewBest(eval_id, eval_id, req.genome, fitness, st.evaluations, st.steps))
         if fitness < math.inf:  # the lowest results told: where the best goes if a better one was false
             self._lowest.append(Best(eval_id, eval_id, req.genome, fitness))
             if len(self._lowest) > 2 * LOWEST_KEPT:
                 self._lowest = sorted(self._lowest, key=lambda b: b.fitness)[:LOWEST_KEPT]
-            self._emit(NewBest(eval_id, eval_id, req.genome, fitness, st.evaluations, st.steps))
         self._told[eval_id] = fitness
         self._requests.pop(eval_id, None)
         if len(self._told) == len(self._generation):

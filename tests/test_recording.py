@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 
 from coordinator.listener import RecordListener
 from record.feed import check_trajectory
-from record.reader import load_run, recover, scan
+from record.reader import iter_messages, load_run, metadata, recover, scan
 from record.schemas import (
     JSON_SCHEMAS,
     TOPICS,
@@ -343,3 +343,32 @@ def test_every_log_line_of_a_quiet_run_with_local_workers_lands_in_the_log_chann
 def test_a_truncated_trajectory_is_refused_with_a_reason_not_a_crash(payload):
     with pytest.raises(ValueError, match=r"not a trajectory message|empty"):
         check_trajectory(payload, 5 if payload.startswith(b"\x08\x05") else 0)
+
+
+BUDGETS = {  # a short run of each optimiser, through the default path (make demo's)
+    "gp": "[engine]\npopulation = 60\ninit_length_min = 3\ninit_length_max = 20\nmax_tournaments = 150\n",
+    "cmaes": '[run]\noptimizer = "cmaes"\n[channel]\nenabled = false\n[engine]\nmax_evaluations = 300\n',
+}
+
+
+@pytest.mark.parametrize("optimizer", sorted(BUDGETS))
+def test_a_best_is_a_strict_improvement_of_the_runs_best_for_every_optimizer(tmp_path, optimizer):
+    """/best holds exactly the run's improvements: strictly decreasing, one for each complete result
+    below every complete result told before it (a bug once made every CMA-ES result a "new best")."""
+    cfg, path = tmp_path / "run.toml", tmp_path / "run.mcap"
+    cfg.write_text(f'[run]\nname = "{optimizer}"\nseed = 5\n' + BUDGETS[optimizer].replace("[run]\n", ""))
+    done = subprocess.run(
+        [sys.executable, "-m", "app", "coordinator", "-c", cfg, "--local-workers", "2", "-o", path, "-q"],
+        capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    bests = [json.loads(d) for _, _, d in iter_messages(path, ["/best"])]
+    fitness = [b["fitness"] for b in bests]
+    assert fitness and all(b < a for a, b in itertools.pairwise(fitness))
+    improvements, lowest = 0, float("inf")
+    for _, _, data in iter_messages(path, ["/evaluation"]):  # in the order they were told
+        r = json.loads(data)
+        if r["cut"] == "complete" and r["error"] < lowest:
+            improvements, lowest = improvements + 1, r["error"]
+    assert len(bests) == improvements
+    assert fitness[-1] == float(metadata(path)["summary"]["best_fitness"])
