@@ -73,7 +73,7 @@ def curve_of(path: Path, setting: str, seed: int) -> RunCurve:
     sim = task.get("sim", {})
     n_steps = round(sim.get("t_end", 3.0) / sim.get("dt", 1 / 240))
     simulated = ~ev["cached"]
-    ordinary = simulated & ~ev["complete"]
+    ordinary = simulated & ~ev["full_run"]
     later = np.zeros(len(run), dtype=bool)
     later[len(run) // 2 :] = True
     half = ordinary & later

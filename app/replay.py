@@ -14,7 +14,7 @@ from farm.codec import genome_from_json
 from farm.forces import force_table
 from farm.genome import Genome
 from farm.task import EvalResult, Task, WalkTask, task_of
-from record.reader import iter_messages, metadata
+from record.reader import full_run, iter_messages, metadata
 from record.schemas import json_number
 
 
@@ -45,7 +45,7 @@ def find_evaluation(path: str | Path, eval_id: int | None) -> dict[str, Any]:
     for _, _, data in iter_messages(path, ["/evaluation"]):
         rec = json.loads(data)
         by_id[rec["eval_id"]] = rec
-        is_complete = rec["complete"] or not rec["terminated"]
+        is_complete = full_run(rec) or not rec["terminated"]
         simulated = not rec.get("cached", False)
         if simulated and is_complete and (best is None or rec["fitness"] < best["fitness"]):
             best = rec
@@ -83,8 +83,8 @@ def replay(path: str | Path, eval_id: int | None = None) -> tuple[Replayed, Task
     genome = genome_from_json(rec["genome"], task.bounds)
     run_task = task.with_channel_width(rec["channel_width"])
     bound = rec.get("bound", math.inf)  # format 1 and 2 files, and runs without a bound, have none
-    result = evaluate(run_task, genome, record=True, check=not rec["complete"], bound=bound)
-    return Replayed(rec["eval_id"], rec["fitness"], result.fitness, rec["complete"], result), run_task, genome
+    result = evaluate(run_task, genome, record=True, check=not full_run(rec), bound=bound)
+    return Replayed(rec["eval_id"], rec["fitness"], result.fitness, full_run(rec), result), run_task, genome
 
 
 def render_gif(

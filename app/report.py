@@ -115,7 +115,7 @@ def _termination(run: RunLog, plt: Any, save: Save) -> None:
     ev = run.evaluations
     n = np.arange(1, len(run) + 1)
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-    estimates = ~ev["complete"]
+    estimates = ~ev["full_run"]
     a1.plot(n[estimates], _rolling(ev["terminated"][estimates], 200), color="tab:red")
     a1.set_ylabel("terminated early\n(rolling 200)")
     a1.set_ylim(0, 1)

@@ -20,7 +20,7 @@ from typing import Any
 
 from farm.config import ConfigError, FarmConfig, config_of
 from farm.termination import Cut, ErrorProfile
-from record.reader import iter_messages, metadata
+from record.reader import full_run, iter_messages, metadata
 from record.schemas import ORDER_ABANDON, ORDER_ASK, ORDER_HANDED_OUT, ORDER_RETRACT, ORDER_TELL
 
 
@@ -44,7 +44,7 @@ class RerunReport:
 
 
 def _profile(record: dict[str, Any], cfg: FarmConfig) -> ErrorProfile:
-    complete = bool(record["complete"])
+    complete = full_run(record)
     checked = cfg.task.channel.enabled and not complete
     return ErrorProfile(
         n_steps=cfg.task.sim.n_steps,
@@ -147,7 +147,7 @@ def _same_request(req: Any, record: dict[str, Any], cfg: FarmConfig, call: int) 
         float(record.get("bound", math.inf)),
     )
     got = (req.genome, req.channel_width, req.bound)
-    if got != want or bool(record["complete"]) != req.complete:
+    if got != want or full_run(record) != req.complete:
         raise RerunError(
             f"call {call}: evaluation {record['eval_id']} asks for another run than the record holds "
             f"(genome, channel width, bound or completeness differ)"

@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 
@@ -54,6 +54,7 @@ from record.writer import McapOut, RecordOut, run_metadata
 
 log = logging.getLogger("farm.recorder")
 MAX_FORGED_EVENTS = 1000  # forged results recorded one by one; the rest only counted
+PROGRESS_SECONDS = 10.0  # between two progress lines in the record's /log
 
 
 @dataclass
@@ -110,6 +111,8 @@ class RecordListener:
         self.trajectories = 0
         self.checkpoints = 0
         self.log_handler = _McapLogHandler(self)
+        self._last_progress: float | None = None  # when the last progress line was written
+        self._progress_mark = (0.0, 0)  # (time, evaluations) then
 
     # -- checkpoints (coordinator/checkpoint.py) -------------------------------------------------------
     COUNTERS = ("evaluations", "trajectories", "forged", "_order_written", "checkpoints")
@@ -131,7 +134,43 @@ class RecordListener:
     def close(self, summary: dict[str, str] | None = None) -> None:
         self.log_handler.drain()
         self._write_order()
+        if summary:
+            self._say(self._end_line(summary))
         self.out.close(summary)
+
+    def _say(self, text: str, level: int = logging.INFO) -> None:
+        """A line in the record's /log only: the console has its own panel and status line."""
+        self.out.log(log_message(level, text, "farm.record", self.clock()), self.clock())
+        self._unflushed += 1
+
+    def _end_line(self, summary: dict[str, str]) -> str:
+        got = summary.get
+        best = float(got("best_fitness", "inf"))
+        line = (
+            f"run ended: {got('evaluations', '?')} evaluations, {got('tournaments', '?')} tournaments in "
+            f"{float(got('wall_time', 'nan')):.1f} s by {got('workers', '?')} workers; best fitness "
+            f"{best:.6g} ({self.cfg.task.describe(best)}); lost {got('lost', '0')}, re-dispatched "
+            f"{got('redispatched', '0')}, bad messages {got('bad_messages', '0')}"
+        )
+        return line + (f"; stalled: {summary['stalled']}" if "stalled" in summary else "")
+
+    def _progress(self, c: Any, now: float) -> None:
+        """Every ``PROGRESS_SECONDS``, a line of where the run stands."""
+        if self._last_progress is None:
+            self._last_progress, self._progress_mark = now, (now, c.engine.stats.evaluations)
+            return
+        if now - self._last_progress < PROGRESS_SECONDS:
+            return
+        st = c.engine.stats
+        t0, n0 = self._progress_mark
+        rate = (st.evaluations - n0) / max(now - t0, 1e-9)
+        self._last_progress, self._progress_mark = now, (now, st.evaluations)
+        best = st.best_fitness
+        self._say(
+            f"progress: {st.evaluations} evaluations ({rate:.0f}/s), {st.tournaments} tournaments, best "
+            f"{best:.6g} ({self.cfg.task.describe(best)}); {len(c.stats.workers_alive)} workers, "
+            f"{c.in_flight} in flight"
+        )
 
     def _json(self, topic: str, obj: dict[str, Any], log_time: float) -> None:
         self.out.json(topic, obj, log_time)
@@ -295,7 +334,7 @@ class RecordListener:
             # finite: check_profile let only finite errors and records through
             "fitness": profile.score(profile.width, self.cfg.task.channel.penalty),
             "error": profile.error,
-            "complete": d.complete,
+            "full_run": d.complete,  # asked to run to the end, past channel and bound
             "terminated": terminated,
             "cut": profile.cut.value,
             "steps": profile.steps,
@@ -338,9 +377,13 @@ class RecordListener:
             replay = r.fitness(self.cfg.task.channel.penalty)
         tr = r.trajectory
         if tr is not None:
-            payload = encode_wire_trajectory(r.eval_id, tr)
-            self.out.trajectory(r.eval_id, payload, now, replay)
-            self.trajectories += 1
+            try:
+                payload = encode_wire_trajectory(r.eval_id, tr)
+            except ValueError as exc:  # checked finite on arrival, so only a value beyond fixed point
+                log.warning("the trajectory of evaluation %d is not recorded: %s", r.eval_id, exc)
+            else:
+                self.out.trajectory(r.eval_id, payload, now, replay)
+                self.trajectories += 1
         elif r.trajectory_digest:  # published straight to a recorder (record/feed.py)
             self.out.expect_trajectory(r.eval_id, r.trajectory_digest, now, replay)
             self.trajectories += 1
@@ -365,6 +408,7 @@ class RecordListener:
             self._unflushed += 1  # log lines waiting count as news: written with the next flush
         if self._unflushed and now - self._last_flush >= self.flush_seconds:
             self.flush()
+        self._progress(c, now)
         if now - self._last_stats < 1.0:
             return
         self._last_stats = now
@@ -383,7 +427,6 @@ class RecordListener:
             "length_max": max(lengths, default=0),
             "terminated_fraction": st.terminated / told,
             "bound_cut_fraction": st.bound_cuts / told,
-            "steps_per_evaluation": st.steps / max(1, st.evaluations),
             "queue_cut_fraction": makeup[0],
             "queue_steps_mean": makeup[1],
             "rates": dict(eng.rates),
@@ -400,6 +443,7 @@ class RecordListener:
             "rank_width": eng.rank_width if self.cfg.task.channel.enabled else math.inf,
             "bound_level": eng.bound_level(),
             "mutation_sigma": step() if (step := getattr(eng, "mutation_step", None)) else math.inf,
+            "steps_per_evaluation": st.steps / st.evaluations if st.evaluations else math.inf,
         }
         population.update({k: v for k, v in known.items() if math.isfinite(v)})
         for name in ("best", "median"):  # plots read these: the viewers have no log scale
@@ -479,16 +523,20 @@ def record_to_file(
     )
 
 
+_LOG_LEVELS = {logging.DEBUG: 1, logging.INFO: 2, logging.WARNING: 3, logging.ERROR: 4, logging.CRITICAL: 5}
+
+
+def log_message(level: int, text: str, name: str, t: float, file: str = "", line: int = 0) -> bytes:
+    """A foxglove.Log message (the viewer's Log panel) of ``text`` at Python logging ``level``."""
+    from foxglove_schemas_protobuf.Log_pb2 import Log
+
+    msg = Log(level=_LOG_LEVELS.get(level, 0), message=text, name=name, file=file, line=line)  # type: ignore[arg-type]
+    msg.timestamp.FromNanoseconds(int(t * 1e9))
+    return msg.SerializeToString()
+
+
 class _McapLogHandler(logging.Handler):
     """Log records to ``/log`` as foxglove.Log, so the viewer's Log panel shows them."""
-
-    LEVELS: ClassVar[dict[int, int]] = {
-        logging.DEBUG: 1,
-        logging.INFO: 2,
-        logging.WARNING: 3,
-        logging.ERROR: 4,
-        logging.CRITICAL: 5,
-    }
 
     def __init__(self, recorder: RecordListener) -> None:
         super().__init__(logging.INFO)
@@ -498,18 +546,16 @@ class _McapLogHandler(logging.Handler):
         self.waiting: queue.SimpleQueue[tuple[bytes, float]] = queue.SimpleQueue()
 
     def emit(self, record: logging.LogRecord) -> None:
-        from foxglove_schemas_protobuf.Log_pb2 import Log
-
         try:
-            msg = Log(
-                level=self.LEVELS.get(record.levelno, 0),  # type: ignore[arg-type]
-                message=record.getMessage(),
-                name=record.name,
-                file=record.pathname,
-                line=record.lineno,
+            data = log_message(
+                record.levelno,
+                record.getMessage(),
+                record.name,
+                record.created,
+                record.pathname,
+                record.lineno,
             )
-            msg.timestamp.FromNanoseconds(int(record.created * 1e9))
-            self.waiting.put((msg.SerializeToString(), record.created))
+            self.waiting.put((data, record.created))
         except Exception:  # logging must never take the run down
             self.handleError(record)
 

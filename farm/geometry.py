@@ -42,6 +42,11 @@ def rest_tcp(leg: LegSpec) -> npt.NDArray[np.float64]:
     return np.array([leg.coxa_length, 0.0, leg.mount_height - leg.femur_length - leg.tibia_length])
 
 
+def standing_height(spec: HexapodSpec) -> float:
+    """Where the walker's body starts: its longest leg's reach above the ground, and 5 mm to spare."""
+    return max(leg.femur_length + leg.tibia_length for leg in fuzzy_legs(spec)) + spec.leg.radius + 0.005
+
+
 # Three legs a side, coxae pointing outwards (+x on the right, -x on the left).
 MOUNTS_Y = (0.14, 0.0, -0.14)
 

@@ -39,7 +39,8 @@ import zenoh
 
 from farm.wire import MAX_SAMPLES, WireError, pack_message, unpack_message, walk_problem
 from record.reader import Scan
-from record.schemas import TOPICS, TRAJECTORY_FIELDS, WALK_FIELDS, canonical_samples, decode_trajectory
+from record.schemas import TOPICS
+from record.trajectory import ALL_TRAJECTORY_FIELDS, DELTA_ORDER, QUANTA, TRAJECTORY_FIELDS, layout, unpack
 
 log = logging.getLogger("farm.recorder")
 
@@ -238,6 +239,11 @@ class FeedOut:
         with self._lock:
             return self._backlog
 
+    def has_recorder(self) -> bool:
+        """A recorder has come for the record (it takes the batches from the first one on)."""
+        with self._lock:
+            return bool(self.stats.recorders_seen)
+
     def may_dispatch(self) -> bool:
         """New work may go out: a recorder has come, and the record waiting for it is not too long."""
         with self._lock:
@@ -345,48 +351,47 @@ class TrajectoryMatcher:
         return len(self._claimed)
 
 
+_LEG_QUANTA = tuple(QUANTA[c] for c in TRAJECTORY_FIELDS)
+
+
 def check_trajectory(payload: bytes, eval_id: int, walk: bool | None = None) -> None:
-    """ValueError unless ``payload`` is a legfarm.Trajectory of ``eval_id``: 1 to MAX_SAMPLES samples
-    in every column, finite (what the viewer and the 3D replay read); with ``walk`` known, a walk's
-    columns (unit body quaternions, contacts 0 or 1) exactly when the run is a walk."""
-    samples = canonical_samples(payload, eval_id)  # what our workers send, checked in one pass
-    if samples is not None:
-        if walk:
-            raise ValueError("it is a leg's trajectory; this run is a walk")
-        if not 1 <= len(samples) // len(TRAJECTORY_FIELDS) <= MAX_SAMPLES:
-            raise ValueError("its columns are empty, too long or of different lengths")
-        if not np.isfinite(samples).all():
-            raise ValueError("it holds a value that is not finite")
-        return
+    """ValueError unless ``payload`` is a legfarm.PackedTrajectory of ``eval_id``: 1 to MAX_SAMPLES
+    samples of the leg's columns at their quanta, or of a walk's (unit body quaternions, contacts 0 or
+    1), finite; with ``walk`` known, a walk's columns exactly when the run is a walk (what the viewer
+    and the 3D replay read). A leg's is checked without decoding its values: at the leg's own quanta,
+    any integers a varint holds decode to finite values."""
     try:
-        got, cols = decode_trajectory(payload)
+        lay = layout(payload)
     except (IndexError, ValueError, TypeError) as exc:
-        raise ValueError(f"not a trajectory message ({exc!r})") from None
-    if got != eval_id:
-        raise ValueError(f"it is of evaluation {got}")
-    # a leg's message has no walk columns; a walk's has them all, each as long as the others
-    lengths = {len(cols[name]) for name in TRAJECTORY_FIELDS}
-    walk_lengths = {len(cols[name]) for name in WALK_FIELDS}
-    if len(lengths) != 1 or not 1 <= (n := lengths.pop()) <= MAX_SAMPLES or walk_lengths - {0, n}:
-        raise ValueError("its columns are empty, too long or of different lengths")
-    if len(walk_lengths) != 1:
-        raise ValueError("it has some of a walk's columns but not all")
-    has_walk = walk_lengths != {0}
+        raise ValueError(f"not a trajectory message ({exc})") from None
+    if lay.eval_id != eval_id:
+        raise ValueError(f"it is of evaluation {lay.eval_id}")
+    has_walk = set(lay.columns) == set(ALL_TRAJECTORY_FIELDS) and len(lay.columns) == len(
+        ALL_TRAJECTORY_FIELDS
+    )
+    if not has_walk and lay.columns != TRAJECTORY_FIELDS:
+        raise ValueError("its columns are neither a leg's nor a walk's")
+    if not 1 <= lay.samples <= MAX_SAMPLES:
+        raise ValueError("its columns are empty or too long")
     if walk is not None and has_walk != walk:
         raise ValueError(
             "it is a walk's trajectory; this run is a leg's"
             if has_walk
             else "it is a leg's trajectory; this run is a walk"
         )
-    if has_walk:
-        problem = walk_problem(
-            np.stack([cols[f"body_q{c}"] for c in "xyzw"], axis=1),
-            np.stack([cols[f"contact{i}"] for i in range(6)], axis=1),
-        )
-        if problem:
-            raise ValueError(problem)
+    if not has_walk:
+        if lay.quanta != _LEG_QUANTA or lay.delta_order > DELTA_ORDER:
+            raise ValueError("its quanta or differences are not a leg's")
+        return
+    _, cols = unpack(payload)
     if not all(np.isfinite(c).all() for c in cols.values()):
         raise ValueError("it holds a value that is not finite")
+    problem = walk_problem(
+        np.stack([cols[f"body_q{c}"] for c in "xyzw"], axis=1),
+        np.stack([cols[f"contact{i}"] for i in range(6)], axis=1),
+    )
+    if problem:
+        raise ValueError(problem)
 
 
 def encode_trajectories(run: str, worker: str, payloads: list[bytes]) -> bytes:

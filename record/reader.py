@@ -106,6 +106,12 @@ def iter_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iter
             yield ch.topic, m.log_time, m.data
 
 
+def full_run(record: dict[str, Any]) -> bool:
+    """Whether an /evaluation record's run was asked to go to the end, past channel and bound (a
+    best confirmed, a refresh): ``full_run``, called ``complete`` in records of formats 1 to 4."""
+    return bool(record["full_run"] if "full_run" in record else record["complete"])
+
+
 def metadata(path: str | Path) -> dict[str, dict[str, str]]:
     try:
         with open(path, "rb") as f:
@@ -121,7 +127,7 @@ EVAL_FIELDS: dict[str, tuple[Any, Any]] = {
     "attempt": (np.int64, None),
     "fitness": (np.float64, None),
     "error": (np.float64, np.nan),
-    "complete": (bool, None),
+    "full_run": (bool, None),
     "terminated": (bool, None),
     "cached": (bool, False),
     "steps": (np.int64, None),
@@ -136,7 +142,8 @@ EVAL_FIELDS: dict[str, tuple[Any, Any]] = {
 
 @dataclass
 class RunLog:
-    """A run as arrays. ``evaluations[name]`` has one entry per evaluation, in arrival order."""
+    """A run as arrays. ``evaluations[name]`` has one entry per evaluation, in arrival order
+    (``full_run``: asked to run to the end past channel and bound; ``complete`` is its old name)."""
 
     path: Path
     metadata: dict[str, dict[str, str]]
@@ -172,6 +179,9 @@ def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> Ru
     path = Path(path)
     s = scan(path)
     topic_of = {cid: ch.topic for cid, ch in s.channels.items()}
+    schema_of = {
+        cid: s.schemas[ch.schema_id].name for cid, ch in s.channels.items() if ch.schema_id in s.schemas
+    }
     wanted = None if trajectories is True else (set(trajectories) if trajectories else set())
     rows: list[dict[str, Any]] = []
     population: list[dict[str, Any]] = []
@@ -188,7 +198,7 @@ def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> Ru
         elif topic == "/trajectory":
             traj_count += 1
             if wanted is None or wanted:
-                eval_id, cols = decode_trajectory(m.data)
+                eval_id, cols = decode_trajectory(m.data, schema_of.get(m.channel_id, ""))
                 if wanted is None or eval_id in wanted:
                     trajs[eval_id] = cols
         elif topic == "/tournament":
@@ -202,10 +212,14 @@ def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> Ru
             events[event["kind"]] += 1
             if event["kind"] == "retracted" and isinstance(event.get("eval_id"), int):
                 retracted.add(event["eval_id"])
+    for r in rows:  # formats 1 to 4 called a run asked to go to the end "complete"
+        if "full_run" not in r:
+            r["full_run"] = r["complete"]
     evaluations = {
         name: np.array([r[name] if missing is None else r.get(name, missing) for r in rows], dtype=dtype)
         for name, (dtype, missing) in EVAL_FIELDS.items()
     }
+    evaluations["complete"] = evaluations["full_run"]  # the old name, for notebooks written before format 5
     evaluations["cut"] = np.array(
         [r.get("cut", "channel" if r["terminated"] else "complete") for r in rows], dtype=object
     )
@@ -232,7 +246,7 @@ def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> Ru
 def summary(run: RunLog) -> dict[str, Any]:
     """What ``farm inspect`` prints."""
     ev = run.evaluations
-    estimates = ~ev["complete"]
+    estimates = ~ev["full_run"]
     simulated = ~ev["cached"]
     best = run.best
     meta_run = run.metadata.get("run", {})
@@ -249,7 +263,7 @@ def summary(run: RunLog) -> dict[str, Any]:
         "cache_hits": int(ev["cached"].sum()),
         "trajectories": run.trajectory_count,
         "tournaments": run.tournaments,
-        "complete_reevaluations": int((ev["complete"] & simulated).sum()),
+        "complete_reevaluations": int((ev["full_run"] & simulated).sum()),
         "best_fitness": best["fitness"] if best else None,
         "best_eval_id": best["eval_id"] if best else None,
         "best_genome": best["genome"] if best else None,

@@ -115,45 +115,68 @@ def _cylinder(
     )
 
 
+PATH_POINTS = 240  # points of a drawn path at most: a 720-sample path looks the same at a third
+
+
 def _line(points: npt.ArrayLike, color: Color, thickness: float) -> LinePrimitive:
     line = LinePrimitive(
         type=LinePrimitive.LINE_STRIP, thickness=thickness, scale_invariant=True, color=color
     )
     line.pose.orientation.w = 1.0
-    for x, y, z in np.asarray(points, dtype=float):
+    xyz = np.asarray(points, dtype=float)
+    if len(xyz) > PATH_POINTS:  # every k-th point, and the last: where the path ends matters
+        keep = np.unique(np.append(np.arange(0, len(xyz), -(-len(xyz) // PATH_POINTS)), len(xyz) - 1))
+        xyz = xyz[keep]
+    for x, y, z in xyz:
         line.points.append(Point3(x=x, y=y, z=z))
     return line
+
+
+def _label(text: str, x: float, y: float, z: float) -> TextPrimitive:
+    """A label above the robot, readable at the layout's default zoom (its label scale is 1)."""
+    label = TextPrimitive(billboard=True, font_size=16, scale_invariant=True, color=Color(r=1, g=1, b=1, a=1))
+    label.text = text
+    label.pose.position.x, label.pose.position.y, label.pose.position.z = x, y, z
+    label.pose.orientation.w = 1.0
+    return label
+
+
+def _leg_entities(leg: LegSpec, ns: int) -> list[SceneEntity]:
+    """The leg's links, each locked to its frame so that it moves with the transforms."""
+    grey = Color(r=0.6, g=0.65, b=0.7, a=1.0)
+    entities = []
+    for frame, cyl in _leg_cylinders(LegGeometry.nominal(leg), grey).items():
+        e = SceneEntity(frame_id=frame, id=f"leg/{frame}", frame_locked=True)
+        e.timestamp.FromNanoseconds(ns)
+        e.cylinders.append(cyl)
+        entities.append(e)
+    return entities
+
+
+def _leg_update(leg: LegSpec, ideal: npt.ArrayLike, tcp: npt.ArrayLike | None, text: str, t: float) -> bytes:
+    ns = int(t * 1e9)
+    update = SceneUpdate()
+    update.entities.extend(_leg_entities(leg, ns))
+    paths = SceneEntity(frame_id="world", id="paths", frame_locked=False)
+    paths.timestamp.FromNanoseconds(ns)
+    paths.lines.append(_line(ideal, Color(r=0.2, g=0.8, b=0.3, a=1.0), 3.0))
+    if tcp is not None:
+        paths.lines.append(_line(tcp, Color(r=1.0, g=0.55, b=0.1, a=1.0), 3.0))
+    paths.texts.append(_label(text, 0.0, 0.0, leg.mount_height + 0.1))
+    update.entities.append(paths)
+    return update.SerializeToString()
 
 
 def scene_update(
     leg: LegSpec, tr: WireTrajectory, ideal: npt.ArrayLike, eval_id: int, fitness: float, t: float
 ) -> bytes:
     """Link geometry locked to the link frames, the ideal path (green) and the TCP path (orange)."""
-    grey = Color(r=0.6, g=0.65, b=0.7, a=1.0)
-    r = leg.radius
-    links = {
-        "coxa": _cylinder(leg.coxa_length, r, (leg.coxa_length / 2, 0, 0), True, grey),
-        "femur": _cylinder(leg.femur_length, r, (0, 0, -leg.femur_length / 2), False, grey),
-        "tibia": _cylinder(leg.tibia_length, 0.8 * r, (0, 0, -leg.tibia_length / 2), False, grey),
-    }
-    ns = int(t * 1e9)
-    update = SceneUpdate()
-    for frame, cyl in links.items():
-        e = SceneEntity(frame_id=frame, id=f"leg/{frame}", frame_locked=True)
-        e.timestamp.FromNanoseconds(ns)
-        e.cylinders.append(cyl)
-        update.entities.append(e)
-    paths = SceneEntity(frame_id="world", id="paths", frame_locked=False)
-    paths.timestamp.FromNanoseconds(ns)
-    paths.lines.append(_line(ideal, Color(r=0.2, g=0.8, b=0.3, a=1.0), 3.0))
-    paths.lines.append(_line(tr.tcp, Color(r=1.0, g=0.55, b=0.1, a=1.0), 3.0))
-    label = TextPrimitive(billboard=True, font_size=14, scale_invariant=True, color=Color(r=1, g=1, b=1, a=1))
-    label.text = f"evaluation {eval_id}: fitness {fitness:.4f}"
-    label.pose.position.z = leg.mount_height + 0.1
-    label.pose.orientation.w = 1.0
-    paths.texts.append(label)
-    update.entities.append(paths)
-    return update.SerializeToString()
+    return _leg_update(leg, ideal, tr.tcp, f"evaluation {eval_id}: fitness {fitness:.4f}", t)
+
+
+def rest_scene(leg: LegSpec, ideal: npt.ArrayLike, t: float) -> bytes:
+    """The leg at rest and the ideal path, before the run's first best."""
+    return _leg_update(leg, ideal, None, "waiting for the first best", t)
 
 
 def _leg_cylinders(g: LegGeometry, color: Color) -> dict[str, CylinderPrimitive]:
@@ -165,36 +188,50 @@ def _leg_cylinders(g: LegGeometry, color: Color) -> dict[str, CylinderPrimitive]
     }
 
 
-def walker_scene(
-    spec: HexapodSpec, tr: WireTrajectory, walked: float, eval_id: int, fitness: float, t: float
-) -> bytes:
-    """The body box and the six legs locked to their frames, the body's path (orange) and a label."""
+def _walker_entities(spec: HexapodSpec, ns: int) -> list[SceneEntity]:
+    """The body box and the six legs, each locked to its frame."""
     grey = Color(r=0.6, g=0.65, b=0.7, a=1.0)
-    ns = int(t * 1e9)
-    update = SceneUpdate()
     body = SceneEntity(frame_id="body", id="walker/body", frame_locked=True)
     body.timestamp.FromNanoseconds(ns)
     bx, by, bz = spec.body_size
     cube = CubePrimitive(size=Vector3(x=bx, y=by, z=bz), color=Color(r=0.3, g=0.45, b=0.8, a=1.0))
     cube.pose.orientation.w = 1.0
     body.cubes.append(cube)
-    update.entities.append(body)
+    entities = [body]
     for i, g in enumerate(fuzzy_legs(spec)):
         for frame, cyl in _leg_cylinders(g, grey).items():
             e = SceneEntity(frame_id=f"leg{i}/{frame}", id=f"walker/leg{i}/{frame}", frame_locked=True)
             e.timestamp.FromNanoseconds(ns)
             e.cylinders.append(cyl)
-            update.entities.append(e)
+            entities.append(e)
+    return entities
+
+
+def walker_scene(
+    spec: HexapodSpec, tr: WireTrajectory, walked: float, eval_id: int, fitness: float, t: float
+) -> bytes:
+    """The body box and the six legs locked to their frames, the body's path (orange) and a label."""
+    ns = int(t * 1e9)
+    update = SceneUpdate()
+    update.entities.extend(_walker_entities(spec, ns))
     paths = SceneEntity(frame_id="world", id="paths", frame_locked=False)
     paths.timestamp.FromNanoseconds(ns)
     ground = np.asarray(tr.tcp, dtype=float).copy()
     ground[:, 2] = 0.002  # the body's track on the ground
     paths.lines.append(_line(ground, Color(r=1.0, g=0.55, b=0.1, a=1.0), 3.0))
-    label = TextPrimitive(billboard=True, font_size=14, scale_invariant=True, color=Color(r=1, g=1, b=1, a=1))
-    label.text = f"evaluation {eval_id}: fitness {fitness:.4f} ({walked:+.2f} m walked)"
-    label.pose.position.x, label.pose.position.y = float(tr.tcp[0, 0]), float(tr.tcp[0, 1])
-    label.pose.position.z = 0.8
-    label.pose.orientation.w = 1.0
-    paths.texts.append(label)
+    text = f"evaluation {eval_id}: fitness {fitness:.4f} ({walked:+.2f} m walked)"
+    paths.texts.append(_label(text, float(tr.tcp[0, 0]), float(tr.tcp[0, 1]), 0.8))
+    update.entities.append(paths)
+    return update.SerializeToString()
+
+
+def walker_rest_scene(spec: HexapodSpec, t: float) -> bytes:
+    """The walker standing where every walk starts, before the run's first best."""
+    ns = int(t * 1e9)
+    update = SceneUpdate()
+    update.entities.extend(_walker_entities(spec, ns))
+    paths = SceneEntity(frame_id="world", id="paths", frame_locked=False)
+    paths.timestamp.FromNanoseconds(ns)
+    paths.texts.append(_label("waiting for the first best", 0.0, 0.0, 0.8))
     update.entities.append(paths)
     return update.SerializeToString()

@@ -1,9 +1,8 @@
 """Channels and schemas of a run's MCAP file (docs/recording.md), shared by the recorder and readers.
 
-Encodings the viewers show: json with a jsonschema for the small records, protobuf for trajectories
-(packed float32 columns, encoded by hand: 30 us a trajectory instead of 200 with the protobuf
-library) and for the Foxglove types (``foxglove.FrameTransforms``, ``foxglove.SceneUpdate``,
-``foxglove.Log``).
+Encodings the viewers show: json with a jsonschema for the small records; protobuf for trajectories
+(fixed point and delta-coded, by hand with NumPy: record/trajectory.py) and for the Foxglove types
+(``foxglove.FrameTransforms``, ``foxglove.SceneUpdate``, ``foxglove.Log``).
 """
 
 from __future__ import annotations
@@ -20,6 +19,15 @@ import numpy.typing as npt
 from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import FileDescriptor
 
+from record.trajectory import (
+    ALL_TRAJECTORY_FIELDS,
+    float_file_descriptor,
+    pack,
+    packed_file_descriptor,
+    unpack,
+    unpack_floats,
+)
+
 if TYPE_CHECKING:
     from farm.wire import WireTrajectory
 
@@ -29,8 +37,8 @@ CACHE_WORKER = "cache"  # the worker that cached results are recorded under
 # abandon(value); retract(value)
 ORDER_ASK, ORDER_HANDED_OUT, ORDER_TELL, ORDER_ABANDON, ORDER_RETRACT = 0, 1, 2, 3, 4
 # 2: evaluations carry cut, error, bound, cache fields; 3: their records, the call order;
-# 4: plain jsonschema types (flat gene tables, no nulls, no placeholders)
-FORMAT_VERSION = "4"
+# 4: plain jsonschema types (flat gene tables, no nulls, no placeholders); 5: packed trajectories
+FORMAT_VERSION = "5"
 
 _NUMBER = {"type": "number"}
 _INT = {"type": "integer"}
@@ -95,7 +103,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "fitness": _NUMBER,
             "log10_fitness": _NUMBER,
             "error": _NUMBER,
-            "complete": _BOOL,
+            "full_run": _BOOL,  # asked to run to the end (a best confirmed, a refresh); 1-4: "complete"
             "terminated": _BOOL,
             "terminated_at": _NUMBER,
             "cut": _STR,
@@ -181,9 +189,11 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "worst",
             "log10_best",
             "log10_median",
+            "channel_width",
             "rank_width",
             "bound_level",
             "mutation_sigma",
+            "steps_per_evaluation",
         ),
     ),
     "legfarm.Best": _object(
@@ -227,7 +237,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
 # topic -> (schema name, encoding)
 TOPICS: dict[str, tuple[str, str]] = {
     "/evaluation": ("legfarm.Evaluation", "json"),
-    "/trajectory": ("legfarm.Trajectory", "protobuf"),
+    "/trajectory": ("legfarm.PackedTrajectory", "protobuf"),  # formats 1 to 4: legfarm.Trajectory
     "/tournament": ("legfarm.Tournament", "json"),
     "/population": ("legfarm.Population", "json"),
     "/best": ("legfarm.Best", "json"),
@@ -238,35 +248,6 @@ TOPICS: dict[str, tuple[str, str]] = {
     "/replay/scene": ("foxglove.SceneUpdate", "protobuf"),
     "/replay/walk": ("legfarm.WalkReplay", "json"),  # a walk's replay: walked, height, tilt per frame
 }
-
-# legfarm.Trajectory: one message per evaluation, float32 columns (Plot panel: /trajectory.tcp_z[:]).
-TRAJECTORY_FIELDS = ("t", "tcp_x", "tcp_y", "tcp_z", "q0", "q1", "q2", "tau0", "tau1", "tau2")
-# A walk's trajectory (docs/tasks.md) adds, from field number 12 on: the other 15 joints, the body's
-# orientation (its "TCP" is the body's position) and which legs touch the ground. A leg's message has
-# none of them, so its bytes are what they were before walks.
-WALK_FIELDS = (
-    *(f"q{j}" for j in range(3, 18)),
-    *(f"tau{j}" for j in range(3, 18)),
-    "body_qx", "body_qy", "body_qz", "body_qw",
-    *(f"contact{leg}" for leg in range(6)),
-)  # fmt: skip
-ALL_TRAJECTORY_FIELDS = TRAJECTORY_FIELDS + WALK_FIELDS
-
-
-def trajectory_file_descriptor() -> descriptor_pb2.FileDescriptorProto:
-    fd = descriptor_pb2.FileDescriptorProto(
-        name="legfarm/trajectory.proto", package="legfarm", syntax="proto3"
-    )
-    msg = fd.message_type.add(name="Trajectory")
-    msg.field.add(name="eval_id", number=1, type=descriptor_pb2.FieldDescriptorProto.TYPE_UINT64)
-    for i, name in enumerate(ALL_TRAJECTORY_FIELDS, start=2):
-        msg.field.add(
-            name=name,
-            number=i,
-            type=descriptor_pb2.FieldDescriptorProto.TYPE_FLOAT,
-            label=descriptor_pb2.FieldDescriptorProto.LABEL_REPEATED,
-        )
-    return fd
 
 
 def file_descriptor_set(*files: FileDescriptor | descriptor_pb2.FileDescriptorProto) -> bytes:
@@ -294,8 +275,10 @@ def file_descriptor_set(*files: FileDescriptor | descriptor_pb2.FileDescriptorPr
 def schema_data(name: str) -> bytes:
     if name in JSON_SCHEMAS:
         return json.dumps(JSON_SCHEMAS[name]).encode()
-    if name == "legfarm.Trajectory":
-        return file_descriptor_set(trajectory_file_descriptor())
+    if name == "legfarm.PackedTrajectory":
+        return file_descriptor_set(packed_file_descriptor())
+    if name == "legfarm.Trajectory":  # formats 1 to 4
+        return file_descriptor_set(float_file_descriptor())
     from foxglove_schemas_protobuf import FrameTransforms_pb2, Log_pb2, SceneUpdate_pb2
 
     module = {
@@ -310,28 +293,7 @@ def schema_encoding(message_encoding: str) -> str:
     return "jsonschema" if message_encoding == "json" else "protobuf"
 
 
-# -- legfarm.Trajectory by hand -----------------------------------------------------------------------
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        byte = n & 0x7F
-        n >>= 7
-        if n:
-            out.append(byte | 0x80)
-        else:
-            out.append(byte)
-            return bytes(out)
-
-
-_TAGS = [_varint((number + 2) << 3 | 2) for number in range(len(ALL_TRAJECTORY_FIELDS))]
-
-
-def _columns(a: npt.ArrayLike, n: int) -> npt.NDArray[np.float32]:
-    """``a`` as float32 rows of ``n`` samples (a flat array of samples if ``a`` has one column)."""
-    out = np.asarray(a, dtype="<f4")
-    return out if out.ndim == 2 else out.reshape(n, -1) if n else out.reshape(0, 3)
-
-
+# -- trajectories (record/trajectory.py) ------------------------------------------------------------
 def encode_trajectory(
     eval_id: int,
     t: npt.ArrayLike,
@@ -341,104 +303,52 @@ def encode_trajectory(
     body_orientation: npt.ArrayLike | None = None,
     contacts: npt.ArrayLike | None = None,
 ) -> bytes:
-    """The protobuf bytes of legfarm.Trajectory; byte-identical to the protobuf library's output.
-    Three joints and no body: the leg's ten fields; 18 joints, body orientation and contacts: a walk's."""
-    # one transposing copy into rows (fields, n), then each row's bytes: column slices of (n, 3)
-    # arrays are strided, and copying them one by one cost four times as much
-    t_a = np.asarray(t, dtype="<f4")
+    """The legfarm.PackedTrajectory of a run's samples. Three joints and no body: the leg's ten
+    columns; 18 joints, the body's orientation and contacts: a walk's (ValueError for what cannot be
+    packed: a value that is not finite, columns of different lengths)."""
+    t_a = np.asarray(t, dtype=np.float64)
     n = len(t_a)
-    q, tau = (_columns(a, n) for a in (joint_angles, torques))
+
+    def rows(a: npt.ArrayLike, width: int) -> npt.NDArray[np.float64]:
+        out = np.asarray(a, dtype=np.float64)
+        return out.reshape(n, width) if out.ndim != 2 else out
+
+    q, tau = rows(joint_angles, 3), rows(torques, 3)
+    xyz = rows(tcp, 3)
+    columns: dict[str, npt.ArrayLike] = {"t": t_a, "tcp_x": xyz[:, 0], "tcp_y": xyz[:, 1], "tcp_z": xyz[:, 2]}
     walk = q.shape[1] > 3 or body_orientation is not None or contacts is not None
-    rows = np.zeros((len(ALL_TRAJECTORY_FIELDS) if walk else len(TRAJECTORY_FIELDS), n), dtype="<f4")
-    rows[0] = t_a
-    rows[1:4] = np.asarray(tcp, dtype="<f4").T
-    rows[4:7] = q.T[:3]
-    rows[7:10] = tau.T[:3]
+    joints = q.shape[1] if walk else 3
+    columns |= {f"q{j}": q[:, j] for j in range(min(3, joints))}
+    columns |= {f"tau{j}": tau[:, j] for j in range(min(3, joints))}
     if walk:
-        rows[10 : 10 + q.shape[1] - 3] = q.T[3:18]
-        rows[25 : 25 + tau.shape[1] - 3] = tau.T[3:18]
+        columns |= {f"q{j}": q[:, j] for j in range(3, joints)}
+        columns |= {f"tau{j}": tau[:, j] for j in range(3, joints)}
         if body_orientation is not None:
-            rows[40:44] = np.asarray(body_orientation, dtype="<f4").T
+            b = rows(body_orientation, 4)
+            columns |= {f"body_q{c}": b[:, k] for k, c in enumerate("xyzw")}
         if contacts is not None:
-            rows[44:50] = np.asarray(contacts, dtype="<f4").T
-    parts = [b"\x08" + _varint(eval_id)] if eval_id else []
-    if n:
-        size = _varint(4 * n)
-        for number in range(len(rows)):
-            parts.append(_TAGS[number] + size + rows[number].tobytes())
-    return b"".join(parts)
+            c6 = rows(contacts, 6)
+            columns |= {f"contact{leg}": c6[:, leg] for leg in range(6)}
+    return pack(eval_id, columns)
 
 
 def encode_wire_trajectory(eval_id: int, tr: WireTrajectory) -> bytes:
-    """The legfarm.Trajectory message of a trajectory as a worker sends it (farm/wire.py)."""
+    """The legfarm.PackedTrajectory of a trajectory as a worker sends it (farm/wire.py)."""
     return encode_trajectory(
         eval_id, tr.t, tr.tcp, tr.joint_angles, tr.torques, tr.body_orientation, tr.contacts
     )
 
 
-def decode_trajectory(data: bytes) -> tuple[int, dict[str, npt.NDArray[np.float32]]]:
-    """Inverse of :func:`encode_trajectory` (zero-copy columns); tolerant of field order."""
-    eval_id = 0
-    cols: dict[str, npt.NDArray[np.float32]] = {
-        name: np.zeros(0, dtype=np.float32) for name in ALL_TRAJECTORY_FIELDS
-    }
-    view = memoryview(data)
-    i = 0
-    while i < len(view):
-        key, i = _read_varint(view, i)
-        number, wire = key >> 3, key & 7
-        if wire == 0:
-            value, i = _read_varint(view, i)
-            if number == 1:
-                eval_id = value
-        elif wire == 2:
-            length, i = _read_varint(view, i)
-            if 2 <= number < 2 + len(ALL_TRAJECTORY_FIELDS):
-                cols[ALL_TRAJECTORY_FIELDS[number - 2]] = np.frombuffer(view[i : i + length], dtype="<f4")
-            i += length
-        elif wire == 5:
-            i += 4
-        elif wire == 1:
-            i += 8
-        else:
-            raise ValueError(f"legfarm.Trajectory: unexpected wire type {wire}")
-    return eval_id, cols
-
-
-def canonical_samples(data: bytes, eval_id: int) -> npt.NDArray[np.float32] | None:
-    """Every column's samples in one array if ``data`` is byte for byte what :func:`encode_trajectory`
-    writes for ``eval_id`` (fields in order, all of one length), else None. The recorder checks every
-    trajectory it writes; this costs a tenth of :func:`decode_trajectory` and a check per column."""
-    head = b"\x08" + _varint(eval_id) if eval_id else b""
-    if not data.startswith(head) or len(data) < len(head) + 2 or data[len(head)] != _TAGS[0][0]:
-        return None
-    view = memoryview(data)
-    try:
-        n4, _ = _read_varint(view, len(head) + 1)
-    except IndexError:  # a length cut off: not our layout (the full decoder says what is wrong)
-        return None
-    size = _varint(n4)
-    field = 1 + len(size) + n4
-    if n4 % 4 or len(data) != len(head) + len(TRAJECTORY_FIELDS) * field:
-        return None
-    skip = 1 + len(size)
-    heads = [tag + size for tag in _TAGS]
-    starts = range(len(head), len(data), field)
-    if any(view[o : o + skip] != h for o, h in zip(starts, heads[: len(TRAJECTORY_FIELDS)], strict=True)):
-        return None
-    body = b"".join([view[o + skip : o + field] for o in starts])
-    return np.frombuffer(body, dtype="<f4")
-
-
-def _read_varint(view: memoryview, i: int) -> tuple[int, int]:
-    shift = result = 0
-    while True:
-        byte = view[i]
-        i += 1
-        result |= (byte & 0x7F) << shift
-        if not byte & 0x80:
-            return result, i
-        shift += 7
+def decode_trajectory(
+    data: bytes, schema: str = "legfarm.PackedTrajectory"
+) -> tuple[int, dict[str, npt.NDArray[np.float32]]]:
+    """(eval id, float32 columns) of a /trajectory message whose channel has ``schema``: every column
+    name of a walk is a key, empty where the message has no such column. ValueError if unreadable."""
+    if schema == "legfarm.Trajectory":
+        return unpack_floats(data)
+    eval_id, cols = unpack(data)
+    empty = np.zeros(0, dtype=np.float32)
+    return eval_id, {name: cols.get(name, empty) for name in ALL_TRAJECTORY_FIELDS}
 
 
 # -- checkpoints: attachments of the record ----------------------------------------------------------

@@ -13,6 +13,7 @@ import os
 import platform
 import socket
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any, Protocol
@@ -23,12 +24,19 @@ from mcap.writer import CompressionType, Writer
 
 from farm.bus import island_index
 from farm.config import FarmConfig
-from farm.geometry import rest_tcp
-from farm.task import WalkTask
+from farm.geometry import rest_tcp, standing_height
+from farm.task import EvalTask, WalkTask
 from farm.trajectory import ideal_path
 from farm.wire import WireTrajectory, trajectory_of_columns
 from record.reader import Scan, scan
-from record.scene import frame_transforms, scene_update, walker_frame_transforms, walker_scene
+from record.scene import (
+    frame_transforms,
+    rest_scene,
+    scene_update,
+    walker_frame_transforms,
+    walker_rest_scene,
+    walker_scene,
+)
 from record.schemas import (
     CHECKPOINT_ATTACHMENT,
     CHECKPOINT_MEDIA_TYPE,
@@ -40,8 +48,8 @@ from record.schemas import (
     schema_encoding,
     seal_checkpoint,
 )
+from record.trajectory import pack
 
-REPLAY_GAP = 0.5  # s of timeline between two replayed evaluations
 REPLAY_RATE = 60.0  # Hz of the replayed transforms (the simulation runs at 240)
 log = logging.getLogger("farm.recorder")
 
@@ -134,11 +142,20 @@ class McapOut:
             self._channels[topic] = self.writer.register_channel(topic, encoding, sid)
         for name in ("run", "config"):
             self.writer.add_metadata(name, metadata[name])
-        self._replay_free = 0.0  # wall time at which the replay timeline is free again
+        # the frames of the replay in progress not written yet: (log time, its messages, when its best came)
+        self._replay: deque[tuple[float, Callable[[], list[tuple[str, bytes]]], float]] = deque()
+        self._shown = False  # the 3D view at rest has been written (at the record's first message)
         self.messages = 0  # written so far: a checkpoint says how many a resumed record keeps
         self.trajectories = 0
 
     def write(self, topic: str, payload: bytes, log_time: float, publish_time: float | None = None) -> None:
+        if not self._shown:
+            self._shown = True
+            self._show_at_rest(log_time)
+        self._replay_until(log_time)
+        self._put(topic, payload, log_time, publish_time)
+
+    def _put(self, topic: str, payload: bytes, log_time: float, publish_time: float | None = None) -> None:
         t = _ns(log_time)
         pub = _ns(publish_time) if publish_time is not None else t
         self.writer.add_message(self._channels[topic], log_time=t, data=payload, publish_time=pub)
@@ -191,16 +208,22 @@ class McapOut:
         if isinstance(old, Path):
             old = scan(old)
         topics = {cid: ch.topic for cid, ch in old.channels.items()}
+        # a record of format 4 or older kept float32 trajectories: packed as this file's are
+        floats = {cid for cid, ch in old.channels.items() if old.schemas.get(ch.schema_id) is not None
+                  and old.schemas[ch.schema_id].name == "legfarm.Trajectory"}  # fmt: skip
         for m in old.messages[:messages]:
             topic = topics.get(m.channel_id)
             if topic in self._channels:
+                data = m.data if m.channel_id not in floats else _repacked(m.data)
                 self.writer.add_message(
-                    self._channels[topic], log_time=m.log_time, data=m.data, publish_time=m.publish_time
+                    self._channels[topic], log_time=m.log_time, data=data, publish_time=m.publish_time
                 )
                 self.messages += 1
+        self._shown = self._shown or messages > 0
         self.flush()
 
     def close(self, summary: dict[str, str] | None) -> None:
+        self._replay_until(math.inf)  # the last replay plays out after the run's end
         if summary:
             self.writer.add_metadata("summary", summary)
         self.writer.finish()
@@ -208,46 +231,100 @@ class McapOut:
 
     # -- 3D replay ------------------------------------------------------------------------------------
     def replay(self, eval_id: int, fitness: float, tr: WireTrajectory, now: float) -> None:
-        """The leg moving along its recorded trajectory, in its own window of the timeline: it starts
-        when the evaluation came in, or after the previous replay, whichever is later."""
-        start = max(now, self._replay_free)
-        self._replay_free = start + float(tr.t[-1]) + REPLAY_GAP
+        """The leg (or the walker) moving along a new best's trajectory, from the moment it came in.
+        A newer best cuts it short: a frame is made and written only once the record's time reaches
+        it, so what a replay had not shown yet costs nothing and leaves nothing behind, and the
+        timeline is the run's wall time and at most the last replay."""
         task = self.cfg.task
         step = max(1, round(1.0 / (REPLAY_RATE * float(task.sim.dt * task.sim.record_every))))
         if isinstance(task, WalkTask):
             if tr.body_orientation is None:
                 return  # a walk's trajectory without its body pose cannot be drawn
-            spec = task.hexapod  # the first robot's: the one whose walk is recorded
-            heading = math.radians(task.walk.direction)
-            along = (tr.tcp[:, 0] - tr.tcp[0, 0]) * math.cos(heading) + (
-                tr.tcp[:, 1] - tr.tcp[0, 1]
-            ) * math.sin(heading)
-            q = tr.body_orientation
-            scene = walker_scene(spec, tr, float(along[-1]), eval_id, fitness, start)
-            self.write("/replay/scene", scene, start, now)
-            for k in range(0, len(tr), step):
-                t = start + float(tr.t[k])
-                tf = walker_frame_transforms(spec, tr.tcp[k], q[k], tr.joint_angles[k], t)
-                self.write("/replay/tf", tf, t, now)
-                up = 1.0 - 2.0 * (float(q[k, 0]) ** 2 + float(q[k, 1]) ** 2)
-                frame = {
-                    "eval_id": eval_id,
-                    "t": float(tr.t[k]),
-                    "walked": float(along[k]),
-                    "height": float(tr.tcp[k, 2]),
-                    "tilt": math.degrees(math.acos(max(-1.0, min(1.0, up)))),
-                    "legs_down": int(np.count_nonzero(tr.contacts[k] > 0.5))
-                    if tr.contacts is not None
-                    else 0,
-                }
-                self.json("/replay/walk", frame, t)
+            frames = _walker_frames(task, tr, eval_id, fitness, now, step)
+        else:
+            frames = _leg_frames(task, tr, eval_id, fitness, now, step)
+        self._replay = deque((t, draw, now) for t, draw in frames)
+
+    def _replay_until(self, log_time: float) -> None:
+        """Write the frames of the replay in progress that the record's time has reached."""
+        while self._replay and self._replay[0][0] <= log_time:
+            t, draw, came = self._replay.popleft()
+            for topic, data in draw():
+                self._put(topic, data, t, came)
+
+    def _show_at_rest(self, t: float) -> None:
+        """The leg (or the walker) at rest from the record's first instant, before any best comes:
+        the 3D panel has its frames from the start."""
+        task = self.cfg.task
+        if isinstance(task, WalkTask):
+            spec = task.hexapod
+            at_rest = (0.0, 0.0, standing_height(spec))
+            self._put("/replay/scene", walker_rest_scene(spec, t), t)
+            self._put("/replay/tf", walker_frame_transforms(spec, at_rest, (0, 0, 0, 1), np.zeros(18), t), t)
             return
         leg = task.leg
+        ideal = ideal_path(task.trajectory, rest_tcp(leg), np.linspace(0.0, task.sim.t_end, 61))
+        self._put("/replay/scene", rest_scene(leg, ideal, t), t)
+        self._put("/replay/tf", frame_transforms(leg, np.zeros(3), t), t)
+
+
+def _repacked(float_trajectory: bytes) -> bytes:
+    """A legfarm.Trajectory (float32 columns) as the legfarm.PackedTrajectory this build writes."""
+    eval_id, cols = decode_trajectory(float_trajectory, "legfarm.Trajectory")
+    return pack(eval_id, {name: c for name, c in cols.items() if len(c)})
+
+
+Frame = tuple[float, Callable[[], list[tuple[str, bytes]]]]  # a replay frame: its time, its messages
+
+
+def _leg_frames(
+    task: EvalTask, tr: WireTrajectory, eval_id: int, fitness: float, start: float, step: int
+) -> list[Frame]:
+    """A leg's replay: its scene (the paths and the label), then the leg frame by frame."""
+    leg = task.leg
+
+    def scene() -> list[tuple[str, bytes]]:
         ideal = ideal_path(task.trajectory, rest_tcp(leg), tr.t.astype(np.float64))
-        self.write("/replay/scene", scene_update(leg, tr, ideal, eval_id, fitness, start), start, now)
-        for k in range(0, len(tr), step):
+        return [("/replay/scene", scene_update(leg, tr, ideal, eval_id, fitness, start))]
+
+    def pose(k: int) -> Callable[[], list[tuple[str, bytes]]]:
+        return lambda: [("/replay/tf", frame_transforms(leg, tr.joint_angles[k], start + float(tr.t[k])))]
+
+    return [(start, scene), *((start + float(tr.t[k]), pose(k)) for k in range(0, len(tr), step))]
+
+
+def _walker_frames(
+    task: WalkTask, tr: WireTrajectory, eval_id: int, fitness: float, start: float, step: int
+) -> list[Frame]:
+    """A walk's replay: its scene, the body and legs frame by frame, and the walk's own plot values."""
+    assert tr.body_orientation is not None
+    spec = task.hexapod  # the first robot's: the one whose walk is recorded
+    heading = math.radians(task.walk.direction)
+    dx, dy = tr.tcp[:, 0] - tr.tcp[0, 0], tr.tcp[:, 1] - tr.tcp[0, 1]
+    along = dx * math.cos(heading) + dy * math.sin(heading)
+    q = tr.body_orientation
+
+    def scene() -> list[tuple[str, bytes]]:
+        return [("/replay/scene", walker_scene(spec, tr, float(along[-1]), eval_id, fitness, start))]
+
+    def pose(k: int) -> Callable[[], list[tuple[str, bytes]]]:
+        def draw() -> list[tuple[str, bytes]]:
             t = start + float(tr.t[k])
-            self.write("/replay/tf", frame_transforms(leg, tr.joint_angles[k], t), t, now)
+            up = 1.0 - 2.0 * (float(q[k, 0]) ** 2 + float(q[k, 1]) ** 2)
+            frame = {
+                "eval_id": eval_id,
+                "t": float(tr.t[k]),
+                "walked": float(along[k]),
+                "height": float(tr.tcp[k, 2]),
+                "tilt": math.degrees(math.acos(max(-1.0, min(1.0, up)))),
+                "legs_down": int(np.count_nonzero(tr.contacts[k] > 0.5)) if tr.contacts is not None else 0,
+            }
+            tf = walker_frame_transforms(spec, tr.tcp[k], q[k], tr.joint_angles[k], t)
+            return [("/replay/tf", tf), ("/replay/walk", orjson.dumps(frame))]
+
+        return draw
+
+    return [(start, scene), *((start + float(tr.t[k]), pose(k)) for k in range(0, len(tr), step))]
 
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}

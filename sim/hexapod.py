@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from farm.geometry import MOUNTS_Y, fuzzy_legs
+from farm.geometry import MOUNTS_Y, fuzzy_legs, standing_height
 from farm.task import HexapodSpec, SimSettings
 from sim._pybullet import connect_direct, disconnect, pb
 from sim.leg import disable_velocity_motors, load_urdf_text
@@ -54,9 +54,9 @@ class HexapodWorld:
         pb.setTimeStep(sim.dt, physicsClientId=self.client)
         plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=self.client)
         self.ground = pb.createMultiBody(0, plane, physicsClientId=self.client)
-        legs = fuzzy_legs(spec)
-        standing = max(g.femur_length + g.tibia_length for g in legs) + spec.leg.radius
-        self.body = load_urdf_text(self.client, hexapod_urdf(spec), basePosition=[0, 0, standing + 0.005])
+        self.body = load_urdf_text(
+            self.client, hexapod_urdf(spec), basePosition=[0, 0, standing_height(spec)]
+        )
         infos = [
             pb.getJointInfo(self.body, j, physicsClientId=self.client)
             for j in range(pb.getNumJoints(self.body, physicsClientId=self.client))

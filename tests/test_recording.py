@@ -21,14 +21,8 @@ from mcap.reader import make_reader
 from coordinator.listener import RecordListener
 from record.feed import check_trajectory
 from record.reader import iter_messages, load_run, metadata, recover, scan
-from record.schemas import (
-    JSON_SCHEMAS,
-    TOPICS,
-    canonical_samples,
-    decode_trajectory,
-    encode_trajectory,
-    schema_data,
-)
+from record.schemas import JSON_SCHEMAS, TOPICS, decode_trajectory, encode_trajectory, schema_data
+from record.trajectory import DELTA_ORDER, QUANTA, unpack
 
 
 @pytest.fixture(scope="module")
@@ -101,74 +95,77 @@ def test_every_message_validates_against_its_channel_schema(recorded_run):
                 assert channel.message_encoding == "protobuf" and schema.encoding == "protobuf"
                 cls = classes.setdefault(schema.name, _protobuf_class(schema.name, schema.data))
                 decoded = cls.FromString(message.data)
-                if schema.name == "legfarm.Trajectory":
-                    eval_id, cols = decode_trajectory(message.data)
-                    assert decoded.eval_id == eval_id and np.array_equal(
-                        np.array(decoded.tcp_z, np.float32), cols["tcp_z"]
-                    )
+                if schema.name == "legfarm.PackedTrajectory":  # our decoder reads what protobuf reads
+                    eval_id, cols = unpack(message.data)
+                    assert decoded.eval_id == eval_id and list(decoded.columns) == list(cols)
+                    assert decoded.samples == len(cols["t"]) and decoded.delta_order == DELTA_ORDER
     assert {"/evaluation", "/trajectory", "/tournament", "/best", "/replay/tf", "/replay/scene"} <= seen
 
 
-def test_replays_sit_in_their_own_time_windows(recorded_run):
-    path, _, _ = recorded_run
-    windows = []
+def test_replays_never_overlap_and_the_timeline_is_the_run_and_at_most_one_replay(recorded_run):
+    path, _, cfg = recorded_run
+    windows, last_of_run = [], 0
     with open(path, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages(topics=["/replay/scene", "/replay/tf"]):
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
             if channel.topic == "/replay/scene":
                 windows.append([message.log_time, message.log_time])
-            else:
+            elif channel.topic == "/replay/tf":
                 windows[-1][1] = max(windows[-1][1], message.log_time)
-    assert windows
+            else:
+                last_of_run = max(last_of_run, message.log_time)
+    assert len(windows) >= 2  # the leg at rest from the first instant, then the bests
     for (_, end), (start, _) in itertools.pairwise(windows):
-        assert start > end  # no two replays overlap on the timeline
+        assert start > end  # a newer best cuts the replay before it short
+    assert windows[-1][1] - last_of_run <= cfg.task.sim.t_end * 1e9
 
 
 @settings(max_examples=30)
 @given(st.integers(0, 2**40), st.integers(0, 50))
-def test_hand_encoded_trajectory_is_byte_identical_to_protobuf(eval_id, n):
+def test_a_packed_trajectory_is_byte_identical_to_protobuf_and_exact_to_a_quantum(eval_id, n):
     rng = np.random.default_rng(n)
-    t, tcp, q, tau = rng.random(n), rng.random((n, 3)), rng.random((n, 3)), rng.random((n, 3))
+    t, tcp, q, tau = rng.random(n), rng.random((n, 3)) - 0.5, rng.random((n, 3)) * 6, rng.random((n, 3)) * 3
     data = encode_trajectory(eval_id, t, tcp, q, tau)
-    cls = _protobuf_class("legfarm.Trajectory", schema_data("legfarm.Trajectory"))
-    msg = cls(eval_id=eval_id, t=t.astype(np.float32), tcp_x=tcp[:, 0].astype(np.float32))
-    msg.tcp_y.extend(tcp[:, 1].astype(np.float32))
-    msg.tcp_z.extend(tcp[:, 2].astype(np.float32))
-    for j in range(3):
-        getattr(msg, f"q{j}").extend(q[:, j].astype(np.float32))
-        getattr(msg, f"tau{j}").extend(tau[:, j].astype(np.float32))
-    assert data == msg.SerializeToString()
+    cls = _protobuf_class("legfarm.PackedTrajectory", schema_data("legfarm.PackedTrajectory"))
+    decoded = cls.FromString(data)
+    assert decoded.SerializeToString() == data  # the library writes what we write
     back_id, cols = decode_trajectory(data)
-    assert back_id == eval_id and np.array_equal(cols["tau2"], tau[:, 2].astype(np.float32))
+    assert back_id == eval_id and decoded.samples == n and len(decoded.values) == 10 * n
+    want = {"t": t, "tcp_x": tcp[:, 0], "q2": q[:, 2], "tau1": tau[:, 1]}
+    for name, values in want.items():  # within half a quantum, and float32's rounding of that
+        assert np.allclose(
+            cols[name], values, rtol=0, atol=QUANTA[name] / 2 + 6e-8 * np.abs(values).max(initial=0)
+        )
 
 
 @settings(max_examples=40)
-@given(st.integers(0, 2**40), st.integers(0, 50), st.booleans(), st.booleans())
-def test_the_recorders_fast_trajectory_check_agrees_with_the_full_decoder(eval_id, n, reorder, poison):
-    """check_trajectory reads our encoder's layout in one pass and anything else (another producer's
-    field order) through decode_trajectory: both must take and refuse the same payloads."""
+@given(st.integers(0, 2**40), st.integers(0, 50), st.sampled_from(["none", "cut", "quantum", "column"]))
+def test_the_recorder_takes_a_packed_trajectory_only_whole_and_its_own(eval_id, n, damage):
+    """check_trajectory (the recorder, on bytes from the bus) refuses a message cut short, a quantum
+    that would make values not finite, a column of neither the leg nor the walk, another evaluation's."""
     rng = np.random.default_rng(n)
-    tau = rng.random((n, 3))
-    if poison and n:
-        tau[rng.integers(n), rng.integers(3)] = np.nan
-    data = encode_trajectory(eval_id, rng.random(n), rng.random((n, 3)), rng.random((n, 3)), tau)
-    if reorder and n:  # the same message with its last field first: valid protobuf, not our layout
-        _, cols = decode_trajectory(data)
-        head = encode_trajectory(eval_id, [], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
-        body = data[len(head) :]
-        one = len(body) // 10
-        data = head + body[-one:] + body[:-one]
-        assert canonical_samples(data, eval_id) is None
-        assert np.array_equal(decode_trajectory(data)[1]["tau2"], cols["tau2"], equal_nan=True)
-    elif n:
-        assert canonical_samples(data, eval_id) is not None
-    assert canonical_samples(data, eval_id + 1) is None
-    if (poison and n) or not n:
-        with pytest.raises(ValueError, match="not finite" if n else "empty"):
-            check_trajectory(data, eval_id)
-    else:
+    data = encode_trajectory(
+        eval_id, rng.random(n), rng.random((n, 3)), rng.random((n, 3)), rng.random((n, 3))
+    )
+    if damage == "cut":
+        data = data[: len(data) - 1 - n % 3]
+    elif damage == "quantum":
+        data = data.replace(np.float64(QUANTA["tau2"]).tobytes(), np.float64(1e300).tobytes())
+    elif damage == "column":
+        data = data.replace(b"tau2", b"tau9")
+    if damage == "none" and n:
         check_trajectory(data, eval_id)
-    with pytest.raises(ValueError, match="of evaluation"):
-        check_trajectory(data, eval_id + 1)
+        with pytest.raises(ValueError, match="of evaluation"):
+            check_trajectory(data, eval_id + 1)
+    else:
+        with pytest.raises(ValueError):
+            check_trajectory(data, eval_id)
+
+
+def test_a_value_that_cannot_be_packed_is_refused_by_name():
+    with pytest.raises(ValueError, match="not finite"):
+        encode_trajectory(1, [0.1, 0.2], np.zeros((2, 3)), [[0, 0, np.nan], [0, 0, 0]], np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="too large"):
+        encode_trajectory(1, [0.1], [[1e12, 0, 0]], np.zeros((1, 3)), np.zeros((1, 3)))
 
 
 def test_json_schemas_are_valid_schemas():

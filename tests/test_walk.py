@@ -29,6 +29,7 @@ from farm.wire import (
 )
 from record.feed import check_trajectory
 from record.schemas import decode_trajectory, encode_trajectory, encode_wire_trajectory
+from record.trajectory import QUANTA, TRAJECTORY_FIELDS, unpack
 
 SHORT = WalkTask(sim=SimSettings(t_end=1.5, record_every=8), walk=WalkSpec(robots=2))
 
@@ -293,26 +294,25 @@ def test_a_walks_result_crosses_the_wire_and_its_message_decodes(walked):
     payload = encode_wire_trajectory(5, wt)
     check_trajectory(payload, 5)
     got, cols = decode_trajectory(payload)
-    again = trajectory_of_columns(cols, 18)
-    assert got == 5 and np.array_equal(again.joint_angles, wt.joint_angles)
-    assert np.array_equal(again.contacts, wt.contacts) and np.array_equal(
-        again.body_orientation, wt.body_orientation
-    )
+    again = trajectory_of_columns(cols, 18)  # to within each column's quantum (record/trajectory.py)
+    assert got == 5 and np.allclose(again.joint_angles, wt.joint_angles, rtol=0, atol=QUANTA["q0"])
+    assert np.array_equal(again.contacts, wt.contacts)
+    assert np.allclose(again.body_orientation, wt.body_orientation, rtol=0, atol=QUANTA["body_qw"])
 
 
-def test_a_legs_trajectory_message_is_the_ten_fields_it_always_was():
+def test_a_legs_trajectory_message_holds_the_ten_columns_of_a_leg_only():
     t = np.arange(1, 4, dtype=np.float32)
     three = np.ones((3, 3), dtype=np.float32)
     payload = encode_trajectory(2, t, three, three, three)
+    assert list(unpack(payload)[1]) == list(TRAJECTORY_FIELDS)
     _, cols = decode_trajectory(payload)
     assert all(len(cols[f"q{j}"]) == 0 for j in range(3, 18)) and len(cols["body_qw"]) == 0
-    assert len(payload) == 2 + 10 * (1 + 1 + 12)
 
 
 def test_a_message_with_only_some_of_a_walks_columns_is_refused():
     t = np.arange(1, 4, dtype=np.float32)
     payload = encode_trajectory(2, t, np.ones((3, 3)), np.ones((3, 18)), np.ones((3, 18)))  # no body pose
-    with pytest.raises(ValueError, match="not unit quaternions"):  # zeros where the pose is not given
+    with pytest.raises(ValueError, match="neither a leg's nor a walk's"):
         check_trajectory(payload, 2)
     short = payload + encode_trajectory(0, t[:2], np.ones((2, 3)), np.ones((2, 18)), np.ones((2, 18)))[-20:]
     with pytest.raises(ValueError):
@@ -565,7 +565,7 @@ def _walk_payload(n: int = 4, quat=None, contacts=None) -> bytes:
             True,
             "this run is a walk",
         ),
-        (_walk_payload(contacts=np.full((4, 6), 3e38)), True, "contacts are not 0 or 1"),
+        (_walk_payload(contacts=np.full((4, 6), 2.0)), True, "contacts are not 0 or 1"),
         (_walk_payload(quat=np.ones((4, 4))), True, "not unit quaternions"),
     ],
 )

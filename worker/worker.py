@@ -363,9 +363,14 @@ class Worker:
         r = self._evaluate(task, t, s.record)
         tr = r.trajectory
         if s.publish and tr is not None:
-            payload = encode_wire_trajectory(r.eval_id, tr)
-            s.to_publish.append(payload)
-            r = dataclasses.replace(r, trajectory=None, trajectory_digest=digest(payload))
+            try:
+                payload = encode_wire_trajectory(r.eval_id, tr)
+            except ValueError as exc:  # a value beyond its column's fixed point: the result goes alone
+                self.bad.warning("bad-trajectory", "evaluation %d: trajectory not sent: %s", r.eval_id, exc)
+                payload = b""
+            r = dataclasses.replace(r, trajectory=None, trajectory_digest=digest(payload) if payload else b"")
+            if payload:
+                s.to_publish.append(payload)
         s.results.append(r)
 
     def _take_reply(self, s: _RunSession, reply: zenoh.Reply | None, arrived: float) -> bool:
