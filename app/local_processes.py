@@ -4,6 +4,7 @@ started, how their stderr reaches this process's log, and how they are stopped."
 from __future__ import annotations
 
 import logging
+import os
 import subprocess
 import sys
 import threading
@@ -14,6 +15,9 @@ from coordinator.coordinator import Coordinator
 from farm.config import FarmConfig
 
 log = logging.getLogger("farm.coordinator")
+# Local workers share the cores with the coordinator and its recorder, which serve every worker: a
+# worker that waits for the coordinator's reply idles its core, so the workers yield to them.
+LOCAL_WORKER_NICE = 5
 
 
 def local_endpoint(endpoints: list[str]) -> str:
@@ -42,8 +46,11 @@ class LocalProcess:
     reader: threading.Thread  # logs the process's stderr lines
 
 
-def start_local_process(cmd: list[str], name: str, stdout: int | None = subprocess.DEVNULL) -> LocalProcess:
-    """Start ``cmd``; its stderr lines are logged here as ``name``'s (``stdout``: as Popen takes it)."""
+def start_local_process(
+    cmd: list[str], name: str, stdout: int | None = subprocess.DEVNULL, nice: int = 0
+) -> LocalProcess:
+    """Start ``cmd`` (``nice``: that much lower in the scheduler's eyes); its stderr lines are logged
+    here as ``name``'s (``stdout``: as Popen takes it)."""
     proc = subprocess.Popen(
         cmd,
         stdin=subprocess.DEVNULL,
@@ -51,6 +58,7 @@ def start_local_process(cmd: list[str], name: str, stdout: int | None = subproce
         stderr=subprocess.PIPE,
         text=True,
         errors="replace",  # a stray byte must not end the reader and block the process on a full pipe
+        preexec_fn=(lambda: os.nice(nice)) if nice else None,
     )
     reader = threading.Thread(target=_forward, args=(proc, name), daemon=True)
     reader.start()
@@ -67,7 +75,7 @@ def start_local_workers(
     )  # fmt: skip
     # Nothing of theirs goes to the terminal directly: raw lines there tear the coordinator's live
     # panel. What they print on stderr (warnings) is logged here, above the panel and into /log.
-    return [start_local_process(cmd, f"local worker {i}") for i in range(n)]
+    return [start_local_process(cmd, f"local worker {i}", nice=LOCAL_WORKER_NICE) for i in range(n)]
 
 
 def _forward(proc: subprocess.Popen[str], name: str) -> None:

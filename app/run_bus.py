@@ -132,6 +132,7 @@ class _FarmRun:
             assert path is not None
             coordinator.publish_trajectories = cfg.record.trajectories
             coordinator.dispatch_gate = self.feed.may_dispatch
+            coordinator.end_gate = self.feed.has_recorder
             if self.opts.recorder_mode is RecorderMode.LOCAL:
                 endpoint = local_endpoint(endpoints)
                 self.local_recorder = LocalRecorder(cfg, endpoint, self.run_id, path, self.opts.secure)

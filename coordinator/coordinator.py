@@ -97,6 +97,9 @@ class Coordinator:
         self.publish_trajectories = False  # ... straight to a recorder process, with a digest to us
         # new work goes out only while this says so (a recorder process that keeps up: back-pressure)
         self.dispatch_gate: Callable[[], bool] | None = None
+        # the run ends only once this says so as well (a recorder process has come: a run whose budget
+        # is spent at once, a resumed one near its end, would otherwise close before its record is taken)
+        self.end_gate: Callable[[], bool] | None = None
         self._closing = False
         self._elapsed_before = 0.0  # run time of the segments before this one (a resumed run)
         if resume is not None:
@@ -199,7 +202,7 @@ class Coordinator:
         next_tick = start
         next_sweep = start
         try:
-            while not self.engine.done(self.clock() - start):
+            while not (self.engine.done(self.clock() - start) and (self.end_gate is None or self.end_gate())):
                 wait = min(0.05, max(0.0, next_sweep - self.clock()))
                 if self._held:
                     wait = min(wait, max(0.0, self._held[0].until - self.clock()))

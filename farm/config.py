@@ -144,7 +144,7 @@ class RecordSettings:
     output: str = ""  # path; "{name}" and "{run}" are filled in; empty: no file unless --output
     trajectories: bool = True  # every evaluation's trajectory, not only the evaluation record
     flush_every: int = 200  # evaluations between flushes (what a killed coordinator can lose)
-    flush_seconds: float = 2.0
+    flush_seconds: float = 1.0  # the file on disk holds every result more than about this old (2 s at most)
     overwrite: bool = False
     compression: str = "zstd"  # chunk compression: "zstd" (smallest), "lz4" (twice as fast), "none"
     checkpoint_seconds: float = 30.0  # s between checkpoints of the whole state (--resume); 0: only at exit

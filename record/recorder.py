@@ -37,6 +37,7 @@ from record.writer import McapOut
 
 log = logging.getLogger("farm.recorder")
 MAX_WAITING = 256 << 20  # bytes of trajectory messages waiting to be read
+RUN_SILENT_LIMIT = 3.0  # s without an answer to the feed before asking whether the coordinator is there
 
 
 class RecorderError(RuntimeError):
@@ -105,6 +106,16 @@ class Recorder:
         what = f"run {self.run_filter}" if self.run_filter else "any run"
         raise RecorderError(f"no coordinator of {what} answered within {self.find_timeout:.0f} s")
 
+    def _coordinator_there(self, run: str) -> bool:
+        """Whether the run's coordinator token still answers a liveliness query."""
+        try:
+            return any(
+                r.ok is not None
+                for r in self.session.liveliness().get(self.keys.coordinator(run), timeout=1.0)
+            )
+        except zenoh.ZError:
+            return False
+
     def _other_recorders(self, run: str) -> list[str]:
         names = []
         for reply in self.session.liveliness().get(self.keys.recorders(run), timeout=2.0):
@@ -139,7 +150,12 @@ class Recorder:
                     break
                 if got is None:
                     silent_since = silent_since or time.monotonic()
-                    if time.monotonic() - silent_since > 30.0:
+                    silent = time.monotonic() - silent_since
+                    # a router that died with its coordinator may never deliver the token's deletion
+                    if silent > RUN_SILENT_LIMIT and not self._coordinator_there(run):
+                        log.error("run %s is silent and its coordinator gone; closing the record", run)
+                        break
+                    if silent > 30.0:
                         log.error("run %s has not answered for 30 s; closing the record", run)
                         break
                 else:

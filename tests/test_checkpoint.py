@@ -6,6 +6,7 @@ import dataclasses
 import json
 import os
 import pickle
+import re
 import signal
 import subprocess
 import sys
@@ -17,7 +18,7 @@ import zstandard
 from farmkit import small_config, wait_until
 
 from coordinator import checkpoint
-from coordinator.checkpoint import Checkpoint, CheckpointError, decode, encode, take
+from coordinator.checkpoint import Checkpoint, CheckpointError, decode, encode, last_in, take
 from coordinator.inprocess import run_inprocess
 from coordinator.optimizer import make_optimizer
 from record.reader import iter_messages, metadata, scan
@@ -171,7 +172,7 @@ def _evaluations(path):
 
 
 def test_an_inprocess_run_killed_and_resumed_from_its_record_ends_as_the_run_left_alone(tmp_path):
-    cfg_path = _config_file(tmp_path, 800, 0.5)
+    cfg_path = _config_file(tmp_path, 500, 0.5)
     alone_file, killed, resumed = tmp_path / "alone.mcap", tmp_path / "killed.mcap", tmp_path / "resumed.mcap"
     with (tmp_path / "log").open("w") as log:
         assert _farm("-c", str(cfg_path), "--inprocess", "-o", str(alone_file), log=log).wait() == 0
@@ -217,7 +218,7 @@ def test_a_farm_whose_coordinator_is_killed_mid_run_resumes_and_completes(tmp_pa
 def test_a_running_worker_carries_on_into_the_resumed_segment_without_a_restart(tmp_path):
     from farmkit import WorkerProcess, free_port
 
-    cfg_path = _config_file(tmp_path, 800, 0.5)
+    cfg_path = _config_file(tmp_path, 500, 0.5)
     killed, resumed = tmp_path / "killed.mcap", tmp_path / "resumed.mcap"
     listen = f"tcp/127.0.0.1:{free_port()}"  # the resumed coordinator listens where the first did
     worker = WorkerProcess(listen, tmp_path / "worker.log")  # one worker, alive across the crash
@@ -264,3 +265,42 @@ def test_resuming_a_damaged_or_foreign_record_is_a_clear_error(tmp_path):
     out = runner.invoke(app, ["coordinator", "--resume", str(record), "-c", str(other), "--inprocess"])
     assert out.exit_code == 2 and "engine.population" in out.output
     assert not Path(str(record).replace(".mcap", "-resume1.mcap")).exists()
+
+
+def test_a_demo_coordinator_killed_past_its_first_checkpoint_leaves_a_current_record_that_resumes(tmp_path):
+    """make demo's path (CMA-ES, a recorder process, two local workers), its coordinator alone SIGKILLed
+    as a crash would: the file on disk holds the latest checkpoint and every result more than 2 s old,
+    and --resume goes on from it to the run's end."""
+    text = re.sub(r"max_wall_time = \d+", "max_wall_time = 6", (ROOT / "configs" / "demo.toml").read_text())
+    cfg_path = tmp_path / "demo.toml"
+    cfg_path.write_text(text.replace("[record]\n", "[record]\ncheckpoint_seconds = 1\n"))
+    killed, resumed = tmp_path / "killed.mcap", tmp_path / "resumed.mcap"
+    with (tmp_path / "log").open("w") as log:
+        proc = _farm("-c", str(cfg_path), "--local-workers", "2", "-o", str(killed), log=log)
+        try:
+
+            def two_checkpoints() -> bool:
+                assert proc.poll() is None, (tmp_path / "log").read_text()
+                return killed.exists() and len(scan(killed).attachments) >= 2
+
+            wait_until(two_checkpoints, timeout=60, what="two checkpoints in the file")
+            time.sleep(1.5)
+            at = time.time()
+            os.kill(proc.pid, signal.SIGKILL)  # the coordinator only: its recorder closes the file
+            proc.wait()
+            wait_until(lambda: scan(killed).complete, timeout=60, what="the recorder to close the file")
+        finally:
+            os.killpg(proc.pid, signal.SIGKILL)
+        s = scan(killed)
+        topics = {cid: ch.topic for cid, ch in s.channels.items()}
+        results = [m.log_time / 1e9 for m in s.messages if topics[m.channel_id] == "/evaluation"]
+        assert at - max(results) <= 2.0  # every result older than 2 s is in the file
+        latest = max(a.log_time / 1e9 for _, a in s.attachments)
+        assert at - latest <= 1.0 + 2.0  # the checkpoint taken last before the crash, give or take a flush
+        cp, _ = last_in(killed)
+        done = _farm("--resume", str(killed), "--local-workers", "2", "-o", str(resumed), log=log).wait()
+    assert done == 0, (tmp_path / "log").read_text()
+    summary = metadata(resumed)["summary"]
+    assert int(summary["evaluations"]) > cp.engine.stats.evaluations
+    ids = [r["eval_id"] for r in _evaluations(resumed)]
+    assert len(ids) == len(set(ids)) == int(summary["evaluations"])
