@@ -27,8 +27,8 @@ demo: $(STAMP)  ## a short real run on this machine
 demo-hexapod: $(STAMP)  ## evolve a walk for the six-legged robot, about 5 minutes (docs/tasks.md)
 	$(BIN)/farm coordinator --config configs/hexapod.toml --local-workers 2
 
-test: $(STAMP)  ## the test suite (soak tests excluded)
-	$(BIN)/python -m pytest -q
+test: $(STAMP)  ## the test suite (soak tests excluded), on two processes
+	$(BIN)/python -m pytest -q -n 2
 
 soak: $(STAMP)  ## the long soak tests only
 	$(BIN)/python -m pytest -q -m soak

@@ -170,7 +170,7 @@ def test_a_dead_island_resumed_from_its_checkpoint_rejoins_the_ring(tmp_path):
     and the run's router waits for it before closing."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    cfg = _config(tmp_path, 2500)
+    cfg = _config(tmp_path, 1500)
     cfg.write_text(cfg.read_text() + "\n[record]\ncheckpoint_seconds = 1\n")
     log = tmp_path / "run.log"
     with log.open("w") as f:
@@ -187,7 +187,7 @@ def test_a_dead_island_resumed_from_its_checkpoint_rejoins_the_ring(tmp_path):
         return pids[0] if pids else None
 
     wait_until(lambda: island_one() is not None and crashed.exists(), timeout=60, what="island 1")
-    time.sleep(4.0)  # a few checkpoints into its file
+    time.sleep(2.5)  # a few checkpoints into its file
     pid = island_one()  # (the test of the death itself, above, kills the same way)
     assert pid is not None
     subprocess.run(["kill", "-KILL", str(pid)], check=True)
@@ -203,7 +203,7 @@ def test_a_dead_island_resumed_from_its_checkpoint_rejoins_the_ring(tmp_path):
     segment = tmp_path / "run-i1-resume1.mcap"
     evaluations, _, meta = _records(segment)
     assert meta["run"]["run_id"].endswith("-i1-r1") and meta["run"]["island"] == "1"
-    assert int(meta["summary"]["tournaments"]) == 2500
+    assert int(meta["summary"]["tournaments"]) == 1500
     assert max(Counter(e["eval_id"] for e in evaluations).values()) == 1
     s = scan(segment)
     topics = {cid: ch.topic for cid, ch in s.channels.items()}

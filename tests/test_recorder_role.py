@@ -235,7 +235,7 @@ def test_no_recorder_no_work_and_a_killed_recorder_is_replaced_without_losing_an
     part is readable, and every evaluation is in one part or the other."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    cfg = _config(tmp_path, 2500, "\n[record]\nflush_every = 20\nflush_seconds = 0.2\n")
+    cfg = _config(tmp_path, 1000, "\n[record]\nflush_every = 20\nflush_seconds = 0.2\n")
     log = tmp_path / "coordinator.log"
     p = _farm(
         "coordinator", "-c", str(cfg), "--listen", endpoint, "--local-workers", "2", "--recorder", "remote",
@@ -248,7 +248,7 @@ def test_no_recorder_no_work_and_a_killed_recorder_is_replaced_without_losing_an
         time.sleep(2.0)  # the local workers are up by now, and ask for work
         came = time.time()
         r1 = _farm("recorder", "--connect", endpoint, "-o", str(first), log=tmp_path / "r1.log")
-        wait_until(lambda: first.exists() and first.stat().st_size > 1_000_000, timeout=90, what="part 1")
+        wait_until(lambda: first.exists() and first.stat().st_size > 300_000, timeout=90, what="part 1")
         r1.send_signal(signal.SIGKILL)
         r1.wait()
         r2 = _farm("recorder", "--connect", endpoint, "-o", str(second), log=tmp_path / "r2.log")

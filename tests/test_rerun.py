@@ -40,14 +40,21 @@ def tampered_copy(src, dst, eval_id, factor):
         w.finish()
 
 
-def test_an_inprocess_run_is_driven_again_to_the_same_state_bit_for_bit(tmp_path):
-    path = tmp_path / "run.mcap"
+@pytest.fixture(scope="module")
+def smoke_record(tmp_path_factory):
+    """configs/smoke.toml run in process by the command and recorded (the tests read, never change it)."""
+    path = tmp_path_factory.mktemp("rerun") / "run.mcap"
     done = subprocess.run(
         [sys.executable, "-m", "app", "coordinator", "-c", str(ROOT / "configs/smoke.toml"), "--inprocess",
          "-o", str(path), "-q"],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
+    return path
+
+
+def test_an_inprocess_run_is_driven_again_to_the_same_state_bit_for_bit(tmp_path, smoke_record):
+    path = smoke_record
     recorded = rerun(path)
     assert recorded.same and recorded.tells > 1500 and recorded.calls > recorded.tells
     out = CliRunner().invoke(app, ["rerun", str(path), "--simulate"])
@@ -75,15 +82,11 @@ def test_a_farm_run_with_real_workers_is_driven_again_in_process(tmp_path):
         assert r.best_fitness == summary.best_fitness and r.digest == summary.engine.digest()
 
 
-def test_a_record_without_the_order_is_refused_clearly(tmp_path):
+def test_a_record_without_the_order_is_refused_clearly(tmp_path, smoke_record):
     from record.reader import recover
 
-    path = tmp_path / "run.mcap"
-    CliRunner().invoke(
-        app, ["coordinator", "-c", str(ROOT / "configs/smoke.toml"), "--inprocess", "-o", str(path), "-q"]
-    )
     old = tmp_path / "old.mcap"
-    recover(path, old)  # then claim an older format
+    recover(smoke_record, old)  # then claim an older format
     s = scan(old)
     with open(tmp_path / "v2.mcap", "wb") as f:
         w = Writer(f)

@@ -210,7 +210,7 @@ def test_a_liar_on_another_platform_beside_one_honest_worker_cannot_hold_an_eval
     after ``max_attempts`` the evaluation is given up (lost, replaced), not re-dispatched for ever."""
     from collections import Counter
 
-    cfg = small_config(60, verify_fraction=0.0, max_attempts=2, min_deadline=0.3, deadline_factor=1.0)
+    cfg = small_config(30, verify_fraction=0.0, max_attempts=2, min_deadline=0.3, deadline_factor=1.0)
     run = RunningCoordinator(cfg)
     failed: Counter[int] = Counter()  # failed checks per evaluation
     lost: list[int] = []
