@@ -137,8 +137,10 @@ def test_splitting_a_control_point_adds_a_neighbour_on_the_line_to_the_next_poin
             first = min((tt for tt, _ in later), default=None)
             ends = [(tt, vv) for tt, vv in later if tt == first] or [(BOUNDS.t_end, 0.0)]
             for t1, v1 in ends:
-                if t1 == t0:  # a zero-length segment (a point at t_end): anywhere on it in value
-                    if t == t0 and min(v0, v1) - 1e-9 <= v <= max(v0, v1) + 1e-9:
+                # a segment too short for its times to tell where on it the point is (a point at or
+                # within rounding of t_end): anywhere on it in value
+                if t1 - t0 < 1e-9:
+                    if t0 <= t <= t1 and min(v0, v1) - 1e-9 <= v <= max(v0, v1) + 1e-9:
                         return True
                     continue
                 u = (t - t0) / (t1 - t0)
