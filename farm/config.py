@@ -128,9 +128,10 @@ class FarmSettings:
     deadline_factor: float = 20.0  # deadline = max(min_deadline, factor x mean evaluation time)
     max_attempts: int = 5  # dispatches of one evaluation before it is given up as lost
     worker_lease_ms: int = 3000  # lease local workers announce: a silent one is dropped after this
-    # results a second above which workers are asked to take tasks in batches (one query for several
-    # evaluations): what one coordinator answers comfortably (benchmarks/throughput.py, section 3)
-    query_rate: float = 2000.0
+    # queries a second a coordinator aims at: past it, workers are asked to take tasks in batches (one
+    # query for several evaluations). A query costs a coordinator more than a result does, and on
+    # cores it shares with its workers what it spends they lack (make demo: benchmarks/demo.py)
+    query_rate: float = 50.0
     # verification (coordinator/verify.py): results evaluated again by another worker before use
     verify_bests: bool = True  # every result that would be a new best
     verify_fraction: float = 0.02  # and this share of the others, drawn at random

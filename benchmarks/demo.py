@@ -1,0 +1,218 @@
+"""``make demo`` against the machine it runs on, side by side in one run.
+
+    python benchmarks/demo.py [--seconds 60] [--save runs/demo-bench.json]
+
+1. **Two cores' rate.** The demo's own evaluations (its task; the spline genomes CMA-ES samples from
+   the demo's seed; complete runs with their trajectories, as a worker simulates them) one after another
+   in this process, on one core: measured before the farm runs and after it (this machine's speed moves
+   between minutes), twice that is what two cores can do. The rate without trajectories
+   (benchmarks/sim.py's) is printed beside it.
+2. **The demo.** ``farm coordinator --config configs/demo.toml --local-workers 2`` as ``make demo`` runs
+   it, for ``--seconds`` of run time: evaluations per second, against two cores' rate, and the extra
+   simulations verification asked for (a check re-runs a result on another worker).
+3. **Each process's CPU** per evaluation, read from /proc while the demo runs (coordinator, its
+   recorder process, each worker), against a worker's CPU per simulation.
+4. **The record.** Bytes on disk per evaluation, each channel's share (its messages' bytes before
+   compression), and how long after the run's last result the file was complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+# benchmarks/ holds files named like the packages (sim.py); keep it off the import path
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
+
+from coordinator.optimizer import make_optimizer  # noqa: E402
+from farm.config import load_config  # noqa: E402
+from farm.wire import WireTrajectory  # noqa: E402
+from record.reader import scan  # noqa: E402
+from record.schemas import encode_wire_trajectory  # noqa: E402
+from sim import evaluate  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+DEMO = ROOT / "configs" / "demo.toml"
+TICK = os.sysconf("SC_CLK_TCK")
+
+
+def in_process_rate(seconds: float, trajectories: bool, config: Path = DEMO) -> float:
+    """Evaluations a second on one core: the demo's first CMA-ES candidates, over and over."""
+    cfg = load_config(config)
+    genomes = [r.genome for r in make_optimizer(cfg).ask(64)]
+    evaluate(cfg.task, genomes[0], record=trajectories, check=False)  # the world is built once
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        r = evaluate(cfg.task, genomes[n % len(genomes)], record=trajectories, check=False)
+        if trajectories:  # what a worker does with it before it goes to the recorder
+            assert r.trajectory is not None
+            encode_wire_trajectory(n, WireTrajectory.of(r.trajectory))
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def _cpu(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / TICK  # utime + stime
+
+
+def _children(pid: int) -> dict[int, str]:
+    """Every descendant of ``pid``, with its command line."""
+    parent: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    parent[int(entry)] = int(f.read().rsplit(")", 1)[1].split()[1])
+            except OSError:
+                continue
+    found: dict[int, str] = {}
+    frontier = [pid]
+    while frontier:
+        p = frontier.pop()
+        for child, ppid in parent.items():
+            if ppid == p and child not in found:
+                try:
+                    found[child] = Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+                except OSError:
+                    continue
+                frontier.append(child)
+    return found
+
+
+def _role(cmdline: str) -> str | None:
+    for role in ("worker", "recorder"):
+        if f" {role} " in cmdline:
+            return role
+    return None
+
+
+def run_demo(seconds: float, out: Path, demo: Path = DEMO) -> dict[str, object]:
+    """The demo as make demo runs it, with its processes' CPU read while they live."""
+    config = out.with_suffix(".toml")
+    config.write_text(re.sub(r"max_wall_time = \d+", f"max_wall_time = {seconds:g}", demo.read_text()))
+    record = out.with_suffix(".mcap")
+    cmd = [sys.executable, "-m", "app", "coordinator", "--config", str(config), "--local-workers", "2",
+           "-o", str(record), "--overwrite", "-q"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    cpu: dict[int, tuple[str, float]] = {}
+    coordinator = 0.0
+    while proc.poll() is None:
+        for pid, cmdline in _children(proc.pid).items():
+            role = _role(cmdline)
+            if role is not None:
+                with contextlib.suppress(OSError):  # it ended between the two reads
+                    cpu[pid] = (role, _cpu(pid))
+        with contextlib.suppress(OSError):
+            coordinator = _cpu(proc.pid)
+        time.sleep(0.5)
+    text = proc.stdout.read() if proc.stdout else ""
+    done = re.search(r"done: (\d+) evaluations.* in ([\d.]+) s .*verified (\d+) of (\d+) checked", text)
+    if proc.returncode != 0 or done is None:
+        raise SystemExit(f"the demo failed (exit {proc.returncode}):\n{text}")
+    evaluations, wall, checks = int(done.group(1)), float(done.group(2)), int(done.group(4))
+    by_role: Counter[str] = Counter()
+    for role, seconds_cpu in cpu.values():
+        by_role[role] += seconds_cpu
+    by_role["coordinator"] = coordinator
+    return {
+        "evaluations": evaluations,
+        "wall": wall,
+        "checks": checks,
+        "cpu": dict(by_role),
+        "workers": sum(1 for role, _ in cpu.values() if role == "worker"),
+        "record": str(record),
+        "best": re.search(r"best fitness ([\d.]+) \(complete evaluation; ([\d.]+) mm RMS", text).groups(),  # type: ignore[union-attr]
+        "text": text,
+    }
+
+
+def record_costs(path: Path) -> dict[str, object]:
+    s = scan(path)
+    topic = {cid: ch.topic for cid, ch in s.channels.items()}
+    size: Counter[str] = Counter()
+    evaluations = []
+    for m in s.messages:
+        t = topic.get(m.channel_id, "?")
+        size[t] += len(m.data)
+        if t == "/evaluation":
+            evaluations.append(m.log_time)
+    return {
+        "bytes": path.stat().st_size,
+        "evaluations": len(evaluations),
+        "by_channel": dict(size),
+        "last_result": max(evaluations) / 1e9 if evaluations else 0.0,
+        "complete_after": path.stat().st_mtime - max(evaluations) / 1e9 if evaluations else float("nan"),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=60.0, help="the demo's run time")
+    ap.add_argument("--rate-seconds", type=float, default=15.0, help="each in-process measurement")
+    ap.add_argument("--save", type=Path, help="the figures as JSON")
+    ap.add_argument("--config", type=Path, default=DEMO, help="another demo configuration (an experiment)")
+    args = ap.parse_args()
+    before = in_process_rate(args.rate_seconds, trajectories=True, config=args.config)
+    bare = in_process_rate(args.rate_seconds / 2, trajectories=False, config=args.config)
+    with tempfile.TemporaryDirectory() as tmp:
+        demo = run_demo(args.seconds, Path(tmp) / "demo", args.config)
+        rec = record_costs(Path(str(demo["record"])))
+    after = in_process_rate(args.rate_seconds, trajectories=True, config=args.config)
+    one_core = (before + after) / 2
+    n, wall = int(demo["evaluations"]), float(demo["wall"])  # type: ignore[arg-type]
+    rate = n / wall
+    cpu: dict[str, float] = demo["cpu"]  # type: ignore[assignment]
+    simulations = n + int(demo["checks"])  # type: ignore[arg-type]
+    per_sim = cpu.get("worker", 0.0) / simulations * 1e3
+    rows = [
+        (
+            "one core, in process, with trajectories (before, after)",
+            f"{before:.0f}, {after:.0f} evaluations/s",
+        ),
+        ("one core, in process, without trajectories", f"{bare:.0f} evaluations/s"),
+        ("the demo", f"{n} evaluations in {wall:.1f} s: {rate:.0f}/s"),
+        ("**the demo against two cores**", f"**{rate / (2 * one_core):.0%}**"),
+        (
+            "verification's extra simulations",
+            f"{demo['checks']} ({simulations / n - 1:.1%} of the evaluations)",
+        ),
+        ("a worker's CPU per simulation", f"{per_sim:.2f} ms"),
+    ]
+    for role in ("coordinator", "recorder"):
+        ms = cpu.get(role, 0.0) / n * 1e3
+        rows.append(
+            (f"the {role}'s CPU per evaluation", f"{ms:.3f} ms ({ms / per_sim:.1%} of a simulation's)")
+        )
+    size: dict[str, int] = rec["by_channel"]  # type: ignore[assignment]
+    on_disk = int(rec["bytes"])  # type: ignore[call-overload]
+    rows.append(("the record on disk", f"{on_disk / n / 1e3:.2f} KB per evaluation ({on_disk / 1e6:.1f} MB)"))
+    total = sum(size.values())
+    for t, b in sorted(size.items(), key=lambda kv: -kv[1])[:5]:
+        rows.append((f"{t}, before compression", f"{b / n / 1e3:.2f} KB per evaluation ({b / total:.0%})"))
+    rows.append(("the file complete after the last result", f"{float(rec['complete_after']):.1f} s"))  # type: ignore[arg-type]
+    best, mm = demo["best"]  # type: ignore[misc]
+    rows.append(("the demo's best", f"{best} ({mm} mm RMS) after {n} evaluations"))
+    print(f"\nmake demo against two cores, {args.seconds:g} s of run time (`python benchmarks/demo.py`)\n")
+    print("| what | figure |\n|---|---|")
+    for what, figure in rows:
+        print(f"| {what} | {figure} |")
+    if args.save:
+        args.save.parent.mkdir(parents=True, exist_ok=True)
+        kept = {k: v for k, v in demo.items() if k != "text"}
+        figures = {"one_core": [before, after], "bare": bare, "demo": kept, "record": rec}
+        args.save.write_text(json.dumps(figures, indent=1))
+
+
+if __name__ == "__main__":
+    main()
