@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.writer import Writer
 from typer.testing import CliRunner
@@ -12,6 +13,7 @@ from typer.testing import CliRunner
 from app.cli import app
 from coordinator.checkpoint import last_in
 from farm.codec import genome_rows
+from farm.config import FarmConfig
 from farm.genome import instruction_genome
 from farm.task import EvalTask
 from record.reader import iter_messages, load_run, metadata
@@ -117,3 +119,35 @@ def test_a_record_and_checkpoint_of_the_build_before_the_move_load_inspect_and_r
     ids = [json.loads(d)["eval_id"] for _, _, d in iter_messages(resumed, ["/evaluation"])]
     assert len(ids) == len(set(ids))  # the old segment's evaluations and the new ones, each once
     assert len(load_run(resumed)) == len(ids)
+
+
+def test_float32_trajectories_of_format_4_are_read_and_repacked_by_a_resumed_segment(tmp_path):
+    """A format 4 record kept legfarm.Trajectory float32 columns: load_run reads them as they are, and
+    a resumed segment that copies them writes them packed (record/trajectory.py), within a quantum."""
+    from record.schemas import schema_data
+    from record.trajectory import QUANTA, pack_floats
+    from record.writer import McapOut, run_metadata
+
+    cfg = FarmConfig()
+    rng = np.random.default_rng(4)
+    n = 40
+    cols = {"t": np.arange(1, n + 1) / 240, "tcp_x": rng.random(n), "tcp_y": rng.random(n) - 0.5}
+    cols |= {"tcp_z": rng.random(n), "q0": rng.random(n), "q1": rng.random(n), "q2": rng.random(n)}
+    cols |= {"tau0": rng.random(n), "tau1": rng.random(n), "tau2": rng.random(n)}
+    old = tmp_path / "format4.mcap"
+    with open(old, "wb") as f:
+        w = Writer(f)
+        w.start(profile="legfarm", library="legfarm")
+        sid = w.register_schema("legfarm.Trajectory", "protobuf", schema_data("legfarm.Trajectory"))
+        channel = w.register_channel("/trajectory", "protobuf", sid)
+        w.add_message(channel, log_time=10**9, data=pack_floats(7, cols), publish_time=10**9)
+        w.finish()
+    as_float32 = load_run(old, trajectories=True).trajectories[7]
+    assert all(np.array_equal(as_float32[c], np.float32(v)) for c, v in cols.items())
+    new = tmp_path / "resumed.mcap"
+    out = McapOut(new, cfg, run_metadata(cfg, "r-r1", None))
+    out.resume_from(old, 1)
+    out.close(None)
+    packed = load_run(new, trajectories=True).trajectories[7]
+    for c, v in cols.items():
+        assert np.allclose(packed[c], v, rtol=0, atol=QUANTA[c] / 2 + 1e-7), c

@@ -12,6 +12,7 @@ import jsonschema
 import numpy as np
 import pytest
 from farmkit import ROOT, record_farm_run, small_config, wait_until
+from foxglove_schemas_protobuf.Log_pb2 import Log
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -369,3 +370,36 @@ def test_a_best_is_a_strict_improvement_of_the_runs_best_for_every_optimizer(tmp
             improvements, lowest = improvements + 1, r["error"]
     assert len(bests) == improvements
     assert fitness[-1] == float(metadata(path)["summary"]["best_fitness"])
+    _every_json_message_fits_its_own_schema(path)
+    lines = [Log.FromString(d).message for _, _, d in iter_messages(path, ["/log"])]
+    assert lines[-1].startswith("run ended: ") and f"best fitness {fitness[-1]:.6g}" in lines[-1]
+
+
+def _every_json_message_fits_its_own_schema(path):
+    """Each json message validates against the jsonschema its own channel carries in the file."""
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(
+            log_time_order=False
+        ):
+            if channel.message_encoding == "json":
+                jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+
+
+def test_the_log_channel_has_a_progress_line_every_ten_seconds_and_the_runs_end(tmp_path):
+    """The listener on a clock of the test's own, ticked for 25 s, writes a real file: its /log has a
+    progress line at 10 and 20 s, and the run's end after them."""
+    from coordinator.inprocess import InProcessView
+    from coordinator.optimizer import make_optimizer
+
+    now = [1000.0]
+    cfg = small_config(10)
+    listener = RecordListener(tmp_path / "run.mcap", cfg, "r", clock=lambda: now[0])
+    view = InProcessView(make_optimizer(cfg))
+    for _ in range(26):
+        listener.tick(view)
+        now[0] += 1.0
+    listener.close({"evaluations": "0", "best_fitness": "inf", "wall_time": "25.0"})
+    logs = [(t, Log.FromString(d).message) for _, t, d in iter_messages(tmp_path / "run.mcap", ["/log"])]
+    progress = [t for t, m in logs if m.startswith("progress: ")]
+    assert progress == [1010e9, 1020e9]
+    assert logs[-1][1].startswith("run ended: 0 evaluations")
