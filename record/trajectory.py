@@ -13,6 +13,7 @@ are NumPy throughout (tens of microseconds a trajectory): no Python per sample.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -171,13 +172,10 @@ class Layout:
     values: memoryview  # the packed varints, one after another (count: ``len(columns) * samples``)
 
 
-def layout(data: bytes) -> Layout:
-    """The fields of a legfarm.PackedTrajectory, its varints counted and not decoded; ValueError for
-    bytes that are no such message, or whose values do not fill its columns exactly."""
-    eval_id = samples = order = 0
-    names: list[str] = []
-    quanta: list[float] = []
-    values = memoryview(b"")
+def _fields(data: bytes) -> Iterator[tuple[int, int | memoryview]]:
+    """(number, value) of each field of a protobuf message, in order: an int for a varint, the bytes
+    of a length-delimited field; fixed-width fields are passed over. ValueError for a cut message or
+    a wire type protobuf does not have."""
     view = memoryview(data)
     i = 0
     while i < len(view):
@@ -185,30 +183,43 @@ def layout(data: bytes) -> Layout:
         number, wire = key >> 3, key & 7
         if wire == 0:
             value, i = _read_uvarint(view, i)
-            if number == 1:
-                eval_id = value
-            elif number == 2:
-                samples = value
-            elif number == 3:
-                order = value
-            continue
-        if wire != 2:
-            raise ValueError(f"legfarm.PackedTrajectory: unexpected wire type {wire}")
-        length, i = _read_uvarint(view, i)
-        if i + length > len(view):
-            raise ValueError("legfarm.PackedTrajectory: a field is cut off")
-        field = view[i : i + length]
-        i += length
-        if number == 4:
-            names.append(bytes(field).decode("utf-8", "replace"))
-        elif number == 5:
-            if length % 8:
-                raise ValueError("legfarm.PackedTrajectory: quanta are not doubles")
-            quanta += np.frombuffer(field, dtype="<f8").tolist()
-        elif number == 6:
-            if len(values):
-                raise ValueError("legfarm.PackedTrajectory: its values come in two pieces")
-            values = field
+            yield number, value
+        elif wire == 2:
+            length, i = _read_uvarint(view, i)
+            if i + length > len(view):
+                raise ValueError("a field is cut off")
+            yield number, view[i : i + length]
+            i += length
+        elif wire in (1, 5):
+            i += 8 if wire == 1 else 4
+        else:
+            raise ValueError(f"unexpected wire type {wire}")
+
+
+def layout(data: bytes) -> Layout:
+    """The fields of a legfarm.PackedTrajectory, its varints counted and not decoded; ValueError for
+    bytes that are no such message, or whose values do not fill its columns exactly."""
+    head = {1: 0, 2: 0, 3: 0}  # eval id, samples, differences' order
+    names: list[str] = []
+    quanta: list[float] = []
+    values = memoryview(b"")
+    try:
+        for number, field in _fields(data):
+            if isinstance(field, int):
+                head[number] = field
+            elif number == 4:
+                names.append(bytes(field).decode("utf-8", "replace"))
+            elif number == 5:
+                if len(field) % 8:
+                    raise ValueError("quanta are not doubles")
+                quanta += np.frombuffer(field, dtype="<f8").tolist()
+            elif number == 6:
+                if len(values):
+                    raise ValueError("its values come in two pieces")
+                values = field
+    except ValueError as exc:
+        raise ValueError(f"legfarm.PackedTrajectory: {exc}") from None
+    eval_id, samples, order = head[1], head[2], head[3]
     ends = np.flatnonzero(np.frombuffer(values, dtype=np.uint8) < 0x80)
     if len(values) and (ends[-1] != len(values) - 1 or np.diff(ends, prepend=-1).max() > 10):
         raise ValueError("legfarm.PackedTrajectory: a value is cut off or longer than 10 bytes")
@@ -287,26 +298,11 @@ def unpack_floats(data: bytes) -> tuple[int, FloatColumns]:
     """A legfarm.Trajectory of a format 1 to 4 record: its float32 columns (zero-copy)."""
     eval_id = 0
     cols: FloatColumns = {name: np.zeros(0, dtype=np.float32) for name in ALL_TRAJECTORY_FIELDS}
-    view = memoryview(data)
-    i = 0
-    while i < len(view):
-        key, i = _read_uvarint(view, i)
-        number, wire = key >> 3, key & 7
-        if wire == 0:
-            value, i = _read_uvarint(view, i)
-            if number == 1:
-                eval_id = value
-        elif wire == 2:
-            length, i = _read_uvarint(view, i)
-            if 2 <= number < 2 + len(ALL_TRAJECTORY_FIELDS):
-                cols[ALL_TRAJECTORY_FIELDS[number - 2]] = np.frombuffer(view[i : i + length], dtype="<f4")
-            i += length
-        elif wire == 5:
-            i += 4
-        elif wire == 1:
-            i += 8
-        else:
-            raise ValueError(f"legfarm.Trajectory: unexpected wire type {wire}")
+    for number, field in _fields(data):
+        if isinstance(field, int):
+            eval_id = field if number == 1 else eval_id
+        elif 2 <= number < 2 + len(ALL_TRAJECTORY_FIELDS):
+            cols[ALL_TRAJECTORY_FIELDS[number - 2]] = np.frombuffer(field, dtype="<f4")
     return eval_id, cols
 
 
