@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from app.local_processes import stop_processes
 from record.reader import scan
 from tests import netns
 
@@ -67,14 +68,7 @@ def test_two_sites_meshed_by_routers_run_one_farm_recorded_on_the_recorder_host(
         assert coordinator.wait(timeout=240) == 0, all_logs()
         assert recorder.wait(timeout=60) == 0, all_logs()
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=15)
-            except Exception:
-                p.kill()
+        stop_processes(procs)
         net.close()
     s = scan(record)
     assert s.complete
