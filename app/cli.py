@@ -35,6 +35,17 @@ ZenohConfig = Annotated[
     Path | None, typer.Option("--zenoh-config", help="a full Zenoh config (json5): TLS, routers")
 ]
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="only the summary and warnings")]
+RunKey = Annotated[
+    Path | None,
+    typer.Option(
+        "--run-key",
+        help="the run key file (default: $LEGFARM_RUN_KEY, the --secure directory's run.key, "
+        "~/.config/legfarm/run.key); only members holding it may join",
+    ),
+]
+OpenBus = Annotated[
+    bool, typer.Option("--open", help="no run key: anyone on the bus may join (prints what that allows)")
+]
 SecureDir = Annotated[
     Path | None,
     typer.Option("--secure", help="a directory made by `farm secure init`: mutual TLS and the ACL"),
@@ -166,6 +177,15 @@ def coordinator(
             "host) or inline (this process)",
         ),
     ] = "local",
+    handover: Annotated[
+        float | None,
+        typer.Option(
+            "--handover",
+            min=0.0,
+            help="seconds the run's end waits for its recorder to take the rest of the record "
+            "(default 120, 60 with the local recorder); past them the run exits 1 saying what is missing",
+        ),
+    ] = None,
     island: Annotated[
         int | None,
         typer.Option("--island", min=0, help="run one island of a run of several (with --run-base)"),
@@ -173,6 +193,8 @@ def coordinator(
     run_base: Annotated[
         str | None, typer.Option("--run-base", help="the run id the islands share (--island)")
     ] = None,
+    run_key: RunKey = None,
+    open_bus: OpenBus = False,
     quiet: Quiet = False,
 ) -> None:
     """Run an evolution: hand genomes to workers over Zenoh (or --inprocess) and report the best."""
@@ -198,11 +220,23 @@ def coordinator(
         overwrite=overwrite,
         secure=secure,
         recorder_mode=recorder_mode,
+        handover_seconds=handover,
+        run_key=None if inprocess else _run_key(run_key, open_bus, secure, make=True),
     )
     if inprocess:
         _run_inprocess(cfg, opts, resumed)
     else:
         _run_through_farm(cfg, opts, resumed, island, run_base)
+
+
+def _run_key(given: Path | None, open_bus: bool, secure: Path | None, make: bool) -> bytes:
+    """The run key (app/bus_options.py), or exit code 2 saying why there is none."""
+    from app.bus_options import resolve_run_key
+    from farm.auth import AuthError
+
+    with _exits({AuthError: (2, ERROR)}):
+        return resolve_run_key(given, open_bus, secure, make, typer.echo)
+    raise AssertionError("unreachable")
 
 
 def _recorder_mode(recorder: str) -> RecorderMode:
@@ -229,9 +263,14 @@ def _resumed(resume: Path, cfg: FarmConfig | None, output: Path | None, overwrit
 
 def _run_failures() -> ExitRules:
     """How a run's expected failures end `farm coordinator`, in process or through the farm."""
+    from app.bus_options import RecordIncomplete
     from coordinator.events import RunStalled
 
-    return {FileExistsError: (2, ERROR), RunStalled: (1, "error: the run stalled and was stopped: {exc}")}
+    return {
+        FileExistsError: (2, ERROR),
+        RunStalled: (1, "error: the run stalled and was stopped: {exc}"),
+        RecordIncomplete: (1, "error: the record is incomplete: {exc}"),
+    }
 
 
 def _run_inprocess(cfg: FarmConfig, opts: BusRunOptions, resumed: Resumed | None) -> None:
@@ -354,12 +393,15 @@ def recorder(
     wait: Annotated[
         float, typer.Option("--wait", min=1.0, help="s to wait for a coordinator before giving up")
     ] = 60.0,
+    run_key: RunKey = None,
+    open_bus: OpenBus = False,
     quiet: Quiet = False,
 ) -> None:
     """Write a run's MCAP from the bus: the coordinator's record and the workers' trajectories."""
     # secured, it connects as a coordinator does to a separate router: with the coordinator's certificate
     zenoh_config = _zenoh_config(zenoh_config, secure, "coordinator-client")
     _logging(quiet)
+    key = _run_key(run_key, open_bus, secure, make=False)
     from farm.bus import Keys, session_config
     from record.recorder import Recorder, RecorderError
 
@@ -369,7 +411,9 @@ def recorder(
     )
     try:
         with _exits({(RecorderError, FileExistsError): (2, ERROR)}):
-            got = Recorder(session, Keys(prefix), run, output, overwrite, find_timeout=wait).serve(stop)
+            got = Recorder(
+                session, Keys(prefix), run, output, overwrite, find_timeout=wait, run_key=key
+            ).serve(stop)
     finally:
         session.close()
     ts = got.trajectories
@@ -404,16 +448,31 @@ def worker(
     exit_after_run: Annotated[
         bool, typer.Option("--exit-after-run", help="stop when the first run served ends")
     ] = False,
+    run_key: RunKey = None,
+    open_bus: OpenBus = False,
     quiet: Quiet = False,
 ) -> None:
     """Serve evaluations to coordinators on the bus until stopped (Ctrl-C)."""
     zenoh_config = _zenoh_config(zenoh_config, secure, "worker")
+    key = _run_key(run_key, open_bus, secure, make=False)
     from worker.main import WorkerOptions
     from worker.main import run as run_worker
 
     _logging(quiet)
     if slots > 1 and fake_eval_time is None:
         _fail("error: --slots needs --fake-eval-time (physics runs one at a time per process)")
+    identity = None
+    if secure is not None:  # its certificate is for one worker id: the one in its bundle
+        from app.secure import SecureError, worker_identity
+
+        if procs > 1 or slots > 1:
+            _fail(
+                "error: --secure: one worker bundle is one worker: run it with --procs 1 and give "
+                "each other process a bundle of its own (farm secure add-worker)"
+            )
+        procs = 1
+        with _exits({SecureError: (2, ERROR)}):
+            identity = worker_identity(secure)
     opts = WorkerOptions(
         connect=tuple(connect or ()),
         listen=tuple(listen or ()),
@@ -425,6 +484,8 @@ def worker(
         fake_eval_time=fake_eval_time,
         lease_ms=lease_ms,
         exit_after_run=exit_after_run,
+        run_key=key,
+        identity=identity,
     )
     run_worker(opts)
 
@@ -670,17 +731,34 @@ def secure_init(
     port: Annotated[int, typer.Option("--port", min=1, max=65535, help="the coordinator's TLS port")] = 7447,
     days: Annotated[int, typer.Option("--days", min=1, help="how long the certificates are valid")] = 825,
     prefix: Annotated[str, typer.Option("--prefix", help="key prefix of the farm (the ACL's keys)")] = "farm",
+    workers: Annotated[
+        int, typer.Option("--workers", min=0, help="worker bundles to make (one per worker process)")
+    ] = 2,
 ) -> None:
-    """Make a CA, router/coordinator/worker certificates and Zenoh configs for mutual TLS with an ACL;
-    then `farm coordinator --secure DIR` and `farm worker --secure DIR` (deploy/README.md)."""
+    """Make a CA, certificates, a run key, a bundle per worker and Zenoh configs for mutual TLS with an
+    ACL that binds each worker's certificate to its own worker id (deploy/README.md)."""
     from app.secure import SecureError, init
 
     with _exits({SecureError: (2, ERROR)}):
-        written = init(directory, host or ["localhost"], port, days, prefix)
-    typer.echo(f"wrote {len(written)} files to {directory}:")
+        written = init(directory, host or ["localhost"], port, days, prefix, workers)
+    typer.echo(f"wrote {len(written)} files and bundles to {directory}:")
     for path in written:
-        typer.echo(f"  {path.name}")
+        typer.echo(f"  {path.relative_to(directory)}")
     typer.echo(
-        "copy ca.pem, worker.pem, worker.key and worker.json5 to each worker host (never ca.key); "
-        "run `farm coordinator --secure DIR` and `farm worker --secure DIR`"
+        "copy one bundle (workers/wK, whole) to each worker process's host, never ca.key; run "
+        "`farm coordinator --secure DIR` and `farm worker --secure workers/wK`"
+    )
+
+
+@secure_app.command("add-worker")
+def secure_add_worker(
+    directory: Annotated[Path, typer.Argument(help="a directory made by `farm secure init`")],
+) -> None:
+    """One more worker bundle, and the ACL rewritten to admit it (restart the coordinator to read it)."""
+    from app.secure import SecureError, add_worker
+
+    with _exits({SecureError: (2, ERROR)}):
+        bundle = add_worker(directory)
+    typer.echo(
+        f"wrote {bundle}: copy it to the worker's host; the coordinator reads the new ACL at its start"
     )

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import zenoh
 
-from app.bus_options import BusRunOptions, RecorderMode, router_session
+from app.bus_options import BusRunOptions, RecorderMode, RecordIncomplete, router_session
 from app.local_processes import LocalProcess, LocalRecorder, local_endpoint, start_local_workers, stop_local
 from app.progress import Progress
 from app.resume import Resumed, checkpoints, open_record, start_segment, target
@@ -18,6 +18,7 @@ from coordinator.coordinator import Coordinator
 from coordinator.events import RunStalled
 from coordinator.listener import RecordListener, record_log, run_summary
 from coordinator.stats import CoordinatorSummary
+from farm.auth import RUN_KEY_ENV, AuthError, run_key_from_environment
 from farm.bus import Keys, listening_endpoints
 from farm.config import FarmConfig
 from record.feed import FeedOut
@@ -51,7 +52,22 @@ def run(
     farm_run.report(summary, island)
     if summary.engine.stats.stalled is not None:
         raise RunStalled(summary.engine.stats.stalled)
+    if farm_run.missing is not None:
+        raise RecordIncomplete(
+            f"{farm_run.missing} evaluations of run {run_id} are in no recorder's file, nor is its end "
+            "(the summary and last checkpoint): the recorder did not take them; its log says why"
+        )
     return summary
+
+
+def run_key_of(opts: BusRunOptions) -> bytes:
+    """The options' run key, else the environment's (the CLI puts the one it resolved there)."""
+    if opts.run_key is not None:
+        return opts.run_key
+    found = run_key_from_environment()
+    if found is None:
+        raise AuthError(f"no run key: set {RUN_KEY_ENV} or give BusRunOptions.run_key")
+    return found[0]
 
 
 def _record_path(cfg: FarmConfig, opts: BusRunOptions, run_id: str, path: Path | None) -> Path | None:
@@ -83,6 +99,7 @@ class _FarmRun:
     coordinator: Coordinator | None = None
     summary: CoordinatorSummary | None = None
     cpu_start: float = 0.0
+    missing: int | None = None  # evaluations that reached no recorder's file; None: the record is whole
 
     def run(self, resumed: Resumed | None, island: int | None) -> CoordinatorSummary:
         """Start the record, the coordinator and the local processes, then run to the end."""
@@ -101,6 +118,7 @@ class _FarmRun:
             run_id,
             resume=resumed.checkpoint if resumed is not None else None,
             island=island,
+            run_key=run_key_of(opts),
         )
         ticks: list[Tick] = [self.progress, *self._record_ticks(self.coordinator, endpoints)]
         if opts.local_workers:
@@ -116,9 +134,8 @@ class _FarmRun:
     def _open_record(self, resumed: Resumed | None) -> None:
         if self.path is not None and self.opts.recorder_mode is RecorderMode.INLINE:
             self.listener = open_record(self.cfg, self.path, self.run_id, self.opts.overwrite, resumed)
-        elif self.path is not None:
+        elif self.path is not None:  # served on the bus once the coordinator (its sessions) exists
             self.listener, self.feed = open_feed(self.cfg, self.path, self.run_id, resumed)
-            self.feed.open(self.session, Keys(self.cfg.farm.prefix))
 
     def _record_ticks(self, coordinator: Coordinator, endpoints: list[str]) -> list[Tick]:
         """Connect the record to the coordinator (and start its recorder process); its ticks."""
@@ -130,6 +147,7 @@ class _FarmRun:
             ticks.append(checkpoints(listener, coordinator.checkpoint, cfg.record.checkpoint_seconds))
         if self.feed is not None:
             assert path is not None
+            self.feed.open(self.session, Keys(cfg.farm.prefix), coordinator.sessions)
             coordinator.publish_trajectories = cfg.record.trajectories
             coordinator.dispatch_gate = self.feed.may_dispatch
             coordinator.end_gate = self.feed.has_recorder
@@ -153,7 +171,7 @@ class _FarmRun:
             if self.listener is not None:
                 self._close_record(self.listener)
             if self.feed is not None:
-                _hand_over(self.feed, self.local_recorder)
+                self.missing = _hand_over(self.feed, self.local_recorder, self.opts.handover_seconds)
         finally:
             if self.feed is not None:
                 self.feed.undeclare()
@@ -195,7 +213,8 @@ def _done_line(summary: CoordinatorSummary, cpu_per_result: float, island: int |
         f"({st.evaluations / max(summary.wall_time, 1e-9):.0f}/s) by {len(fs.workers_seen)} workers; "
         f"{st.cache_hits} answered from the cache; re-dispatched {fs.redispatched}, duplicates "
         f"{fs.duplicates}, lost {st.lost} (replaced), bad messages {fs.bad_messages}, "
-        f"forged results {fs.forged}, impostors {fs.impostors}; verified {fs.verified} of {fs.checks} "
+        f"forged results {fs.forged}, impostors {fs.impostors}, unauthenticated messages "
+        f"{fs.unauthenticated}; verified {fs.verified} of {fs.checks} "
         f"checked results, convicted {fs.convictions}, platform differences {fs.platform_differences}"
         + (f"; migrants sent {fs.migrants_out}, taken {fs.migrants_in}" if island is not None else "")
         + f"; this process's CPU {cpu_per_result:.0f} µs per result"
@@ -223,17 +242,23 @@ def open_feed(
     return listener, feed
 
 
-def _hand_over(feed: FeedOut, local: LocalRecorder | None) -> None:
-    """Wait until the recorder has everything in its file (the coordinator's end included)."""
+def _hand_over(feed: FeedOut, local: LocalRecorder | None, timeout: float | None) -> int | None:
+    """Wait until the recorder has everything in its file (the coordinator's end included); None if
+    it has, else the number of evaluations that reached no file (0: only the end is missing)."""
     backlog = feed.backlog()
-    if feed.wait_drained(timeout=120.0 if local is None else 60.0):
+    if timeout is None:
+        timeout = 120.0 if local is None else 60.0
+    if feed.wait_drained(timeout=timeout):
         if local is not None:
             local.wait_exit()
-        return
+        return None
+    missing = feed.missing_evaluations()
     log.error(
-        "the recorder did not take the end of the record: %d record items were not written (of %d waiting "
-        "at the end); the file ends before them", feed.backlog(), backlog,
+        "the recorder did not take the end of the record: %d record items, %d of them evaluations, were "
+        "not written (of %d waiting at the end); the file ends before them",
+        feed.backlog(), missing, backlog,
     )  # fmt: skip
+    return missing
 
 
 def attach(listener: RecordListener, coordinator: Coordinator, cfg: FarmConfig) -> None:
@@ -288,5 +313,9 @@ def summary_metadata(summary: CoordinatorSummary) -> dict[str, str]:
             "quarantines": fs.quarantines,
             "migrants_out": fs.migrants_out,
             "migrants_in": fs.migrants_in,
+            "migrants_dropped": fs.migrants_dropped,
+            "sessions": fs.sessions,
+            "unauthenticated": fs.unauthenticated,
+            "hellos_dropped": fs.hellos_dropped,
         },
     )

@@ -41,7 +41,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 import zenoh  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent.parent / "tests"))  # the tests' hostile peers
-from farmkit import Garbler, ScriptedWorker, free_port  # noqa: E402
+from farmkit import TEST_RUN_KEY, Garbler, ScriptedWorker, free_port  # noqa: E402
 
 from app.local_processes import LocalRecorder, local_endpoint, stop_processes  # noqa: E402
 from app.run_bus import attach, open_feed  # noqa: E402
@@ -90,7 +90,7 @@ def farm_rate(
     workers = _start_workers(endpoint, run_id, procs, worker_args)
     marks: dict[str, float] = {}
     genomes: list[Genome] = []
-    coordinator = Coordinator(cfg, session, run_id)
+    coordinator = Coordinator(cfg, session, run_id, run_key=TEST_RUN_KEY)
 
     def on_event(kind: str, payload: object) -> None:
         if kind == "dispatched":
@@ -207,7 +207,7 @@ class _Recording:
         elif record is not None:  # a recorder process, as `farm coordinator` starts by default
             record.unlink(missing_ok=True)
             listener, feed = open_feed(cfg, record, run_id, None)
-            feed.open(session, Keys(cfg.farm.prefix))
+            feed.open(session, Keys(cfg.farm.prefix), coordinator.sessions)
             coordinator.publish_trajectories = True
             coordinator.dispatch_gate = feed.may_dispatch
             recording.listener, recording.feed = listener, feed

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import zenoh
+from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PrivateKey
 
 from coordinator.checkpoint import Checkpoint, CheckpointError, take
 from coordinator.checks import Checks
@@ -31,11 +32,14 @@ from coordinator.islands import Migration
 from coordinator.optimizer import AskTell, make_optimizer
 from coordinator.quota import Standing, WorkerQuota
 from coordinator.stats import CoordinatorStats, CoordinatorSummary
-from farm.bus import Keys, owns
+from farm.auth import NO_SESSION, AuthError, Session, Sessions, answer_hello, sealed_by
+from farm.bus import Keys
 from farm.config import FarmConfig
 from farm.ratelimit import RateLimitedLog
 from farm.termination import ProfileError, check_answers
 from farm.wire import (
+    MAX_REPLY_BYTES,
+    MAX_REQUEST_BYTES,
     WireError,
     WireResult,
     WireTask,
@@ -56,6 +60,11 @@ class HeldQuery:
     worker: str
     want: int
     until: float
+    session: Session  # the worker's: the reply is sealed with it
+    seq: int  # the request's number, which the reply names
+
+
+HELLOS_PER_SECOND = 200  # handshakes taken a second (each costs an X25519 exchange); the rest dropped
 
 
 class Coordinator:
@@ -67,6 +76,8 @@ class Coordinator:
         clock: Callable[[], float] = time.monotonic,
         resume: Checkpoint | None = None,
         island: int | None = None,
+        *,
+        run_key: bytes,
     ) -> None:
         self.cfg = cfg
         self.island = island  # its index in a run of several islands; its run id is island_run_id(base, i)
@@ -74,6 +85,11 @@ class Coordinator:
         self.run_id = run_id
         self.keys = Keys(cfg.farm.prefix)
         self.clock = clock
+        self.run_key = run_key  # farm/auth.OPEN_KEY for an --open run
+        self.own_key = X25519PrivateKey.generate()  # this run's half of every handshake
+        self.sessions = Sessions()
+        self._hello_window = (0, 0)  # (second, handshakes in it)
+        self._tokens: set[str] = set()  # worker ids with a liveliness token (alive once they have a session)
         self.engine: AskTell = make_optimizer(cfg) if resume is None else resume.engine
         self.task_dict = cfg.task.to_dict()
         self.task_hash = cfg.task.content_hash()
@@ -89,7 +105,7 @@ class Coordinator:
             cfg, self.engine, self.dispatch, self.quota, self.stats, self._emit, self._tell, self._put_back
         )
         self.migration = Migration(
-            cfg, session, self.keys, run_id, island, self.engine, self.stats, self._emit, self.bad
+            cfg, session, self.keys, run_id, island, self.engine, self.stats, self._emit, self.bad, run_key
         )
         self._declared: list[object] = []
         self._listeners: list[Callable[[str, object], None]] = []
@@ -161,7 +177,12 @@ class Coordinator:
         put = self._events.put
         keys = self.keys
         self._declared = [
-            self.session.declare_queryable(keys.work(self.run_id), lambda q: put(("work", q)), complete=True),
+            self.session.declare_queryable(
+                keys.hellos(self.run_id), lambda q: put(("hello", q)), complete=True
+            ),
+            self.session.declare_queryable(
+                keys.works(self.run_id), lambda q: put(("work", q)), complete=True
+            ),
             self.session.declare_queryable(keys.task(self.run_id), lambda q: put(("task", q)), complete=True),
             self.session.liveliness().declare_subscriber(
                 keys.workers, lambda s: put(("worker", s)), history=True
@@ -178,7 +199,8 @@ class Coordinator:
         now = self.clock()
         self.checks.settle_all(now)
         for held in self._held:  # held=True: the wait was for work, not a round trip
-            self._reply(held.query, WorkReply(self.run_id, self.task_hash, (), True, held=True))
+            done = WorkReply(self.run_id, self.task_hash, (), True, held=True)
+            self._reply(held.query, done, held.session, held.seq)
         self._held.clear()
         # Queries still queued would keep their workers waiting for their timeout: answer them too,
         # after taking the results they carry (a closing coordinator answers every work query "done").
@@ -241,6 +263,8 @@ class Coordinator:
     def _handle(self, kind: str, item: object) -> None:
         if kind == "work":
             self._on_work(item)  # type: ignore[arg-type]
+        elif kind == "hello":
+            self._on_hello(item)  # type: ignore[arg-type]
         elif kind == "task":
             q: zenoh.Query = item  # type: ignore[assignment]
             with q:
@@ -254,12 +278,12 @@ class Coordinator:
     def _on_worker(self, sample: zenoh.Sample) -> None:
         worker = self.keys.worker_of(str(sample.key_expr))
         if sample.kind == zenoh.SampleKind.PUT:
-            if worker not in self.stats.workers_alive:
-                log.info("worker %s joined", worker)
-            self.stats.workers_alive.add(worker)
-            self.stats.workers_seen.add(worker)
-            self._emit("worker", (worker, True))
+            self._tokens.add(worker)
+            self._maybe_joined(worker)
             return
+        self._tokens.discard(worker)
+        if worker not in self.stats.workers_alive:
+            return  # a token nobody behind it ever proved: it never counted
         self.stats.workers_alive.discard(worker)
         # its waiting query leads nowhere now: tasks sent there would only come back by deadline
         self._held = deque(h for h in self._held if h.worker != worker)
@@ -275,28 +299,83 @@ class Coordinator:
             self._put_back(d, "worker left")
         self._emit("worker", (worker, False))
 
-    def _on_work(self, q: zenoh.Query) -> None:
+    def _maybe_joined(self, worker: str) -> None:
+        """A worker counts as alive once it has both a token and a session: a token alone proves
+        nothing (anyone may declare one), and a checker that is not there would hold checks up."""
+        session = self.sessions.get(worker)
+        proved = worker in self._tokens and session is not None and session.role == "worker"
+        if proved and worker not in self.stats.workers_alive:
+            log.info("worker %s joined", worker)
+            self.stats.workers_alive.add(worker)
+            self.stats.workers_seen.add(worker)
+            self._emit("worker", (worker, True))
+
+    def _on_hello(self, q: zenoh.Query) -> None:
+        """A member's handshake (farm/auth.py): its session, and an answer that proves the run key."""
+        now = int(self.clock())
+        second, count = self._hello_window
+        count = count + 1 if second == now else 1
+        self._hello_window = (now, count)
+        with q:
+            if count > HELLOS_PER_SECOND:
+                self.stats.hellos_dropped += 1
+                return
+            payload = q.payload.to_bytes() if q.payload is not None else b""
+            try:
+                session, answer = answer_hello(self.run_id, payload, self.own_key, self.run_key)
+            except AuthError as exc:
+                self.stats.impostors += "is not the id of its public key" in str(exc)
+                self.stats.bad_messages += 1
+                self.bad.warning("bad-hello", "refused a handshake: %s", exc)
+                return
+            if self.keys.member_of(str(q.key_expr)) != session.member:
+                self.stats.bad_messages += 1
+                self.bad.warning("bad-hello", "refused a handshake for %s under another key", session.member)
+                return
+            self.sessions.add(session)  # pending: it counts once a message opens with it
+            self.stats.sessions += 1
+            with contextlib.suppress(zenoh.ZError):
+                q.reply(q.key_expr, answer)
+
+    def _opened(self, q: zenoh.Query, kind: str) -> tuple[Session, int, bytes] | None:
+        """The session, number and body of a sealed query under a member's key; None (the query
+        answered with an unsealed "hello first", counted) if it has no session here or does not open
+        with one: a stranger's, a replay, or a member whose session this coordinator lost."""
         payload = q.payload.to_bytes() if q.payload is not None else b""
+        member = self.keys.member_of(str(q.key_expr))
+        try:
+            if sealed_by(payload, MAX_REQUEST_BYTES) != member:
+                raise AuthError("not sealed under the id of its key")
+            session, seq, body, proved = self.sessions.open(member, kind, payload, MAX_REQUEST_BYTES)
+        except AuthError as exc:
+            self.stats.unauthenticated += 1
+            self.bad.warning("unauthenticated", "dropped a %s query under %s's id: %s", kind, member, exc)
+            with q:  # the one reply a member without a session can use: an unsealed "hello first"
+                q.reply_err(encode_error(NO_SESSION))
+            return None
+        if proved and session.role == "worker":
+            self._maybe_joined(member)
+        return session, seq, body
+
+    def _on_work(self, q: zenoh.Query) -> None:
+        opened = self._opened(q, "work")
+        if opened is None:
+            return
+        session, seq, body = opened
         try:
             task = self.cfg.task
             check_every = task.channel_check_steps if task.channel.enabled else 0
-            req, dropped = decode_work_request(payload, task.sim.n_steps, check_every, task.signed_fitness)
-            if req.run != self.run_id:
+            req, dropped = decode_work_request(body, task.sim.n_steps, check_every, task.signed_fitness)
+            if req.run != self.run_id or req.worker != session.member or session.role != "worker":
                 raise WireError(
-                    f"work request names run {req.run!r}; this coordinator serves {self.run_id!r}"
+                    f"work request of {req.worker!r} for run {req.run!r} under the session of "
+                    f"{session.member!r} ({session.role}); this coordinator serves {self.run_id!r}"
                 )
         except WireError as exc:
             self.stats.bad_messages += 1
             self.bad.warning("bad-work", "dropped a bad work request: %s", exc)
-            with q:
-                q.reply_err(encode_error(str(exc)))
-            return
-        if not owns(req.worker, req.key):  # the id is made from the key (farm/bus.py)
-            self.stats.impostors += 1
-            msg = f"worker id {req.worker!r} does not belong to the key sent with it (docs/protocol.md)"
-            self.bad.warning("impostor", "refused a work request: %s", msg)
-            with q:
-                q.reply_err(encode_error(msg))
+            with q, contextlib.suppress(zenoh.ZError):  # sealed: the worker knows it is ours
+                q.reply(q.key_expr, session.seal("work-error", encode_error(str(exc)), seq))
             return
         now = self.clock()
         self.stats.queries += 1
@@ -306,13 +385,14 @@ class Coordinator:
         for r in req.results:
             self._on_result(req.worker, r, now)
         if self._closing or self.engine.done(now - self.stats.started):
-            self._reply(q, WorkReply(self.run_id, self.task_hash, (), True))
+            self._reply(q, WorkReply(self.run_id, self.task_hash, (), True), session, seq)
             return
         tasks = self._take(req.worker, req.want, now)
         if tasks or req.buffered > 0 or req.want == 0:
-            self._reply(q, self._work_reply(tasks))
+            self._reply(q, self._work_reply(tasks), session, seq)
         else:
-            self._held.append(HeldQuery(q, req.worker, req.want, now + self.cfg.farm.long_poll))
+            until = now + self.cfg.farm.long_poll
+            self._held.append(HeldQuery(q, req.worker, req.want, until, session, seq))
 
     def _on_result(self, worker: str, r: WireResult, now: float) -> None:
         outstanding = self.engine.request(r.eval_id)  # one lookup per result, used twice below
@@ -457,7 +537,7 @@ class Coordinator:
                 tasks = self._take(held.worker, held.want, now)
                 work_left = bool(tasks) or not may_take  # none for a worker that may take: none at all
             if tasks or held.until <= now:
-                self._reply(held.query, self._work_reply(tasks, held=True))
+                self._reply(held.query, self._work_reply(tasks, held=True), held.session, held.seq)
             else:
                 waiting.append(held)
         self._held = waiting
@@ -468,10 +548,19 @@ class Coordinator:
             self.publish_trajectories, self.dispatch.batch,
         )  # fmt: skip
 
-    def _reply(self, q: zenoh.Query, reply: WorkReply) -> None:
+    def _reply(self, q: zenoh.Query, reply: WorkReply, session: Session, seq: int) -> None:
+        payload = encode_work_reply(reply)
+        while len(payload) > MAX_REPLY_BYTES - 4096 and len(reply.tasks) > 1:  # huge genomes: fewer tasks
+            keep = reply.tasks[: len(reply.tasks) // 2]
+            for t in reply.tasks[len(keep) :]:
+                d = self.dispatch.inflight.get(t.eval_id)
+                if d is not None:
+                    self._put_back(d, "its work reply would have been too large")
+            reply = dataclasses.replace(reply, tasks=keep)
+            payload = encode_work_reply(reply)
         try:
             with q:
-                q.reply(q.key_expr, encode_work_reply(reply))
+                q.reply(q.key_expr, session.seal("work-reply", payload, seq))
         except zenoh.ZError as exc:  # defensive: a reply Zenoh refuses; its tasks come back by deadline
             log.debug("reply failed: %s", exc)
 

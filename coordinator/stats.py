@@ -21,8 +21,13 @@ class CoordinatorStats:
     queries: int = 0  # work requests answered or held
     migrants_out: int = 0  # genomes this island sent to others (docs/algorithm.md, "Islands")
     migrants_in: int = 0  # genomes it took from others
+    migrants_dropped: int = 0  # genomes that came faster than the migration interval lets an island send
     forged: int = 0  # results for an outstanding evaluation without the token its dispatch carried
-    impostors: int = 0  # requests whose worker id is not made from the key they carry
+    impostors: int = 0  # hellos whose member id is not made from the public key they carry
+    # sessions (farm/auth.py)
+    sessions: int = 0  # handshakes completed
+    unauthenticated: int = 0  # messages without a session, or that did not open with theirs (dropped)
+    hellos_dropped: int = 0  # handshakes past the rate a coordinator takes (a flood)
     quarantines: int = 0  # workers sent to quarantine (coordinator/quota.py), counted each time
     # verification (coordinator/verify.py)
     checks: int = 0  # results held until another worker evaluated them again
@@ -38,6 +43,11 @@ class CoordinatorStats:
     workers_alive: set[str] = field(default_factory=set)
     per_worker: Counter[str] = field(default_factory=Counter)  # accepted results by worker
     eval_wall: float = 0.0  # running mean of the workers' evaluation time, seconds
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        """A checkpoint of a build that counted less: the counters it did not have start at zero."""
+        self.__dict__.update(CoordinatorStats().__dict__)
+        self.__dict__.update(state)
 
 
 @dataclass(frozen=True)

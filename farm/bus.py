@@ -3,10 +3,12 @@
 Keys, under a configurable prefix (default ``farm``):
 
 - ``{prefix}/runs/{run}/coordinator``: liveliness token of a run's coordinator (workers discover runs);
-- ``{prefix}/runs/{run}/work``: queryable; a worker's query carries its finished results and asks
-  for more tasks, the reply carries tasks (pull-based: faster workers ask more often);
+- ``{prefix}/runs/{run}/hello/{member}``: queryable; a member's handshake with the coordinator
+  (farm/auth.py): the session every later message of theirs is sealed with;
+- ``{prefix}/runs/{run}/work/{worker}``: queryable; a worker's query carries its finished results and
+  asks for more tasks, the reply carries tasks (pull-based: faster workers ask more often);
 - ``{prefix}/runs/{run}/task``: queryable; the run's task description, fetched once by content hash;
-- ``{prefix}/runs/{run}/record``: queryable; the record's batches, pulled by a recorder
+- ``{prefix}/runs/{run}/record/{recorder}``: queryable; the record's batches, pulled by a recorder
   (record/feed.py), whose liveliness token is ``{prefix}/runs/{run}/recorders/{name}``;
 - ``{prefix}/runs/{run}/trajectories/{worker}``: puts; a worker's trajectories, for the recorder;
 - ``{prefix}/runs/{run}/migrants``: puts; an island's emigrants, for the islands it sends to;
@@ -15,22 +17,28 @@ Keys, under a configurable prefix (default ``farm``):
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 import secrets
-import socket
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
+from farm.auth import NO_SESSION, AuthError, Identity, Session, hello
+from farm.wire import decode_error
+
 DEFAULT_PREFIX = "farm"
+MAX_MESSAGE_BYTES = 16 << 20
 
 
 @dataclass(frozen=True)
 class Keys:
+    """The key space. The keys a member queries or puts on end with its id, so that a deployment's
+    access control can bind a certificate to the one id it was made for (app/secure.py)."""
+
     prefix: str = DEFAULT_PREFIX
 
     def coordinator(self, run: str) -> str:
@@ -40,14 +48,26 @@ class Keys:
     def coordinators(self) -> str:
         return f"{self.prefix}/runs/*/coordinator"
 
-    def work(self, run: str) -> str:
-        return f"{self.prefix}/runs/{run}/work"
+    def hello(self, run: str, member: str) -> str:
+        return f"{self.prefix}/runs/{run}/hello/{member}"
+
+    def hellos(self, run: str) -> str:
+        return f"{self.prefix}/runs/{run}/hello/*"
+
+    def work(self, run: str, worker: str) -> str:
+        return f"{self.prefix}/runs/{run}/work/{worker}"
+
+    def works(self, run: str) -> str:
+        return f"{self.prefix}/runs/{run}/work/*"
 
     def task(self, run: str) -> str:
         return f"{self.prefix}/runs/{run}/task"
 
-    def record(self, run: str) -> str:
-        return f"{self.prefix}/runs/{run}/record"
+    def record(self, run: str, recorder: str) -> str:
+        return f"{self.prefix}/runs/{run}/record/{recorder}"
+
+    def records(self, run: str) -> str:
+        return f"{self.prefix}/runs/{run}/record/*"
 
     def recorder(self, run: str, name: str) -> str:
         return f"{self.prefix}/runs/{run}/recorders/{name}"
@@ -81,6 +101,88 @@ class Keys:
     def worker_of(self, key: str) -> str:
         return str(key).rsplit("/", 1)[-1]
 
+    member_of = worker_of  # the last part of a key that ends with a member's id
+
+
+def ask(
+    session: zenoh.Session, key: str, payload: bytes, timeout: float
+) -> Iterator[tuple[bytes | None, bytes | None]]:
+    """The replies to a query, as they come: ``(payload, None)``, or ``(None, error payload)``. The
+    query reaches every queryable on ``key`` and every reply comes back, a stranger's among them
+    (docs/protocol.md, "Authentication"): the caller keeps only what opens with its session."""
+    replies = session.get(
+        key,
+        payload=payload,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout,
+    )
+    for reply in replies:
+        if reply.ok is not None:
+            yield reply.ok.payload.to_bytes(), None
+        elif reply.err is not None:
+            yield None, reply.err.payload.to_bytes()
+
+
+def handshake(
+    session: zenoh.Session,
+    keys: Keys,
+    run: str,
+    role: str,
+    identity: Identity,
+    run_key: bytes,
+    timeout: float = 3.0,
+) -> tuple[Session | None, int]:
+    """Say hello to ``run``'s coordinator: the session, if an answer proved it holds ``run_key``
+    (the first such answer is taken, whatever else holds the query), and how many answers did not."""
+    h = hello(run, role, identity)
+    strangers = 0
+    for payload, _ in ask(session, keys.hello(run, identity.id), h.payload(), timeout):
+        if payload is None:
+            continue
+        try:
+            return h.finish(payload, run_key), strangers
+        except AuthError:
+            strangers += 1
+    return None, strangers
+
+
+@dataclass
+class SealedAnswer:
+    """What a sealed query got back: the body of the one reply that opened (``error`` if the
+    coordinator sealed a refusal), or nothing; ``no_session`` if an unsealed "hello first" came."""
+
+    body: bytes | None = None
+    error: str | None = None
+    no_session: bool = False
+    strangers: int = 0  # replies that did not open: another peer's, a relay's, a replay
+
+
+def ask_sealed(
+    session: zenoh.Session, key: str, sealed: Session, kind: str, body: bytes, timeout: float, max_body: int
+) -> SealedAnswer:
+    """Query ``key`` with ``body`` sealed as ``kind``; the first reply that opens as ``kind-reply``
+    (or ``kind-error``) for this very request is the answer, every other one is dropped."""
+    payload = sealed.seal(kind, body)
+    seq = sealed.sent
+    out = SealedAnswer()
+    for data, err in ask(session, key, payload, timeout):
+        if data is None:
+            out.no_session |= err is not None and decode_error(err) == NO_SESSION
+            continue
+        for suffix in ("reply", "error"):
+            try:
+                _, got = sealed.open(f"{kind}-{suffix}", data, reply_to=seq, max_body=max_body)
+            except AuthError:
+                continue
+            if suffix == "reply":
+                out.body = got
+            else:
+                out.error = decode_error(got) or "an unreadable refusal"
+            return out
+        out.strangers += 1
+    return out
+
 
 _ISLAND = re.compile(r"^(.*)-i(\d+)(-r\d+)?$")
 
@@ -105,30 +207,6 @@ def island_index(run: str) -> int | None:
 def new_run_id() -> str:
     """Sortable by start time, unique across restarts: a restarted coordinator is a new run."""
     return time.strftime("%Y%m%dT%H%M%S", time.gmtime()) + "-" + secrets.token_hex(3)
-
-
-@dataclass(frozen=True)
-class WorkerIdentity:
-    """A worker id that proves itself: it ends with the fingerprint of a secret key that travels with
-    every work request, so no other peer can speak under it (docs/protocol.md, "Threats")."""
-
-    id: str
-    key: bytes
-
-
-def key_fingerprint(key: bytes) -> str:
-    return hashlib.sha256(key).hexdigest()[:16]  # 64 bits: a second preimage is out of reach
-
-
-def owns(worker_id: str, key: bytes) -> bool:
-    return worker_id.endswith("-" + key_fingerprint(key))
-
-
-def new_worker_id(name: str | None = None) -> WorkerIdentity:
-    if name is None:
-        name = socket.gethostname().split(".")[0].replace("/", "_").replace("*", "_") or "host"
-    key = secrets.token_bytes(16)
-    return WorkerIdentity(f"{name}-{key_fingerprint(key)}", key)
 
 
 def session_config(
@@ -158,6 +236,9 @@ def session_config(
     if lease_ms is not None:
         cfg.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     cfg.insert_json5("adminspace/enabled", "true")
+    # no message of the protocol is larger (a record reply is at most 4 MiB): a peer's bigger ones are
+    # refused by Zenoh before they cost the process anything
+    cfg.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
     return cfg
 
 

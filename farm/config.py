@@ -228,7 +228,7 @@ RANGES: dict[str, dict[str, Range]] = {
         "t_end": (0.0, 600.0, False, True),
         "record_every": (1, None, True, True),
     },
-    "genome": {"max_genes": (1, 10_000_000, True, True)},
+    "genome": {"max_genes": (1, 250_000, True, True)},  # a genome must fit a work reply (farm/wire.py)
     "engine": {
         "population": (4, 10_000_000, True, True),
         "queue_fraction": (0.0, 1.0, False, True),

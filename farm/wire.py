@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,9 +21,16 @@ from farm.genome import GeneBounds, Genome, GenomeError
 from farm.task import Task, Trajectory
 from farm.termination import Cut, ErrorProfile, ExitPenalty, ProfileError, check_profile
 
-PROTOCOL_VERSION = 5  # 3: dispatch tokens, worker keys (docs/protocol.md, "Threats"); 4: platform;
-# 5: trajectories published to a recorder, their digest in the result
+PROTOCOL_VERSION = 6  # 3: dispatch tokens, worker keys (docs/protocol.md, "Threats"); 4: platform;
+# 5: trajectories published to a recorder, their digest in the result; 6: sessions and sealed messages
+# (farm/auth.py): no key travels, and member ids are in the keys
 MAX_BATCH = 1024  # tasks or results in one message
+MAX_REQUEST_RESULTS = 64  # results a worker sends in one work request (the rest go with the next)
+# The most a message of each kind may be, checked before it is decoded: what the protocol itself
+# needs, so that no peer can make a decoder hold more than a few times that (docs/protocol.md)
+MAX_REQUEST_BYTES = 4 << 20  # 64 results, their profiles and (asked for) their float32 trajectories
+MAX_REPLY_BYTES = 8 << 20  # tasks and their genomes (a coordinator sends fewer when they would not fit)
+MAX_SMALL_BYTES = 64 << 10  # an error, a task description, migrants
 MAX_BATCH_HINT = 64  # tasks a coordinator may ask a worker to take at a time
 MAX_SAMPLES = 1_000_000  # samples in one trajectory
 MAX_PLATFORM = 200  # characters of a worker's platform description
@@ -104,7 +112,6 @@ class WorkRequest:
     want: int  # how many tasks the worker can take now
     buffered: int  # tasks it still holds; 0 means it is idle and may be kept waiting (long poll)
     results: tuple[WireResult, ...]
-    key: bytes = b""  # the worker's secret: the first request binds the worker id to it
     platform: str = ""  # OS, CPU, Python and library versions: what a deterministic result depends on
 
 
@@ -129,9 +136,47 @@ def pack_message(obj: dict[str, Any]) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 
 
-def unpack_message(data: bytes, what: str) -> dict[str, Any]:
+MAX_OBJECTS = 64 * MAX_BATCH  # arrays, maps and their elements in one message (a real one has a few thousand)
+
+
+class _TooManyObjects(Exception):
+    pass
+
+
+def _object_budget(limit: int) -> tuple[Callable[[list[Any]], list[Any]], Callable[[dict[Any, Any]], Any]]:
+    """msgpack hooks that count every array and map as it is made, with its elements, and stop the
+    decoding past ``limit``: bytes alone do not bound a decoder (an array of N empty arrays is N bytes
+    and N lists, about 70 times its size in memory, and 1.3 s for 5 MB), this does."""
+    left = [limit]
+
+    def on_list(items: list[Any]) -> list[Any]:
+        left[0] -= 1 + len(items)
+        if left[0] < 0:
+            raise _TooManyObjects
+        return items
+
+    def on_map(pairs: dict[Any, Any]) -> Any:
+        left[0] -= 1 + len(pairs)
+        if left[0] < 0:
+            raise _TooManyObjects
+        return pairs
+
+    return on_list, on_map
+
+
+def unpack_message(data: bytes, what: str, max_bytes: int = MAX_SMALL_BYTES) -> dict[str, Any]:
+    """A message's map, bounded before and while it is decoded: at most ``max_bytes``, no array or
+    map longer than a batch, at most MAX_OBJECTS arrays, maps and elements in all."""
+    if len(data) > max_bytes:
+        raise WireError(f"{what}: {len(data):,} bytes, more than the {max_bytes:,} it may have")
+    on_list, on_map = _object_budget(MAX_OBJECTS)
     try:
-        obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
+        obj = msgpack.unpackb(
+            data, raw=False, strict_map_key=True, list_hook=on_list, object_hook=on_map,
+            max_array_len=MAX_BATCH, max_map_len=64, max_str_len=max_bytes, max_bin_len=max_bytes,
+        )  # fmt: skip
+    except _TooManyObjects:
+        raise WireError(f"{what}: more than {MAX_OBJECTS:,} arrays, maps and elements") from None
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:
         raise WireError(f"{what}: not valid msgpack ({exc})") from None
     if not isinstance(obj, dict):
@@ -171,10 +216,10 @@ def _token(value: Any, name: str, what: str) -> bytes:
     return value
 
 
-def _batch(obj: dict[str, Any], key: str, what: str) -> list[Any]:
+def _batch(obj: dict[str, Any], key: str, what: str, most: int = MAX_BATCH) -> list[Any]:
     items = _field(obj, key, list, what)
-    if len(items) > MAX_BATCH:
-        raise WireError(f"{what}: {len(items)} {key}, more than {MAX_BATCH}")
+    if len(items) > most:
+        raise WireError(f"{what}: {len(items)} {key}, more than {most}")
     return items
 
 
@@ -380,7 +425,6 @@ def encode_work_request(req: WorkRequest) -> bytes:
             "want": req.want,
             "buffered": req.buffered,
             "results": [result_to_list(r) for r in req.results],
-            "key": req.key,
             "platform": req.platform,
         }
     )
@@ -393,11 +437,11 @@ def decode_work_request(
     diverging simulation, say) costs only itself, never the request or the other results. With
     ``n_steps`` (and the channel's ``check_every``) each result's profile is checked against the task."""
     what = "work request"
-    obj = unpack_message(data, what)
+    obj = unpack_message(data, what, MAX_REQUEST_BYTES)
     platform = _field(obj, "platform", str, what)[:MAX_PLATFORM]
     results: list[WireResult] = []
     dropped: list[str] = []
-    for i, item in enumerate(_batch(obj, "results", what)):
+    for i, item in enumerate(_batch(obj, "results", what, MAX_REQUEST_RESULTS)):
         try:
             results.append(
                 result_from_list(item, f"{what} result {i}", n_steps, check_every, platform, signed)
@@ -410,7 +454,6 @@ def decode_work_request(
         want=_int(obj.get("want"), "want", what, 0, MAX_BATCH),
         buffered=_int(obj.get("buffered"), "buffered", what, 0, MAX_BATCH),
         results=tuple(results),
-        key=_token(obj.get("key"), "worker key", what),
         platform=platform,
     )
     return request, dropped
@@ -448,7 +491,7 @@ def decode_work_reply(data: bytes, bounds: GeneBounds | None = None) -> tuple[Wo
     """The reply, and the tasks that were refused as ``(eval_id, attempt, reason, token)``: a task whose
     genome fails validation is dropped on its own, the others in the batch still run."""
     what = "work reply"
-    obj = unpack_message(data, what)
+    obj = unpack_message(data, what, MAX_REPLY_BYTES)
     run = _field(obj, "run", str, what)
     task_hash = _field(obj, "task", str, what)
     done = _field(obj, "done", bool, what)
@@ -517,7 +560,7 @@ def decode_migrants(data: bytes, bounds: GeneBounds, max_genomes: int) -> tuple[
     """The sending island's run id, the genomes that pass validation, and why the others did not.
     A migrant is evaluated where it arrives: the worst a sender can do is send poor genomes."""
     what = "migrants"
-    obj = unpack_message(data, what)
+    obj = unpack_message(data, what, MAX_REPLY_BYTES)  # genomes, as many as a work reply holds
     run = _field(obj, "run", str, what)
     items = _field(obj, "genomes", list, what)
     if len(items) > max_genomes:

@@ -5,9 +5,12 @@ Two streams reach the recorder (docs/recording.md, "The recorder role"):
 
 - **The feed**, coordinator to recorder. The coordinator's :class:`~coordinator.listener.RecordListener`
   writes to a :class:`FeedOut`: each message it would write becomes a compact item, and items go out in
-  numbered batches. The recorder pulls them with a query on ``{prefix}/runs/{run}/record`` that says
-  the next batch it wants and the batches it has flushed to its file; the coordinator forgets only
-  those. A recorder that falls behind, or is gone, leaves the batches waiting; past
+  numbered batches. The recorder pulls them with a query on ``{prefix}/runs/{run}/record/{recorder}``
+  that says the next batch it wants and the batches it has flushed to its file; the coordinator
+  forgets only those. Query and reply are sealed with the recorder's session (farm/auth.py): a
+  stranger cannot ack batches away or read them, a relay cannot change them. One recorder holds the
+  feed at a time; another is refused, counted and logged until the holder's token goes or it has
+  been silent for HOLDER_SILENCE. A recorder that falls behind, or is gone, leaves the batches waiting; past
   ``[record] max_backlog`` items the coordinator hands out no new work until it catches up, so
   evaluation records are never dropped (back-pressure). A new recorder takes over from the first
   batch not flushed.
@@ -37,7 +40,9 @@ import msgpack
 import numpy as np
 import zenoh
 
-from farm.wire import MAX_SAMPLES, WireError, pack_message, unpack_message, walk_problem
+from farm.auth import NO_SESSION, AuthError, Sessions, sealed_by
+from farm.bus import MAX_MESSAGE_BYTES
+from farm.wire import MAX_SAMPLES, WireError, encode_error, pack_message, unpack_message, walk_problem
 from record.reader import Scan
 from record.schemas import TOPICS
 from record.trajectory import ALL_TRAJECTORY_FIELDS, DELTA_ORDER, QUANTA, TRAJECTORY_FIELDS, layout, unpack
@@ -46,8 +51,12 @@ log = logging.getLogger("farm.recorder")
 
 JSON_TOPICS = tuple(t for t, (_, encoding) in TOPICS.items() if encoding == "json")
 _TOPIC_CODE = {t: i for i, t in enumerate(JSON_TOPICS)}
+_EVALUATION_CODE = _TOPIC_CODE["/evaluation"]
 MAX_REPLY_BYTES = 4 << 20  # batches in one answer to the recorder's query
 SEAL_ITEMS = 2000  # items in one batch at most
+SEAL_BYTES = 1 << 20  # trajectory bytes in one batch at most (a batch must fit one Zenoh message)
+MAX_TRAJECTORY_MESSAGE = 4 << 20  # a worker's put of trajectories (it puts the few of one work query)
+HOLDER_SILENCE = 10.0  # s without a query after which the recorder holding the feed may be replaced
 
 
 def digest(payload: bytes) -> bytes:
@@ -60,8 +69,10 @@ class FeedStats:
     batches: int = 0
     items: int = 0
     acknowledged: int = 0  # batches the recorder has flushed to its file
-    recorders_seen: set[str] = field(default_factory=set)
-    recorders_alive: set[str] = field(default_factory=set)
+    recorders_seen: set[str] = field(default_factory=set)  # recorders that held the feed
+    recorders_alive: set[str] = field(default_factory=set)  # recorder tokens (a token alone proves nothing)
+    refused_recorders: int = 0  # queries of a second recorder while one held the feed
+    unauthenticated: int = 0  # record queries without a session, or that did not open
 
 
 class FeedOut:
@@ -90,25 +101,36 @@ class FeedOut:
         }
         self._lock = threading.Lock()
         self._items: list[Any] = []  # the open batch
-        self._batches: deque[tuple[int, bytes, int]] = deque()  # (seq, packed items, item count)
+        self._batches: deque[tuple[int, bytes, int, int]] = deque()  # (seq, packed, items, evaluations)
+        self._open_evaluations = 0  # /evaluation items in the open batch
+        self._open_bytes = 0  # trajectory bytes in it
         self._next_seq = 0
         self._backlog = 0  # items in batches not acknowledged, plus the open batch
         self._acked = 0  # every batch below this is in a recorder's file
         self._ended = False
         self._declared: list[Any] = []
+        self._sessions: Sessions | None = None
+        self._holder: str | None = None  # the recorder the feed is served to
+        self._holder_seen = 0.0  # when it last queried (time.monotonic)
 
     # RecordOut ------------------------------------------------------------------------------------
     def _add(self, item: list[Any]) -> None:
         with self._lock:
             self._items.append(item)
             self._backlog += 1
-            if len(self._items) >= SEAL_ITEMS:
+            if len(self._items) >= SEAL_ITEMS or self._open_bytes >= SEAL_BYTES:
                 self._seal()
 
     def json(self, topic: str, obj: dict[str, Any], t: float) -> None:
-        self._add(["j", _TOPIC_CODE[topic], obj, t])
+        code = _TOPIC_CODE[topic]
+        if code == _EVALUATION_CODE:
+            with self._lock:
+                self._open_evaluations += 1
+        self._add(["j", code, obj, t])
 
     def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None:
+        with self._lock:
+            self._open_bytes += len(payload)
         self._add(["tb", eval_id, payload, t, replay_fitness])  # sent to the coordinator: passed on
 
     def expect_trajectory(self, eval_id: int, digest: bytes, t: float, replay_fitness: float | None) -> None:
@@ -146,16 +168,20 @@ class FeedOut:
     def _seal(self) -> None:  # with the lock held
         if self._items:
             packed = msgpack.packb(self._items, use_bin_type=True)
-            self._batches.append((self._next_seq, packed, len(self._items)))
+            self._batches.append((self._next_seq, packed, len(self._items), self._open_evaluations))
+            self._open_evaluations = 0
+            self._open_bytes = 0
             self.stats.batches += 1
             self.stats.items += len(self._items)
             self._next_seq += 1
             self._items = []
 
     # the bus -------------------------------------------------------------------------------------
-    def open(self, session: zenoh.Session, keys: Any) -> None:
+    def open(self, session: zenoh.Session, keys: Any, sessions: Sessions) -> None:
+        """Serve the feed on the bus to recorders with a session among ``sessions`` (the coordinator's)."""
+        self._sessions = sessions
         self._declared = [
-            session.declare_queryable(keys.record(self.run_id), self._on_query, complete=True),
+            session.declare_queryable(keys.records(self.run_id), self._on_query, complete=True),
             session.liveliness().declare_subscriber(
                 keys.recorders(self.run_id), self._on_recorder, history=True
             ),
@@ -171,34 +197,70 @@ class FeedOut:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                self.stats.recorders_seen.add(name)
                 self.stats.recorders_alive.add(name)
-                joined = True
-            else:
-                self.stats.recorders_alive.discard(name)
-                joined = False
+                return
+            self.stats.recorders_alive.discard(name)
+            if name != self._holder:
+                return
+            self._holder = None  # the next recorder takes over from the first batch not flushed
             waiting = self._backlog
             done = self._ended and self._acked >= self._next_seq
-        if joined:
-            log.info("recorder %s joined", name)
-        elif done:
+        if done:
             log.info("recorder %s left with the whole record", name)
         else:
             log.warning("recorder %s left; %d record items wait for the next one", name, waiting)
 
     def _on_query(self, q: zenoh.Query) -> None:
+        """A recorder's sealed query: answered, sealed, if it opens with a recorder's session and no
+        other recorder holds the feed; a refusal, sealed, if one does; "hello first" without a session."""
+        payload = q.payload.to_bytes() if q.payload is not None else b""
+        member = str(q.key_expr).rsplit("/", 1)[-1]
         try:
             with q:
                 try:
-                    q.reply(q.key_expr, self.answer(q.payload.to_bytes() if q.payload is not None else b""))
+                    if self._sessions is None or sealed_by(payload, 1 << 16) != member:
+                        raise AuthError("not sealed under the id of its key")
+                    session, seq, body, _ = self._sessions.open(member, "record", payload, 1 << 16)
+                    if session.role != "recorder":
+                        raise AuthError(f"{member} is a {session.role}, not a recorder")
+                except AuthError as exc:
+                    with self._lock:
+                        self.stats.unauthenticated += 1
+                    log.debug("refused a record query under %s: %s", member, exc)
+                    q.reply_err(encode_error(NO_SESSION))
+                    return
+                try:
+                    reply = session.seal("record-reply", self.answer(body, member), seq)
                 except WireError as exc:
-                    q.reply_err(pack_message({"error": str(exc)}))
+                    reply = session.seal("record-error", encode_error(str(exc)), seq)
+                q.reply(q.key_expr, reply)
         except zenoh.ZError as exc:
             log.debug("record reply failed: %s", exc)
 
-    def answer(self, request: bytes) -> bytes:
-        """The reply to a recorder's ``{"next": seq | None, "ack": seq}``: the batches from ``next``
-        (from the first one not acknowledged for a recorder that starts afresh, with the start)."""
+    def _hold(self, recorder: str) -> None:
+        """``recorder`` holds the feed, unless another does (WireError); with the lock held."""
+        now = time.monotonic()
+        holder = self._holder
+        if holder is not None and holder != recorder and now - self._holder_seen < HOLDER_SILENCE:
+            self.stats.refused_recorders += 1
+            if self.stats.refused_recorders in (1, 10, 100) or self.stats.refused_recorders % 1000 == 0:
+                log.warning(
+                    "refused recorder %s: recorder %s holds the record of run %s (%d refused so far)",
+                    recorder, holder, self.run_id, self.stats.refused_recorders,
+                )  # fmt: skip
+            raise WireError(f"run {self.run_id} is recorded by {holder}; one recorder at a time")
+        if holder != recorder:
+            log.info(
+                "recorder %s holds the record of run %s (from batch %d)", recorder, self.run_id, self._acked
+            )
+        self._holder = recorder
+        self._holder_seen = now
+        self.stats.recorders_seen.add(recorder)
+
+    def answer(self, request: bytes, recorder: str) -> bytes:
+        """The reply to ``recorder``'s ``{"next": seq | None, "ack": seq}``: the batches from ``next``
+        (from the first one not acknowledged for a recorder that starts afresh, with the start);
+        WireError if another recorder holds the feed or the query is not one."""
         obj = unpack_message(request, "record query")
         nxt, ack = obj.get("next"), obj.get("ack")
         if nxt is not None and (isinstance(nxt, bool) or not isinstance(nxt, int) or nxt < 0):
@@ -206,10 +268,11 @@ class FeedOut:
         if isinstance(ack, bool) or not isinstance(ack, int) or ack < 0:
             raise WireError(f"record query: ack = {ack!r} is not a batch number")
         with self._lock:
+            self._hold(recorder)
             if ack > self._next_seq:
                 raise WireError(f"record query: ack = {ack} is beyond the last batch ({self._next_seq})")
             while self._batches and self._batches[0][0] < ack:
-                _, _, n = self._batches.popleft()
+                _, _, n, _ = self._batches.popleft()
                 self._backlog -= n
             self._acked = max(self._acked, ack)
             self.stats.acknowledged = self._acked
@@ -220,7 +283,7 @@ class FeedOut:
             first = self._acked if nxt is None else nxt
             out: list[list[Any]] = []
             size = 0
-            for seq, packed, _ in self._batches:
+            for seq, packed, _, _ in self._batches:
                 if seq < first:
                     continue
                 if out and size + len(packed) > MAX_REPLY_BYTES:
@@ -248,6 +311,11 @@ class FeedOut:
         """New work may go out: a recorder has come, and the record waiting for it is not too long."""
         with self._lock:
             return bool(self.stats.recorders_seen) and self._backlog <= self.max_backlog
+
+    def missing_evaluations(self) -> int:
+        """Evaluations in no recorder's file yet: in batches not acknowledged, or not yet sealed."""
+        with self._lock:
+            return self._open_evaluations + sum(b[3] for b in self._batches if b[0] >= self._acked)
 
     def drained(self) -> bool:
         with self._lock:
@@ -400,7 +468,7 @@ def encode_trajectories(run: str, worker: str, payloads: list[bytes]) -> bytes:
 
 def decode_trajectories(data: bytes, max_items: int = 1024) -> tuple[str, list[bytes]]:
     what = "trajectory message"
-    obj = unpack_message(data, what)
+    obj = unpack_message(data, what, MAX_TRAJECTORY_MESSAGE)
     run, items = obj.get("run"), obj.get("items")
     if not isinstance(run, str):
         raise WireError(f"{what}: 'run' must be a string")
@@ -415,7 +483,7 @@ def encode_record_query(nxt: int | None, ack: int) -> bytes:
 
 def decode_record_reply(data: bytes) -> dict[str, Any]:
     what = "record reply"
-    obj = unpack_message(data, what)
+    obj = unpack_message(data, what, MAX_MESSAGE_BYTES)
     batches = obj.get("batches")
     if not isinstance(batches, list) or not all(
         isinstance(b, list) and len(b) == 2 and isinstance(b[0], int) and isinstance(b[1], bytes)

@@ -22,10 +22,11 @@ from typing import Any
 import msgpack
 import zenoh
 
-from farm.bus import Keys
+from farm.auth import OPEN_KEY, Session, new_identity
+from farm.bus import MAX_MESSAGE_BYTES, Keys, ask_sealed, handshake
 from farm.config import ConfigError, config_of
 from farm.ratelimit import RateLimitedLog
-from farm.wire import DIGEST_BYTES, WireError, decode_error
+from farm.wire import DIGEST_BYTES, WireError
 from record.feed import (
     JSON_TOPICS,
     TrajectoryMatcher,
@@ -66,6 +67,7 @@ class Recorder:
         poll: float = 0.05,
         trajectory_wait: float = 30.0,
         find_timeout: float = 60.0,
+        run_key: bytes = OPEN_KEY,
     ) -> None:
         self.session = session
         self.keys = keys
@@ -74,7 +76,11 @@ class Recorder:
         self.overwrite = overwrite
         self.poll = poll
         self.find_timeout = find_timeout
-        self.name = f"{socket.gethostname().split('.')[0]}-{os.getpid()}"
+        self.identity = new_identity(f"recorder-{socket.gethostname().split('.')[0]}-{os.getpid()}")
+        self.name = self.identity.id
+        self.run_key = run_key  # the feed is taken only from a coordinator that proves it holds it
+        self.sealed: Session | None = None  # the session with the run's coordinator
+        self.strangers = 0  # coordinator tokens and replies that did not prove the run key
         self.bad = RateLimitedLog(log)
         self.out: McapOut | None = None
         self.path: Path | None = None
@@ -92,6 +98,8 @@ class Recorder:
 
     # -- finding the run ------------------------------------------------------------------------------
     def find_run(self, stop: threading.Event) -> str:
+        """The newest run whose coordinator proves it holds the run key (a stranger's token, or a
+        run of another key, is passed over and counted); its session is kept in ``sealed``."""
         deadline = time.monotonic() + self.find_timeout
         while not stop.is_set() and time.monotonic() < deadline:
             runs = set()
@@ -100,11 +108,23 @@ class Recorder:
                     run = self.keys.run_of(str(reply.ok.key_expr))
                     if run is not None and (self.run_filter is None or run == self.run_filter):
                         runs.add(run)
-            if runs:
-                return max(runs)  # run ids sort by start time: the newest
+            for run in sorted(runs, reverse=True):  # run ids sort by start time: the newest first
+                if self._hello(run):
+                    return run
+                self.strangers += 1
+                log.warning("run %s: its coordinator did not prove it holds the run key; passed over", run)
             stop.wait(0.5)
         what = f"run {self.run_filter}" if self.run_filter else "any run"
-        raise RecorderError(f"no coordinator of {what} answered within {self.find_timeout:.0f} s")
+        raise RecorderError(
+            f"no coordinator of {what} that holds this run key answered within {self.find_timeout:.0f} s"
+        )
+
+    def _hello(self, run: str) -> bool:
+        self.sealed, strangers = handshake(
+            self.session, self.keys, run, "recorder", self.identity, self.run_key
+        )
+        self.strangers += strangers
+        return self.sealed is not None
 
     def _coordinator_there(self, run: str) -> bool:
         """Whether the run's coordinator token still answers a liveliness query."""
@@ -116,19 +136,9 @@ class Recorder:
         except zenoh.ZError:
             return False
 
-    def _other_recorders(self, run: str) -> list[str]:
-        names = []
-        for reply in self.session.liveliness().get(self.keys.recorders(run), timeout=2.0):
-            if reply.ok is not None:
-                names.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
-        return [n for n in names if n != self.name]
-
     # -- serving --------------------------------------------------------------------------------------
     def serve(self, stop: threading.Event) -> RecordingSummary:
-        run = self.find_run(stop)
-        others = self._other_recorders(run)
-        if others:  # two recorders would split the batches between two files
-            raise RecorderError(f"run {run} already has a recorder ({', '.join(others)})")
+        run = self.find_run(stop)  # a second recorder is refused by the coordinator (one at a time)
         sub = self.session.declare_subscriber(
             self.keys.trajectories(run), lambda s: self._arrive(s.payload.to_bytes())
         )
@@ -180,43 +190,60 @@ class Recorder:
             self.bad_items, self._ended,
         )  # fmt: skip
 
+    def _ask(self, run: str) -> bytes | None:
+        """The coordinator's sealed answer to the record query (next batch, acknowledged batches):
+        the one reply that opens with the session, None if none came; RecorderError if it refused."""
+        if self.sealed is None and not self._hello(run):
+            return None
+        assert self.sealed is not None
+        got = ask_sealed(
+            self.session, self.keys.record(run, self.name), self.sealed, "record",
+            encode_record_query(self._next, self._durable), 5.0, MAX_MESSAGE_BYTES,
+        )  # fmt: skip
+        self.strangers += got.strangers
+        if got.strangers:
+            self.bad.warning(
+                "stranger", "dropped %d record replies that did not open (a relay?)", got.strangers
+            )
+        if got.error is not None:  # another recorder holds the feed, or our query was not one
+            raise RecorderError(f"run {run} refused this recorder: {got.error}")
+        if got.body is None and got.no_session:
+            self.sealed = None  # the coordinator no longer has our session: hello again next time
+        return got.body
+
     def _pull(self, run: str) -> int | None:
         """Ask for the next batches and write them; the number taken, None if nobody answered."""
-        payload = encode_record_query(self._next, self._durable)
-        answered = False
+        body = self._ask(run)
+        if body is None:
+            return None
+        try:
+            obj = decode_record_reply(body)
+        except WireError as exc:
+            self.bad_items += 1
+            self.bad.warning("bad-feed", "dropped a bad record reply: %s", exc)
+            return 0
+        if self.out is None:
+            self._open(run, obj)
+        batches = obj["batches"]
+        if obj["last"] > self._next and (not batches or batches[0][0] > self._next):
+            raise RecorderError(  # acknowledged by another recorder: this file would end silently short
+                f"run {run} no longer holds record batch {self._next} (batches up to {obj['last']} "
+                "were acknowledged by another recorder); closing this file"
+            )
         taken = 0
-        for reply in self.session.get(self.keys.record(run), payload=payload, timeout=5.0):
-            if reply.ok is None:
-                message = decode_error(reply.err.payload.to_bytes()) if reply.err is not None else None
-                self.bad.warning("feed-error", "run %s refused the record query: %s", run, message)
-                continue
-            answered = True
-            try:
-                obj = decode_record_reply(reply.ok.payload.to_bytes())
-            except WireError as exc:
-                self.bad_items += 1
-                self.bad.warning("bad-feed", "dropped a bad record reply: %s", exc)
-                continue
-            if self.out is None:
-                self._open(run, obj)
-            batches = obj["batches"]
-            if obj["last"] > self._next and (not batches or batches[0][0] > self._next):
-                raise RecorderError(  # acknowledged by someone else: this file would end silently short
-                    f"run {run} no longer holds record batch {self._next} (batches up to {obj['last']} "
-                    "were acknowledged by another recorder?); closing this file"
-                )
-            for seq, packed in batches:
-                if seq != self._next:
-                    continue  # a batch already written, or an answer out of order
-                self._apply_batch(seq, packed)
-                taken += 1
-        return taken if answered else None
+        for seq, packed in batches:
+            if seq != self._next:
+                continue  # a batch already written
+            self._apply_batch(seq, packed)
+            taken += 1
+        return taken
 
     def _acknowledge(self, run: str) -> None:
         """Tell the coordinator that the last batch is in the file: it may close now."""
-        payload = encode_record_query(self._next, self._durable)
-        for _ in self.session.get(self.keys.record(run), payload=payload, timeout=5.0):
-            pass
+        try:
+            self._ask(run)
+        except RecorderError as exc:
+            log.warning("the last acknowledgement was refused: %s", exc)
 
     def _open(self, run: str, obj: dict[str, Any]) -> None:
         start = obj.get("start")

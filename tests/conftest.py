@@ -1,5 +1,10 @@
+import os
 import sys
 from pathlib import Path
+
+# Every test's run key, before anything reads the environment: the coordinators, workers and
+# recorders a test starts (threads or processes) all hold it (tests/farmkit.py, TEST_RUN_KEY).
+os.environ["LEGFARM_RUN_KEY"] = bytes(range(32)).hex()
 
 sys.path.insert(0, str(Path(__file__).parent))
 

@@ -17,10 +17,15 @@ import zenoh
 from app.local_processes import local_endpoint
 from coordinator.coordinator import Coordinator
 from coordinator.stats import CoordinatorSummary
+from farm.auth import RUN_KEY_ENV
 from farm.bus import listening_endpoints, new_run_id, session_config
 from farm.config import FarmConfig, load_config
 
 ROOT = Path(__file__).parent.parent
+# every test's run key, in the environment so that the processes tests start have it (conftest
+# puts it there before anything is imported; benchmarks that use these peers get it here)
+TEST_RUN_KEY = bytes(range(32))
+os.environ[RUN_KEY_ENV] = TEST_RUN_KEY.hex()
 
 
 def small_config(tournaments: int = 250, **farm: float) -> FarmConfig:
@@ -30,6 +35,25 @@ def small_config(tournaments: int = 250, **farm: float) -> FarmConfig:
         engine=dataclasses.replace(cfg.engine, max_tournaments=tournaments),
         farm=dataclasses.replace(cfg.farm, **farm),
     )
+
+
+def smoke_config_file(tmp_path: Path, tournaments: int, extra: str = "") -> Path:
+    """configs/smoke.toml with ``tournaments`` and ``extra`` TOML, written to ``tmp_path/run.toml``."""
+    cfg = tmp_path / "run.toml"
+    text = (ROOT / "configs/smoke.toml").read_text()
+    cfg.write_text(text.replace("max_tournaments = 1000", f"max_tournaments = {tournaments}") + extra)
+    return cfg
+
+
+def start_farm(*args: str, log: Path) -> subprocess.Popen[bytes]:
+    """``farm ARGS`` as a process, its output to ``log``."""
+    with log.open("w") as out:
+        return subprocess.Popen(
+            [sys.executable, "-m", "app", *args],
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
 
 
 def wait_until(predicate, timeout: float = 30.0, what: str = "condition") -> None:
@@ -53,7 +77,7 @@ class RunningCoordinator:
     ) -> None:
         self.session = zenoh.open(session_config("router", [listen], config_file=zenoh_config))
         self.endpoint = local_endpoint(listening_endpoints(self.session))
-        self.coordinator = Coordinator(cfg, self.session, new_run_id())
+        self.coordinator = Coordinator(cfg, self.session, new_run_id(), run_key=TEST_RUN_KEY)
         self.summary: CoordinatorSummary | None = None
         self.error: BaseException | None = None
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -115,9 +139,16 @@ class ScriptedWorker:
     answer. A peer that lies."""
 
     def __init__(
-        self, endpoint: str, run_id: str | None, answer, name: str = "scripted", platform: str = ""
+        self,
+        endpoint: str,
+        run_id: str | None,
+        answer,
+        name: str = "scripted",
+        platform: str = "",
+        run_key: bytes = TEST_RUN_KEY,
     ) -> None:
-        from farm.bus import Keys, new_worker_id
+        from farm.auth import new_identity
+        from farm.bus import Keys
 
         self.platform = platform
         self.session = zenoh.open(session_config("client", connect=[endpoint]))
@@ -128,7 +159,8 @@ class ScriptedWorker:
             run_id = max((r for r in runs if r), default=None)
         self.run_id = run_id
         self.answer = answer
-        self.identity = new_worker_id(name)
+        self.run_key = run_key
+        self.identity = new_identity(name)
         self.name = self.identity.id
         self.token = self.session.liveliness().declare_token(self.keys.worker(self.name))
         self.tasks = 0
@@ -140,19 +172,30 @@ class ScriptedWorker:
         return self
 
     def _loop(self) -> None:
-        from farm.wire import WireResult, WorkRequest, decode_work_reply, encode_work_request
+        from farm.bus import ask_sealed, handshake
+        from farm.wire import MAX_REPLY_BYTES, WireResult, WorkRequest, decode_work_reply, encode_work_request
 
         results: list = []
+        sealed = None
         while not self.stop.is_set():
-            msg = WorkRequest(self.run_id, self.name, 8, 0, tuple(results), self.identity.key, self.platform)
+            if sealed is None:
+                sealed, _ = handshake(
+                    self.session, self.keys, self.run_id, "worker", self.identity, self.run_key
+                )
+                if sealed is None:
+                    time.sleep(0.1)
+                    continue
+            msg = WorkRequest(self.run_id, self.name, 8, 0, tuple(results), self.platform)
             results = []
-            replies = list(
-                self.session.get(self.keys.work(self.run_id), payload=encode_work_request(msg), timeout=5.0)
+            key = self.keys.work(self.run_id, self.name)
+            got = ask_sealed(
+                self.session, key, sealed, "work", encode_work_request(msg), 5.0, MAX_REPLY_BYTES
             )
-            if not replies or replies[0].ok is None:
+            if got.body is None:
+                sealed = None if got.no_session else sealed
                 time.sleep(0.05)
                 continue
-            reply, _ = decode_work_reply(replies[0].ok.payload.to_bytes())
+            reply, _ = decode_work_reply(got.body)
             if reply.done:
                 return
             for t in reply.tasks:
@@ -202,10 +245,16 @@ class Garbler:
     def __init__(self, endpoint: str, run_id: str, rate: float = 200.0) -> None:
         import msgpack
 
-        from farm.bus import Keys
+        from farm.auth import new_identity
+        from farm.bus import Keys, handshake
 
         self.session = zenoh.open(session_config("client", connect=[endpoint]))
-        self.key = Keys().work(run_id)
+        identity = new_identity("garbler")
+        self.key = Keys().work(run_id, identity.id)
+        # half of what it sends is sealed with a session of its own: garbage from a member, not only
+        # from a stranger, must cost the coordinator nothing but the message
+        self.sealed, _ = handshake(self.session, Keys(), run_id, "worker", identity, TEST_RUN_KEY)
+        assert self.sealed is not None, "the garbler's hello was answered"
         self.rate = rate
         self.sent = 0
         self.payloads = [
@@ -226,6 +275,8 @@ class Garbler:
     def _loop(self) -> None:
         while not self.stop.is_set():
             payload = self.payloads[self.sent % len(self.payloads)]
+            if self.sent // len(self.payloads) % 2:
+                payload = self.sealed.seal("work", payload)
             try:
                 list(self.session.get(self.key, payload=payload, timeout=2.0))
             except zenoh.ZError:

@@ -9,19 +9,29 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from farmkit import RunningCoordinator, ScriptedWorker, WorkerProcess, free_port, small_config, wait_until
+from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PrivateKey
+from farmkit import (
+    TEST_RUN_KEY,
+    RunningCoordinator,
+    ScriptedWorker,
+    WorkerProcess,
+    free_port,
+    small_config,
+    wait_until,
+)
 
-from farm.bus import Keys, new_worker_id, session_config
+from farm.auth import Session, answer_hello, new_identity
+from farm.bus import Keys, ask_sealed, handshake, session_config
 from farm.genome import instruction_genome
 from farm.termination import complete_profile
 from farm.wire import (
+    MAX_REPLY_BYTES,
     PROTOCOL_VERSION,
     TOKEN_BYTES,
     WireResult,
     WireTask,
     WorkReply,
     WorkRequest,
-    decode_error,
     encode_work_reply,
     encode_work_request,
     result_to_list,
@@ -52,6 +62,46 @@ def check_complete(run, summary, cfg):
     assert st.tournaments == cfg.engine.max_tournaments
     assert summary.evaluations == st.evaluations > 2 * cfg.engine.max_tournaments
     assert summary.best_fitness < float("inf")
+
+
+class KeyedFake:
+    """A coordinator of a run of its own that holds the run key (a buggy one, not a stranger): it
+    answers hellos, then each work query with ``body(count)`` sealed, and task queries with ``task``."""
+
+    def __init__(self, session, run, body, task=None):
+        self.run, self.body, self.task = run, body, task
+        self.own = X25519PrivateKey.generate()
+        self.sessions = {}
+        self.asked = 0
+        keys = Keys()
+        self.decls = [
+            session.declare_queryable(keys.hellos(run), self._hello, complete=True),
+            session.declare_queryable(keys.works(run), self._work, complete=True),
+            session.liveliness().declare_token(keys.coordinator(run)),
+        ]
+        if task is not None:
+            self.decls.append(session.declare_queryable(keys.task(run), self._task, complete=True))
+
+    def _hello(self, q):
+        with q:
+            session, answer = answer_hello(self.run, q.payload.to_bytes(), self.own, TEST_RUN_KEY)
+            self.sessions[session.member] = session
+            q.reply(q.key_expr, answer)
+
+    def _work(self, q):
+        self.asked += 1
+        session = self.sessions[Keys().member_of(str(q.key_expr))]
+        seq, _ = session.open("work", q.payload.to_bytes())
+        with q:
+            q.reply(q.key_expr, session.seal("work-reply", self.body(self.asked), seq))
+
+    def _task(self, q):
+        with q:
+            q.reply(q.key_expr, self.task(self.asked))
+
+    def close(self):
+        for d in self.decls:
+            d.undeclare()
 
 
 def test_two_workers_complete_a_run_sharing_the_work(workers):
@@ -167,33 +217,46 @@ def test_bad_messages_to_a_running_coordinator_are_dropped_and_counted(workers):
     try:
         workers(run.endpoint)
         wait_until(lambda: run.evaluations > 20, what="evaluations")
-        work = Keys().work(run.coordinator.run_id)
-        errors = []
-        for payload in BAD_REQUESTS:
-            for reply in rogue.get(work, payload=payload, timeout=5.0):
-                errors.append(reply.err is not None)
+        run_id = run.coordinator.run_id
+        # a member (it said hello with the run key) whose requests are malformed
+        me = new_identity("rogue")
+        sealed, _ = handshake(rogue, Keys(), run_id, "worker", me, TEST_RUN_KEY)
+        assert sealed is not None
+        work = Keys().work(run_id, me.id)
+
+        def ask(body):
+            return ask_sealed(rogue, work, sealed, "work", body, 5.0, MAX_REPLY_BYTES)
+
+        errors = [ask(payload).error for payload in BAD_REQUESTS]
         # results for evaluations nobody asked for, with the right run id: counted as unknown
-        me = new_worker_id("rogue")
+        token = bytes(TOKEN_BYTES)
         unknown = {
             "v": PROTOCOL_VERSION,
-            "run": run.coordinator.run_id,
+            "run": run_id,
             "worker": me.id,
-            "key": me.key,
             "platform": "",
             "want": 0,
             "buffered": 1,
-            "results": [result_to_list(WireResult(10**9, 0, complete_profile(1.0, N), 0.1, token=me.key))],
+            "results": [result_to_list(WireResult(10**9, 0, complete_profile(1.0, N), 0.1, token=token))],
         }
-        list(rogue.get(work, payload=msgpack.packb(unknown), timeout=5.0))
+        ask(msgpack.packb(unknown))
         # a NaN result beside a good one: only the bad result is dropped, the request is answered
-        nan = result_to_list(WireResult(10**9 + 1, 0, complete_profile(float("nan"), N), 0.1, token=me.key))
-        mixed = {**unknown, "results": [nan]}
-        answers = list(rogue.get(work, payload=msgpack.packb(mixed), timeout=5.0))
+        nan = result_to_list(WireResult(10**9 + 1, 0, complete_profile(float("nan"), N), 0.1, token=token))
+        answered = ask(msgpack.packb({**unknown, "results": [nan]}))
+        # another member's id in the request: refused, its session is its own
+        impostor = ask(msgpack.packb({**unknown, "worker": "someone-else-0123456789abcdef"}))
+        # no session at all: the one unsealed answer is "hello first"
+        stranger = [
+            r.err is not None for r in rogue.get(Keys().work(run_id, "x-0"), payload=b"hi", timeout=5)
+        ]
         summary = run.finish()
         check_complete(run, summary, cfg)
-        assert errors == [True] * len(BAD_REQUESTS)  # each got an error reply naming the problem
-        assert [a.ok is not None for a in answers] == [True]
-        assert summary.stats.bad_messages == len(BAD_REQUESTS) + 1
+        assert all(errors), errors  # each got a sealed refusal naming the problem
+        assert "protocol version 99" in errors[2] and "not valid msgpack" in errors[0]
+        assert answered.body is not None and answered.error is None
+        assert impostor.error is not None and "someone-else" in impostor.error
+        assert stranger == [True] and summary.stats.unauthenticated >= 1
+        assert summary.stats.bad_messages == len(BAD_REQUESTS) + 2
         assert summary.stats.unknown_results == 1
     finally:
         rogue.close()
@@ -206,7 +269,6 @@ def test_a_worker_survives_a_coordinator_that_sends_garbage(workers, tmp_path):
     cfg = small_config(200)
     run = RunningCoordinator(cfg).start()
     fake = zenoh.open(session_config("client", connect=[run.endpoint]))
-    keys = Keys()
     fake_run = "29991231T000000-bogus"  # sorts after every real run: the worker tries it first
     bad_genome = instruction_genome([(7, 0.0, 1.0, 1.0)])  # joint 7 does not exist
     good_task_hash = cfg.task.content_hash()
@@ -217,42 +279,29 @@ def test_a_worker_survives_a_coordinator_that_sends_garbage(workers, tmp_path):
         encode_work_reply(WorkReply(fake_run, "broken-task", (), False)),  # its description is malformed
         encode_work_reply(WorkReply(fake_run, good_task_hash, (bad_task,), False)),
     ]
-    asked = []
 
-    def on_work(q):
-        asked.append(q)
-        with q:
-            q.reply(q.key_expr, answers[min(len(asked), len(answers)) - 1])
-
-    def on_task(q):
+    def task(asked):
         from farm.wire import encode_task_reply
 
-        with q:
-            if len(asked) <= 3:
-                broken = {**cfg.task.to_dict(), "leg": [1, 2]}
-                q.reply(q.key_expr, encode_task_reply(fake_run, "broken-task", broken))
-            else:
-                q.reply(q.key_expr, encode_task_reply(fake_run, good_task_hash, cfg.task.to_dict()))
+        if asked <= 3:
+            broken = {**cfg.task.to_dict(), "leg": [1, 2]}
+            return encode_task_reply(fake_run, "broken-task", broken)
+        return encode_task_reply(fake_run, good_task_hash, cfg.task.to_dict())
 
-    decls = [
-        fake.declare_queryable(keys.work(fake_run), on_work, complete=True),
-        fake.declare_queryable(keys.task(fake_run), on_task, complete=True),
-        fake.liveliness().declare_token(keys.coordinator(fake_run)),
-    ]
+    bogus = KeyedFake(fake, fake_run, lambda asked: answers[min(asked, len(answers)) - 1], task)
     try:
         w = workers(run.endpoint)
         summary = run.finish()
         check_complete(run, summary, cfg)
         # it comes back to the fake run after each back-off, and survives every answer
-        wait_until(lambda: len(asked) >= 4, timeout=60, what="four tries of the fake run")
+        wait_until(lambda: bogus.asked >= 4, timeout=60, what="four tries of the fake run")
         time.sleep(0.5)
         log = w.stop()
         assert "dropped a bad work reply" in log and "refused evaluation 1" in log
         assert "refused a task description: run 29991231T000000-bogus's task description: [leg]" in log
         assert "Traceback" not in log
     finally:
-        for d in decls:
-            d.undeclare()
+        bogus.close()
         fake.close()
         run.close()
 
@@ -313,7 +362,7 @@ def test_the_live_panel_on_a_terminal_screen(caplog):
     try:
         from coordinator.coordinator import Coordinator
 
-        c = Coordinator(cfg, session, "run-x")
+        c = Coordinator(cfg, session, "run-x", run_key=TEST_RUN_KEY)
         out = io.StringIO()
         console = Console(file=out, force_terminal=True, width=110, height=60, color_system=None)
         panel = Progress(console=console)
@@ -351,7 +400,7 @@ def test_without_a_terminal_the_panel_is_a_status_line():
     try:
         from coordinator.coordinator import Coordinator
 
-        c = Coordinator(cfg, session, "run-x")
+        c = Coordinator(cfg, session, "run-x", run_key=TEST_RUN_KEY)
         eng = c.engine
         while not eng.done():
             for r in eng.ask(8):
@@ -406,19 +455,12 @@ def test_a_worker_refuses_a_task_description_out_of_range_and_serves_the_real_ru
     fake_run = "29991231T000000-greedy"
     greedy = {**cfg.task.to_dict(), "sim": {**cfg.task.to_dict()["sim"], "dt": 1e-12}}
 
-    def on_work(q):
-        with q:
-            q.reply(q.key_expr, encode_work_reply(WorkReply(fake_run, "greedy", (), False)))
-
-    def on_task(q):
-        with q:
-            q.reply(q.key_expr, encode_task_reply(fake_run, "greedy", greedy))
-
-    decls = [
-        fake.declare_queryable(keys.work(fake_run), on_work, complete=True),
-        fake.declare_queryable(keys.task(fake_run), on_task, complete=True),
-        fake.liveliness().declare_token(keys.coordinator(fake_run)),
-    ]
+    bogus = KeyedFake(
+        fake,
+        fake_run,
+        lambda asked: encode_work_reply(WorkReply(fake_run, "greedy", (), False)),
+        lambda asked: encode_task_reply(fake_run, "greedy", greedy),
+    )
     try:
         # the worker picks the newest run it knows when it starts, so it usually meets the greedy one
         # first; on a loaded machine it may see the real run first and meet the greedy one when the real
@@ -436,46 +478,47 @@ def test_a_worker_refuses_a_task_description_out_of_range_and_serves_the_real_ru
         log = w.stop()
         assert "Traceback" not in log
     finally:
-        for d in decls:
-            d.undeclare()
+        bogus.close()
         fake.close()
         run.close()
 
 
 def test_a_stranger_cannot_fake_results_or_speak_as_another_worker(workers):
     """The attack of the trust issue: a peer that was never given a task sends fitness 0 for the
-    evaluations near the front, again and again, under its own id and under a real worker's. None of
-    it counts: the best is what the real worker simulated."""
+    evaluations near the front, again and again, under its own id (it has a session: results without
+    their tasks' tokens are forged) and under a real worker's (it has no session of that id: dropped
+    unopened). None of it counts: the best is what the real worker simulated."""
     cfg = small_config(200)
     run = RunningCoordinator(cfg).start()
     stranger = zenoh.open(session_config("client", connect=[run.endpoint]))
-    me = new_worker_id("stranger")
-    work = Keys().work(run.coordinator.run_id)
+    run_id = run.coordinator.run_id
+    me = new_identity("stranger")
+    sealed, _ = handshake(stranger, Keys(), run_id, "worker", me, TEST_RUN_KEY)
+    assert sealed is not None
     try:
         workers(run.endpoint)
         wait_until(lambda: run.coordinator.stats.workers_alive, what="a worker")
         victim = next(iter(run.coordinator.stats.workers_alive))
-        forged_sent = impostor_errors = 0
+        forged_sent = unanswered = 0
         while run.thread.is_alive() and forged_sent < 2000:
             front = run.evaluations
             fake = tuple(
                 WireResult(i, a, complete_profile(0.0, N), 0.001, token=bytes(TOKEN_BYTES))
                 for i in range(max(0, front - 20), front + 30)
                 for a in range(2)
-            )
+            )[:64]
             forged_sent += len(fake)
-            for worker, key in ((me.id, me.key), (victim, me.key)):
-                request = WorkRequest(run.coordinator.run_id, worker, 0, 1, fake, key)
-                for reply in stranger.get(work, payload=encode_work_request(request), timeout=5.0):
-                    if reply.err is not None:
-                        message = decode_error(reply.err.payload.to_bytes())
-                        assert message is not None and "does not belong to the key" in message
-                        impostor_errors += 1
+            for worker in (me.id, victim):
+                body = encode_work_request(WorkRequest(run_id, worker, 0, 1, fake))
+                got = ask_sealed(
+                    stranger, Keys().work(run_id, worker), sealed, "work", body, 5.0, MAX_REPLY_BYTES
+                )
+                unanswered += worker == victim and got.body is None and got.error is None
             time.sleep(0.05)
         summary = run.finish()
         check_complete(run, summary, cfg)
         assert summary.best_fitness > 0.0  # no forged zero got in
-        assert summary.stats.forged > 0 and impostor_errors == summary.stats.impostors > 0
+        assert summary.stats.forged > 0 and summary.stats.unauthenticated > 0 and unanswered > 0
         assert victim in summary.stats.per_worker and me.id not in summary.stats.per_worker
         assert sum(summary.stats.per_worker.values()) == summary.evaluations
     finally:
@@ -492,7 +535,7 @@ def test_a_late_answer_to_an_earlier_dispatch_still_counts_and_a_swapped_token_d
     cfg = small_config(50, verify_bests=False, verify_fraction=0.0)  # no result held for a check here
     session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
     try:
-        c = Coordinator(cfg, session, "unit-run")
+        c = Coordinator(cfg, session, "unit-run", run_key=TEST_RUN_KEY)
         told = []
         c.subscribe(lambda kind, payload: told.append(payload[2]) if kind == "result" else None)
         (first,) = c._take("slow-worker", 1, 0.0)
@@ -562,13 +605,16 @@ def test_a_quarantined_workers_waiting_query_does_not_hold_up_the_others():
     cfg = small_config(50)
     session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
     try:
-        c = Coordinator(cfg, session, "unit-run")
+        c = Coordinator(cfg, session, "unit-run", run_key=TEST_RUN_KEY)
         for k in range(STRIKES):  # the hole takes tasks and lets every one expire
             c.quota.dispatched("hole", 1)
             c.quota.expired("hole", 0.1 * k)
         assert c.quota.allowance("hole", 1.0) == 0
         hole, honest = Query(), Query()
-        c._held.extend([HeldQuery(hole, "hole", 8, 10.0), HeldQuery(honest, "honest", 8, 10.0)])
+        sealed = Session(bytes(32), "any", "worker")
+        c._held.extend(
+            [HeldQuery(hole, "hole", 8, 10.0, sealed, 1), HeldQuery(honest, "honest", 8, 10.0, sealed, 2)]
+        )
         c._serve_held(1.0)
         assert hole.replies == [] and len(honest.replies) == 1  # honest got its tasks at once
         assert [h.worker for h in c._held] == ["hole"]

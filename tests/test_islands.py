@@ -14,13 +14,14 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import zenoh
+from farmkit import TEST_RUN_KEY, free_port, wait_until
 
+from farm.auth import Session, island_key
 from farm.bus import Keys, island_base, island_index, island_run_id, session_config
 from farm.config import load_config
 from farm.genome import Genome, GenomeKind, random_genes
 from farm.wire import PROTOCOL_VERSION, encode_migrants
 from record.reader import scan
-from tests.farmkit import free_port, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -79,16 +80,26 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
         wait_until(lambda: len(islands()) == 2, timeout=60, what="both islands' tokens")
         first = islands()[0]
         bounds = load_config(ROOT / "configs/smoke.toml").task.bounds
-        joints, values = random_genes(GenomeKind.SPLINE, bounds, 3, np.random.default_rng(1))
+        rng = np.random.default_rng(1)
+        joints, values = random_genes(GenomeKind.SPLINE, bounds, 3, rng)
+        genes = random_genes(GenomeKind.INSTRUCTIONS, bounds, 3, rng)
+        key = island_key(TEST_RUN_KEY, island_base(first))
+        insider = Session(key, first, "island", sent=time.time_ns() // 1000)  # holds the run key
+        stranger = Session(island_key(bytes(32), island_base(first)), first, "island", sent=insider.sent)
         spline = encode_migrants(first, [Genome(GenomeKind.SPLINE, joints, values)])  # valid, wrong kind
+        poor = encode_migrants(first, [Genome(GenomeKind.INSTRUCTIONS, *genes)])  # valid, poor
         bad = [
             b"\xc1 not msgpack",
-            msgpack.packb({"v": PROTOCOL_VERSION, "run": first, "genomes": [{"kind": "nonsense"}]}),
-            msgpack.packb({"v": 1, "run": first, "genomes": []}),
-            spline,  # would crash the variation operators of an island of instruction genomes
+            insider.seal(
+                "migrants", msgpack.packb({"v": PROTOCOL_VERSION, "run": first, "genomes": [{"kind": "x"}]})
+            ),
+            encode_migrants(first, [Genome(GenomeKind.INSTRUCTIONS, *genes)]),  # not sealed
+            stranger.seal("migrants", poor),  # sealed without the run key
+            insider.seal("migrants", spline),  # would crash the variation operators of instruction genomes
         ]
-        while p.poll() is None and sent < 40:
-            liar.put(keys.migrants(first), bad[sent % 4])  # island 1 listens to island 0 (a ring)
+        while p.poll() is None and sent < 60:
+            # island 1 listens to island 0 (a ring); between the bad ones, a flood of valid poor migrants
+            liar.put(keys.migrants(first), bad[sent % 5] if sent % 2 else insider.seal("migrants", poor))
             sent += 1
             time.sleep(0.05)
     finally:
@@ -129,7 +140,8 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
     assert (tmp_path / "report" / "islands.png").stat().st_size > 10_000
     assert (tmp_path / "report" / "run-i1" / "convergence.png").exists()
     _, _, meta1 = _records(files[1])
-    assert sent >= 4 and int(meta1["summary"]["bad_messages"]) >= 4  # the liar's, counted and ignored
+    assert sent >= 10 and int(meta1["summary"]["bad_messages"]) >= 5  # the liar's, counted and ignored
+    assert int(meta1["summary"]["migrants_dropped"]) > 0  # the flood: more than the interval lets in
     assert "Traceback" not in text
 
 

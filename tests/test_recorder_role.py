@@ -24,7 +24,7 @@ from farm.wire import WireError
 from record.feed import FeedOut, TrajectoryMatcher, digest, encode_record_query, encode_trajectories
 from record.reader import scan
 from record.schemas import decode_trajectory, encode_trajectory
-from tests.farmkit import free_port, wait_until
+from tests.farmkit import free_port, smoke_config_file, start_farm, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,7 +35,7 @@ def _feed(max_backlog: int = 10_000) -> FeedOut:
 
 
 def _answer(feed: FeedOut, nxt: int | None, ack: int) -> dict:
-    return msgpack.unpackb(feed.answer(encode_record_query(nxt, ack)), raw=False)
+    return msgpack.unpackb(feed.answer(encode_record_query(nxt, ack), "rec"), raw=False)
 
 
 def test_the_feed_keeps_every_batch_until_the_recorder_has_flushed_it():
@@ -61,19 +61,19 @@ def test_the_feed_keeps_every_batch_until_the_recorder_has_flushed_it():
 def test_the_feed_refuses_queries_that_make_no_sense():
     feed = _feed()
     with pytest.raises(WireError, match="beyond the last batch"):
-        feed.answer(encode_record_query(0, 5))
+        feed.answer(encode_record_query(0, 5), "rec")
     with pytest.raises(WireError, match="ack = -1"):
-        feed.answer(encode_record_query(0, -1))
+        feed.answer(encode_record_query(0, -1), "rec")
     with pytest.raises(WireError, match="protocol version"):
-        feed.answer(msgpack.packb({"v": 1, "next": 0, "ack": 0}))
+        feed.answer(msgpack.packb({"v": 1, "next": 0, "ack": 0}), "rec")
     with pytest.raises(WireError, match="not valid msgpack"):
-        feed.answer(b"\xc1garbage")
+        feed.answer(b"\xc1garbage", "rec")
 
 
 def test_past_the_backlog_limit_no_new_work_goes_out():
     feed = _feed(max_backlog=3)
     assert not feed.may_dispatch()  # no recorder has come yet
-    feed.stats.recorders_seen.add("r")
+    feed.stats.recorders_seen.add("rec")
     assert feed.may_dispatch()
     for i in range(4):
         feed.json("/evaluation", {"eval_id": i}, float(i))
@@ -130,23 +130,6 @@ def test_the_matcher_drops_the_oldest_unclaimed_trajectories_past_its_memory():
 
 
 # -- through the real parts -------------------------------------------------------------------------
-def _config(tmp_path: Path, tournaments: int, extra: str = "") -> Path:
-    cfg = tmp_path / "run.toml"
-    text = (ROOT / "configs/smoke.toml").read_text()
-    cfg.write_text(text.replace("max_tournaments = 1000", f"max_tournaments = {tournaments}") + extra)
-    return cfg
-
-
-def _farm(*args: str, log: Path) -> subprocess.Popen[bytes]:
-    with log.open("w") as out:
-        return subprocess.Popen(
-            [sys.executable, "-m", "app", *args],
-            stdin=subprocess.DEVNULL,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-
-
 def _records(path: Path) -> tuple[list[dict], list[bytes], dict[str, dict[str, str]]]:
     s = scan(path)
     topics = {cid: ch.topic for cid, ch in s.channels.items()}
@@ -157,9 +140,9 @@ def _records(path: Path) -> tuple[list[dict], list[bytes], dict[str, dict[str, s
 
 def test_a_run_recorded_by_the_local_recorder_process_has_each_evaluation_and_trajectory_once(tmp_path):
     out = tmp_path / "run.mcap"
-    cfg = _config(tmp_path, 400)
+    cfg = smoke_config_file(tmp_path, 400)
     log = tmp_path / "coordinator.log"
-    p = _farm("coordinator", "-c", str(cfg), "--local-workers", "2", "-o", str(out), "-q", log=log)
+    p = start_farm("coordinator", "-c", str(cfg), "--local-workers", "2", "-o", str(out), "-q", log=log)
     assert p.wait(timeout=180) == 0, log.read_text()
     evaluations, trajectories, meta = _records(out)
     ids = Counter(e["eval_id"] for e in evaluations)
@@ -180,10 +163,10 @@ def test_trajectories_from_a_lying_peer_never_reach_the_file(tmp_path):
     and under a real worker's: none is written, each is counted unclaimed."""
     port = free_port()
     out = tmp_path / "run.mcap"
-    cfg = _config(tmp_path, 400)
+    cfg = smoke_config_file(tmp_path, 400)
     log = tmp_path / "coordinator.log"
     endpoint = f"tcp/127.0.0.1:{port}"
-    p = _farm(
+    p = start_farm(
         "coordinator", "-c", str(cfg), "--listen", endpoint, "--local-workers", "2", "-o", str(out), "-q",
         log=log,
     )  # fmt: skip
@@ -235,9 +218,9 @@ def test_no_recorder_no_work_and_a_killed_recorder_is_replaced_without_losing_an
     part is readable, and every evaluation is in one part or the other."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    cfg = _config(tmp_path, 1000, "\n[record]\nflush_every = 20\nflush_seconds = 0.2\n")
+    cfg = smoke_config_file(tmp_path, 1000, "\n[record]\nflush_every = 20\nflush_seconds = 0.2\n")
     log = tmp_path / "coordinator.log"
-    p = _farm(
+    p = start_farm(
         "coordinator", "-c", str(cfg), "--listen", endpoint, "--local-workers", "2", "--recorder", "remote",
         "-o", str(tmp_path / "suggested.mcap"), log=log,
     )  # fmt: skip
@@ -247,11 +230,11 @@ def test_no_recorder_no_work_and_a_killed_recorder_is_replaced_without_losing_an
         wait_until(lambda: "waiting for a recorder" in log.read_text(), timeout=60, what="the coordinator")
         time.sleep(2.0)  # the local workers are up by now, and ask for work
         came = time.time()
-        r1 = _farm("recorder", "--connect", endpoint, "-o", str(first), log=tmp_path / "r1.log")
+        r1 = start_farm("recorder", "--connect", endpoint, "-o", str(first), log=tmp_path / "r1.log")
         wait_until(lambda: first.exists() and first.stat().st_size > 300_000, timeout=90, what="part 1")
         r1.send_signal(signal.SIGKILL)
         r1.wait()
-        r2 = _farm("recorder", "--connect", endpoint, "-o", str(second), log=tmp_path / "r2.log")
+        r2 = start_farm("recorder", "--connect", endpoint, "-o", str(second), log=tmp_path / "r2.log")
         assert p.wait(timeout=240) == 0, log.read_text()
         assert r2.wait(timeout=60) == 0, (tmp_path / "r2.log").read_text()
     finally:
@@ -273,7 +256,7 @@ def test_a_killed_coordinator_leaves_a_complete_file_written_by_its_recorder(tmp
     """SIGKILL of the coordinator: its recorder process sees the run's token go, writes what came and
     closes the file with its footer, marked as a run that did not end."""
     out = tmp_path / "killed.mcap"
-    cfg = _config(tmp_path, 100_000, "\n[record]\nflush_every = 50\nflush_seconds = 0.5\n")
+    cfg = smoke_config_file(tmp_path, 100_000, "\n[record]\nflush_every = 50\nflush_seconds = 0.5\n")
     p = subprocess.Popen(
         [sys.executable, "-m", "app", "coordinator", "-c", str(cfg), "--local-workers", "2",
          "-o", str(out), "-q"],

@@ -331,7 +331,7 @@ class HandDriven:
 
         self.now = 100.0
         cfg = cfg or small_config(10_000, **farm)
-        self.c = Coordinator(cfg, None, "run-by-hand", clock=lambda: self.now)
+        self.c = Coordinator(cfg, None, "run-by-hand", clock=lambda: self.now, run_key=bytes(32))
 
     def join(self, *workers):
         self.c.stats.workers_alive.update(workers)

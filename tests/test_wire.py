@@ -11,7 +11,8 @@ from strategies import BOUNDS, genomes
 
 from farm.termination import Cut, ErrorProfile, complete_profile, profile_of
 from farm.wire import (
-    MAX_BATCH,
+    MAX_REQUEST_BYTES,
+    MAX_REQUEST_RESULTS,
     PROTOCOL_VERSION,
     TOKEN_BYTES,
     WireError,
@@ -80,8 +81,8 @@ def test_work_request_roundtrip_with_trajectories():
         WireResult(2, 1, complete_profile(1.5, 720), 0.004, None, trajectory(720), TOKEN),
         WireResult(3, 0, None, 0.0, "genome: joint 7", token=TOKEN),
     )
-    back, dropped = decode_work_request(encode_work_request(WorkRequest("r", "w", 3, 1, results, KEY)))
-    assert dropped == [] and back.key == KEY and back.results[0].token == TOKEN
+    back, dropped = decode_work_request(encode_work_request(WorkRequest("r", "w", 3, 1, results)))
+    assert dropped == [] and back.results[0].token == TOKEN
     assert same_profile(back.results[0].profile, CUT) and back.results[2] == results[2]
     assert back.results[0].profile.steps == 5
     tr = back.results[1].trajectory
@@ -91,13 +92,11 @@ def test_work_request_roundtrip_with_trajectories():
 
 def test_a_work_requests_platform_is_stamped_on_each_of_its_results_and_kept_short():
     results = (WireResult(1, 0, CUT, 0.001, token=TOKEN), WireResult(2, 0, None, 0.0, "x", token=TOKEN))
-    req = WorkRequest("r", "w", 3, 1, results, KEY, "Linux-x86_64 python 3.11")
+    req = WorkRequest("r", "w", 3, 1, results, "Linux-x86_64 python 3.11")
     back, _ = decode_work_request(encode_work_request(req))
     assert back.platform == "Linux-x86_64 python 3.11"
     assert [r.platform for r in back.results] == ["Linux-x86_64 python 3.11"] * 2
-    long, _ = decode_work_request(
-        encode_work_request(WorkRequest("r", "w", 1, 0, results, KEY, "x" * 10_000))
-    )
+    long, _ = decode_work_request(encode_work_request(WorkRequest("r", "w", 1, 0, results, "x" * 10_000)))
     assert long.platform == "x" * 200 and long.results[0].platform == long.platform
 
 
@@ -133,11 +132,11 @@ def _request(**changes):
         (msgpack.packb("hello"), "expected a map, got str"),
         (_request(v=1), f"protocol version 1, this build speaks {PROTOCOL_VERSION}"),
         (_request(platform=None), "'platform' has type NoneType"),
-        (_request(key=b"short"), "worker key must be 16 bytes"),
-        (_request(key=None), "worker key must be 16 bytes"),
         (_request(want=-1), r"want = -1 is not an integer in \[0, 1024\]"),
         (_request(want=True), "want = True is not an integer"),
-        (_request(results=[[1, 0, None, 0.1, "x", None]] * (MAX_BATCH + 1)), "more than 1024"),
+        (_request(results=[[1, 0, None, 0.1, "x", None]] * (MAX_REQUEST_RESULTS + 1)), "more than 64"),
+        (_request(results=[[[]] * 1000] * 64), "more than 65,536 arrays"),  # the array-of-arrays bomb
+        (b"\x91" * (MAX_REQUEST_BYTES + 1), "more than the 4,194,304"),
         (_request(worker=5), "'worker' has type int"),
         (_request(results="all of them"), "'results' has type str"),
     ],

@@ -6,6 +6,7 @@ import logging
 import multiprocessing as mp
 import os
 import signal
+import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -13,7 +14,8 @@ from pathlib import Path
 
 import zenoh
 
-from farm.bus import Keys, new_worker_id, session_config
+from farm.auth import OPEN_KEY, Identity, new_identity
+from farm.bus import Keys, session_config
 from worker.worker import Worker, fixed_time, simulate
 
 log = logging.getLogger("farm.worker")
@@ -31,6 +33,8 @@ class WorkerOptions:
     fake_eval_time: float | None = None
     lease_ms: int = 3000
     exit_after_run: bool = False
+    run_key: bytes = OPEN_KEY  # runs whose coordinator proves it holds this key are served (farm/auth.py)
+    identity: Identity | None = None  # this worker's own (secure mode: the one its certificate is for)
 
 
 def open_session(opts: WorkerOptions, stop: threading.Event) -> zenoh.Session | None:
@@ -56,9 +60,14 @@ def serve(opts: WorkerOptions, stop: threading.Event) -> None:
     try:
         evaluator = fixed_time(opts.fake_eval_time) if opts.fake_eval_time is not None else simulate
         keys = Keys(opts.prefix)
+        host = socket.gethostname().split(".")[0]
+        identities = [opts.identity] if opts.identity is not None else []
+        identities += [new_identity(host) for _ in range(opts.slots - len(identities))]
         workers = [
-            Worker(session, keys, new_worker_id(), opts.run, evaluator, exit_after_run=opts.exit_after_run)
-            for _ in range(opts.slots)
+            Worker(
+                session, keys, identity, opts.run_key, opts.run, evaluator, exit_after_run=opts.exit_after_run
+            )
+            for identity in identities
         ]
         threads = [threading.Thread(target=w.serve, args=(stop,), daemon=True) for w in workers[1:]]
         for t in threads:
@@ -70,9 +79,13 @@ def serve(opts: WorkerOptions, stop: threading.Event) -> None:
         done = sum(w.stats.evaluations for w in workers)
         bad = sum(w.stats.bad_messages for w in workers)
         refused = sum(w.stats.refused for w in workers)
+        strangers = sum(w.stats.strangers for w in workers)
+        unverified = sum(w.stats.unverified for w in workers)
         log.info(
-            "worker stopping: %d evaluations, %d bad messages dropped, %d tasks refused", done, bad, refused
-        )
+            "worker stopping: %d evaluations, %d bad messages dropped, %d tasks refused, "
+            "%d coordinator tokens of strangers ignored, %d unverified replies dropped",
+            done, bad, refused, strangers, unverified,
+        )  # fmt: skip
     finally:
         session.close()
 

@@ -23,12 +23,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from farm.bus import Keys, WorkerIdentity, island_base
+from farm.auth import NO_SESSION, AuthError, Identity, Session
+from farm.bus import Keys, ask, handshake, island_base
 from farm.config import ConfigError, task_from_dict
 from farm.ratelimit import RateLimitedLog
 from farm.task import Task
 from farm.termination import Cut, complete_profile
 from farm.wire import (
+    MAX_REPLY_BYTES,
+    MAX_REQUEST_RESULTS,
     RefusedTask,
     WireError,
     WireResult,
@@ -48,6 +51,7 @@ log = logging.getLogger("farm.worker")
 ISLAND_DWELL = 2.0  # s a worker serves one island of a run of several before it moves to the next
 # s without an answer to a work query before a worker asks whether the run's coordinator is still there
 RUN_SILENT_LIMIT = 5.0
+HELLO_TIMEOUT = 3.0  # s; a stranger that holds hellos costs a worker at most this, between runs
 
 Evaluator = Callable[[Task, WireTask, bool], WireResult]
 _DecodedReply = tuple[WorkReply, list[RefusedTask]]
@@ -122,6 +126,8 @@ class WorkerStats:
     evaluations: int = 0
     refused: int = 0
     bad_messages: int = 0
+    strangers: int = 0  # coordinator tokens whose run did not prove the run key: ignored
+    unverified: int = 0  # replies that did not open with the run's session: dropped
     runs: list[str] = field(default_factory=list)
 
 
@@ -132,7 +138,8 @@ class Worker:
         self,
         session: zenoh.Session,
         keys: Keys,
-        identity: WorkerIdentity,
+        identity: Identity,
+        run_key: bytes,
         run_filter: str | None = None,
         evaluator: Evaluator = simulate,
         request_timeout: float = 10.0,
@@ -142,8 +149,9 @@ class Worker:
         self.session = session
         self.platform = platform_description() if platform is None else platform
         self.keys = keys
+        self.identity = identity
         self.worker_id = identity.id
-        self.key = identity.key  # sent with every request: proves the id is ours (farm/bus.py)
+        self.run_key = run_key  # a run is followed only if its coordinator proves it holds this
         self.run_filter = run_filter
         self.evaluator = evaluator
         self.request_timeout = request_timeout
@@ -156,6 +164,8 @@ class Worker:
         self._strikes: dict[str, int] = {}
         self._runs_changed = threading.Event()
         self._lock = threading.Lock()
+        self._sessions: dict[str, Session] = {}  # run -> the session its coordinator proved itself in
+        self._unproven: set[str] = set()  # runs whose last hello found no coordinator holding the key
         self._tasks: dict[str, Task] = {}  # task hash -> description
         self._unsent: dict[str, list[WireResult]] = {}  # results of a run left for a while
         self._eval_time = 0.005  # running mean, seconds; sizes the prefetch
@@ -204,7 +214,11 @@ class Worker:
         """Another island of ``run``'s run is still going."""
         base = island_base(run)
         with self._lock:
-            return any(island_base(r) == base and r not in self._finished for r in self._runs if r != run)
+            return any(
+                island_base(r) == base and r not in self._finished and r not in self._unproven
+                for r in self._runs
+                if r != run
+            )
 
     def _coordinator_there(self, run: str) -> bool:
         """Whether ``run``'s coordinator token answers a liveliness query now."""
@@ -257,14 +271,43 @@ class Worker:
             sub.undeclare()
             token.undeclare()
 
+    def _session_for(self, run: str) -> Session | None:
+        """The run's session, after a hello if there is none yet; None (the run left alone for a
+        while, counted) if no answer proves the coordinator holds the run key: a stranger's token."""
+        sealed = self._sessions.get(run)
+        if sealed is not None:
+            return sealed
+        sealed, strangers = handshake(
+            self.session, self.keys, run, "worker", self.identity, self.run_key, HELLO_TIMEOUT
+        )
+        self.stats.unverified += strangers
+        with self._lock:
+            if sealed is None:
+                self._unproven.add(run)
+            else:
+                self._unproven.discard(run)
+        if sealed is None:
+            self.stats.strangers += 1
+            self.bad.warning(
+                "stranger", "run %s: no coordinator there proved it holds the run key; ignored for now", run
+            )
+            self._penalise(run)
+            return None
+        self._sessions[run] = sealed
+        return sealed
+
     def _task_for(self, run: str, task_hash: str) -> Task | None:
+        """The task named ``task_hash`` by a verified reply: any answer whose description hashes to
+        it will do (it is content-addressed), so this query needs no session."""
         if task_hash in self._tasks:
             return self._tasks[task_hash]
-        for reply in self.session.get(self.keys.task(run), timeout=self.request_timeout):
-            if reply.ok is None:
+        for data, _ in ask(self.session, self.keys.task(run), b"", self.request_timeout):
+            if data is None:
                 continue
             try:
-                _, got_hash, d = decode_task_reply(reply.ok.payload.to_bytes())
+                _, got_hash, d = decode_task_reply(data)
+                if got_hash != task_hash:
+                    raise ConfigError(f"a description of task {got_hash[:12]}, not {task_hash[:12]}")
                 # the config's own ranges: a description asking for 3e12 steps would exhaust memory
                 task = task_from_dict(d, f"run {run}'s task description")
                 actual_hash = task.content_hash()
@@ -287,6 +330,8 @@ class Worker:
         return None
 
     def _serve_run(self, run: str, stop: threading.Event) -> None:
+        if self._session_for(run) is None:
+            return
         results = self._unsent.pop(run, [])
         try:
             self._serve_run_loop(run, stop, results)
@@ -316,7 +361,7 @@ class Worker:
         """Serves ``run`` until it is over for this worker: done, gone, misbehaving, or (``move_at``
         passed, another island still going) handed back to move on. Each pass sends the next work query
         if one is due, then simulates a buffered task while the query travels, then acts on its reply."""
-        s = _RunSession(run, results, to_publish)
+        s = _RunSession(run, results, to_publish, self._sessions[run])
         while not stop.is_set() and self._run_alive(run):
             moving = time.monotonic() >= move_at and self._group_alive(run)
             if moving and s.pending is None and not s.buffer and not s.results and not s.to_publish:
@@ -332,7 +377,7 @@ class Worker:
             if got is None:
                 continue
             s.pending = None
-            if not self._take_reply(s, *got):
+            if not self._take_reply(s, got):
                 return
 
     def _send_work_request(self, s: _RunSession, moving: bool) -> None:
@@ -341,18 +386,21 @@ class Worker:
         if s.to_publish:
             self._publish(s.run, s.to_publish)
         want = 0 if moving else max(1, self._prefetch() - len(s.buffer))
-        msg = WorkRequest(
-            s.run, self.worker_id, want, len(s.buffer), tuple(s.results), self.key, self.platform
-        )
-        s.in_transit = s.results[:]
-        s.results.clear()
+        s.in_transit = s.results[:MAX_REQUEST_RESULTS]  # the rest go with the next query
+        del s.results[:MAX_REQUEST_RESULTS]
+        msg = WorkRequest(s.run, self.worker_id, want, len(s.buffer), tuple(s.in_transit), self.platform)
+        payload = s.session.seal("work", encode_work_request(msg))
         s.sent_at = time.perf_counter()
-        pending = _PendingQuery()
+        pending = _PendingQuery(s.session, s.session.sent)
         s.pending = pending
+        # every queryable on the key gets the query, a stranger's too: the first reply that opens
+        # with the session is the answer, whoever else answers or holds the query (docs/protocol.md)
         self.session.get(
-            self.keys.work(s.run),
+            self.keys.work(s.run, self.worker_id),
             zenoh.handlers.Callback(pending.on_reply, pending.on_drop, indirect=False),
-            payload=encode_work_request(msg),
+            payload=payload,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
             timeout=self.request_timeout,
         )
 
@@ -373,20 +421,26 @@ class Worker:
                 s.to_publish.append(payload)
         s.results.append(r)
 
-    def _take_reply(self, s: _RunSession, reply: zenoh.Reply | None, arrived: float) -> bool:
-        """Acts on the work query's ``reply`` (None: the query ended unanswered), which arrived at
-        ``arrived``; False when serving the run is over (done, gone, refused or misbehaving)."""
-        if reply is None or (reply.err is not None and decode_error(reply.err.payload.to_bytes()) is None):
-            return self._unanswered(s, reply)
+    def _take_reply(self, s: _RunSession, answer: _Answer) -> bool:
+        """Acts on the work query's answer (the one reply that opened with the session, or none);
+        False when serving the run is over (done, gone, refused or misbehaving)."""
+        self.stats.unverified += answer.strangers
+        if answer.body is None:
+            if answer.no_session:  # the coordinator lost our session, or never opened it: hello again
+                self._sessions.pop(s.run, None)
+                s.results[:0] = s.in_transit
+                return False
+            return self._unanswered(s)
         s.silent_since = None
-        if reply.err is not None:
-            message = decode_error(reply.err.payload.to_bytes())
+        if answer.refused:
+            message = decode_error(answer.body)
             self.stats.bad_messages += 1
             # the request as a whole was refused: sending its results again would be refused again
             self.bad.warning("refused", "run %s refused our request: %s", s.run, message)
             self._penalise(s.run)
             return False
-        payload = reply.ok.payload.to_bytes() if reply.ok is not None else b""
+        payload = answer.body
+        arrived = answer.arrived
         decoded = self._decode_reply(s, payload)
         if decoded is None:
             return False
@@ -406,13 +460,11 @@ class Worker:
         self._take_work(s, work, refused)
         return True
 
-    def _unanswered(self, s: _RunSession, reply: zenoh.Reply | None) -> bool:
+    def _unanswered(self, s: _RunSession) -> bool:
         """The query's results go again with the next one; False when the run has been silent for
         RUN_SILENT_LIMIT and its coordinator's token no longer answers (the run is left)."""
-        # no answer, or Zenoh's own error (a timeout): the coordinator is gone or slow; resend
+        # no answer that opened (a timeout, or only strangers'): the coordinator is gone or slow; resend
         s.results[:0] = s.in_transit
-        if reply is not None and reply.err is not None:
-            log.info("run %s did not answer: %s", s.run, reply.err.payload.to_bytes()[:100])
         s.silent_since = s.silent_since or time.monotonic()
         if time.monotonic() - s.silent_since > RUN_SILENT_LIMIT and not self._coordinator_there(s.run):
             log.info("run %s is silent and its coordinator's token gone: leaving it", s.run)
@@ -509,26 +561,71 @@ class Worker:
         return max(self._cover(), self._low_water() + self._batch)
 
 
-class _PendingQuery:
-    """The reply to one work query, taken from Zenoh's thread with its arrival time (the loop may be
-    busy simulating when it arrives, and the round-trip estimate must not include that)."""
+@dataclass
+class _Answer:
+    """What one work query got: the body of the reply that opened (``refused``: the coordinator's
+    sealed refusal), or none; with its arrival time, the unsealed "hello first" and the strangers."""
 
-    def __init__(self) -> None:
-        self._box: queue.SimpleQueue[tuple[zenoh.Reply | None, float]] = queue.SimpleQueue()
+    body: bytes | None
+    arrived: float
+    refused: bool = False
+    no_session: bool = False
+    strangers: int = 0
+
+
+class _PendingQuery:
+    """The answer to one work query, taken from Zenoh's thread with its arrival time (the loop may be
+    busy simulating when it arrives, and the round-trip estimate must not include that). Replies are
+    opened there: the first that opens with the session for this request is the answer, at once (a
+    stranger holding the query delays nothing); the rest are counted and dropped."""
+
+    def __init__(self, session: Session, seq: int) -> None:
+        self.session = session
+        self.seq = seq
+        self._box: queue.SimpleQueue[_Answer] = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._answered = False
+        self._no_session = False
+        self._strangers = 0
 
     def on_reply(self, reply: zenoh.Reply) -> None:
-        self._box.put((reply, time.perf_counter()))
+        if reply.ok is None:  # an error: the coordinator's unsealed "hello first", Zenoh's or a stranger's
+            err = reply.err.payload.to_bytes() if reply.err is not None else b""
+            with self._lock:
+                self._no_session |= decode_error(err) == NO_SESSION
+            return
+        data = reply.ok.payload.to_bytes()
+        for kind, refused in (("work-reply", False), ("work-error", True)):
+            try:
+                _, body = self.session.open(kind, data, reply_to=self.seq, max_body=MAX_REPLY_BYTES)
+            except AuthError:
+                continue
+            with self._lock:
+                if self._answered:
+                    return
+                self._answered = True
+                strangers = self._strangers
+            self._box.put(_Answer(body, time.perf_counter(), refused, strangers=strangers))
+            return
+        with self._lock:
+            self._strangers += 1
 
-    def on_drop(self) -> None:  # the query is over; after a reply this marker is never read
-        self._box.put((None, time.perf_counter()))
+    def on_drop(self) -> None:  # the query is over; after an answer this marker is never read
+        with self._lock:
+            if self._answered:
+                return
+            answer = _Answer(
+                None, time.perf_counter(), no_session=self._no_session, strangers=self._strangers
+            )
+        self._box.put(answer)
 
-    def poll(self) -> tuple[zenoh.Reply | None, float] | None:
+    def poll(self) -> _Answer | None:
         try:
             return self._box.get_nowait()
         except queue.Empty:
             return None
 
-    def wait(self) -> tuple[zenoh.Reply | None, float]:
+    def wait(self) -> _Answer:
         return self._box.get()
 
 
@@ -539,6 +636,7 @@ class _RunSession:
     run: str
     results: list[WireResult]  # finished and not yet sent: the caller's list, changed in place
     to_publish: list[bytes]  # trajectories for the recorder, put before their results go
+    session: Session  # the run's: every query is sealed with it, every reply must open with it
     buffer: deque[WireTask] = field(default_factory=deque)  # tasks given and not yet simulated
     in_transit: list[WireResult] = field(default_factory=list)  # the results the pending query carries
     pending: _PendingQuery | None = None  # the outstanding work query's reply handler
