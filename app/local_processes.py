@@ -68,14 +68,44 @@ def start_local_process(
 def start_local_workers(
     cfg: FarmConfig, n: int, endpoint: str, run_id: str, secure: Path | None = None
 ) -> list[LocalProcess]:
-    cmd = farm_command(
-        "worker", "--connect", endpoint, "--run", run_id, "--prefix", cfg.farm.prefix,
-        "--lease-ms", str(cfg.farm.worker_lease_ms), "--procs", "1", "--exit-after-run", "--quiet",
-        secure=secure,
-    )  # fmt: skip
+    """``n`` worker processes for ``run_id``; secured, each with a worker bundle of its own (one
+    certificate is one worker: app/secure.py). ValueError if there are fewer bundles than ``n``."""
+    bundles: list[Path | None] = [None] * n
+    if secure is not None:
+        from app.secure import worker_bundles
+
+        found = worker_bundles(secure)
+        if len(found) < n:
+            raise ValueError(
+                f"--local-workers {n} needs {n} worker bundles in {secure}/workers, it has {len(found)}: "
+                f"add them with `farm secure add-worker {secure}`"
+            )
+        bundles = list(found[:n])
     # Nothing of theirs goes to the terminal directly: raw lines there tear the coordinator's live
     # panel. What they print on stderr (warnings) is logged here, above the panel and into /log.
-    return [start_local_process(cmd, f"local worker {i}", nice=LOCAL_WORKER_NICE) for i in range(n)]
+    return [
+        start_local_process(
+            farm_command(
+                "worker",
+                "--connect",
+                endpoint,
+                "--run",
+                run_id,
+                "--prefix",
+                cfg.farm.prefix,
+                "--lease-ms",
+                str(cfg.farm.worker_lease_ms),
+                "--procs",
+                "1",
+                "--exit-after-run",
+                "--quiet",
+                secure=bundle,
+            ),
+            f"local worker {i}",
+            nice=LOCAL_WORKER_NICE,
+        )
+        for i, bundle in enumerate(bundles)
+    ]
 
 
 def _forward(proc: subprocess.Popen[str], name: str) -> None:
