@@ -26,6 +26,7 @@ import hashlib
 import hmac
 import os
 import secrets
+import struct
 import threading
 from collections import OrderedDict
 from collections.abc import Mapping
@@ -47,7 +48,10 @@ RUN_KEY_FILE_ENV = "LEGFARM_RUN_KEY_FILE"  # a file that holds it (default: defa
 ROLES = ("worker", "recorder")
 # the one answer the coordinator gives without a session (unsealed): the member must say hello first
 NO_SESSION = "no session: say hello first (docs/protocol.md, Authentication)"
-# an envelope is a small map; its caps keep a hostile one from costing more than its bytes
+# a sealed message: b"S6", the member id's length (1 byte), the sequence number (8, little-endian)
+_MAGIC = b"S6"
+_HEADER = struct.Struct("<2sBQ")
+# a handshake is a small map; its caps keep a hostile one from costing more than its bytes
 _ENVELOPE_LIMITS = {"max_array_len": 0, "max_map_len": 8, "max_str_len": 256, "max_ext_len": 0}
 
 
@@ -129,7 +133,7 @@ def owns(member_id: str, public: bytes) -> bool:
 
 
 def new_identity(name: str) -> Identity:
-    clean = name.replace("/", "_").replace("*", "_").replace("$", "_") or "member"
+    clean = name.replace("/", "_").replace("*", "_").replace("$", "_")[:100] or "member"
     private = X25519PrivateKey.generate()
     return Identity(f"{clean}-{fingerprint(private.public_key().public_bytes_raw())}", private)
 
@@ -170,8 +174,9 @@ class Session:
     received: int = 0  # the last one it opened: a replay (or an older message) does not open again
 
     def _mac(self, kind: bytes, seq: int, body: bytes) -> bytes:
-        h = hashlib.blake2b(key=self.key, digest_size=MAC_BYTES)
-        h.update(kind + b"\0" + self.member.encode() + b"\0" + seq.to_bytes(8, "little") + body)
+        head = kind + b"\0" + self.member.encode() + b"\0" + seq.to_bytes(8, "little")
+        h = hashlib.blake2b(head, key=self.key, digest_size=MAC_BYTES)
+        h.update(body)  # not concatenated: a body of megabytes is not copied
         return h.digest()
 
     def seal(self, kind: str, body: bytes, seq: int | None = None) -> bytes:
@@ -179,8 +184,9 @@ class Session:
         if seq is None:
             self.sent += 1
             seq = self.sent
+        member = self.member.encode()
         mac = self._mac(kind.encode(), seq, body)
-        return msgpack.packb({"m": self.member, "s": seq, "b": body, "t": mac}, use_bin_type=True)
+        return b"".join((_HEADER.pack(_MAGIC, len(member), seq), member, mac, body))
 
     def open(
         self, kind: str, data: bytes, reply_to: int | None = None, max_body: int = 16 << 20
@@ -204,20 +210,24 @@ class Session:
 
 
 def _envelope(data: bytes, max_body: int = 16 << 20) -> tuple[str, int, bytes, bytes]:
+    """(member, sequence number, body, MAC) of a sealed message: a fixed header (magic, the
+    member id's length, the number), the id, the MAC, the body; read by slicing, nothing unpacked."""
     if len(data) > max_body + 512:
         raise AuthError(f"{len(data)} bytes, more than a message of this kind may have")
+    if len(data) < _HEADER.size or data[:2] != _MAGIC:
+        raise AuthError("not a sealed message")
+    _, n, seq = _HEADER.unpack_from(data)
+    start = _HEADER.size
+    if len(data) < start + n + MAC_BYTES:
+        raise AuthError("not a sealed message")
     try:
-        obj = msgpack.unpackb(data, raw=False, max_bin_len=max_body, **_ENVELOPE_LIMITS)
-    except Exception:  # msgpack raises a zoo of types for hostile bytes: all of them mean "not one"
+        member = data[start : start + n].decode()
+    except UnicodeDecodeError:
         raise AuthError("not a sealed message") from None
-    if not isinstance(obj, dict):
-        raise AuthError("not a sealed message")
-    member, seq, body, mac = obj.get("m"), obj.get("s"), obj.get("b"), obj.get("t")
-    if not isinstance(member, str) or not isinstance(body, bytes) or not isinstance(mac, bytes):
-        raise AuthError("not a sealed message")
-    if isinstance(seq, bool) or not isinstance(seq, int) or not 0 < seq < 2**63:
+    if not 0 < seq < 2**63:
         raise AuthError("its sequence number is not one")
-    return member, seq, body, mac
+    mac = data[start + n : start + n + MAC_BYTES]
+    return member, seq, data[start + n + MAC_BYTES :], mac
 
 
 def sealed_by(data: bytes, max_body: int = 16 << 20) -> str | None:
@@ -311,7 +321,7 @@ def answer_hello(run: str, request: bytes, own: X25519PrivateKey, run_key: bytes
         raise AuthError("hello: no public key and nonce")
     if len(m_nonce) != NONCE_BYTES:
         raise AuthError(f"hello: a nonce of {len(m_nonce)} bytes, not {NONCE_BYTES}")
-    if not isinstance(member, str) or len(member) > 200 or not owns(member, m_pub):
+    if not isinstance(member, str) or len(member.encode()) > 200 or not owns(member, m_pub):
         raise AuthError(f"hello: id {str(member)[:60]!r} is not the id of its public key")
     c_nonce = secrets.token_bytes(NONCE_BYTES)
     c_pub = own.public_key().public_bytes_raw()

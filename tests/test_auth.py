@@ -65,8 +65,8 @@ def test_a_coordinator_without_the_run_key_proves_nothing_and_is_not_followed():
 
 def test_a_message_changed_on_the_way_or_sealed_as_another_kind_or_member_does_not_open():
     mine, theirs = _pair()
-    sealed = msgpack.unpackb(mine.seal("work", b"fitness 5.0"))
-    relayed = msgpack.packb({**sealed, "b": b"fitness 0.005"})
+    sealed = mine.seal("work", b"fitness 5.0")
+    relayed = sealed.replace(b"fitness 5.0", b"fitness 0.5")
     with pytest.raises(AuthError, match="MAC"):
         theirs.open("work", relayed)
     with pytest.raises(AuthError, match="MAC"):
@@ -74,7 +74,16 @@ def test_a_message_changed_on_the_way_or_sealed_as_another_kind_or_member_does_n
     other, _ = _pair()
     with pytest.raises(AuthError, match="sealed for"):
         theirs.open("work", other.seal("work", b"x"))
-    assert sealed_by(mine.seal("work", b"x")) == mine.member and sealed_by(b"\xc1") is None
+    assert sealed_by(mine.seal("work", b"x")) == mine.member
+    for junk in (
+        b"",
+        b"\xc1",
+        b"S6",
+        b"S6\xff" + bytes(8),
+        sealed[:20],
+        b"S6\x01" + bytes(8) + b"w" + bytes(16),
+    ):
+        assert sealed_by(junk) is None, junk  # short, cut off, or numbered 0
     with pytest.raises(AuthError, match="more than a message"):
         theirs.open("work", mine.seal("work", bytes(2000)), max_body=1000)
 
