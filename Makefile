@@ -45,6 +45,7 @@ bench: $(STAMP)  ## the benchmarks (prints tables; see docs/benchmarks.md)
 	$(BIN)/python benchmarks/record.py
 	$(BIN)/python benchmarks/engine.py
 	$(BIN)/python benchmarks/throughput.py
+	$(BIN)/python benchmarks/auth.py
 	$(BIN)/python benchmarks/checkpoint.py
 	$(BIN)/python benchmarks/islands.py
 	$(BIN)/python benchmarks/termination.py --seeds 5 --seconds 480 --save runs/termination.json
@@ -56,6 +57,7 @@ bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep runnin
 	$(BIN)/python benchmarks/record.py --seconds 4
 	$(BIN)/python benchmarks/engine.py --tournaments 500
 	$(BIN)/python benchmarks/throughput.py --quick
+	$(BIN)/python benchmarks/auth.py --quick
 	$(BIN)/python benchmarks/checkpoint.py --evaluations 300 --every 0.5
 	$(BIN)/python benchmarks/islands.py --quick
 	$(BIN)/python benchmarks/gp.py --evaluations 300 --seeds 1 --variants pop100+self+growth,cmaes
