@@ -56,6 +56,23 @@ def start_farm(*args: str, log: Path) -> subprocess.Popen[bytes]:
         )
 
 
+def say_hello(peer: zenoh.Session, run: str, identity, role: str = "worker", run_key: bytes = TEST_RUN_KEY):
+    """A session with ``run``'s coordinator, once the peer's routes have reached it (a hello sent at
+    once after ``zenoh.open`` may find no queryable yet)."""
+    from farm.auth import Session
+    from farm.bus import Keys, handshake
+
+    got: list[Session] = []
+
+    def ready() -> bool:
+        sealed, _ = handshake(peer, Keys(), run, role, identity, run_key, timeout=1.0)
+        got.extend([sealed] if sealed is not None else [])
+        return bool(got)
+
+    wait_until(ready, timeout=20, what=f"the answer to a hello of {identity.id}")
+    return got[0]
+
+
 def wait_until(predicate, timeout: float = 30.0, what: str = "condition") -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -246,15 +263,14 @@ class Garbler:
         import msgpack
 
         from farm.auth import new_identity
-        from farm.bus import Keys, handshake
+        from farm.bus import Keys
 
         self.session = zenoh.open(session_config("client", connect=[endpoint]))
         identity = new_identity("garbler")
         self.key = Keys().work(run_id, identity.id)
         # half of what it sends is sealed with a session of its own: garbage from a member, not only
         # from a stranger, must cost the coordinator nothing but the message
-        self.sealed, _ = handshake(self.session, Keys(), run_id, "worker", identity, TEST_RUN_KEY)
-        assert self.sealed is not None, "the garbler's hello was answered"
+        self.sealed = say_hello(self.session, run_id, identity)
         self.rate = rate
         self.sent = 0
         self.payloads = [

@@ -20,18 +20,18 @@ import msgpack
 import pytest
 import zenoh
 from farmkit import (
-    TEST_RUN_KEY,
     RunningCoordinator,
     WorkerProcess,
     free_port,
+    say_hello,
     small_config,
     smoke_config_file,
     start_farm,
     wait_until,
 )
 
-from farm.auth import NO_SESSION, Session, new_identity
-from farm.bus import Keys, handshake, new_run_id, session_config
+from farm.auth import NO_SESSION, new_identity
+from farm.bus import Keys, new_run_id, session_config
 from farm.wire import (
     PROTOCOL_VERSION,
     WorkReply,
@@ -225,7 +225,7 @@ def test_a_second_recorder_holding_the_run_key_is_refused_and_counted():
 
         keys, run_id = Keys(), run.coordinator.run_id
         first, second = new_identity("recorder-a"), new_identity("recorder-b")
-        s1, s2 = (_hello(peer, run_id, "recorder", who) for who in (first, second))
+        s1, s2 = (say_hello(peer, run_id, who, "recorder") for who in (first, second))
         got1 = ask_sealed(
             peer, keys.record(run_id, first.id), s1, "record", encode_record_query(None, 0), 5, 1 << 24
         )
@@ -288,19 +288,6 @@ def test_a_killed_recorder_not_replaced_makes_the_coordinator_exit_1_with_what_i
     assert recorded > 0  # what reached the file is readable; the rest is counted, not hidden
 
 
-def _hello(peer: zenoh.Session, run: str, role: str, identity) -> Session:
-    """A session with ``run``'s coordinator, once the peer's routes have reached it."""
-    got: list[Session] = []
-
-    def ready() -> bool:
-        sealed, _ = handshake(peer, Keys(), run, role, identity, TEST_RUN_KEY, timeout=1.0)
-        got.extend([sealed] if sealed is not None else [])
-        return bool(got)
-
-    wait_until(ready, timeout=20, what="the coordinator's answer to a hello")
-    return got[0]
-
-
 # -- bounded decoding ------------------------------------------------------------------------------
 def _bomb(n: int) -> bytes:
     """A msgpack array of ``n`` empty arrays: n bytes that unpack to about 70 n bytes of lists."""
@@ -326,7 +313,7 @@ def test_the_array_bomb_is_refused_on_every_key_without_memory_or_a_stall(tmp_pa
     try:
         run.start()
         me = new_identity("bomber")
-        sealed = _hello(peer, run_id, "worker", me)
+        sealed = say_hello(peer, run_id, me)
         before = _rss_mb()
         stalls = []
         targets = [

@@ -16,12 +16,13 @@ from farmkit import (
     ScriptedWorker,
     WorkerProcess,
     free_port,
+    say_hello,
     small_config,
     wait_until,
 )
 
 from farm.auth import Session, answer_hello, new_identity
-from farm.bus import Keys, ask_sealed, handshake, session_config
+from farm.bus import Keys, ask_sealed, session_config
 from farm.genome import instruction_genome
 from farm.termination import complete_profile
 from farm.wire import (
@@ -220,8 +221,7 @@ def test_bad_messages_to_a_running_coordinator_are_dropped_and_counted(workers):
         run_id = run.coordinator.run_id
         # a member (it said hello with the run key) whose requests are malformed
         me = new_identity("rogue")
-        sealed, _ = handshake(rogue, Keys(), run_id, "worker", me, TEST_RUN_KEY)
-        assert sealed is not None
+        sealed = say_hello(rogue, run_id, me)
         work = Keys().work(run_id, me.id)
 
         def ask(body):
@@ -493,8 +493,7 @@ def test_a_stranger_cannot_fake_results_or_speak_as_another_worker(workers):
     stranger = zenoh.open(session_config("client", connect=[run.endpoint]))
     run_id = run.coordinator.run_id
     me = new_identity("stranger")
-    sealed, _ = handshake(stranger, Keys(), run_id, "worker", me, TEST_RUN_KEY)
-    assert sealed is not None
+    sealed = say_hello(stranger, run_id, me)
     try:
         workers(run.endpoint)
         wait_until(lambda: run.coordinator.stats.workers_alive, what="a worker")
@@ -639,7 +638,11 @@ def test_a_busy_coordinator_asks_workers_for_batches_and_queries_drop(workers):
         finally:
             run.close()
         assert "Traceback" not in w.stop()
+    # queries per evaluation: about 1 without a limit on an idle machine (0.96 here), less under load
+    # (a longer round trip makes workers prefetch: 0.74 seen while the suite ran); about a third
+    # with the limit (0.34); compared within the run, so that the machine's load cancels
     queries, evaluations, batch = counts[1e9]
-    assert batch == 1 and queries > 0.8 * evaluations
+    unlimited = queries / evaluations
+    assert batch == 1 and unlimited > 0.5, counts
     queries, evaluations, batch = counts[20.0]
-    assert batch > 1 and queries < 0.6 * evaluations, counts
+    assert batch > 1 and queries / evaluations < 0.6 * unlimited, counts
