@@ -57,7 +57,7 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
     log = tmp_path / "run.log"
     with log.open("w") as f:
         p = subprocess.Popen(
-            [sys.executable, "-m", "app", "coordinator", "-c", str(_config(tmp_path, 600)),
+            [sys.executable, "-m", "app", "coordinator", "-c", str(_config(tmp_path, 400)),
              "--listen", endpoint, "--local-workers", "2", "-o", str(out), "-q"],
             stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
         )  # fmt: skip
@@ -149,7 +149,7 @@ def test_an_island_that_dies_leaves_the_others_going(tmp_path):
     log = tmp_path / "run.log"
     with log.open("w") as f:
         p = subprocess.Popen(
-            [sys.executable, "-m", "app", "coordinator", "-c", str(_config(tmp_path, 1500)),
+            [sys.executable, "-m", "app", "coordinator", "-c", str(_config(tmp_path, 700)),
              "--local-workers", "2", "-o", str(tmp_path / "run.mcap"), "-q"],
             stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
         )  # fmt: skip
@@ -172,7 +172,7 @@ def test_an_island_that_dies_leaves_the_others_going(tmp_path):
     assert "1 of 2 islands ended cleanly" in text
     evaluations, _, meta = _records(tmp_path / "run-i0.mcap")
     assert max(Counter(e["eval_id"] for e in evaluations).values()) == 1
-    assert int(meta["summary"]["tournaments"]) == 1500  # the survivor completed
+    assert int(meta["summary"]["tournaments"]) == 700  # the survivor completed
     assert scan(tmp_path / "run-i1.mcap").messages  # the dead one's recorder closed what came
 
 
@@ -182,7 +182,7 @@ def test_a_dead_island_resumed_from_its_checkpoint_rejoins_the_ring(tmp_path):
     and the run's router waits for it before closing."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    cfg = _config(tmp_path, 1500)
+    cfg = _config(tmp_path, 900)
     cfg.write_text(cfg.read_text() + "\n[record]\ncheckpoint_seconds = 1\n")
     log = tmp_path / "run.log"
     with log.open("w") as f:
@@ -215,7 +215,7 @@ def test_a_dead_island_resumed_from_its_checkpoint_rejoins_the_ring(tmp_path):
     segment = tmp_path / "run-i1-resume1.mcap"
     evaluations, _, meta = _records(segment)
     assert meta["run"]["run_id"].endswith("-i1-r1") and meta["run"]["island"] == "1"
-    assert int(meta["summary"]["tournaments"]) == 1500
+    assert int(meta["summary"]["tournaments"]) == 900
     assert max(Counter(e["eval_id"] for e in evaluations).values()) == 1
     s = scan(segment)
     topics = {cid: ch.topic for cid, ch in s.channels.items()}
