@@ -640,9 +640,10 @@ def test_a_busy_coordinator_asks_workers_for_batches_and_queries_drop(workers):
         assert "Traceback" not in w.stop()
     # queries per evaluation: about 1 without a limit on an idle machine (0.96 here), less under load
     # (a longer round trip makes workers prefetch: 0.74 seen while the suite ran); about a third
-    # with the limit (0.34); compared within the run, so that the machine's load cancels
+    # with the limit on an idle machine (0.34), up to two thirds under load (0.66 against 0.93 in a
+    # CI run); compared within the run, so that the machine's load cancels
     queries, evaluations, batch = counts[1e9]
     unlimited = queries / evaluations
     assert batch == 1 and unlimited > 0.5, counts
     queries, evaluations, batch = counts[20.0]
-    assert batch > 1 and queries / evaluations < 0.6 * unlimited, counts
+    assert batch > 1 and queries / evaluations < 0.8 * unlimited, counts
