@@ -253,8 +253,10 @@ def test_a_second_recorder_holding_the_run_key_is_refused_and_counted():
 
 
 def test_a_killed_recorder_not_replaced_makes_the_coordinator_exit_1_with_what_is_missing(tmp_path):
-    """--recorder remote, the recorder SIGKILLed mid-run and none after it: the run ends, waits its
-    --handover for a recorder, then exits 1 saying how many evaluations reached no file."""
+    """--recorder remote; before any recorder, a peer squats recorder tokens (every run's, by a
+    wildcard) and acks record queries: no work goes out for it. Then the real recorder comes, is
+    SIGKILLed mid-run and none comes after it: the run ends, waits its --handover for a recorder,
+    then exits 1 saying how many evaluations reached no file."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     log = tmp_path / "coordinator.log"
     cfg = smoke_config_file(tmp_path, 300, "\n[record]\nflush_every = 20\nflush_seconds = 0.2\n")
@@ -264,9 +266,20 @@ def test_a_killed_recorder_not_replaced_makes_the_coordinator_exit_1_with_what_i
         "-o", str(tmp_path / "suggested.mcap"), log=log,
     )  # fmt: skip
     part = tmp_path / "part.mcap"
-    recorder = None
+    recorder = squatter = None
     try:
         wait_until(lambda: "waiting for a recorder" in log.read_text(), timeout=60, what="the coordinator")
+        squatter = zenoh.open(session_config("client", connect=[endpoint]))
+        keys = Keys()
+        squat = [
+            squatter.liveliness().declare_token(keys.recorder("*", "squatter")),
+            squatter.declare_queryable(
+                keys.records(_run_of(squatter, log)),
+                lambda q: q.reply(q.key_expr, encode_record_query(0, 10**6)),
+            ),
+        ]
+        time.sleep(3.0)  # long enough for local workers to ask for work many times
+        came = time.time()
         recorder = start_farm("recorder", "--connect", endpoint, "-o", str(part), log=tmp_path / "r.log")
         wait_until(
             lambda: part.exists() and part.stat().st_size > 100_000, timeout=90, what="part of the record"
@@ -275,6 +288,10 @@ def test_a_killed_recorder_not_replaced_makes_the_coordinator_exit_1_with_what_i
         recorder.wait()
         code = p.wait(timeout=240)
     finally:
+        if squatter is not None:
+            for d in squat:
+                d.undeclare()
+            squatter.close()
         for proc in (p, recorder):
             if proc is not None and proc.poll() is None:
                 proc.kill()
@@ -284,8 +301,10 @@ def test_a_killed_recorder_not_replaced_makes_the_coordinator_exit_1_with_what_i
     assert missing > 0 and "Traceback" not in text
     s = scan(part)
     topics = {cid: ch.topic for cid, ch in s.channels.items()}
-    recorded = sum(topics[m.channel_id] == "/evaluation" for m in s.messages)
-    assert recorded > 0  # what reached the file is readable; the rest is counted, not hidden
+    evaluations = [json.loads(m.data) for m in s.messages if topics[m.channel_id] == "/evaluation"]
+    assert evaluations  # what reached the file is readable; the rest is counted, not hidden
+    # the squatted tokens and fake acks did not pass for a recorder: nothing went out before it came
+    assert min(e["dispatched_at"] for e in evaluations) >= came - 0.5
 
 
 # -- bounded decoding ------------------------------------------------------------------------------
