@@ -266,11 +266,9 @@ class Garbler:
         from farm.bus import Keys
 
         self.session = zenoh.open(session_config("client", connect=[endpoint]))
-        identity = new_identity("garbler")
-        self.key = Keys().work(run_id, identity.id)
-        # half of what it sends is sealed with a session of its own: garbage from a member, not only
-        # from a stranger, must cost the coordinator nothing but the message
-        self.sealed = say_hello(self.session, run_id, identity)
+        self.identity = new_identity("garbler")
+        self.run_id = run_id
+        self.key = Keys().work(run_id, self.identity.id)
         self.rate = rate
         self.sent = 0
         self.payloads = [
@@ -289,10 +287,14 @@ class Garbler:
         return self
 
     def _loop(self) -> None:
+        # half of what it sends is sealed with a session of its own: garbage from a member, not only
+        # from a stranger, must cost the coordinator nothing but the message. The hello is made here,
+        # not in __init__: a coordinator started after its Garbler answers only once it runs.
+        sealed = say_hello(self.session, self.run_id, self.identity)
         while not self.stop.is_set():
             payload = self.payloads[self.sent % len(self.payloads)]
             if self.sent // len(self.payloads) % 2:
-                payload = self.sealed.seal("work", payload)
+                payload = sealed.seal("work", payload)
             try:
                 list(self.session.get(self.key, payload=payload, timeout=2.0))
             except zenoh.ZError:
