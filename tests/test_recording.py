@@ -1,5 +1,6 @@
 """The run's MCAP file, from real farm runs: complete, valid against its schemas, crash-safe, usable."""
 
+import functools
 import itertools
 import json
 import os
@@ -91,7 +92,7 @@ def test_every_message_validates_against_its_channel_schema(recorded_run):
             seen.add(channel.topic)
             if channel.message_encoding == "json":
                 assert schema.encoding == "jsonschema"
-                jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+                _validator(schema.data).validate(json.loads(message.data))
             else:
                 assert channel.message_encoding == "protobuf" and schema.encoding == "protobuf"
                 cls = classes.setdefault(schema.name, _protobuf_class(schema.name, schema.data))
@@ -375,6 +376,13 @@ def test_a_best_is_a_strict_improvement_of_the_runs_best_for_every_optimizer(tmp
     assert lines[-1].startswith("run ended: ") and f"best fitness {fitness[-1]:.6g}" in lines[-1]
 
 
+@functools.cache
+def _validator(schema: bytes):
+    """The schema's validator, made once: jsonschema.validate compiles the schema for every message."""
+    spec = json.loads(schema)
+    return jsonschema.validators.validator_for(spec)(spec)
+
+
 def _every_json_message_fits_its_own_schema(path):
     """Each json message validates against the jsonschema its own channel carries in the file."""
     with open(path, "rb") as f:
@@ -382,7 +390,7 @@ def _every_json_message_fits_its_own_schema(path):
             log_time_order=False
         ):
             if channel.message_encoding == "json":
-                jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+                _validator(schema.data).validate(json.loads(message.data))
 
 
 def test_the_log_channel_has_a_progress_line_every_ten_seconds_and_the_runs_end(tmp_path):
