@@ -5,7 +5,7 @@ import subprocess
 import sys
 
 import pytest
-from farmkit import ROOT, record_farm_run, small_config
+from farmkit import record_farm_run, small_config, smoke_config_file
 from mcap.writer import Writer
 from typer.testing import CliRunner
 
@@ -42,10 +42,12 @@ def tampered_copy(src, dst, eval_id, factor):
 
 @pytest.fixture(scope="module")
 def smoke_record(tmp_path_factory):
-    """configs/smoke.toml run in process by the command and recorded (the tests read, never change it)."""
-    path = tmp_path_factory.mktemp("rerun") / "run.mcap"
+    """configs/smoke.toml, 500 tournaments, run in process by the command and recorded (the tests read,
+    never change it). Half the smoke run: rerunning is call by call, its length checks nothing more."""
+    folder = tmp_path_factory.mktemp("rerun")
+    path = folder / "run.mcap"
     done = subprocess.run(
-        [sys.executable, "-m", "app", "coordinator", "-c", str(ROOT / "configs/smoke.toml"), "--inprocess",
+        [sys.executable, "-m", "app", "coordinator", "-c", str(smoke_config_file(folder, 500)), "--inprocess",
          "-o", str(path), "-q"],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
@@ -56,7 +58,7 @@ def smoke_record(tmp_path_factory):
 def test_an_inprocess_run_is_driven_again_to_the_same_state_bit_for_bit(tmp_path, smoke_record):
     path = smoke_record
     recorded = rerun(path)
-    assert recorded.same and recorded.tells > 1500 and recorded.calls > recorded.tells
+    assert recorded.same and recorded.tells > 700 and recorded.calls > recorded.tells
     out = CliRunner().invoke(app, ["rerun", str(path), "--simulate"])
     assert out.exit_code == 0, out.output
     assert "the same run, bit for bit" in out.output and f"{recorded.tells} simulated again" in out.output
