@@ -38,7 +38,7 @@ from farm.wire import (
     result_to_list,
 )
 
-N = 720  # steps of the task in configs/smoke.toml
+N = small_config().task.sim.n_steps  # steps of the task in configs/smoke.toml
 
 
 @pytest.fixture
@@ -473,7 +473,7 @@ def test_a_worker_refuses_a_task_description_out_of_range_and_serves_the_real_ru
         w = workers(run.endpoint)
         summary = run.finish()
         check_complete(run, summary, cfg)
-        refusal = "[sim] dt: t_end / dt = 3000000000000 steps, more than the 1,000,000"
+        refusal = f"[sim] dt: t_end / dt = {round(cfg.task.sim.t_end / 1e-12)} steps, more than the 1,000,000"
         wait_until(lambda: refusal in w.log.read_text(), timeout=20, what="the worker's refusal")
         log = w.stop()
         assert "Traceback" not in log

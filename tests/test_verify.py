@@ -11,7 +11,7 @@ from coordinator.events import Retracted
 from coordinator.verify import Answer, Check, Outcome, Verifier, agree
 from farm.termination import Cut, complete_profile
 
-N = 720
+N = small_config().task.sim.n_steps  # steps of the task in configs/smoke.toml
 HERE = "Linux-x86_64 python 3.11 pybullet 3.2.7 numpy 2"
 
 
