@@ -88,34 +88,42 @@ def farm_rate(
     session, endpoint, router = _bus(record_mode)
     run_id = new_run_id()
     workers = _start_workers(endpoint, run_id, procs, worker_args)
-    marks: dict[str, float] = {}
-    genomes: list[Genome] = []
-    coordinator = Coordinator(cfg, session, run_id, run_key=TEST_RUN_KEY)
+    try:  # a setup that fails must not leave the workers behind (they would wait for the run for ever)
+        marks: dict[str, float] = {}
+        genomes: list[Genome] = []
+        coordinator = Coordinator(cfg, session, run_id, run_key=TEST_RUN_KEY)
 
-    def on_event(kind: str, payload: object) -> None:
-        if kind == "dispatched":
-            genomes.append(payload[1].genome)  # type: ignore[index]
-        elif kind == "result" and coordinator.engine.stats.evaluations == skip:
-            marks["start"] = time.perf_counter()
+        def on_event(kind: str, payload: object) -> None:
+            if kind == "dispatched":
+                genomes.append(payload[1].genome)  # type: ignore[index]
+            elif kind == "result" and coordinator.engine.stats.evaluations == skip:
+                marks["start"] = time.perf_counter()
 
-    coordinator.subscribe(on_event)
-    peers: list = []
-    if hostile:  # the tests' lying peers (tests/farmkit.py): a black hole and a garbler
-        peers = [
-            ScriptedWorker(endpoint, run_id, lambda task: None, name="hole").start(),
-            Garbler(endpoint, run_id).start(),
-        ]
-    recording = _Recording.open(cfg, coordinator, session, endpoint, run_id, record, record_mode)
-    local = recording.local
+        coordinator.subscribe(on_event)
+        peers: list = []
+        if hostile:  # the tests' lying peers (tests/farmkit.py): a black hole and a garbler
+            peers = [
+                ScriptedWorker(endpoint, run_id, lambda task: None, name="hole").start(),
+                Garbler(endpoint, run_id).start(),
+            ]
+        recording = _Recording.open(cfg, coordinator, session, endpoint, run_id, record, record_mode)
+        local = recording.local
 
-    def on_cpu_mark(kind: str, payload: object) -> None:
-        if kind == "result" and coordinator.engine.stats.evaluations == skip:
-            marks["cpu"] = time.process_time()
-            marks["thread_cpu"] = time.thread_time()
-            if local is not None and local.proc is not None:
-                marks["recorder_cpu"] = _cpu_of(local.proc.pid)
+        def on_cpu_mark(kind: str, payload: object) -> None:
+            if kind == "result" and coordinator.engine.stats.evaluations == skip:
+                marks["cpu"] = time.process_time()
+                marks["thread_cpu"] = time.thread_time()
+                if local is not None and local.proc is not None:
+                    marks["recorder_cpu"] = _cpu_of(local.proc.pid)
 
-    coordinator.subscribe(on_cpu_mark)
+        coordinator.subscribe(on_cpu_mark)
+    except BaseException:
+        stop_processes(workers)
+        session.close()
+        if router is not None:
+            stop_processes([router])
+        raise
+
     try:
         summary = coordinator.run(on_tick=recording.listener.tick if recording.listener is not None else None)
         end = time.perf_counter()
