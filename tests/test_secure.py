@@ -89,11 +89,19 @@ def test_a_worker_certificate_cannot_pose_as_a_coordinator_or_answer_work_querie
             keys.worker(worker_identity(liar_bundle).id)
         ]
         for key in (keys.work(run, honest_id), keys.hello(run, honest_id)):
-            answers = [
-                r.ok.payload.to_bytes() if r.ok else r.err.payload.to_bytes()
-                for r in honest.get(key, timeout=3)
-            ]
-            assert answers and b"from the liar" not in answers, key  # only the coordinator answered
+            # the coordinator holds these queries (its loop is not running), so what comes back is
+            # Zenoh's timeout, never the liar's reply. Under load a query once came back with nothing
+            # at all (CI): asked again, up to three times, until something answers
+            answers: list[bytes] = []
+            for _ in range(3):
+                answers = [
+                    r.ok.payload.to_bytes() if r.ok else r.err.payload.to_bytes()
+                    for r in honest.get(key, timeout=3)
+                ]
+                assert b"from the liar" not in answers, key
+                if answers:
+                    break
+            assert answers, key  # the query reached the coordinator
         assert list(honest.get(keys.work("fake", honest_id), timeout=2)) == []
         for d in (fake_work, fake_hello, fake_run, fake_token, own_token):
             d.undeclare()
