@@ -131,9 +131,16 @@ def test_one_certificate_is_one_worker_it_cannot_speak_under_another_id(secured,
             str(r.ok.key_expr) for r in secured.session.liveliness().get(keys.workers, timeout=2) if r.ok
         ]
         assert tokens == [keys.worker(own)]
+        # under its own id the coordinator answers: asked first (again, up to three times, where a loaded
+        # CI run had no route yet), so that the refusals below are the link's and not a missing route
+        answered = False
+        for _ in range(3):
+            answered = bool(list(peer.get(keys.hello(run, own), timeout=2)))
+            if answered:
+                break
+        assert answered
         assert list(peer.get(keys.hello(run, other), timeout=2)) == []  # dropped on the link
         assert list(peer.get(keys.work(run, other), timeout=2)) == []
-        assert list(peer.get(keys.hello(run, own), timeout=2))  # under its own id the coordinator answers
         peer.put(keys.trajectory(run, other), b"x")
         peer.put(keys.trajectory(run, own), b"x")
         deadline = time.monotonic() + 3
