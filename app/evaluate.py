@@ -33,8 +33,13 @@ def run(cfg: FarmConfig, genomes: int, length: int, echo: Callable[[str], None] 
 
 
 def run_reference(cfg: FarmConfig, as_json: bool, echo: Callable[[str], None] = print) -> dict[str, object]:
-    """The floor of the configured task (sim/reference.py); raises ReferenceError if x_s is out of reach."""
-    from farm.task import EvalTask
+    """The floor of the configured task (sim/reference.py) on its engine, and the floor on each engine
+    this process has (the engines' dynamics differ a little: docs/tasks.md); raises ReferenceError if
+    x_s is out of reach."""
+    import dataclasses
+
+    from farm.task import EvalTask, PhysicsEngine
+    from sim.engines import missing_engine
     from sim.reference import ReferenceError, reference
 
     if not isinstance(cfg.task, EvalTask):
@@ -42,11 +47,22 @@ def run_reference(cfg: FarmConfig, as_json: bool, echo: Callable[[str], None] = 
             f"the floor is computed for the leg's trajectory task, not {cfg.task.kind.value}"
         )
     info = reference(cfg.task).summary(cfg.task)
+    engine = cfg.task.sim.engine
+    floors: dict[str, dict[str, float]] = {}
+    for other in PhysicsEngine:
+        if missing_engine(other) is None:
+            task = dataclasses.replace(cfg.task, sim=dataclasses.replace(cfg.task.sim, engine=other))
+            r = info if other is engine else reference(task).summary(task)
+            floors[other.value] = {"fitness": float(r["fitness"]), "rms_mm": float(r["rms_mm"])}  # type: ignore[arg-type]
+    info = {**info, "engine": engine.value, "floors": floors}
     if as_json:
         echo(json.dumps(info))
         return info
     inside = "inside" if info["inside_channel"] else "OUTSIDE"
-    echo(f"reference controller on {cfg.source}: closed-form IK, computed torque, replayed open loop")
+    echo(
+        f"reference controller on {cfg.source} ({engine.value}): closed-form IK, computed torque "
+        "(the engine's own inverse dynamics), replayed open loop"
+    )
     echo(f"  fitness            {info['fitness']:.6g}  (sum of squared m over {info['steps']} steps)")
     echo(f"  RMS deviation      {info['rms_mm']:.6f} mm")
     width = info["channel_width_mm"]
@@ -58,4 +74,6 @@ def run_reference(cfg: FarmConfig, as_json: bool, echo: Callable[[str], None] = 
     echo(f"  genome             {info['genes']} instructions (one per joint and step)")
     if info["outside_joint_limits"]:
         echo("  note: x_s needs joint angles beyond the limits somewhere; the leg cannot follow it there")
+    for name, floor in floors.items():
+        echo(f"  floor on {name:<9}  {floor['fitness']:.6g} ({floor['rms_mm']:.6f} mm RMS)")
     return info

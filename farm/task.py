@@ -81,16 +81,38 @@ class ChannelSpec:
     penalty: ExitPenalty = ExitPenalty.HOLD
 
 
+class PhysicsEngine(StrEnum):
+    """Who simulates: PyBullet (the paper's, the default) or MuJoCo (sim/mujoco_leg.py, docs/tasks.md)."""
+
+    PYBULLET = "pybullet"
+    MUJOCO = "mujoco"
+
+
 @dataclass(frozen=True)
 class SimSettings:
     dt: float = 1.0 / 240.0
     t_end: float = 3.0
     record_every: int = 1
     gravity: float = -9.81
+    engine: PhysicsEngine = PhysicsEngine.PYBULLET
 
     @property
     def n_steps(self) -> int:
         return round(self.t_end / self.dt)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SimSettings:
+        return cls(**{**d, "engine": PhysicsEngine(d.get("engine", PhysicsEngine.PYBULLET.value))})
+
+
+def _without_default_engine(d: dict[str, Any]) -> dict[str, Any]:
+    """A task's dictionary names its engine only where it is not PyBullet: the tasks from before there
+    were engines keep their hashes, and every record that names them stays valid."""
+    if d["sim"]["engine"] == PhysicsEngine.PYBULLET:
+        d["sim"] = {k: v for k, v in d["sim"].items() if k != "engine"}
+    else:
+        d["sim"]["engine"] = d["sim"]["engine"].value
+    return d
 
 
 class TaskKind(StrEnum):
@@ -151,7 +173,7 @@ class EvalTask:
         return replace(self, channel=replace(self.channel, width=width))
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        return _without_default_engine(asdict(self))
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EvalTask:
@@ -161,7 +183,7 @@ class EvalTask:
             leg=LegSpec(**_tuples(d["leg"])),
             trajectory=TrajectorySpec(**_tuples(d["trajectory"])),
             channel=ChannelSpec(**ch),
-            sim=SimSettings(**d["sim"]),
+            sim=SimSettings.from_dict(d["sim"]),
             max_genes=int(d["max_genes"]),
         )
 
@@ -338,7 +360,7 @@ class WalkTask:
         return self
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind.value, **asdict(self)}
+        return {"kind": self.kind.value, **_without_default_engine(asdict(self))}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> WalkTask:
@@ -349,7 +371,7 @@ class WalkTask:
         return cls(
             hexapod=HexapodSpec(**_tuples(hexapod)),
             walk=WalkSpec(**walk),
-            sim=SimSettings(**d["sim"]),
+            sim=SimSettings.from_dict(d["sim"]),
             max_genes=int(d["max_genes"]),
         )
 

@@ -23,10 +23,12 @@ import numpy as np
 
 from farm.genome import Genome, instruction_genome
 from farm.geometry import rest_tcp
-from farm.task import EvalResult, EvalTask, FloatArray, LegSpec
+from farm.task import EvalResult, EvalTask, FloatArray, LegSpec, PhysicsEngine
 from farm.trajectory import ideal_path
 from sim._pybullet import pb
-from sim.evaluate import evaluate, ideal_for, world_for
+from sim.engines import mujoco_module
+from sim.evaluate import evaluate, ideal_for, mujoco_world_for, world_for
+from sim.leg import LegWorld
 
 DEFAULT_SHRINK = 0.5
 
@@ -102,21 +104,12 @@ class Reference:
         }
 
 
-def reference(task: EvalTask, shrink: float = DEFAULT_SHRINK) -> Reference:
-    """Run the closed-loop reference on ``task``'s leg and path, and score its open-loop replay."""
-    if not 0.0 <= shrink < 1.0:
-        raise ValueError(f"shrink = {shrink!r} must lie in [0, 1)")
-    leg, dt, n = task.leg, task.sim.dt, task.sim.n_steps
-    world = world_for(task)
-    _, ideal, _ = ideal_for(world, task)
-    # the path in the geometry's own frame: PyBullet's rest TCP is rounded to float32, and near the
-    # straight knee arccos turns that rounding into a visible angle
-    offset = rest_tcp(leg) - world.rest_tcp
-    start = ideal_path(task.trajectory, world.rest_tcp, np.zeros(1))
-    targets = leg_ik(leg, np.vstack([start, ideal]) + offset)  # q_s at t_0 .. t_N
-    lower, upper = np.asarray(leg.joint_lower), np.asarray(leg.joint_upper)
-    outside = bool(np.any(targets < lower - 1e-9) or np.any(targets > upper + 1e-9))
-    limit = np.asarray(leg.max_force)
+def _computed_torque_pybullet(
+    world: LegWorld, targets: FloatArray, shrink: float, limit: FloatArray, dt: float
+) -> tuple[FloatArray, FloatArray]:
+    """The closed loop in PyBullet: its inverse dynamics, its torque motors; the torques applied and
+    the TCP after each step."""
+    n, leg = len(targets) - 1, world.spec
     cid, body, joints = world.client, world.body, world.joints
     pb.restoreState(world.state, physicsClientId=cid)
     torques = np.empty((n, leg.n_joints))
@@ -136,6 +129,28 @@ def reference(task: EvalTask, shrink: float = DEFAULT_SHRINK) -> Reference:
         pb.stepSimulation(physicsClientId=cid)
         tcp[k] = pb.getLinkState(body, world.tcp_link, 0, 1, physicsClientId=cid)[4]
     pb.restoreState(world.state, physicsClientId=cid)
+    return torques, tcp
+
+
+def reference(task: EvalTask, shrink: float = DEFAULT_SHRINK) -> Reference:
+    """Run the closed-loop reference on ``task``'s leg and path, and score its open-loop replay."""
+    if not 0.0 <= shrink < 1.0:
+        raise ValueError(f"shrink = {shrink!r} must lie in [0, 1)")
+    leg, dt, n = task.leg, task.sim.dt, task.sim.n_steps
+    world = mujoco_world_for(task) if task.sim.engine is PhysicsEngine.MUJOCO else world_for(task)
+    _, ideal, _ = ideal_for(world, task)
+    # the path in the geometry's own frame: PyBullet's rest TCP is rounded to float32, and near the
+    # straight knee arccos turns that rounding into a visible angle
+    offset = rest_tcp(leg) - world.rest_tcp
+    start = ideal_path(task.trajectory, world.rest_tcp, np.zeros(1))
+    targets = leg_ik(leg, np.vstack([start, ideal]) + offset)  # q_s at t_0 .. t_N
+    lower, upper = np.asarray(leg.joint_lower), np.asarray(leg.joint_upper)
+    outside = bool(np.any(targets < lower - 1e-9) or np.any(targets > upper + 1e-9))
+    limit = np.asarray(leg.max_force)
+    if isinstance(world, LegWorld):
+        torques, tcp = _computed_torque_pybullet(world, targets, shrink, limit, dt)
+    else:
+        torques, tcp = mujoco_module().computed_torque(world, targets, shrink, limit)
     genome = instruction_genome(
         (j, k * dt, dt, float(torques[k, j])) for k in range(n) for j in range(leg.n_joints) if torques[k, j]
     )

@@ -10,19 +10,34 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from farm.gait import walk_torques
 from farm.genome import Genome, validate
-from farm.task import EvalResult, FallRule, FloatArray, HexapodSpec, SimSettings, Trajectory, WalkTask
+from farm.task import (
+    EvalResult,
+    FallRule,
+    FloatArray,
+    HexapodSpec,
+    PhysicsEngine,
+    SimSettings,
+    Trajectory,
+    WalkTask,
+)
 from farm.termination import complete_profile
 from sim._pybullet import pb
+from sim.engines import mujoco_walk_module
 from sim.hexapod import HexapodWorld
 from sim.leg import gc_paused
 from sim.worlds import WorldCache
 
+if TYPE_CHECKING:
+    from sim.mujoco_walk import MujocoHexapodWorld
+
 _WORLDS: WorldCache[tuple[HexapodSpec, float, float], HexapodWorld] = WorldCache(size=8)
+_MUJOCO_WORLDS: WorldCache[tuple[HexapodSpec, float, float], MujocoHexapodWorld] = WorldCache(size=8)
 
 
 def robot_specs(task: WalkTask) -> list[HexapodSpec]:
@@ -33,10 +48,6 @@ def robot_specs(task: WalkTask) -> list[HexapodSpec]:
 
 def world_for(spec: HexapodSpec, sim: SimSettings, robots: int = 1) -> HexapodWorld:
     return _WORLDS.get((spec, sim.dt, sim.gravity), lambda: HexapodWorld(spec, sim), keep=robots)
-
-
-def _discard(spec: HexapodSpec, sim: SimSettings) -> None:
-    _WORLDS.discard((spec, sim.dt, sim.gravity))
 
 
 @dataclass(frozen=True)
@@ -95,9 +106,7 @@ def walk_once(
                 break
     steps = k + 1
     distance = (pos[0] - start[0]) * ux + (pos[1] - start[1]) * uy
-    fitness = -distance + (spec.energy_weight * energy if metered else 0.0)
-    if fell_at is not None:
-        fitness += spec.fall_penalty * (1.0 + (sim.t_end - fell_at) / sim.t_end)
+    fitness = walk_score(task, distance, energy, fell_at)
     trajectory = None
     if record and samples:
         idx = np.array([s[0] for s in samples])
@@ -112,6 +121,29 @@ def walk_once(
     return Walk(fitness, distance, energy, fell_at, steps, trajectory)
 
 
+def walk_score(task: WalkTask, distance: float, energy: float, fell_at: float | None) -> float:
+    """A robot's score: minus the distance walked, plus the energy's cost and the fall's penalty."""
+    spec, sim = task.walk, task.sim
+    fitness = -distance + (spec.energy_weight * energy if spec.energy_weight > 0 else 0.0)
+    if fell_at is not None:
+        fitness += spec.fall_penalty * (1.0 + (sim.t_end - fell_at) / sim.t_end)
+    return fitness
+
+
+def walk_mujoco(
+    spec: HexapodSpec, task: WalkTask, torques: FloatArray, record: bool, meter_energy: bool = False
+) -> Walk:
+    """:func:`walk_once` on MuJoCo (sim/mujoco_walk.py)."""
+    key = (spec, task.sim.dt, task.sim.gravity)
+    build = mujoco_walk_module().MujocoHexapodWorld
+    world = _MUJOCO_WORLDS.get(key, lambda: build(spec, task.sim), keep=task.walk.robots)
+    w = world.walk(task, torques, record, meter_energy)
+    fell_at = w.steps * task.sim.dt if w.fell else None
+    return Walk(
+        walk_score(task, w.distance, w.energy, fell_at), w.distance, w.energy, fell_at, w.steps, w.trajectory
+    )
+
+
 def evaluate_walk(task: WalkTask, genome: Genome, *, record: bool = True) -> EvalResult:
     """Walk ``genome`` on the task's fuzzy robots and score their worst (or mean) walk; lower is
     better. The recorded trajectory is the first robot's (seed ``robot_seed``). Raises
@@ -120,10 +152,15 @@ def evaluate_walk(task: WalkTask, genome: Genome, *, record: bool = True) -> Eva
     validate(genome, task.bounds)
     torques = walk_torques(genome, task)
     walks = []
+    on_mujoco = task.sim.engine is PhysicsEngine.MUJOCO
     for r, spec in enumerate(robot_specs(task)):
-        walk = walk_once(world_for(spec, task.sim, task.walk.robots), task, torques, record and r == 0)
+        if on_mujoco:
+            walk = walk_mujoco(spec, task, torques, record and r == 0)
+        else:
+            walk = walk_once(world_for(spec, task.sim, task.walk.robots), task, torques, record and r == 0)
         if not math.isfinite(walk.fitness):
-            _discard(spec, task.sim)  # a diverged solver keeps state restoreState does not reset
+            # a diverged solver keeps state restoreState does not reset
+            (_MUJOCO_WORLDS if on_mujoco else _WORLDS).discard((spec, task.sim.dt, task.sim.gravity))
         walks.append(walk)
     scores = [w.fitness for w in walks]
     fitness = max(scores) if task.walk.aggregate is FallRule.WORST else float(np.mean(scores))

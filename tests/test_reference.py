@@ -75,6 +75,11 @@ def test_farm_evaluate_reference_prints_fitness_rms_and_channel(tmp_path):
     text = CliRunner().invoke(app, ["evaluate", "--reference"])
     assert text.exit_code == 0 and "RMS deviation" in text.output
     assert "inside the 50 mm channel" in text.output
+    # the floor on each engine: PyBullet's is the configured one's; MuJoCo's lands exactly (float64)
+    assert info["engine"] == "pybullet" and set(info["floors"]) == {"pybullet", "mujoco"}
+    assert info["floors"]["pybullet"]["fitness"] == info["fitness"]
+    assert info["floors"]["mujoco"]["rms_mm"] < 1e-3
+    assert "floor on mujoco" in text.output
     far = tmp_path / "far.toml"
     far.write_text("[trajectory]\ntarget_offset = [0.5, 0.0, 0.0]\n")
     bad = CliRunner().invoke(app, ["evaluate", "--config", str(far), "--reference"])
