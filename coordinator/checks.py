@@ -300,7 +300,9 @@ class Checks:
         """Whether a worker other than these is there to check a result: alive, and neither in
         quarantine nor on probation (a worker that lets its tasks expire must not hold checks up)."""
         return any(
-            w not in answered and self.quota.standing(w, now) in (Standing.GOOD, Standing.WARNED)
+            w not in answered
+            and w not in self.stats.workers_unable
+            and self.quota.standing(w, now) in (Standing.GOOD, Standing.WARNED)
             for w in self.stats.workers_alive
         )
 

@@ -38,6 +38,7 @@ from farm.config import FarmConfig
 from farm.ratelimit import RateLimitedLog
 from farm.termination import ProfileError, check_answers
 from farm.wire import (
+    ENGINE_REFUSAL,
     MAX_REPLY_BYTES,
     MAX_REQUEST_BYTES,
     WireError,
@@ -414,6 +415,8 @@ class Coordinator:
             self.stats.rejected += 1
             self.bad.warning("rejected", "worker %s refused evaluation %d: %s", worker, r.eval_id, r.error)
             self._emit("refused", (r.eval_id, worker, r.error))
+            if r.error.startswith(ENGINE_REFUSAL):  # it leaves the run: checks must not wait for it
+                self.stats.workers_unable.add(worker)
             check = self.checks.held.get(r.eval_id)
             if check is not None:  # not offered to it again: a refuser must not hold a check for ever
                 check.declined.add(worker)

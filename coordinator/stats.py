@@ -41,6 +41,7 @@ class CoordinatorStats:
     deadline_misses: int = 0
     workers_seen: set[str] = field(default_factory=set)
     workers_alive: set[str] = field(default_factory=set)
+    workers_unable: set[str] = field(default_factory=set)  # refused the task's engine: no checkers
     per_worker: Counter[str] = field(default_factory=Counter)  # accepted results by worker
     eval_wall: float = 0.0  # running mean of the workers' evaluation time, seconds
 

@@ -34,6 +34,9 @@ MAX_SMALL_BYTES = 64 << 10  # an error, a task description, migrants
 MAX_BATCH_HINT = 64  # tasks a coordinator may ask a worker to take at a time
 MAX_SAMPLES = 1_000_000  # samples in one trajectory
 MAX_PLATFORM = 200  # characters of a worker's platform description
+# a refusal that starts so says the worker lacks the task's physics engine (sim/engines.py): it is
+# left out of checks for the rest of the run, since it will not ask for work again
+ENGINE_REFUSAL = "this worker cannot run the task's engine: "
 TOKEN_BYTES = 16  # a dispatch token, and a worker's key: unguessable, from secrets.token_bytes
 DIGEST_BYTES = 32  # SHA-256 of a trajectory published to the recorder (record/feed.py)
 

@@ -27,9 +27,10 @@ from farm.auth import NO_SESSION, AuthError, Identity, Session
 from farm.bus import Keys, ask, handshake, island_base
 from farm.config import ConfigError, task_from_dict
 from farm.ratelimit import RateLimitedLog
-from farm.task import Task
+from farm.task import PhysicsEngine, Task
 from farm.termination import Cut, complete_profile
 from farm.wire import (
+    ENGINE_REFUSAL,
     MAX_REPLY_BYTES,
     MAX_REQUEST_RESULTS,
     RefusedTask,
@@ -46,6 +47,7 @@ from farm.wire import (
 )
 from record.feed import digest, encode_trajectories
 from record.schemas import encode_wire_trajectory
+from sim.engines import missing_engine
 
 log = logging.getLogger("farm.worker")
 ISLAND_DWELL = 2.0  # s a worker serves one island of a run of several before it moves to the next
@@ -117,7 +119,7 @@ def platform_description() -> str:
 
     return (
         f"{platform.system()}-{platform.machine()} python {platform.python_version()} "
-        f"pybullet {version('pybullet')} numpy {np.__version__}"
+        f"pybullet {version('pybullet')} mujoco {version('mujoco')} numpy {np.__version__}"
     )
 
 
@@ -145,8 +147,10 @@ class Worker:
         request_timeout: float = 10.0,
         exit_after_run: bool = False,
         platform: str | None = None,
+        engine_problem: Callable[[PhysicsEngine], str | None] = missing_engine,
     ) -> None:
         self.session = session
+        self.engine_problem = engine_problem  # why a task's engine cannot run here (None: it can)
         self.platform = platform_description() if platform is None else platform
         self.keys = keys
         self.identity = identity
@@ -160,6 +164,7 @@ class Worker:
         self.bad = RateLimitedLog(log)
         self._runs: set[str] = set()
         self._finished: set[str] = set()
+        self._unable: set[str] = set()  # runs whose task needs an engine this process lacks
         self._backoff: dict[str, float] = {}
         self._strikes: dict[str, int] = {}
         self._runs_changed = threading.Event()
@@ -196,7 +201,11 @@ class Worker:
         seconds), so that every island still going gets an even share of every worker."""
         now = time.monotonic()
         with self._lock:
-            live = [r for r in self._runs if r not in self._finished and self._backoff.get(r, 0.0) <= now]
+            live = [
+                r
+                for r in self._runs
+                if r not in self._finished and r not in self._unable and self._backoff.get(r, 0.0) <= now
+            ]
         if not live:
             return None
         newest = island_base(max(live, key=island_base))
@@ -363,7 +372,7 @@ class Worker:
         if one is due, then simulates a buffered task while the query travels, then acts on its reply."""
         s = _RunSession(run, results, to_publish, self._sessions[run])
         while not stop.is_set() and self._run_alive(run):
-            moving = time.monotonic() >= move_at and self._group_alive(run)
+            moving = s.leaving or (time.monotonic() >= move_at and self._group_alive(run))
             if moving and s.pending is None and not s.buffer and not s.results and not s.to_publish:
                 self._rotation += 1
                 return
@@ -457,8 +466,33 @@ class Worker:
             if decoded is None:
                 return False
             work, refused = decoded
+            assert s.task is not None
+            problem = self.engine_problem(s.task.sim.engine)
+            if problem is not None:
+                self._refuse_run(s, work, refused, problem)
+                return True
         self._take_work(s, work, refused)
         return True
+
+    def _refuse_run(self, s: _RunSession, work: WorkReply, refused: list[RefusedTask], problem: str) -> None:
+        """The run's task needs an engine this process lacks: every task of the reply is refused with
+        the reason (the coordinator sends them to others at once, and a refusal is no lie), the
+        refusals go with one last query, and the run is left to the workers that have the engine."""
+        log.error(
+            "run %s simulates with %s, which this worker cannot: %s",
+            s.run,
+            s.task.sim.engine if s.task else "?",
+            problem,
+        )
+        reason = ENGINE_REFUSAL + problem
+        for t in work.tasks:
+            s.results.append(WireResult(t.eval_id, t.attempt, None, 0.0, reason, token=t.token))
+        for eval_id, attempt, _, token in refused:
+            s.results.append(WireResult(eval_id, attempt, None, 0.0, reason, token=token))
+        self.stats.refused += len(work.tasks) + len(refused)
+        s.leaving = True
+        with self._lock:
+            self._unable.add(s.run)
 
     def _unanswered(self, s: _RunSession) -> bool:
         """The query's results go again with the next one; False when the run has been silent for
@@ -646,3 +680,4 @@ class _RunSession:
     record: bool = False  # trajectories wanted back (WorkReply.trajectories)
     publish: bool = False  # and put on the bus for the recorder (WorkReply.publish)
     silent_since: float | None = None  # since when no work query of this run was answered
+    leaving: bool = False  # its task cannot run here: its refusals go with one last query
