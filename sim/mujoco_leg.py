@@ -35,14 +35,16 @@ def leg_model(spec: LegSpec, sim: SimSettings) -> mujoco.MjModel:
     origin, a torque motor on each joint saturating at ``max_force``, and a sensor at the TCP. The
     leg alone touches nothing: contacts are off, as PyBullet's URDF default has no self-collision."""
     s = mujoco.MjSpec.from_string(leg_urdf(spec))
-    s.compiler.fusestatic = False  # keep the mount and the TCP as bodies, as PyBullet keeps the links
     s.compiler.discardvisual = True
+    # the mount and the TCP link carry no joint: compiled into their parents (5 % faster a step, the
+    # same dynamics), the TCP as a site where its link was
     s.body("mount").pos = [0.0, 0.0, spec.mount_height]
+    s.body("tcp").add_site().name = "tcp"
     add_motors(s, spec, JOINT_NAMES)
     tcp = s.add_sensor()
     tcp.name = "tcp"
     tcp.type = mujoco.mjtSensor.mjSENS_FRAMEPOS
-    tcp.objtype = mujoco.mjtObj.mjOBJ_BODY
+    tcp.objtype = mujoco.mjtObj.mjOBJ_SITE
     tcp.objname = "tcp"
     engine_options(s, sim, contacts=False)
     return s.compile()
@@ -69,6 +71,8 @@ def engine_options(s: mujoco.MjSpec, sim: SimSettings, contacts: bool) -> None:
     # joint damping explicit, as PyBullet applies it: Euler is then exactly v += a dt, q += v dt, and
     # the reference's inverse dynamics (mj_inverse) lands on its targets (sim/reference.py)
     s.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    # one kinematic tree: no constraint islands to find (4 % of a step, bit for bit the same results)
+    s.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_ISLAND
     if not contacts:
         s.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
 

@@ -34,8 +34,7 @@ NEAR = 0.002
 
 def hexapod_model(spec: HexapodSpec, sim: SimSettings) -> mujoco.MjModel:
     s = mujoco.MjSpec.from_string(hexapod_urdf(spec))
-    s.compiler.fusestatic = False
-    s.compiler.discardvisual = True
+    s.compiler.discardvisual = True  # the feet (joint-less TCP links) are compiled into the tibias
     body = s.body("body")
     body.pos = [0.0, 0.0, standing_height(spec)]
     body.add_freejoint()

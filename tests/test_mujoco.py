@@ -49,11 +49,10 @@ def test_the_model_is_the_urdf_of_the_spec():
     leg, sim = task.leg, task.sim
     m = leg_model(leg, sim)
     names = [m.body(i).name for i in range(m.nbody)]
-    assert names == ["world", "mount", "coxa", "femur", "tibia", "tcp"]
-    masses = {n: m.body(n).mass[0] for n in names[2:]}
-    assert masses == pytest.approx(
-        {"coxa": leg.coxa_mass, "femur": leg.femur_mass, "tibia": leg.tibia_mass, "tcp": 0.001}
-    )
+    assert names == ["world", "coxa", "femur", "tibia"]  # the mount and the TCP link, joint-less, fused
+    masses = {n: m.body(n).mass[0] for n in names[1:]}
+    tibia_and_tcp = leg.tibia_mass + 0.001  # sim/urdf.py's TCP link weighs a gram
+    assert masses == pytest.approx({"coxa": leg.coxa_mass, "femur": leg.femur_mass, "tibia": tibia_and_tcp})
     femur_ixx = leg.femur_mass * (3 * leg.radius**2 + leg.femur_length**2) / 12
     assert sorted(m.body("femur").inertia) == pytest.approx(
         sorted([femur_ixx, femur_ixx, leg.femur_mass * leg.radius**2 / 2])
@@ -62,7 +61,8 @@ def test_the_model_is_the_urdf_of_the_spec():
     assert m.dof_damping.tolist() == [leg.joint_damping] * 3
     assert m.actuator_ctrlrange.tolist() == [[-f, f] for f in leg.max_force]
     assert m.opt.timestep == sim.dt and m.opt.gravity.tolist() == [0.0, 0.0, sim.gravity]
-    assert m.body("mount").pos.tolist() == [0.0, 0.0, leg.mount_height]
+    assert m.body("coxa").pos.tolist() == [0.0, 0.0, leg.mount_height]
+    assert m.site("tcp").pos.tolist() == [0.0, 0.0, -leg.tibia_length]  # at the tibia's end
 
 
 def test_same_seed_same_result_bit_for_bit():
