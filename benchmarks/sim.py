@@ -8,6 +8,12 @@ bare ``stepSimulation``; the minimal torque loop (set three torques, step, read 
 ``evaluate`` (fitness and trajectory included) of an instruction and of a B-spline genome; and
 evaluations per second with the fitness channel on, for random genomes. Ratios are to the minimal loop.
 
+Table 3 (``--engines``, also part of the default run): PyBullet against MuJoCo (``[sim] engine``) in one
+run, cases interleaved: the physics alone (PyBullet's minimal torque loop; MuJoCo's ``rollout`` of the
+same torques), complete evaluations of an instruction genome and of the demo's CMA-ES spline genomes,
+and evaluations a second with the channel on; then MuJoCo's rollout of a batch of 8 genomes in one call
+against 8 calls.
+
 Table 2: Spearman rank correlation between complete and terminated fitness, for random genomes and for
 good ones (the reference controller, sim/reference.py, with noise held over 50 ms blocks), under both exit
 penalties.
@@ -28,7 +34,7 @@ import numpy as np  # noqa: E402
 
 from farm.forces import force_table  # noqa: E402
 from farm.genome import GenomeKind, instruction_genome, random_genome  # noqa: E402
-from farm.task import ChannelSpec, EvalTask  # noqa: E402
+from farm.task import ChannelSpec, EvalTask, PhysicsEngine  # noqa: E402
 from farm.termination import ExitPenalty  # noqa: E402
 from sim import evaluate, world_for  # noqa: E402
 from sim._pybullet import pb  # noqa: E402
@@ -106,6 +112,138 @@ def speed_table(task: EvalTask, repeats: int) -> None:
     )
 
 
+def on_engine(task: EvalTask, engine: PhysicsEngine) -> EvalTask:
+    return dataclasses.replace(task, sim=dataclasses.replace(task.sim, engine=engine))
+
+
+def engine_table(task: EvalTask, repeats: int) -> None:
+    """Table 3: the two engines, side by side in this run."""
+    import mujoco
+    from mujoco import rollout
+
+    from coordinator.optimizer import make_optimizer
+    from farm.config import load_config
+    from sim.evaluate import mujoco_world_for
+
+    n = task.sim.n_steps
+    rng = np.random.default_rng(3)
+    complete = dataclasses.replace(task, channel=ChannelSpec(enabled=False))
+    instr = random_genome(GenomeKind.INSTRUCTIONS, task.bounds, 30, rng)
+    demo = load_config(Path(__file__).resolve().parent.parent / "configs" / "demo.toml")
+    splines = [r.genome for r in make_optimizer(demo).ask(16)]
+    randoms = [random_genome(GenomeKind.INSTRUCTIONS, task.bounds, 30, rng) for _ in range(100)]
+    rows = force_table(instr, task.sim.dt, n, task.sim.t_end, task.leg.max_force)
+    pw = world_for(task)
+    mw = mujoco_world_for(on_engine(task, PhysicsEngine.MUJOCO))
+    roll = rollout.Rollout(nthread=0)
+    control = rows[None].copy()
+
+    def pybullet_physics() -> None:
+        pb.restoreState(pw.state, physicsClientId=pw.client)
+        for row in rows.tolist():
+            pb.setJointMotorControlArray(
+                pw.body, pw.joints, pb.TORQUE_CONTROL, forces=row, physicsClientId=pw.client
+            )
+            pb.stepSimulation(physicsClientId=pw.client)
+            pb.getLinkState(pw.body, pw.tcp_link, 0, 1, physicsClientId=pw.client)
+
+    def mujoco_physics() -> None:
+        roll.rollout(mw.model, mw.data, mw.initial, control)
+
+    tasks = {e: on_engine(complete, e) for e in PhysicsEngine}
+    cases: dict[str, dict[PhysicsEngine, object]] = {
+        "physics: torque loop / rollout": {
+            PhysicsEngine.PYBULLET: pybullet_physics,
+            PhysicsEngine.MUJOCO: mujoco_physics,
+        },
+        "evaluate, instructions, complete": {
+            e: (lambda t=tasks[e]: evaluate(t, instr)) for e in PhysicsEngine
+        },
+        "evaluate, 16 CMA-ES splines, complete": {
+            e: (lambda t=tasks[e]: [evaluate(t, g) for g in splines]) for e in PhysicsEngine
+        },
+    }
+    times = {(c, e): float("inf") for c in cases for e in PhysicsEngine}
+    for _ in range(repeats):
+        for c, fns in cases.items():
+            for e, fn in fns.items():
+                times[c, e] = min(times[c, e], best_of(fn, 3))  # type: ignore[arg-type]
+    per = {"evaluate, 16 CMA-ES splines, complete": 16}
+    print(f"\nTable 3: the engines on one core, {n} steps, best of {repeats}x3, interleaved")
+    print(
+        f"| {'case':<40} | {'PyBullet us/step':>16} | {'MuJoCo us/step':>14} | {'evals/s PB':>10} | "
+        f"{'evals/s MJ':>10} | {'MJ / PB':>7} |"
+    )
+    print(f"|{'-' * 42}|{'-' * 18}|{'-' * 16}|{'-' * 12}|{'-' * 12}|{'-' * 9}|")
+    for c in cases:
+        k = per.get(c, 1)
+        tp, tm = times[c, PhysicsEngine.PYBULLET] / k, times[c, PhysicsEngine.MUJOCO] / k
+        print(
+            f"| {c:<40} | {tp / n * 1e6:>16.2f} | {tm / n * 1e6:>14.2f} | {1 / tp:>10.1f} | "
+            f"{1 / tm:>10.1f} | {tp / tm:>6.2f}x |"
+        )
+    rates = {}
+    for e in PhysicsEngine:
+        t = on_engine(task, e)
+        best = float("inf")
+        for _ in range(max(1, repeats // 2)):
+            t0 = time.perf_counter()
+            steps = sum(evaluate(t, g, record=True).steps for g in randoms)
+            best = min(best, time.perf_counter() - t0)
+        rates[e] = (len(randoms) / best, steps / len(randoms))
+    pbr, mjr = rates[PhysicsEngine.PYBULLET], rates[PhysicsEngine.MUJOCO]
+    print(
+        f"| {'evaluate, channel on, 100 random':<40} | {'':>16} | {'':>14} | {pbr[0]:>10.1f} | "
+        f"{mjr[0]:>10.1f} | {mjr[0] / pbr[0]:>6.2f}x |  (mean {pbr[1]:.0f} and {mjr[1]:.0f} steps)"
+    )
+    # a batch of genomes in one rollout call against one call each (the physics only)
+    batch = np.stack(
+        [force_table(g, task.sim.dt, n, task.sim.t_end, task.leg.max_force) for g in splines[:8]]
+    )
+    one = best_of(
+        lambda: [roll.rollout(mw.model, mw.data, mw.initial, batch[i : i + 1]) for i in range(8)], repeats
+    )
+    together = best_of(lambda: roll.rollout(mw.model, mw.data, mw.initial, batch), repeats)
+    walk_rates = walk_engines(repeats)
+    print(
+        f"| {'walk: 3 fuzzy robots, 10 s, 4 gaits':<40} | {'':>16} | {'':>14} | "
+        f"{walk_rates[PhysicsEngine.PYBULLET]:>10.2f} | {walk_rates[PhysicsEngine.MUJOCO]:>10.2f} | "
+        f"{walk_rates[PhysicsEngine.MUJOCO] / walk_rates[PhysicsEngine.PYBULLET]:>6.2f}x |"
+    )
+    evaluate_ms = times["evaluate, 16 CMA-ES splines, complete", PhysicsEngine.MUJOCO] / 16 * 1e3
+    print(
+        f"MuJoCo rollout of 8 genomes: {one / 8 * 1e3:.3f} ms each in 8 calls, {together / 8 * 1e3:.3f} ms "
+        f"each in one call ({one / together:.2f}x); one evaluate of a spline genome: {evaluate_ms:.3f} ms"
+    )
+    del mujoco
+
+
+def walk_engines(repeats: int) -> dict[PhysicsEngine, float]:
+    """Walk evaluations a second on one core, each engine: configs/hexapod.toml's task (3 robots,
+    10 s) and the first gaits its optimiser asks for, the engines interleaved."""
+    from coordinator.optimizer import make_optimizer
+    from farm.config import load_config
+    from farm.task import WalkTask
+
+    cfg = load_config(Path(__file__).resolve().parent.parent / "configs" / "hexapod.toml")
+    assert isinstance(cfg.task, WalkTask)
+    gaits = [r.genome for r in make_optimizer(cfg).ask(4)]
+    tasks = {
+        e: dataclasses.replace(cfg.task, sim=dataclasses.replace(cfg.task.sim, engine=e))
+        for e in PhysicsEngine
+    }
+    for t in tasks.values():
+        evaluate(t, gaits[0])  # the worlds are built once
+    best = dict.fromkeys(PhysicsEngine, float("inf"))
+    for _ in range(max(1, repeats // 2)):
+        for e, t in tasks.items():
+            t0 = time.perf_counter()
+            for g in gaits:
+                evaluate(t, g)
+            best[e] = min(best[e], time.perf_counter() - t0)
+    return {e: len(gaits) / best[e] for e in PhysicsEngine}
+
+
 def ranks(x: np.ndarray) -> np.ndarray:
     order = np.argsort(x, kind="stable")
     r = np.empty(len(x))
@@ -168,7 +306,11 @@ def main() -> None:
     ap.add_argument("--genomes", type=int, default=300, help="genomes per family in table 2")
     ap.add_argument("--width", type=float, default=None, help="channel width for table 2 (default: config)")
     ap.add_argument("--hexapod", action="store_true", help="the walk instead (walk.py --cost)")
+    ap.add_argument("--engines", action="store_true", help="table 3 only: PyBullet against MuJoCo")
     args = ap.parse_args()
+    if args.engines:
+        engine_table(EvalTask(), args.repeats)
+        return
     if args.hexapod:
         sys.path.insert(0, str(Path(__file__).parent))
         from walk import cost
@@ -177,6 +319,7 @@ def main() -> None:
         return
     task = EvalTask()
     speed_table(task, args.repeats)
+    engine_table(task, args.repeats)
     if args.width is not None:
         task = dataclasses.replace(task, channel=dataclasses.replace(task.channel, width=args.width))
     correlation_table(task, args.genomes)
