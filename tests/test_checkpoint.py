@@ -270,8 +270,13 @@ def test_resuming_a_damaged_or_foreign_record_is_a_clear_error(tmp_path):
 def test_a_demo_coordinator_killed_past_its_first_checkpoint_leaves_a_current_record_that_resumes(tmp_path):
     """make demo's path (CMA-ES, a recorder process, two local workers), its coordinator alone SIGKILLed
     as a crash would: the file on disk holds the latest checkpoint and every result more than 2 s old,
-    and --resume goes on from it to the run's end."""
-    text = re.sub(r"max_wall_time = \d+", "max_wall_time = 6", (ROOT / "configs" / "demo.toml").read_text())
+    and --resume goes on from it to the run's end. The budget is evaluations, not wall time: on a loaded
+    machine the workers' start once took the whole of a 6 s run, and the resumed run had none left."""
+    text = re.sub(
+        r"max_wall_time = \d+",
+        "max_wall_time = 120\nmax_evaluations = 1500",
+        (ROOT / "configs" / "demo.toml").read_text(),
+    )
     cfg_path = tmp_path / "demo.toml"
     cfg_path.write_text(text.replace("[record]\n", "[record]\ncheckpoint_seconds = 1\n"))
     killed, resumed = tmp_path / "killed.mcap", tmp_path / "resumed.mcap"
