@@ -243,6 +243,17 @@ def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> Ru
     )
 
 
+def _physics(run: RunLog) -> str | None:
+    """The engine the run's fitnesses come from, as its task says (a task without one is PyBullet's);
+    None where the metadata is damaged."""
+    try:
+        task = run.task()
+    except ValueError:
+        return None
+    sim = task.get("sim") if isinstance(task, dict) else None
+    return str(sim.get("engine", "pybullet")) if isinstance(sim, dict) else None
+
+
 def summary(run: RunLog) -> dict[str, Any]:
     """What ``farm inspect`` prints."""
     ev = run.evaluations
@@ -258,6 +269,7 @@ def summary(run: RunLog) -> dict[str, Any]:
         "name": meta_run.get("name"),
         "seed": meta_run.get("seed"),
         "genome_kind": meta_run.get("genome"),
+        "physics": _physics(run),
         "config_source": meta_run.get("source"),
         "evaluations": int(simulated.sum()),
         "cache_hits": int(ev["cached"].sum()),

@@ -64,7 +64,7 @@ def run_metadata(
     """The record's ``run`` and ``config`` metadata: made where the run is (its host and pid), written
     by whichever process holds the file; ``app.rerun.config_of`` reads the configuration back."""
     versions = {"legfarm_format": FORMAT_VERSION, "python": platform.python_version()}
-    for package in ("legfarm", "numpy", "pybullet", "eclipse-zenoh", "mcap"):
+    for package in ("legfarm", "numpy", "pybullet", "mujoco", "eclipse-zenoh", "mcap"):
         try:
             versions[package] = importlib.metadata.version(package)
         except importlib.metadata.PackageNotFoundError:
@@ -74,6 +74,7 @@ def run_metadata(
         "name": cfg.run.name,
         "seed": str(cfg.run.seed),
         "genome": cfg.run.genome.value,
+        "physics": cfg.task.sim.engine.value,  # the engine its fitnesses come from ([sim] engine)
         "source": cfg.source,
         "host": socket.gethostname(),
         "pid": str(os.getpid()),

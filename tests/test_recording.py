@@ -22,7 +22,7 @@ from mcap.reader import make_reader
 
 from coordinator.listener import RecordListener
 from record.feed import check_trajectory
-from record.reader import iter_messages, load_run, metadata, recover, scan
+from record.reader import iter_messages, load_run, metadata, recover, scan, summary
 from record.schemas import JSON_SCHEMAS, TOPICS, decode_trajectory, encode_trajectory, schema_data
 from record.trajectory import DELTA_ORDER, QUANTA, unpack
 
@@ -350,12 +350,17 @@ BUDGETS = {  # a short run of each optimiser, through the default path (make dem
 }
 
 
+@pytest.mark.parametrize("engine", ["pybullet", "mujoco"])
 @pytest.mark.parametrize("optimizer", sorted(BUDGETS))
-def test_a_best_is_a_strict_improvement_of_the_runs_best_for_every_optimizer(tmp_path, optimizer):
+def test_a_best_is_a_strict_improvement_of_the_runs_best_for_every_optimizer(tmp_path, optimizer, engine):
     """/best holds exactly the run's improvements: strictly decreasing, one for each complete result
-    below every complete result told before it (a bug once made every CMA-ES result a "new best")."""
+    below every complete result told before it (a bug once made every CMA-ES result a "new best"),
+    for each optimiser on each engine (make demo runs MuJoCo)."""
+    if engine == "mujoco":
+        pytest.importorskip("mujoco")
     cfg, path = tmp_path / "run.toml", tmp_path / "run.mcap"
-    cfg.write_text(f'[run]\nname = "{optimizer}"\nseed = 5\n' + BUDGETS[optimizer].replace("[run]\n", ""))
+    body = BUDGETS[optimizer].replace("[run]\n", "") + f'[sim]\nengine = "{engine}"\n'
+    cfg.write_text(f'[run]\nname = "{optimizer}"\nseed = 5\n' + body)
     done = subprocess.run(
         [sys.executable, "-m", "app", "coordinator", "-c", cfg, "--local-workers", "2", "-o", path, "-q"],
         capture_output=True, text=True, timeout=180,
@@ -370,7 +375,10 @@ def test_a_best_is_a_strict_improvement_of_the_runs_best_for_every_optimizer(tmp
         if r["cut"] == "complete" and r["error"] < lowest:
             improvements, lowest = improvements + 1, r["error"]
     assert len(bests) == improvements
-    assert fitness[-1] == float(metadata(path)["summary"]["best_fitness"])
+    meta = metadata(path)
+    assert fitness[-1] == float(meta["summary"]["best_fitness"])
+    assert meta["run"]["physics"] == engine and (engine != "mujoco" or meta["run"]["mujoco"] != "unknown")
+    assert summary(load_run(path))["physics"] == engine  # farm inspect's, from the recorded task
     _every_json_message_fits_its_own_schema(path)
     lines = [Log.FromString(d).message for _, _, d in iter_messages(path, ["/log"])]
     assert lines[-1].startswith("run ended: ") and f"best fitness {fitness[-1]:.6g}" in lines[-1]
