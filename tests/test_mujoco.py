@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 import threading
+from typing import TypeVar
 
 import numpy as np
 import pytest
@@ -18,24 +19,27 @@ from farm.auth import new_identity
 from farm.bus import Keys, session_config
 from farm.config import ConfigError, config_from_dict, load_config, task_from_dict
 from farm.genome import instruction_genome
-from farm.task import EvalTask, PhysicsEngine, SimSettings, Task, WalkSpec, WalkTask
+from farm.task import EvalTask, PhysicsEngine, SimSettings, WalkSpec, WalkTask
 from sim import evaluate
 from sim.evaluate import discard_world
 from sim.reference import reference
 from worker.worker import Worker
 
+T = TypeVar("T", EvalTask, WalkTask)
+
 mujoco = pytest.importorskip("mujoco")
 from sim.mujoco_leg import leg_model  # noqa: E402
 
 
-def on(task: Task, engine: PhysicsEngine) -> Task:
+def on(task: T, engine: PhysicsEngine) -> T:
     return dataclasses.replace(task, sim=dataclasses.replace(task.sim, engine=engine))
 
 
 def demo_task() -> EvalTask:
+    """The demo's leg task on PyBullet (the demo itself runs MuJoCo)."""
     task = load_config("configs/demo.toml").task
     assert isinstance(task, EvalTask)
-    return task
+    return on(task, PhysicsEngine.PYBULLET)
 
 
 def spline_genomes(n: int):
