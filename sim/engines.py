@@ -6,12 +6,8 @@ from __future__ import annotations
 
 import functools
 from types import ModuleType
-from typing import TYPE_CHECKING
 
 from farm.task import PhysicsEngine
-
-if TYPE_CHECKING:
-    pass
 
 __all__ = ["EngineUnavailable", "missing_engine", "mujoco_module", "mujoco_walk_module"]
 

@@ -87,17 +87,25 @@ class MujocoOutcome:
     angles: FloatArray  # (steps, 3) joint angles after each step
 
 
+STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS  # what a rollout starts from: time, qpos, qvel, ...
+
+
+def initial_state(model: mujoco.MjModel) -> tuple[mujoco.MjData, FloatArray]:
+    """The model's data at its initial pose, forward-computed, and that state as a rollout's start."""
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    initial = np.empty(mujoco.mj_stateSize(model, STATE_SPEC))
+    mujoco.mj_getState(model, data, initial, STATE_SPEC)
+    return data, initial
+
+
 class MujocoLegWorld:
     """One compiled model and its data; every run starts from the same initial state."""
 
     def __init__(self, spec: LegSpec, sim: SimSettings) -> None:
         self.spec = spec
         self.model = leg_model(spec, sim)
-        self.data = mujoco.MjData(self.model)
-        mujoco.mj_forward(self.model, self.data)
-        self.state_spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        self.initial = np.empty(mujoco.mj_stateSize(self.model, self.state_spec))
-        mujoco.mj_getState(self.model, self.data, self.initial, self.state_spec)
+        self.data, self.initial = initial_state(self.model)
         self.rest_tcp = self.data.sensordata[:3].copy()
         self.ideal_cache: dict[tuple[object, int], tuple[FloatArray, FloatArray, list[list[float]]]] = {}
         self._roll = rollout.Rollout(nthread=0)
@@ -165,7 +173,7 @@ def computed_torque(
     constraint forces) gives for landing on ``targets[k + 1]`` plus ``shrink`` times the error.
     Returns the torques applied (n, 3) and the TCP after each step (n, 3)."""
     m, d = world.model, mujoco.MjData(world.model)
-    mujoco.mj_setState(m, d, world.initial, world.state_spec)
+    mujoco.mj_setState(m, d, world.initial, STATE_SPEC)
     mujoco.mj_forward(m, d)
     n, dt = len(targets) - 1, m.opt.timestep
     torques, tcp = np.empty((n, m.nu)), np.empty((n, 3))

@@ -19,7 +19,7 @@ from mujoco import rollout
 from farm.geometry import standing_height
 from farm.task import HexapodSpec, SimSettings, Trajectory, WalkTask
 from sim.hexapod import hexapod_urdf
-from sim.mujoco_leg import JOINT_NAMES, add_motors, engine_options
+from sim.mujoco_leg import JOINT_NAMES, STATE_SPEC, add_motors, engine_options, initial_state
 
 FloatArray = npt.NDArray[np.float64]
 FRICTION = 0.5 * 0.5  # PyBullet's default lateral friction of each body, combined as their product
@@ -67,11 +67,7 @@ class MujocoHexapodWorld:
     def __init__(self, spec: HexapodSpec, sim: SimSettings) -> None:
         self.spec = spec
         self.model = hexapod_model(spec, sim)
-        self.data = mujoco.MjData(self.model)
-        mujoco.mj_forward(self.model, self.data)
-        self.state_spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        self.initial = np.empty(mujoco.mj_stateSize(self.model, self.state_spec))
-        mujoco.mj_getState(self.model, self.data, self.initial, self.state_spec)
+        self.data, self.initial = initial_state(self.model)
         nq = self.model.nq
         self._qpos = 1  # FULLPHYSICS: time, qpos, qvel, ...
         self._qvel = 1 + nq
@@ -154,7 +150,7 @@ class MujocoHexapodWorld:
         radius, half = m.geom_size[legs, 0], m.geom_size[legs, 1]
         out = np.zeros((len(states), 6))
         for i, st in enumerate(states):
-            mujoco.mj_setState(m, d, st, self.state_spec)
+            mujoco.mj_setState(m, d, st, STATE_SPEC)
             mujoco.mj_kinematics(m, d)
             axis_z = d.geom_xmat[legs, 8]  # the z component of each capsule's own z axis
             lowest = d.geom_xpos[legs, 2] - np.abs(axis_z) * half - radius
