@@ -60,6 +60,7 @@ bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep runnin
 	$(BIN)/python benchmarks/suite.py --top 3 -- tests/test_codec.py tests/test_config.py
 	$(BIN)/python benchmarks/record.py --seconds 4
 	$(BIN)/python benchmarks/engine.py --tournaments 500
+	$(BIN)/python benchmarks/engine.py --populations 600,2000 --tournaments 300 --rounds 1
 	$(BIN)/python benchmarks/throughput.py --quick
 	$(BIN)/python benchmarks/auth.py --quick
 	$(BIN)/python benchmarks/checkpoint.py --evaluations 300 --every 0.5

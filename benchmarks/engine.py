@@ -1,6 +1,7 @@
 """The engine's own cost per result: ask + tell + selection + variation + scoring, no simulation.
 
     python benchmarks/engine.py [--tournaments 20000]
+    python benchmarks/engine.py --populations 600,10000 --tournaments 8000   # steady state, by population
 
 Population 600 (Table 1), results told in ask order with a trivial stand-in: the genome's length plus
 a seeded random number as its error, and half of the results cut by the channel in force (so that the
@@ -37,8 +38,15 @@ def stand_in(error: float, width: float, cut: bool) -> ErrorProfile:
 
 
 def run(
-    kind: GenomeKind, tournaments: int, adaptive: bool, bound: bool, population: int = 600
+    kind: GenomeKind,
+    tournaments: int,
+    adaptive: bool,
+    bound: bool,
+    population: int = 600,
+    steady: bool = False,
 ) -> tuple[float, int, int]:
+    """Seconds and results of a run (``steady``: only those after the first tournament, once the queue
+    is full and the initial population's random genomes are made), and its cache hits."""
     cfg = FarmConfig()
     engine_cfg = dataclasses.replace(
         cfg.engine,
@@ -49,22 +57,50 @@ def run(
         bound=bound,
     )
     eng = Engine(engine_cfg, kind, cfg.task.bounds, cfg.task.channel, seed=1)
-    noise = np.random.default_rng(0).random(4 * tournaments + 10_000).tolist()
-    t0 = time.perf_counter()
+    noise = np.random.default_rng(0).random(4 * tournaments + 4 * population + 10_000).tolist()
     i = 0
+    t0, first = time.perf_counter(), 0
     while not eng.done():
+        if steady and not first and eng.stats.tournaments:  # the queue is full: time from here on
+            t0, first = time.perf_counter(), eng.stats.results
         for r in eng.ask(32):
             cut = noise[i] < 0.5 and not r.complete
             eng.tell(r.eval_id, stand_in(len(r.genome) + noise[i], r.channel_width, cut))
             i += 1
-    return time.perf_counter() - t0, eng.stats.results, eng.stats.cache_hits
+    return time.perf_counter() - t0, eng.stats.results - first, eng.stats.cache_hits
+
+
+def by_population(kind: GenomeKind, populations: list[int], args: argparse.Namespace) -> None:
+    """Per result once the queue is full (adaptive rates and channel, the bound on), the populations
+    interleaved; the best of ``--rounds`` runs of each, and its ratio to the first population's."""
+    best = dict.fromkeys(populations, float("inf"))
+    for _ in range(args.rounds):
+        for pop in populations:
+            elapsed, results, _ = run(kind, args.tournaments, True, True, pop, steady=True)
+            best[pop] = min(best[pop], elapsed / results)
+    print(
+        f"\nEngine cost per result in steady state ({kind.value}, adaptive, bound), "
+        f"{args.tournaments} tournaments, best of {args.rounds}"
+    )
+    print("| population | us/result | against the first |")
+    print("|---|---|---|")
+    for pop in populations:
+        print(f"| {pop:,} | {best[pop] * 1e6:.1f} | {best[pop] / best[populations[0]]:.2f}x |")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tournaments", type=int, default=20_000)
     ap.add_argument("--population", type=int, default=600)
+    ap.add_argument(
+        "--populations",
+        help="e.g. 600,10000: the steady-state cost per result of each, interleaved, against the first",
+    )
+    ap.add_argument("--rounds", type=int, default=3, help="with --populations: runs of each")
     args = ap.parse_args()
+    if args.populations:
+        by_population(GenomeKind.SPLINE, [int(p) for p in args.populations.split(",")], args)
+        return
     print(f"\nEngine cost per result, population {args.population}, {args.tournaments} tournaments")
     head = f"| {'genome':<13} | {'adaptive':<8} | {'bound':<5} | {'results':>8} | {'cache hits':>10} |"
     print(f"{head} {'us/result':>9} |")
