@@ -220,8 +220,15 @@ def layout(data: bytes) -> Layout:
     except ValueError as exc:
         raise ValueError(f"legfarm.PackedTrajectory: {exc}") from None
     eval_id, samples, order = head[1], head[2], head[3]
-    ends = np.flatnonzero(np.frombuffer(values, dtype=np.uint8) < 0x80)
-    if len(values) and (ends[-1] != len(values) - 1 or np.diff(ends, prepend=-1).max() > 10):
+    # a varint ends at a byte under 0x80 and has at most 10 bytes; the gaps between ends without
+    # np.diff's prepend, which cost the recorder as much again as the rest (50 us of 100 a trajectory)
+    ends = (np.frombuffer(values, dtype=np.uint8) < 0x80).nonzero()[0]
+    if len(values) and (
+        not len(ends)
+        or ends[-1] != len(values) - 1
+        or ends[0] > 9
+        or (len(ends) > 1 and int((ends[1:] - ends[:-1]).max()) > 10)
+    ):
         raise ValueError("legfarm.PackedTrajectory: a value is cut off or longer than 10 bytes")
     if len(ends) != len(names) * samples:
         raise ValueError(

@@ -24,7 +24,7 @@ from coordinator.listener import RecordListener
 from record.feed import check_trajectory
 from record.reader import iter_messages, load_run, metadata, recover, scan, summary
 from record.schemas import JSON_SCHEMAS, TOPICS, decode_trajectory, encode_trajectory, schema_data
-from record.trajectory import DELTA_ORDER, QUANTA, unpack
+from record.trajectory import DELTA_ORDER, QUANTA, layout, pack, unpack
 
 
 @pytest.fixture(scope="module")
@@ -342,6 +342,46 @@ def test_every_log_line_of_a_quiet_run_with_local_workers_lands_in_the_log_chann
 def test_a_truncated_trajectory_is_refused_with_a_reason_not_a_crash(payload):
     with pytest.raises(ValueError, match=r"not a trajectory message|empty"):
         check_trajectory(payload, 5 if payload.startswith(b"\x08\x05") else 0)
+
+
+def _with_values(data: bytes, values: bytes) -> bytes:
+    """``data``, a packed trajectory, with its packed values (the last field) replaced by ``values``."""
+    from record.trajectory import _length_delimited
+
+    old = bytes(layout(data).values)
+    return data[: len(data) - len(_length_delimited(6, old))] + _length_delimited(6, values)
+
+
+def test_a_packed_trajectory_whose_values_are_cut_or_overlong_is_refused_by_name():
+    """The varints of the values are checked without decoding them: the last one must end, none may
+    pass 10 bytes (the viewer's protobuf reader refuses such a message), and a valid one passes."""
+    n = 50
+    cols = {c: np.linspace(0.0, 0.1, n) for c in ("t", "tcp_x", "tcp_y", "tcp_z", "q0", "q1", "q2")}
+    cols.update({c: np.full(n, 0.5) for c in ("tau0", "tau1", "tau2")})
+    data = pack(5, cols)
+    check_trajectory(data, 5)
+    values = bytes(layout(data).values)
+    first_end = next(i for i, b in enumerate(values) if b < 0x80)
+    overlong = b"\x80" * 10 + b"\x00"  # an 11-byte varint (of 0): one value still
+    middle = len(values) // 2
+    middle_end = next(i for i in range(middle, len(values)) if values[i] < 0x80)
+    for bad in (
+        values[:-1] + bytes([values[-1] | 0x80]),  # the last value cut off
+        overlong + values[first_end + 1 :],  # the first value too long
+        values[: middle_end + 1] + overlong + values[middle_end + 1 :][_next_end(values, middle_end) :],
+        b"\x80" * len(values),  # no value ends at all
+    ):
+        with pytest.raises(ValueError, match=r"cut off or longer than 10 bytes"):
+            layout(_with_values(data, bad))
+        with pytest.raises(ValueError, match=r"not a trajectory message"):
+            check_trajectory(_with_values(data, bad), 5)
+    ten = b"\x80" * 9 + b"\x00"  # 10 bytes: the longest a varint may be
+    assert layout(_with_values(data, ten + values[first_end + 1 :])).samples == n
+
+
+def _next_end(values: bytes, end: int) -> int:
+    """How many bytes after ``end`` the next value takes (through its last byte)."""
+    return next(i for i in range(end + 1, len(values)) if values[i] < 0x80) - end
 
 
 BUDGETS = {  # a short run of each optimiser, through the default path (make demo's)
