@@ -18,7 +18,6 @@ from foxglove_schemas_protobuf.CylinderPrimitive_pb2 import CylinderPrimitive
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
-from foxglove_schemas_protobuf.Point3_pb2 import Point3
 from foxglove_schemas_protobuf.Pose_pb2 import Pose
 from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
@@ -127,9 +126,34 @@ def _line(points: npt.ArrayLike, color: Color, thickness: float) -> LinePrimitiv
     if len(xyz) > PATH_POINTS:  # every k-th point, and the last: where the path ends matters
         keep = np.unique(np.append(np.arange(0, len(xyz), -(-len(xyz) // PATH_POINTS)), len(xyz) - 1))
         xyz = xyz[keep]
-    for x, y, z in xyz:
-        line.points.append(Point3(x=x, y=y, z=z))
+    line.MergeFromString(_points_field(xyz))
     return line
+
+
+_POINT = np.dtype(
+    [
+        ("key", "u1"),
+        ("size", "u1"),
+        ("kx", "u1"),
+        ("x", "<f8"),
+        ("ky", "u1"),
+        ("y", "<f8"),
+        ("kz", "u1"),
+        ("z", "<f8"),
+    ]
+)
+_POINTS_NUMBER = LinePrimitive.DESCRIPTOR.fields_by_name["points"].number
+
+
+def _points_field(xyz: npt.NDArray[np.float64]) -> bytes:
+    """LinePrimitive.points as protobuf bytes, encoded by numpy: appending Point3 messages one by one
+    cost the recorder 2 ms a path, a quarter of its CPU on a demo that finds seven bests a second. The
+    message serialises to the same bytes (proto3 leaves the zero coordinates out either way)."""
+    out = np.empty(len(xyz), dtype=_POINT)
+    out["key"], out["size"] = _POINTS_NUMBER << 3 | 2, _POINT.itemsize - 2
+    out["kx"], out["ky"], out["kz"] = 1 << 3 | 1, 2 << 3 | 1, 3 << 3 | 1  # Point3's x, y, z: doubles
+    out["x"], out["y"], out["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    return out.tobytes()
 
 
 def _label(text: str, x: float, y: float, z: float) -> TextPrimitive:

@@ -459,3 +459,36 @@ def test_the_log_channel_has_a_progress_line_every_ten_seconds_and_the_runs_end(
     progress = [t for t, m in logs if m.startswith("progress: ")]
     assert progress == [1010e9, 1020e9]
     assert logs[-1][1].startswith("run ended: 0 evaluations")
+
+
+@given(
+    st.integers(1, 800),
+    st.sampled_from([0.0, -0.0, 1e-300, 0.25, -3.5]),
+    st.integers(0, 2**32 - 1),
+)
+@settings(max_examples=60, deadline=None)
+def test_a_drawn_path_encodes_to_the_bytes_protobuf_makes_point_by_point(n, special, seed):
+    """record/scene.py writes a path's points with numpy; the message is the one appending Point3
+    messages makes, to the byte (zeros and negative zeros included), and every drawn point is a
+    sample of the path, its last among them."""
+    from foxglove_schemas_protobuf.Color_pb2 import Color
+    from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+    from foxglove_schemas_protobuf.Point3_pb2 import Point3
+
+    from record.scene import PATH_POINTS, _line
+
+    xyz = np.random.default_rng(seed).normal(size=(n, 3))
+    xyz[::3, 1] = special
+    color = Color(r=1.0, g=0.5, b=0.1, a=1.0)
+    line = _line(xyz, color, 3.0)
+    drawn = np.array([(p.x, p.y, p.z) for p in line.points])
+    if n <= PATH_POINTS:
+        assert np.array_equal(drawn, xyz)  # bit for bit: the doubles went through unchanged
+    else:
+        assert len(drawn) <= PATH_POINTS + 1
+    assert np.array_equal(drawn[-1], xyz[-1]) and all(any((row == xyz).all(1)) for row in drawn)
+    reference = LinePrimitive(type=LinePrimitive.LINE_STRIP, thickness=3.0, scale_invariant=True, color=color)
+    reference.pose.orientation.w = 1.0
+    for x, y, z in drawn:
+        reference.points.append(Point3(x=x, y=y, z=z))
+    assert line.SerializeToString() == reference.SerializeToString()
