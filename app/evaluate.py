@@ -36,8 +36,6 @@ def run_reference(cfg: FarmConfig, as_json: bool, echo: Callable[[str], None] = 
     """The floor of the configured task (sim/reference.py) on its engine, and the floor on each engine
     this process has (the engines' dynamics differ a little: docs/tasks.md); raises ReferenceError if
     x_s is out of reach."""
-    import dataclasses
-
     from farm.task import EvalTask, PhysicsEngine
     from sim.engines import missing_engine
     from sim.reference import ReferenceError, reference
@@ -51,7 +49,7 @@ def run_reference(cfg: FarmConfig, as_json: bool, echo: Callable[[str], None] = 
     floors: dict[str, dict[str, float]] = {}
     for other in PhysicsEngine:
         if missing_engine(other) is None:
-            task = dataclasses.replace(cfg.task, sim=dataclasses.replace(cfg.task.sim, engine=other))
+            task = cfg.task.with_engine(other)
             r = info if other is engine else reference(task).summary(task)
             floors[other.value] = {"fitness": float(r["fitness"]), "rms_mm": float(r["rms_mm"])}  # type: ignore[arg-type]
     info = {**info, "engine": engine.value, "floors": floors}

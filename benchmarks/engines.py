@@ -91,12 +91,11 @@ def dynamics() -> None:
     from sim import evaluate
     from sim.reference import reference
 
-    def on(task, engine):  # type: ignore[no-untyped-def]
-        return dataclasses.replace(task, sim=dataclasses.replace(task.sim, engine=engine))
-
     demo = load_config(DEMO)
     # the demo's task on PyBullet (the demo itself runs MuJoCo), complete
-    leg = on(dataclasses.replace(demo.task, channel=ChannelSpec(enabled=False)), PhysicsEngine.PYBULLET)
+    leg = dataclasses.replace(demo.task, channel=ChannelSpec(enabled=False)).with_engine(
+        PhysicsEngine.PYBULLET
+    )
     assert isinstance(leg, EvalTask)
     rng = np.random.default_rng(5)
     families = {
@@ -111,7 +110,7 @@ def dynamics() -> None:
     for name, genomes in families.items():
         gaps, diffs, fp, fm = [], [], [], []
         for g in genomes:
-            a, b = evaluate(leg, g), evaluate(on(leg, PhysicsEngine.MUJOCO), g)
+            a, b = evaluate(leg, g), evaluate(leg.with_engine(PhysicsEngine.MUJOCO), g)
             assert a.trajectory is not None and b.trajectory is not None
             gaps.append(np.linalg.norm(a.trajectory.tcp - b.trajectory.tcp, axis=1).max() * 1e3)
             diffs.append(abs(b.fitness - a.fitness) / a.fitness)
@@ -122,7 +121,7 @@ def dynamics() -> None:
             f"| {name} | {np.median(gaps):.1f} mm ({max(gaps):.1f}) | "
             f"{np.median(diffs):.2%} ({max(diffs):.2%}) | {rho:.3f} |"
         )
-    floors = {e: reference(on(demo.task, e)) for e in PhysicsEngine}
+    floors = {e: reference(demo.task.with_engine(e)) for e in PhysicsEngine}
     print(
         "floor (the reference controller): "
         + ", ".join(f"{e.value} {f.fitness:.3g} ({f.rms_mm:.6f} mm RMS)" for e, f in floors.items())
@@ -132,7 +131,7 @@ def dynamics() -> None:
     walk = WalkTask(sim=SimSettings(t_end=2.0, record_every=8), walk=WalkSpec(robots=2))
     same, gaps_m, agree = 0, [], []
     for g in gaits:
-        a, b = evaluate(walk, g), evaluate(on(walk, PhysicsEngine.MUJOCO), g)
+        a, b = evaluate(walk, g), evaluate(walk.with_engine(PhysicsEngine.MUJOCO), g)
         same += a.terminated == b.terminated
         if not a.terminated and not b.terminated:
             gaps_m.append(abs(a.fitness - b.fitness))

@@ -112,10 +112,6 @@ def speed_table(task: EvalTask, repeats: int) -> None:
     )
 
 
-def on_engine(task: EvalTask, engine: PhysicsEngine) -> EvalTask:
-    return dataclasses.replace(task, sim=dataclasses.replace(task.sim, engine=engine))
-
-
 def engine_table(task: EvalTask, repeats: int) -> None:
     """Table 3: the two engines, side by side in this run."""
     import mujoco
@@ -134,7 +130,7 @@ def engine_table(task: EvalTask, repeats: int) -> None:
     randoms = [random_genome(GenomeKind.INSTRUCTIONS, task.bounds, 30, rng) for _ in range(100)]
     rows = force_table(instr, task.sim.dt, n, task.sim.t_end, task.leg.max_force)
     pw = world_for(task)
-    mw = mujoco_world_for(on_engine(task, PhysicsEngine.MUJOCO))
+    mw = mujoco_world_for(task.with_engine(PhysicsEngine.MUJOCO))
     roll = rollout.Rollout(nthread=0)
     control = rows[None].copy()
 
@@ -150,7 +146,7 @@ def engine_table(task: EvalTask, repeats: int) -> None:
     def mujoco_physics() -> None:
         roll.rollout(mw.model, mw.data, mw.initial, control)
 
-    tasks = {e: on_engine(complete, e) for e in PhysicsEngine}
+    tasks = {e: complete.with_engine(e) for e in PhysicsEngine}
     cases: dict[str, dict[PhysicsEngine, object]] = {
         "physics: torque loop / rollout": {
             PhysicsEngine.PYBULLET: pybullet_physics,
@@ -184,7 +180,7 @@ def engine_table(task: EvalTask, repeats: int) -> None:
         )
     rates = {}
     for e in PhysicsEngine:
-        t = on_engine(task, e)
+        t = task.with_engine(e)
         best = float("inf")
         for _ in range(max(1, repeats // 2)):
             t0 = time.perf_counter()
@@ -228,10 +224,7 @@ def walk_engines(repeats: int) -> dict[PhysicsEngine, float]:
     cfg = load_config(Path(__file__).resolve().parent.parent / "configs" / "hexapod.toml")
     assert isinstance(cfg.task, WalkTask)
     gaits = [r.genome for r in make_optimizer(cfg).ask(4)]
-    tasks = {
-        e: dataclasses.replace(cfg.task, sim=dataclasses.replace(cfg.task.sim, engine=e))
-        for e in PhysicsEngine
-    }
+    tasks = {e: cfg.task.with_engine(e) for e in PhysicsEngine}
     for t in tasks.values():
         evaluate(t, gaits[0])  # the worlds are built once
     best = dict.fromkeys(PhysicsEngine, float("inf"))

@@ -172,6 +172,10 @@ class EvalTask:
             return self
         return replace(self, channel=replace(self.channel, width=width))
 
+    def with_engine(self, engine: PhysicsEngine) -> EvalTask:
+        """This task on another physics engine (another task: its results compare only with its own)."""
+        return replace(self, sim=replace(self.sim, engine=engine))
+
     def to_dict(self) -> dict[str, Any]:
         return _without_default_engine(asdict(self))
 
@@ -358,6 +362,9 @@ class WalkTask:
 
     def with_channel_width(self, width: float) -> WalkTask:
         return self
+
+    def with_engine(self, engine: PhysicsEngine) -> WalkTask:
+        return replace(self, sim=replace(self.sim, engine=engine))
 
     def to_dict(self) -> dict[str, Any]:
         return {"kind": self.kind.value, **_without_default_engine(asdict(self))}

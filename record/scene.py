@@ -147,7 +147,7 @@ _POINTS_NUMBER = LinePrimitive.DESCRIPTOR.fields_by_name["points"].number
 
 def _points_field(xyz: npt.NDArray[np.float64]) -> bytes:
     """LinePrimitive.points as protobuf bytes, encoded by numpy: appending Point3 messages one by one
-    cost the recorder 2 ms a path, a quarter of its CPU on a demo that finds seven bests a second. The
+    cost the recorder 1.8 ms a path, about a tenth of its CPU on a demo that finds six bests a second. The
     message serialises to the same bytes (proto3 leaves the zero coordinates out either way)."""
     out = np.empty(len(xyz), dtype=_POINT)
     out["key"], out["size"] = _POINTS_NUMBER << 3 | 2, _POINT.itemsize - 2

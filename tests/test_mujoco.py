@@ -7,7 +7,6 @@ import dataclasses
 import json
 import math
 import threading
-from typing import TypeVar
 
 import numpy as np
 import pytest
@@ -25,21 +24,15 @@ from sim.evaluate import discard_world
 from sim.reference import reference
 from worker.worker import Worker
 
-T = TypeVar("T", EvalTask, WalkTask)
-
 mujoco = pytest.importorskip("mujoco")
 from sim.mujoco_leg import leg_model  # noqa: E402
-
-
-def on(task: T, engine: PhysicsEngine) -> T:
-    return dataclasses.replace(task, sim=dataclasses.replace(task.sim, engine=engine))
 
 
 def demo_task() -> EvalTask:
     """The demo's leg task on PyBullet (the demo itself runs MuJoCo)."""
     task = load_config("configs/demo.toml").task
     assert isinstance(task, EvalTask)
-    return on(task, PhysicsEngine.PYBULLET)
+    return task.with_engine(PhysicsEngine.PYBULLET)
 
 
 def spline_genomes(n: int):
@@ -71,7 +64,7 @@ def test_the_model_is_the_urdf_of_the_spec():
 
 def test_same_seed_same_result_bit_for_bit():
     """The same genome twice, and again in a world built anew: identical fitness and trajectory."""
-    task = on(demo_task(), PhysicsEngine.MUJOCO)
+    task = demo_task().with_engine(PhysicsEngine.MUJOCO)
     g = spline_genomes(1)[0]
     a = evaluate(task, g)
     b = evaluate(task, g)
@@ -87,7 +80,7 @@ def test_same_seed_same_result_bit_for_bit():
 def test_a_cut_run_reports_the_prefix_of_the_complete_run():
     """Cut by the bound or by the channel between chunks: the steps up to the cut and exactly the error
     sum of those steps, the complete run's prefix; a bound never reached changes nothing."""
-    task = on(demo_task(), PhysicsEngine.MUJOCO)
+    task = demo_task().with_engine(PhysicsEngine.MUJOCO)
     checked = dataclasses.replace(task, channel=dataclasses.replace(task.channel, enabled=True, width=0.02))
     for g in spline_genomes(6):
         full = evaluate(task, g, check=False)
@@ -122,13 +115,13 @@ def test_both_engines_move_the_leg_alike_and_each_has_its_floor():
     on these genomes), and each engine's reference controller (its own inverse dynamics) stays on x_s."""
     task = demo_task()
     for g in spline_genomes(4):
-        pb, mj = evaluate(task, g), evaluate(on(task, PhysicsEngine.MUJOCO), g)
+        pb, mj = evaluate(task, g), evaluate(task.with_engine(PhysicsEngine.MUJOCO), g)
         assert pb.trajectory is not None and mj.trajectory is not None
         gap = np.linalg.norm(pb.trajectory.tcp - mj.trajectory.tcp, axis=1)
         assert gap.max() < 0.05, gap.max()  # metres: the channel's width
         assert mj.fitness == pytest.approx(pb.fitness, rel=0.1)
     for engine in PhysicsEngine:
-        floor = reference(on(task, engine))
+        floor = reference(task.with_engine(engine))
         assert floor.rms_mm < 0.01 and floor.inside(task.channel.width), (engine, floor.rms_mm)
 
 
@@ -136,7 +129,7 @@ def test_the_engine_names_the_task():
     """The engine is part of the task's dictionary and hash (the cache, verification and the queue
     never compare two engines); PyBullet's tasks keep the hash they had before there were engines."""
     task = demo_task()
-    mj = on(task, PhysicsEngine.MUJOCO)
+    mj = task.with_engine(PhysicsEngine.MUJOCO)
     assert "engine" not in task.to_dict()["sim"]
     assert mj.to_dict()["sim"]["engine"] == "mujoco"
     assert mj.content_hash() != task.content_hash()
@@ -158,7 +151,7 @@ def test_a_farm_run_on_mujoco_with_a_worker_that_lacks_it(tmp_path):
     MuJoCo is missing refuses its tasks with the reason, is no liar, and leaves the run, which goes
     on and completes with the first."""
     cfg = small_config(250)
-    cfg = dataclasses.replace(cfg, task=on(cfg.task, PhysicsEngine.MUJOCO))
+    cfg = dataclasses.replace(cfg, task=cfg.task.with_engine(PhysicsEngine.MUJOCO))
     run = RunningCoordinator(cfg).start()
     session = zenoh.open(session_config("client", [], [run.endpoint]))
     stop = threading.Event()
@@ -190,7 +183,8 @@ def test_a_farm_run_on_mujoco_with_a_worker_that_lacks_it(tmp_path):
         assert best is not None and st.best_fitness == summary.best_fitness
         assert evaluate(cfg.task, best, check=False).fitness == summary.best_fitness
         assert (
-            evaluate(on(cfg.task, PhysicsEngine.PYBULLET), best, check=False).fitness != summary.best_fitness
+            evaluate(cfg.task.with_engine(PhysicsEngine.PYBULLET), best, check=False).fitness
+            != summary.best_fitness
         )
     finally:
         stop.set()
@@ -201,7 +195,7 @@ def test_a_farm_run_on_mujoco_with_a_worker_that_lacks_it(tmp_path):
 
 def test_instruction_genomes_run_on_mujoco_as_on_pybullet():
     """The paper's force instructions drive MuJoCo's motors too, saturating at the joint's limit."""
-    task = on(demo_task(), PhysicsEngine.MUJOCO)
+    task = demo_task().with_engine(PhysicsEngine.MUJOCO)
     g = instruction_genome([(0, 0.0, 0.5, 2.5), (0, 0.0, 0.5, 2.5), (2, 0.2, 0.3, -1.0)])  # 5 on joint 0
     r = evaluate(task, g, check=False)
     assert r.trajectory is not None
@@ -213,7 +207,7 @@ def test_where_the_chunks_fall_changes_nothing(monkeypatch):
     """Chunks of 7 steps, or of the default sizes: the same numbers, cut or complete."""
     import sim.mujoco_leg as mujoco_leg
 
-    task = on(demo_task(), PhysicsEngine.MUJOCO)
+    task = demo_task().with_engine(PhysicsEngine.MUJOCO)
     g = spline_genomes(1)[0]
     full = evaluate(task, g, check=False)
     cut = evaluate(task, g, check=False, bound=0.5 * full.error_so_far)
@@ -279,7 +273,7 @@ def test_the_walk_on_both_engines_is_alike():
     genomes, the distances of the walks that stay up agree within 10 cm, and the legs down agree."""
     cfg = load_config("configs/hexapod.toml")
     genomes = [r.genome for r in make_optimizer(cfg).ask(8)]
-    pb_task = on(SHORT_WALK, PhysicsEngine.PYBULLET)
+    pb_task = SHORT_WALK.with_engine(PhysicsEngine.PYBULLET)
     same, agree = 0, []
     for g in genomes:
         a, b = evaluate(pb_task, g), evaluate(SHORT_WALK, g)
