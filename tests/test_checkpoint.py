@@ -284,11 +284,22 @@ def test_a_demo_coordinator_killed_past_its_first_checkpoint_leaves_a_current_re
         proc = _farm("-c", str(cfg_path), "--local-workers", "2", "-o", str(killed), log=log)
         try:
 
-            def two_checkpoints() -> bool:
+            def two_checkpoints_since_results() -> bool:
+                # Checkpoints are taken on the clock, from the start: on a loaded machine two were once
+                # in the file before the workers' first result, and the crash left a record with none.
                 assert proc.poll() is None, (tmp_path / "log").read_text()
-                return killed.exists() and len(scan(killed).attachments) >= 2
+                if not killed.exists():
+                    return False
+                s = scan(killed)
+                topics = {cid: ch.topic for cid, ch in s.channels.items()}
+                first = min(
+                    (m.log_time for m in s.messages if topics[m.channel_id] == "/evaluation"), default=None
+                )
+                return first is not None and sum(a.log_time > first for _, a in s.attachments) >= 2
 
-            wait_until(two_checkpoints, timeout=60, what="two checkpoints in the file")
+            wait_until(
+                two_checkpoints_since_results, timeout=90, what="two checkpoints after the first result"
+            )
             time.sleep(1.5)
             at = time.time()
             os.kill(proc.pid, signal.SIGKILL)  # the coordinator only: its recorder closes the file
