@@ -9,6 +9,7 @@ where the chunks fall changes nothing (tests/test_mujoco.py).
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -23,6 +24,7 @@ from farm.termination import Cut
 from sim.urdf import leg_urdf
 
 FloatArray = npt.NDArray[np.float64]
+log = logging.getLogger("farm.sim")
 # A run that can end early goes in chunks: most cut runs leave their channel within 0.2 s, and doubling
 # chunks give a 720-step run that goes to the end in 4 calls (a run that cannot end early takes one)
 FIRST_CHUNK = 48
@@ -89,6 +91,31 @@ class MujocoOutcome:
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS  # what a rollout starts from: time, qpos, qvel, ...
 
+# MuJoCo does not diverge as PyBullet does: at a NaN or huge control or state it raises a warning, and a
+# rollout holds the state from that step on, so the run ends with a finite and meaningless fitness.
+# A run that raised one of these warnings is not the run its torques describe: its positions are made
+# NaN, and sim/evaluate.py refuses it as diverged (tests/test_mujoco.py). Each rollout call starts
+# its counts at zero, so they are read after every chunk.
+UNSTABLE = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+    mujoco.mjtWarning.mjWARN_BADCTRL,
+)
+
+
+def went_unstable(data: mujoco.MjData) -> bool:
+    return any(data.warning[w].number for w in UNSTABLE)
+
+
+def _log_warning(text: str) -> None:
+    log.debug("MuJoCo: %s", text)
+
+
+# MuJoCo's own handler appends every warning to MUJOCO_LOG.TXT in the working directory: a worker would
+# litter wherever it was started. The run's refusal says what happened; the text goes to the debug log.
+mujoco.set_mju_user_warning(_log_warning)
+
 
 def initial_state(model: mujoco.MjModel) -> tuple[mujoco.MjData, FloatArray]:
     """The model's data at its initial pose, forward-computed, and that state as a rollout's start."""
@@ -136,6 +163,7 @@ class MujocoLegWorld:
         w2 = width * width
         state = self.initial[None]
         total = 0.0
+        unstable = False
         done, chunk = 0, FIRST_CHUNK if ends_early else n
         while done < n:
             stop = min(n, done + chunk)
@@ -150,19 +178,28 @@ class MujocoLegWorld:
                 sensordata=sensors[:, done : stop + 1],
                 skip_checks=True,
             )
+            unstable = unstable or went_unstable(self.data)  # each rollout call clears the counts
             if ends_early:
                 d2 = np.sum((sensors[0, done + 1 : stop + 1, :3] - ideal[done:stop]) ** 2, axis=1)
                 cut_at = _first_cut(d2, done, check_every, w2, total, bound)
                 if cut_at is not None:
                     k, cut = cut_at
-                    return MujocoOutcome(
-                        k + 1, cut, sensors[0, 1 : k + 2, :3], states[0, : k + 1, self._qpos]
+                    return self._outcome(
+                        k + 1, cut, sensors[0, 1 : k + 2, :3], states[0, : k + 1, self._qpos], unstable
                     )
                 total = float(np.cumsum(np.concatenate(([total], d2)))[-1])
             state = states[:, stop - 1]
             done = stop
             chunk = min(MAX_CHUNK, 2 * chunk)
-        return MujocoOutcome(n, Cut.COMPLETE, sensors[0, 1:, :3], states[0, :n, self._qpos])
+        return self._outcome(n, Cut.COMPLETE, sensors[0, 1:, :3], states[0, :n, self._qpos], unstable)
+
+    @staticmethod
+    def _outcome(
+        steps: int, cut: Cut, positions: FloatArray, angles: FloatArray, unstable: bool
+    ) -> MujocoOutcome:
+        if unstable:
+            positions = np.full_like(positions, math.nan)
+        return MujocoOutcome(steps, cut, positions, angles)
 
 
 def computed_torque(

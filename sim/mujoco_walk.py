@@ -19,7 +19,14 @@ from mujoco import rollout
 from farm.geometry import standing_height
 from farm.task import HexapodSpec, SimSettings, Trajectory, WalkTask
 from sim.hexapod import hexapod_urdf
-from sim.mujoco_leg import JOINT_NAMES, STATE_SPEC, add_motors, engine_options, initial_state
+from sim.mujoco_leg import (
+    JOINT_NAMES,
+    STATE_SPEC,
+    add_motors,
+    engine_options,
+    initial_state,
+    went_unstable,
+)
 
 FloatArray = npt.NDArray[np.float64]
 FRICTION = 0.5 * 0.5  # PyBullet's default lateral friction of each body, combined as their product
@@ -92,6 +99,7 @@ class MujocoHexapodWorld:
         cos_tilt = math.cos(math.radians(spec.max_tilt))
         state = self.initial[None]
         done, chunk, fell_at = 0, FIRST_CHUNK, None
+        unstable = False
         while done < n and fell_at is None:
             stop = min(n, done + chunk)
             self._roll.rollout(
@@ -104,6 +112,7 @@ class MujocoHexapodWorld:
                 sensordata=np.empty((1, stop - done, 0)),
                 skip_checks=True,
             )
+            unstable = unstable or went_unstable(self.data)  # each rollout call clears the counts
             qpos = states[0, done:stop, q0:]
             qx, qy = qpos[:, 4], qpos[:, 5]  # MuJoCo's quaternion is (w, x, y, z)
             fallen = (qpos[:, 2] < spec.min_height) | (1.0 - 2.0 * (qx * qx + qy * qy) < cos_tilt)
@@ -119,6 +128,8 @@ class MujocoHexapodWorld:
         heading = math.radians(spec.direction)
         end = run[-1, q0 : q0 + 2]
         distance = float((end[0] - start[0]) * math.cos(heading) + (end[1] - start[1]) * math.sin(heading))
+        if unstable:  # MuJoCo held the state at a bad value on the way (sim/mujoco_leg.py)
+            distance = math.nan
         metered = spec.energy_weight > 0 or meter_energy
         energy = math.nan
         if metered:

@@ -311,3 +311,33 @@ def test_a_walk_on_mujoco_through_the_farm_is_recorded_and_replays_exactly(tmp_p
     assert summary.best_fitness == min(b["fitness"] for b in run.bests)
     r, task, _ = replay(record)
     assert isinstance(task, WalkTask) and task.sim.engine is PhysicsEngine.MUJOCO and r.exact
+
+
+@pytest.mark.parametrize("walk", [False, True], ids=["leg", "walker"])
+def test_a_run_mujoco_warned_of_is_refused_as_diverged(walk, monkeypatch, tmp_path):
+    """At a NaN control MuJoCo only warns, and its rollout holds the state from there on: the run ends
+    with a finite fitness. Such a run is refused as PyBullet's diverged runs are, wherever the chunks
+    fall; the next run is scored as ever, and no MUJOCO_LOG.TXT appears where the process runs."""
+    import importlib
+
+    sim_evaluate = importlib.import_module("sim.evaluate")  # the module: sim.evaluate is also the function
+    sim_walk = importlib.import_module("sim.walk")
+
+    if walk:
+        task, module, name = SHORT_WALK, sim_walk, "walk_torques"
+        genome = make_optimizer(load_config("configs/hexapod.toml")).ask(1)[0].genome
+    else:
+        task, module, name = demo_task().with_engine(PhysicsEngine.MUJOCO), sim_evaluate, "force_table"
+        genome = spline_genomes(1)[0]
+    good = evaluate(task, genome)
+    monkeypatch.chdir(tmp_path)
+    real = getattr(module, name)
+    with monkeypatch.context() as m:
+        m.setattr(
+            module, name, lambda *a: np.where(np.arange(real(*a).shape[0])[:, None] == 5, np.nan, real(*a))
+        )
+        bad = evaluate(task, genome)
+    assert bad.refused is not None and "diverged" in bad.refused and bad.profile is None
+    again = evaluate(task, genome)
+    assert again.refused is None and again.fitness == good.fitness
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
