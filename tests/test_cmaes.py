@@ -80,15 +80,20 @@ def test_cma_es_runs_through_the_real_farm_recorded_and_rerun(tmp_path):
 
 
 def test_an_experiment_compares_cma_es_with_the_gp(tmp_path):
+    # the shipped experiment, its quick form shorter still: the sweep's mechanism, not its numbers
+    experiment = tmp_path / "cmaes-evaluations.toml"
+    text = (ROOT / "configs/experiments/cmaes-evaluations.toml").read_text()
+    text = text.replace('base = "../leg.toml"', f'base = "{ROOT / "configs/leg.toml"}"')
+    experiment.write_text(text + '\n[sweep.quick]\nbudget_evaluations = 150\n"sim.t_end" = 1.5\n')
     out = CliRunner().invoke(
         app,
         [
             "sweep",
-            str(ROOT / "configs/experiments/cmaes-evaluations.toml"),
+            str(experiment),
             "--quick",
             "--inprocess",
             "-o",
-            str(tmp_path),
+            str(tmp_path / "out"),
         ],
     )
     assert out.exit_code == 0, out.output

@@ -15,7 +15,7 @@ from coordinator.events import Evaluated, NewBest, Told, TournamentDone
 from coordinator.inprocess import run_inprocess
 from farm.config import EngineConfig, FarmConfig, load_config
 from farm.genome import GeneBounds, GenomeKind, validate
-from farm.task import ChannelSpec
+from farm.task import ChannelSpec, PhysicsEngine
 from farm.termination import Cut, ErrorProfile, complete_profile, profile_of
 from sim import evaluate
 
@@ -203,7 +203,11 @@ GOLDEN = ROOT / "tests" / "golden" / "smoke_first_results.json"
 
 def _smoke_head():
     cfg = load_config(ROOT / "configs" / "smoke.toml")
-    cfg = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, max_tournaments=20))
+    cfg = dataclasses.replace(
+        cfg,
+        engine=dataclasses.replace(cfg.engine, max_tournaments=20),
+        task=cfg.task.with_engine(PhysicsEngine.PYBULLET),  # the paper's engine pins the file
+    )
     seen = []
     run_inprocess(cfg, listener=lambda e: seen.append(e) if isinstance(e, Evaluated) else None)
     return [
