@@ -15,7 +15,10 @@ from __future__ import annotations
 
 import hashlib
 import math
+import sys
+import warnings
 from collections.abc import Callable, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -42,6 +45,24 @@ from farm.termination import Cut, ErrorProfile
 LOWEST_KEPT = 256
 
 
+def _import_cma() -> Any:
+    """The cma package without matplotlib: its import pulls in pyplot for plots we never draw, a
+    second of CPU (1.2 s against 0.1 s) in every CMA-ES coordinator, the demo's among them. Its
+    fallback, taken when pyplot cannot be imported, is to go without."""
+    if "cma" in sys.modules or "matplotlib" in sys.modules:
+        import cma
+
+        return cma
+    sys.modules["matplotlib"] = None  # type: ignore[assignment]  # an import of it fails
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "Could not import matplotlib.pyplot": as meant
+            import cma
+    finally:
+        del sys.modules["matplotlib"]  # a later import (farm report) loads it as ever
+    return cma
+
+
 class CmaEs(EventSource):
     """The same ask/tell contract as :class:`coordinator.engine.Engine` (docs/algorithm.md)."""
 
@@ -53,8 +74,7 @@ class CmaEs(EventSource):
         channel: ChannelSpec,
         seed: int,
     ) -> None:
-        import cma
-
+        cma = _import_cma()
         self.cfg = cfg
         self.limits = limits  # the run's budget (max_evaluations, max_wall_time, ...), as for the GP
         self.bounds = bounds

@@ -1,6 +1,8 @@
 """The CMA-ES baseline behind the engine's seam: in process, through the real farm, recorded, rerun."""
 
 import dataclasses
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -99,3 +101,18 @@ def test_an_experiment_compares_cma_es_with_the_gp(tmp_path):
     assert out.exit_code == 0, out.output
     assert "| GP | 2 |" in out.output and "| CMA-ES | 2 |" in out.output
     assert load_config(ROOT / "configs/leg.toml").run.optimizer.value == "gp"
+
+
+def test_a_cma_es_coordinator_does_not_load_matplotlib_and_a_report_still_can():
+    """cma imports pyplot for plots we never draw: a second of every CMA-ES coordinator's start."""
+    script = (
+        "import sys\n"
+        "from coordinator.optimizer import make_optimizer\n"
+        "from farm.config import load_config\n"
+        f"assert make_optimizer(load_config({str(ROOT / 'configs/demo.toml')!r})).ask(2)\n"
+        "assert 'matplotlib' not in sys.modules, 'cma loaded matplotlib'\n"
+        "import matplotlib.pyplot\n"
+        "assert matplotlib.pyplot.figure\n"
+    )
+    got = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT)
+    assert got.returncode == 0, got.stderr
