@@ -18,8 +18,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any, Protocol
 
+import mcap.writer
 import numpy as np
 import orjson
+import zstandard
 from mcap.writer import CompressionType, Writer
 
 from farm.bus import island_index
@@ -329,3 +331,20 @@ def _walker_frames(
 
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+ZSTD_LEVEL = 1
+
+
+class _ZstdAtLevel:
+    """What mcap's writer calls as ``zstandard.compress`` for a chunk, at our level. Its own call takes
+    zstd's default, 3: on the MuJoCo demo's record that is 84 us an evaluation against 45 us at level
+    1, for 3.67 against 4.01 KB on disk (docs/benchmarks.md, "The record"), and the recorder's CPU is
+    what keeps up with the workers, not the disk."""
+
+    def __init__(self, level: int) -> None:
+        self.level = level
+
+    def compress(self, data: bytes) -> bytes:
+        return zstandard.ZstdCompressor(level=self.level).compress(data)
+
+
+mcap.writer.zstandard = _ZstdAtLevel(ZSTD_LEVEL)  # type: ignore[assignment]

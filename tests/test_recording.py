@@ -492,3 +492,22 @@ def test_a_drawn_path_encodes_to_the_bytes_protobuf_makes_point_by_point(n, spec
     for x, y, z in drawn:
         reference.points.append(Point3(x=x, y=y, z=z))
     assert line.SerializeToString() == reference.SerializeToString()
+
+
+def test_each_chunk_is_zstd_at_the_writers_level(recorded_run):
+    """mcap's writer compresses at zstd's default (3); the record's chunks are at ours (1), chosen for
+    the recorder's CPU (record/writer.py): each decompresses to its data and is that data at level 1."""
+    import zstandard
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    from record.writer import ZSTD_LEVEL
+
+    path, _, _ = recorded_run
+    with path.open("rb") as f:
+        chunks = [r for r in StreamReader(f, skip_magic=False, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert chunks and ZSTD_LEVEL == 1
+    for c in chunks:
+        data = zstandard.ZstdDecompressor().decompress(c.data, max_output_size=c.uncompressed_size)
+        assert c.compression == "zstd" and len(data) == c.uncompressed_size
+        assert c.data == zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(data)
