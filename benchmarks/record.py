@@ -8,8 +8,8 @@ its messages are then written again, chunk by chunk as the MCAP writer cuts them
 1. **Trajectories**: packed (fixed point, third differences: record/trajectory.py) against the float32
    columns of formats 1 to 4, bytes per trajectory in the message and after the chunk's compression,
    and the cost of making one.
-2. **Chunk compression**: zstd at levels 1, 3 (the MCAP writer's, which cannot be set), 9 and 19, lz4,
-   none; for chunks of 256 KiB, 1 MiB (ours) and 4 MiB: bytes per evaluation on disk, and the CPU
+2. **Chunk compression**: zstd at levels 1 (ours: record/writer.py sets it), 3 (the MCAP writer's
+   default), 9 and 19, lz4, none; for chunks of 256 KiB, 1 MiB (ours) and 4 MiB: bytes per evaluation on disk, and the CPU
    time to compress them, per evaluation.
 """
 
@@ -97,8 +97,8 @@ def main() -> None:
     print("| compression | 256 KiB chunks | 1 MiB chunks (ours) | 4 MiB chunks | CPU, 1 MiB chunks |")
     print("|---|---|---|---|---|")
     codecs = {
-        "zstd 1": zstandard.ZstdCompressor(level=1).compress,
-        "zstd 3 (the writer's)": zstandard.ZstdCompressor(level=3).compress,
+        "zstd 1 (ours)": zstandard.ZstdCompressor(level=1).compress,
+        "zstd 3 (mcap's default)": zstandard.ZstdCompressor(level=3).compress,
         "zstd 9": zstandard.ZstdCompressor(level=9).compress,
         "zstd 19": zstandard.ZstdCompressor(level=19).compress,
         "lz4": lz4.frame.compress,
