@@ -9,8 +9,8 @@ its messages are then written again, chunk by chunk as the MCAP writer cuts them
    columns of formats 1 to 4, bytes per trajectory in the message and after the chunk's compression,
    and the cost of making one.
 2. **Chunk compression**: zstd at levels 1 (ours: record/writer.py sets it), 3 (the MCAP writer's
-   default), 9 and 19, lz4, none; for chunks of 256 KiB, 1 MiB (ours) and 4 MiB: bytes per evaluation on disk, and the CPU
-   time to compress them, per evaluation.
+   default), 9 and 19, lz4, none; for chunks of 256 KiB, 1 MiB (ours) and 4 MiB: bytes per
+   evaluation on disk, and the CPU time to compress them, per evaluation.
 """
 
 from __future__ import annotations

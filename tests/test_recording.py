@@ -505,7 +505,8 @@ def test_each_chunk_is_zstd_at_the_writers_level(recorded_run):
 
     path, _, _ = recorded_run
     with path.open("rb") as f:
-        chunks = [r for r in StreamReader(f, skip_magic=False, emit_chunks=True).records if isinstance(r, Chunk)]
+        records = StreamReader(f, skip_magic=False, emit_chunks=True).records
+        chunks = [r for r in records if isinstance(r, Chunk)]
     assert chunks and ZSTD_LEVEL == 1
     for c in chunks:
         data = zstandard.ZstdDecompressor().decompress(c.data, max_output_size=c.uncompressed_size)
