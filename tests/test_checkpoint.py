@@ -2,6 +2,7 @@
 crafted files; a seeded in-process run interrupted and resumed is the run left alone; a farm whose
 coordinator is SIGKILLed mid-run is resumed and completes, each evaluation recorded once."""
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -271,10 +272,11 @@ def test_a_demo_coordinator_killed_past_its_first_checkpoint_leaves_a_current_re
     """make demo's path (CMA-ES, a recorder process, two local workers), its coordinator alone SIGKILLed
     as a crash would: the file on disk holds the latest checkpoint and every result more than 2 s old,
     and --resume goes on from it to the run's end. The budget is evaluations, not wall time: on a loaded
-    machine the workers' start once took the whole of a 6 s run, and the resumed run had none left."""
+    machine the workers' start once took the whole of a 6 s run, and the resumed run had none left; on
+    a fast day 1,500 evaluations were over before the kill."""
     text = re.sub(
         r"max_wall_time = \d+",
-        "max_wall_time = 120\nmax_evaluations = 1500",
+        "max_wall_time = 120\nmax_evaluations = 3000",
         (ROOT / "configs" / "demo.toml").read_text(),
     )
     cfg_path = tmp_path / "demo.toml"
@@ -284,7 +286,7 @@ def test_a_demo_coordinator_killed_past_its_first_checkpoint_leaves_a_current_re
         proc = _farm("-c", str(cfg_path), "--local-workers", "2", "-o", str(killed), log=log)
         try:
 
-            def two_checkpoints_since_results() -> bool:
+            def a_checkpoint_since_results() -> bool:
                 # Checkpoints are taken on the clock, from the start: on a loaded machine two were once
                 # in the file before the workers' first result, and the crash left a record with none.
                 assert proc.poll() is None, (tmp_path / "log").read_text()
@@ -295,18 +297,17 @@ def test_a_demo_coordinator_killed_past_its_first_checkpoint_leaves_a_current_re
                 first = min(
                     (m.log_time for m in s.messages if topics[m.channel_id] == "/evaluation"), default=None
                 )
-                return first is not None and sum(a.log_time > first for _, a in s.attachments) >= 2
+                return first is not None and any(a.log_time > first for _, a in s.attachments)
 
-            wait_until(
-                two_checkpoints_since_results, timeout=90, what="two checkpoints after the first result"
-            )
+            wait_until(a_checkpoint_since_results, timeout=90, what="a checkpoint after the first result")
             time.sleep(1.5)
             at = time.time()
             os.kill(proc.pid, signal.SIGKILL)  # the coordinator only: its recorder closes the file
             proc.wait()
             wait_until(lambda: scan(killed).complete, timeout=60, what="the recorder to close the file")
         finally:
-            os.killpg(proc.pid, signal.SIGKILL)
+            with contextlib.suppress(ProcessLookupError):  # the group is gone already: keep the real error
+                os.killpg(proc.pid, signal.SIGKILL)
         s = scan(killed)
         topics = {cid: ch.topic for cid, ch in s.channels.items()}
         results = [m.log_time / 1e9 for m in s.messages if topics[m.channel_id] == "/evaluation"]

@@ -5,6 +5,7 @@ sends bad migrants is counted and ignored; an island that dies leaves the others
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import time
@@ -26,10 +27,14 @@ from record.reader import scan
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _config(tmp_path: Path, tournaments: int) -> Path:
+def _config(tmp_path: Path, tournaments: int, seconds: float | None = None) -> Path:
+    """The smoke run as two islands, each ending after ``tournaments``, or ``seconds`` of run time."""
     cfg = tmp_path / "islands.toml"
     text = (ROOT / "configs/smoke.toml").read_text()
-    text = text.replace("max_tournaments = 1000", f"max_tournaments = {tournaments}")
+    ending = f"max_tournaments = {tournaments}"
+    if seconds is not None:
+        ending += f"\nmax_wall_time = {seconds}"
+    text = text.replace("max_tournaments = 1000", ending)
     cfg.write_text(text + "\n[islands]\ncount = 2\nmigration_interval = 40\nmigrants = 2\n")
     return cfg
 
@@ -40,6 +45,14 @@ def _records(path: Path) -> tuple[list[dict], list[dict], dict[str, dict[str, st
     evaluations = [json.loads(m.data) for m in s.messages if topics[m.channel_id] == "/evaluation"]
     events = [json.loads(m.data) for m in s.messages if topics[m.channel_id] == "/farm/event"]
     return evaluations, events, {m.name: dict(m.metadata) for m in s.metadata}
+
+
+def _island_pid(cfg: Path, k: int) -> int | None:
+    """Island ``k`` of the run of ``cfg``, not of a run another test has going at the same time."""
+    pattern = re.escape(f"--config {cfg} --island {k} --run-base")
+    got = subprocess.run(["pgrep", "-f", "--", pattern], capture_output=True, text=True)
+    pids = [int(x) for x in got.stdout.split()]
+    return pids[0] if pids else None
 
 
 def test_island_run_ids_name_their_run():
@@ -54,10 +67,12 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     out = tmp_path / "run.mcap"
+    # 10 s of run time, not a number of tournaments: each worker must live to serve both islands (it
+    # moves on every 2 s), and on a fast day 400 tournaments on MuJoCo were over before one had moved
     log = tmp_path / "run.log"
     with log.open("w") as f:
         p = subprocess.Popen(
-            [sys.executable, "-m", "app", "coordinator", "-c", str(_config(tmp_path, 400)),
+            [sys.executable, "-m", "app", "coordinator", "-c", str(_config(tmp_path, 10**6, 10)),
              "--listen", endpoint, "--local-workers", "2", "-o", str(out), "-q"],
             stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
         )  # fmt: skip
@@ -146,33 +161,36 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
 
 
 def test_an_island_that_dies_leaves_the_others_going(tmp_path):
+    # 8 s of run time: a budget of tournaments was once over on a fast day before island 1 was killed
+    cfg = _config(tmp_path, 10**6, 8)
     log = tmp_path / "run.log"
     with log.open("w") as f:
         p = subprocess.Popen(
-            [sys.executable, "-m", "app", "coordinator", "-c", str(_config(tmp_path, 700)),
+            [sys.executable, "-m", "app", "coordinator", "-c", str(cfg),
              "--local-workers", "2", "-o", str(tmp_path / "run.mcap"), "-q"],
             stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
         )  # fmt: skip
 
     def island_one() -> int | None:
-        got = subprocess.run(["pgrep", "-f", "--", "--island 1 --run-base"], capture_output=True, text=True)
-        pids = [int(x) for x in got.stdout.split()]
-        return pids[0] if pids else None
+        return _island_pid(cfg, 1)
 
     wait_until(
         lambda: island_one() is not None and (tmp_path / "run-i1.mcap").exists(), timeout=60, what="island 1"
     )
-    time.sleep(2.0)
+    time.sleep(1.0)
     pid = island_one()
     assert pid is not None
     subprocess.run(["kill", "-KILL", str(pid)], check=True)
+    killed_at = time.time()
     assert p.wait(timeout=240) == 1, log.read_text()
     text = log.read_text()
     assert "island 1 ended with exit code -9; the run went on without it" in text
     assert "1 of 2 islands ended cleanly" in text
     evaluations, _, meta = _records(tmp_path / "run-i0.mcap")
     assert max(Counter(e["eval_id"] for e in evaluations).values()) == 1
-    assert int(meta["summary"]["tournaments"]) == 700  # the survivor completed
+    s = scan(tmp_path / "run-i0.mcap")
+    assert s.complete and float(meta["summary"]["wall_time"]) >= 8  # the survivor ran to its end
+    assert sum(e["received_at"] > killed_at + 1 for e in evaluations) > 10  # and was served after the loss
     assert scan(tmp_path / "run-i1.mcap").messages  # the dead one's recorder closed what came
 
 
@@ -182,7 +200,9 @@ def test_a_dead_island_resumed_from_its_checkpoint_rejoins_the_ring(tmp_path):
     and the run's router waits for it before closing."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    cfg = _config(tmp_path, 900)
+    # 15 s of run time (a resumed island goes on with the time its checkpoint had left): island 0 must
+    # still run when the resumed island 1 comes, for migrants both ways; tournaments were once all over
+    cfg = _config(tmp_path, 10**6, 15)
     cfg.write_text(cfg.read_text() + "\n[record]\ncheckpoint_seconds = 1\n")
     log = tmp_path / "run.log"
     with log.open("w") as f:
@@ -194,9 +214,7 @@ def test_a_dead_island_resumed_from_its_checkpoint_rejoins_the_ring(tmp_path):
     crashed = tmp_path / "run-i1.mcap"
 
     def island_one() -> int | None:
-        got = subprocess.run(["pgrep", "-f", "--", "--island 1 --run-base"], capture_output=True, text=True)
-        pids = [int(x) for x in got.stdout.split()]
-        return pids[0] if pids else None
+        return _island_pid(cfg, 1)
 
     wait_until(lambda: island_one() is not None and crashed.exists(), timeout=60, what="island 1")
     time.sleep(2.5)  # a few checkpoints into its file
@@ -215,7 +233,8 @@ def test_a_dead_island_resumed_from_its_checkpoint_rejoins_the_ring(tmp_path):
     segment = tmp_path / "run-i1-resume1.mcap"
     evaluations, _, meta = _records(segment)
     assert meta["run"]["run_id"].endswith("-i1-r1") and meta["run"]["island"] == "1"
-    assert int(meta["summary"]["tournaments"]) == 900
+    assert float(meta["summary"]["wall_time"]) >= 15  # the run's time, its first segment's included
+    assert sum(e["received_at"] > killed_at for e in evaluations if not e["cached"]) > 10  # served
     assert max(Counter(e["eval_id"] for e in evaluations).values()) == 1
     s = scan(segment)
     topics = {cid: ch.topic for cid, ch in s.channels.items()}
