@@ -2,6 +2,7 @@
 
     python benchmarks/sim.py [--repeats 5] [--genomes 300]
     python benchmarks/sim.py --hexapod      # a walk evaluation against bare stepping of the same robot
+    python benchmarks/sim.py --forces       # the force table's solved time axis, kept against not
 
 Table 1: microseconds per integration step for a 3 s leg run at 240 Hz, side by side in this run:
 bare ``stepSimulation``; the minimal torque loop (set three torques, step, read the TCP); a complete
@@ -13,6 +14,10 @@ run, cases interleaved: the physics alone (PyBullet's minimal torque loop; MuJoC
 same torques), complete evaluations of an instruction genome and of the demo's CMA-ES spline genomes,
 and evaluations a second with the channel on; then MuJoCo's rollout of a batch of 8 genomes in one call
 against 8 calls.
+
+Table 4 (``--forces``): the force table of the demo's CMA-ES candidates with its time axis solved
+afresh for each genome (as before farm/forces.py kept the solution of a time axis) and shared (the
+candidates share their control times), and complete evaluations of the demo's task each way.
 
 Table 2: Spearman rank correlation between complete and terminated fitness, for random genomes and for
 good ones (the reference controller, sim/reference.py, with noise held over 50 ms blocks), under both exit
@@ -293,6 +298,45 @@ def correlation_table(task: EvalTask, count: int) -> None:
         print(f"| {name:<8} | {len(genomes):>4} | {share:>10.0%} | {hold:>8.3f} | {chan:>11.3f} |")
 
 
+def forces_table(repeats: int) -> None:
+    """Table 4: the demo's candidates, their time axis solved afresh for each or kept, interleaved."""
+    import farm.forces
+    from coordinator.optimizer import make_optimizer
+    from farm.config import load_config
+
+    demo = load_config(Path(__file__).resolve().parent.parent / "configs" / "demo.toml")
+    task, sim = demo.task, demo.task.sim
+    genomes = [r.genome for r in make_optimizer(demo).ask(52)]
+    kept = farm.forces._solved
+
+    def afresh() -> None:
+        kept.cache_clear()  # every genome solves its axis, as before the cache
+
+    def table(clear: bool) -> None:
+        for g in genomes:
+            if clear:
+                afresh()
+            force_table(g, sim.dt, sim.n_steps, sim.t_end, task.leg.max_force)
+
+    def evaluations(clear: bool) -> None:
+        for g in genomes:
+            if clear:
+                afresh()
+            evaluate(task, g, record=True, check=False)
+
+    evaluations(False)  # the world is built once
+    print("\n| the demo's 52 CMA-ES candidates | time axis solved afresh | kept | ratio |")
+    print("|---|---|---|---|")
+    for name, fn, unit in (("force table", table, 1e6), ("evaluate, complete, MuJoCo", evaluations, 1e3)):
+        a = b = float("inf")
+        for _ in range(repeats):  # interleaved: the machine's speed moves between seconds
+            a = min(a, best_of(lambda fn=fn: fn(True), 1))
+            b = min(b, best_of(lambda fn=fn: fn(False), 1))
+        label = "µs" if unit == 1e6 else "ms"
+        each = [f"{x / len(genomes) * unit:.3f} {label}" for x in (a, b)]
+        print(f"| {name} | {each[0]} | {each[1]} | {a / b:.2f}x |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=5)
@@ -300,7 +344,11 @@ def main() -> None:
     ap.add_argument("--width", type=float, default=None, help="channel width for table 2 (default: config)")
     ap.add_argument("--hexapod", action="store_true", help="the walk instead (walk.py --cost)")
     ap.add_argument("--engines", action="store_true", help="table 3 only: PyBullet against MuJoCo")
+    ap.add_argument("--forces", action="store_true", help="table 4 only: the force table's kept time axis")
     args = ap.parse_args()
+    if args.forces:
+        forces_table(args.repeats)
+        return
     if args.engines:
         engine_table(EvalTask(), args.repeats)
         return

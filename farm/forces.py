@@ -26,6 +26,7 @@ points at one time) and the force jump there, also at t = 0; spread, ``dC_x/du >
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -181,6 +182,21 @@ def _solve_time(coef_t: FloatArray, t: FloatArray) -> tuple[npt.NDArray[np.intp]
     return seg, u
 
 
+SOLVES_KEPT = 8  # time axes whose solution is kept: a CMA-ES run has one, a GP run's rarely repeat
+
+
+@functools.lru_cache(maxsize=SOLVES_KEPT)
+def _solved(coef_t: bytes, segments: int, queries: bytes) -> tuple[npt.NDArray[np.intp], FloatArray]:
+    """:func:`_solve_time` of the time coordinates ``coef_t`` (bytes of a (segments, 4) array) at
+    ``queries``. The time axis depends on the control times alone, and CMA-ES's candidates all share
+    theirs (only the values move), so each of its evaluations would solve the same axis again: a
+    third of the force table's cost. Read-only: every caller shares the arrays."""
+    seg, u = _solve_time(np.frombuffer(coef_t).reshape(segments, 4), np.frombuffer(queries))
+    seg.setflags(write=False)
+    u.setflags(write=False)
+    return seg, u
+
+
 def _spline_table(genome: Genome, times: FloatArray, t_end: float, n_joints: int, dt: float) -> FloatArray:
     """All joints' curves at once: their segments laid end to end on one time axis (joint j shifted
     by j x (t_end + 1)), so one lookup and one Newton loop serve every joint."""
@@ -197,7 +213,7 @@ def _spline_table(genome: Genome, times: FloatArray, t_end: float, n_joints: int
         coef_v[row : row + k, :width] = c.coef_v
         row += k
     queries = (times[None, :] + span * np.arange(n_joints)[:, None]).ravel()
-    seg, u = _solve_time(coef_t, queries)
+    seg, u = _solved(coef_t.tobytes(), len(coef_t), queries.tobytes())
     values = _horner(coef_v[seg], u).reshape(n_joints, len(times)).T
     inside = (times > 0.0) & (times < t_end)
     return np.where(inside[:, None], values, 0.0)

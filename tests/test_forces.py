@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from farm.forces import BASIS, BSplineCurve, cubic_weights, force_table
+from farm.forces import BASIS, BSplineCurve, _solved, cubic_weights, force_table, step_times
 from farm.genome import instruction_genome, spline_genome
 
 DT, N, T_END = 0.01, 300, 3.0
@@ -183,3 +183,27 @@ def test_coincident_control_points_act_like_points_one_step_apart():
     one_step_apart = force_table(spline_genome([(2, DT, -3.0), (2, 2 * DT, 3.0)]), DT, N, T_END, MAX)
     assert np.allclose(two_at_zero, one_step_apart, atol=1e-12)
     assert two_at_zero[0, 2] == 0.0 and np.abs(two_at_zero[:, 2]).max() > 0.1  # the genes still act
+
+
+def test_genomes_that_share_their_control_times_share_one_solved_time_axis_with_identical_tables():
+    # CMA-ES's candidates: the same control times on every joint, other values
+    rng = np.random.default_rng(4)
+    times = np.linspace(0.3, 2.7, 8)
+    genomes = [
+        spline_genome(
+            [(j, t, v) for j in range(3) for t, v in zip(times, rng.uniform(-1, 1, 8), strict=True)]
+        )
+        for _ in range(6)
+    ]
+    _solved.cache_clear()
+    tables = [force_table(g, DT, N, T_END, MAX) for g in genomes]
+    assert _solved.cache_info().hits == len(genomes) - 1 and _solved.cache_info().misses == 1
+    assert len({t.tobytes() for t in tables}) == len(genomes)  # the values still differ
+    for g, table in zip(genomes, tables, strict=True):
+        _solved.cache_clear()
+        assert force_table(g, DT, N, T_END, MAX).tobytes() == table.tobytes()  # solved afresh: the same bits
+        for j in range(3):  # and each joint's own curve, whose time is solved on its own
+            curve = BSplineCurve.through(g.values[g.joints == j, 0], g.values[g.joints == j, 1], T_END, DT)
+            assert np.allclose(table[:, j], np.clip(curve(step_times(DT, N)), -MAX[j], MAX[j]), atol=1e-9)
+    seg, u = _solved.__wrapped__(b"\0" * 32, 1, np.array([0.5]).tobytes())
+    assert not seg.flags.writeable and not u.flags.writeable  # shared by every caller
