@@ -228,6 +228,10 @@ class CmaEs(EventSource):
     def in_flight(self) -> int:
         return len(self._outstanding)
 
+    @property
+    def in_flight_capacity(self) -> int:
+        return int(self.es.popsize)  # a generation; the next is sampled once all of it is told
+
     def request(self, eval_id: int) -> EvalRequest | None:
         return self._outstanding.get(eval_id)
 

@@ -98,8 +98,8 @@ class Coordinator:
         self.bad = RateLimitedLog(log)
         self._events: queue.SimpleQueue[tuple[str, object]] = queue.SimpleQueue()
         self._held: deque[HeldQuery] = deque()
-        # the engine keeps at most population - queue in flight; newcomers share half of that
-        in_flight_cap = max(1, cfg.engine.population - cfg.engine.queue_capacity)
+        # newcomers share half of what the optimiser can have in flight
+        in_flight_cap = self.engine.in_flight_capacity
         self.quota = WorkerQuota(cfg.farm.min_deadline, newcomer_pool=max(16, in_flight_cap // 2))
         self.dispatch = Dispatcher(cfg, self.engine, self.quota, self.stats, self._emit)
         self.checks = Checks(

@@ -154,7 +154,7 @@ class Dispatcher:
         told = self.engine.stats.evaluations  # simulated: cache hits need no query
         rate = (told - n0) / (now - t0)
         self._rate_mark = (now, told)
-        cap = max(1, self.cfg.engine.population - self.cfg.engine.queue_capacity)
+        cap = self.engine.in_flight_capacity  # the optimiser's, not the GP's settings: CMA-ES has its own
         share = max(1, cap // max(1, 2 * len(self.stats.workers_alive)))
         batch = max(1, min(MAX_BATCH_HINT, share, math.ceil(rate / self.cfg.farm.query_rate)))
         if batch != self.batch:

@@ -287,6 +287,10 @@ class Engine(EventSource):
         return len(self._outstanding)
 
     @property
+    def in_flight_capacity(self) -> int:
+        return max(1, self.cfg.population - self.cfg.queue_capacity)
+
+    @property
     def waiting(self) -> int:
         return len(self._pending)
 

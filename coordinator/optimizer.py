@@ -69,6 +69,12 @@ class AskTell(Protocol):
     @property
     def in_flight(self) -> int: ...
 
+    @property
+    def in_flight_capacity(self) -> int:
+        """The requests it can have out at once: what the workers' batches share (the GP's population
+        less its queue; a CMA-ES generation)."""
+        ...
+
     def queue_scores(self) -> np.ndarray:
         """The scores selection compares now (for displays and the record)."""
         ...

@@ -13,7 +13,7 @@ from app.cli import app
 from app.rerun import rerun
 from coordinator.cmaes import CmaEs
 from coordinator.inprocess import run_inprocess
-from farm.config import ConfigError, config_from_dict, load_config
+from farm.config import ConfigError, Optimizer, config_from_dict, load_config
 from farm.genome import GenomeKind
 from farm.termination import complete_profile
 
@@ -116,3 +116,20 @@ def test_a_cma_es_coordinator_does_not_load_matplotlib_and_a_report_still_can():
     )
     got = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT)
     assert got.returncode == 0, got.stderr
+
+
+@pytest.mark.parametrize(("optimizer", "batch"), [("cmaes", 13), ("gp", 5)])
+def test_workers_batches_are_a_share_of_what_the_optimiser_has_in_flight(optimizer, batch):
+    """The demo's config: CMA-ES has its generation of 52 out at once, the GP its population less its
+    queue (100 - 80); a batch is at most a quarter of that with two workers. CMA-ES's batches were
+    once cut to the GP's share (5 tasks): 2.6 times the demo's queries."""
+    from coordinator.coordinator import Coordinator
+
+    cfg = load_config(ROOT / "configs" / "demo.toml")
+    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, optimizer=Optimizer(optimizer)))
+    c = Coordinator(cfg, None, "run-by-hand", clock=lambda: 0.0, run_key=bytes(32))
+    c.stats.workers_alive.update({"w1", "w2"})
+    c.engine.stats.evaluations = 5_000  # told in the first 2 s: far past [farm] query_rate
+    c.dispatch.adapt_batch(2.0)
+    assert c.engine.in_flight_capacity == {"cmaes": 52, "gp": 20}[optimizer]
+    assert c.dispatch.batch == batch
