@@ -52,7 +52,7 @@ from coordinator.operators import (
 from farm.config import EngineConfig
 from farm.genome import GeneBounds, Genome, GenomeKind, random_genome
 from farm.task import ChannelSpec
-from farm.termination import Cut, ErrorProfile
+from farm.termination import Cut, ErrorProfile, ExitPenalty
 
 OPERATORS = ("micro_mutation", "macro_mutation", "micro_crossover", "macro_crossover", "homologous_crossover")
 SELF_ADAPTATION_TAU = 0.3  # the learning rate of a self-adapted step: exp(tau N(0, 1)) per generation
@@ -69,6 +69,14 @@ class Individual:
     source: int = -1  # the eval id whose run that profile is (a cached one's original run)
     score: float = math.inf  # at the engine's rank width, while in the queue
     sigma: float = 0.0  # its own micro-mutation step ([engine] sigma_adaptation "self"); 0: the engine's
+
+
+def _records_span(profile: ErrorProfile | None) -> tuple[float, float]:
+    """The squared distances of a profile's nearest and farthest records (they increase); with none,
+    (inf, 0): no width changes its score."""
+    if profile is None or not profile.record_d2:
+        return math.inf, 0.0
+    return profile.record_d2[0], profile.record_d2[-1]
 
 
 def _answers_more(new: ErrorProfile, old: ErrorProfile) -> bool:
@@ -115,7 +123,12 @@ class Engine(EventSource):
         self._queue_pos: dict[int, int] = {}
         self._scores = np.empty(cfg.population)  # queue members' scores, by queue position
         self._exact = np.empty(cfg.population, dtype=bool)  # their score is not a bound's lower bound
+        # their farthest record (squared distance; 0 with none): a width at least that far out leaves
+        # the score the run's error, so a change of the rank width above it changes nothing
+        self._reach = np.zeros(cfg.population)
+        self._first = np.full(cfg.population, np.inf)  # and their nearest record (inf with none)
         self._cut_widths: Counter[float] = Counter()  # widths the queue's channel-cut members ran at
+        self._cut_at: dict[float, set[int]] = {}  # those members by width: a refresh needs the narrowest
         self.rank_width = channel.width if channel.enabled else math.inf
         self._level: float | None = math.inf  # the bound level; None: to be computed
         self._leader: float | None = math.inf  # the queue's lowest score; None: to be computed
@@ -144,6 +157,17 @@ class Engine(EventSource):
                 ident = -1 if st.best_individual is None else st.best_individual
                 self._bests.append(Best(-1, ident, st.best_genome, st.best_fitness))
         self.__dict__.setdefault("initial_genes", None)  # one of a build without [engine] init_gait
+        if "_reach" not in self.__dict__:  # one of a build that rescored every member
+            self._reach = np.zeros(len(self._scores))
+            self._first = np.full(len(self._scores), np.inf)
+            for pos, ident in enumerate(self.queue):
+                self._first[pos], self._reach[pos] = _records_span(self.individuals[ident].profile)
+        if "_cut_at" not in self.__dict__:  # one of a build that scanned the queue for them
+            self._cut_at = {}
+            for ident in self.queue:
+                p = self.individuals[ident].profile
+                if p is not None and p.cut is Cut.CHANNEL:
+                    self._cut_at.setdefault(p.width, set()).add(ident)
         for key, value in (("sigma", self.cfg.mutation_sigma), ("_sigma_trials", 0), ("_sigma_successes", 0)):
             self.__dict__.setdefault(key, value)  # one of a build without step-size adaptation
 
@@ -454,6 +478,7 @@ class Engine(EventSource):
         assert ind.profile is not None
         if ind.profile.cut is Cut.CHANNEL:
             self._cut_widths[ind.profile.width] += 1
+            self._cut_at.setdefault(ind.profile.width, set()).add(ident)
             self._sync_rank_width()  # before scoring it: the rank width may have to narrow to it
         pos = len(self.queue)
         self._queue_pos[ident] = pos
@@ -461,6 +486,7 @@ class Engine(EventSource):
         ind.score = self._score(ind)
         self._scores[pos] = ind.score
         self._exact[pos] = ind.profile.cut is not Cut.BOUND
+        self._first[pos], self._reach[pos] = _records_span(ind.profile)
         self._level = None
         if self._leader is not None:
             self._leader = min(self._leader, ind.score)
@@ -476,12 +502,16 @@ class Engine(EventSource):
             self._queue_pos[last] = pos
             self._scores[pos] = self._scores[end]
             self._exact[pos] = self._exact[end]
+            self._reach[pos] = self._reach[end]
+            self._first[pos] = self._first[end]
         self._level = None
         profile = self.individuals[ident].profile
         if profile is not None and profile.cut is Cut.CHANNEL:
             self._cut_widths[profile.width] -= 1
+            self._cut_at[profile.width].discard(ident)
             if not self._cut_widths[profile.width]:
                 del self._cut_widths[profile.width]
+                del self._cut_at[profile.width]
                 self._sync_rank_width()
 
     def _sync_rank_width(self) -> None:
@@ -492,9 +522,16 @@ class Engine(EventSource):
         width = min(self._cut_widths) if self._cut_widths else self.channel_width
         if width == self.rank_width:
             return
+        # Only members with a record beyond the narrower width score differently (the rest stay inside
+        # both channels), and under the hold penalty only those with one between the two widths (a
+        # score moves only with its exit record). Rescoring every member was linear in the population.
+        n, (narrow, wide) = len(self.queue), sorted((width, self.rank_width))
+        moves = self._reach[:n] > narrow * narrow
+        if self.channel.penalty is ExitPenalty.HOLD:
+            moves &= self._first[:n] <= wide * wide
         self.rank_width = width
-        for pos, ident in enumerate(self.queue):
-            ind = self.individuals[ident]
+        for pos in np.flatnonzero(moves).tolist():
+            ind = self.individuals[self.queue[pos]]
             ind.score = self._score(ind)
             self._scores[pos] = ind.score
         self._level = self._leader = None
@@ -712,12 +749,13 @@ class Engine(EventSource):
     def _refresh_narrowest(self) -> None:
         """The rank width cannot pass the width of the narrowest channel-cut member, and a good one
         lives long; once the channel has widened two steps past it, each member cut at the rank width
-        gets one complete run (its profile then covers every width), so the rank width can follow."""
-        for ident in self.queue:
+        gets one complete run (its profile then covers every width), so the rank width can follow.
+        Those members are kept by width: a scan of the whole queue made this the engine's largest cost
+        per result at population 10,000. They go out in queue order, as the scan sent them."""
+        pinning = sorted(self._cut_at.get(self.rank_width, ()), key=self._queue_pos.__getitem__)
+        for ident in pinning:
             ind = self.individuals[ident]
-            p = ind.profile
-            pinning = p is not None and p.cut is Cut.CHANNEL and p.width == self.rank_width
-            if pinning and ident not in self._completing:
+            if ident not in self._completing:
                 self._completing.add(ident)
                 self.stats.refreshes += 1
                 self._request(ident, ind.genome, complete=True)

@@ -16,7 +16,7 @@ from coordinator.inprocess import run_inprocess
 from farm.config import EngineConfig, FarmConfig, load_config
 from farm.genome import GeneBounds, GenomeKind, validate
 from farm.task import ChannelSpec, PhysicsEngine
-from farm.termination import Cut, ErrorProfile, complete_profile, profile_of
+from farm.termination import Cut, ErrorProfile, ExitPenalty, complete_profile, profile_of
 from sim import evaluate
 
 ROOT = Path(__file__).parent.parent
@@ -273,11 +273,14 @@ def fake_run(genome, width, bound, complete, n=N):
     return profile_of(errors[: k + 1], n, cut, width, bound, 1)
 
 
-def test_every_queue_member_is_scored_at_one_width_that_all_of_them_cover():
+@pytest.mark.parametrize("penalty", list(ExitPenalty))
+def test_every_queue_member_is_scored_at_one_width_that_all_of_them_cover(penalty):
+    """Checked against each member's profile after every result: the engine rescores only the members
+    whose score a move of the rank width can change, and keeps the channel-cut ones by width."""
     cfg = dataclasses.replace(
         SMALL, adaptive_channel=True, channel_window=10, bound=True, max_tournaments=600
     )
-    eng = make(cfg, channel=ChannelSpec(width=0.1))
+    eng = make(cfg, channel=ChannelSpec(width=0.1, penalty=penalty))
     widths, ranks = set(), set()
     while not eng.done():
         for r in eng.ask(5):
@@ -297,6 +300,11 @@ def test_every_queue_member_is_scored_at_one_width_that_all_of_them_cover():
                 if eng.individuals[i].profile.cut is Cut.CHANNEL
             ]
             assert w == min(cut, default=eng.channel_width)
+            by_width: dict[float, set[int]] = {}
+            for i in eng.queue:
+                if eng.individuals[i].profile.cut is Cut.CHANNEL:
+                    by_width.setdefault(eng.individuals[i].profile.width, set()).add(i)
+            assert eng._cut_at == by_width
     assert len(widths) > 5 and len(ranks) > 5  # the channel adapted, and the rank width followed it
     assert eng.stats.terminated > 0 and eng.stats.refreshes > 0  # pinned members were run completely
 
@@ -475,3 +483,31 @@ def test_self_adapted_steps_are_inherited_with_log_normal_noise_and_selected_wit
     parent = dataclasses.replace(made[0], sigma=0.05)  # far from the floor and the cap
     logs = [math.log(eng._inherit(parent) / parent.sigma) for _ in range(4000)]
     assert abs(float(np.mean(logs))) < 0.03 and abs(float(np.std(logs)) - 0.3) < 0.03
+
+
+def test_pinning_members_are_refreshed_in_queue_order_as_a_scan_of_the_queue_sends_them():
+    """The refresh takes the channel-cut members at the rank width from an index by width; it must send
+    them in the order a scan of the queue did, or a run's eval ids (and so its results) would move."""
+    cfg = dataclasses.replace(SMALL, adaptive_channel=True, channel_window=10, max_tournaments=600)
+    eng = make(cfg, channel=ChannelSpec(width=0.1))
+    refresh, batches = eng._refresh_narrowest, []
+
+    def checked() -> None:
+        scan = [
+            i
+            for i in eng.queue
+            if eng.individuals[i].profile.cut is Cut.CHANNEL
+            and eng.individuals[i].profile.width == eng.rank_width
+            and i not in eng._completing
+        ]
+        pending = len(eng._pending)
+        refresh()
+        sent = [r.individual for r in list(eng._pending)[pending:]]
+        assert sent == scan
+        batches.append(len(sent))
+
+    eng._refresh_narrowest = checked
+    while not eng.done():
+        for r in eng.ask(5):
+            eng.tell(r.eval_id, fake_run(r.genome, r.channel_width, r.bound, r.complete))
+    assert sum(b > 1 for b in batches) > 0  # some refreshes sent several members: their order was checked
