@@ -20,6 +20,7 @@ from mcap.reader import breakup_chunk, make_reader
 from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
+from zstandard import ZstdError
 
 from record.schemas import CACHE_WORKER, decode_trajectory
 
@@ -59,7 +60,9 @@ def scan(path: str | Path) -> Scan:
                         out.attachments.append((len(out.messages), r))
                     elif isinstance(r, Footer | DataEnd):
                         out.complete = out.complete or isinstance(r, Footer)
-        except (McapError, EOFError, ValueError, OSError, KeyError) as exc:
+        except (McapError, EOFError, ValueError, OSError, KeyError, ZstdError, RuntimeError) as exc:
+            # ZstdError, RuntimeError (lz4): a chunk whose bytes were not all there, read while its
+            # writer was still writing it or cut by a crash in the middle of its data
             out.problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
     return out
 

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
@@ -107,6 +108,13 @@ class RunningCoordinator:
 
     def start(self) -> RunningCoordinator:
         self.thread.start()
+        return self
+
+    def end_when(self, happened: Callable[[], bool], timeout: float = 60.0) -> RunningCoordinator:
+        """The run ends at its budget only once ``happened()`` (or ``timeout`` s from now): what a test
+        does mid-run must find the run still going, however fast the day's machine finishes it."""
+        limit = time.monotonic() + timeout
+        self.coordinator.end_gate = lambda: happened() or time.monotonic() > limit
         return self
 
     @property

@@ -3,6 +3,7 @@
 import contextlib
 import dataclasses
 import signal
+import threading
 import time
 
 import msgpack
@@ -127,7 +128,8 @@ def test_two_workers_complete_a_run_sharing_the_work(workers):
 
 def test_sigkill_of_a_worker_mid_run_redispatches_its_evaluations(workers):
     cfg = small_config(300)
-    run = RunningCoordinator(cfg).start()
+    run = RunningCoordinator(cfg)
+    run.end_when(lambda: run.coordinator.stats.lost_workers >= 1).start()
     try:
         victim = workers(run.endpoint)
         workers(run.endpoint)
@@ -145,7 +147,9 @@ def test_sigkill_of_a_worker_mid_run_redispatches_its_evaluations(workers):
 
 def test_a_stopped_worker_misses_its_deadline_and_its_late_results_are_dropped(workers):
     cfg = small_config(300, min_deadline=0.5, deadline_factor=1.0)
-    run = RunningCoordinator(cfg).start()
+    run = RunningCoordinator(cfg)
+    # on a fast day the 300 tournaments were over before the stopped worker woke up
+    run.end_when(lambda: run.coordinator.stats.duplicates >= 1).start()
     try:
         # a long lease, so that only the deadline can notice the stopped worker
         sleeper = workers(run.endpoint, "--lease-ms", "20000")
@@ -168,7 +172,9 @@ def test_a_stopped_worker_misses_its_deadline_and_its_late_results_are_dropped(w
 
 def test_a_worker_started_mid_run_gets_work(workers):
     cfg = small_config(300)
-    run = RunningCoordinator(cfg).start()
+    run = RunningCoordinator(cfg)
+    per_worker = run.coordinator.stats.per_worker  # on a fast day the run was over as the second came
+    run.end_when(lambda: len(per_worker) == 2 and min(per_worker.values()) > 10).start()
     try:
         first = workers(run.endpoint)
         wait_until(lambda: run.evaluations > 80, what="evaluations by the first worker")
@@ -213,7 +219,9 @@ BAD_REQUESTS = [
 
 def test_bad_messages_to_a_running_coordinator_are_dropped_and_counted(workers):
     cfg = small_config(250)
-    run = RunningCoordinator(cfg).start()
+    run = RunningCoordinator(cfg)
+    sent = threading.Event()  # the run goes on until every bad message has been asked
+    run.end_when(sent.is_set).start()
     rogue = zenoh.open(session_config("client", connect=[run.endpoint]))
     try:
         workers(run.endpoint)
@@ -249,6 +257,7 @@ def test_bad_messages_to_a_running_coordinator_are_dropped_and_counted(workers):
         stranger = [
             r.err is not None for r in rogue.get(Keys().work(run_id, "x-0"), payload=b"hi", timeout=5)
         ]
+        sent.set()
         summary = run.finish()
         check_complete(run, summary, cfg)
         assert all(errors), errors  # each got a sealed refusal naming the problem

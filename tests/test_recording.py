@@ -512,3 +512,39 @@ def test_each_chunk_is_zstd_at_the_writers_level(recorded_run):
         data = zstandard.ZstdDecompressor().decompress(c.data, max_output_size=c.uncompressed_size)
         assert c.compression == "zstd" and len(data) == c.uncompressed_size
         assert c.data == zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(data)
+
+
+def test_a_chunk_read_short_while_its_writer_writes_it_ends_the_scan_there(recorded_run, monkeypatch):
+    """A file read while its writer is in the middle of a chunk: mcap's stream reader takes a short
+    read of the chunk's bytes as the chunk, and the read after it gets the bytes written since, so a
+    chunk with half its zstd frame comes out. scan keeps what came before it and says why it stopped
+    (a ZstdError, "did not decompress full frame", once escaped it in the kill test's wait)."""
+    path, _, _ = recorded_run
+    real_open = open
+
+    class HalfReadOnce:  # the first large read returns half, as at the end of a file being written
+        def __init__(self, f):
+            self.f, self.done = f, False
+
+        def read(self, n=-1):
+            if n > 10_000 and not self.done:
+                self.done = True
+                return self.f.read(n // 2)
+            return self.f.read(n)
+
+        def __getattr__(self, name):
+            return getattr(self.f, name)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+    whole = scan(path)
+    monkeypatch.setattr(
+        "record.reader.open", lambda p, mode="r": HalfReadOnce(real_open(p, mode)), raising=False
+    )
+    s = scan(path)
+    assert s.problem is not None and not s.complete
+    assert len(s.messages) < len(whole.messages)
