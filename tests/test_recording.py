@@ -215,8 +215,10 @@ def test_killed_coordinator_with_its_own_writer_leaves_a_readable_file_that_reco
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
         proc.stderr.close()
-    # its local workers (same process group) notice that their run is gone and leave by themselves
-    wait_until(lambda: not _group_alive(proc.pid), timeout=30, what="the local workers to exit")
+    # its local workers (same process group) notice that their run is gone and leave by themselves; if
+    # the token's deletion does not reach them that takes a query's 10 s timeout, another query, the
+    # 5 s of silence and a 1 s token check, and on a loaded machine once more than 30 s
+    wait_until(lambda: not _group_alive(proc.pid), timeout=60, what="the local workers to exit")
     with open(path, "rb") as f, pytest.raises(McapError):  # no footer: the indexed reader cannot open it
         make_reader(f, validate_crcs=True).get_summary()
     broken = scan(path)
