@@ -656,3 +656,24 @@ def test_a_busy_coordinator_asks_workers_for_batches_and_queries_drop(workers):
     assert batch == 1 and unlimited > 0.5, counts
     queries, evaluations, batch = counts[20.0]
     assert batch > 1 and queries / evaluations < 0.8 * unlimited, counts
+
+
+def test_a_worker_of_one_run_gives_up_on_a_router_that_never_answers_and_a_worker_of_any_run_waits():
+    """A coordinator's local worker (--run, --exit-after-run) whose coordinator died before it could
+    connect once waited for a router for ever; it now leaves after connect_limit. A worker for any run
+    still waits until one comes (or it is stopped)."""
+    from worker.main import WorkerOptions, open_session
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nobody listens there
+    one_run = WorkerOptions(connect=(endpoint,), run="20261224T000000-000000", exit_after_run=True)
+    got: list[object] = []
+    quick = dataclasses.replace(one_run, connect_limit=1.0)
+    opening = threading.Thread(target=lambda: got.append(open_session(quick, threading.Event())), daemon=True)
+    opening.start()
+    opening.join(15)
+    assert not opening.is_alive() and got == [None]  # it gave up, within the limit and a retry
+    stop = threading.Event()
+    threading.Timer(2.5, stop.set).start()
+    t0 = time.monotonic()
+    assert open_session(WorkerOptions(connect=(endpoint,)), stop) is None
+    assert time.monotonic() - t0 >= 2.4  # it kept trying until told to stop

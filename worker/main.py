@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import multiprocessing as mp
 import os
 import signal
@@ -20,6 +21,11 @@ from worker.worker import Worker, fixed_time, simulate
 
 log = logging.getLogger("farm.worker")
 
+# A worker for one run (--run with --exit-after-run: the coordinator's local workers) that cannot reach
+# a router for this long gives up: its coordinator died before it connected (once seen under load), and
+# retrying for ever left it running with nothing to serve. A worker for any run waits for one for ever.
+CONNECT_LIMIT = 30.0  # s
+
 
 @dataclass(frozen=True)
 class WorkerOptions:
@@ -35,12 +41,22 @@ class WorkerOptions:
     exit_after_run: bool = False
     run_key: bytes = OPEN_KEY  # runs whose coordinator proves it holds this key are served (farm/auth.py)
     identity: Identity | None = None  # this worker's own (secure mode: the one its certificate is for)
+    connect_limit: float = CONNECT_LIMIT  # s, for a worker of one run (see CONNECT_LIMIT)
 
 
 def open_session(opts: WorkerOptions, stop: threading.Event) -> zenoh.Session | None:
-    """A client session; a client cannot open before a router answers, so retry until one does."""
+    """A client session; a client cannot open before a router answers, so retry until one does (a
+    worker of one run: for ``connect_limit`` at most, then None)."""
     waited = False
+    give_up = time.monotonic() + opts.connect_limit if opts.run and opts.exit_after_run else math.inf
     while not stop.is_set():
+        if time.monotonic() > give_up:
+            log.error(
+                "no router reachable for %.0f s: the coordinator of run %s is gone; leaving",
+                opts.connect_limit,
+                opts.run,
+            )
+            return None
         cfg = session_config("client", opts.listen, opts.connect, opts.zenoh_config, opts.lease_ms)
         try:
             return zenoh.open(cfg)
