@@ -14,7 +14,7 @@ from __future__ import annotations
 import bisect
 import hashlib
 import math
-from collections import Counter, OrderedDict, deque
+from collections import OrderedDict, deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
@@ -127,8 +127,9 @@ class Engine(EventSource):
         # the score the run's error, so a change of the rank width above it changes nothing
         self._reach = np.zeros(cfg.population)
         self._first = np.full(cfg.population, np.inf)  # and their nearest record (inf with none)
-        self._cut_widths: Counter[float] = Counter()  # widths the queue's channel-cut members ran at
-        self._cut_at: dict[float, set[int]] = {}  # those members by width: a refresh needs the narrowest
+        # the queue's channel-cut members by the width they ran at: the narrowest is the rank width,
+        # and a refresh takes the members cut there
+        self._cut_at: dict[float, set[int]] = {}
         self.rank_width = channel.width if channel.enabled else math.inf
         self._level: float | None = math.inf  # the bound level; None: to be computed
         self._leader: float | None = math.inf  # the queue's lowest score; None: to be computed
@@ -162,7 +163,8 @@ class Engine(EventSource):
             self._first = np.full(len(self._scores), np.inf)
             for pos, ident in enumerate(self.queue):
                 self._first[pos], self._reach[pos] = _records_span(self.individuals[ident].profile)
-        if "_cut_at" not in self.__dict__:  # one of a build that scanned the queue for them
+        if "_cut_at" not in self.__dict__:  # one of a build that counted them and scanned the queue
+            self.__dict__.pop("_cut_widths", None)
             self._cut_at = {}
             for ident in self.queue:
                 p = self.individuals[ident].profile
@@ -477,7 +479,6 @@ class Engine(EventSource):
         ind = self.individuals[ident]
         assert ind.profile is not None
         if ind.profile.cut is Cut.CHANNEL:
-            self._cut_widths[ind.profile.width] += 1
             self._cut_at.setdefault(ind.profile.width, set()).add(ident)
             self._sync_rank_width()  # before scoring it: the rank width may have to narrow to it
         pos = len(self.queue)
@@ -507,10 +508,9 @@ class Engine(EventSource):
         self._level = None
         profile = self.individuals[ident].profile
         if profile is not None and profile.cut is Cut.CHANNEL:
-            self._cut_widths[profile.width] -= 1
-            self._cut_at[profile.width].discard(ident)
-            if not self._cut_widths[profile.width]:
-                del self._cut_widths[profile.width]
+            cut_there = self._cut_at[profile.width]
+            cut_there.discard(ident)
+            if not cut_there:
                 del self._cut_at[profile.width]
                 self._sync_rank_width()
 
@@ -519,7 +519,7 @@ class Engine(EventSource):
         width while none was cut), and every member scored there: each covers it."""
         if not self.channel.enabled:
             return
-        width = min(self._cut_widths) if self._cut_widths else self.channel_width
+        width = min(self._cut_at) if self._cut_at else self.channel_width
         if width == self.rank_width:
             return
         # Only members with a record beyond the narrower width score differently (the rest stay inside
