@@ -7,6 +7,13 @@ Population 600 (Table 1), results told in ask order with a trivial stand-in: the
 a seeded random number as its error, and half of the results cut by the channel in force (so that the
 adaptive channel moves the rank width and the queue is rescored, as in a real run). The cost is per
 result, simulated or answered from the cache.
+
+``--populations`` compares populations at the same work per result. The error there is the genome's
+distance from 20 genes (the middle of the initial lengths) plus the random number: with its length as
+the error, selection shrinks every genome to nothing, and a small population gets there first (after
+8,000 tournaments population 600 held 0.1 genes a genome and answered 61 % of its results from the
+cache, population 10,000 held 6.9 and answered 6 %), so the two measured different work, not the cost
+of a larger population.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from farm.genome import GenomeKind  # noqa: E402
 from farm.termination import Cut, ErrorProfile, complete_profile  # noqa: E402
 
 N = 720
+TARGET_LENGTH = 20  # --populations: the error is the distance from this many genes
 
 
 def stand_in(error: float, width: float, cut: bool) -> ErrorProfile:
@@ -44,9 +52,10 @@ def run(
     bound: bool,
     population: int = 600,
     steady: bool = False,
+    target_length: int | None = None,
 ) -> tuple[float, int, int]:
-    """Seconds and results of a run (``steady``: only those after the first tournament, once the queue
-    is full and the initial population's random genomes are made), and its cache hits."""
+    """Seconds, results and cache hits of a run (``steady``: only those once every individual of the
+    initial population has a result)."""
     cfg = FarmConfig()
     engine_cfg = dataclasses.replace(
         cfg.engine,
@@ -59,33 +68,42 @@ def run(
     eng = Engine(engine_cfg, kind, cfg.task.bounds, cfg.task.channel, seed=1)
     noise = np.random.default_rng(0).random(4 * tournaments + 4 * population + 10_000).tolist()
     i = 0
-    t0, first = time.perf_counter(), 0
+    t0, first, first_hits = time.perf_counter(), 0, 0
     while not eng.done():
-        if steady and not first and eng.stats.tournaments:  # the queue is full: time from here on
-            t0, first = time.perf_counter(), eng.stats.results
+        # steady: from the first ask once every individual of the initial population has a result
+        # (the queue fills at 80 % of it, while the last fifth's random genomes are still to be
+        # made and evaluated: a cost per individual of the start, not per result of a run)
+        if steady and not first and eng.stats.results >= population:
+            t0, first, first_hits = time.perf_counter(), eng.stats.results, eng.stats.cache_hits
         for r in eng.ask(32):
             cut = noise[i] < 0.5 and not r.complete
-            eng.tell(r.eval_id, stand_in(len(r.genome) + noise[i], r.channel_width, cut))
+            size = len(r.genome) if target_length is None else abs(len(r.genome) - target_length)
+            eng.tell(r.eval_id, stand_in(size + noise[i], r.channel_width, cut))
             i += 1
-    return time.perf_counter() - t0, eng.stats.results - first, eng.stats.cache_hits
+    return time.perf_counter() - t0, eng.stats.results - first, eng.stats.cache_hits - first_hits
 
 
 def by_population(kind: GenomeKind, populations: list[int], args: argparse.Namespace) -> None:
     """Per result once the queue is full (adaptive rates and channel, the bound on), the populations
     interleaved; the best of ``--rounds`` runs of each, and its ratio to the first population's."""
     best = dict.fromkeys(populations, float("inf"))
+    hit_share = dict.fromkeys(populations, 0.0)
     for _ in range(args.rounds):
         for pop in populations:
-            elapsed, results, _ = run(kind, args.tournaments, True, True, pop, steady=True)
+            elapsed, results, hits = run(
+                kind, args.tournaments, True, True, pop, steady=True, target_length=TARGET_LENGTH
+            )
             best[pop] = min(best[pop], elapsed / results)
+            hit_share[pop] = hits / results
     print(
         f"\nEngine cost per result in steady state ({kind.value}, adaptive, bound), "
-        f"{args.tournaments} tournaments, best of {args.rounds}"
+        f"{args.tournaments} tournaments, best of {args.rounds}, error |genes - {TARGET_LENGTH}| + noise"
     )
-    print("| population | us/result | against the first |")
-    print("|---|---|---|")
+    print("| population | us/result | against the first | answered from the cache |")
+    print("|---|---|---|---|")
     for pop in populations:
-        print(f"| {pop:,} | {best[pop] * 1e6:.1f} | {best[pop] / best[populations[0]]:.2f}x |")
+        ratio = best[pop] / best[populations[0]]
+        print(f"| {pop:,} | {best[pop] * 1e6:.1f} | {ratio:.2f}x | {hit_share[pop]:.0%} |")
 
 
 def main() -> None:
