@@ -11,8 +11,10 @@ EXPERIMENTS := termination representation queue rates bias speedup cmaes-evaluat
 help:  ## list the targets
 	@grep -E '^[a-z]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
 
+TWINS := $(wildcard farm/*.pyx record/*.pyx)  # the compiled twins (setup.py): a changed one is built again
+
 # pip's own chatter goes to .venv/install.log; it is shown only if the install fails
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py $(TWINS)
 	@echo "setting up $(VENV) (pip's output: $(VENV)/install.log)"
 	@$(PYTHON) -m venv $(VENV)
 	@$(BIN)/pip install --quiet --disable-pip-version-check --upgrade pip > $(VENV)/install.log 2>&1 \
@@ -80,4 +82,5 @@ experiments-quick: $(STAMP)  ## every experiment in its short form (a check that
 	for e in $(EXPERIMENTS); do $(BIN)/farm sweep configs/experiments/$$e.toml --quick -o runs/quick-$$e || exit 1; done
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache build
+	rm -f $(TWINS:.pyx=.c) $(wildcard farm/*.so record/*.so)

@@ -32,7 +32,13 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from farm.compiled import twin
 from farm.genome import Genome, GenomeKind
+
+try:
+    from farm import _forces as _compiled
+except ImportError:  # not built (no compiler at install): the pure originals run
+    _compiled = None  # type: ignore[assignment]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -197,11 +203,14 @@ def _solved(coef_t: bytes, segments: int, queries: bytes) -> tuple[npt.NDArray[n
     return seg, u
 
 
-def _spline_table(genome: Genome, times: FloatArray, t_end: float, n_joints: int, dt: float) -> FloatArray:
-    """All joints' curves at once: their segments laid end to end on one time axis (joint j shifted
-    by j x (t_end + 1)), so one lookup and one Newton loop serve every joint."""
-    mine = [genome.joints == j for j in range(n_joints)]
-    curves = [BSplineCurve.through(genome.values[m, 0], genome.values[m, 1], t_end, dt) for m in mine]
+def spline_coefficients_numpy(
+    joints: npt.NDArray[np.int64], values: FloatArray, n_joints: int, t_end: float, min_gap: float
+) -> tuple[FloatArray, FloatArray]:
+    """Every joint's curve (:meth:`BSplineCurve.through`) laid end to end, (coef_t, coef_v) of shape
+    (segments, 4): joint j's time coordinate shifted by j x (t_end + 1), so that one lookup and one
+    Newton loop serve every joint; lower orders zero-padded. The pure twin of farm/_forces.pyx."""
+    mine = [joints == j for j in range(n_joints)]
+    curves = [BSplineCurve.through(values[m, 0], values[m, 1], t_end, min_gap) for m in mine]
     span = t_end + 1.0
     coef_t = np.zeros((sum(len(c.coef_t) for c in curves), 4))
     coef_v = np.zeros_like(coef_t)
@@ -212,11 +221,42 @@ def _spline_table(genome: Genome, times: FloatArray, t_end: float, n_joints: int
         coef_t[row : row + k, 0] += j * span
         coef_v[row : row + k, :width] = c.coef_v
         row += k
-    queries = (times[None, :] + span * np.arange(n_joints)[:, None]).ravel()
-    seg, u = _solved(coef_t.tobytes(), len(coef_t), queries.tobytes())
+    return coef_t, coef_v
+
+
+def spline_values_numpy(
+    coef_v: FloatArray,
+    seg: npt.NDArray[np.intp],
+    u: FloatArray,
+    times: FloatArray,
+    t_end: float,
+    n_joints: int,
+) -> FloatArray:
+    """The table (len(times), n_joints) of the joints' curves at their solved (segment, parameter),
+    zero outside (0, t_end). The pure twin of farm/_forces.pyx."""
     values = _horner(coef_v[seg], u).reshape(n_joints, len(times)).T
     inside = (times > 0.0) & (times < t_end)
     return np.where(inside[:, None], values, 0.0)
+
+
+spline_coefficients = twin(
+    "farm.forces.spline_coefficients",
+    getattr(_compiled, "spline_coefficients", None),
+    spline_coefficients_numpy,
+)
+spline_values = twin(
+    "farm.forces.spline_values", getattr(_compiled, "spline_values", None), spline_values_numpy
+)
+
+
+def _spline_table(genome: Genome, times: FloatArray, t_end: float, n_joints: int, dt: float) -> FloatArray:
+    """All joints' curves at once, on one time axis (:func:`spline_coefficients`)."""
+    values = np.ascontiguousarray(genome.values)
+    coef_t, coef_v = spline_coefficients(genome.joints, values, n_joints, t_end, dt)
+    span = t_end + 1.0
+    queries = (times[None, :] + span * np.arange(n_joints)[:, None]).ravel()
+    seg, u = _solved(coef_t.tobytes(), len(coef_t), queries.tobytes())
+    return spline_values(coef_v, seg, u, times, t_end, n_joints)
 
 
 def step_times(dt: float, n_steps: int) -> FloatArray:

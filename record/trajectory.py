@@ -20,6 +20,13 @@ import numpy as np
 import numpy.typing as npt
 from google.protobuf import descriptor_pb2
 
+from farm.compiled import twin
+
+try:
+    from record._packing import packed_values as _compiled_packed_values
+except ImportError:  # not built (no compiler at install): the pure original runs
+    _compiled_packed_values = None  # type: ignore[assignment]
+
 FloatColumns = dict[str, npt.NDArray[np.float32]]
 
 # legfarm.Trajectory's columns, in field order; a walk's add the rest (docs/tasks.md)
@@ -142,12 +149,7 @@ def pack(eval_id: int, columns: dict[str, npt.ArrayLike]) -> bytes:
     if any(r.shape != (n,) for r in rows):
         raise ValueError("the columns are not all of one length")
     quanta = np.array([QUANTA[c] for c in names])
-    scaled = np.stack(rows) / quanta[:, None] if rows else np.zeros((0, 0))
-    if not np.isfinite(scaled).all() or (np.abs(scaled) >= _LARGEST).any():
-        raise ValueError("a value is not finite, or too large for its column's quantum")
-    ints = np.rint(scaled).astype(np.int64)
-    for _ in range(DELTA_ORDER):
-        ints = np.diff(ints, axis=1, prepend=0)
+    values = packed_values(np.stack(rows) if rows else np.zeros((0, 0)), quanta, DELTA_ORDER)
     parts = [b"\x08" + _uvarint(eval_id)] if eval_id else []
     if n:
         parts.append(b"\x10" + _uvarint(n))
@@ -155,9 +157,26 @@ def pack(eval_id: int, columns: dict[str, npt.ArrayLike]) -> bytes:
     parts += [_length_delimited(4, c.encode()) for c in names]
     if names:
         parts.append(_length_delimited(5, quanta.astype("<f8").tobytes()))
-    if ints.size:  # as protobuf does, an empty packed field is left out
-        parts.append(_length_delimited(6, _varints(ints.ravel())))
+    if values:  # as protobuf does, an empty packed field is left out
+        parts.append(_length_delimited(6, values))
     return b"".join(parts)
+
+
+def packed_values_numpy(rows: npt.NDArray[np.float64], quanta: npt.NDArray[np.float64], order: int) -> bytes:
+    """The varints of field 6: each row (a column of the trajectory) in fixed point at its quantum,
+    its ``order``-th differences, rows one after another; ValueError for a value that is not finite or
+    too large for its quantum. The pure twin of record/_packing.pyx, which workers run when it is
+    built (tests/test_compiled.py: the same bytes)."""
+    scaled = rows / quanta[:, None]
+    if not np.isfinite(scaled).all() or (np.abs(scaled) >= _LARGEST).any():
+        raise ValueError("a value is not finite, or too large for its column's quantum")
+    ints = np.rint(scaled).astype(np.int64)
+    for _ in range(order):
+        ints = np.diff(ints, axis=1, prepend=0)
+    return _varints(ints.ravel()) if ints.size else b""
+
+
+packed_values = twin("record.trajectory.packed_values", _compiled_packed_values, packed_values_numpy)
 
 
 @dataclass(frozen=True)

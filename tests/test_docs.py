@@ -6,7 +6,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).parent.parent
 FOLDERS = "farm|sim|record|coordinator|worker|app|benchmarks|tests|configs|deploy|docs"
-PATH = re.compile(rf"(?<![\w/.-])((?:{FOLDERS})/[\w/.-]*\w\.(?:py|md|toml|json|service|yaml))")
+PATH = re.compile(rf"(?<![\w/.-])((?:{FOLDERS})/[\w/.-]*\w\.(?:pyx|pyi|py|md|toml|json|service|yaml))(?!\w)")
 # outputs a command writes, not files of the repository
 WRITTEN = {"benchmarks/results/walk-gp.json"}
 

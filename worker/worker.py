@@ -25,6 +25,7 @@ import zenoh
 
 from farm.auth import NO_SESSION, AuthError, Identity, Session
 from farm.bus import Keys, ask, handshake, island_base
+from farm.compiled import twins as twins_in_use
 from farm.config import ConfigError, task_from_dict
 from farm.ratelimit import RateLimitedLog
 from farm.task import PhysicsEngine, Task
@@ -117,9 +118,12 @@ def platform_description() -> str:
         except metadata.PackageNotFoundError:
             return "none"
 
+    # the compiled twins give the originals' results to the bit (tests/test_compiled.py); named all
+    # the same, so that a difference nobody found yet reads as a platform's, not as a lie
+    twins = "compiled" if set(twins_in_use().values()) == {"compiled"} else "pure"
     return (
         f"{platform.system()}-{platform.machine()} python {platform.python_version()} "
-        f"pybullet {version('pybullet')} mujoco {version('mujoco')} numpy {np.__version__}"
+        f"pybullet {version('pybullet')} mujoco {version('mujoco')} numpy {np.__version__} twins {twins}"
     )
 
 

@@ -1,0 +1,65 @@
+# cython: language_level=3, boundscheck=False, wraparound=False, initializedcheck=False
+"""The compiled twin of :func:`record.trajectory.packed_values_numpy`: the same bytes, one pass a
+column instead of a dozen NumPy passes over the whole table (a worker packs every trajectory it
+simulates: 126 us of a 1.8-ms MuJoCo evaluation in NumPy). tests/test_compiled.py holds the two to
+the same bytes and the same errors."""
+
+from libc.math cimport copysign, fabs, isfinite
+from libc.stdint cimport int64_t, uint64_t
+from libc.stdlib cimport free, malloc
+
+cdef double LARGEST = 2.0 ** 53  # as record.trajectory._LARGEST: integers stay exact in float64
+cdef double SHIFT = 2.0 ** 52  # every double at or past it is an integer
+
+
+cdef inline double round_half_even(double x) noexcept nogil:
+    """np.rint in the default rounding mode, without a call into libm (rint is not inlined for the
+    baseline x86-64): adding 2^52 rounds the fraction away, to even on a tie, as rint does."""
+    cdef double a = fabs(x)
+    if a >= SHIFT:
+        return x
+    return copysign((a + SHIFT) - SHIFT, x)
+
+
+def packed_values(const double[:, ::1] rows, const double[::1] quanta, int order):
+    """The protobuf zigzag varints of each row's ``order``-th differences (``np.diff`` with a zero
+    prepended, ``order`` times) of ``rint(row / quantum)``, rows one after another; ValueError for a
+    value that is not finite or too large for its quantum."""
+    cdef Py_ssize_t ncols = rows.shape[0], n = rows.shape[1], c, i, k, at = 0
+    cdef double x, q
+    cdef int64_t v
+    cdef uint64_t zz
+    if quanta.shape[0] != ncols:
+        raise ValueError("one quantum a column")
+    if ncols == 0 or n == 0:
+        return b""
+    cdef int64_t* ints = <int64_t*> malloc(n * sizeof(int64_t))
+    cdef unsigned char* out = <unsigned char*> malloc(ncols * n * 10)  # a varint is at most 10 bytes
+    if ints == NULL or out == NULL:
+        free(ints)
+        free(out)
+        raise MemoryError()
+    try:
+        for c in range(ncols):
+            q = quanta[c]
+            for i in range(n):
+                x = rows[c, i] / q
+                if not isfinite(x) or fabs(x) >= LARGEST:
+                    raise ValueError("a value is not finite, or too large for its column's quantum")
+                ints[i] = <int64_t> round_half_even(x)
+            for k in range(order):
+                for i in range(n - 1, 0, -1):
+                    ints[i] -= ints[i - 1]
+            for i in range(n):
+                v = ints[i]
+                zz = (<uint64_t> v << 1) ^ <uint64_t> (v >> 63)
+                while zz >= 0x80:
+                    out[at] = <unsigned char> ((zz & 0x7F) | 0x80)
+                    at += 1
+                    zz >>= 7
+                out[at] = <unsigned char> zz
+                at += 1
+        return out[:at]
+    finally:
+        free(ints)
+        free(out)

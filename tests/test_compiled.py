@@ -1,0 +1,175 @@
+"""The compiled twins (farm/compiled.py) against their pure-Python originals: the same results to the
+bit, and the same errors, on the inputs a run gives them and on the edges it rarely does."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from farm import forces
+from farm.compiled import PURE_ENV, twins
+from farm.config import FarmConfig
+from farm.genome import GenomeKind, random_genome, spline_genome
+from record import trajectory
+
+ROOT = Path(__file__).resolve().parent.parent
+CFG = FarmConfig()
+BOUNDS, SIM = CFG.task.bounds, CFG.task.sim
+TIMES = forces.step_times(SIM.dt, SIM.n_steps)
+
+try:
+    from farm import _forces
+    from record import _packing
+except ImportError:  # pragma: no cover - the build compiles them (setup.py); see the first test
+    _forces = _packing = None  # type: ignore[assignment]
+
+needs_build = pytest.mark.skipif(_forces is None, reason="the twins were not built")
+
+
+def test_the_package_build_compiled_every_twin_and_it_runs():
+    # gcc and Python's headers are on every machine we build on: a twin left pure is a broken build
+    if os.environ.get(PURE_ENV):
+        pytest.skip(f"{PURE_ENV} is set")
+    assert twins() == {
+        "farm.forces.spline_coefficients": "compiled",
+        "farm.forces.spline_values": "compiled",
+        "record.trajectory.packed_values": "compiled",
+    }
+
+
+def _edge_genomes() -> list:
+    """Points where the originals do something: coincident times (spread apart), points on the fixed
+    zeros' times, one point (a quadratic), none (a line), many, equal points, ties broken by value."""
+    t_end = SIM.t_end
+    cases = [
+        [],
+        [(0, 1.0, 2.0)],
+        [(1, 0.0, 3.0), (1, t_end, -3.0)],
+        [(2, 1.5, 1.0), (2, 1.5, -1.0), (2, 1.5, 0.5), (2, 1.5, 1.0)],
+        [(0, 0.2, 1.0), (0, 0.2 + 1e-9, -1.0), (1, 2.0, 0.0), (2, t_end - 1e-6, 4.0)],
+        [(j % 3, 0.001 * k, (-1.0) ** k * k) for j in range(3) for k in range(40)],
+        [(0, 1.0, 1.0), (0, 1.0, 1.0), (0, 1.0, 1.0), (0, 1.0, 1.0), (0, 1.0, 1.0)],
+    ]
+    return [spline_genome(c) for c in cases]
+
+
+def _random_genomes(n: int, seed: int) -> list:
+    rng = np.random.default_rng(seed)
+    return [random_genome(GenomeKind.SPLINE, BOUNDS, int(rng.integers(0, 25)), rng) for _ in range(n)]
+
+
+@needs_build
+@pytest.mark.parametrize("genome", _edge_genomes() + _random_genomes(400, 1))
+def test_the_spline_force_table_is_the_originals_to_the_bit(genome):
+    values = np.ascontiguousarray(genome.values)
+    args = (genome.joints, values, BOUNDS.n_joints, SIM.t_end, SIM.dt)
+    pure_t, pure_v = forces.spline_coefficients_numpy(*args)
+    fast_t, fast_v = _forces.spline_coefficients(*args)
+    assert fast_t.shape == pure_t.shape
+    assert np.array_equal(fast_t, pure_t) and np.array_equal(fast_v, pure_v)
+    queries = (TIMES[None, :] + (SIM.t_end + 1.0) * np.arange(BOUNDS.n_joints)[:, None]).ravel()
+    seg, u = forces._solve_time(pure_t, queries)
+    pure = forces.spline_values_numpy(pure_v, seg, u, TIMES, SIM.t_end, BOUNDS.n_joints)
+    fast = _forces.spline_values(pure_v, seg, u, TIMES, SIM.t_end, BOUNDS.n_joints)
+    assert np.array_equal(fast, pure)
+    assert np.array_equal(np.signbit(fast), np.signbit(pure))  # the zeros' signs too
+
+
+def _columns(rng: np.random.Generator, n: int, ncols: int) -> np.ndarray:
+    # smooth signals (small third differences, one-byte varints) with jumps (long ones) and ties
+    walk = np.cumsum(np.cumsum(rng.normal(0, 1e-5, (ncols, n)), axis=1), axis=1)
+    walk[:, n // 3 :] += rng.choice([0.0, 0.5, -2.0, 1e3], size=(ncols, 1))
+    return walk
+
+
+@needs_build
+@pytest.mark.parametrize("seed", range(40))
+def test_packed_trajectories_are_the_originals_bytes(seed):
+    rng = np.random.default_rng(seed)
+    n, ncols = int(rng.integers(1, 2000)), int(rng.integers(1, 12))
+    rows = _columns(rng, n, ncols)
+    quanta = rng.choice([1e-6, 1e-4, 1.0], size=ncols)
+    for order in (0, 1, 3, 5):
+        assert _packing.packed_values(rows, quanta, order) == trajectory.packed_values_numpy(
+            rows, quanta, order
+        )
+
+
+@needs_build
+def test_ties_round_to_even_and_the_edges_of_a_column_as_the_original():
+    q = np.array([1.0, 1e-6])
+    ties = np.array(
+        [[0.5, 1.5, 2.5, -0.5, -1.5, -2.5, -0.0, 0.0, 2.0**52 - 0.5, -(2.0**52) + 0.5, 2.0**53 - 1]] * 2
+    )
+    ties[1] *= 1e-6
+    for order in (0, 3):
+        assert _packing.packed_values(ties, q, order) == trajectory.packed_values_numpy(ties, q, order)
+    assert _packing.packed_values(np.zeros((0, 0)), np.zeros(0), 3) == trajectory.packed_values_numpy(
+        np.zeros((0, 0)), np.zeros(0), 3
+    )
+    assert _packing.packed_values(np.zeros((2, 0)), q, 3) == b""
+
+
+@needs_build
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, 2.0**53, -(2.0**60)])
+def test_a_value_the_original_refuses_is_refused_with_its_words(bad):
+    rows = np.zeros((3, 50))
+    rows[1, 17] = bad
+    q = np.ones(3)
+    with pytest.raises(ValueError) as pure:
+        trajectory.packed_values_numpy(rows, q, 3)
+    with pytest.raises(ValueError) as fast:
+        _packing.packed_values(rows, q, 3)
+    assert str(fast.value) == str(pure.value)
+
+
+EVALUATE = """
+import hashlib, json, sys
+import numpy as np
+from farm.compiled import twins
+from farm.config import FarmConfig, load_config
+from farm.genome import GenomeKind, random_genome
+from farm.task import PhysicsEngine
+from farm.wire import WireTrajectory
+from record.schemas import encode_wire_trajectory
+from sim import evaluate
+task = load_config(sys.argv[1]).task
+rng = np.random.default_rng(3)
+out = {"twins": sorted(set(twins().values()))}
+for engine in (PhysicsEngine.PYBULLET, PhysicsEngine.MUJOCO):
+    t = task.with_engine(engine)
+    for i in range(4):
+        g = random_genome(GenomeKind.SPLINE, t.bounds, 8 + 4 * i, rng)
+        r = evaluate(t, g, record=True, check=False)
+        packed = encode_wire_trajectory(i + 1, WireTrajectory.of(r.trajectory))
+        out[f"{engine.value}-{i}"] = [r.fitness.hex(), r.steps, hashlib.sha256(packed).hexdigest()]
+print(json.dumps(out))
+"""
+
+
+def test_a_run_with_the_twins_simulates_and_records_what_the_originals_do():
+    """Through the real engines: the same genomes evaluated by a process with the twins and by one
+    with the originals give the same fitness (to the bit) and the same packed trajectory bytes."""
+    config = str(ROOT / "configs" / "demo.toml")
+
+    def run(pure: bool) -> dict:
+        env = {k: v for k, v in os.environ.items() if k != PURE_ENV} | ({PURE_ENV: "1"} if pure else {})
+        done = subprocess.run(
+            [sys.executable, "-c", EVALUATE, config],
+            capture_output=True,
+            text=True,
+            env=env,
+            cwd=ROOT,
+            check=True,
+        )
+        return json.loads(done.stdout.strip().splitlines()[-1])
+
+    pure, fast = run(True), run(False)
+    assert pure.pop("twins") == ["pure"]
+    assert fast.pop("twins") == (["compiled"] if _forces is not None else ["pure (not built)"])
+    assert fast == pure
+    assert len(pure) == 8
