@@ -16,3 +16,6 @@ def spline_values(
     t_end: float,
     n_joints: int,
 ) -> npt.NDArray[np.float64]: ...
+def solve_time(
+    coef_t: npt.NDArray[np.float64], t: npt.NDArray[np.float64], grid: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.float64]]: ...

@@ -1,14 +1,15 @@
 # cython: language_level=3, boundscheck=False, wraparound=False, initializedcheck=False, cdivision=True
-"""The compiled twins of farm/forces.py's spline force table, the two ends of its pipeline: the
-curves' power-basis coefficients (:func:`farm.forces.spline_coefficients_numpy`, BSplineCurve.through
-for every joint) and their values on the solved time axis (:func:`farm.forces.spline_values_numpy`).
-The time axis' solve between them stays NumPy and cached. Every operation is the originals', in the
-same order (no fused multiply-add: setup.py), so the tables are the same to the bit
-(tests/test_compiled.py). In NumPy the two ends are some 60 small array operations a genome: 127 us
-of a 1.8-ms MuJoCo evaluation."""
+"""The compiled twins of farm/forces.py's spline force table: the curves' power-basis coefficients
+(:func:`farm.forces.spline_coefficients_numpy`, BSplineCurve.through for every joint), the solve of
+their time axis (:func:`farm.forces._solve_time`, cached by its caller) and their values there
+(:func:`farm.forces.spline_values_numpy`). Every operation is the originals', in the same order (no
+fused multiply-add: setup.py), so the tables are the same to the bit (tests/test_compiled.py). In
+NumPy the force table is some 60 small array operations a genome: 127 us of a 1.8-ms MuJoCo
+evaluation, 330 us where the time axis is solved again."""
 
 import numpy as np
 
+from libc.math cimport fabs, isfinite
 from libc.stdlib cimport free, malloc
 
 # farm.forces.BASIS, the same divisions: rows are powers u^0..u^p, columns control points
@@ -181,3 +182,95 @@ def spline_values(const double[:, ::1] coef_v, const long[::1] seg, const double
             x = x + coef_v[sg, 0]
             table[k, j] = x if times[k] > 0.0 and times[k] < t_end else 0.0
     return table_a
+
+
+cdef inline double horner4(const double[:, ::1] c, Py_ssize_t r, double u) noexcept nogil:
+    """farm.forces._horner of row ``r``'s four power-basis coefficients."""
+    cdef double x = c[r, 3] * u
+    x = (x + c[r, 2]) * u
+    x = (x + c[r, 1]) * u
+    return x + c[r, 0]
+
+
+cdef inline double clip(double x, double lo, double hi) noexcept nogil:
+    """np.clip: np.minimum(np.maximum(x, lo), hi), NaN kept."""
+    if x != x:
+        return x
+    if x < lo:
+        x = lo
+    if x > hi:
+        x = hi
+    return x
+
+
+def solve_time(const double[:, ::1] coef_t, const double[::1] t, const double[::1] grid):
+    """(seg, u) with C_x(u) = t on segment seg for every t, as farm.forces.solve_time_numpy: the
+    same lookup table on ``grid``, NumPy's own binary search (its bounds carried from one key to the
+    next, so that a table that rounding made not quite monotone gives NumPy's index), then Newton
+    steps for every query at once until none moves by more than 1e-12 (at most 40)."""
+    cdef Py_ssize_t segments = coef_t.shape[0], points = grid.shape[0], total = segments * points
+    cdef Py_ssize_t n = t.shape[0], q, s, g, i, lo_i, hi_i, mid, it
+    cdef double key, last, x_lo, x_hi, frac, sv, f, d, x, uu
+    cdef bint moving
+    xs_a = np.empty(total)
+    ss_a = np.empty(total)
+    seg_a = np.empty(n, dtype=np.intp)
+    u_a = np.empty(n)
+    lo_a = np.empty(n)
+    hi_a = np.empty(n)
+    f_a = np.empty(n)
+    cdef double[::1] xs = xs_a, ss = ss_a, u = u_a, lo = lo_a, hi = hi_a, fs = f_a
+    cdef long[::1] seg = seg_a
+    for s in range(segments):
+        for g in range(points):
+            xs[s * points + g] = horner4(coef_t, s, grid[g])
+            ss[s * points + g] = <double> s + grid[g]
+    lo_i, hi_i = 0, total
+    last = t[0] if n else 0.0
+    for q in range(n):
+        key = t[q]
+        if last < key:  # numpy's npy_binsearch, side="left"
+            hi_i = total
+        else:
+            lo_i = 0
+            hi_i = hi_i + 1 if hi_i < total else total
+        last = key
+        while lo_i < hi_i:
+            mid = lo_i + ((hi_i - lo_i) >> 1)
+            if xs[mid] < key:
+                lo_i = mid + 1
+            else:
+                hi_i = mid
+        i = lo_i
+        if i < 1:
+            i = 1
+        if i > total - 1:
+            i = total - 1
+        x_lo, x_hi = xs[i - 1], xs[i]
+        frac = clip((key - x_lo) / (x_hi - x_lo), 0.0, 1.0) if x_hi > x_lo else 0.0
+        sv = ss[i - 1] + frac * (ss[i] - ss[i - 1])
+        s = <Py_ssize_t> sv
+        if s > segments - 1:
+            s = segments - 1
+        seg[q] = s
+        u[q] = sv - <double> s
+        lo[q] = clip(ss[i - 1] - <double> s, 0.0, 1.0)
+        hi[q] = clip(ss[i] - <double> s, 0.0, 1.0)
+    for it in range(40):
+        moving = False
+        for q in range(n):
+            f = horner4(coef_t, seg[q], u[q]) - t[q]
+            fs[q] = f
+            if fabs(f) > 1e-12:
+                moving = True
+        if not moving:
+            break
+        for q in range(n):
+            s = seg[q]
+            uu = u[q]
+            d = (coef_t[s, 3] * 3) * uu  # _horner of dc = c[1:] * (1, 2, 3)
+            d = (d + coef_t[s, 2] * 2) * uu
+            d = d + coef_t[s, 1] * 1
+            x = clip(uu - fs[q] / d, lo[q], hi[q])
+            u[q] = x if isfinite(x) else 0.5 * (lo[q] + hi[q])
+    return seg_a, u_a

@@ -188,6 +188,12 @@ def _solve_time(coef_t: FloatArray, t: FloatArray) -> tuple[npt.NDArray[np.intp]
     return seg, u
 
 
+def _solve_time_compiled(coef_t: FloatArray, t: FloatArray) -> tuple[npt.NDArray[np.intp], FloatArray]:
+    return _compiled.solve_time(coef_t, t, _LOOKUP_U)  # type: ignore[no-any-return]
+
+
+solve_time = twin("farm.forces.solve_time", _solve_time_compiled if _compiled else None, _solve_time)
+
 SOLVES_KEPT = 8  # time axes whose solution is kept: a CMA-ES run has one, a GP run's rarely repeat
 
 
@@ -197,7 +203,7 @@ def _solved(coef_t: bytes, segments: int, queries: bytes) -> tuple[npt.NDArray[n
     ``queries``. The time axis depends on the control times alone, and CMA-ES's candidates all share
     theirs (only the values move), so each of its evaluations would solve the same axis again: a
     third of the force table's cost. Read-only: every caller shares the arrays."""
-    seg, u = _solve_time(np.frombuffer(coef_t).reshape(segments, 4), np.frombuffer(queries))
+    seg, u = solve_time(np.frombuffer(coef_t).reshape(segments, 4), np.frombuffer(queries))
     seg.setflags(write=False)
     u.setflags(write=False)
     return seg, u

@@ -13,6 +13,7 @@ are NumPy throughout (tens of microseconds a trajectory): no Python per sample.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -153,12 +154,20 @@ def pack(eval_id: int, columns: dict[str, npt.ArrayLike]) -> bytes:
     parts = [b"\x08" + _uvarint(eval_id)] if eval_id else []
     if n:
         parts.append(b"\x10" + _uvarint(n))
-    parts.append(b"\x18" + _uvarint(DELTA_ORDER))
-    parts += [_length_delimited(4, c.encode()) for c in names]
-    if names:
-        parts.append(_length_delimited(5, quanta.astype("<f8").tobytes()))
+    parts.append(_columns_header(tuple(names)))
     if values:  # as protobuf does, an empty packed field is left out
         parts.append(_length_delimited(6, values))
+    return b"".join(parts)
+
+
+@functools.lru_cache(maxsize=16)
+def _columns_header(names: tuple[str, ...]) -> bytes:
+    """Fields 3 to 5 (the differences' order, the column names, their quanta): the same for every
+    trajectory of a task, 27 varints to write."""
+    parts = [b"\x18" + _uvarint(DELTA_ORDER)]
+    parts += [_length_delimited(4, c.encode()) for c in names]
+    if names:
+        parts.append(_length_delimited(5, np.array([QUANTA[c] for c in names]).astype("<f8").tobytes()))
     return b"".join(parts)
 
 

@@ -35,6 +35,7 @@ def test_the_package_build_compiled_every_twin_and_it_runs():
     if os.environ.get(PURE_ENV):
         pytest.skip(f"{PURE_ENV} is set")
     assert twins() == {
+        "farm.forces.solve_time": "compiled",
         "farm.forces.spline_coefficients": "compiled",
         "farm.forces.spline_values": "compiled",
         "record.trajectory.packed_values": "compiled",
@@ -73,10 +74,32 @@ def test_the_spline_force_table_is_the_originals_to_the_bit(genome):
     assert np.array_equal(fast_t, pure_t) and np.array_equal(fast_v, pure_v)
     queries = (TIMES[None, :] + (SIM.t_end + 1.0) * np.arange(BOUNDS.n_joints)[:, None]).ravel()
     seg, u = forces._solve_time(pure_t, queries)
+    fast_seg, fast_u = _forces.solve_time(pure_t, queries, forces._LOOKUP_U)
+    assert np.array_equal(fast_seg, seg) and np.array_equal(fast_u, u)
     pure = forces.spline_values_numpy(pure_v, seg, u, TIMES, SIM.t_end, BOUNDS.n_joints)
     fast = _forces.spline_values(pure_v, seg, u, TIMES, SIM.t_end, BOUNDS.n_joints)
     assert np.array_equal(fast, pure)
     assert np.array_equal(np.signbit(fast), np.signbit(pure))  # the zeros' signs too
+
+
+@needs_build
+@pytest.mark.parametrize("seed", range(30))
+def test_the_time_solve_is_the_originals_on_any_table_numpy_might_search(seed):
+    """Cubic segments that are not quite monotone (rounding, or a stranger's numbers), keys in any
+    order, some on the table's knots: NumPy's binary search carries its bounds from key to key, and
+    the twin must find the same index where the table is out of order."""
+    rng = np.random.default_rng(seed)
+    segments = int(rng.integers(1, 30))
+    coef = rng.normal(0.0, 1.0, (segments, 4)) * [1.0, 1.0, 0.3, 0.1]
+    coef[:, 0] = np.sort(rng.uniform(0, segments, segments)) if seed % 2 else np.arange(segments)
+    keys = rng.uniform(-1.0, segments + 1.0, int(rng.integers(1, 3000)))
+    if seed % 3 == 0:
+        keys = np.sort(keys)
+    keys[: len(keys) // 10] = coef[rng.integers(0, segments, len(keys) // 10), 0]
+    seg, u = forces._solve_time(coef, keys)
+    fast_seg, fast_u = _forces.solve_time(np.ascontiguousarray(coef), keys, forces._LOOKUP_U)
+    assert np.array_equal(fast_seg, seg)
+    assert np.array_equal(fast_u, u, equal_nan=True)
 
 
 def _columns(rng: np.random.Generator, n: int, ncols: int) -> np.ndarray:
