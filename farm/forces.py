@@ -189,7 +189,7 @@ def _solve_time(coef_t: FloatArray, t: FloatArray) -> tuple[npt.NDArray[np.intp]
 
 
 def _solve_time_compiled(coef_t: FloatArray, t: FloatArray) -> tuple[npt.NDArray[np.intp], FloatArray]:
-    return _compiled.solve_time(coef_t, t, _LOOKUP_U)  # type: ignore[no-any-return]
+    return _compiled.solve_time(coef_t, t, _LOOKUP_U)
 
 
 solve_time = twin("farm.forces.solve_time", _solve_time_compiled if _compiled else None, _solve_time)
