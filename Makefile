@@ -43,6 +43,7 @@ lint: $(STAMP)  ## ruff, mypy and the import rules (import-linter; docs/architec
 
 bench: $(STAMP)  ## the benchmarks (prints tables; see docs/benchmarks.md)
 	$(BIN)/python benchmarks/sim.py
+	$(BIN)/python benchmarks/twins.py
 	$(BIN)/python benchmarks/engines.py
 	$(BIN)/python benchmarks/demo.py
 	$(BIN)/python benchmarks/suite.py
@@ -57,6 +58,7 @@ bench: $(STAMP)  ## the benchmarks (prints tables; see docs/benchmarks.md)
 
 bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep running)
 	$(BIN)/python benchmarks/sim.py --repeats 1 --genomes 20
+	$(BIN)/python benchmarks/twins.py --rounds 1 --evaluations 4
 	$(BIN)/python benchmarks/engines.py --seconds 4 --rate-seconds 1
 	$(BIN)/python benchmarks/demo.py --seconds 8 --rate-seconds 2
 	$(BIN)/python benchmarks/suite.py --top 3 -- tests/test_codec.py tests/test_config.py
