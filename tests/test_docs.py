@@ -41,3 +41,6 @@ def test_the_container_image_copies_every_package_the_build_installs():
     dockerfile = (ROOT / "deploy" / "container" / "Dockerfile").read_text()
     copied = set(re.findall(r"^COPY (\w+) \1$", dockerfile, re.M))
     assert set(packages) <= copied, f"the Dockerfile does not copy {sorted(set(packages) - copied)}"
+    # the build's own files: without setup.py the image's install would skip the compiled twins
+    build_files = {f for line in re.findall(r"^COPY ([^\n]+) \./$", dockerfile, re.M) for f in line.split()}
+    assert {"pyproject.toml", "setup.py", "README.md"} <= build_files, build_files
