@@ -5,8 +5,9 @@
 1. **Two cores' rate.** The demo's own evaluations (its task; the spline genomes CMA-ES samples from
    the demo's seed; complete runs with their trajectories, as a worker simulates them) one after another
    in this process, on one core: measured before the farm runs and after it (this machine's speed moves
-   between minutes), twice that is what two cores can do. The rate without trajectories
-   (benchmarks/sim.py's) is printed beside it.
+   between minutes), twice that is what two cores can do. That twice holds is measured too: the same
+   in two processes at once, on both cores (their sum is printed beside twice the one-core rate). The
+   rate without trajectories (benchmarks/sim.py's) is printed beside it.
 2. **The demo.** ``farm coordinator --config configs/demo.toml --local-workers 2`` as ``make demo`` runs
    it, for ``--seconds`` of run time: evaluations per second, against two cores' rate, and the extra
    simulations verification asked for (a check re-runs a result on another worker).
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import multiprocessing
 import os
 import re
 import subprocess
@@ -58,6 +60,17 @@ def in_process_rate(seconds: float, trajectories: bool, config: Path = DEMO) -> 
             encode_wire_trajectory(n, WireTrajectory.of(r.trajectory))
         n += 1
     return n / (time.perf_counter() - t0)
+
+
+def _rate_in_child(args: tuple[float, str]) -> float:
+    return in_process_rate(args[0], trajectories=True, config=Path(args[1]))
+
+
+def two_process_rate(seconds: float, config: Path = DEMO) -> float:
+    """Evaluations a second of two processes at once, each as :func:`in_process_rate` (summed)."""
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(2) as pool:
+        return float(sum(pool.map(_rate_in_child, [(seconds, str(config))] * 2)))
 
 
 def _cpu(pid: int) -> float:
@@ -165,6 +178,7 @@ def main() -> None:
     args = ap.parse_args()
     before = in_process_rate(args.rate_seconds, trajectories=True, config=args.config)
     bare = in_process_rate(args.rate_seconds / 2, trajectories=False, config=args.config)
+    both = two_process_rate(args.rate_seconds, config=args.config)
     with tempfile.TemporaryDirectory() as tmp:
         demo = run_demo(args.seconds, Path(tmp) / "demo", args.config)
         rec = record_costs(Path(str(demo["record"])))
@@ -181,6 +195,10 @@ def main() -> None:
             f"{before:.0f}, {after:.0f} evaluations/s",
         ),
         ("one core, in process, without trajectories", f"{bare:.0f} evaluations/s"),
+        (
+            "two processes at once, in process, with trajectories",
+            f"{both:.0f} evaluations/s ({both / (before + after):.2f}x twice the one-core rate)",
+        ),
         ("the demo", f"{n} evaluations in {wall:.1f} s: {rate:.0f}/s"),
         ("**the demo against two cores**", f"**{rate / (2 * one_core):.0%}**"),
         (
@@ -210,7 +228,13 @@ def main() -> None:
     if args.save:
         args.save.parent.mkdir(parents=True, exist_ok=True)
         kept = {k: v for k, v in demo.items() if k != "text"}
-        figures = {"one_core": [before, after], "bare": bare, "demo": kept, "record": rec}
+        figures = {
+            "one_core": [before, after],
+            "bare": bare,
+            "two_processes": both,
+            "demo": kept,
+            "record": rec,
+        }
         args.save.write_text(json.dumps(figures, indent=1))
 
 
