@@ -79,13 +79,75 @@ cdef void spread(double* t, Py_ssize_t count, double gap, double* k) noexcept no
     t[0] = first
 
 
+cdef Py_ssize_t joint_points(const long[::1] joints, const double[:, ::1] values, long j, double t_end,
+                             double* pt, double* pv) noexcept:
+    """Joint j's points at pt[1..m], pv[1..m] (m returned): the fixed zero, its genes sorted as
+    np.lexsort((v, t)) sorts them (by time, ties by value; insertion sort, stable as lexsort: a
+    joint has few points), the fixed zero at t_end. pt[0] and pt[m + 1] are left for the phantoms."""
+    cdef Py_ssize_t n = 1, g, i
+    cdef double tt, vv
+    pt[1] = 0.0
+    pv[1] = 0.0
+    for g in range(joints.shape[0]):
+        if joints[g] != j:
+            continue
+        tt, vv = values[g, 0], values[g, 1]
+        i = n
+        while i > 1 and before(tt, vv, pt[i], pv[i]):
+            pt[i + 1] = pt[i]
+            pv[i + 1] = pv[i]
+            i -= 1
+        pt[i + 1] = tt
+        pv[i + 1] = vv
+        n += 1
+    n += 1
+    pt[n] = t_end
+    pv[n] = 0.0
+    return n
+
+
+cdef Py_ssize_t joint_segments(double* pt, double* pv, Py_ssize_t m, double shift, double[:, ::1] coef_t,
+                               double[:, ::1] coef_v, Py_ssize_t row) noexcept:
+    """BSplineCurve.through's coefficients of the points pt[1..m] into rows ``row`` on (returns the
+    next free row), the time coordinate's constant term shifted by ``shift``."""
+    cdef int degree = 3 if m >= 4 else m - 1
+    cdef Py_ssize_t a, b, s, p, kk
+    cdef double acc_t, acc_v, w
+    if degree == 3:  # ext = [2 P0 - P1, points, 2 Pm - Pm-1]
+        pt[0] = 2 * pt[1] - pt[2]
+        pv[0] = 2 * pv[1] - pv[2]
+        pt[m + 1] = 2 * pt[m] - pt[m - 1]
+        pv[m + 1] = 2 * pv[m] - pv[m - 1]
+        a, b = 0, m + 1
+    elif degree == 2:  # ext = [P0, points, Pm]
+        pt[0] = pt[1]
+        pv[0] = pv[1]
+        pt[m + 1] = pt[m]
+        pv[m + 1] = pv[m]
+        a, b = 0, m + 1
+    else:
+        a, b = 1, m
+    for s in range(b - a + 1 - degree):
+        for p in range(degree + 1):
+            acc_t = 0.0
+            acc_v = 0.0
+            for kk in range(degree + 1):  # einsum's order: k ascending from 0.0
+                w = basis(degree, p, kk)
+                acc_t = acc_t + w * pt[a + s + kk]
+                acc_v = acc_v + w * pv[a + s + kk]
+            coef_t[row, p] = acc_t
+            coef_v[row, p] = acc_v
+        coef_t[row, 0] += shift
+        row += 1
+    return row
+
+
 def spline_coefficients(const long[::1] joints, const double[:, ::1] values, int n_joints, double t_end,
                         double min_gap):
     """(coef_t, coef_v): every joint's curve segments end to end, shape (segments, 4), joint j's time
     coordinate shifted by j x (t_end + 1); as farm.forces.spline_coefficients_numpy."""
-    cdef Py_ssize_t genes = joints.shape[0], g, j, i, a, b, n, m, s, p, kk, row = 0, total = 0
-    cdef int degree
-    cdef double span = t_end + 1.0, acc_t, acc_v, w, tt, vv
+    cdef Py_ssize_t genes = joints.shape[0], g, j, n, m, row = 0, total = 0
+    cdef double span = t_end + 1.0
     for j in range(n_joints):  # a joint's segments: its points (genes and the 2 fixed zeros) less one
         n = 2
         for g in range(genes):
@@ -105,55 +167,10 @@ def spline_coefficients(const long[::1] joints, const double[:, ::1] values, int
         raise MemoryError()
     try:
         for j in range(n_joints):
-            # the points after the leading phantom's place: fixed zero, sorted genes, fixed zero
-            n = 1
-            pt[1] = 0.0
-            pv[1] = 0.0
-            for g in range(genes):
-                if joints[g] != j:
-                    continue
-                tt, vv = values[g, 0], values[g, 1]
-                i = n  # insertion sort: a joint has few points, and it is stable as lexsort is
-                while i > 1 and before(tt, vv, pt[i], pv[i]):
-                    pt[i + 1] = pt[i]
-                    pv[i + 1] = pv[i]
-                    i -= 1
-                pt[i + 1] = tt
-                pv[i + 1] = vv
-                n += 1
-            n += 1
-            pt[n] = t_end
-            pv[n] = 0.0
-            m = n  # points at pt[1..m]
+            m = joint_points(joints, values, j, t_end, pt, pv)
             if min_gap > 0:
                 spread(pt + 1, m, min_gap, scratch)
-            degree = 3 if m >= 4 else m - 1
-            if degree == 3:  # ext = [2 P0 - P1, points, 2 Pm - Pm-1]
-                pt[0] = 2 * pt[1] - pt[2]
-                pv[0] = 2 * pv[1] - pv[2]
-                pt[m + 1] = 2 * pt[m] - pt[m - 1]
-                pv[m + 1] = 2 * pv[m] - pv[m - 1]
-                a, b = 0, m + 1
-            elif degree == 2:  # ext = [P0, points, Pm]
-                pt[0] = pt[1]
-                pv[0] = pv[1]
-                pt[m + 1] = pt[m]
-                pv[m + 1] = pv[m]
-                a, b = 0, m + 1
-            else:
-                a, b = 1, m
-            for s in range(b - a + 1 - degree):
-                for p in range(degree + 1):
-                    acc_t = 0.0
-                    acc_v = 0.0
-                    for kk in range(degree + 1):  # einsum's order: k ascending from 0.0
-                        w = basis(degree, p, kk)
-                        acc_t = acc_t + w * pt[a + s + kk]
-                        acc_v = acc_v + w * pv[a + s + kk]
-                    coef_t[row, p] = acc_t
-                    coef_v[row, p] = acc_v
-                coef_t[row, 0] += j * span
-                row += 1
+            row = joint_segments(pt, pv, m, j * span, coef_t, coef_v, row)
     finally:
         free(pt)
         free(pv)
@@ -203,15 +220,41 @@ cdef inline double clip(double x, double lo, double hi) noexcept nogil:
     return x
 
 
+cdef void newton(const double[:, ::1] coef_t, const double[::1] t, const long[::1] seg, double[::1] u,
+                 const double[::1] lo, const double[::1] hi, double[::1] fs) noexcept:
+    """The original's Newton steps: every query at once, until none is off by more than 1e-12 (at
+    most 40), each step kept inside its bracket and a step that is not finite replaced by the
+    bracket's middle."""
+    cdef Py_ssize_t n = t.shape[0], q, s, it
+    cdef double f, d, x, uu
+    cdef bint moving
+    for it in range(40):
+        moving = False
+        for q in range(n):
+            f = horner4(coef_t, seg[q], u[q]) - t[q]
+            fs[q] = f
+            if fabs(f) > 1e-12:
+                moving = True
+        if not moving:
+            break
+        for q in range(n):
+            s = seg[q]
+            uu = u[q]
+            d = (coef_t[s, 3] * 3) * uu  # _horner of dc = c[1:] * (1, 2, 3)
+            d = (d + coef_t[s, 2] * 2) * uu
+            d = d + coef_t[s, 1] * 1
+            x = clip(uu - fs[q] / d, lo[q], hi[q])
+            u[q] = x if isfinite(x) else 0.5 * (lo[q] + hi[q])
+
+
 def solve_time(const double[:, ::1] coef_t, const double[::1] t, const double[::1] grid):
-    """(seg, u) with C_x(u) = t on segment seg for every t, as farm.forces.solve_time_numpy: the
+    """(seg, u) with C_x(u) = t on segment seg for every t, as farm.forces._solve_time: the
     same lookup table on ``grid``, NumPy's own binary search (its bounds carried from one key to the
     next, so that a table that rounding made not quite monotone gives NumPy's index), then Newton
     steps for every query at once until none moves by more than 1e-12 (at most 40)."""
     cdef Py_ssize_t segments = coef_t.shape[0], points = grid.shape[0], total = segments * points
-    cdef Py_ssize_t n = t.shape[0], q, s, g, i, lo_i, hi_i, mid, it
-    cdef double key, last, x_lo, x_hi, frac, sv, f, d, x, uu
-    cdef bint moving
+    cdef Py_ssize_t n = t.shape[0], q, s, g, i, lo_i, hi_i, mid
+    cdef double key, last, x_lo, x_hi, frac, sv
     xs_a = np.empty(total)
     ss_a = np.empty(total)
     seg_a = np.empty(n, dtype=np.intp)
@@ -256,21 +299,5 @@ def solve_time(const double[:, ::1] coef_t, const double[::1] t, const double[::
         u[q] = sv - <double> s
         lo[q] = clip(ss[i - 1] - <double> s, 0.0, 1.0)
         hi[q] = clip(ss[i] - <double> s, 0.0, 1.0)
-    for it in range(40):
-        moving = False
-        for q in range(n):
-            f = horner4(coef_t, seg[q], u[q]) - t[q]
-            fs[q] = f
-            if fabs(f) > 1e-12:
-                moving = True
-        if not moving:
-            break
-        for q in range(n):
-            s = seg[q]
-            uu = u[q]
-            d = (coef_t[s, 3] * 3) * uu  # _horner of dc = c[1:] * (1, 2, 3)
-            d = (d + coef_t[s, 2] * 2) * uu
-            d = d + coef_t[s, 1] * 1
-            x = clip(uu - fs[q] / d, lo[q], hi[q])
-            u[q] = x if isfinite(x) else 0.5 * (lo[q] + hi[q])
+    newton(coef_t, t, seg, u, lo, hi, fs)
     return seg_a, u_a
