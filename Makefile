@@ -66,6 +66,7 @@ bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep runnin
 	$(BIN)/python benchmarks/engine.py --tournaments 500
 	$(BIN)/python benchmarks/engine.py --populations 600,2000 --tournaments 300 --rounds 1
 	$(BIN)/python benchmarks/throughput.py --quick
+	$(BIN)/python benchmarks/capacity_by_build.py HEAD --evaluations 2000
 	$(BIN)/python benchmarks/auth.py --quick
 	$(BIN)/python benchmarks/checkpoint.py --evaluations 300 --every 0.5
 	$(BIN)/python benchmarks/islands.py --quick
