@@ -3,6 +3,7 @@ bit, and the same errors, on the inputs a run gives them and on the edges it rar
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -31,9 +32,12 @@ needs_build = pytest.mark.skipif(_forces is None, reason="the twins were not bui
 
 
 def test_the_package_build_compiled_every_twin_and_it_runs():
-    # gcc and Python's headers are on every machine we build on: a twin left pure is a broken build
+    # where a C compiler is there, a twin left pure is a broken build (setup.py's extensions are
+    # optional only so that a machine without one still installs)
     if os.environ.get(PURE_ENV):
         pytest.skip(f"{PURE_ENV} is set")
+    if shutil.which(os.environ.get("CC", "cc")) is None:
+        pytest.skip("no C compiler on this machine: the pure originals run")
     assert twins() == {
         "farm.forces.solve_time": "compiled",
         "farm.forces.spline_coefficients": "compiled",
