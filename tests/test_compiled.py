@@ -36,7 +36,7 @@ def test_the_package_build_compiled_every_twin_and_it_runs():
     # optional only so that a machine without one still installs)
     if os.environ.get(PURE_ENV):
         pytest.skip(f"{PURE_ENV} is set")
-    if shutil.which(os.environ.get("CC", "cc")) is None:
+    if shutil.which((os.environ.get("CC") or "cc").split()[0]) is None:
         pytest.skip("no C compiler on this machine: the pure originals run")
     assert twins() == {
         "farm.forces.solve_time": "compiled",
