@@ -255,13 +255,23 @@ spline_values = twin(
 )
 
 
-def _spline_table(genome: Genome, times: FloatArray, t_end: float, n_joints: int, dt: float) -> FloatArray:
+@functools.lru_cache(maxsize=SOLVES_KEPT)
+def _time_axis(dt: float, n_steps: int, t_end: float, n_joints: int) -> tuple[FloatArray, bytes]:
+    """The step times and every joint's query times on the common axis (joint j shifted by
+    j x (t_end + 1)), as bytes: the same for every genome of a task, and the one bytes object keeps
+    its hash, so that the solve's cache does not hash 17 KB a genome."""
+    times = step_times(dt, n_steps)
+    times.setflags(write=False)
+    queries = (times[None, :] + (t_end + 1.0) * np.arange(n_joints)[:, None]).ravel()
+    return times, queries.tobytes()
+
+
+def _spline_table(genome: Genome, dt: float, n_steps: int, t_end: float, n_joints: int) -> FloatArray:
     """All joints' curves at once, on one time axis (:func:`spline_coefficients`)."""
+    times, queries = _time_axis(dt, n_steps, t_end, n_joints)
     values = np.ascontiguousarray(genome.values)
     coef_t, coef_v = spline_coefficients(genome.joints, values, n_joints, t_end, dt)
-    span = t_end + 1.0
-    queries = (times[None, :] + span * np.arange(n_joints)[:, None]).ravel()
-    seg, u = _solved(coef_t.tobytes(), len(coef_t), queries.tobytes())
+    seg, u = _solved(coef_t.tobytes(), len(coef_t), queries)
     return spline_values(coef_v, seg, u, times, t_end, n_joints)
 
 
@@ -301,6 +311,6 @@ def force_table(
             for j, k0, k1, f in zip(genome.joints[order], first, last, v[order, 2], strict=True):
                 table[k0:k1, j] += f
     else:
-        table = _spline_table(genome, step_times(dt, n_steps), t_end, n_joints, dt)
+        table = _spline_table(genome, dt, n_steps, t_end, n_joints)
     limit = np.asarray(max_force, dtype=np.float64)
     return np.clip(table, -limit, limit)
