@@ -53,9 +53,9 @@ def run(
     population: int = 600,
     steady: bool = False,
     target_length: int | None = None,
-) -> tuple[float, int, int]:
+) -> tuple[float, int, int, float]:
     """Seconds, results and cache hits of a run (``steady``: only those once every individual of the
-    initial population has a result)."""
+    initial population has a result), and the genes a genome held at its end."""
     cfg = FarmConfig()
     engine_cfg = dataclasses.replace(
         cfg.engine,
@@ -80,7 +80,8 @@ def run(
             size = len(r.genome) if target_length is None else abs(len(r.genome) - target_length)
             eng.tell(r.eval_id, stand_in(size + noise[i], r.channel_width, cut))
             i += 1
-    return time.perf_counter() - t0, eng.stats.results - first, eng.stats.cache_hits - first_hits
+    genes = float(np.mean(eng.genome_lengths()))
+    return time.perf_counter() - t0, eng.stats.results - first, eng.stats.cache_hits - first_hits, genes
 
 
 def by_population(kind: GenomeKind, populations: list[int], args: argparse.Namespace) -> None:
@@ -88,22 +89,27 @@ def by_population(kind: GenomeKind, populations: list[int], args: argparse.Names
     interleaved; the best of ``--rounds`` runs of each, and its ratio to the first population's."""
     best = dict.fromkeys(populations, float("inf"))
     hit_share = dict.fromkeys(populations, 0.0)
+    genes = dict.fromkeys(populations, 0.0)
+    target = None if args.length_error else TARGET_LENGTH
     for _ in range(args.rounds):
         for pop in populations:
-            elapsed, results, hits = run(
-                kind, args.tournaments, True, True, pop, steady=True, target_length=TARGET_LENGTH
+            elapsed, results, hits, genes[pop] = run(
+                kind, args.tournaments, True, True, pop, steady=True, target_length=target
             )
             best[pop] = min(best[pop], elapsed / results)
             hit_share[pop] = hits / results
+    error = "genes + noise (the old stand-in)" if target is None else f"|genes - {target}| + noise"
     print(
         f"\nEngine cost per result in steady state ({kind.value}, adaptive, bound), "
-        f"{args.tournaments} tournaments, best of {args.rounds}, error |genes - {TARGET_LENGTH}| + noise"
+        f"{args.tournaments} tournaments, best of {args.rounds}, error {error}"
     )
-    print("| population | us/result | against the first | answered from the cache |")
-    print("|---|---|---|---|")
+    print(
+        "| population | us/result | against the first | answered from the cache | genes a genome at the end |"
+    )
+    print("|---|---|---|---|---|")
     for pop in populations:
         ratio = best[pop] / best[populations[0]]
-        print(f"| {pop:,} | {best[pop] * 1e6:.1f} | {ratio:.2f}x | {hit_share[pop]:.0%} |")
+        print(f"| {pop:,} | {best[pop] * 1e6:.1f} | {ratio:.2f}x | {hit_share[pop]:.0%} | {genes[pop]:.1f} |")
 
 
 def main() -> None:
@@ -115,6 +121,11 @@ def main() -> None:
         help="e.g. 600,10000: the steady-state cost per result of each, interleaved, against the first",
     )
     ap.add_argument("--rounds", type=int, default=3, help="with --populations: runs of each")
+    ap.add_argument(
+        "--length-error",
+        action="store_true",
+        help="with --populations: the old stand-in (the error is the genome's length), which shrinks genomes",
+    )
     args = ap.parse_args()
     if args.populations:
         by_population(GenomeKind.SPLINE, [int(p) for p in args.populations.split(",")], args)
@@ -125,7 +136,7 @@ def main() -> None:
     print(f"|{'-' * 15}|{'-' * 10}|{'-' * 7}|{'-' * 10}|{'-' * 12}|{'-' * 11}|")
     for kind in GenomeKind:
         for adaptive, bound in ((False, False), (True, False), (True, True)):
-            elapsed, results, hits = run(kind, args.tournaments, adaptive, bound, args.population)
+            elapsed, results, hits, _ = run(kind, args.tournaments, adaptive, bound, args.population)
             print(
                 f"| {kind.value:<13} | {adaptive!s:<8} | {bound!s:<5} | {results:>8} | {hits:>10} | "
                 f"{elapsed / results * 1e6:>9.2f} |"
