@@ -149,26 +149,28 @@ def pack(eval_id: int, columns: dict[str, npt.ArrayLike]) -> bytes:
     n = len(rows[0]) if rows else 0
     if any(r.shape != (n,) for r in rows):
         raise ValueError("the columns are not all of one length")
-    quanta = np.array([QUANTA[c] for c in names])
+    quanta, header = _columns_header(tuple(names))
     values = packed_values(np.stack(rows) if rows else np.zeros((0, 0)), quanta, DELTA_ORDER)
     parts = [b"\x08" + _uvarint(eval_id)] if eval_id else []
     if n:
         parts.append(b"\x10" + _uvarint(n))
-    parts.append(_columns_header(tuple(names)))
+    parts.append(header)
     if values:  # as protobuf does, an empty packed field is left out
         parts.append(_length_delimited(6, values))
     return b"".join(parts)
 
 
 @functools.lru_cache(maxsize=16)
-def _columns_header(names: tuple[str, ...]) -> bytes:
-    """Fields 3 to 5 (the differences' order, the column names, their quanta): the same for every
-    trajectory of a task, 27 varints to write."""
+def _columns_header(names: tuple[str, ...]) -> tuple[npt.NDArray[np.float64], bytes]:
+    """The columns' quanta (read-only), and fields 3 to 5 (the differences' order, the column names,
+    their quanta): the same for every trajectory of a task, 27 varints to write."""
+    quanta = np.array([QUANTA[c] for c in names], dtype=np.float64)
+    quanta.setflags(write=False)
     parts = [b"\x18" + _uvarint(DELTA_ORDER)]
     parts += [_length_delimited(4, c.encode()) for c in names]
     if names:
-        parts.append(_length_delimited(5, np.array([QUANTA[c] for c in names]).astype("<f8").tobytes()))
-    return b"".join(parts)
+        parts.append(_length_delimited(5, quanta.astype("<f8").tobytes()))
+    return quanta, b"".join(parts)
 
 
 def packed_values_numpy(rows: npt.NDArray[np.float64], quanta: npt.NDArray[np.float64], order: int) -> bytes:
