@@ -18,6 +18,28 @@ log = logging.getLogger("farm.coordinator")
 # Local workers share the cores with the coordinator and its recorder, which serve every worker: a
 # worker that waits for the coordinator's reply idles its core, so the workers yield to them.
 LOCAL_WORKER_NICE = 5
+# The local recorder's work can wait (a trajectory waits 30 s for its evaluation, the feed holds its
+# batches until acknowledged, and past [record] max_backlog the coordinator stops dispatching), a
+# worker's cannot: the recorder runs in the gaps the workers leave, at a generation's end and while
+# they wait for replies, instead of taking their cores. make demo: 2-5 % more evaluations a second
+# (docs/benchmarks.md, "The local recorder's priority"). LEGFARM_RECORDER_NICE sets another (0 to 19):
+# on a machine whose other work must not starve the record, say.
+LOCAL_RECORDER_NICE = 19
+RECORDER_NICE_ENV = "LEGFARM_RECORDER_NICE"
+
+
+def local_recorder_nice() -> int:
+    """The local recorder's nice value: LOCAL_RECORDER_NICE, or the environment's if it is one."""
+    given = os.environ.get(RECORDER_NICE_ENV)
+    if given is None:
+        return LOCAL_RECORDER_NICE
+    if not given.strip().isdigit() or not 0 <= int(given) <= 19:
+        log.warning(
+            "%s=%r is no nice value from 0 to 19; the local recorder runs at %d",
+            RECORDER_NICE_ENV, given, LOCAL_RECORDER_NICE,
+        )  # fmt: skip
+        return LOCAL_RECORDER_NICE
+    return int(given)
 
 
 def local_endpoint(endpoints: list[str]) -> str:
@@ -162,7 +184,9 @@ class LocalRecorder:
 
     def _start(self, path: Path) -> None:
         self.parts += 1
-        started = start_local_process([*self.cmd, "--output", str(path)], "local recorder", subprocess.PIPE)
+        started = start_local_process(
+            [*self.cmd, "--output", str(path)], "local recorder", subprocess.PIPE, nice=local_recorder_nice()
+        )
         self.proc, self.reader = started.proc, started.reader
 
     def watch(self, c: Coordinator) -> None:

@@ -15,6 +15,10 @@
    recorder process, each worker), against a worker's CPU per simulation.
 4. **The record.** Bytes on disk per evaluation, each channel's share (its messages' bytes before
    compression), and how long after the run's last result the file was complete.
+
+``--recorder-nice 0,19 [--rounds 3]`` instead runs demos with the local recorder at each nice value in
+turn (LEGFARM_RECORDER_NICE, app/local_processes.py), round after round, and prints each one's
+evaluations a second and their ratio to the first value's in the same round.
 """
 
 from __future__ import annotations
@@ -110,14 +114,24 @@ def _role(cmdline: str) -> str | None:
     return None
 
 
-def run_demo(seconds: float, out: Path, demo: Path = DEMO) -> dict[str, object]:
-    """The demo as make demo runs it, with its processes' CPU read while they live."""
+def run_demo(
+    seconds: float, out: Path, demo: Path = DEMO, env: dict[str, str] | None = None
+) -> dict[str, object]:
+    """The demo as make demo runs it (``env``: more of its environment), with its processes' CPU read
+    while they live."""
     config = out.with_suffix(".toml")
     config.write_text(re.sub(r"max_wall_time = \d+", f"max_wall_time = {seconds:g}", demo.read_text()))
     record = out.with_suffix(".mcap")
     cmd = [sys.executable, "-m", "app", "coordinator", "--config", str(config), "--local-workers", "2",
            "-o", str(record), "--overwrite", "-q"]  # fmt: skip
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        cmd,
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, **(env or {})},
+    )
     cpu: dict[int, tuple[str, float]] = {}
     coordinator = 0.0
     while proc.poll() is None:
@@ -169,13 +183,55 @@ def record_costs(path: Path) -> dict[str, object]:
     }
 
 
+def compare_recorder_nice(values: list[int], seconds: float, rounds: int) -> None:
+    """The demo with its local recorder at each nice value in turn, ``rounds`` times (interleaved)."""
+    from app.local_processes import RECORDER_NICE_ENV
+
+    rates: dict[int, list[float]] = {v: [] for v in values}
+    rows = []
+    for r in range(rounds):
+        for v in values:
+            with tempfile.TemporaryDirectory() as tmp:
+                demo = run_demo(seconds, Path(tmp) / "demo", env={RECORDER_NICE_ENV: str(v)})
+                rec = record_costs(Path(str(demo["record"])))
+            n, wall = int(demo["evaluations"]), float(demo["wall"])  # type: ignore[arg-type]
+            cpu: dict[str, float] = demo["cpu"]  # type: ignore[assignment]
+            rates[v].append(n / wall)
+            rows.append(
+                f"| {r + 1} | {v} | {n / wall:.0f} | {cpu.get('recorder', 0.0) / n * 1e3:.3f} | "
+                f"{float(rec['complete_after']):.1f} s |"  # type: ignore[arg-type]
+            )
+    print(
+        f"\nthe local recorder's nice value, {seconds:g}-s demos "
+        "(`python benchmarks/demo.py --recorder-nice`)\n"
+    )
+    print(
+        "| round | nice | evaluations/s | recorder CPU, ms an evaluation "
+        "| file complete after the last result |"
+    )
+    print("|---|---|---|---|---|")
+    print("\n".join(rows))
+    base = values[0]
+    for v in values[1:]:
+        ratios = [a / b for a, b in zip(rates[v], rates[base], strict=True)]
+        print(f"\nnice {v} against nice {base}, round by round: " + ", ".join(f"{x:.3f}x" for x in ratios))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=60.0, help="the demo's run time")
     ap.add_argument("--rate-seconds", type=float, default=15.0, help="each in-process measurement")
     ap.add_argument("--save", type=Path, help="the figures as JSON")
     ap.add_argument("--config", type=Path, default=DEMO, help="another demo configuration (an experiment)")
+    ap.add_argument(
+        "--recorder-nice",
+        help="instead: demos with the local recorder at these nice values in turn (say 0,19), --rounds times",
+    )
+    ap.add_argument("--rounds", type=int, default=3, help="with --recorder-nice: rounds of them")
     args = ap.parse_args()
+    if args.recorder_nice:
+        compare_recorder_nice([int(v) for v in args.recorder_nice.split(",")], args.seconds, args.rounds)
+        return
     before = in_process_rate(args.rate_seconds, trajectories=True, config=args.config)
     bare = in_process_rate(args.rate_seconds / 2, trajectories=False, config=args.config)
     both = two_process_rate(args.rate_seconds, config=args.config)

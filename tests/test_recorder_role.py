@@ -158,6 +158,63 @@ def test_a_run_recorded_by_the_local_recorder_process_has_each_evaluation_and_tr
     assert "recorded" in log.read_text()
 
 
+def _local_processes(parent: int) -> dict[str, int]:
+    """The roles of ``parent``'s `farm` children (worker, recorder) with each one's nice value."""
+    found: dict[str, int] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:  # ended meanwhile
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()
+        if int(fields[1]) == parent and b"app" in argv:
+            role = argv[argv.index(b"app") + 1].decode()
+            found[role] = int(fields[16])
+    return found
+
+
+def test_the_local_recorder_runs_below_the_local_workers_so_that_it_takes_only_the_gaps(tmp_path):
+    """Its work can wait (the feed's batches, the trajectories' 30 s), the workers' cannot: on cores
+    they share, it must not take theirs (app/local_processes.py)."""
+    cfg = smoke_config_file(tmp_path, 300)
+    log = tmp_path / "coordinator.log"
+    out = tmp_path / "run.mcap"
+    p = start_farm("coordinator", "-c", str(cfg), "--local-workers", "1", "-o", str(out), "-q", log=log)
+    try:
+        seen: dict[str, int] = {}
+        wait_until(
+            lambda: bool(seen.update(_local_processes(p.pid)) or {"worker", "recorder"} <= set(seen)),
+            timeout=60,
+            what="the local worker and recorder processes",
+        )
+        assert seen == {"worker": 5, "recorder": 19}
+    finally:
+        assert p.wait(timeout=180) == 0, log.read_text()
+
+
+@pytest.mark.parametrize(("given", "nice"), [(None, 19), ("0", 0), ("7", 7), ("19", 19)])
+def test_the_environment_may_set_the_local_recorders_nice_value(monkeypatch, given, nice):
+    from app.local_processes import RECORDER_NICE_ENV, local_recorder_nice
+
+    if given is None:
+        monkeypatch.delenv(RECORDER_NICE_ENV, raising=False)
+    else:
+        monkeypatch.setenv(RECORDER_NICE_ENV, given)
+    assert local_recorder_nice() == nice
+
+
+@pytest.mark.parametrize("given", ["-1", "20", "low", "", "1.5"])
+def test_a_bad_nice_value_in_the_environment_is_named_and_the_default_kept(monkeypatch, caplog, given):
+    from app.local_processes import LOCAL_RECORDER_NICE, RECORDER_NICE_ENV, local_recorder_nice
+
+    monkeypatch.setenv(RECORDER_NICE_ENV, given)
+    assert local_recorder_nice() == LOCAL_RECORDER_NICE
+    assert f"{RECORDER_NICE_ENV}={given!r} is no nice value" in caplog.text
+
+
 def test_trajectories_from_a_lying_peer_never_reach_the_file(tmp_path):
     """A peer on the bus publishes trajectories for the evaluation ids of the run, under its own key
     and under a real worker's: none is written, each is counted unclaimed."""
