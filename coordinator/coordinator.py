@@ -15,6 +15,7 @@ import dataclasses
 import logging
 import queue
 import statistics
+import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -97,6 +98,8 @@ class Coordinator:
         self.stats = CoordinatorStats() if resume is None else _resumed_stats(resume)
         self.bad = RateLimitedLog(log)
         self._events: queue.SimpleQueue[tuple[str, object]] = queue.SimpleQueue()
+        self._queries_lock = threading.Lock()
+        self._queries_closed = False  # set by close(): a query that comes after ends at once
         self._held: deque[HeldQuery] = deque()
         # newcomers share half of what the optimiser can have in flight
         in_flight_cap = self.engine.in_flight_capacity
@@ -174,17 +177,29 @@ class Coordinator:
                 self.bad.exception("listener", "a farm listener failed on a %s event", kind)
 
     # -- Zenoh side: callbacks only enqueue -----------------------------------------------------------
+    def _queue_query(self, kind: str) -> Callable[[zenoh.Query], None]:
+        """The queryable's callback: the query waits in the loop's queue, or, once the coordinator has
+        closed, ends at once (a query left in a queue nobody reads keeps its sender for its timeout)."""
+        put, lock = self._events.put, self._queries_lock
+
+        def queue_query(q: zenoh.Query) -> None:
+            with lock:
+                if not self._queries_closed:
+                    put((kind, q))
+                    return
+            q.drop()
+
+        return queue_query
+
     def open(self) -> None:
         put = self._events.put
         keys = self.keys
         self._declared = [
             self.session.declare_queryable(
-                keys.hellos(self.run_id), lambda q: put(("hello", q)), complete=True
+                keys.hellos(self.run_id), self._queue_query("hello"), complete=True
             ),
-            self.session.declare_queryable(
-                keys.works(self.run_id), lambda q: put(("work", q)), complete=True
-            ),
-            self.session.declare_queryable(keys.task(self.run_id), lambda q: put(("task", q)), complete=True),
+            self.session.declare_queryable(keys.works(self.run_id), self._queue_query("work"), complete=True),
+            self.session.declare_queryable(keys.task(self.run_id), self._queue_query("task"), complete=True),
             self.session.liveliness().declare_subscriber(
                 keys.workers, lambda s: put(("worker", s)), history=True
             ),
@@ -205,15 +220,21 @@ class Coordinator:
         self._held.clear()
         # Queries still queued would keep their workers waiting for their timeout: answer them too,
         # after taking the results they carry (a closing coordinator answers every work query "done").
+        self._drain_events()
+        with self._queries_lock:  # from here a query ends as it comes (_queue_query)
+            self._queries_closed = True
+        self._drain_events()  # those that came meanwhile
+        for d in reversed(self._declared):
+            with contextlib.suppress(zenoh.ZError):
+                d.undeclare()  # type: ignore[attr-defined]
+        self._declared = []
+
+    def _drain_events(self) -> None:
         while True:
             try:
                 self._handle(*self._events.get_nowait())
             except queue.Empty:
                 break
-        for d in reversed(self._declared):
-            with contextlib.suppress(zenoh.ZError):
-                d.undeclare()  # type: ignore[attr-defined]
-        self._declared = []
 
     # -- the loop -----------------------------------------------------------------------------------
     def run(

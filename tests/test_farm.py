@@ -677,3 +677,56 @@ def test_a_worker_of_one_run_gives_up_on_a_router_that_never_answers_and_a_worke
     t0 = time.monotonic()
     assert open_session(WorkerOptions(connect=(endpoint,)), stop) is None
     assert time.monotonic() - t0 >= 2.4  # it kept trying until told to stop
+
+
+def test_a_stopped_worker_does_not_sit_out_a_work_query_its_coordinator_never_answers():
+    """A closing coordinator (or a hung one) holds a worker's work query unanswered: stopped (SIGTERM),
+    the worker must leave at once, not after the query's timeout. Its wait of 10 s, once in four
+    demos, held `make demo`'s end and the record's with it."""
+    from farm.auth import new_identity
+    from worker.worker import Worker
+
+    cfg = small_config(10_000)
+    cfg = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, max_wall_time=30.0))
+    run = RunningCoordinator(cfg)
+    held: list[zenoh.Query] = []
+    run.coordinator._on_work = held.append  # takes work queries, answers none
+    run.start()
+    session = zenoh.open(session_config("client", connect=[run.endpoint]))
+    stop = threading.Event()
+    worker = Worker(session, Keys(), new_identity("patient"), TEST_RUN_KEY, run.coordinator.run_id)
+    serving = threading.Thread(target=worker.serve, args=(stop,), daemon=True)
+    serving.start()
+    try:
+        wait_until(lambda: bool(held), timeout=30, what="the worker's first work query")
+        stop.set()
+        serving.join(5.0)  # against the query's 10 s: a worker still waiting fails here
+        assert not serving.is_alive(), "the stopped worker still waits for its work query's answer"
+        assert worker.stats.evaluations == 0
+    finally:
+        stop.set()
+        engine = run.coordinator.engine
+        engine.cfg = dataclasses.replace(engine.cfg, max_tournaments=0)  # type: ignore[union-attr]  # ends now
+        run.finish(timeout=30)
+        held.clear()
+        session.close()
+        run.close()
+
+
+def test_a_query_that_reaches_a_closed_coordinator_ends_at_once():
+    """Between the last look at its queue and the undeclare of its queryables, a query may still
+    come: queued then, nobody would answer it. After close() the callback ends it instead."""
+    run = RunningCoordinator(small_config(50))
+    queued = run.coordinator._queue_query("work")
+    run.coordinator.close()
+
+    class Query:
+        dropped = False
+
+        def drop(self) -> None:
+            self.dropped = True
+
+    late = Query()
+    queued(late)  # type: ignore[arg-type]
+    assert late.dropped and run.coordinator._events.empty()
+    run.close()

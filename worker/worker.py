@@ -55,6 +55,7 @@ ISLAND_DWELL = 2.0  # s a worker serves one island of a run of several before it
 # s without an answer to a work query before a worker asks whether the run's coordinator is still there
 RUN_SILENT_LIMIT = 5.0
 HELLO_TIMEOUT = 3.0  # s; a stranger that holds hellos costs a worker at most this, between runs
+STOP_POLL = 0.1  # s between looks at the stop flag while a work query waits for its answer
 
 Evaluator = Callable[[Task, WireTask, bool], WireResult]
 _DecodedReply = tuple[WorkReply, list[RefusedTask]]
@@ -386,7 +387,7 @@ class Worker:
                 self._evaluate_buffered(s, s.task)
                 got = s.pending.poll() if s.pending is not None else None
             else:
-                got = s.pending.wait() if s.pending is not None else None
+                got = s.pending.wait(stop) if s.pending is not None else None
             if got is None:
                 continue
             s.pending = None
@@ -663,8 +664,15 @@ class _PendingQuery:
         except queue.Empty:
             return None
 
-    def wait(self) -> _Answer:
-        return self._box.get()
+    def wait(self, stop: threading.Event) -> _Answer | None:
+        """The answer, or None once ``stop`` is set: a stopped worker must not sit out the query's
+        timeout (10 s) for a coordinator that will not answer, one that is closing, say."""
+        while not stop.is_set():
+            try:
+                return self._box.get(timeout=STOP_POLL)
+            except queue.Empty:
+                continue
+        return None
 
 
 @dataclass
