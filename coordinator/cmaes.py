@@ -88,6 +88,7 @@ class CmaEs(EventSource):
         self._times = np.linspace(0.0, bounds.t_end, k + 2)[1:-1]
         self._joints = np.repeat(np.arange(bounds.n_joints), k)
         self._scale = np.repeat(np.asarray(bounds.max_force, dtype=float), k)
+        self._fixed_columns: tuple[np.ndarray, np.ndarray] | None = None  # genome(): joints, times
         # its own generator: cma's "seed" option reseeds numpy's global one, shared by everything
         self._random = np.random.RandomState(seed % (2**32))
         options: dict[str, object] = {"randn": self._random.randn, "bounds": [-1.0, 1.0], "verbose": -9}
@@ -115,9 +116,20 @@ class CmaEs(EventSource):
         self.__dict__.setdefault("_lowest", list(self._bests))
 
     def genome(self, x: np.ndarray) -> Genome:
-        """A candidate as the spline genome the workers simulate."""
-        values = np.column_stack([np.tile(self._times, self.bounds.n_joints), x * self._scale])
-        return Genome.from_arrays(GenomeKind.SPLINE, self._joints, values)
+        """A candidate as the spline genome the workers simulate. Its joints and times are the same for
+        every candidate: made once (a checkpoint of a build before this makes them here), shared by all
+        (read-only); the values are its own."""
+        fixed = self.__dict__.get("_fixed_columns")
+        if fixed is None:
+            joints = self._joints.astype(np.int64)
+            joints.flags.writeable = False
+            fixed = self._fixed_columns = (joints, np.tile(self._times, self.bounds.n_joints))
+        joints, times = fixed
+        values = np.empty((len(times), 2))
+        values[:, 0] = times
+        np.multiply(x, self._scale, out=values[:, 1])
+        values.flags.writeable = False
+        return Genome(GenomeKind.SPLINE, joints, values)
 
     def _new_request(self, x: np.ndarray) -> int:
         eval_id = self._next_eval

@@ -58,6 +58,31 @@ def test_candidates_are_fixed_time_spline_genomes_and_generations_turn_over():
     assert es.stats.tournaments == 1 and len(es.ask(100)) == es.es.popsize  # the next generation
 
 
+def test_a_candidates_genome_is_the_one_its_definition_gives_and_an_old_checkpoints_too():
+    """genome() makes the joints and times once and shares them: the genomes must be those of the
+    definition (values beside the fixed times, from_arrays), bit for bit, read-only; a CmaEs from a
+    checkpoint of the build before, which lacks the shared columns, makes the same ones."""
+    import pickle
+
+    from farm.genome import Genome
+
+    cfg = config_from_dict(CMA)
+    es = CmaEs(cfg.cmaes, cfg.engine, cfg.task.bounds, cfg.task.channel, seed=5)
+    rng = np.random.default_rng(0)
+    xs = [np.clip(rng.normal(size=len(es._scale)), -1, 1) for _ in range(50)]
+    xs += [np.zeros(len(es._scale)), -np.zeros(len(es._scale)), np.ones(len(es._scale))]
+    old = pickle.loads(pickle.dumps(es))
+    del old.__dict__["_fixed_columns"]  # as a checkpoint of that build unpickles
+    for x in xs:
+        times = np.tile(es._times, es.bounds.n_joints)
+        defined = Genome.from_arrays(GenomeKind.SPLINE, es._joints, np.column_stack([times, x * es._scale]))
+        for made in (es.genome(x), old.genome(x)):
+            assert made.content == defined.content
+            assert made.joints.dtype == np.int64 and made.values.dtype == np.float64
+            assert not made.values.flags.writeable and not made.joints.flags.writeable
+    assert es.genome(xs[0]).joints is es.genome(xs[1]).joints  # shared
+
+
 def test_cma_es_improves_in_process_and_is_told_the_true_fitness():
     cfg = config_from_dict(CMA)
     summary = run_inprocess(cfg)
