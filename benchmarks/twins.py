@@ -4,7 +4,8 @@
 
 Each row times the original and the twin alternately (``--rounds`` times each, the best kept): the
 spline force table of the demo's CMA-ES candidates (their time axis solved once and cached) and of
-random spline genomes (solved every time), the packing of a leg's trajectory, and a whole worker's
+random spline genomes (solved every time), the packing of a leg's trajectory, the recorder's check
+of one (its fields and varints, before it writes it), and a whole worker's
 evaluation (simulation, force table and the packed trajectory it sends) on each engine. The twins
 are swapped in place (the module attributes the evaluation calls), so both sides run in this process.
 """
@@ -31,6 +32,7 @@ from farm.genome import GenomeKind, random_genome  # noqa: E402
 from farm.task import PhysicsEngine  # noqa: E402
 from farm.wire import WireTrajectory  # noqa: E402
 from record import trajectory  # noqa: E402
+from record.feed import check_trajectory  # noqa: E402
 from record.schemas import encode_wire_trajectory  # noqa: E402
 from sim import evaluate  # noqa: E402
 
@@ -40,6 +42,8 @@ PURE = {
     (forces, "spline_coefficients"): forces.spline_coefficients_numpy,
     (forces, "spline_values"): forces.spline_values_numpy,
     (trajectory, "packed_values"): trajectory.packed_values_numpy,
+    (trajectory, "protobuf_fields"): trajectory.protobuf_fields_python,
+    (trajectory, "varint_count"): trajectory.varint_count_numpy,
 }
 
 
@@ -103,6 +107,13 @@ def main() -> None:
             encode_wire_trajectory(i + 1, leg)
         return 200
 
+    packed = encode_wire_trajectory(1, leg)
+
+    def checking() -> int:  # what the recorder does to each trajectory before it writes it
+        for _ in range(200):
+            check_trajectory(packed, 1, False)
+        return 200
+
     def evaluations(engine: PhysicsEngine) -> Callable[[], int]:
         t = task.with_engine(engine)
         evaluate(t, candidates[0], record=True, check=False)  # the world is built once
@@ -119,6 +130,7 @@ def main() -> None:
         ("force table, the demo's CMA-ES candidates (time axis cached)", tables(candidates)),
         ("force table, random spline genomes (time axis solved)", tables(randoms)),
         (f"packing a leg's trajectory ({len(leg)} samples, 10 columns)", packing),
+        ("the recorder's check of a packed trajectory (its fields and varints)", checking),
         ("an evaluation with its packed trajectory, MuJoCo", evaluations(PhysicsEngine.MUJOCO)),
         ("an evaluation with its packed trajectory, PyBullet", evaluations(PhysicsEngine.PYBULLET)),
     ]

@@ -63,3 +63,75 @@ def packed_values(const double[:, ::1] rows, const double[::1] quanta, int order
     finally:
         free(ints)
         free(out)
+
+
+# -- reading: the recorder checks every trajectory's structure (record/trajectory.py, ``layout``) ------
+cdef inline object read_uvarint(const unsigned char[::1] b, Py_ssize_t n, Py_ssize_t* at):
+    """As record.trajectory._read_uvarint: at most 10 bytes, "a varint is cut off" past the end or
+    past them; the value exact (a Python int) even where the tenth byte takes it past 64 bits."""
+    cdef Py_ssize_t i = at[0]
+    cdef uint64_t result = 0
+    cdef unsigned int shift = 0
+    cdef unsigned char byte
+    while True:
+        if i >= n or shift > 63:
+            raise ValueError("a varint is cut off")
+        byte = b[i]
+        i += 1
+        if shift == 63 and (byte & 0x7F) > 1:  # beyond 64 bits: Python's ints, as the original
+            at[0] = i
+            if byte & 0x80:
+                raise ValueError("a varint is cut off")  # the original's next pass: shift 70 > 63
+            return int(result) | (int(byte & 0x7F) << 63)
+        result |= (<uint64_t> (byte & 0x7F)) << shift
+        if not byte & 0x80:
+            at[0] = i
+            return result
+        shift += 7
+
+
+def protobuf_fields(data):
+    """The compiled twin of record.trajectory.protobuf_fields_python: (number, value) of each field of
+    a protobuf message, in order; an int for a varint, a memoryview of the bytes of a
+    length-delimited field; fixed-width fields passed over. ValueError as the original's."""
+    cdef const unsigned char[::1] b = data
+    cdef Py_ssize_t n = b.shape[0], i = 0
+    cdef object key, length
+    cdef Py_ssize_t size
+    view = memoryview(data)
+    out = []
+    while i < n:
+        key = read_uvarint(b, n, &i)
+        number = key >> 3
+        wire = key & 7
+        if wire == 0:
+            out.append((number, read_uvarint(b, n, &i)))
+        elif wire == 2:
+            length = read_uvarint(b, n, &i)
+            if i + length > n:
+                raise ValueError("a field is cut off")
+            size = length
+            out.append((number, view[i : i + size]))
+            i += size
+        elif wire == 1 or wire == 5:
+            i += 8 if wire == 1 else 4
+        else:
+            raise ValueError(f"unexpected wire type {wire}")
+    return out
+
+
+def varint_count(values):
+    """The compiled twin of record.trajectory.varint_count_numpy: how many varints ``values`` holds,
+    one after another; -1 when one is cut off at the end or longer than 10 bytes."""
+    cdef const unsigned char[::1] b = values
+    cdef Py_ssize_t n = b.shape[0], i, count = 0, run = 0
+    for i in range(n):
+        run += 1
+        if b[i] < 0x80:
+            count += 1
+            run = 0
+        elif run >= 10:
+            return -1
+    if run:
+        return -1
+    return count

@@ -25,8 +25,12 @@ from farm.compiled import twin
 
 try:
     from record._packing import packed_values as _compiled_packed_values
-except ImportError:  # not built (no compiler at install): the pure original runs
+    from record._packing import protobuf_fields as _compiled_protobuf_fields
+    from record._packing import varint_count as _compiled_varint_count
+except ImportError:  # not built (no compiler at install): the pure originals run
     _compiled_packed_values = None  # type: ignore[assignment]
+    _compiled_protobuf_fields = None  # type: ignore[assignment]
+    _compiled_varint_count = None  # type: ignore[assignment]
 
 FloatColumns = dict[str, npt.NDArray[np.float32]]
 
@@ -226,6 +230,34 @@ def _fields(data: bytes) -> Iterator[tuple[int, int | memoryview]]:
             raise ValueError(f"unexpected wire type {wire}")
 
 
+def protobuf_fields_python(data: bytes) -> list[tuple[int, int | memoryview]]:
+    """Every field of :func:`_fields`, in a list. The pure twin of record/_packing.pyx's, which the
+    recorder runs when it is built: it reads every trajectory's fields before it writes it, and this
+    walk was a fifth of its CPU (tests/test_compiled.py: the same fields and the same errors)."""
+    return list(_fields(data))
+
+
+def varint_count_numpy(values: bytes | memoryview) -> int:
+    """How many varints ``values`` holds, one after another (each ends at a byte under 0x80 and has
+    at most 10 bytes); -1 when one is cut off at the end or is longer. The pure twin of
+    record/_packing.pyx's."""
+    # the gaps between ends without np.diff's prepend, which cost the recorder as much again as the
+    # rest (50 us of 100 a trajectory)
+    ends = (np.frombuffer(values, dtype=np.uint8) < 0x80).nonzero()[0]
+    if len(values) and (
+        not len(ends)
+        or ends[-1] != len(values) - 1
+        or ends[0] > 9
+        or (len(ends) > 1 and int((ends[1:] - ends[:-1]).max()) > 10)
+    ):
+        return -1
+    return len(ends)
+
+
+protobuf_fields = twin("record.trajectory.protobuf_fields", _compiled_protobuf_fields, protobuf_fields_python)
+varint_count = twin("record.trajectory.varint_count", _compiled_varint_count, varint_count_numpy)
+
+
 def layout(data: bytes) -> Layout:
     """The fields of a legfarm.PackedTrajectory, its varints counted and not decoded; ValueError for
     bytes that are no such message, or whose values do not fill its columns exactly."""
@@ -234,7 +266,7 @@ def layout(data: bytes) -> Layout:
     quanta: list[float] = []
     values = memoryview(b"")
     try:
-        for number, field in _fields(data):
+        for number, field in protobuf_fields(data):
             if isinstance(field, int):
                 head[number] = field
             elif number == 4:
@@ -250,19 +282,12 @@ def layout(data: bytes) -> Layout:
     except ValueError as exc:
         raise ValueError(f"legfarm.PackedTrajectory: {exc}") from None
     eval_id, samples, order = head[1], head[2], head[3]
-    # a varint ends at a byte under 0x80 and has at most 10 bytes; the gaps between ends without
-    # np.diff's prepend, which cost the recorder as much again as the rest (50 us of 100 a trajectory)
-    ends = (np.frombuffer(values, dtype=np.uint8) < 0x80).nonzero()[0]
-    if len(values) and (
-        not len(ends)
-        or ends[-1] != len(values) - 1
-        or ends[0] > 9
-        or (len(ends) > 1 and int((ends[1:] - ends[:-1]).max()) > 10)
-    ):
+    count = varint_count(values)
+    if count < 0:
         raise ValueError("legfarm.PackedTrajectory: a value is cut off or longer than 10 bytes")
-    if len(ends) != len(names) * samples:
+    if count != len(names) * samples:
         raise ValueError(
-            f"legfarm.PackedTrajectory: {len(ends)} values for {len(names)} columns of {samples} samples"
+            f"legfarm.PackedTrajectory: {count} values for {len(names)} columns of {samples} samples"
         )
     return Layout(eval_id, tuple(names), samples, order, tuple(quanta), values)
 

@@ -43,6 +43,8 @@ def test_the_package_build_compiled_every_twin_and_it_runs():
         "farm.forces.spline_coefficients": "compiled",
         "farm.forces.spline_values": "compiled",
         "record.trajectory.packed_values": "compiled",
+        "record.trajectory.protobuf_fields": "compiled",
+        "record.trajectory.varint_count": "compiled",
     }
 
 
@@ -152,6 +154,90 @@ def test_a_value_the_original_refuses_is_refused_with_its_words(bad):
     with pytest.raises(ValueError) as fast:
         _packing.packed_values(rows, q, 3)
     assert str(fast.value) == str(pure.value)
+
+
+def _outcome(f, data):
+    """What ``f`` gives for ``data``: its fields (a field's bytes as bytes) or its error's words."""
+    try:
+        got = f(data)
+    except ValueError as exc:
+        return ("ValueError", str(exc))
+    if isinstance(got, int):
+        return got
+    return [(n, v if isinstance(v, int) else bytes(v)) for n, v in got]
+
+
+def _messages(seed: int) -> list[bytes]:
+    """Trajectories as workers pack them, each cut at random points and with random bytes changed,
+    and random bytes: every way a message can be broken that the recorder may be sent."""
+    rng = np.random.default_rng(seed)
+    names = list(trajectory.TRAJECTORY_FIELDS)[: int(rng.integers(1, 11))]
+    n = int(rng.integers(1, 300))
+    whole = trajectory.pack(int(rng.integers(0, 2**40)), {c: _columns(rng, n, 1)[0] for c in names})
+    out = [whole, b"", bytes(rng.integers(0, 256, int(rng.integers(1, 64)), dtype=np.uint8))]
+    for _ in range(20):
+        out.append(whole[: int(rng.integers(0, len(whole)))])
+        flipped = bytearray(whole)
+        for i in rng.integers(0, len(whole), int(rng.integers(1, 4))):
+            flipped[i] = int(rng.integers(0, 256))
+        out.append(bytes(flipped))
+    return out
+
+
+# varints at the edges: 10 bytes (the most), 11, past 64 bits in the tenth byte, each wire type, a
+# length past the end, a fixed field cut off at the end, a key alone
+_EDGE_MESSAGES = [
+    b"\x08" + b"\xff" * 9 + b"\x01",
+    b"\x08" + b"\xff" * 9 + b"\x7f",
+    b"\x08" + b"\xff" * 9 + b"\x02",
+    b"\x08" + b"\xff" * 9 + b"\x81\x01",
+    b"\x08" + b"\xff" * 10 + b"\x01",
+    b"\xff" * 9 + b"\x7f\x00",
+    b"\x32" + b"\xff" * 9 + b"\x01" + b"abc",
+    b"\x32\x03ab",
+    b"\x32\x00\x32\x02ab",
+    b"\x09" + b"\x00" * 8 + b"\x10\x05",
+    b"\x09\x00\x00",
+    b"\x0d\x00\x00\x00\x00\x18\x02",
+    b"\x0d\x00",
+    b"\x0b\x00",
+    b"\x0c",
+    b"\x0e",
+    b"\x0f",
+    b"\x08",
+    b"\x80",
+]
+
+
+@needs_build
+@pytest.mark.parametrize("seed", range(30))
+def test_a_trajectorys_fields_are_the_originals_broken_or_whole(seed):
+    for data in _messages(seed):
+        assert _outcome(_packing.protobuf_fields, data) == _outcome(trajectory.protobuf_fields_python, data)
+
+
+@needs_build
+@pytest.mark.parametrize("data", _EDGE_MESSAGES)
+def test_the_fields_of_a_message_at_a_varints_edges_are_the_originals(data):
+    assert _outcome(_packing.protobuf_fields, data) == _outcome(trajectory.protobuf_fields_python, data)
+    assert _outcome(_packing.protobuf_fields, memoryview(data)) == _outcome(
+        trajectory.protobuf_fields_python, data
+    )
+
+
+@needs_build
+@pytest.mark.parametrize("seed", range(20))
+def test_the_varints_counted_are_the_originals(seed):
+    rng = np.random.default_rng(seed)
+    cases = [b"", b"\x00", b"\x80", b"\xff" * 9 + b"\x01", b"\xff" * 10 + b"\x01", b"\xff" * 9]
+    for _ in range(200):  # bytes whose high bit is set more or less often: runs of every length
+        p = rng.choice([0.1, 0.5, 0.8, 0.9, 0.97])
+        n = int(rng.integers(0, 80))
+        high = rng.random(n) < p
+        cases.append(bytes((rng.integers(0, 128, n) | (high * 0x80)).astype(np.uint8)))
+    for data in cases:
+        assert _packing.varint_count(data) == trajectory.varint_count_numpy(data)
+        assert _packing.varint_count(memoryview(data)) == trajectory.varint_count_numpy(memoryview(data))
 
 
 EVALUATE = """
