@@ -147,8 +147,8 @@ class RecordListener:
         got = summary.get
         best = float(got("best_fitness", "inf"))
         line = (
-            f"run ended: {got('evaluations', '?')} evaluations, {got('tournaments', '?')} tournaments in "
-            f"{float(got('wall_time', 'nan')):.1f} s by {got('workers', '?')} workers; best fitness "
+            f"run ended: {got('evaluations', '?')} evaluations in {float(got('wall_time', 'nan')):.1f} s by "
+            f"{got('workers', '?')} workers; best fitness "
             f"{best:.6g} ({self.cfg.task.describe(best)}); lost {got('lost', '0')}, re-dispatched "
             f"{got('redispatched', '0')}, bad messages {got('bad_messages', '0')}"
         )
