@@ -168,9 +168,8 @@ class RecordListener:
         best = st.best_fitness
         self._say(
             f"progress: {st.evaluations} evaluations ({rate:.0f}/s), {st.tournaments} tournaments, best "
-            f"{best:.6g} ({self.cfg.task.describe(best)}); {len(c.stats.workers_alive)} workers, "
-            f"{c.in_flight} in flight"
-        )
+            f"{best:.6g} ({self.cfg.task.describe(best)}); {len(c.stats.workers_alive)} workers"
+        )  # one line of the layouts' log panel, which draws a wrapped line over the next
 
     def _json(self, topic: str, obj: dict[str, Any], log_time: float) -> None:
         self.out.json(topic, obj, log_time)

@@ -348,7 +348,7 @@ class WalkTask:
     def describe(self, fitness: float) -> str:
         if not math.isfinite(fitness):
             return "no walk yet"
-        return f"{-fitness:.3f} m, the walked distance less fall and energy costs"
+        return f"{-fitness:.3f} m walked less fall and energy costs"
 
     @property
     def signed_fitness(self) -> bool:

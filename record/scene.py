@@ -243,9 +243,14 @@ def walker_scene(
     ground = np.asarray(tr.tcp, dtype=float).copy()
     ground[:, 2] = 0.002  # the body's track on the ground
     paths.lines.append(_line(ground, Color(r=1.0, g=0.55, b=0.1, a=1.0), 3.0))
-    text = f"evaluation {eval_id}: fitness {fitness:.4f} ({walked:+.2f} m walked)"
-    paths.texts.append(_label(text, float(tr.tcp[0, 0]), float(tr.tcp[0, 1]), 0.8))
     update.entities.append(paths)
+    # above the body and moving with it: at the walk's start it was out of the panel once the camera,
+    # which follows the body, had walked half a metre on
+    label = SceneEntity(frame_id="body", id="walker/label", frame_locked=True)
+    label.timestamp.FromNanoseconds(ns)
+    text = f"evaluation {eval_id}: fitness {fitness:.4f} ({walked:+.2f} m walked)"
+    label.texts.append(_label(text, 0.0, 0.0, 0.45))
+    update.entities.append(label)
     return update.SerializeToString()
 
 

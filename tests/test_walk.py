@@ -456,6 +456,23 @@ def test_a_walk_record_validates_and_replays_the_walker_in_3d(walk_record):
     assert walked and all(0 <= w["legs_down"] <= 6 for w in walked)
 
 
+def test_a_replayed_walks_label_rides_above_the_body(walk_record):
+    """In the world frame, at the walk's start, the label left the 3D panel (whose camera follows the
+    body) once the walker had gone half a metre; locked to the body it stays above it."""
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from mcap.reader import make_reader
+
+    path, _, _ = walk_record
+    labels = []
+    with open(path, "rb") as f:
+        for _, _, message in make_reader(f).iter_messages(topics=["/replay/scene"]):
+            for e in SceneUpdate.FromString(message.data).entities:
+                labels += [(e.frame_id, e.frame_locked, t.text) for t in e.texts]
+    replayed = [label for label in labels if label[2].startswith("evaluation ")]
+    assert replayed and all(frame == "body" and locked for frame, locked, _ in replayed)
+    assert all("m walked)" in text for _, _, text in replayed)
+
+
 def test_the_recorded_best_walk_replays_exactly_and_reports_its_gait(walk_record, tmp_path):
     from app.replay import render_gif, replay
     from app.report import write_report
