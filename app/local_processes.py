@@ -21,9 +21,9 @@ LOCAL_WORKER_NICE = 5
 # The local recorder's work can wait (a trajectory waits 30 s for its evaluation, the feed holds its
 # batches until acknowledged, and past [record] max_backlog the coordinator stops dispatching), a
 # worker's cannot: the recorder runs in the gaps the workers leave, at a generation's end and while
-# they wait for replies, instead of taking their cores. make demo: 2-5 % more evaluations a second
-# (docs/benchmarks.md, "The local recorder's priority"). LEGFARM_RECORDER_NICE sets another (0 to 19):
-# on a machine whose other work must not starve the record, say.
+# they wait for replies, instead of taking their cores. make demo: 2.5-4 % more evaluations a second
+# (benchmarks/demo.py --recorder-nice 0,19; docs/benchmarks.md). LEGFARM_RECORDER_NICE sets another
+# (0 to 19): on a machine whose other work must not starve the record, say.
 LOCAL_RECORDER_NICE = 19
 RECORDER_NICE_ENV = "LEGFARM_RECORDER_NICE"
 

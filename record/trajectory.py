@@ -233,7 +233,8 @@ def _fields(data: bytes) -> Iterator[tuple[int, int | memoryview]]:
 def protobuf_fields_python(data: bytes) -> list[tuple[int, int | memoryview]]:
     """Every field of :func:`_fields`, in a list. The pure twin of record/_packing.pyx's, which the
     recorder runs when it is built: it reads every trajectory's fields before it writes it, and this
-    walk was a fifth of its CPU (tests/test_compiled.py: the same fields and the same errors)."""
+    walk was the largest part of its Python time in a profile (tests/test_compiled.py: the same fields
+    and the same errors)."""
     return list(_fields(data))
 
 

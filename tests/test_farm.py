@@ -681,8 +681,8 @@ def test_a_worker_of_one_run_gives_up_on_a_router_that_never_answers_and_a_worke
 
 def test_a_stopped_worker_does_not_sit_out_a_work_query_its_coordinator_never_answers():
     """A closing coordinator (or a hung one) holds a worker's work query unanswered: stopped (SIGTERM),
-    the worker must leave at once, not after the query's timeout. Its wait of 10 s, once in four
-    demos, held `make demo`'s end and the record's with it."""
+    the worker must leave at once, not after the query's timeout: a wait of 10 s, in 2 of 21 demos,
+    held `make demo`'s end and the record's with it."""
     from farm.auth import new_identity
     from worker.worker import Worker
 
