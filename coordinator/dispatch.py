@@ -9,7 +9,7 @@ from __future__ import annotations
 import hmac
 import logging
 import math
-import secrets
+import os
 from collections import Counter, deque
 from collections.abc import Callable, Container
 from dataclasses import dataclass
@@ -58,6 +58,17 @@ class Dispatcher:
         # a second they are asked to take tasks in batches, so that queries cost less per evaluation
         self.batch = 1
         self._rate_mark = (0.0, 0)  # (time, results told) at the last estimate
+        self._tokens = b""  # unguessable bytes, handed out from _token_at on (see _token)
+        self._token_at = 0
+
+    def _token(self) -> bytes:
+        """A fresh dispatch token: the OS's random bytes (as ``secrets.token_bytes``), drawn 256 tokens
+        at a time, since one getrandom call a dispatch was a few per cent of a no-op farm's coordinator."""
+        at = self._token_at
+        if at >= len(self._tokens):
+            self._tokens, at = os.urandom(TOKEN_BYTES * 256), 0
+        self._token_at = at + TOKEN_BYTES
+        return self._tokens[at : at + TOKEN_BYTES]
 
     def issue(self, reqs: list[EvalRequest], worker: str, now: float) -> tuple[WireTask, ...]:
         """Dispatch ``reqs`` to ``worker``: each a new attempt with a token of its own."""
@@ -65,7 +76,7 @@ class Dispatcher:
         for req in reqs:
             attempt = self.attempts[req.eval_id]
             self.attempts[req.eval_id] += 1
-            token = secrets.token_bytes(TOKEN_BYTES)
+            token = self._token()
             self.inflight[req.eval_id] = Dispatch(req.eval_id, attempt, worker, now)
             self.issued.setdefault(req.eval_id, {})[attempt] = (worker, token)
             self.quota.dispatched(worker)

@@ -21,7 +21,8 @@ _VALUE_DTYPE = np.dtype("<f8")
 
 
 def genome_to_dict(genome: Genome) -> dict[str, Any]:
-    if len(genome) and (genome.joints.min() < -(2**15) or genome.joints.max() >= 2**15):
+    joints = genome.joints.tolist()  # Python's min and max: numpy's reductions cost 1.5 us a dispatch
+    if joints and (min(joints) < -(2**15) or max(joints) >= 2**15):
         raise GenomeError("joint index does not fit the wire format's int16")
     return {
         "v": GENOME_VERSION,
