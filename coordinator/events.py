@@ -12,10 +12,12 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 from farm.config import EngineConfig
+from farm.frozen import direct_init
 from farm.genome import Genome
 from farm.termination import Cut, ErrorProfile
 
 
+@direct_init
 @dataclass(frozen=True)
 class EvalRequest:
     """One evaluation to run: the genome, the channel width and the bound in force, and whether to
@@ -41,6 +43,7 @@ class Told(Enum):
 
 
 # Events for listeners (recorders, progress displays). The engine only emits them.
+@direct_init
 @dataclass(frozen=True)
 class Evaluated:
     request: EvalRequest
@@ -53,6 +56,7 @@ class Evaluated:
         return self.profile.cut is not Cut.COMPLETE
 
 
+@direct_init
 @dataclass(frozen=True)
 class TournamentDone:
     number: int

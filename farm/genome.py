@@ -24,6 +24,8 @@ from typing import NamedTuple
 import numpy as np
 import numpy.typing as npt
 
+from farm.frozen import direct_init
+
 DEFAULT_MAX_GENES = 10_000
 
 
@@ -109,6 +111,7 @@ def _frozen(a: npt.ArrayLike, dtype: type) -> npt.NDArray:
     return out
 
 
+@direct_init
 @dataclass(frozen=True, eq=False)
 class Genome:
     """A variable-length gene table. Row order carries no meaning (genes act by their time)."""

@@ -29,6 +29,8 @@ from enum import StrEnum
 import numpy as np
 import numpy.typing as npt
 
+from farm.frozen import direct_init
+
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -47,6 +49,7 @@ class Cut(StrEnum):
     BOUND = "bound"  # the error sum passed the task's bound
 
 
+@direct_init
 @dataclass(frozen=True)
 class ErrorProfile:
     """What one run tells about a genome's error, in squared metres (see the module docstring)."""

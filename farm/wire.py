@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from farm.codec import genome_from_dict, genome_to_dict
+from farm.frozen import direct_init
 from farm.genome import GeneBounds, Genome, GenomeError
 from farm.task import Task, Trajectory
 from farm.termination import Cut, ErrorProfile, ExitPenalty, ProfileError, check_profile
@@ -45,6 +46,7 @@ class WireError(ValueError):
     """A message that cannot be used; the text says why."""
 
 
+@direct_init
 @dataclass(frozen=True)
 class WireTask:
     eval_id: int
@@ -89,6 +91,7 @@ class WireTrajectory:
         return int(self.t.shape[0])
 
 
+@direct_init
 @dataclass(frozen=True)
 class WireResult:
     """A worker's answer to one task: the run's error profile, or why it refused the task."""
@@ -108,6 +111,7 @@ class WireResult:
         return self.profile.score(self.profile.width, penalty) if self.profile is not None else math.inf
 
 
+@direct_init
 @dataclass(frozen=True)
 class WorkRequest:
     run: str
@@ -121,6 +125,7 @@ class WorkRequest:
 RefusedTask = tuple[int, int, str, bytes]  # a task whose genome failed: (eval_id, attempt, reason, token)
 
 
+@direct_init
 @dataclass(frozen=True)
 class WorkReply:
     run: str
