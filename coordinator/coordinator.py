@@ -35,6 +35,7 @@ from coordinator.quota import Standing, WorkerQuota
 from coordinator.stats import CoordinatorStats, CoordinatorSummary
 from farm.auth import NO_SESSION, AuthError, Session, Sessions, answer_hello, sealed_by
 from farm.bus import Keys
+from farm.collector import seldom_collected
 from farm.config import FarmConfig
 from farm.ratelimit import RateLimitedLog
 from farm.termination import ProfileError, check_answers
@@ -246,27 +247,30 @@ class Coordinator:
         next_tick = start
         next_sweep = start
         try:
-            while not (self.engine.done(self.clock() - start) and (self.end_gate is None or self.end_gate())):
-                wait = min(0.05, max(0.0, next_sweep - self.clock()))
-                if self._held:
-                    wait = min(wait, max(0.0, self._held[0].until - self.clock()))
-                try:
-                    self._handle(*self._events.get(timeout=wait))
-                    for _ in range(256):  # drain a burst before the housekeeping below
-                        self._handle(*self._events.get_nowait())
-                except queue.Empty:
-                    pass
-                now = self.clock()
-                self.migration.emigrate()
-                self._serve_held(now)
-                if now >= next_sweep:
-                    self._sweep_deadlines(now)
-                    self.dispatch.adapt_batch(now)
-                    self.checks.check_late(now)
-                    next_sweep = now + 0.1
-                if on_tick is not None and now >= next_tick:
-                    self.call_guarded(on_tick, "tick")
-                    next_tick = now + tick
+            with seldom_collected():  # a large long-lived heap, many short-lived objects a result
+                while not (
+                    self.engine.done(self.clock() - start) and (self.end_gate is None or self.end_gate())
+                ):
+                    wait = min(0.05, max(0.0, next_sweep - self.clock()))
+                    if self._held:
+                        wait = min(wait, max(0.0, self._held[0].until - self.clock()))
+                    try:
+                        self._handle(*self._events.get(timeout=wait))
+                        for _ in range(256):  # drain a burst before the housekeeping below
+                            self._handle(*self._events.get_nowait())
+                    except queue.Empty:
+                        pass
+                    now = self.clock()
+                    self.migration.emigrate()
+                    self._serve_held(now)
+                    if now >= next_sweep:
+                        self._sweep_deadlines(now)
+                        self.dispatch.adapt_batch(now)
+                        self.checks.check_late(now)
+                        next_sweep = now + 0.1
+                    if on_tick is not None and now >= next_tick:
+                        self.call_guarded(on_tick, "tick")
+                        next_tick = now + tick
         finally:
             self.close()
         if on_tick is not None:
