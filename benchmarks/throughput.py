@@ -26,11 +26,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import multiprocessing as mp
 import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -85,6 +87,7 @@ def farm_rate(
     with ``record`` the run is recorded there (every trajectory), by this process (``record_mode``
     "inline") or by a recorder process ("process"); ``cpu`` receives the CPU seconds per evaluation of
     the coordinator's process and of the recorder's."""
+    collecting = _CollectorClock()
     session, endpoint, router = _bus(record_mode)
     run_id = new_run_id()
     workers = _start_workers(endpoint, run_id, procs, worker_args)
@@ -113,6 +116,7 @@ def farm_rate(
             if kind == "result" and coordinator.engine.stats.evaluations == skip:
                 marks["cpu"] = time.process_time()
                 marks["thread_cpu"] = time.thread_time()
+                collecting.start()
                 if local is not None and local.proc is not None:
                     marks["recorder_cpu"] = _cpu_of(local.proc.pid)
 
@@ -129,6 +133,7 @@ def farm_rate(
         end = time.perf_counter()
         cpu_end = time.process_time()
         thread_end = time.thread_time()
+        collected = collecting.stop()
     finally:
         for peer in peers:
             peer.close()
@@ -144,7 +149,37 @@ def farm_rate(
     if cpu is not None:
         cpu["coordinator"] = (cpu_end - marks["cpu"]) / (summary.evaluations - skip)
         cpu["thread"] = (thread_end - marks["thread_cpu"]) / (summary.evaluations - skip)
+        cpu["collector"] = collected / (summary.evaluations - skip)
     return (summary.evaluations - skip) / (end - marks["start"]), genomes
+
+
+class _CollectorClock:
+    """CPU time of the coordinator's thread in Python's cycle collector, from start() to stop()."""
+
+    def __init__(self) -> None:
+        self.thread = threading.get_ident()
+        self.seconds = 0.0
+        self._began = 0.0
+        self._on = False
+
+    def _callback(self, phase: str, _info: dict[str, int]) -> None:
+        if not self._on or threading.get_ident() != self.thread:
+            return
+        if phase == "start":
+            self._began = time.thread_time()
+        elif self._began:
+            self.seconds += time.thread_time() - self._began
+
+    def start(self) -> None:
+        if not self._on:
+            self._on = True
+            gc.callbacks.append(self._callback)
+
+    def stop(self) -> float:
+        if self._on:
+            gc.callbacks.remove(self._callback)
+            self._on = False
+        return self.seconds
 
 
 def _bus(record_mode: str) -> tuple[zenoh.Session, str, subprocess.Popen[bytes] | None]:
@@ -475,9 +510,9 @@ def recording_cpu(q: bool, w: int) -> None:
     print(f"\n7. Recording off the hot path: CPU per evaluation, no-op workers, 720-sample trajectories, {n}")
     print(
         "| record | evals/s | coordinator process CPU µs/eval | against no record | its Python thread "
-        "µs/eval | recorder process CPU µs/eval |"
+        "µs/eval | of which the cycle collector | recorder process CPU µs/eval |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     cfg = config(population=4000, evaluations=n)
     noop = ["--fake-eval-time", "0"]
     modes = ("none", "inline", "process", "process-router")
@@ -507,7 +542,7 @@ def recording_cpu(q: bool, w: int) -> None:
         rec = f"{mean(mode, 'recorder') * 1e6:.0f}" if mode.startswith("process") else ""
         print(
             f"| {labels[mode]} | {rate:.0f} | {coord * 1e6:.0f} | {coord / base:.2f}x | "
-            f"{thread * 1e6:.0f} | {rec} |"
+            f"{thread * 1e6:.0f} | {mean(mode, 'collector') * 1e6:.1f} | {rec} |"
         )
     for mode in ("process", "process-router"):
         print(

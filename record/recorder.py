@@ -24,6 +24,7 @@ import zenoh
 
 from farm.auth import OPEN_KEY, Session, new_identity
 from farm.bus import MAX_MESSAGE_BYTES, Keys, ask_sealed, handshake
+from farm.collector import seldom_collected
 from farm.config import ConfigError, config_of
 from farm.ratelimit import RateLimitedLog
 from farm.wire import DIGEST_BYTES, WireError
@@ -151,32 +152,33 @@ class Recorder:
         log.info("recorder %s records run %s", self.name, run)
         silent_since: float | None = None
         try:
-            while not stop.is_set() and not self._ended:
-                got = self._pull(run)
-                self._take_arrivals(run)
-                self.matcher.expire()
-                if gone.is_set() and got is None:  # its token and its feed both gone
-                    log.error("the coordinator of run %s is gone; closing the record with what came", run)
-                    break
-                if got is None:
-                    silent_since = silent_since or time.monotonic()
-                    silent = time.monotonic() - silent_since
-                    # a router that died with its coordinator may never deliver the token's deletion
-                    if silent > RUN_SILENT_LIMIT and not self._coordinator_there(run):
-                        log.error("run %s is silent and its coordinator gone; closing the record", run)
-                        break
-                    if silent > 30.0:
-                        log.error("run %s has not answered for 30 s; closing the record", run)
-                        break
-                else:
-                    silent_since = None
-                if not got:
-                    stop.wait(self.poll)
-            if self._ended:  # the trajectories of the last evaluations may still be on their way
-                deadline = time.monotonic() + min(5.0, self.matcher.wait)
-                while self.matcher.waiting and time.monotonic() < deadline:
+            with seldom_collected():  # as the coordinator (farm/collector.py)
+                while not stop.is_set() and not self._ended:
+                    got = self._pull(run)
                     self._take_arrivals(run)
-                    time.sleep(0.02)
+                    self.matcher.expire()
+                    if gone.is_set() and got is None:  # its token and its feed both gone
+                        log.error("the coordinator of run %s is gone; closing the record with what came", run)
+                        break
+                    if got is None:
+                        silent_since = silent_since or time.monotonic()
+                        silent = time.monotonic() - silent_since
+                        # a router that died with its coordinator may never deliver the token's deletion
+                        if silent > RUN_SILENT_LIMIT and not self._coordinator_there(run):
+                            log.error("run %s is silent and its coordinator gone; closing the record", run)
+                            break
+                        if silent > 30.0:
+                            log.error("run %s has not answered for 30 s; closing the record", run)
+                            break
+                    else:
+                        silent_since = None
+                    if not got:
+                        stop.wait(self.poll)
+                if self._ended:  # the trajectories of the last evaluations may still be on their way
+                    deadline = time.monotonic() + min(5.0, self.matcher.wait)
+                    while self.matcher.waiting and time.monotonic() < deadline:
+                        self._take_arrivals(run)
+                        time.sleep(0.02)
         finally:
             self._take_arrivals(run)
             self._close(run)
