@@ -12,6 +12,7 @@ from typing import Any
 
 import msgpack
 import numpy as np
+import numpy.typing as npt
 
 from farm.genome import COLUMNS, GeneBounds, Genome, GenomeError, GenomeKind, validate
 
@@ -20,9 +21,17 @@ _JOINT_DTYPE = np.dtype("<i2")
 _VALUE_DTYPE = np.dtype("<f8")
 
 
+def _joints_fit(joints: npt.NDArray[np.int64]) -> bool:
+    """Every joint index fits int16. numpy's min and max cost 1.5 us at any length; Python's, on a
+    list, less up to some 50 genes (a dispatch's genome is mostly shorter)."""
+    if len(joints) <= 32:
+        small = joints.tolist()
+        return not small or (min(small) >= -(2**15) and max(small) < 2**15)
+    return bool(joints.min() >= -(2**15) and joints.max() < 2**15)
+
+
 def genome_to_dict(genome: Genome) -> dict[str, Any]:
-    joints = genome.joints.tolist()  # Python's min and max: numpy's reductions cost 1.5 us a dispatch
-    if joints and (min(joints) < -(2**15) or max(joints) >= 2**15):
+    if not _joints_fit(genome.joints):
         raise GenomeError("joint index does not fit the wire format's int16")
     return {
         "v": GENOME_VERSION,

@@ -49,3 +49,22 @@ def test_oversized_genome_rejected_before_values_are_read():
     data = msgpack.packb({"v": 1, "kind": "spline", "joints": b"\x00\x00" * 11, "values": b""})
     with pytest.raises(GenomeError, match="genome has 11 genes, more than the allowed maximum of 10"):
         decode_genome(data, small)
+
+
+@pytest.mark.parametrize("length", [1, 5, 32, 33, 120])  # both of the range check's paths
+@pytest.mark.parametrize(
+    ("joint", "fits"),
+    [(2**15 - 1, True), (-(2**15), True), (2**15, False), (-(2**15) - 1, False), (2**40, False)],
+)
+def test_a_joint_index_the_wire_format_cannot_hold_is_refused(length, joint, fits):
+    """The wire's joints are int16: one index past it, anywhere in the genome, is an error, not a
+    wrapped-round joint; one at its edge travels intact."""
+    genes = [(0, 0.5, 1.0, 1.0)] * length
+    genes[length // 2] = (joint, 0.5, 1.0, 1.0)
+    g = instruction_genome(genes)
+    if fits:
+        back = decode_genome(encode_genome(g))
+        assert back.joints.tolist() == g.joints.tolist()
+    else:
+        with pytest.raises(GenomeError, match="int16"):
+            genome_to_dict(g)
