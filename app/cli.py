@@ -402,13 +402,17 @@ def recorder(
     zenoh_config = _zenoh_config(zenoh_config, secure, "coordinator-client")
     _logging(quiet)
     key = _run_key(run_key, open_bus, secure, make=False)
-    from farm.bus import Keys, session_config
+    from farm.bus import Keys, direct_link_config, session_config
     from record.recorder import Recorder, RecorderError
 
     stop = _stop_on_signals()
-    session = _open_session(
-        session_config("client" if connect else "peer", listen or [], connect or [], zenoh_config)
-    )
+    if listen and connect and zenoh_config is None:
+        # connected to the run's router and listening for workers' trajectory sessions (farm worker
+        # --recorder-connect): a peer, which links only where it is told
+        cfg = direct_link_config(listen, connect)
+    else:
+        cfg = session_config("client" if connect else "peer", listen or [], connect or [], zenoh_config)
+    session = _open_session(cfg)
     try:
         with _exits({(RecorderError, FileExistsError): (2, ERROR)}):
             got = Recorder(
@@ -448,6 +452,14 @@ def worker(
     exit_after_run: Annotated[
         bool, typer.Option("--exit-after-run", help="stop when the first run served ends")
     ] = False,
+    recorder_connect: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--recorder-connect",
+            help="a recorder's --listen endpoint: trajectories go there on a session of their own, "
+            "past the router (through it while no recorder answers there)",
+        ),
+    ] = None,
     run_key: RunKey = None,
     open_bus: OpenBus = False,
     quiet: Quiet = False,
@@ -486,6 +498,7 @@ def worker(
         exit_after_run=exit_after_run,
         run_key=key,
         identity=identity,
+        recorder_connect=tuple(recorder_connect or ()),
     )
     run_worker(opts)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import subprocess
 import sys
 import threading
@@ -57,6 +58,15 @@ def local_endpoint(endpoints: list[str]) -> str:
     raise RuntimeError(f"the coordinator listens on no tcp or tls endpoint ({endpoints}); give --listen")
 
 
+def free_loopback_endpoint() -> str:
+    """A tcp endpoint on loopback whose port was free a moment ago: for the local recorder's
+    trajectory path, which its workers must be told before it starts. Taken meanwhile, the recorder
+    cannot listen, and the workers' trajectories take the router's path (worker/worker.py)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
 def farm_command(*args: str, secure: Path | None = None) -> list[str]:
     """The command line of a `farm` process run by this Python; with ``secure``, it runs secured."""
     return [sys.executable, "-m", "app", *args, *(["--secure", str(secure)] if secure is not None else [])]
@@ -88,10 +98,16 @@ def start_local_process(
 
 
 def start_local_workers(
-    cfg: FarmConfig, n: int, endpoint: str, run_id: str, secure: Path | None = None
+    cfg: FarmConfig,
+    n: int,
+    endpoint: str,
+    run_id: str,
+    secure: Path | None = None,
+    recorder_endpoint: str | None = None,
 ) -> list[LocalProcess]:
     """``n`` worker processes for ``run_id``; secured, each with a worker bundle of its own (one
-    certificate is one worker: app/secure.py). ValueError if there are fewer bundles than ``n``."""
+    certificate is one worker: app/secure.py). ValueError if there are fewer bundles than ``n``.
+    With ``recorder_endpoint`` (the local recorder's), their trajectories go there directly."""
     bundles: list[Path | None] = [None] * n
     if secure is not None:
         from app.secure import worker_bundles
@@ -121,6 +137,7 @@ def start_local_workers(
                 "1",
                 "--exit-after-run",
                 "--quiet",
+                *(["--recorder-connect", recorder_endpoint] if recorder_endpoint else []),
                 secure=bundle,
             ),
             f"local worker {i}",
@@ -168,13 +185,26 @@ def stop_local(processes: list[LocalProcess]) -> None:
 
 
 class LocalRecorder:
-    """A `farm recorder` process beside the coordinator, started again into a new file if it dies."""
+    """A `farm recorder` process beside the coordinator, started again into a new file if it dies.
 
-    def __init__(self, cfg: FarmConfig, endpoint: str, run_id: str, path: Path, secure: Path | None) -> None:
+    With ``listen`` it also listens there for the local workers' trajectory sessions, so that their
+    trajectories never cross the coordinator's process (docs/recording.md). One started again does
+    not: its port may not be free yet, and the workers' trajectories take the router's path then."""
+
+    def __init__(
+        self,
+        cfg: FarmConfig,
+        endpoint: str,
+        run_id: str,
+        path: Path,
+        secure: Path | None,
+        listen: str | None = None,
+    ) -> None:
         self.cmd = farm_command(
             "recorder", "--connect", endpoint, "--run", run_id, "--prefix", cfg.farm.prefix, "--quiet",
             "--overwrite", secure=secure,
         )  # fmt: skip
+        self.listen = listen
         self.path = path
         self.parts = 0
         self.reports: list[str] = []
@@ -184,9 +214,11 @@ class LocalRecorder:
 
     def _start(self, path: Path) -> None:
         self.parts += 1
+        listen = ["--listen", self.listen] if self.listen and self.parts == 1 else []
         started = start_local_process(
-            [*self.cmd, "--output", str(path)], "local recorder", subprocess.PIPE, nice=local_recorder_nice()
-        )
+            [*self.cmd, *listen, "--output", str(path)], "local recorder", subprocess.PIPE,
+            nice=local_recorder_nice(),
+        )  # fmt: skip
         self.proc, self.reader = started.proc, started.reader
 
     def watch(self, c: Coordinator) -> None:

@@ -11,7 +11,14 @@ from pathlib import Path
 import zenoh
 
 from app.bus_options import BusRunOptions, RecorderMode, RecordIncomplete, router_session
-from app.local_processes import LocalProcess, LocalRecorder, local_endpoint, start_local_workers, stop_local
+from app.local_processes import (
+    LocalProcess,
+    LocalRecorder,
+    free_loopback_endpoint,
+    local_endpoint,
+    start_local_workers,
+    stop_local,
+)
 from app.progress import Progress
 from app.resume import Resumed, checkpoints, open_record, start_segment, target
 from coordinator.coordinator import Coordinator
@@ -95,6 +102,7 @@ class _FarmRun:
     listener: RecordListener | None = None
     feed: FeedOut | None = None  # the record goes to a recorder process over the bus
     local_recorder: LocalRecorder | None = None
+    trajectory_endpoint: str | None = None  # where the local recorder hears the local workers' trajectories
     workers: list[LocalProcess] = field(default_factory=list)
     coordinator: Coordinator | None = None
     summary: CoordinatorSummary | None = None
@@ -123,8 +131,9 @@ class _FarmRun:
         ticks: list[Tick] = [self.progress, *self._record_ticks(self.coordinator, endpoints)]
         if opts.local_workers:
             workers = start_local_workers(
-                cfg, opts.local_workers, local_endpoint(endpoints), run_id, opts.secure
-            )
+                cfg, opts.local_workers, local_endpoint(endpoints), run_id, opts.secure,
+                recorder_endpoint=self.trajectory_endpoint,
+            )  # fmt: skip
             self.workers = workers
             ticks.append(lambda c: _stall_without_workers(c, workers))
         self.cpu_start = time.process_time()  # the run's own CPU, not the imports' and the set-up's
@@ -153,7 +162,13 @@ class _FarmRun:
             coordinator.end_gate = self.feed.has_recorder
             if self.opts.recorder_mode is RecorderMode.LOCAL:
                 endpoint = local_endpoint(endpoints)
-                self.local_recorder = LocalRecorder(cfg, endpoint, self.run_id, path, self.opts.secure)
+                # the local workers' trajectories straight to it, past this process's router (plain
+                # tcp on loopback: a secured or configured bus keeps the router's path)
+                if self.opts.local_workers and self.opts.secure is None and self.opts.zenoh_config is None:
+                    self.trajectory_endpoint = free_loopback_endpoint()
+                self.local_recorder = LocalRecorder(
+                    cfg, endpoint, self.run_id, path, self.opts.secure, listen=self.trajectory_endpoint
+                )
                 ticks.append(self.local_recorder.watch)
                 echo(f"recording to {path} (a local recorder process)")
             else:

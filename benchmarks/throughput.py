@@ -45,7 +45,12 @@ import zenoh  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent.parent / "tests"))  # the tests' hostile peers
 from farmkit import TEST_RUN_KEY, Garbler, ScriptedWorker, free_port  # noqa: E402
 
-from app.local_processes import LocalRecorder, local_endpoint, stop_processes  # noqa: E402
+from app.local_processes import (  # noqa: E402
+    LocalRecorder,
+    free_loopback_endpoint,
+    local_endpoint,
+    stop_processes,
+)
 from app.run_bus import attach, open_feed  # noqa: E402
 from coordinator.coordinator import Coordinator  # noqa: E402
 from coordinator.listener import RecordListener  # noqa: E402
@@ -90,6 +95,11 @@ def farm_rate(
     collecting = _CollectorClock()
     session, endpoint, router = _bus(record_mode)
     run_id = new_run_id()
+    # "process-direct": the recorder listens for the workers' trajectory sessions, as the local
+    # recorder of `farm coordinator --local-workers` does (app/run_bus.py)
+    direct = free_loopback_endpoint() if record_mode == "process-direct" else None
+    if direct is not None:
+        worker_args = [*worker_args, "--recorder-connect", direct]
     workers = _start_workers(endpoint, run_id, procs, worker_args)
     try:  # a setup that fails must not leave the workers behind (they would wait for the run for ever)
         marks: dict[str, float] = {}
@@ -109,7 +119,7 @@ def farm_rate(
                 ScriptedWorker(endpoint, run_id, lambda task: None, name="hole").start(),
                 Garbler(endpoint, run_id).start(),
             ]
-        recording = _Recording.open(cfg, coordinator, session, endpoint, run_id, record, record_mode)
+        recording = _Recording.open(cfg, coordinator, session, endpoint, run_id, record, record_mode, direct)
         local = recording.local
 
         def on_cpu_mark(kind: str, payload: object) -> None:
@@ -239,6 +249,7 @@ class _Recording:
         run_id: str,
         record: Path | None,
         record_mode: str,
+        direct: str | None = None,
     ) -> _Recording:
         """The recording of ``record_mode`` into ``record`` (none without a path), attached to
         ``coordinator``."""
@@ -254,7 +265,7 @@ class _Recording:
             coordinator.publish_trajectories = True
             coordinator.dispatch_gate = feed.may_dispatch
             recording.listener, recording.feed = listener, feed
-            recording.local = LocalRecorder(cfg, endpoint, run_id, record, None)
+            recording.local = LocalRecorder(cfg, endpoint, run_id, record, None, listen=direct)
         if recording.listener is not None:
             attach(recording.listener, coordinator, cfg)
         return recording
@@ -425,7 +436,8 @@ def recording(q: bool, w: int) -> None:
             off, process, inline = [], [], []
             for _ in range(2):
                 off.append(farm_rate(cfg, w, args, skip=n // 10)[0])
-                process.append(farm_rate(cfg, w, args, skip=n // 10, record=out, record_mode="process")[0])
+                rate, _ = farm_rate(cfg, w, args, skip=n // 10, record=out, record_mode="process-direct")
+                process.append(rate)
                 inline.append(farm_rate(cfg, w, args, skip=n // 10, record=out, record_mode="inline")[0])
             mb = out.stat().st_size / 1e6 / n * 1000
             r_off, r_p, r_i = sum(off) / 2, sum(process) / 2, sum(inline) / 2
@@ -515,7 +527,7 @@ def recording_cpu(q: bool, w: int) -> None:
     print("|---|---|---|---|---|---|---|")
     cfg = config(population=4000, evaluations=n)
     noop = ["--fake-eval-time", "0"]
-    modes = ("none", "inline", "process", "process-router")
+    modes = ("none", "inline", "process", "process-router", "process-direct")
     rows: dict[str, list[tuple[float, dict[str, float]]]] = {m: [] for m in modes}
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.mcap"
@@ -533,8 +545,9 @@ def recording_cpu(q: bool, w: int) -> None:
     labels = {
         "none": "none",
         "inline": "inline (the coordinator writes the file)",
-        "process": "recorder process (the default; trajectories routed by the coordinator's Zenoh)",
+        "process": "recorder process, trajectories routed by the coordinator's Zenoh (the default before)",
         "process-router": "recorder process, trajectories through a separate `farm router`",
+        "process-direct": "recorder process, trajectories straight to it (the local default)",
     }
     for mode in modes:
         rate = sum(r for r, _ in rows[mode]) / len(rows[mode])
@@ -544,7 +557,7 @@ def recording_cpu(q: bool, w: int) -> None:
             f"| {labels[mode]} | {rate:.0f} | {coord * 1e6:.0f} | {coord / base:.2f}x | "
             f"{thread * 1e6:.0f} | {mean(mode, 'collector') * 1e6:.1f} | {rec} |"
         )
-    for mode in ("process", "process-router"):
+    for mode in ("process", "process-router", "process-direct"):
         print(
             f"projected with {mode}, one core each: the coordinator {1 / mean(mode, 'coordinator'):,.0f} "
             f"evaluations/s, the recorder {1 / mean(mode, 'recorder'):,.0f} evaluations/s"

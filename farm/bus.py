@@ -242,6 +242,17 @@ def session_config(
     return cfg
 
 
+def direct_link_config(
+    listen: list[str] | tuple[str, ...], connect: list[str] | tuple[str, ...]
+) -> zenoh.Config:
+    """A peer session that links only where it is told: the trajectories' own path from a worker to
+    a recorder (docs/recording.md, "Trajectories past the coordinator"). Gossip off: told of the
+    run's router by its peer, it would link there too, and the path would cross the coordinator."""
+    cfg = session_config("peer", listen, connect)
+    cfg.insert_json5("scouting/gossip/enabled", "false")
+    return cfg
+
+
 def listening_endpoints(session: zenoh.Session) -> list[str]:
     """The locators this session actually listens on (resolves ``tcp/127.0.0.1:0`` to its port)."""
     for role in ("router", "peer", "client"):

@@ -19,7 +19,7 @@ import pytest
 import zenoh
 
 from coordinator.checkpoint import last_in
-from farm.bus import Keys, session_config
+from farm.bus import Keys, direct_link_config, session_config
 from farm.wire import WireError
 from record.feed import FeedOut, TrajectoryMatcher, digest, encode_record_query, encode_trajectories
 from record.reader import scan
@@ -195,6 +195,101 @@ def test_the_local_recorder_runs_below_the_local_workers_so_that_it_takes_only_t
         assert p.wait(timeout=180) == 0, log.read_text()
 
 
+def _local_argv(parent: int) -> dict[str, list[str]]:
+    """The command lines of ``parent``'s `farm` children, by role (worker, recorder)."""
+    found: dict[str, list[str]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            argv = [a.decode() for a in (entry / "cmdline").read_bytes().split(b"\0") if a]
+        except OSError:  # ended meanwhile
+            continue
+        if int(stat[stat.rindex(")") + 2 :].split()[1]) == parent and "app" in argv:
+            found[argv[argv.index("app") + 1]] = argv
+    return found
+
+
+def _option(argv: list[str], name: str) -> str | None:
+    return argv[argv.index(name) + 1] if name in argv else None
+
+
+def test_the_local_workers_send_their_trajectories_straight_to_the_local_recorder(tmp_path):
+    """The default topology keeps trajectories out of the coordinator's process: its local recorder
+    listens on a loopback port of its own, and its local workers publish there (issue 25)."""
+    cfg = smoke_config_file(tmp_path, 300)
+    log = tmp_path / "coordinator.log"
+    out = tmp_path / "run.mcap"
+    p = start_farm("coordinator", "-c", str(cfg), "--local-workers", "1", "-o", str(out), "-q", log=log)
+    try:
+        seen: dict[str, list[str]] = {}
+        wait_until(
+            lambda: bool(seen.update(_local_argv(p.pid)) or {"worker", "recorder"} <= set(seen)),
+            timeout=60,
+            what="the local worker and recorder processes",
+        )
+        listen = _option(seen["recorder"], "--listen")
+        assert listen is not None and listen.startswith("tcp/127.0.0.1:")
+        assert _option(seen["worker"], "--recorder-connect") == listen
+        assert _option(seen["worker"], "--connect") != listen  # the work itself still goes to the coordinator
+    finally:
+        assert p.wait(timeout=180) == 0, log.read_text()
+    assert scan(out).complete
+    _, _, meta = _records(out)
+    assert meta["recording"]["trajectories_missing"] == "0"
+
+
+def _worker_trajectory_counts(log: Path) -> tuple[int, int]:
+    """(straight to the recorder, through the router) from a `farm worker` log's last line."""
+    line = next(x for x in reversed(log.read_text().splitlines()) if "trajectories published" in x)
+    words = line.split("trajectories published: ", 1)[1].split()
+    return int(words[0]), int(words[words.index("recorder,") + 1])
+
+
+@pytest.mark.parametrize("recorder_listens", [True, False], ids=["straight", "fallback"])
+def test_a_worker_publishes_to_the_recorders_own_port_and_through_the_router_while_nobody_is_there(
+    tmp_path, recorder_listens
+):
+    """`farm worker --recorder-connect E` with a recorder listening on E: its trajectories go there,
+    past the router; with nothing on E, through the router as before. Either way none is lost."""
+    endpoint, direct = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    cfg = smoke_config_file(tmp_path, 300)
+    out = tmp_path / "run.mcap"
+    log = tmp_path / "coordinator.log"
+    p = start_farm(
+        "coordinator", "-c", str(cfg), "--listen", endpoint, "--recorder", "remote", "-o", str(out), "-q",
+        log=log,
+    )  # fmt: skip
+    r = w = None
+    try:
+        wait_until(lambda: "waiting for a recorder" in log.read_text(), timeout=60, what="the coordinator")
+        listen = ["--listen", direct] if recorder_listens else []
+        r = start_farm("recorder", "--connect", endpoint, *listen, "-o", str(out), log=tmp_path / "r.log")
+        wait_until(lambda: "records run" in (tmp_path / "r.log").read_text(), timeout=60, what="the recorder")
+        w = start_farm(
+            "worker", "--connect", endpoint, "--recorder-connect", direct, "--procs", "1", "--exit-after-run",
+            log=tmp_path / "w.log",
+        )  # fmt: skip
+        assert w.wait(timeout=180) == 0, (tmp_path / "w.log").read_text()
+        assert p.wait(timeout=60) == 0, log.read_text()
+        assert r.wait(timeout=60) == 0, (tmp_path / "r.log").read_text()
+    finally:
+        for proc in (p, r, w):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+    straight, routed = _worker_trajectory_counts(tmp_path / "w.log")
+    evaluations, trajectories, meta = _records(out)
+    simulated = {e["eval_id"] for e in evaluations if not e["cached"]}
+    assert {decode_trajectory(t)[0] for t in trajectories} == simulated  # none missing, none extra
+    assert meta["recording"]["trajectories_missing"] == "0"
+    assert straight + routed >= len(simulated) > 100
+    if recorder_listens:  # a few may go the router's way while the link comes up
+        assert straight >= 0.9 * (straight + routed), (straight, routed)
+    else:
+        assert straight == 0 and routed >= len(simulated)
+
+
 @pytest.mark.parametrize(("given", "nice"), [(None, 19), ("0", 0), ("7", 7), ("19", 19)])
 def test_the_environment_may_set_the_local_recorders_nice_value(monkeypatch, given, nice):
     from app.local_processes import RECORDER_NICE_ENV, local_recorder_nice
@@ -215,12 +310,14 @@ def test_a_bad_nice_value_in_the_environment_is_named_and_the_default_kept(monke
     assert f"{RECORDER_NICE_ENV}={given!r} is no nice value" in caplog.text
 
 
-def test_trajectories_from_a_lying_peer_never_reach_the_file(tmp_path):
-    """A peer on the bus publishes trajectories for the evaluation ids of the run, under its own key
-    and under a real worker's: none is written, each is counted unclaimed."""
+@pytest.mark.parametrize("way", ["router", "recorder's port"])
+def test_trajectories_from_a_lying_peer_never_reach_the_file(tmp_path, way):
+    """A peer publishes trajectories for the evaluation ids of the run, under its own key and under a
+    real worker's, through the router or on the local recorder's own trajectory port (which anyone on
+    this host can reach): none is written, each is counted unclaimed."""
     port = free_port()
     out = tmp_path / "run.mcap"
-    cfg = smoke_config_file(tmp_path, 400)
+    cfg = smoke_config_file(tmp_path, 400 if way == "router" else 1500)  # long enough to find the port
     log = tmp_path / "coordinator.log"
     endpoint = f"tcp/127.0.0.1:{port}"
     p = start_farm(
@@ -247,6 +344,12 @@ def test_trajectories_from_a_lying_peer_never_reach_the_file(tmp_path):
 
         wait_until(recording, timeout=60, what="the recorder's token")
         time.sleep(0.5)  # its subscriber is declared just before its token
+        if way == "recorder's port":
+            port = _option(_local_argv(p.pid)["recorder"], "--listen")
+            assert port is not None
+            liar.close()
+            liar = zenoh.open(direct_link_config([], [port]))
+            time.sleep(0.5)  # linked, and told of the recorder's subscriber
         block = zenoh.CongestionControl.BLOCK
         while p.poll() is None and forged < 1000:
             batch = [_payload(eval_id, value=123.0) for eval_id in range(forged, forged + 20)]

@@ -16,7 +16,7 @@ from pathlib import Path
 import zenoh
 
 from farm.auth import OPEN_KEY, Identity, new_identity
-from farm.bus import Keys, session_config
+from farm.bus import Keys, direct_link_config, session_config
 from worker.worker import Worker, fixed_time, simulate
 
 log = logging.getLogger("farm.worker")
@@ -42,6 +42,8 @@ class WorkerOptions:
     run_key: bytes = OPEN_KEY  # runs whose coordinator proves it holds this key are served (farm/auth.py)
     identity: Identity | None = None  # this worker's own (secure mode: the one its certificate is for)
     connect_limit: float = CONNECT_LIMIT  # s, for a worker of one run (see CONNECT_LIMIT)
+    # a recorder's endpoint: trajectories go there on a session of their own, not through the router
+    recorder_connect: tuple[str, ...] = ()
 
 
 def open_session(opts: WorkerOptions, stop: threading.Event) -> zenoh.Session | None:
@@ -73,6 +75,9 @@ def serve(opts: WorkerOptions, stop: threading.Event) -> None:
     session = open_session(opts, stop)
     if session is None:
         return
+    # a peer session opens at once and links when the recorder listens; until then (or if it never
+    # does) trajectories take the router's path (Worker._publish)
+    direct = zenoh.open(direct_link_config([], opts.recorder_connect)) if opts.recorder_connect else None
     try:
         evaluator = fixed_time(opts.fake_eval_time) if opts.fake_eval_time is not None else simulate
         keys = Keys(opts.prefix)
@@ -81,7 +86,14 @@ def serve(opts: WorkerOptions, stop: threading.Event) -> None:
         identities += [new_identity(host) for _ in range(opts.slots - len(identities))]
         workers = [
             Worker(
-                session, keys, identity, opts.run_key, opts.run, evaluator, exit_after_run=opts.exit_after_run
+                session,
+                keys,
+                identity,
+                opts.run_key,
+                opts.run,
+                evaluator,
+                exit_after_run=opts.exit_after_run,
+                recorder_session=direct,
             )
             for identity in identities
         ]
@@ -97,12 +109,17 @@ def serve(opts: WorkerOptions, stop: threading.Event) -> None:
         refused = sum(w.stats.refused for w in workers)
         strangers = sum(w.stats.strangers for w in workers)
         unverified = sum(w.stats.unverified for w in workers)
+        direct_put = sum(w.stats.trajectories_direct for w in workers)
+        routed_put = sum(w.stats.trajectories_routed for w in workers)
         log.info(
             "worker stopping: %d evaluations, %d bad messages dropped, %d tasks refused, "
-            "%d coordinator tokens of strangers ignored, %d unverified replies dropped",
-            done, bad, refused, strangers, unverified,
+            "%d coordinator tokens of strangers ignored, %d unverified replies dropped; trajectories "
+            "published: %d straight to the recorder, %d through the router",
+            done, bad, refused, strangers, unverified, direct_put, routed_put,
         )  # fmt: skip
     finally:
+        if direct is not None:
+            direct.close()
         session.close()
 
 

@@ -128,6 +128,13 @@ def platform_description() -> str:
     )
 
 
+def _has_subscriber(publisher: zenoh.Publisher) -> bool:
+    """Whether a subscriber matches ``publisher``: zenoh 1.x returns a MatchingStatus (its stub
+    says a bool)."""
+    status: object = publisher.matching_status
+    return bool(getattr(status, "matching", status))
+
+
 @dataclass
 class WorkerStats:
     evaluations: int = 0
@@ -135,6 +142,8 @@ class WorkerStats:
     bad_messages: int = 0
     strangers: int = 0  # coordinator tokens whose run did not prove the run key: ignored
     unverified: int = 0  # replies that did not open with the run's session: dropped
+    trajectories_direct: int = 0  # published on the recorder session, past the router
+    trajectories_routed: int = 0  # published on the bus session, through the router
     runs: list[str] = field(default_factory=list)
 
 
@@ -153,8 +162,12 @@ class Worker:
         exit_after_run: bool = False,
         platform: str | None = None,
         engine_problem: Callable[[PhysicsEngine], str | None] = missing_engine,
+        recorder_session: zenoh.Session | None = None,
     ) -> None:
         self.session = session
+        # trajectories go here when a recorder subscribes through it (farm worker --recorder-connect)
+        self.recorder_session = recorder_session
+        self._direct: dict[str, zenoh.Publisher] = {}  # run -> publisher on recorder_session
         self.engine_problem = engine_problem  # why a task's engine cannot run here (None: it can)
         self.platform = platform_description() if platform is None else platform
         self.keys = keys
@@ -553,16 +566,31 @@ class Worker:
 
     def _publish(self, run: str, payloads: list[bytes]) -> None:
         """The trajectories to the run's recorder, in one put (BLOCK: a recorder that falls behind
-        slows the workers down rather than losing them)."""
+        slows the workers down rather than losing them): straight to it on the recorder session when
+        a subscriber is there, else through the router, so that none is put where nobody hears it."""
+        key = self.keys.trajectory(run, self.worker_id)
+        message = encode_trajectories(run, self.worker_id, payloads)
         try:
-            self.session.put(
-                self.keys.trajectory(run, self.worker_id),
-                encode_trajectories(run, self.worker_id, payloads),
-                congestion_control=zenoh.CongestionControl.BLOCK,
-            )
+            direct = self._direct_publisher(run, key)
+            if direct is not None and _has_subscriber(direct):
+                direct.put(message)
+                self.stats.trajectories_direct += len(payloads)
+            else:
+                self.session.put(key, message, congestion_control=zenoh.CongestionControl.BLOCK)
+                self.stats.trajectories_routed += len(payloads)
         except zenoh.ZError as exc:  # the recorder counts them missing
             log.warning("could not publish %d trajectories: %s", len(payloads), exc)
         payloads.clear()
+
+    def _direct_publisher(self, run: str, key: str) -> zenoh.Publisher | None:
+        if self.recorder_session is None:
+            return None
+        publisher = self._direct.get(run)
+        if publisher is None:
+            publisher = self._direct[run] = self.recorder_session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+        return publisher
 
     def _evaluate(self, task: Task, t: WireTask, record: bool) -> WireResult:
         """The answer to ``t``, carrying its token (the coordinator takes no answer without it)."""
