@@ -555,10 +555,15 @@ class Coordinator:
     def _serve_held(self, now: float) -> None:
         """Answer the waiting queries that can have work now, and those whose wait is over. A query
         whose worker may take nothing (quarantined) must not keep the others behind it waiting."""
-        waiting: deque[HeldQuery] = deque()
+        waiting: list[HeldQuery] = []
         work_left = True
         while self._held:
-            held = self._held.popleft()
+            held = self._held[0]
+            if not work_left and held.until > now:
+                # held in arrival order, each for long_poll: none behind this one is due either (a
+                # scan of them all, every turn of the loop, was a cost per worker with 500 waiting)
+                break
+            self._held.popleft()
             tasks: tuple[WireTask, ...] = ()
             if work_left:
                 may_take = self.quota.allowance(held.worker, now) > 0
@@ -568,7 +573,7 @@ class Coordinator:
                 self._reply(held.query, self._work_reply(tasks, held=True), held.session, held.seq)
             else:
                 waiting.append(held)
-        self._held = waiting
+        self._held.extendleft(reversed(waiting))  # ahead of the rest, as they came
 
     def _work_reply(self, tasks: tuple[WireTask, ...], held: bool = False) -> WorkReply:
         return WorkReply(

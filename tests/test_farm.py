@@ -632,6 +632,56 @@ def test_a_quarantined_workers_waiting_query_does_not_hold_up_the_others():
         session.close()
 
 
+def test_with_no_work_to_give_only_the_held_queries_that_are_due_are_looked_at():
+    """Held queries are answered at their deadline, in order; with no work, those not due yet are
+    not gone through one by one every turn of the loop (with 500 workers waiting, that was a cost
+    per worker for each burst of results)."""
+    from coordinator.coordinator import Coordinator, HeldQuery
+
+    looked = [0]
+
+    class Deadline(float):  # counts how often the loop compares it with the clock
+        def __gt__(self, other):
+            looked[0] += 1
+            return float(self) > other
+
+        def __le__(self, other):
+            looked[0] += 1
+            return float(self) <= other
+
+    class Query:
+        key_expr = "k"
+
+        def __init__(self):
+            self.replies = []
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def reply(self, key, payload):
+            self.replies.append(payload)
+
+    session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
+    try:
+        c = Coordinator(small_config(50), session, "unit-run", run_key=TEST_RUN_KEY)
+        c._take = lambda worker, want, now: ()  # the engine has nothing to hand out
+        sealed = Session(bytes(32), "any", "worker")
+        queries = [Query() for _ in range(200)]
+        c._held.extend(HeldQuery(q, f"w{i}", 1, Deadline(10.0 + i), sealed, i) for i, q in enumerate(queries))
+        looked[0] = 0
+        c._serve_held(5.0)  # none due
+        assert looked[0] <= 3 and len(c._held) == 200
+        c._serve_held(10.0 + 49.5)  # the first fifty are due
+        assert [len(q.replies) for q in queries] == [1] * 50 + [0] * 150
+        assert [h.worker for h in c._held] == [f"w{i}" for i in range(50, 200)]  # the rest, in order
+        assert looked[0] <= 3 + 2 * 51
+    finally:
+        session.close()
+
+
 def test_a_busy_coordinator_asks_workers_for_batches_and_queries_drop(workers):
     """Past [farm] query_rate results a second, workers are asked to take several tasks per query;
     the same run with no limit needs about a query per evaluation."""
