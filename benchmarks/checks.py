@@ -3,7 +3,9 @@
     python benchmarks/checks.py [--record runs/demo-RUN.mcap]
 
 Times, with timeit on this process alone: decoding and checking a result's error profile (what the
-coordinator does with every result), the recorder's check of a 720-sample trajectory and its SHA-256;
+coordinator does with every result), a request's frozen dataclass built by the generated ``__init__``
+and by farm/frozen.py's, a dispatch token one system call at a time and 256 at a time
+(coordinator/dispatch.py), the recorder's check of a 720-sample trajectory and its SHA-256;
 with ``--record``, chunk compression of real trajectories from that file (zstd at the mcap writer's
 level and at level 1, lz4) and the chunk CRC, per trajectory.
 """
@@ -11,7 +13,11 @@ level and at level 1, lz4) and the chunk CRC, per trajectory.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
+import math
+import os
+import secrets
 import sys
 import timeit
 import zlib
@@ -21,6 +27,9 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 import numpy as np  # noqa: E402
 
+from coordinator.dispatch import Dispatcher  # noqa: E402
+from coordinator.events import EvalRequest  # noqa: E402
+from farm.frozen import direct_init  # noqa: E402
 from farm.termination import Cut, ErrorProfile  # noqa: E402
 from farm.wire import profile_from_dict, profile_to_dict  # noqa: E402
 from record.feed import check_trajectory  # noqa: E402
@@ -44,11 +53,32 @@ def main() -> None:
     traj = encode_trajectory(
         7, np.arange(720) / 240, rng.random((720, 3)), rng.random((720, 3)), rng.random((720, 3))
     )
+    generated = dataclasses.dataclass(frozen=True)(
+        type("Generated", (), {"__annotations__": dict(EvalRequest.__annotations__), "bound": math.inf})
+    )
+    direct = direct_init(
+        dataclasses.dataclass(frozen=True)(
+            type("Direct", (), {"__annotations__": dict(EvalRequest.__annotations__), "bound": math.inf})
+        )
+    )
+    dispatcher = Dispatcher.__new__(Dispatcher)  # only its token pool
+    dispatcher._tokens, dispatcher._token_at = b"", 0
     rows = [
         (
             "decode and check a result's error profile (ten records)",
             per_call(lambda: profile_from_dict(wire, 720, "r", 10)),
         ),
+        (
+            "a frozen dataclass of seven fields (EvalRequest's), the generated __init__",
+            per_call(lambda: generated(1, 2, None, 0.05, False, 7), 50_000),
+        ),
+        (
+            "the same, farm/frozen.py's direct_init",
+            per_call(lambda: direct(1, 2, None, 0.05, False, 7), 50_000),
+        ),
+        ("a dispatch token, one getrandom call each", per_call(lambda: secrets.token_bytes(16), 50_000)),
+        ("a dispatch token, 256 drawn at a time", per_call(dispatcher._token, 50_000)),
+        ("(os.urandom of 16 bytes, for reference)", per_call(lambda: os.urandom(16), 50_000)),
         ("check a 720-sample trajectory (the recorder)", per_call(lambda: check_trajectory(traj, 7))),
         (f"SHA-256 of it ({len(traj):,} bytes)", per_call(lambda: hashlib.sha256(traj).digest())),
     ]
@@ -79,7 +109,7 @@ def main() -> None:
         rows.append(("CRC-32 of a real trajectory", per_call(lambda: zlib.crc32(chunk), 20) / n))
     print("| what | µs |\n|---|---|")
     for what, us in rows:
-        print(f"| {what} | {us:.1f} |")
+        print(f"| {what} | {us:.2f} |" if us < 1 else f"| {what} | {us:.1f} |")
 
 
 if __name__ == "__main__":

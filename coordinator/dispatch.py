@@ -63,7 +63,8 @@ class Dispatcher:
 
     def _token(self) -> bytes:
         """A fresh dispatch token: the OS's random bytes (as ``secrets.token_bytes``), drawn 256 tokens
-        at a time, since one getrandom call a dispatch was a few per cent of a no-op farm's coordinator."""
+        at a time. A getrandom call is a system call, and releases the GIL to Zenoh's waiting threads;
+        with the wire's cheaper joint check this gave the no-op farm 7 to 10 % (docs/benchmarks.md)."""
         at = self._token_at
         if at >= len(self._tokens):
             self._tokens, at = os.urandom(TOKEN_BYTES * 256), 0

@@ -2,9 +2,9 @@
 
 A coordinator holds a large, long-lived heap (every individual, its genome, the queue, the cache) and
 makes dozens of short-lived objects per result. With CPython's default threshold (a young-generation
-collection every 700 net allocations) the collector ran some 500 times in 20,000 no-op results and
-its full collections walked the whole heap: 8.5 us a result of the coordinator's thread with the
-recorder feed on, 2.5 us without (`python benchmarks/throughput.py --only 7`; docs/benchmarks.md).
+collection every 700 net allocations) its full collections walked the whole heap: 10.6 us a result of
+the coordinator's thread with the recorder feed on, 3.3 us without, against 1.0 and 0.7 with this
+setting (`python benchmarks/throughput.py --only 7`, its collector column; docs/benchmarks.md).
 Nothing in the farm depends on cycles being freed soon: the loops make few, and they are collected all
 the same, only less often.
 """

@@ -1,10 +1,11 @@
 """A cheaper ``__init__`` for the frozen dataclasses made once or more per result.
 
 A frozen dataclass's generated ``__init__`` sets each field through ``object.__setattr__`` (its own
-``__setattr__`` refuses): about 0.55 us for seven fields against 0.12 us for a plain dataclass. A
-no-op farm's coordinator builds some ten of them a result. :func:`direct_init` gives such a class an
-``__init__`` with the same signature that writes the instance's ``__dict__`` directly (0.24 us); the
-instances stay frozen (assignment still raises ``FrozenInstanceError``), compare and hash as before.
+``__setattr__`` refuses), and a coordinator builds several of them a result (requests, profiles,
+wire tasks and results, events, genomes). :func:`direct_init` gives such a class an ``__init__`` with
+the same signature that writes the instance's ``__dict__`` directly, about a third of the time for
+seven fields (`python benchmarks/checks.py`); the instances stay frozen (assignment still raises
+``FrozenInstanceError``), compare and hash as before.
 """
 
 from __future__ import annotations
