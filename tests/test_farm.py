@@ -590,25 +590,28 @@ def test_a_worker_that_takes_tasks_and_never_answers_is_quarantined_and_the_run_
         run.close()
 
 
+class FakeQuery:
+    """What Coordinator._reply uses of a zenoh.Query: the replies it got."""
+
+    key_expr = "k"
+
+    def __init__(self):
+        self.replies = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def reply(self, key, payload):
+        self.replies.append(payload)
+
+
 def test_a_quarantined_workers_waiting_query_does_not_hold_up_the_others():
     """Held queries are served in order; one whose worker may take nothing is passed over."""
     from coordinator.coordinator import Coordinator, HeldQuery
     from coordinator.quota import STRIKES
-
-    class Query:  # what _reply uses of a zenoh.Query
-        key_expr = "k"
-
-        def __init__(self):
-            self.replies = []
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            return False
-
-        def reply(self, key, payload):
-            self.replies.append(payload)
 
     cfg = small_config(50)
     session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
@@ -618,7 +621,7 @@ def test_a_quarantined_workers_waiting_query_does_not_hold_up_the_others():
             c.quota.dispatched("hole", 1)
             c.quota.expired("hole", 0.1 * k)
         assert c.quota.allowance("hole", 1.0) == 0
-        hole, honest = Query(), Query()
+        hole, honest = FakeQuery(), FakeQuery()
         sealed = Session(bytes(32), "any", "worker")
         c._held.extend(
             [HeldQuery(hole, "hole", 8, 10.0, sealed, 1), HeldQuery(honest, "honest", 8, 10.0, sealed, 2)]
@@ -649,27 +652,12 @@ def test_with_no_work_to_give_only_the_held_queries_that_are_due_are_looked_at()
             looked[0] += 1
             return float(self) <= other
 
-    class Query:
-        key_expr = "k"
-
-        def __init__(self):
-            self.replies = []
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            return False
-
-        def reply(self, key, payload):
-            self.replies.append(payload)
-
     session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
     try:
         c = Coordinator(small_config(50), session, "unit-run", run_key=TEST_RUN_KEY)
         c._take = lambda worker, want, now: ()  # the engine has nothing to hand out
         sealed = Session(bytes(32), "any", "worker")
-        queries = [Query() for _ in range(200)]
+        queries = [FakeQuery() for _ in range(200)]
         c._held.extend(HeldQuery(q, f"w{i}", 1, Deadline(10.0 + i), sealed, i) for i, q in enumerate(queries))
         looked[0] = 0
         c._serve_held(5.0)  # none due
