@@ -28,8 +28,24 @@ ConfigOption = Annotated[Path | None, typer.Option("--config", "-c", help="run c
 SeedOption = Annotated[
     int | None, typer.Option("--seed", help="overrides the seed of the config's run table")
 ]
+
+
+def _locators(values: list[str] | None) -> list[str] | None:
+    """Each a Zenoh locator, or a usage error that names it (Zenoh would raise from deep inside)."""
+    from farm.bus import locator_problem
+
+    for value in values or []:
+        problem = locator_problem(value)
+        if problem is not None:
+            raise typer.BadParameter(
+                f"{value!r} is not a Zenoh locator such as tcp/10.0.0.5:7447 ({problem})"
+            )
+    return values
+
+
 Endpoints = Annotated[
-    list[str] | None, typer.Option(help="Zenoh locator, e.g. tcp/10.0.0.5:7447 (repeatable)")
+    list[str] | None,
+    typer.Option(help="Zenoh locator, e.g. tcp/10.0.0.5:7447 (repeatable)", callback=_locators),
 ]
 ZenohConfig = Annotated[
     Path | None, typer.Option("--zenoh-config", help="a full Zenoh config (json5): TLS, routers")
@@ -458,6 +474,7 @@ def worker(
             "--recorder-connect",
             help="a recorder's --listen endpoint: trajectories go there on a session of their own, "
             "past the router (through it while no recorder answers there)",
+            callback=_locators,
         ),
     ] = None,
     run_key: RunKey = None,

@@ -242,6 +242,16 @@ def session_config(
     return cfg
 
 
+def locator_problem(locator: str) -> str | None:
+    """Why ``locator`` is no Zenoh endpoint (Zenoh's own words, without its source paths), or None."""
+    try:
+        zenoh.Config().insert_json5("connect/endpoints", json.dumps([locator]))
+    except zenoh.ZError as exc:
+        words = str(exc).split(" at /", 1)[0]  # Zenoh appends its source file's path
+        return words.split('msg: "', 1)[-1].rstrip('"')
+    return None
+
+
 def direct_link_config(
     listen: list[str] | tuple[str, ...], connect: list[str] | tuple[str, ...]
 ) -> zenoh.Config:

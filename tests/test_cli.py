@@ -126,3 +126,32 @@ def test_an_inprocess_run_of_diverging_simulations_ends_with_a_clear_error(tmp_p
 
     run = load_run(path)
     assert len(run) == 0 and run.events["refused"] == 60 and run.events["lost"] == 60
+
+
+def test_a_bad_locator_is_named_for_every_role_not_a_traceback():
+    """--connect, --listen and --recorder-connect take Zenoh locators: a bad one is a usage error
+    naming the option and the value, before anything opens (Zenoh's own error came as a traceback
+    from deep inside the worker, recorder and router)."""
+    cases = [
+        ["worker", "--connect", "nonsense"],
+        ["worker", "--connect", "tcp/127.0.0.1:1", "--recorder-connect", "tcp127.0.0.1"],
+        ["recorder", "--connect", "tcp/127.0.0.1:1", "--listen", "nonsense"],
+        ["router", "--listen", "::7447"],
+        ["coordinator", "--config", str(ROOT / "configs/smoke.toml"), "--connect", ""],
+    ]
+    for args in cases:
+        result = CliRunner().invoke(app, args)
+        bad_option = args[-2]
+        assert result.exit_code == 2, (args, result.output)
+        assert f"Invalid value for '{bad_option}'" in result.output, result.output
+        text = " ".join(result.output.replace("│", " ").split())  # rich's box, unwrapped
+        assert f"{args[-1]!r} is not a Zenoh locator" in text, result.output
+        assert "Traceback" not in result.output
+
+
+def test_a_good_locator_passes_the_check():
+    from farm.bus import locator_problem
+
+    for good in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tls/localhost:7447", "udp/10.0.0.5:7447"):
+        assert locator_problem(good) is None
+    assert "must be of the form" in (locator_problem("10.0.0.5:7447") or "")

@@ -70,6 +70,15 @@ def open_session(opts: WorkerOptions, stop: threading.Event) -> zenoh.Session | 
     return None
 
 
+def _recorder_session(connect: tuple[str, ...]) -> zenoh.Session | None:
+    """The trajectories' own session to a recorder; None (the router's path) if Zenoh refuses it."""
+    try:
+        return zenoh.open(direct_link_config([], connect))
+    except zenoh.ZError as exc:
+        log.warning("no session to the recorder at %s (%s): trajectories go through the router", connect, exc)
+        return None
+
+
 def serve(opts: WorkerOptions, stop: threading.Event) -> None:
     """Serve in this process until ``stop`` is set: ``opts.slots`` workers on one session."""
     session = open_session(opts, stop)
@@ -77,7 +86,7 @@ def serve(opts: WorkerOptions, stop: threading.Event) -> None:
         return
     # a peer session opens at once and links when the recorder listens; until then (or if it never
     # does) trajectories take the router's path (Worker._publish)
-    direct = zenoh.open(direct_link_config([], opts.recorder_connect)) if opts.recorder_connect else None
+    direct = _recorder_session(opts.recorder_connect) if opts.recorder_connect else None
     try:
         evaluator = fixed_time(opts.fake_eval_time) if opts.fake_eval_time is not None else simulate
         keys = Keys(opts.prefix)
