@@ -290,6 +290,38 @@ def test_a_worker_publishes_to_the_recorders_own_port_and_through_the_router_whi
         assert straight == 0 and routed >= len(simulated)
 
 
+def test_a_peer_that_only_listens_on_the_recorders_port_hears_no_trajectory(tmp_path):
+    """Anyone on this host can link to the local recorder's trajectory port; what the workers put
+    there goes to the recorder alone (Zenoh peers do not pass on what a neighbour sends), so a
+    listener there hears none of it, while the record gets every one."""
+    cfg = smoke_config_file(tmp_path, 1500)
+    log = tmp_path / "coordinator.log"
+    out = tmp_path / "run.mcap"
+    p = start_farm("coordinator", "-c", str(cfg), "--local-workers", "1", "-o", str(out), "-q", log=log)
+    heard: list[int] = []
+    listener = None
+    try:
+        seen: dict[str, list[str]] = {}
+        wait_until(
+            lambda: bool(seen.update(_local_argv(p.pid)) or "recorder" in seen),
+            timeout=60,
+            what="the local recorder",
+        )
+        port = _option(seen["recorder"], "--listen")
+        assert port is not None
+        listener = zenoh.open(direct_link_config([], [port]))
+        listener.declare_subscriber(f"{Keys().prefix}/**", lambda s: heard.append(len(s.payload.to_bytes())))
+        assert p.wait(timeout=180) == 0, log.read_text()
+    finally:
+        if listener is not None:
+            listener.close()
+        if p.poll() is None:
+            p.kill()
+    _, trajectories, meta = _records(out)
+    assert len(trajectories) > 500 and meta["recording"]["trajectories_missing"] == "0"
+    assert heard == []
+
+
 @pytest.mark.parametrize(("given", "nice"), [(None, 19), ("0", 0), ("7", 7), ("19", 19)])
 def test_the_environment_may_set_the_local_recorders_nice_value(monkeypatch, given, nice):
     from app.local_processes import RECORDER_NICE_ENV, local_recorder_nice
