@@ -172,7 +172,8 @@ def _local_processes(parent: int) -> dict[str, int]:
         fields = stat[stat.rindex(")") + 2 :].split()
         if int(fields[1]) == parent and b"app" in argv:
             role = argv[argv.index(b"app") + 1].decode()
-            found[role] = int(fields[16])
+            if role != "coordinator":  # a child forked but not yet exec'd still has the parent's argv
+                found[role] = int(fields[16])
     return found
 
 
@@ -207,7 +208,8 @@ def _local_argv(parent: int) -> dict[str, list[str]]:
         except OSError:  # ended meanwhile
             continue
         if int(stat[stat.rindex(")") + 2 :].split()[1]) == parent and "app" in argv:
-            found[argv[argv.index("app") + 1]] = argv
+            if argv[argv.index("app") + 1] != "coordinator":  # forked, not yet exec'd: the parent's argv
+                found[argv[argv.index("app") + 1]] = argv
     return found
 
 
