@@ -207,9 +207,11 @@ def _local_argv(parent: int) -> dict[str, list[str]]:
             argv = [a.decode() for a in (entry / "cmdline").read_bytes().split(b"\0") if a]
         except OSError:  # ended meanwhile
             continue
-        if int(stat[stat.rindex(")") + 2 :].split()[1]) == parent and "app" in argv:
-            if argv[argv.index("app") + 1] != "coordinator":  # forked, not yet exec'd: the parent's argv
-                found[argv[argv.index("app") + 1]] = argv
+        if int(stat[stat.rindex(")") + 2 :].split()[1]) != parent or "app" not in argv:
+            continue
+        role = argv[argv.index("app") + 1]
+        if role != "coordinator":  # a child forked but not yet exec'd still has the parent's argv
+            found[role] = argv
     return found
 
 
