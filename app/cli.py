@@ -425,10 +425,17 @@ def recorder(
     if listen and connect and zenoh_config is None:
         # connected to the run's router and listening for workers' trajectory sessions (farm worker
         # --recorder-connect): a peer, which links only where it is told
-        cfg = direct_link_config(listen, connect)
+        import zenoh
+
+        try:
+            session = zenoh.open(direct_link_config(listen, connect))
+        except zenoh.ZError as exc:  # the port taken, say: the workers' trajectories take the router's way
+            typer.echo(f"warning: cannot listen on {', '.join(listen)} ({exc}); the workers' trajectories "
+                       "come through the router", err=True)  # fmt: skip
+            session = _open_session(session_config("client", [], connect))
     else:
         cfg = session_config("client" if connect else "peer", listen or [], connect or [], zenoh_config)
-    session = _open_session(cfg)
+        session = _open_session(cfg)
     try:
         with _exits({(RecorderError, FileExistsError): (2, ERROR)}):
             got = Recorder(

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -251,13 +252,21 @@ def _worker_trajectory_counts(log: Path) -> tuple[int, int]:
     return int(words[0]), int(words[words.index("recorder,") + 1])
 
 
-@pytest.mark.parametrize("recorder_listens", [True, False], ids=["straight", "fallback"])
+@pytest.mark.parametrize("case", ["straight", "nobody there", "port taken"])
 def test_a_worker_publishes_to_the_recorders_own_port_and_through_the_router_while_nobody_is_there(
-    tmp_path, recorder_listens
+    tmp_path, case
 ):
     """`farm worker --recorder-connect E` with a recorder listening on E: its trajectories go there,
-    past the router; with nothing on E, through the router as before. Either way none is lost."""
-    endpoint, direct = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    past the router; with nothing on E, through the router as before; with E taken by something else
+    before the recorder could listen there, the recorder says so and records through the router.
+    Either way none is lost."""
+    recorder_listens = case != "nobody there"
+    port = free_port()
+    endpoint, direct = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{port}"
+    squatter = socket.socket()
+    if case == "port taken":  # a plain TCP listener, no Zenoh: the recorder cannot bind, the worker not link
+        squatter.bind(("127.0.0.1", port))
+        squatter.listen()
     cfg = smoke_config_file(tmp_path, 300)
     out = tmp_path / "run.mcap"
     log = tmp_path / "coordinator.log"
@@ -279,6 +288,7 @@ def test_a_worker_publishes_to_the_recorders_own_port_and_through_the_router_whi
         assert p.wait(timeout=60) == 0, log.read_text()
         assert r.wait(timeout=60) == 0, (tmp_path / "r.log").read_text()
     finally:
+        squatter.close()
         for proc in (p, r, w):
             if proc is not None and proc.poll() is None:
                 proc.kill()
@@ -288,10 +298,12 @@ def test_a_worker_publishes_to_the_recorders_own_port_and_through_the_router_whi
     assert {decode_trajectory(t)[0] for t in trajectories} == simulated  # none missing, none extra
     assert meta["recording"]["trajectories_missing"] == "0"
     assert straight + routed >= len(simulated) > 100
-    if recorder_listens:  # a few may go the router's way while the link comes up
+    if case == "straight":  # a few may go the router's way while the link comes up
         assert straight >= 0.9 * (straight + routed), (straight, routed)
     else:
         assert straight == 0 and routed >= len(simulated)
+    if case == "port taken":
+        assert "cannot listen on" in (tmp_path / "r.log").read_text()
 
 
 def test_a_peer_that_only_listens_on_the_recorders_port_hears_no_trajectory(tmp_path):
