@@ -3,7 +3,7 @@
 A frozen dataclass's generated ``__init__`` sets each field through ``object.__setattr__`` (its own
 ``__setattr__`` refuses), and a coordinator builds several of them a result (requests, profiles,
 wire tasks and results, events, genomes). :func:`direct_init` gives such a class an ``__init__`` with
-the same signature that writes the instance's ``__dict__`` directly, about a third of the time for
+the same signature that writes the instance's ``__dict__`` directly, in less than half the time for
 seven fields (`python benchmarks/checks.py`); the instances stay frozen (assignment still raises
 ``FrozenInstanceError``), compare and hash as before.
 """

@@ -376,6 +376,10 @@ class Worker:
         finally:  # results left for later keep their trajectories' digests: the bytes must go now
             if to_publish:
                 self._publish(run, to_publish)
+            publisher = self._direct.pop(run, None)  # one per run served: not kept past it
+            if publisher is not None:
+                with contextlib.suppress(zenoh.ZError):
+                    publisher.undeclare()
 
     def _serve_run_steps(
         self,
