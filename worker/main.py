@@ -120,11 +120,12 @@ def serve(opts: WorkerOptions, stop: threading.Event) -> None:
         unverified = sum(w.stats.unverified for w in workers)
         direct_put = sum(w.stats.trajectories_direct for w in workers)
         routed_put = sum(w.stats.trajectories_routed for w in workers)
+        waited = sum(w.stats.waited for w in workers)
         log.info(
             "worker stopping: %d evaluations, %d bad messages dropped, %d tasks refused, "
             "%d coordinator tokens of strangers ignored, %d unverified replies dropped; trajectories "
-            "published: %d straight to the recorder, %d through the router",
-            done, bad, refused, strangers, unverified, direct_put, routed_put,
+            "published: %d straight to the recorder, %d through the router; %.1f s waited for work",
+            done, bad, refused, strangers, unverified, direct_put, routed_put, waited,
         )  # fmt: skip
     finally:
         if direct is not None:

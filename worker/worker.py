@@ -144,6 +144,7 @@ class WorkerStats:
     unverified: int = 0  # replies that did not open with the run's session: dropped
     trajectories_direct: int = 0  # published on the recorder session, past the router
     trajectories_routed: int = 0  # published on the bus session, through the router
+    waited: float = 0.0  # s spent with no task to simulate, waiting for a work query's answer
     runs: list[str] = field(default_factory=list)
 
 
@@ -403,8 +404,12 @@ class Worker:
             if s.buffer and s.task is not None:
                 self._evaluate_buffered(s, s.task)
                 got = s.pending.poll() if s.pending is not None else None
+            elif s.pending is not None:
+                began = time.perf_counter()
+                got = s.pending.wait(stop)
+                self.stats.waited += time.perf_counter() - began
             else:
-                got = s.pending.wait(stop) if s.pending is not None else None
+                got = None
             if got is None:
                 continue
             s.pending = None
