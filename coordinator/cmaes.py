@@ -244,6 +244,12 @@ class CmaEs(EventSource):
     def in_flight_capacity(self) -> int:
         return int(self.es.popsize)  # a generation; the next is sampled once all of it is told
 
+    @property
+    def generation_left(self) -> int | None:
+        if self.done():
+            return 0
+        return len(self._pending) if self._generation else int(self.es.popsize)  # ask() samples one
+
     def request(self, eval_id: int) -> EvalRequest | None:
         return self._outstanding.get(eval_id)
 

@@ -33,6 +33,7 @@ from coordinator.islands import Migration
 from coordinator.optimizer import AskTell, make_optimizer
 from coordinator.quota import Standing, WorkerQuota
 from coordinator.stats import CoordinatorStats, CoordinatorSummary
+from coordinator.tailshare import TailShare
 from farm.auth import NO_SESSION, AuthError, Session, Sessions, answer_hello, sealed_by
 from farm.bus import Keys
 from farm.collector import seldom_collected
@@ -102,6 +103,7 @@ class Coordinator:
         self._queries_lock = threading.Lock()
         self._queries_closed = False  # set by close(): a query that comes after ends at once
         self._held: deque[HeldQuery] = deque()
+        self.tail = TailShare()  # a generation's last tasks shared out so that workers end together
         # newcomers share half of what the optimiser can have in flight
         in_flight_cap = self.engine.in_flight_capacity
         self.quota = WorkerQuota(cfg.farm.min_deadline, newcomer_pool=max(16, in_flight_cap // 2))
@@ -313,6 +315,7 @@ class Coordinator:
         self.stats.workers_alive.discard(worker)
         # its waiting query leads nowhere now: tasks sent there would only come back by deadline
         self._held = deque(h for h in self._held if h.worker != worker)
+        self.tail.forget(worker)
         mine = self.dispatch.of_worker(worker)
         if mine:
             self.stats.lost_workers += 1
@@ -413,6 +416,7 @@ class Coordinator:
         if self._closing or self.engine.done(now - self.stats.started):
             self._reply(q, WorkReply(self.run_id, self.task_hash, (), True), session, seq)
             return
+        self.tail.queried(req.worker, now, req.buffered, len(req.results), self.stats.eval_wall)
         tasks = self._take(req.worker, req.want, now)
         if tasks or req.buffered > 0 or req.want == 0:
             self._reply(q, self._work_reply(tasks), session, seq)
@@ -512,6 +516,10 @@ class Coordinator:
         if self.dispatch_gate is not None and not self.dispatch_gate():
             return ()
         want = min(want, self.quota.allowance(worker, now))
+        left = self.engine.generation_left
+        if want > 0 and left is not None:  # a generation's tasks shared so that the workers end it together
+            left += len(self.checks.queue) + len(self.dispatch.redispatch)
+            want = self.tail.share(worker, want, left, self.stats.workers_alive, now, self.stats.eval_wall)
         if want <= 0:
             return ()
         reqs: list[EvalRequest] = []
@@ -521,6 +529,8 @@ class Coordinator:
         reqs += self.dispatch.take_redispatched(want - len(reqs), self.checks.held)
         if len(reqs) < want:
             reqs.extend(self.engine.ask(want - len(reqs)))
+        if reqs:
+            self.tail.given(worker, len(reqs), now, self.stats.eval_wall)
         return self.dispatch.issue(reqs, worker, now)
 
     def _put_back(self, d: Dispatch, reason: str) -> None:

@@ -320,6 +320,10 @@ class Engine(EventSource):
     def waiting(self) -> int:
         return len(self._pending)
 
+    @property
+    def generation_left(self) -> int | None:
+        return None  # steady state: every tell makes room for more
+
     def outstanding(self) -> list[EvalRequest]:
         return list(self._outstanding.values())
 

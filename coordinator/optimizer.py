@@ -75,6 +75,13 @@ class AskTell(Protocol):
         less its queue; a CMA-ES generation)."""
         ...
 
+    @property
+    def generation_left(self) -> int | None:
+        """What is left to ask of the current generation, for an optimiser that samples the next only
+        once all of it is told (CMA-ES), or None (the GP, steady state): the coordinator shares a
+        generation out so that the workers end it together (coordinator/tailshare.py)."""
+        ...
+
     def queue_scores(self) -> np.ndarray:
         """The scores selection compares now (for displays and the record)."""
         ...

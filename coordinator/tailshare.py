@@ -1,0 +1,97 @@
+"""Sharing out a short supply of tasks so that the workers finish it together (pure bookkeeping).
+
+A generational optimiser (CMA-ES) hands out a generation and can sample the next only once all of it
+is told. A worker that takes the generation's last batch alone keeps every other worker waiting for
+it: in `make demo` (52 candidates, two workers taking batches of 13) the first worker to run dry
+waited 4-5 ms a generation for the other, a tenth of a generation's 43 ms.
+
+So once fewer tasks are left than the askers want, a worker gets what brings it to the workers' mean
+finish. A worker's work in hand is known in time, not in tasks: at each of its queries it says how
+many tasks it still holds, and its pace (seconds a task, its own: a slow machine gets less) is
+measured from the results it returned while it never ran dry. Tasks given since are added at that
+pace. A count of tasks dispatched and not answered would be wrong by a whole batch: results ride on
+the next query, so a worker that has simulated its batch still holds all of it in the books.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Collection
+from dataclasses import dataclass
+
+PACE_WEIGHT = 0.2  # the weight of each new measurement in a worker's running pace
+WATER_FILL_WORKERS = 64  # beyond this many workers the share is the even part of what is left
+MAX_TRACKED = 10_000  # workers kept (the oldest go first): ids cost a stranger nothing to make
+
+
+@dataclass
+class _Pace:
+    last_query: float  # when its last query arrived
+    busy_until: float  # when it is expected to have simulated what it holds
+    per_task: float  # s a task, measured; 0 before the first measurement
+
+
+class TailShare:
+    def __init__(self) -> None:
+        self._workers: dict[str, _Pace] = {}
+
+    def per_task(self, worker: str, fallback: float) -> float:
+        p = self._workers.get(worker)
+        return p.per_task if p is not None and p.per_task > 0 else max(fallback, 1e-6)
+
+    def queried(self, worker: str, now: float, buffered: int, results: int, fallback: float) -> None:
+        """A query of ``worker``: it holds ``buffered`` tasks not yet simulated and returns ``results``
+        done since its last query. Its pace is measured only when it still holds tasks: then it was
+        simulating all the time in between (a worker that ran dry also waited)."""
+        p = self._workers.get(worker)
+        if p is None:
+            p = self._add(worker, now)
+        elif buffered > 0 and results > 0 and now > p.last_query:
+            measured = (now - p.last_query) / results
+            p.per_task = measured if p.per_task <= 0 else p.per_task + (measured - p.per_task) * PACE_WEIGHT
+        p.last_query = now
+        p.busy_until = now + buffered * self.per_task(worker, fallback)
+
+    def given(self, worker: str, n: int, now: float, fallback: float) -> None:
+        p = self._workers.get(worker) or self._add(worker, now)
+        p.busy_until = max(now, p.busy_until) + n * self.per_task(worker, fallback)
+
+    def _add(self, worker: str, now: float) -> _Pace:
+        while len(self._workers) >= MAX_TRACKED:
+            del self._workers[next(iter(self._workers))]
+        p = self._workers[worker] = _Pace(now, now, 0.0)
+        return p
+
+    def forget(self, worker: str) -> None:
+        self._workers.pop(worker, None)
+
+    def share(
+        self, worker: str, want: int, left: int, workers: Collection[str], now: float, fallback: float
+    ) -> int:
+        """How many of the ``left`` tasks of a generation ``worker`` (asking for ``want``) gets: its
+        part of a common finish of ``workers`` (the live ones), the time T at which, each at its own
+        pace, they have simulated what they hold and the ``left`` tasks. A worker already busy past T
+        gets none now (it asks again before it runs dry); one with less than a task in hand gets one
+        at least, so that it never idles while there is work. Past ``WATER_FILL_WORKERS`` workers a
+        sum over them all per query costs too much: each gets its even part of what is left.
+        ``fallback``: s a task for a worker whose pace is not measured yet."""
+        n_workers = len(workers)
+        if n_workers < 2:
+            return want
+        mine = self._in_hand(worker, now)
+        pace = self.per_task(worker, fallback)
+        at_least = 1 if mine < pace else 0
+        if left < n_workers:  # a task each at most
+            return min(want, at_least)
+        if n_workers > WATER_FILL_WORKERS:
+            return max(at_least, min(want, -(-left // n_workers)))
+        rate = hand = 0.0  # tasks a second of all of them; their work in hand, in tasks
+        for w in workers:
+            p = self.per_task(w, fallback)
+            rate += 1.0 / p
+            hand += self._in_hand(w, now) / p
+        finish = (left + hand) / rate
+        return max(at_least, min(want, left, round((finish - mine) / pace)))
+
+    def _in_hand(self, worker: str, now: float) -> float:
+        p = self._workers.get(worker)
+        return max(0.0, p.busy_until - now) if p is not None else 0.0

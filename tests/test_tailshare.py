@@ -1,0 +1,217 @@
+"""A generation's last tasks shared out so that the workers finish together (coordinator/tailshare.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import deque
+
+import pytest
+import zenoh
+
+from coordinator.tailshare import MAX_TRACKED, WATER_FILL_WORKERS, TailShare
+from farm.bus import session_config
+from farm.config import load_config
+from farm.termination import complete_profile
+from farm.wire import WireResult
+from tests.farmkit import ROOT, TEST_RUN_KEY
+
+MS = 1e-3
+
+
+def test_all_it_wants_while_there_is_enough_for_every_ask():
+    t = TailShare()
+    assert t.share("a", 13, 26, {"a", "b"}, 0.0, MS) == 13
+    assert t.share("a", 13, 100, {"a"}, 0.0, MS) == 13  # alone: nobody to wait for it
+
+
+def test_the_first_to_ask_does_not_take_the_last_batch_alone():
+    """The demo's case: b got 15 tasks at 0 and has simulated 13 of them (its results come with its
+    next query); a asks at 16.6 ms with 2 left in hand. A count of tasks held would give a all 13 it
+    wants; in time, a gets what brings it to the mean finish, and b the rest."""
+    t, wall = TailShare(), 1.25 * MS  # the workers' mean simulation time: their pace is a little more
+    for w in "ab":
+        t.queried(w, 0.0, 0, 0, wall)
+        t.given(w, 15, 0.0, wall)
+    t.queried("a", 16.6 * MS, 2, 13, wall)  # its pace: 16.6 ms for 13 results
+    n_a = t.share("a", 13, 22, {"a", "b"}, 16.6 * MS, wall)
+    t.given("a", n_a, 16.6 * MS, wall)
+    t.queried("b", 17.0 * MS, 2, 13, wall)
+    n_b = t.share("b", 13, 22 - n_a, {"a", "b"}, 17.0 * MS, wall)
+    assert n_a < 13 and 21 <= n_a + n_b <= 22  # one may be left, for whoever asks next
+    finish_a = 16.6 * MS + (2 + n_a) * t.per_task("a", wall)
+    finish_b = 17.0 * MS + (2 + n_b) * t.per_task("b", wall)
+    assert abs(finish_a - finish_b) <= 1.5 * max(t.per_task("a", wall), t.per_task("b", wall))
+
+
+def test_a_slow_worker_gets_a_smaller_share():
+    t = TailShare()
+    for w, pace in (("fast", 1 * MS), ("slow", 4 * MS)):
+        t.queried(w, 0.0, 0, 0, MS)
+        t.queried(w, 10 * pace, 1, 10, MS)  # 10 results in 10 paces, one still in hand
+    assert t.per_task("slow", MS) == pytest.approx(4 * t.per_task("fast", MS))
+    fast = t.share("fast", 20, 20, {"fast", "slow"}, 40 * MS, MS)
+    slow = t.share("slow", 20, 20, {"fast", "slow"}, 40 * MS, MS)
+    assert slow < fast
+
+
+def test_a_worker_that_ran_dry_is_not_measured_as_slow():
+    """Between two queries a worker that ran out of tasks also waited: no pace from that interval."""
+    t = TailShare()
+    t.queried("a", 0.0, 0, 0, 2 * MS)
+    t.queried("a", 10 * MS, 2, 10, 2 * MS)  # busy all along: 1 ms a task
+    t.queried("a", 50 * MS, 0, 2, 2 * MS)  # dry: 2 results in 40 ms is no pace
+    assert t.per_task("a", 2 * MS) == pytest.approx(1 * MS)
+
+
+def test_none_for_a_worker_busy_past_the_finish_one_at_least_for_a_dry_one():
+    t = TailShare()
+    t.queried("a", 0.0, 0, 0, MS)
+    t.given("a", 10, 0.0, MS)  # 10 ms in hand: the 4 left end sooner on b
+    assert t.share("a", 13, 4, {"a", "b"}, 0.0, MS) == 0  # it asks again before it runs dry
+    assert t.share("b", 13, 4, {"a", "b"}, 0.0, MS) == 4
+    assert t.share("b", 13, 3, {"a", "b", "c", "d"}, 0.0, MS) == 1  # fewer than workers: one each
+    assert t.share("a", 13, 3, {"a", "b", "c", "d"}, 0.0, MS) == 0
+    assert t.share("a", 13, 4, {"a", "b"}, 9.5 * MS, MS) >= 1  # under a task in hand: one at least
+
+
+def test_many_workers_take_their_even_part_without_a_sum_over_them():
+    t = TailShare()
+    workers = {f"w{i}" for i in range(WATER_FILL_WORKERS + 1)}
+    assert t.share("w0", 13, 10 * len(workers), workers, 0.0, MS) == 10
+    assert t.share("w0", 13, 100 * len(workers), workers, 0.0, MS) == 13
+
+
+def test_strangers_ids_cannot_grow_it_without_bound():
+    t = TailShare()
+    for i in range(MAX_TRACKED + 50):
+        t.queried(f"w{i}", 0.0, 0, 0, MS)
+    assert len(t._workers) == MAX_TRACKED
+    t.forget(f"w{MAX_TRACKED + 49}")
+    assert len(t._workers) == MAX_TRACKED - 1
+
+
+def _generation_tails(share: bool, paces: dict[str, float], generations: int = 12) -> list[float]:
+    """Two workers, in virtual time, against a real coordinator and its real CMA-ES (the demo's
+    config, checks off): each asks for a batch at a low water of 2 tasks, as farm workers do, and
+    its results ride on its next query. Returns each generation's tail: from the first worker's
+    running dry to the generation's last result."""
+    from coordinator.coordinator import Coordinator
+
+    cfg = load_config(ROOT / "configs" / "demo.toml")
+    no_checks = dataclasses.replace(cfg.farm, verify_fraction=0.0, verify_bests=False)
+    cfg = dataclasses.replace(cfg, farm=no_checks)
+    session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
+    try:
+        c = Coordinator(cfg, session, "unit-run", run_key=TEST_RUN_KEY)
+        if not share:
+            c.tail.share = lambda worker, want, *rest: want  # type: ignore[method-assign]
+        c.stats.workers_alive = set(paces)
+        c.stats.eval_wall = min(paces.values())
+        steps = cfg.task.sim.n_steps
+        buffer: dict[str, deque] = {w: deque() for w in paces}
+        done: dict[str, list] = {w: [] for w in paces}
+        clock = dict.fromkeys(paces, 0.0)  # when each worker next acts
+        tails: list[float] = []
+        first_dry: float | None = None
+        generation = c.engine.stats.tournaments
+        batch = 13
+        while c.engine.stats.tournaments < generation + generations:
+            w = min(clock, key=clock.__getitem__)
+            now = clock[w]
+            if len(buffer[w]) <= 2:  # low water: a query with the results so far
+                results = done[w]
+                done[w] = []
+                c.tail.queried(w, now, len(buffer[w]), len(results), c.stats.eval_wall)
+                before = c.engine.stats.tournaments
+                for r in results:
+                    c._on_result(w, r, now)
+                if c.engine.stats.tournaments != before and first_dry is not None:
+                    tails.append(now - first_dry)
+                    first_dry = None
+                buffer[w].extend(c._take(w, batch + 2 - len(buffer[w]), now))
+            if buffer[w]:
+                t = buffer[w].popleft()
+                profile = complete_profile(1.0, steps)
+                done[w].append(WireResult(t.eval_id, t.attempt, profile, 0.0, token=t.token))
+                clock[w] = now + paces[w]
+            else:  # dry: it asks again a little later (a held query, in a real farm)
+                if first_dry is None:
+                    first_dry = now
+                clock[w] = now + 0.1 * min(paces.values())
+        return tails[1:]  # the first generation starts with both dry
+    finally:
+        session.close()
+
+
+@pytest.mark.parametrize("paces", [{"a": 1.3 * MS, "b": 1.3 * MS}, {"fast": 1.0 * MS, "slow": 3.0 * MS}])
+def test_a_generations_tail_is_shorter_when_shared_out(paces):
+    """With the share, the first worker to run dry waits at most about two of the slowest worker's
+    tasks a generation; without it (the last batch to whoever asks) longer, in both farms."""
+    shared = _generation_tails(True, paces)
+    unshared = _generation_tails(False, paces)
+    slowest = max(paces.values())
+    mean_shared = sum(shared) / len(shared)
+    assert mean_shared <= 2 * slowest, shared
+    assert mean_shared < 0.7 * sum(unshared) / len(unshared), (shared, unshared)
+
+
+def _slow_workers_share(tmp_path, share: bool) -> tuple[float, float]:
+    """A real CMA-ES run over real Zenoh with two worker processes, one five times slower than the
+    other (stand-in evaluations of 2 and 10 ms): the slow one's part of the evaluations, and the
+    seconds the fast one waited for work (its last log line)."""
+    import re
+
+    from tests.farmkit import RunningCoordinator, WorkerProcess
+
+    cfg = load_config(ROOT / "configs" / "demo.toml")
+    cfg = dataclasses.replace(
+        cfg,
+        engine=dataclasses.replace(cfg.engine, max_tournaments=25, max_wall_time=120.0),
+        farm=dataclasses.replace(cfg.farm, verify_fraction=0.0, verify_bests=False),
+    )
+    run = RunningCoordinator(cfg)
+    if not share:
+        run.coordinator.tail.share = lambda worker, want, *rest: want  # type: ignore[method-assign]
+    run.start()
+    procs = [
+        WorkerProcess(run.endpoint, tmp_path / f"{name}-{share}.log", "--fake-eval-time", seconds)
+        for name, seconds in (("fast", "0.002"), ("slow", "0.010"))
+    ]
+    try:
+        run.finish(timeout=120)
+    finally:
+        run.close()
+        logs = [p.stop() for p in procs]
+    done = [int(re.search(r"worker stopping: (\d+) evaluations", text).group(1)) for text in logs]
+    waited = float(re.search(r"; ([\d.]+) s waited for work", logs[0]).group(1))
+    return done[1] / sum(done), waited
+
+
+def test_a_slow_worker_takes_less_of_each_generation_through_the_real_farm(tmp_path):
+    """At a sixth of the farm's speed the slow worker's fair part is a sixth. Taking the batches it
+    asks for, it held 15 of every 52 candidates (29 %), and each generation waited for it; shared
+    out, it takes what it can finish with the fast one, and the fast one waits less for it."""
+    shared, fast_waited = _slow_workers_share(tmp_path, True)
+    unshared, fast_waited_unshared = _slow_workers_share(tmp_path, False)
+    assert shared < 0.2 < unshared, (shared, unshared)
+    assert fast_waited < fast_waited_unshared, (fast_waited, fast_waited_unshared)
+
+
+def test_cmaes_says_what_is_left_of_its_generation_and_the_gp_has_none():
+    from coordinator.optimizer import make_optimizer
+
+    cfg = load_config(ROOT / "configs" / "demo.toml")
+    es = make_optimizer(cfg)
+    popsize = cfg.cmaes.popsize
+    assert es.generation_left == popsize  # the first ask samples a generation
+    first = es.ask(14)
+    assert es.generation_left == popsize - 14
+    rest = es.ask(popsize)
+    assert len(rest) == popsize - 14 and es.generation_left == 0
+    for r in first + rest[:-1]:
+        es.tell(r.eval_id, complete_profile(1.0, cfg.task.sim.n_steps))
+    assert es.generation_left == 0  # one still out: the next generation waits for it
+    es.tell(rest[-1].eval_id, complete_profile(1.0, cfg.task.sim.n_steps))
+    assert es.generation_left == popsize
+    gp = make_optimizer(dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, optimizer="gp")))
+    assert gp.generation_left is None
