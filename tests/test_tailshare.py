@@ -16,6 +16,7 @@ from farm.wire import WireResult
 from tests.farmkit import ROOT, TEST_RUN_KEY
 
 MS = 1e-3
+SLOW_TASK = "0.016"  # s: the slow real worker, eight times slower than the fast one (2 ms)
 
 
 def test_all_it_wants_while_there_is_enough_for_every_ask():
@@ -156,8 +157,8 @@ def test_a_generations_tail_is_shorter_when_shared_out(paces):
 
 
 def _slow_workers_share(tmp_path, share: bool) -> tuple[float, float]:
-    """A real CMA-ES run over real Zenoh with two worker processes, one five times slower than the
-    other (stand-in evaluations of 2 and 10 ms): the slow one's part of the evaluations, and the
+    """A real CMA-ES run over real Zenoh with two worker processes, one eight times slower than the
+    other (stand-in evaluations of 2 and 16 ms): the slow one's part of the evaluations, and the
     seconds the fast one waited for work (its last log line)."""
     import re
 
@@ -175,7 +176,7 @@ def _slow_workers_share(tmp_path, share: bool) -> tuple[float, float]:
     run.start()
     procs = [
         WorkerProcess(run.endpoint, tmp_path / f"{name}-{share}.log", "--fake-eval-time", seconds)
-        for name, seconds in (("fast", "0.002"), ("slow", "0.010"))
+        for name, seconds in (("fast", "0.002"), ("slow", SLOW_TASK))
     ]
     try:
         run.finish(timeout=120)
@@ -188,12 +189,13 @@ def _slow_workers_share(tmp_path, share: bool) -> tuple[float, float]:
 
 
 def test_a_slow_worker_takes_less_of_each_generation_through_the_real_farm(tmp_path):
-    """At a sixth of the farm's speed the slow worker's fair part is a sixth. Taking the batches it
-    asks for, it held 15 of every 52 candidates (29 %), and each generation waited for it; shared
-    out, it takes what it can finish with the fast one, and the fast one waits less for it."""
+    """At a ninth of the farm's speed the slow worker's fair part is a ninth (11 %). Taking the
+    batches it asks for, it did 16-17 % and each generation waited for it; shared out, it takes what
+    it can finish with the fast one (12-13 %), and the fast one waits less for it. Both runs under
+    the same load, compared with each other."""
     shared, fast_waited = _slow_workers_share(tmp_path, True)
     unshared, fast_waited_unshared = _slow_workers_share(tmp_path, False)
-    assert shared < 0.2 < unshared, (shared, unshared)
+    assert shared < unshared - 0.02, (shared, unshared)
     assert fast_waited < fast_waited_unshared, (fast_waited, fast_waited_unshared)
 
 

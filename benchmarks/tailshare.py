@@ -1,0 +1,114 @@
+"""A CMA-ES generation shared out so that the workers end it together (coordinator/tailshare.py).
+
+    python benchmarks/tailshare.py [--rounds 2] [--generations 25] [--demo-seconds 20]
+
+1. **The model.** Two workers in virtual time against a real coordinator and its real CMA-ES (the
+   demo's config, checks off), asking for batches at a low water of 2 tasks as farm workers do: each
+   generation's tail, from the first worker's running dry to the generation's last result, with the
+   share and without it (the last batch to whoever asks). Deterministic: every machine prints the same.
+2. **Two real workers, one eight times slower** (stand-in evaluations of 2 and 16 ms, real Zenoh,
+   real processes), share on and off in alternation: the slow one's part of the evaluations, the
+   run's time for ``--generations`` generations, and how long the fast one waited for work.
+3. **The demo's workers' waiting** (``--demo-seconds`` > 0): configs/demo.toml with two `farm worker`
+   processes beside the coordinator (the local workers are quiet; these print their last line): the
+   share of their time each waited for work, with this build.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).parent.parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
+sys.path.insert(0, str(ROOT))
+from tests.test_tailshare import _generation_tails, _slow_workers_share  # noqa: E402
+
+MS = 1e-3
+
+
+def model(generations: int) -> None:
+    print("\n1. The model: a generation's tail (first worker dry -> last result), mean over generations\n")
+    print("| workers' paces | shared | not shared |")
+    print("|---|---|---|")
+    for paces in ({"a": 1.3 * MS, "b": 1.3 * MS}, {"fast": 1.0 * MS, "slow": 3.0 * MS}):
+        shared = _generation_tails(True, paces, generations)
+        unshared = _generation_tails(False, paces, generations)
+        label = ", ".join(f"{v / MS:.1f} ms" for v in paces.values())
+        on, off = (sum(t) / len(t) / MS for t in (shared, unshared))
+        print(f"| {label} | {on:.2f} ms | {off:.2f} ms |")
+
+
+def heterogeneous(rounds: int) -> None:
+    print("\n2. Two real workers, 2 ms and 16 ms a task, 25 CMA-ES generations of 52\n")
+    print("| round | share | slow worker's part | run | fast worker waited |")
+    print("|---|---|---|---|---|")
+    for r in range(1, rounds + 1):
+        for share in (False, True):
+            with tempfile.TemporaryDirectory() as d:
+                t0 = time.monotonic()
+                part, waited = _slow_workers_share(Path(d), share)
+                took = time.monotonic() - t0
+            print(f"| {r} | {'on' if share else 'off'} | {part:.1%} | {took:.2f} s | {waited:.2f} s |")
+
+
+def demo_waits(seconds: float) -> None:
+    print(f"\n3. The demo's config, two `farm worker` processes, {seconds:g} s: time waited for work\n")
+    with tempfile.TemporaryDirectory() as d:
+        cfg = Path(d) / "demo.toml"
+        text = (ROOT / "configs/demo.toml").read_text()
+        text = re.sub(r"max_wall_time = \d+", f"max_wall_time = {seconds:g}", text)
+        cfg.write_text(re.sub(r'output = ".*"', f'output = "{d}/demo-{{run}}.mcap"', text))
+        farm = [sys.executable, "-m", "app"]
+        coordinator = subprocess.Popen(
+            [*farm, "coordinator", "--config", str(cfg), "--listen", "tcp/127.0.0.1:7598"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            cwd=ROOT,
+        )
+        workers = [
+            subprocess.Popen(
+                [*farm, "worker", "--connect", "tcp/127.0.0.1:7598", "--procs", "1", "--exit-after-run"],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+                cwd=ROOT,
+            )
+            for _ in range(2)
+        ]
+        out, _ = coordinator.communicate(timeout=seconds + 120)
+        done = re.search(r"^done: (\d+) evaluations.*?\((\d+)/s\)", out, re.M)
+        print("| worker | evaluations | waited for work | of the run |")
+        print("|---|---|---|---|")
+        for i, w in enumerate(workers):
+            _, err = w.communicate(timeout=60)
+            m = re.search(r"worker stopping: (\d+) evaluations.*; ([\d.]+) s waited for work", err)
+            if m is None:
+                print(f"| {i} | ? | (no last line: {err.strip().splitlines()[-1:]}) | |")
+                continue
+            print(f"| {i} | {m.group(1)} | {float(m.group(2)):.1f} s | {float(m.group(2)) / seconds:.0%} |")
+        if done is not None:
+            print(f"\nthe run: {done.group(1)} evaluations, {done.group(2)}/s")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rounds", type=int, default=2, help="rounds of part 2")
+    ap.add_argument("--generations", type=int, default=12, help="generations of the model")
+    ap.add_argument("--demo-seconds", type=float, default=20.0, help="part 3's run time (0: skip)")
+    args = ap.parse_args()
+    print("A CMA-ES generation shared out (`python benchmarks/tailshare.py`)")
+    model(args.generations)
+    heterogeneous(args.rounds)
+    if args.demo_seconds > 0:
+        demo_waits(args.demo_seconds)
+
+
+if __name__ == "__main__":
+    main()
