@@ -516,16 +516,20 @@ class Coordinator:
         if self.dispatch_gate is not None and not self.dispatch_gate():
             return ()
         want = min(want, self.quota.allowance(worker, now))
-        left = self.engine.generation_left
-        if want > 0 and left is not None:  # a generation's tasks shared so that the workers end it together
-            left += len(self.checks.queue) + len(self.dispatch.redispatch)
-            want = self.tail.share(worker, want, left, self.stats.workers_alive, now, self.stats.eval_wall)
         if want <= 0:
             return ()
         reqs: list[EvalRequest] = []
         if self.checks.queue and self.quota.standing(worker, now) is not Standing.PROBATION:
-            # checks first (a held result holds up the engine), never to a worker on probation
+            # checks first (a held result holds up the engine), never to a worker on probation, and
+            # never held back by the share below: only the workers that did not answer may check
             reqs = self.checks.requests_for(worker, want)
+        left = self.engine.generation_left
+        if left is not None and len(reqs) < want:  # a generation shared so that the workers end it together
+            left += len(self.dispatch.redispatch)
+            share = self.tail.share(
+                worker, want - len(reqs), left, self.stats.workers_alive, now, self.stats.eval_wall
+            )
+            want = len(reqs) + share
         reqs += self.dispatch.take_redispatched(want - len(reqs), self.checks.held)
         if len(reqs) < want:
             reqs.extend(self.engine.ask(want - len(reqs)))

@@ -217,3 +217,33 @@ def test_cmaes_says_what_is_left_of_its_generation_and_the_gp_has_none():
     assert es.generation_left == popsize
     gp = make_optimizer(dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, optimizer="gp")))
     assert gp.generation_left is None
+
+
+def test_a_check_goes_out_at_once_however_busy_its_only_possible_checker():
+    """A check can be answered only by a worker that did not give the result: the share must not
+    keep it back from a busy one (with two workers, the other is the only checker there is)."""
+    from coordinator.coordinator import Coordinator
+
+    cfg = load_config(ROOT / "configs" / "demo.toml")
+    cfg = dataclasses.replace(cfg, farm=dataclasses.replace(cfg.farm, verify_fraction=1.0))
+    session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
+    try:
+        c = Coordinator(cfg, session, "unit-run", run_key=TEST_RUN_KEY)
+        c.stats.workers_alive = {"a", "b"}
+        c.stats.eval_wall = MS
+        for w in "ab":  # proven workers, each allowed more than half a generation
+            for _ in range(20):
+                c.quota.returned(w, 0.0)
+        a = c._take("a", 64, 0.0)
+        b = c._take("b", 64, 0.0)
+        assert len(a) + len(b) == cfg.cmaes.popsize and c.engine.generation_left == 0
+        t = a[0]
+        result = WireResult(
+            t.eval_id, t.attempt, complete_profile(1.0, cfg.task.sim.n_steps), MS, token=t.token
+        )
+        c._on_result("a", result, 1 * MS)
+        assert t.eval_id in c.checks.held  # b must check it; b holds 20 ms of work
+        got = c._take("b", 13, 2 * MS)
+        assert [x.eval_id for x in got] == [t.eval_id]
+    finally:
+        session.close()
