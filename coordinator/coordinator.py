@@ -103,7 +103,9 @@ class Coordinator:
         self._queries_lock = threading.Lock()
         self._queries_closed = False  # set by close(): a query that comes after ends at once
         self._held: deque[HeldQuery] = deque()
-        self.tail = TailShare()  # a generation's last tasks shared out so that workers end together
+        # a generational optimiser's (CMA-ES's) generation shared out so that the workers end it
+        # together; the GP is steady state, and its queries keep no such books
+        self.tail = TailShare() if self.engine.generation_left is not None else None
         # newcomers share half of what the optimiser can have in flight
         in_flight_cap = self.engine.in_flight_capacity
         self.quota = WorkerQuota(cfg.farm.min_deadline, newcomer_pool=max(16, in_flight_cap // 2))
@@ -315,7 +317,8 @@ class Coordinator:
         self.stats.workers_alive.discard(worker)
         # its waiting query leads nowhere now: tasks sent there would only come back by deadline
         self._held = deque(h for h in self._held if h.worker != worker)
-        self.tail.forget(worker)
+        if self.tail is not None:
+            self.tail.forget(worker)
         mine = self.dispatch.of_worker(worker)
         if mine:
             self.stats.lost_workers += 1
@@ -416,7 +419,8 @@ class Coordinator:
         if self._closing or self.engine.done(now - self.stats.started):
             self._reply(q, WorkReply(self.run_id, self.task_hash, (), True), session, seq)
             return
-        self.tail.queried(req.worker, now, req.buffered, len(req.results), self.stats.eval_wall)
+        if self.tail is not None:
+            self.tail.queried(req.worker, now, req.buffered, len(req.results), self.stats.eval_wall)
         tasks = self._take(req.worker, req.want, now)
         if tasks or req.buffered > 0 or req.want == 0:
             self._reply(q, self._work_reply(tasks), session, seq)
@@ -524,7 +528,7 @@ class Coordinator:
             # never held back by the share below: only the workers that did not answer may check
             reqs = self.checks.requests_for(worker, want)
         left = self.engine.generation_left
-        if left is not None and len(reqs) < want:  # a generation shared so that the workers end it together
+        if self.tail is not None and left is not None and len(reqs) < want:
             left += len(self.dispatch.redispatch)
             share = self.tail.share(
                 worker, want - len(reqs), left, self.stats.workers_alive, now, self.stats.eval_wall
@@ -533,7 +537,7 @@ class Coordinator:
         reqs += self.dispatch.take_redispatched(want - len(reqs), self.checks.held)
         if len(reqs) < want:
             reqs.extend(self.engine.ask(want - len(reqs)))
-        if reqs:
+        if reqs and self.tail is not None:
             self.tail.given(worker, len(reqs), now, self.stats.eval_wall)
         return self.dispatch.issue(reqs, worker, now)
 

@@ -247,3 +247,17 @@ def test_a_check_goes_out_at_once_however_busy_its_only_possible_checker():
         assert [x.eval_id for x in got] == [t.eval_id]
     finally:
         session.close()
+
+
+def test_a_gp_coordinator_keeps_no_pace_books():
+    """The GP is steady state: its queries, on the hot path of the 500-worker farm, skip the share."""
+    from coordinator.coordinator import Coordinator
+
+    cfg = load_config(ROOT / "configs" / "demo.toml")
+    session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
+    try:
+        gp = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, optimizer="gp"))
+        assert Coordinator(gp, session, "unit-gp", run_key=TEST_RUN_KEY).tail is None
+        assert Coordinator(cfg, session, "unit-cmaes", run_key=TEST_RUN_KEY).tail is not None
+    finally:
+        session.close()
