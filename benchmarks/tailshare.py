@@ -12,11 +12,16 @@
 3. **The demo's workers' waiting** (``--demo-seconds`` > 0): configs/demo.toml with two `farm worker`
    processes beside the coordinator (the local workers are quiet; these print their last line): the
    share of their time each waited for work, with this build.
+4. **A generation's end, timed** (``--demo-seconds`` > 0): the same config with the coordinator in
+   this process (no record) and two `farm worker` processes; its queries are timed as they come: per
+   generation, its length, the tail (from the first worker's running dry to the generation's last
+   result) and the turn (from that last result's query to the answer of the worker that waited).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import re
 import subprocess
 import sys
@@ -97,6 +102,76 @@ def demo_waits(seconds: float) -> None:
             print(f"\nthe run: {done.group(1)} evaluations, {done.group(2)}/s")
 
 
+def generation_ends(seconds: float) -> None:
+    from coordinator.coordinator import Coordinator
+    from coordinator.tailshare import TailShare
+    from farm.config import load_config
+    from tests.farmkit import RunningCoordinator, WorkerProcess
+
+    print(f"\n4. A generation's end, the demo's config, coordinator in process (no record), {seconds:g} s\n")
+    cfg = load_config(ROOT / "configs/demo.toml")
+    cfg = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, max_wall_time=seconds))
+    queries: list[tuple[float, int]] = []  # (when, tasks held) of every query, as it came
+    takes: list[tuple[float, int, int]] = []  # (when, tasks given, generations told) of every hand-out
+    queried, take = TailShare.queried, Coordinator._take
+
+    def timed_queried(self: TailShare, worker: str, now: float, buffered: int, *rest: float) -> None:
+        queries.append((time.perf_counter(), buffered))
+        queried(self, worker, now, buffered, *rest)  # type: ignore[arg-type]
+
+    def timed_take(self: Coordinator, worker: str, want: int, now: float) -> tuple:
+        got = take(self, worker, want, now)
+        takes.append((time.perf_counter(), len(got), self.engine.stats.tournaments))
+        return got
+
+    TailShare.queried, Coordinator._take = timed_queried, timed_take  # type: ignore[method-assign]
+    try:
+        run = RunningCoordinator(cfg).start()
+        with tempfile.TemporaryDirectory() as d:
+            workers = [WorkerProcess(run.endpoint, Path(d) / f"w{i}.log") for i in range(2)]
+            try:
+                summary = run.finish(timeout=seconds + 120)
+            finally:
+                run.close()
+                for w in workers:
+                    w.stop()
+    finally:
+        TailShare.queried, Coordinator._take = queried, take  # type: ignore[method-assign]
+    # a generation ends at the hand-out after which one more generation is told; its tail starts at
+    # the first query of a worker holding nothing that got nothing; its turn ends at the next hand-out
+    lengths, tails, turns = [], [], []
+    dry: float | None = None
+    last_end: float | None = None
+    q = 0
+    for i, (t, given, told) in enumerate(takes):
+        while q < len(queries) and queries[q][0] <= t:
+            q += 1
+        if i and told != takes[i - 1][2]:
+            asked_at = queries[q - 1][0] if q else t
+            nxt = next((tt for tt, g, _ in takes[i + 1 :] if g), None)
+            if dry is not None and nxt is not None:
+                tails.append(asked_at - dry)
+                turns.append(nxt - asked_at)
+            if last_end is not None:
+                lengths.append(t - last_end)
+            last_end, dry = t, None
+        elif given == 0 and dry is None and q and queries[q - 1][1] == 0:
+            dry = queries[q - 1][0]
+    ms = 1e3
+    print("| what | median | 90th percentile | mean share of a generation |")
+    print("|---|---|---|---|")
+    mean_length = sum(lengths) / max(1, len(lengths))
+    for name, xs in (("a generation", lengths), ("its tail", tails), ("its turn", turns)):
+        xs = sorted(xs)
+        if not xs:
+            print(f"| {name} | - | - | - |")
+            continue
+        median, p90, share = xs[len(xs) // 2], xs[int(0.9 * len(xs))], sum(xs) / len(xs) / mean_length
+        print(f"| {name} | {median * ms:.2f} ms | {p90 * ms:.2f} ms | {share:.0%} |")
+    rate = summary.evaluations / seconds
+    print(f"\n{len(lengths)} generations, {summary.evaluations} evaluations ({rate:.0f}/s)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=2, help="rounds of part 2")
@@ -108,6 +183,7 @@ def main() -> None:
     heterogeneous(args.rounds)
     if args.demo_seconds > 0:
         demo_waits(args.demo_seconds)
+        generation_ends(args.demo_seconds)
 
 
 if __name__ == "__main__":
