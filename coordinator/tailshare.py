@@ -2,8 +2,8 @@
 
 A generational optimiser (CMA-ES) hands out a generation and can sample the next only once all of it
 is told. A worker that takes the generation's last batch alone keeps every other worker waiting for
-it: in `make demo` (52 candidates, two workers taking batches of 13) the first worker to run dry
-waited 4-5 ms a generation for the other, a tenth of a generation's 43 ms.
+it: in a model of `make demo` (52 candidates, two workers taking batches of 13; benchmarks/tailshare.py)
+the first worker to run dry waits 5 ms a generation for the other, a tenth of a generation.
 
 So once fewer tasks are left than the askers want, a worker gets what brings it to the workers' mean
 finish. A worker's work in hand is known in time, not in tasks: at each of its queries it says how
