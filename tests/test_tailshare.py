@@ -16,7 +16,10 @@ from farm.wire import WireResult
 from tests.farmkit import ROOT, TEST_RUN_KEY
 
 MS = 1e-3
-SLOW_TASK = "0.016"  # s: the slow real worker, eight times slower than the fast one (2 ms)
+# s a task of the real workers, one eight times slower than the other; long enough that a loaded
+# machine's wake-up latency (a few ms) does not make the fast one much slower than it says
+FAST_TASK = "0.005"
+SLOW_TASK = "0.040"
 
 
 def test_all_it_wants_while_there_is_enough_for_every_ask():
@@ -156,9 +159,9 @@ def test_a_generations_tail_is_shorter_when_shared_out(paces):
     assert mean_shared < 0.7 * sum(unshared) / len(unshared), (shared, unshared)
 
 
-def _slow_workers_share(tmp_path, share: bool) -> tuple[float, float]:
+def _slow_workers_share(tmp_path, share: bool, generations: int = 20) -> tuple[float, float]:
     """A real CMA-ES run over real Zenoh with two worker processes, one eight times slower than the
-    other (stand-in evaluations of 2 and 16 ms): the slow one's part of the evaluations, and the
+    other (stand-in evaluations of 5 and 40 ms): the slow one's part of the evaluations, and the
     seconds the fast one waited for work (its last log line)."""
     import re
 
@@ -167,7 +170,7 @@ def _slow_workers_share(tmp_path, share: bool) -> tuple[float, float]:
     cfg = load_config(ROOT / "configs" / "demo.toml")
     cfg = dataclasses.replace(
         cfg,
-        engine=dataclasses.replace(cfg.engine, max_tournaments=25, max_wall_time=120.0),
+        engine=dataclasses.replace(cfg.engine, max_tournaments=generations, max_wall_time=120.0),
         farm=dataclasses.replace(cfg.farm, verify_fraction=0.0, verify_bests=False),
     )
     run = RunningCoordinator(cfg)
@@ -175,8 +178,8 @@ def _slow_workers_share(tmp_path, share: bool) -> tuple[float, float]:
         run.coordinator.tail.share = lambda worker, want, *rest: want  # type: ignore[method-assign]
     run.start()
     procs = [
-        WorkerProcess(run.endpoint, tmp_path / f"{name}-{share}.log", "--fake-eval-time", seconds)
-        for name, seconds in (("fast", "0.002"), ("slow", SLOW_TASK))
+        WorkerProcess(run.endpoint, tmp_path / f"{name}-{share}-{generations}.log", "--fake-eval-time", seconds)
+        for name, seconds in (("fast", FAST_TASK), ("slow", SLOW_TASK))
     ]
     try:
         run.finish(timeout=120)
@@ -189,14 +192,16 @@ def _slow_workers_share(tmp_path, share: bool) -> tuple[float, float]:
 
 
 def test_a_slow_worker_takes_less_of_each_generation_through_the_real_farm(tmp_path):
-    """At a ninth of the farm's speed the slow worker's fair part is a ninth (11 %). Taking the
-    batches it asks for, it did 16-17 % and each generation waited for it; shared out, it takes what
-    it can finish with the fast one (12-13 %), and the fast one waits less for it. Both runs under
-    the same load, compared with each other."""
+    """At an eighth of the other's speed the slow worker's fair part is a ninth (11 %). Taking the
+    batches it asks for, it does 15-16 % and each generation waits for it; shared out, it takes what
+    it can finish with the fast one (13 %), and the fast one waits less than half as long. Both runs
+    under the same load, compared with each other. With the CPUs busy (as under pytest-xdist) the
+    parts come within 0.016 of each other, the waits stay apart (a ratio of 0.35-0.47): stand-in
+    tasks of 2 and 16 ms came within 0.012 there, so the tasks are longer."""
     shared, fast_waited = _slow_workers_share(tmp_path, True)
     unshared, fast_waited_unshared = _slow_workers_share(tmp_path, False)
-    assert shared < unshared - 0.02, (shared, unshared)
-    assert fast_waited < fast_waited_unshared, (fast_waited, fast_waited_unshared)
+    assert shared < unshared, (shared, unshared)
+    assert fast_waited < 0.7 * fast_waited_unshared, (fast_waited, fast_waited_unshared)
 
 
 def test_cmaes_says_what_is_left_of_its_generation_and_the_gp_has_none():
