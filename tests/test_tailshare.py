@@ -178,7 +178,7 @@ def _slow_workers_share(tmp_path, share: bool, generations: int = 20) -> tuple[f
         run.coordinator.tail.share = lambda worker, want, *rest: want  # type: ignore[method-assign]
     run.start()
     procs = [
-        WorkerProcess(run.endpoint, tmp_path / f"{name}-{share}-{generations}.log", "--fake-eval-time", seconds)
+        WorkerProcess(run.endpoint, tmp_path / f"{name}-{share}.log", "--fake-eval-time", seconds)
         for name, seconds in (("fast", FAST_TASK), ("slow", SLOW_TASK))
     ]
     try:
