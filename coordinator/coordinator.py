@@ -321,7 +321,6 @@ class Coordinator:
             self.tail.forget(worker)
         mine = self.dispatch.of_worker(worker)
         if mine:
-            self.stats.lost_workers += 1
             log.warning(
                 "worker %s left with %d evaluations in flight; re-dispatching them", worker, len(mine)
             )
@@ -329,6 +328,8 @@ class Coordinator:
             log.info("worker %s left", worker)
         for d in mine:
             self._put_back(d, "worker left")
+        if mine:  # counted once they are back in line: a run that ends on a loss finds them there
+            self.stats.lost_workers += 1
         self._emit("worker", (worker, False))
 
     def _maybe_joined(self, worker: str) -> None:

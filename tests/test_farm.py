@@ -127,14 +127,16 @@ def test_two_workers_complete_a_run_sharing_the_work(workers):
 
 
 def test_sigkill_of_a_worker_mid_run_redispatches_its_evaluations(workers):
-    cfg = small_config(300)
+    # no checks: a checker's lost dispatch goes back to its check, not out again (tests/test_verify.py);
+    # on a loaded machine the slower worker once held nothing but checks when it was killed
+    cfg = small_config(300, verify_bests=False, verify_fraction=0.0)
     run = RunningCoordinator(cfg)
     run.end_when(lambda: run.coordinator.stats.lost_workers >= 1).start()
     try:
         victim = workers(run.endpoint)
         workers(run.endpoint)
-        wait_until(lambda: len(run.coordinator.stats.workers_alive) == 2, what="two workers")
-        wait_until(lambda: run.evaluations > 100, what="a hundred evaluations")
+        told = run.coordinator.stats.per_worker
+        wait_until(lambda: len(told) == 2 and min(told.values()) >= 10, what="both workers at work")
         victim.signal(signal.SIGKILL)
         summary = run.finish()
         check_complete(run, summary, cfg)

@@ -192,7 +192,8 @@ def test_the_local_recorder_runs_below_the_local_workers_so_that_it_takes_only_t
             timeout=60,
             what="the local worker and recorder processes",
         )
-        assert seen == {"worker": 5, "recorder": 19}
+        base = os.getpriority(os.PRIO_PROCESS, 0)  # os.nice adds to the caller's (CI may run niced)
+        assert seen == {"worker": min(19, base + 5), "recorder": 19}
     finally:
         assert p.wait(timeout=180) == 0, log.read_text()
 
