@@ -43,7 +43,7 @@ _ALLOWED: dict[str, frozenset[str]] = {
     "collections": frozenset({"Counter", "OrderedDict", "deque"}),
     "copyreg": frozenset({"_reconstructor"}),
     "coordinator.checkpoint": frozenset({"Checkpoint"}),
-    "coordinator.cmaes": frozenset({"CmaEs"}),
+    "coordinator.cmaes": frozenset({"CmaEs", "IntoBounds"}),
     "coordinator.engine": frozenset({"Engine", "Individual"}),
     "coordinator.events": frozenset({"Best", "EvalRequest", "Stats"}),
     "coordinator.stats": frozenset({"CoordinatorStats"}),

@@ -43,6 +43,43 @@ from farm.task import ChannelSpec
 from farm.termination import Cut, ErrorProfile
 
 LOWEST_KEPT = 256
+MAXSTD_BOUNDRANGE = 1 / 3  # cma's default: a coordinate's std at most a third of its bounds' range
+
+
+class IntoBounds:
+    """cma's bound handling (BoundTransform: its linear-quadratic box transformation, a candidate's
+    genotype into the bounds) done for a whole generation at once. cma applies it candidate by
+    candidate in Python, 1.3 of the 2.3 ms that a generation of 52 cost in ask and tell; these are
+    the same elementwise operations in the same order on a (candidates, genes) array, so the
+    phenotypes are the same to the bit (tests/test_cmaes.py against cma's own)."""
+
+    def __init__(self, cma: Any, n: int, lower: float, upper: float) -> None:
+        tf = cma.transformations.BoxConstraintsLinQuadTransformation([[lower, upper]])
+        tf.initialize(n)
+        constants = (tf._lb, tf._ub, tf._al, tf._au)  # its bounds and margins, as it computes them
+        self.lb, self.ub, self.al, self.au = (np.asarray(a, dtype=float) for a in constants)
+
+    def __call__(self, genotypes: np.ndarray) -> np.ndarray:
+        y = np.array(genotypes, dtype=float, copy=True)
+        lb, ub, al, au = (np.broadcast_to(a, y.shape) for a in (self.lb, self.ub, self.al, self.au))
+        idx = (y < lb - 2 * al - (ub - lb) / 2.0) | (y > ub + 2 * au + (ub - lb) / 2.0)
+        if idx.any():  # far out: shifted by whole periods into the invertible domain
+            r = 2 * (ub[idx] - lb[idx] + al[idx] + au[idx])
+            start = lb[idx] - 2 * al[idx] - (ub[idx] - lb[idx]) / 2.0
+            y[idx] -= r * ((y[idx] - start) // r)
+        idx = y > ub + au
+        if idx.any():
+            y[idx] -= 2 * (y[idx] - ub[idx] - au[idx])
+        idx = y < lb - al
+        if idx.any():
+            y[idx] += 2 * (lb[idx] - al[idx] - y[idx])
+        idx = y < lb + al
+        if idx.any():
+            y[idx] = lb[idx] + (y[idx] - (lb[idx] - al[idx])) ** 2 / 4 / al[idx]
+        idx = y > ub - au
+        if idx.any():
+            y[idx] = ub[idx] - (y[idx] - (ub[idx] + au[idx])) ** 2 / 4 / au[idx]
+        return y
 
 
 def _import_cma() -> Any:
@@ -91,13 +128,22 @@ class CmaEs(EventSource):
         self._fixed_columns: tuple[np.ndarray, np.ndarray] | None = None  # genome(): joints, times
         # its own generator: cma's "seed" option reseeds numpy's global one, shared by everything
         self._random = np.random.RandomState(seed % (2**32))
-        options: dict[str, object] = {"randn": self._random.randn, "bounds": [-1.0, 1.0], "verbose": -9}
+        # bounded to [-1, 1] as cma's "bounds" option would (its step-size cap, its transformation),
+        # the transformation applied here to a whole generation at once (IntoBounds)
+        n = len(self._scale)
+        options: dict[str, object] = {
+            "randn": self._random.randn,
+            "maxstd": np.full(n, 2.0 * MAXSTD_BOUNDRANGE),
+            "verbose": -9,
+        }
         if cfg.popsize:
             options["popsize"] = cfg.popsize
-        self.es = cma.CMAEvolutionStrategy(np.zeros(len(self._scale)), cfg.sigma0, options)
+        self.es = cma.CMAEvolutionStrategy(np.zeros(n), cfg.sigma0, options)
+        self._into_bounds: IntoBounds | None = IntoBounds(cma, n, -1.0, 1.0)
         self._listeners: list[Callable[[Event], None]] = []
         self._next_eval = 0
         self._generation: dict[int, np.ndarray] = {}  # eval id -> candidate of the current generation
+        self._genotypes: dict[int, np.ndarray] = {}  # eval id -> its genotype, as cma asked it (tell)
         self._told: dict[int, float] = {}
         self._pending: list[int] = []  # of the current generation, not asked yet
         self._outstanding: dict[int, EvalRequest] = {}
@@ -114,38 +160,48 @@ class CmaEs(EventSource):
                 [Best(-1, -1, st.best_genome, st.best_fitness)] if st.best_genome is not None else []
             )
         self.__dict__.setdefault("_lowest", list(self._bests))
+        if "_genotypes" not in self.__dict__:  # a checkpoint of a build whose cma bounded its asks itself
+            self._into_bounds = None
+            self._genotypes = dict(self._generation)
 
     def genome(self, x: np.ndarray) -> Genome:
-        """A candidate as the spline genome the workers simulate. Its joints and times are the same for
-        every candidate: made once (a checkpoint of a build before this makes them here), shared by all
-        (read-only); the values are its own."""
+        """A candidate as the spline genome the workers simulate."""
+        return self._genomes(x[np.newaxis])[0]
+
+    def _genomes(self, xs: np.ndarray) -> list[Genome]:
+        """Candidates (rows) as spline genomes. Their joints and times are the same for every
+        candidate: made once (a checkpoint of a build before this makes them here), shared by all
+        (read-only); each one's values are its row of one read-only array, made in one step."""
         fixed = self.__dict__.get("_fixed_columns")
         if fixed is None:
             joints = self._joints.astype(np.int64)
             joints.flags.writeable = False
             fixed = self._fixed_columns = (joints, np.tile(self._times, self.bounds.n_joints))
         joints, times = fixed
-        values = np.empty((len(times), 2))
-        values[:, 0] = times
-        np.multiply(x, self._scale, out=values[:, 1])
+        values = np.empty((len(xs), len(times), 2))
+        values[:, :, 0] = times
+        np.multiply(xs, self._scale, out=values[:, :, 1])
         values.flags.writeable = False
-        return Genome(GenomeKind.SPLINE, joints, values)
+        return [Genome(GenomeKind.SPLINE, joints, v) for v in values]
 
-    def _new_request(self, x: np.ndarray) -> int:
-        eval_id = self._next_eval
-        self._next_eval += 1
-        x = np.clip(x, -1.0, 1.0)
-        self._generation[eval_id] = x
-        self._requests[eval_id] = EvalRequest(
-            eval_id, eval_id, self.genome(x), self.channel_width, False, eval_id, math.inf
-        )
-        self._pending.append(eval_id)
-        return eval_id
+    def _sample(self, n: int | None = None) -> None:
+        """A generation (``n`` None) or ``n`` fresh candidates, asked of cma and bounded."""
+        genotypes = self.es.ask(n)
+        asked = np.asarray(genotypes)
+        xs = np.clip(self._into_bounds(asked) if self._into_bounds is not None else asked, -1.0, 1.0)
+        for geno, x, genome in zip(genotypes, xs, self._genomes(xs), strict=True):
+            eval_id = self._next_eval
+            self._next_eval += 1
+            self._generation[eval_id] = x
+            self._genotypes[eval_id] = geno
+            self._requests[eval_id] = EvalRequest(
+                eval_id, eval_id, genome, self.channel_width, False, eval_id, math.inf
+            )
+            self._pending.append(eval_id)
 
     def ask(self, n: int = 1) -> list[EvalRequest]:
         if not self._generation and not self.done():
-            for x in self.es.ask():
-                self._new_request(np.asarray(x))
+            self._sample()
         out: list[EvalRequest] = []
         while self._pending and len(out) < n and not self.done():
             req = self._requests[self._pending.pop(0)]
@@ -182,9 +238,10 @@ class CmaEs(EventSource):
         self._requests.pop(eval_id, None)
         if len(self._told) == len(self._generation):
             ids = sorted(self._generation)
-            self.es.tell([self._generation[i] for i in ids], [self._told[i] for i in ids])
+            self.es.tell([self._genotypes[i] for i in ids], [self._told[i] for i in ids])
             self._last_fitness = [self._told[i] for i in ids]
             self._generation.clear()
+            self._genotypes.clear()
             self._told.clear()
             st.tournaments += 1  # a generation, the unit a budget of tournaments counts
         return Told.ACCEPTED
@@ -228,8 +285,9 @@ class CmaEs(EventSource):
                 f"the last {self._losses_in_a_row} evaluations were all lost or refused, none came back"
             )
         self._generation.pop(eval_id, None)
+        self._genotypes.pop(eval_id, None)
         self._requests.pop(eval_id, None)
-        self._new_request(np.asarray(self.es.ask(1)[0]))  # a fresh sample in its place
+        self._sample(1)  # a fresh sample in its place
         st.replaced += 1
         return True
 

@@ -83,6 +83,77 @@ def test_a_candidates_genome_is_the_one_its_definition_gives_and_an_old_checkpoi
     assert es.genome(xs[0]).joints is es.genome(xs[1]).joints  # shared
 
 
+def _bounded_by_cma(seed: int, n: int, sigma0: float, popsize: int):
+    """The strategy as cma bounds it itself (the "bounds" option, the build before IntoBounds)."""
+    from coordinator.cmaes import _import_cma
+
+    cma = _import_cma()
+    randn = np.random.RandomState(seed % (2**32)).randn
+    options = {"randn": randn, "bounds": [-1.0, 1.0], "verbose": -9, "popsize": popsize}
+    return cma.CMAEvolutionStrategy(np.zeros(n), sigma0, options)
+
+
+def test_a_generation_bounded_at_once_is_cmas_own_bounding_to_the_bit():
+    """IntoBounds against cma's transformation candidate by candidate, on genotypes inside, near,
+    beyond and far beyond the bounds (the periodic shift); cma's step-size cap under "bounds" is ours."""
+    from coordinator.cmaes import MAXSTD_BOUNDRANGE, IntoBounds, _import_cma
+
+    cma = _import_cma()
+    n = 24
+    ours = IntoBounds(cma, n, -1.0, 1.0)
+    theirs = cma.transformations.BoxConstraintsLinQuadTransformation([[-1.0, 1.0]])
+    rng = np.random.default_rng(1)
+    for scale in (0.3, 0.98, 1.05, 3.0, 40.0):
+        genotypes = rng.normal(scale=scale, size=(60, n))
+        genotypes[0] = [-1.0, 1.0, -0.95, 0.95, -1.05, 1.05, -1.1, 1.1, -3.2, 3.2, 0.0, -0.0] * 2
+        bounded = ours(genotypes)
+        for g, b in zip(genotypes, bounded, strict=True):
+            assert np.array_equal(theirs(np.array(g)), b), (scale, g)
+        assert np.all((bounded >= -1.0) & (bounded <= 1.0))
+    es = _bounded_by_cma(1, n, 0.3, 10)
+    assert np.array_equal(es.opts["maxstd"], np.full(n, 2.0 * MAXSTD_BOUNDRANGE))
+
+
+# the optimum inside the bounds, far beyond them, and there with a first step size over cma's cap
+@pytest.mark.parametrize(("target", "sigma0"), [(0.4, None), (3.0, None), (3.0, 1.5)])
+def test_cma_es_asks_and_learns_what_cma_bounding_itself_would_to_the_bit(target, sigma0):
+    """The same seed, told the same fitness: every candidate of 120 generations (and a resampled
+    lost one), the mean, the step size and the covariance are cma's own under its "bounds" option; so
+    is a CmaEs from a checkpoint of the build before, whose cma bounds its asks itself."""
+    import pickle
+
+    cfg = config_from_dict(CMA)
+    if sigma0 is not None:
+        cfg = dataclasses.replace(cfg, cmaes=dataclasses.replace(cfg.cmaes, sigma0=sigma0))
+    es = CmaEs(cfg.cmaes, cfg.engine, cfg.task.bounds, cfg.task.channel, seed=7)
+    n, popsize = len(es._scale), int(es.es.popsize)
+    ref = _bounded_by_cma(7, n, cfg.cmaes.sigma0, popsize)
+    assert np.array_equal(es.es.opts["maxstd"], ref.opts["maxstd"])
+    old = CmaEs(cfg.cmaes, cfg.engine, cfg.task.bounds, cfg.task.channel, seed=7)
+    old.es = _bounded_by_cma(7, n, cfg.cmaes.sigma0, popsize)
+    del old.__dict__["_genotypes"], old.__dict__["_into_bounds"]
+    old = pickle.loads(pickle.dumps(old))  # as a checkpoint of that build unpickles
+    es.limits = old.limits = dataclasses.replace(cfg.engine, max_evaluations=10**9)
+    for generation in range(120):
+        asked = list(ref.ask())
+        if generation == 3:  # a candidate lost: resampled in its place, after the generation
+            for e in (es, old):
+                assert e.abandon(e.ask(1)[0].eval_id)
+            asked = [*asked[1:], ref.ask(1)[0]]
+        fitness = [float(np.sum((x - target) ** 2)) for x in asked]
+        for e in (es, old):
+            reqs = e.ask(1000)
+            assert len(reqs) == popsize
+            for r, x, f in zip(reqs, asked, fitness, strict=True):
+                assert np.array_equal(r.genome.values, e.genome(np.clip(x, -1.0, 1.0)).values)
+                e.tell(r.eval_id, complete_profile(f, cfg.task.sim.n_steps))
+        ref.tell(asked, fitness)
+        for e in (es, old):
+            assert e.stats.tournaments == generation + 1
+            assert np.array_equal(e.es.mean, ref.mean) and e.es.sigma == ref.sigma
+            assert np.array_equal(e.es.C, ref.C)
+
+
 def test_cma_es_improves_in_process_and_is_told_the_true_fitness():
     cfg = config_from_dict(CMA)
     summary = run_inprocess(cfg)
