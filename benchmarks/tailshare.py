@@ -6,7 +6,7 @@
    demo's config, checks off), asking for batches at a low water of 2 tasks as farm workers do: each
    generation's tail, from the first worker's running dry to the generation's last result, with the
    share and without it (the last batch to whoever asks). Deterministic: every machine prints the same.
-2. **Two real workers, one eight times slower** (stand-in evaluations of 2 and 16 ms, real Zenoh,
+2. **Two real workers, one eight times slower** (stand-in evaluations of 5 and 40 ms, real Zenoh,
    real processes), share on and off in alternation: the slow one's part of the evaluations, the
    run's time for ``--generations`` generations, and how long the fast one waited for work.
 3. **The demo's workers' waiting** (``--demo-seconds`` > 0): configs/demo.toml with two `farm worker`
@@ -16,6 +16,10 @@
    this process (no record) and two `farm worker` processes; its queries are timed as they come: per
    generation, its length, the tail (from the first worker's running dry to the generation's last
    result) and the turn (from that last result's query to the answer of the worker that waited).
+5. **The optimiser's part of a turn** (``--turn-generations``): the demo's CMA-ES asking a
+   generation and told its last result (cma's update), in this process; the generation bounded at
+   once (coordinator/cmaes.py's IntoBounds) against cma bounding its asks itself, candidate by
+   candidate (its "bounds" option, as a checkpoint of the builds before runs), in alternation.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from pathlib import Path
 ROOT = Path(__file__).parent.parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
 sys.path.insert(0, str(ROOT))
-from tests.test_tailshare import _generation_tails, _slow_workers_share  # noqa: E402
+from tests.test_tailshare import FAST_TASK, SLOW_TASK, _generation_tails, _slow_workers_share  # noqa: E402
 
 MS = 1e-3
 
@@ -50,7 +54,8 @@ def model(generations: int) -> None:
 
 
 def heterogeneous(rounds: int) -> None:
-    print("\n2. Two real workers, 2 ms and 16 ms a task, 25 CMA-ES generations of 52\n")
+    fast, slow = (float(t) / MS for t in (FAST_TASK, SLOW_TASK))
+    print(f"\n2. Two real workers, {fast:g} ms and {slow:g} ms a task, 20 CMA-ES generations of 52\n")
     print("| round | share | slow worker's part | run | fast worker waited |")
     print("|---|---|---|---|---|")
     for r in range(1, rounds + 1):
@@ -172,11 +177,73 @@ def generation_ends(seconds: float) -> None:
     print(f"\n{len(lengths)} generations, {summary.evaluations} evaluations ({rate:.0f}/s)")
 
 
+def optimiser_turn(generations: int, rounds: int = 3) -> None:
+    import pickle
+
+    import numpy as np
+
+    from coordinator.cmaes import CmaEs, _import_cma
+    from coordinator.optimizer import make_optimizer
+    from farm.config import load_config
+    from farm.termination import complete_profile
+
+    cfg = load_config(ROOT / "configs/demo.toml")
+    cfg = dataclasses.replace(
+        cfg, engine=dataclasses.replace(cfg.engine, max_evaluations=10**12, max_wall_time=1e12)
+    )
+    steps = cfg.task.sim.n_steps
+
+    def build(own_bounds: bool) -> CmaEs:
+        es = make_optimizer(cfg)
+        assert isinstance(es, CmaEs)
+        if own_bounds:
+            return es
+        options = {
+            "randn": es._random.randn,
+            "bounds": [-1.0, 1.0],
+            "verbose": -9,
+            "popsize": cfg.cmaes.popsize,
+        }
+        es.es = _import_cma().CMAEvolutionStrategy(np.zeros(len(es._scale)), cfg.cmaes.sigma0, options)
+        del es.__dict__["_genotypes"], es.__dict__["_into_bounds"]
+        return pickle.loads(pickle.dumps(es))  # as a checkpoint of the builds before unpickles
+
+    def timed(es: CmaEs) -> tuple[float, float, str]:
+        ask = tell = 0.0
+        for _ in range(generations):
+            t0 = time.perf_counter()
+            reqs = es.ask(10**6)
+            ask += time.perf_counter() - t0
+            fitness = [1e-4 * float(np.sum(r.genome.values[:, 1] ** 2)) for r in reqs]
+            for r, f in zip(reqs[:-1], fitness, strict=False):
+                es.tell(r.eval_id, complete_profile(f, steps))
+            t0 = time.perf_counter()
+            es.tell(reqs[-1].eval_id, complete_profile(fitness[-1], steps))
+            tell += time.perf_counter() - t0
+        return ask / generations, tell / generations, es.digest()
+
+    print(
+        f"\n5. The optimiser's part of a turn: CMA-ES, popsize {cfg.cmaes.popsize}, "
+        f"{generations} generations\n"
+    )
+    print("| round | bounded | ask a generation | its last tell | ask + tell | state after |")
+    print("|---|---|---|---|---|---|")
+    for r in range(1, rounds + 1):
+        for own in (False, True):
+            ask, tell, digest = timed(build(own))
+            label = "at once (IntoBounds)" if own else "by cma, per candidate"
+            print(
+                f"| {r} | {label} | {ask * 1e3:.3f} ms | {tell * 1e3:.3f} ms "
+                f"| {(ask + tell) * 1e3:.3f} ms | {digest[:12]} |"
+            )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=2, help="rounds of part 2")
     ap.add_argument("--generations", type=int, default=12, help="generations of the model")
     ap.add_argument("--demo-seconds", type=float, default=20.0, help="part 3's run time (0: skip)")
+    ap.add_argument("--turn-generations", type=int, default=300, help="generations of part 5 (0: skip)")
     args = ap.parse_args()
     print("A CMA-ES generation shared out (`python benchmarks/tailshare.py`)")
     model(args.generations)
@@ -184,6 +251,8 @@ def main() -> None:
     if args.demo_seconds > 0:
         demo_waits(args.demo_seconds)
         generation_ends(args.demo_seconds)
+    if args.turn_generations > 0:
+        optimiser_turn(args.turn_generations)
 
 
 if __name__ == "__main__":
