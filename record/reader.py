@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import json
+import struct
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -60,9 +61,19 @@ def scan(path: str | Path) -> Scan:
                         out.attachments.append((len(out.messages), r))
                     elif isinstance(r, Footer | DataEnd):
                         out.complete = out.complete or isinstance(r, Footer)
-        except (McapError, EOFError, ValueError, OSError, KeyError, ZstdError, RuntimeError) as exc:
+        except (
+            McapError,
+            EOFError,
+            ValueError,
+            OSError,
+            KeyError,
+            ZstdError,
+            RuntimeError,
+            struct.error,
+        ) as exc:
             # ZstdError, RuntimeError (lz4): a chunk whose bytes were not all there, read while its
-            # writer was still writing it or cut by a crash in the middle of its data
+            # writer was still writing it or cut by a crash in the middle of its data; struct.error:
+            # a record's fixed-size field cut short (mcap reads an index's offsets with struct)
             out.problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
     return out
 

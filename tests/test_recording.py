@@ -188,6 +188,27 @@ def test_an_existing_file_is_never_overwritten_unless_asked(tmp_path):
     assert out.returncode == 2 and "exists" in out.stderr and path.read_bytes() == b"precious"
 
 
+def test_a_record_cut_at_any_byte_scans_to_a_reason_never_an_exception(recorded_run, tmp_path):
+    """A file read while its writer writes, or left by a crash, ends anywhere: inside a chunk, a
+    message index (a CI run once met the 8 bytes of an offset half written: struct.error), the
+    summary. scan keeps what came before and says why it stopped."""
+    path, _, _ = recorded_run
+    data = path.read_bytes()
+    whole = scan(path)
+    assert whole.complete and whole.problem is None
+    rng = np.random.default_rng(0)
+    # the summary at the end (its indexes, many small records), and anywhere before it
+    cuts = sorted({*range(len(data) - 200, len(data)), *rng.integers(8, len(data), 150).tolist()})
+    cut_file = tmp_path / "cut.mcap"
+    for cut in cuts:
+        cut_file.write_bytes(data[:cut])
+        got = scan(cut_file)
+        assert got.problem, cut
+        times = [m.log_time for m in got.messages]
+        assert times == [m.log_time for m in whole.messages[: len(times)]], cut
+        assert not got.complete or len(times) == len(whole.messages), cut  # a footer read is the end
+
+
 def test_killed_coordinator_with_its_own_writer_leaves_a_readable_file_that_recovers(tmp_path):
     """--recorder inline: the file is written by the coordinator itself, so a SIGKILL leaves it
     without a footer (with a recorder process, tests/test_recorder_role.py, the recorder closes it)."""
