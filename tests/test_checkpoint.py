@@ -163,9 +163,12 @@ def _kill_after_a_checkpoint(proc, record: Path, evaluations: int = 100):
         before = s.messages[: s.attachments[-1][0]]
         return sum(topics.get(m.channel_id) == "/evaluation" for m in before) >= evaluations
 
-    wait_until(covered, timeout=120, what="a checkpoint covering some evaluations")
-    os.killpg(proc.pid, signal.SIGKILL)  # the coordinator and its local workers, no clean-up
-    proc.wait()
+    try:
+        wait_until(covered, timeout=120, what="a checkpoint covering some evaluations")
+    finally:  # killed however the wait ended: a failed test leaves no farm running into the next
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)  # the coordinator and its local workers, no clean-up
+        proc.wait()
 
 
 def _evaluations(path):

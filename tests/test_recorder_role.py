@@ -26,6 +26,7 @@ from record.feed import FeedOut, TrajectoryMatcher, digest, encode_record_query,
 from record.reader import scan
 from record.schemas import decode_trajectory, encode_trajectory
 from tests.farmkit import free_port, smoke_config_file, start_farm, wait_until
+from worker.worker import _has_subscriber
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -398,14 +399,22 @@ def test_trajectories_from_a_lying_peer_never_reach_the_file(tmp_path, way):
             assert port is not None
             liar.close()
             liar = zenoh.open(direct_link_config([], [port]))
-            time.sleep(0.5)  # linked, and told of the recorder's subscriber
         block = zenoh.CongestionControl.BLOCK
+        publishers = {
+            who: liar.declare_publisher(keys.trajectory(run, who), congestion_control=block)
+            for who in ("liar", "vm-0000000000000000")
+        }
+        # declarations travel on their own: a put before the recorder's subscriber is known here goes
+        # nowhere (a loaded CI once lost 924 of 1,000 that way), so wait until both keys match
+        wait_until(
+            lambda: all(_has_subscriber(pub) for pub in publishers.values()),
+            timeout=30,
+            what="the recorder's subscriber, seen from the liar",
+        )
         while p.poll() is None and forged < 1000:
             batch = [_payload(eval_id, value=123.0) for eval_id in range(forged, forged + 20)]
-            for who in ("liar", "vm-0000000000000000"):
-                liar.put(
-                    keys.trajectory(run, who), encode_trajectories(run, who, batch), congestion_control=block
-                )
+            for who, pub in publishers.items():
+                pub.put(encode_trajectories(run, who, batch))
             forged += 40
             time.sleep(0.005)
     finally:
