@@ -7,8 +7,9 @@
    generation's tail, from the first worker's running dry to the generation's last result, with the
    share and without it (the last batch to whoever asks). Deterministic: every machine prints the same.
 2. **Two real workers, one eight times slower** (stand-in evaluations of 5 and 40 ms, real Zenoh,
-   real processes), share on and off in alternation: the slow one's part of the evaluations, the
-   run's time for ``--generations`` generations, and how long the fast one waited for work.
+   real processes; ``--hogs N`` runs N busy loops beside them, a machine as loaded as CI's), share
+   on and off in alternation: the slow one's part of the evaluations, the run's time for 20
+   generations, and how long the fast one waited for work (the test's run, tests/test_tailshare.py).
 3. **The demo's workers' waiting** (``--demo-seconds`` > 0): configs/demo.toml with two `farm worker`
    processes beside the coordinator (the local workers are quiet; these print their last line): the
    share of their time each waited for work, with this build.
@@ -53,18 +54,29 @@ def model(generations: int) -> None:
         print(f"| {label} | {on:.2f} ms | {off:.2f} ms |")
 
 
-def heterogeneous(rounds: int) -> None:
+def heterogeneous(rounds: int, hogs: int) -> None:
     fast, slow = (float(t) / MS for t in (FAST_TASK, SLOW_TASK))
-    print(f"\n2. Two real workers, {fast:g} ms and {slow:g} ms a task, 20 CMA-ES generations of 52\n")
-    print("| round | share | slow worker's part | run | fast worker waited |")
-    print("|---|---|---|---|---|")
-    for r in range(1, rounds + 1):
-        for share in (False, True):
-            with tempfile.TemporaryDirectory() as d:
-                t0 = time.monotonic()
-                part, waited = _slow_workers_share(Path(d), share)
-                took = time.monotonic() - t0
-            print(f"| {r} | {'on' if share else 'off'} | {part:.1%} | {took:.2f} s | {waited:.2f} s |")
+    beside = f", {hogs} CPU hogs beside them" if hogs else ""
+    print(f"\n2. Two real workers, {fast:g} ms and {slow:g} ms a task, 20 CMA-ES generations of 52{beside}\n")
+    print("| round | share | slow worker's part | run | fast worker waited | waited, on against off |")
+    print("|---|---|---|---|---|---|")
+    # a loaded machine, as CI's (pytest-xdist beside the test that runs this): busy loops at nice 0
+    burn = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(hogs)]
+    try:
+        for r in range(1, rounds + 1):
+            waits = {}
+            for share in (False, True):
+                with tempfile.TemporaryDirectory() as d:
+                    t0 = time.monotonic()
+                    part, waits[share] = _slow_workers_share(Path(d), share)
+                    took = time.monotonic() - t0
+                ratio = f"{waits[True] / waits[False]:.2f}" if share and waits[False] > 0 else ""
+                on = "on" if share else "off"
+                print(f"| {r} | {on} | {part:.1%} | {took:.2f} s | {waits[share]:.2f} s | {ratio} |")
+    finally:
+        for p in burn:
+            p.kill()
+            p.wait()
 
 
 def demo_waits(seconds: float) -> None:
@@ -178,14 +190,13 @@ def generation_ends(seconds: float) -> None:
 
 
 def optimiser_turn(generations: int, rounds: int = 3) -> None:
-    import pickle
-
     import numpy as np
 
-    from coordinator.cmaes import CmaEs, _import_cma
+    from coordinator.cmaes import CmaEs
     from coordinator.optimizer import make_optimizer
     from farm.config import load_config
     from farm.termination import complete_profile
+    from tests.farmkit import as_builds_before
 
     cfg = load_config(ROOT / "configs/demo.toml")
     cfg = dataclasses.replace(
@@ -196,17 +207,7 @@ def optimiser_turn(generations: int, rounds: int = 3) -> None:
     def build(own_bounds: bool) -> CmaEs:
         es = make_optimizer(cfg)
         assert isinstance(es, CmaEs)
-        if own_bounds:
-            return es
-        options = {
-            "randn": es._random.randn,
-            "bounds": [-1.0, 1.0],
-            "verbose": -9,
-            "popsize": cfg.cmaes.popsize,
-        }
-        es.es = _import_cma().CMAEvolutionStrategy(np.zeros(len(es._scale)), cfg.cmaes.sigma0, options)
-        del es.__dict__["_genotypes"], es.__dict__["_into_bounds"]
-        return pickle.loads(pickle.dumps(es))  # as a checkpoint of the builds before unpickles
+        return es if own_bounds else as_builds_before(es)
 
     def timed(es: CmaEs) -> tuple[float, float, str]:
         ask = tell = 0.0
@@ -242,12 +243,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=2, help="rounds of part 2")
     ap.add_argument("--generations", type=int, default=12, help="generations of the model")
+    ap.add_argument("--hogs", type=int, default=0, help="CPU-bound processes beside part 2 (a loaded CI)")
     ap.add_argument("--demo-seconds", type=float, default=20.0, help="part 3's run time (0: skip)")
     ap.add_argument("--turn-generations", type=int, default=300, help="generations of part 5 (0: skip)")
     args = ap.parse_args()
     print("A CMA-ES generation shared out (`python benchmarks/tailshare.py`)")
     model(args.generations)
-    heterogeneous(args.rounds)
+    heterogeneous(args.rounds, args.hogs)
     if args.demo_seconds > 0:
         demo_waits(args.demo_seconds)
         generation_ends(args.demo_seconds)

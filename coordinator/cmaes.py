@@ -49,9 +49,10 @@ MAXSTD_BOUNDRANGE = 1 / 3  # cma's default: a coordinate's std at most a third o
 class IntoBounds:
     """cma's bound handling (BoundTransform: its linear-quadratic box transformation, a candidate's
     genotype into the bounds) done for a whole generation at once. cma applies it candidate by
-    candidate in Python, 1.3 of the 2.3 ms that a generation of 52 cost in ask and tell; these are
-    the same elementwise operations in the same order on a (candidates, genes) array, so the
-    phenotypes are the same to the bit (tests/test_cmaes.py against cma's own)."""
+    candidate in Python, most of its ask (benchmarks/tailshare.py part 5: ask and tell of a
+    generation of 52, 1.05-1.08 ms this way against 1.83-1.93 ms). These are the same elementwise
+    operations in the same order on a (candidates, genes) array, so the phenotypes are the same to
+    the bit (tests/test_cmaes.py against cma's own)."""
 
     def __init__(self, cma: Any, n: int, lower: float, upper: float) -> None:
         tf = cma.transformations.BoxConstraintsLinQuadTransformation([[lower, upper]])

@@ -5,8 +5,9 @@ is told. A worker that takes the generation's last batch alone keeps every other
 it: in a model of `make demo` (52 candidates, two workers taking batches of 13; benchmarks/tailshare.py)
 the first worker to run dry waits 5 ms a generation for the other, a tenth of a generation.
 
-So once fewer tasks are left than the askers want, a worker gets what brings it to the workers' mean
-finish. A worker's work in hand is known in time, not in tasks: at each of its queries it says how
+So a worker asking for a batch gets no more than what brings it to the workers' common finish of what
+is left (with equal workers that binds only at a generation's end; a slow worker is held to its part
+all through). A worker's work in hand is known in time, not in tasks: at each of its queries it says how
 many tasks it still holds, and its pace (seconds a task, its own: a slow machine gets less) is
 measured from the results it returned while it never ran dry. Tasks given since are added at that
 pace. A count of tasks dispatched and not answered would be wrong by a whole batch: results ride on

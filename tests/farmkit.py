@@ -89,6 +89,28 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def bounded_by_cma(seed: int, n: int, sigma0: float, popsize: int, randn=None):
+    """A cma strategy bounding its asks itself (its "bounds" option), as CmaEs ran it before IntoBounds
+    (coordinator/cmaes.py): the baseline its tests and benchmarks/tailshare.py compare with."""
+    import numpy as np
+
+    from coordinator.cmaes import _import_cma
+
+    randn = randn or np.random.RandomState(seed % (2**32)).randn
+    options = {"randn": randn, "bounds": [-1.0, 1.0], "verbose": -9, "popsize": popsize}
+    return _import_cma().CMAEvolutionStrategy(np.zeros(n), sigma0, options)
+
+
+def as_builds_before(es):
+    """A fresh CmaEs as a checkpoint of the builds before IntoBounds unpickles: its cma bounds its own
+    asks, and it has no genotypes of its own."""
+    import pickle
+
+    es.es = bounded_by_cma(0, len(es._scale), es.cfg.sigma0, int(es.es.popsize), es._random.randn)
+    del es.__dict__["_genotypes"], es.__dict__["_into_bounds"]
+    return pickle.loads(pickle.dumps(es))
+
+
 class RunningCoordinator:
     def __init__(
         self, cfg: FarmConfig, listen: str = "tcp/127.0.0.1:0", zenoh_config: Path | None = None

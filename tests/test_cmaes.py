@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 import pytest
-from farmkit import ROOT, record_farm_run
+from farmkit import ROOT, as_builds_before, bounded_by_cma, record_farm_run
 from typer.testing import CliRunner
 
 from app.cli import app
@@ -83,16 +83,6 @@ def test_a_candidates_genome_is_the_one_its_definition_gives_and_an_old_checkpoi
     assert es.genome(xs[0]).joints is es.genome(xs[1]).joints  # shared
 
 
-def _bounded_by_cma(seed: int, n: int, sigma0: float, popsize: int):
-    """The strategy as cma bounds it itself (the "bounds" option, the build before IntoBounds)."""
-    from coordinator.cmaes import _import_cma
-
-    cma = _import_cma()
-    randn = np.random.RandomState(seed % (2**32)).randn
-    options = {"randn": randn, "bounds": [-1.0, 1.0], "verbose": -9, "popsize": popsize}
-    return cma.CMAEvolutionStrategy(np.zeros(n), sigma0, options)
-
-
 def test_a_generation_bounded_at_once_is_cmas_own_bounding_to_the_bit():
     """IntoBounds against cma's transformation candidate by candidate, on genotypes inside, near,
     beyond and far beyond the bounds (the periodic shift); cma's step-size cap under "bounds" is ours."""
@@ -110,7 +100,7 @@ def test_a_generation_bounded_at_once_is_cmas_own_bounding_to_the_bit():
         for g, b in zip(genotypes, bounded, strict=True):
             assert np.array_equal(theirs(np.array(g)), b), (scale, g)
         assert np.all((bounded >= -1.0) & (bounded <= 1.0))
-    es = _bounded_by_cma(1, n, 0.3, 10)
+    es = bounded_by_cma(1, n, 0.3, 10)
     assert np.array_equal(es.opts["maxstd"], np.full(n, 2.0 * MAXSTD_BOUNDRANGE))
 
 
@@ -120,19 +110,14 @@ def test_cma_es_asks_and_learns_what_cma_bounding_itself_would_to_the_bit(target
     """The same seed, told the same fitness: every candidate of 120 generations (and a resampled
     lost one), the mean, the step size and the covariance are cma's own under its "bounds" option; so
     is a CmaEs from a checkpoint of the build before, whose cma bounds its asks itself."""
-    import pickle
-
     cfg = config_from_dict(CMA)
     if sigma0 is not None:
         cfg = dataclasses.replace(cfg, cmaes=dataclasses.replace(cfg.cmaes, sigma0=sigma0))
     es = CmaEs(cfg.cmaes, cfg.engine, cfg.task.bounds, cfg.task.channel, seed=7)
     n, popsize = len(es._scale), int(es.es.popsize)
-    ref = _bounded_by_cma(7, n, cfg.cmaes.sigma0, popsize)
+    ref = bounded_by_cma(7, n, cfg.cmaes.sigma0, popsize)
     assert np.array_equal(es.es.opts["maxstd"], ref.opts["maxstd"])
-    old = CmaEs(cfg.cmaes, cfg.engine, cfg.task.bounds, cfg.task.channel, seed=7)
-    old.es = _bounded_by_cma(7, n, cfg.cmaes.sigma0, popsize)
-    del old.__dict__["_genotypes"], old.__dict__["_into_bounds"]
-    old = pickle.loads(pickle.dumps(old))  # as a checkpoint of that build unpickles
+    old = as_builds_before(CmaEs(cfg.cmaes, cfg.engine, cfg.task.bounds, cfg.task.channel, seed=7))
     es.limits = old.limits = dataclasses.replace(cfg.engine, max_evaluations=10**9)
     for generation in range(120):
         asked = list(ref.ask())

@@ -196,8 +196,8 @@ def test_a_slow_worker_takes_less_of_each_generation_through_the_real_farm(tmp_p
     batches it asks for, it does 15-16 % and each generation waits for it; shared out, it takes what
     it can finish with the fast one (13 %), and the fast one waits less than half as long. Both runs
     under the same load, compared with each other. With the CPUs busy (as under pytest-xdist) the
-    parts come within 0.016 of each other, the waits stay apart (a ratio of 0.35-0.47): stand-in
-    tasks of 2 and 16 ms came within 0.012 there, so the tasks are longer."""
+    waits stay apart, at 0.32-0.42 of each other (`benchmarks/tailshare.py --hogs 2`, part 2);
+    stand-in tasks of 2 and 16 ms brought the parts within 0.012 there, so the tasks are longer."""
     shared, fast_waited = _slow_workers_share(tmp_path, True)
     unshared, fast_waited_unshared = _slow_workers_share(tmp_path, False)
     assert shared < unshared, (shared, unshared)
