@@ -3,6 +3,7 @@ the paper's GP, each for the same wall time, in one run (the cases interleaved).
 
     python benchmarks/engines.py [--seconds 60] [--rounds 1]
     python benchmarks/engines.py --dynamics      # only how far the engines' dynamics differ (20 s)
+    python benchmarks/engines.py --profiler      # only MuJoCo with its built-in profiler on and off
 
 Each case is ``farm coordinator --config configs/demo.toml --local-workers 2`` with ``[sim] engine``
 and ``[run] optimizer`` set (benchmarks/demo.py runs it and reads the processes' CPU). Printed per case:
@@ -16,6 +17,12 @@ between the two TCP paths, the fitness's relative difference, the rank correlati
 (what selection sees) and each engine's floor. For the walker, 8 of configs/hexapod.toml's first gaits
 on 2 robots for 2 s: whether the same walks fall, the distance's difference for those that stay up,
 and the share of the record's legs-down flags that agree.
+
+``--profiler``: MuJoCo's evaluations in process with its built-in profiler on (the bindings' default
+timer, which ``mujoco.set_mjcb_time(None)`` restores) and off (sim/mujoco_leg.py's ``profiler_off``, what
+the farm runs), alternating for ``--rounds`` rounds (3 at least): the demo's leg task with its first
+52 CMA-ES candidates, and configs/hexapod.toml's walk with its first 8 gaits; evaluations a second, the
+ratio, and whether each genome's fitness is the same to the bit.
 """
 
 from __future__ import annotations
@@ -146,13 +153,60 @@ def dynamics() -> None:
     )
 
 
+def profiler(rounds: int, seconds: float) -> None:
+    import time
+
+    import mujoco
+
+    from coordinator.optimizer import make_optimizer
+    from farm.config import load_config
+    from sim import evaluate
+    from sim.mujoco_leg import profiler_off
+
+    cases = []
+    for config, n in ((DEMO, 52), (DEMO.parent / "hexapod.toml", 8)):
+        cfg = load_config(config)
+        cases.append((config.name, cfg.task, [r.genome for r in make_optimizer(cfg).ask(n)]))
+
+    def set_profiler(on: bool) -> None:
+        if on:
+            mujoco.set_mjcb_time(None)  # the bindings' default timer
+        else:
+            assert profiler_off(), "MuJoCo's profiler could not be turned off here"
+
+    print(f"\nMuJoCo's built-in profiler, in process (`benchmarks/engines.py --profiler --rounds {rounds}`)")
+    print("| task | profiler on, evaluations/s | off | off against on | fitness the same to the bit |")
+    print("|---|---|---|---|---|")
+    for name, task, genomes in cases:
+        rates: dict[bool, list[float]] = {True: [], False: []}
+        fitness: dict[bool, list[float]] = {}
+        for _ in range(rounds):
+            for on in (True, False):
+                set_profiler(on)
+                fitness[on] = [evaluate(task, g).fitness for g in genomes]  # the world built, warm
+                n, t0 = 0, time.perf_counter()
+                while time.perf_counter() - t0 < seconds:
+                    evaluate(task, genomes[n % len(genomes)])
+                    n += 1
+                rates[on].append(n / (time.perf_counter() - t0))
+        same = fitness[True] == fitness[False]
+        on_, off = (", ".join(f"{r:.3g}" for r in rates[k]) for k in (True, False))
+        ratios = [b / a for a, b in zip(rates[True], rates[False], strict=True)]
+        print(f"| {name} | {on_} | {off} | {min(ratios):.2f}-{max(ratios):.2f}x | {same} |")
+    set_profiler(False)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=60.0, help="each run's wall time")
     ap.add_argument("--rounds", type=int, default=1, help="runs of each case")
     ap.add_argument("--rate-seconds", type=float, default=8.0)
     ap.add_argument("--dynamics", action="store_true", help="only the engines' dynamics side by side")
+    ap.add_argument("--profiler", action="store_true", help="only MuJoCo's profiler on and off")
     args = ap.parse_args()
+    if args.profiler:
+        profiler(max(args.rounds, 3), args.rate_seconds / 2)
+        return
     dynamics()
     if args.dynamics:
         return

@@ -9,10 +9,12 @@ where the chunks fall changes nothing (tests/test_mujoco.py).
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -115,6 +117,29 @@ def _log_warning(text: str) -> None:
 # MuJoCo's own handler appends every warning to MUJOCO_LOG.TXT in the working directory: a worker would
 # litter wherever it was started. The run's refusal says what happened; the text goes to the debug log.
 mujoco.set_mju_user_warning(_log_warning)
+
+
+def profiler_off() -> bool:
+    """Clear ``mjcb_time``, which turns MuJoCo's built-in profiler off; False where it could not.
+
+    MuJoCo's Python bindings (4.x) install a timer on import, and with it every step reads the clock
+    some twenty times to fill ``mjData.timer``, which nothing here reads: 42 % of the demo's
+    evaluation (benchmarks/engines.py, "profiler"). ``set_mjcb_time(None)`` restores that default, so
+    the global is cleared in the library itself. The physics does not change, bit for bit
+    (tests/test_mujoco.py)."""
+    folder = Path(mujoco.__file__).parent
+    for lib in sorted(folder.glob("libmujoco.so*")) + sorted(folder.glob("libmujoco*.dylib")):
+        try:
+            ctypes.c_void_p.in_dll(ctypes.CDLL(str(lib)), "mjcb_time").value = None
+        except (OSError, ValueError) as exc:
+            log.debug("MuJoCo's profiler stays on: %s", exc)
+            return False
+        return True
+    log.debug("MuJoCo's profiler stays on: no libmujoco beside %s", folder)
+    return False
+
+
+PROFILER_OFF = profiler_off()  # once for the process: the global is MuJoCo's, shared by every model
 
 
 def initial_state(model: mujoco.MjModel) -> tuple[mujoco.MjData, FloatArray]:

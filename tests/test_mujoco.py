@@ -77,6 +77,34 @@ def test_same_seed_same_result_bit_for_bit():
         assert np.array_equal(r.trajectory.joint_angles, a.trajectory.joint_angles)
 
 
+def test_the_profiler_is_off_and_changes_no_bit():
+    """MuJoCo's bindings time every step by default (42 % of an evaluation); sim/mujoco_leg.py turns
+    that off. A step then leaves the step timer at zero, and a run with the default timer put back
+    gives the same fitness and path, bit for bit."""
+    from sim.mujoco_leg import PROFILER_OFF, profiler_off
+
+    assert PROFILER_OFF
+    task = demo_task().with_engine(PhysicsEngine.MUJOCO)
+    model = leg_model(task.leg, task.sim)
+    data = mujoco.MjData(model)
+    mujoco.mj_step(model, data, 10)
+    step = data.timer[mujoco.mjtTimer.mjTIMER_STEP]
+    assert (step.number, step.duration) == (10, 0.0)  # counted, never timed
+    genomes = spline_genomes(3)
+    off = [evaluate(task, g) for g in genomes]
+    try:
+        mujoco.set_mjcb_time(None)  # the bindings' default timer, back
+        mujoco.mj_step(model, data)
+        assert data.timer[mujoco.mjtTimer.mjTIMER_STEP].duration > 0.0  # the test can tell on from off
+        on = [evaluate(task, g) for g in genomes]
+    finally:
+        assert profiler_off()
+    for a, b in zip(off, on, strict=True):
+        assert a.fitness == b.fitness
+        assert a.trajectory is not None and b.trajectory is not None
+        assert np.array_equal(a.trajectory.tcp, b.trajectory.tcp)
+
+
 def test_a_cut_run_reports_the_prefix_of_the_complete_run():
     """Cut by the bound or by the channel between chunks: the steps up to the cut and exactly the error
     sum of those steps, the complete run's prefix; a bound never reached changes nothing."""
