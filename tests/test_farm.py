@@ -156,8 +156,10 @@ def test_a_stopped_worker_misses_its_deadline_and_its_late_results_are_dropped(w
         # a long lease, so that only the deadline can notice the stopped worker
         sleeper = workers(run.endpoint, "--lease-ms", "20000")
         wait_until(lambda: run.evaluations > 40, what="evaluations")
-        workers(run.endpoint)
+        # stopped before the second starts: alone, a fast day's worker could spend the budget in the
+        # second or so a new worker takes to join, and then hold nothing to miss
         sleeper.signal(signal.SIGSTOP)
+        workers(run.endpoint)
         wait_until(lambda: run.coordinator.stats.deadline_misses >= 1, what="a missed deadline")
         time.sleep(0.5)
         sleeper.signal(signal.SIGCONT)
@@ -175,12 +177,19 @@ def test_a_stopped_worker_misses_its_deadline_and_its_late_results_are_dropped(w
 def test_a_worker_started_mid_run_gets_work(workers):
     cfg = small_config(300)
     run = RunningCoordinator(cfg)
-    per_worker = run.coordinator.stats.per_worker  # on a fast day the run was over as the second came
+    per_worker = run.coordinator.stats.per_worker
     run.end_when(lambda: len(per_worker) == 2 and min(per_worker.values()) > 10).start()
     try:
         first = workers(run.endpoint)
         wait_until(lambda: run.evaluations > 80, what="evaluations by the first worker")
-        workers(run.endpoint)
+        # held while the second starts: alone, a fast day's first worker spent the budget in the second
+        # or so a new worker takes to join (a CI run saw the newcomer get 3 results)
+        first.signal(signal.SIGSTOP)
+        try:
+            workers(run.endpoint)
+            wait_until(lambda: len(per_worker) == 2, what="results from the second worker")
+        finally:
+            first.signal(signal.SIGCONT)
         summary = run.finish()
         check_complete(run, summary, cfg)
         assert len(summary.stats.per_worker) == 2 and min(summary.stats.per_worker.values()) > 10
