@@ -28,9 +28,8 @@ def _farm(*args: str) -> list[str]:
 
 def test_two_sites_meshed_by_routers_run_one_farm_recorded_on_the_recorder_host(tmp_path):
     cfg = tmp_path / "run.toml"
-    cfg.write_text(
-        (ROOT / "configs/smoke.toml").read_text().replace("max_tournaments = 1000", "max_tournaments = 300")
-    )
+    # the smoke config's 1,000 tournaments: with 300 a fast day's run was over within a second
+    cfg.write_text((ROOT / "configs/smoke.toml").read_text())
     net = netns.Network(f"lf{os.getpid() % 100000}")
     procs = []
     logs: dict[str, Path] = {}
@@ -59,12 +58,14 @@ def test_two_sites_meshed_by_routers_run_one_farm_recorded_on_the_recorder_host(
         )
         record = tmp_path / "recorder-host" / "run.mcap"
         recorder = start(rec, "recorder", "recorder", "-o", str(record), "--wait", "120")  # scouting only
+        # the workers wait for the run, so that both sites serve it from its start: a worker that came
+        # after the coordinator could find the run over (site a's worker alone once did all of it)
+        for ns, name, router in ((worker1, "worker1", "10.77.1.1"), (worker2, "worker2", "10.77.2.1")):
+            start(ns, name, "worker", "--connect", f"tcp/{router}:7447", "--procs", "1", "--exit-after-run")
         coordinator = start(
             coord, "coordinator", "coordinator", "-c", str(cfg), "--connect", "tcp/10.77.1.1:7447",
             "--recorder", "remote", "-q",
         )  # fmt: skip
-        for ns, name, router in ((worker1, "worker1", "10.77.1.1"), (worker2, "worker2", "10.77.2.1")):
-            start(ns, name, "worker", "--connect", f"tcp/{router}:7447", "--procs", "1", "--exit-after-run")
         assert coordinator.wait(timeout=240) == 0, all_logs()
         assert recorder.wait(timeout=60) == 0, all_logs()
     finally:

@@ -408,7 +408,9 @@ def _next_end(values: bytes, end: int) -> int:
 
 
 BUDGETS = {  # a short run of each optimiser, through the default path (make demo's)
-    "gp": "[engine]\npopulation = 60\ninit_length_min = 3\ninit_length_max = 20\nmax_tournaments = 150\n",
+    # the GP's: its first complete runs are rare, and a new best is told once another worker has
+    # checked it; 150 tournaments on a fast day's MuJoCo once ended with no best told
+    "gp": "[engine]\npopulation = 60\ninit_length_min = 3\ninit_length_max = 20\nmax_tournaments = 300\n",
     "cmaes": '[run]\noptimizer = "cmaes"\n[channel]\nenabled = false\n[engine]\nmax_evaluations = 300\n',
 }
 
