@@ -123,20 +123,21 @@ def profiler_off() -> bool:
     """Clear ``mjcb_time``, which turns MuJoCo's built-in profiler off; False where it could not.
 
     MuJoCo's Python bindings (4.x) install a timer on import, and with it every step reads the clock
-    some twenty times to fill ``mjData.timer``, which nothing here reads: 42 % of the demo's
-    evaluation (benchmarks/engines.py, "profiler"). ``set_mjcb_time(None)`` restores that default, so
-    the global is cleared in the library itself. The physics does not change, bit for bit
+    some twenty times to fill ``mjData.timer``, which nothing here reads: 40 % of the demo's
+    evaluation (``benchmarks/engines.py --profiler``). ``set_mjcb_time(None)`` restores that default,
+    so the global is cleared in the library itself. The physics does not change, bit for bit
     (tests/test_mujoco.py)."""
     folder = Path(mujoco.__file__).parent
-    for lib in sorted(folder.glob("libmujoco.so*")) + sorted(folder.glob("libmujoco*.dylib")):
-        try:
-            ctypes.c_void_p.in_dll(ctypes.CDLL(str(lib)), "mjcb_time").value = None
-        except (OSError, ValueError) as exc:
-            log.debug("MuJoCo's profiler stays on: %s", exc)
-            return False
-        return True
-    log.debug("MuJoCo's profiler stays on: no libmujoco beside %s", folder)
-    return False
+    libs = sorted(folder.glob("libmujoco.so*")) + sorted(folder.glob("libmujoco*.dylib"))
+    if not libs:
+        log.debug("MuJoCo's profiler stays on: no libmujoco beside %s", folder)
+        return False
+    try:
+        ctypes.c_void_p.in_dll(ctypes.CDLL(str(libs[0])), "mjcb_time").value = None
+    except (OSError, ValueError) as exc:
+        log.debug("MuJoCo's profiler stays on: %s", exc)
+        return False
+    return True
 
 
 PROFILER_OFF = profiler_off()  # once for the process: the global is MuJoCo's, shared by every model

@@ -78,7 +78,7 @@ def test_same_seed_same_result_bit_for_bit():
 
 
 def test_the_profiler_is_off_and_changes_no_bit():
-    """MuJoCo's bindings time every step by default (42 % of an evaluation); sim/mujoco_leg.py turns
+    """MuJoCo's bindings time every step by default (40 % of an evaluation); sim/mujoco_leg.py turns
     that off. A step then leaves the step timer at zero, and a run with the default timer put back
     gives the same fitness and path, bit for bit."""
     from sim.mujoco_leg import PROFILER_OFF, profiler_off
