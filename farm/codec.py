@@ -71,8 +71,13 @@ def genome_from_dict(obj: object, bounds: GeneBounds | None = None) -> Genome:
         need = n * k * _VALUE_DTYPE.itemsize
         raise GenomeError(f"genome 'values' has {len(values_raw)} bytes; {n} {kind.value} genes need {need}")
     joints = np.frombuffer(joints_raw, dtype=_JOINT_DTYPE).astype(np.int64)
+    joints.flags.writeable = False
+    # read-only, a view of the message's bytes: no copy (Genome.from_arrays would make one)
     values = np.frombuffer(values_raw, dtype=_VALUE_DTYPE).reshape(n, k)
-    genome = Genome.from_arrays(kind, joints, values)
+    if not _VALUE_DTYPE.isnative:  # a big-endian host: native floats, as the rest of the code expects
+        values = values.astype(np.float64)
+        values.flags.writeable = False
+    genome = Genome(kind, joints, values)
     return validate(genome, bounds) if bounds is not None else genome
 
 

@@ -18,13 +18,19 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from enum import StrEnum
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 
+from farm.compiled import twin
 from farm.frozen import direct_init
+
+try:
+    from farm._genes import first_bad_gene as _compiled_first_bad_gene
+except ImportError:  # not built (no compiler at install): the pure original runs
+    _compiled_first_bad_gene = None
 
 DEFAULT_MAX_GENES = 10_000
 
@@ -95,14 +101,23 @@ class GeneBounds:
         return 0.0, self.t_end
 
     def lower_upper(self, kind: GenomeKind) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-        """Arrays of shape (n_joints, n_columns) with each column's lower and upper bound."""
-        k = len(COLUMNS[kind])
-        lo = np.empty((self.n_joints, k))
-        hi = np.empty((self.n_joints, k))
-        for j in range(self.n_joints):
-            for c in range(k):
-                lo[j, c], hi[j, c] = self.column_range(kind, j, c)
-        return lo, hi
+        """Arrays of shape (n_joints, n_columns) with each column's lower and upper bound (read-only:
+        made once per bounds and kind, since every genome's validation reads them)."""
+        return _bounds_table(self, kind)
+
+
+@lru_cache(maxsize=64)
+def _bounds_table(
+    bounds: GeneBounds, kind: GenomeKind
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    k = len(COLUMNS[kind])
+    lo = np.empty((bounds.n_joints, k))
+    hi = np.empty((bounds.n_joints, k))
+    for j in range(bounds.n_joints):
+        for c in range(k):
+            lo[j, c], hi[j, c] = bounds.column_range(kind, j, c)
+    lo.flags.writeable = hi.flags.writeable = False
+    return lo, hi
 
 
 def _frozen(a: npt.ArrayLike, dtype: type) -> npt.NDArray:
@@ -193,26 +208,46 @@ def validate(genome: Genome, bounds: GeneBounds) -> Genome:
         raise GenomeError(f"genome has {n} {what}s, more than the allowed maximum of {bounds.max_genes}")
     if n == 0:
         return genome
-    bad_joint = np.flatnonzero((genome.joints < 0) | (genome.joints >= bounds.n_joints))
-    if bad_joint.size:
-        i = int(bad_joint[0])
-        raise GenomeError(
-            f"{what} {i}: joint = {int(genome.joints[i])} is unknown; allowed joints are integers in "
-            f"[0, {bounds.n_joints - 1}]"
-        )
     lo, hi = bounds.lower_upper(genome.kind)
-    vals = genome.values
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(vals) & (vals >= lo[genome.joints]) & (vals <= hi[genome.joints])
-    if not ok.all():
-        i, c = (int(x) for x in np.argwhere(~ok)[0])
-        j = int(genome.joints[i])
-        low, high = bounds.column_range(genome.kind, j, c)
-        field = COLUMNS[genome.kind][c]
+    i, c = first_bad_gene(genome.joints, genome.values, lo, hi)
+    if i < 0:
+        return genome
+    j = int(genome.joints[i])
+    if c < 0:
         raise GenomeError(
-            f"{what} {i}: {field} = {float(vals[i, c])!r} is outside [{low:g}, {high:g}] (joint {j})"
+            f"{what} {i}: joint = {j} is unknown; allowed joints are integers in [0, {bounds.n_joints - 1}]"
         )
-    return genome
+    low, high = bounds.column_range(genome.kind, j, c)
+    field = COLUMNS[genome.kind][c]
+    raise GenomeError(
+        f"{what} {i}: {field} = {float(genome.values[i, c])!r} is outside [{low:g}, {high:g}] (joint {j})"
+    )
+
+
+def first_bad_gene_numpy(
+    joints: npt.NDArray[np.int64],
+    values: npt.NDArray[np.float64],
+    lo: npt.NDArray[np.float64],
+    hi: npt.NDArray[np.float64],
+) -> tuple[int, int]:
+    """(-1, -1) if every joint indexes a row of ``lo`` and ``hi`` and every value is finite and within
+    its joint's bounds; else the first bad gene: (i, -1) for an unknown joint (all joints are looked
+    at before any value), (i, c) for the value in column c, row by row. The pure twin of
+    farm/_genes.pyx (tests/test_compiled.py: the same answers)."""
+    if values.shape != (len(joints), lo.shape[1]) or hi.shape != lo.shape:
+        raise ValueError("the genome's and the bounds' shapes do not fit")
+    bad_joint = np.flatnonzero((joints < 0) | (joints >= lo.shape[0]))
+    if bad_joint.size:
+        return int(bad_joint[0]), -1
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(values) & (values >= lo[joints]) & (values <= hi[joints])
+    if ok.all():
+        return -1, -1
+    i, c = (int(x) for x in np.argwhere(~ok)[0])
+    return i, c
+
+
+first_bad_gene = twin("farm.genome.first_bad_gene", _compiled_first_bad_gene, first_bad_gene_numpy)
 
 
 def random_genes(

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from farm import forces
+from farm import forces, genome
 from farm.compiled import PURE_ENV, twins
 from farm.config import FarmConfig
-from farm.genome import GenomeKind, random_genome, spline_genome
+from farm.genome import COLUMNS, GeneBounds, GenomeKind, random_genome, spline_genome
 from record import trajectory
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -23,10 +23,10 @@ BOUNDS, SIM = CFG.task.bounds, CFG.task.sim
 TIMES = forces.step_times(SIM.dt, SIM.n_steps)
 
 try:
-    from farm import _forces
+    from farm import _forces, _genes
     from record import _packing
 except ImportError:  # pragma: no cover - the build compiles them (setup.py); see the first test
-    _forces = _packing = None  # type: ignore[assignment]
+    _forces = _genes = _packing = None  # type: ignore[assignment]
 
 needs_build = pytest.mark.skipif(_forces is None, reason="the twins were not built")
 
@@ -42,6 +42,7 @@ def test_the_package_build_compiled_every_twin_and_it_runs():
         "farm.forces.solve_time": "compiled",
         "farm.forces.spline_coefficients": "compiled",
         "farm.forces.spline_values": "compiled",
+        "farm.genome.first_bad_gene": "compiled",
         "record.trajectory.packed_values": "compiled",
         "record.trajectory.protobuf_fields": "compiled",
         "record.trajectory.varint_count": "compiled",
@@ -238,6 +239,68 @@ def test_the_varints_counted_are_the_originals(seed):
     for data in cases:
         assert _packing.varint_count(data) == trajectory.varint_count_numpy(data)
         assert _packing.varint_count(memoryview(data)) == trajectory.varint_count_numpy(memoryview(data))
+
+
+def _gene_tables(seed: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """(joints, values, lo, hi): genomes of every kind within their bounds, and the same broken in
+    one to three places (an unknown joint, NaN, infinities, a value just past a bound, -0.0 on a
+    bound of 0), on bounds with a joint whose force range is [0, 0] (a gait's parameter)."""
+    rng = np.random.default_rng(seed)
+    bounds = GeneBounds(n_joints=4, t_end=3.0, max_force=(2.0, 0.0, 5.0, 1.0))
+    out = []
+    for kind in (GenomeKind.INSTRUCTIONS, GenomeKind.SPLINE, GenomeKind.GAIT):
+        lo, hi = bounds.lower_upper(kind)
+        for _ in range(20):
+            n = int(rng.integers(0, 30))
+            joints = rng.integers(0, bounds.n_joints, n).astype(np.int64)
+            values = rng.uniform(lo[joints], hi[joints]).reshape(n, len(COLUMNS[kind]))
+            out.append((joints.copy(), values.copy(), lo, hi))
+            for _ in range(int(rng.integers(1, 4))):
+                if not n:
+                    break
+                i, c = int(rng.integers(0, n)), int(rng.integers(0, values.shape[1]))
+                broken = rng.choice(6)
+                if broken == 0:
+                    joints[i] = rng.choice([-1, bounds.n_joints, 2**40])
+                else:
+                    values[i, c] = [
+                        np.nan,
+                        np.inf,
+                        -np.inf,
+                        np.nextafter(hi[joints[i] % 4, c], np.inf),
+                        np.nextafter(lo[joints[i] % 4, c], -np.inf),
+                    ][broken - 1]
+                out.append((joints.copy(), values.copy(), lo, hi))
+    on_edge = np.array([[0.0, -0.0], [3.0, 0.0]])  # joint 1's force range is [0, 0]: -0.0 is in it
+    out.append((np.array([1, 1], dtype=np.int64), on_edge, *bounds.lower_upper(GenomeKind.SPLINE)))
+    return out
+
+
+@needs_build
+@pytest.mark.parametrize("seed", range(10))
+def test_a_genomes_first_bad_gene_is_the_originals(seed):
+    for joints, values, lo, hi in _gene_tables(seed):
+        assert _genes.first_bad_gene(joints, values, lo, hi) == genome.first_bad_gene_numpy(
+            joints, values, lo, hi
+        )
+        # a view with strides of its own (a column's slice), as an optimiser may hand over
+        wide = np.repeat(values, 2, axis=1)[:, ::2]
+        assert _genes.first_bad_gene(joints, wide, lo, hi) == genome.first_bad_gene_numpy(
+            joints, wide, lo, hi
+        )
+
+
+@needs_build
+def test_a_genome_that_does_not_fit_its_bounds_shape_is_refused_by_both():
+    lo, hi = np.zeros((3, 2)), np.ones((3, 2))
+    for joints, values in [
+        (np.zeros(2, dtype=np.int64), np.zeros((3, 2))),
+        (np.zeros(2, dtype=np.int64), np.zeros((2, 3))),
+    ]:
+        with pytest.raises(ValueError):
+            genome.first_bad_gene_numpy(joints, values, lo, hi)
+        with pytest.raises(ValueError):
+            _genes.first_bad_gene(joints, values, lo, hi)
 
 
 EVALUATE = """

@@ -2,6 +2,8 @@
 
 import contextlib
 import dataclasses
+import logging
+import math
 import signal
 import threading
 import time
@@ -779,3 +781,41 @@ def test_a_query_that_reaches_a_closed_coordinator_ends_at_once():
     queued(late)  # type: ignore[arg-type]
     assert late.dropped and run.coordinator._events.empty()
     run.close()
+
+
+@pytest.mark.parametrize("publish", [True, False])
+def test_a_trajectory_that_is_not_finite_is_never_sent_and_its_result_still_is(publish, caplog):
+    """A simulation whose trajectory holds a NaN (a worker's bug, or an engine's): the result goes,
+    the trajectory does not, whether it is packed for the recorder (whose packing refuses it) or
+    sent with the result; the worker says why."""
+    from farm.auth import Session as RunSession
+    from farm.config import FarmConfig
+    from farm.wire import WireResult, WireTask, WireTrajectory
+    from worker.worker import Worker, _RunSession
+
+    task = FarmConfig().task
+    n = task.sim.n_steps
+    tcp = np.zeros((n, 3), dtype=np.float32)
+    tcp[n // 2, 1] = np.nan
+
+    def nan_trajectory(task, t: WireTask, record: bool) -> WireResult:
+        flat = np.zeros((n, 3), dtype=np.float32)
+        traj = WireTrajectory(np.arange(n, dtype=np.float32), tcp, flat, flat)
+        return WireResult(
+            t.eval_id, t.attempt, complete_profile(1.0, n, math.inf, math.inf), 0.001, None, traj
+        )
+
+    session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
+    try:
+        worker = Worker(session, Keys(), new_identity("nan"), TEST_RUN_KEY, evaluator=nan_trajectory)
+        s = _RunSession("run", [], [], RunSession.__new__(RunSession), record=True, publish=publish)
+        genome = instruction_genome([(0, 0.1, 0.2, 1.0)])
+        s.buffer.append(WireTask(7, 0, 0.1, True, 1, genome, math.inf, b"t" * 16))
+        with caplog.at_level(logging.WARNING, logger="farm.worker"):
+            worker._evaluate_buffered(s, task)
+    finally:
+        session.close()
+    [result] = s.results
+    assert result.eval_id == 7 and result.profile is not None and result.token == b"t" * 16
+    assert result.trajectory is None and result.trajectory_digest == b"" and s.to_publish == []
+    assert "evaluation 7: trajectory not" in caplog.text

@@ -444,12 +444,12 @@ class Worker:
         """Simulates the next buffered task; a trajectory for the recorder waits in ``s.to_publish``
         and its result carries only the trajectory's digest."""
         t = s.buffer.popleft()
-        r = self._evaluate(task, t, s.record)
+        r = self._evaluate(task, t, s.record, checked_when_packed=s.publish)
         tr = r.trajectory
         if s.publish and tr is not None:
             try:
                 payload = encode_wire_trajectory(r.eval_id, tr)
-            except ValueError as exc:  # a value beyond its column's fixed point: the result goes alone
+            except ValueError as exc:  # not finite, or beyond its column's fixed point: the result goes alone
                 self.bad.warning("bad-trajectory", "evaluation %d: trajectory not sent: %s", r.eval_id, exc)
                 payload = b""
             r = dataclasses.replace(r, trajectory=None, trajectory_digest=digest(payload) if payload else b"")
@@ -601,8 +601,12 @@ class Worker:
             )
         return publisher
 
-    def _evaluate(self, task: Task, t: WireTask, record: bool) -> WireResult:
-        """The answer to ``t``, carrying its token (the coordinator takes no answer without it)."""
+    def _evaluate(
+        self, task: Task, t: WireTask, record: bool, checked_when_packed: bool = False
+    ) -> WireResult:
+        """The answer to ``t``, carrying its token (the coordinator takes no answer without it). A
+        trajectory that is not finite is dropped here, unless it is to be packed for the recorder
+        (``checked_when_packed``), whose packing refuses it anyway (6 us a trajectory saved)."""
         try:
             r = dataclasses.replace(self.evaluator(task, t, record), token=t.token)
         except Exception as exc:  # a crash of one simulation must not take the worker down
@@ -612,7 +616,11 @@ class Worker:
         self._eval_time += (r.wall_time - self._eval_time) * 0.1
         if r.error is not None:  # a diverged simulation: reported as refused, never sent as a number
             return WireResult(r.eval_id, r.attempt, None, r.wall_time, r.error, token=r.token)
-        if r.trajectory is not None and not all(np.isfinite(col).all() for col in r.trajectory.columns()):
+        if (
+            r.trajectory is not None
+            and not checked_when_packed
+            and not all(np.isfinite(col).all() for col in r.trajectory.columns())
+        ):
             self.bad.warning("bad-trajectory", "evaluation %d: trajectory not finite, not sent", t.eval_id)
             r = dataclasses.replace(r, trajectory=None)
         return r
