@@ -20,7 +20,9 @@
 5. **The optimiser's part of a turn** (``--turn-generations``): the demo's CMA-ES asking a
    generation and told its last result (cma's update), in this process; the generation bounded at
    once (coordinator/cmaes.py's IntoBounds) against cma bounding its asks itself, candidate by
-   candidate (its "bounds" option, as a checkpoint of the builds before runs), in alternation.
+   candidate (its "bounds" option, as a checkpoint of the builds before runs), and against cma
+   keeping its archive of the candidates it handed out (as the builds before 2026-12-24's seventh
+   session did), in alternation.
 """
 
 from __future__ import annotations
@@ -204,10 +206,14 @@ def optimiser_turn(generations: int, rounds: int = 3) -> None:
     )
     steps = cfg.task.sim.n_steps
 
-    def build(own_bounds: bool) -> CmaEs:
+    def build(way: str) -> CmaEs:
         es = make_optimizer(cfg)
         assert isinstance(es, CmaEs)
-        return es if own_bounds else as_builds_before(es)
+        if way == "archive":  # the builds before: cma files each candidate, finds it again when told
+            import cma  # loaded by make_optimizer (coordinator/cmaes.py, without matplotlib)
+
+            es.es.sent_solutions = cma.evolution_strategy.get_CMASolutionDict(True)()
+        return as_builds_before(es) if way == "cma" else es
 
     def timed(es: CmaEs) -> tuple[float, float, str]:
         ask = tell = 0.0
@@ -229,10 +235,14 @@ def optimiser_turn(generations: int, rounds: int = 3) -> None:
     )
     print("| round | bounded | ask a generation | its last tell | ask + tell | state after |")
     print("|---|---|---|---|---|---|")
+    labels = {
+        "cma": "by cma, per candidate",
+        "archive": "at once (IntoBounds), cma's archive",
+        "own": "at once, without cma's archive (this build)",
+    }
     for r in range(1, rounds + 1):
-        for own in (False, True):
-            ask, tell, digest = timed(build(own))
-            label = "at once (IntoBounds)" if own else "by cma, per candidate"
+        for way, label in labels.items():
+            ask, tell, digest = timed(build(way))
             print(
                 f"| {r} | {label} | {ask * 1e3:.3f} ms | {tell * 1e3:.3f} ms "
                 f"| {(ask + tell) * 1e3:.3f} ms | {digest[:12]} |"

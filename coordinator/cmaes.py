@@ -140,6 +140,11 @@ class CmaEs(EventSource):
         if cfg.popsize:
             options["popsize"] = cfg.popsize
         self.es = cma.CMAEvolutionStrategy(np.zeros(n), cfg.sigma0, options)
+        # cma files every candidate it hands out under its bytes, to find its genotype when it is
+        # told: a third of its ask and tell here. We keep the genotypes ourselves and tell them back
+        # with check_points=False, which takes them as they are: what cma's lookup would have found
+        # (and, asked without bounds, its genotype is the candidate itself).
+        self.es.sent_solutions = cma.evolution_strategy.get_CMASolutionDict(False)()
         self._into_bounds: IntoBounds | None = IntoBounds(cma, n, -1.0, 1.0)
         self._listeners: list[Callable[[Event], None]] = []
         self._next_eval = 0
@@ -239,7 +244,11 @@ class CmaEs(EventSource):
         self._requests.pop(eval_id, None)
         if len(self._told) == len(self._generation):
             ids = sorted(self._generation)
-            self.es.tell([self._genotypes[i] for i in ids], [self._told[i] for i in ids])
+            told = [self._genotypes[i] for i in ids], [self._told[i] for i in ids]
+            if self._into_bounds is None:  # a checkpoint of a build whose cma bounded its asks itself
+                self.es.tell(*told)
+            else:
+                self.es.tell(*told, check_points=False)
             self._last_fitness = [self._told[i] for i in ids]
             self._generation.clear()
             self._genotypes.clear()
