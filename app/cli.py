@@ -419,8 +419,10 @@ def recorder(
     _logging(quiet)
     key = _run_key(run_key, open_bus, secure, make=False)
     from farm.bus import Keys, direct_link_config, session_config
+    from farm.heap import keep_freed_memory
     from record.recorder import Recorder, RecorderError
 
+    keep_freed_memory()  # its buffers come and go by the megabyte (farm/heap.py)
     stop = _stop_on_signals()
     if listen and connect and zenoh_config is None:
         # connected to the run's router and listening for workers' trajectory sessions (farm worker

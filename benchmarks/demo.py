@@ -78,9 +78,14 @@ def two_process_rate(seconds: float, config: Path = DEMO) -> float:
 
 
 def _cpu(pid: int) -> float:
+    return _usage(pid)[0]
+
+
+def _usage(pid: int) -> tuple[float, int]:
+    """CPU seconds (user + system) and minor page faults of ``pid`` so far."""
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICK  # utime + stime
+    return (int(fields[11]) + int(fields[12])) / TICK, int(fields[7])
 
 
 def _children(pid: int) -> dict[int, str]:
@@ -134,14 +139,24 @@ def run_demo(
     )
     cpu: dict[int, tuple[str, float]] = {}
     coordinator = 0.0
+    # page faults from 5 s in (start-up's imports left out) to each process's last reading
+    faults: dict[int, tuple[str, float, int, float, int]] = {}  # pid -> role, first/last time, faults
+    started = time.monotonic()
     while proc.poll() is None:
-        for pid, cmdline in _children(proc.pid).items():
-            role = _role(cmdline)
-            if role is not None:
-                with contextlib.suppress(OSError):  # it ended between the two reads
-                    cpu[pid] = (role, _cpu(pid))
-        with contextlib.suppress(OSError):
-            coordinator = _cpu(proc.pid)
+        now = time.monotonic()
+        roles = {pid: _role(cmdline) for pid, cmdline in _children(proc.pid).items()}
+        for pid, role in [*roles.items(), (proc.pid, "coordinator")]:
+            if role is None:
+                continue
+            with contextlib.suppress(OSError):  # it ended between the two reads
+                used, faulted = _usage(pid)
+                if role == "coordinator":
+                    coordinator = used
+                else:
+                    cpu[pid] = (role, used)
+                if now - started >= 5.0:
+                    first = faults.get(pid, (role, now, faulted, now, faulted))
+                    faults[pid] = (role, first[1], first[2], now, faulted)
         time.sleep(0.5)
     text = proc.stdout.read() if proc.stdout else ""
     done = re.search(r"done: (\d+) evaluations.* in ([\d.]+) s .*verified (\d+) of (\d+) checked", text)
@@ -152,11 +167,15 @@ def run_demo(
     for role, seconds_cpu in cpu.values():
         by_role[role] += seconds_cpu
     by_role["coordinator"] = coordinator
+    fault_rate: Counter[str] = Counter()
+    for role, t0, f0, t1, f1 in faults.values():
+        fault_rate[role] += (f1 - f0) / (t1 - t0) if t1 > t0 else 0.0
     return {
         "evaluations": evaluations,
         "wall": wall,
         "checks": checks,
         "cpu": dict(by_role),
+        "faults": dict(fault_rate),  # minor page faults a second, each role's processes together
         "workers": sum(1 for role, _ in cpu.values() if role == "worker"),
         "record": str(record),
         "best": re.search(r"best fitness ([\d.]+) \(complete evaluation; ([\d.]+) mm RMS", text).groups(),  # type: ignore[union-attr]
@@ -268,6 +287,15 @@ def main() -> None:
         rows.append(
             (f"the {role}'s CPU per evaluation", f"{ms:.3f} ms ({ms / per_sim:.1%} of a simulation's)")
         )
+    faults: dict[str, float] = demo["faults"]  # type: ignore[assignment]
+    workers = max(1, int(demo["workers"]))  # type: ignore[call-overload]
+    rows.append(
+        (
+            "minor page faults a second, from 5 s in: the coordinator, the recorder, a worker",
+            f"{faults.get('coordinator', 0):,.0f}, {faults.get('recorder', 0):,.0f}, "
+            f"{faults.get('worker', 0) / workers:,.0f}",
+        )
+    )
     size: dict[str, int] = rec["by_channel"]  # type: ignore[assignment]
     on_disk = int(rec["bytes"])  # type: ignore[call-overload]
     rows.append(("the record on disk", f"{on_disk / n / 1e3:.2f} KB per evaluation ({on_disk / 1e6:.1f} MB)"))
