@@ -5,7 +5,8 @@
 Times, with timeit on this process alone: decoding and checking a result's error profile (what the
 coordinator does with every result), a request's frozen dataclass built by the generated ``__init__``
 and by farm/frozen.py's, a dispatch token one system call at a time and 256 at a time
-(coordinator/dispatch.py), the recorder's check of a 720-sample trajectory and its SHA-256;
+(coordinator/dispatch.py), the recorder's check of a 720-sample trajectory and its SHA-256, an
+evaluation's record through the feed as a map and as its JSON bytes;
 with ``--record``, chunk compression of real trajectories from that file (zstd at the mcap writer's
 level and at level 1, lz4) and the chunk CRC, per trajectory.
 """
@@ -25,6 +26,7 @@ from pathlib import Path
 
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
 
+import msgpack  # noqa: E402
 import numpy as np  # noqa: E402
 
 from coordinator.dispatch import Dispatcher  # noqa: E402
@@ -33,11 +35,30 @@ from farm.frozen import direct_init  # noqa: E402
 from farm.termination import Cut, ErrorProfile  # noqa: E402
 from farm.wire import profile_from_dict, profile_to_dict  # noqa: E402
 from record.feed import check_trajectory  # noqa: E402
-from record.schemas import encode_trajectory  # noqa: E402
+from record.schemas import encode_trajectory, json_message  # noqa: E402
 
 
 def per_call(f: object, number: int = 5000) -> float:
     return min(timeit.repeat(f, number=number, repeat=5)) / number * 1e6  # type: ignore[arg-type]
+
+
+def _evaluation_record() -> dict[str, object]:
+    """An /evaluation message of the demo (CMA-ES's 24-point spline genome, a complete run, checked)."""
+    from coordinator.optimizer import make_optimizer
+    from farm.codec import genome_to_json
+    from farm.config import load_config
+
+    cfg = load_config(Path(__file__).resolve().parent.parent / "configs" / "demo.toml")
+    genome = make_optimizer(cfg).ask(1)[0].genome
+    return {
+        "eval_id": 18377, "individual": 18377, "attempt": 0, "worker": "vm-22dbcc504774e382",
+        "fitness": 0.0618, "error": 0.0618, "full_run": False, "terminated": False, "cut": "complete",
+        "steps": 720, "channel_width": 0.05, "wall_time": 0.00083, "dispatched_at": 1766590000.123,
+        "received_at": 1766590000.127, "cached": False, "genes": len(genome),
+        "genome": genome_to_json(genome), "log10_fitness": -1.209, "records_k": [], "records_d2": [],
+        "records_e": [], "platform": "Linux-6.8 x86_64 python 3.11.2 twins compiled", "checked": "sampled",
+        "verified_by": "vm-1234",
+    }  # fmt: skip
 
 
 def main() -> None:
@@ -81,6 +102,28 @@ def main() -> None:
         ("(os.urandom of 16 bytes, for reference)", per_call(lambda: os.urandom(16), 50_000)),
         ("check a 720-sample trajectory (the recorder)", per_call(lambda: check_trajectory(traj, 7))),
         (f"SHA-256 of it ({len(traj):,} bytes)", per_call(lambda: hashlib.sha256(traj).digest())),
+    ]
+    # an evaluation's record as the feed carries it to the recorder, in batches of 100: a map, which
+    # the recorder encoded as JSON itself (protocol 6), or the JSON bytes the coordinator made (7)
+    evaluation = _evaluation_record()
+    as_maps = [["j", 0, evaluation, 1.0]] * 100
+    as_bytes = [["j", 0, json_message(evaluation), 1.0]] * 100
+    packed_maps, packed_bytes = msgpack.packb(as_maps), msgpack.packb(as_bytes)
+    rows += [
+        (
+            "an evaluation's record in the feed as a map: the coordinator packs it (protocol 6)",
+            per_call(lambda: msgpack.packb(as_maps), 200) / 100,
+        ),
+        (
+            "... the recorder unpacks it and encodes its JSON",
+            per_call(lambda: [json_message(i[2]) for i in msgpack.unpackb(packed_maps)], 200) / 100,
+        ),
+        (
+            "the same as JSON bytes: the coordinator encodes and packs it (protocol 7)",
+            per_call(lambda: json_message(evaluation), 50_000)
+            + per_call(lambda: msgpack.packb(as_bytes), 200) / 100,
+        ),
+        ("... the recorder unpacks it", per_call(lambda: msgpack.unpackb(packed_bytes), 200) / 100),
     ]
     if args.record:
         import lz4.frame

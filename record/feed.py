@@ -44,7 +44,7 @@ from farm.auth import NO_SESSION, AuthError, Sessions, sealed_by
 from farm.bus import MAX_MESSAGE_BYTES
 from farm.wire import MAX_SAMPLES, WireError, encode_error, pack_message, unpack_message, walk_problem
 from record.reader import Scan
-from record.schemas import TOPICS
+from record.schemas import TOPICS, json_message
 from record.trajectory import ALL_TRAJECTORY_FIELDS, DELTA_ORDER, QUANTA, TRAJECTORY_FIELDS, layout, unpack
 
 log = logging.getLogger("farm.recorder")
@@ -126,7 +126,7 @@ class FeedOut:
         if code == _EVALUATION_CODE:
             with self._lock:
                 self._open_evaluations += 1
-        self._add(["j", code, obj, t])
+        self._add(["j", code, json_message(obj), t])  # encoded here once; the recorder writes the bytes
 
     def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None:
         with self._lock:

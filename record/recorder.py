@@ -298,9 +298,11 @@ class Recorder:
         out = self.out
         assert out is not None
         kind = item[0]
-        if kind == "j":
-            topic = JSON_TOPICS[item[1]]
-            out.json(topic, item[2], float(item[3]))
+        if kind == "j":  # a JSON message's bytes, encoded by the coordinator (protocol 7)
+            topic, data = JSON_TOPICS[item[1]], item[2]
+            if not isinstance(data, bytes):
+                raise ValueError(f"a {topic} message must be JSON bytes, not {type(data).__name__}")
+            out.write(topic, data, float(item[3]))
             if topic == "/evaluation":
                 self.evaluations += 1
         elif kind == "td":

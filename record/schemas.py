@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
+import orjson
 from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import FileDescriptor
 
@@ -44,6 +45,16 @@ _NUMBER = {"type": "number"}
 _INT = {"type": "integer"}
 _STR = {"type": "string"}
 _BOOL = {"type": "boolean"}
+
+
+def json_message(obj: dict[str, Any]) -> bytes:
+    """A JSON message's bytes, as every record writes them: orjson (NumPy values too), or the standard
+    library's rules for what orjson does not know. Made once, where the message is made: the feed
+    carries these bytes to the recorder, which writes them as they are (record/feed.py)."""
+    try:
+        return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
+    except TypeError:
+        return json.dumps(obj, separators=(",", ":")).encode()
 
 
 def json_number(x: float) -> float:

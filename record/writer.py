@@ -46,6 +46,7 @@ from record.schemas import (
     PROFILE,
     TOPICS,
     decode_trajectory,
+    json_message,
     schema_data,
     schema_encoding,
     seal_checkpoint,
@@ -165,11 +166,7 @@ class McapOut:
         self.messages += 1
 
     def json(self, topic: str, obj: dict[str, Any], t: float) -> None:
-        try:
-            data = orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
-        except TypeError:  # something orjson does not know: the standard library's rules
-            data = json.dumps(obj, separators=(",", ":")).encode()
-        self.write(topic, data, t)
+        self.write(topic, json_message(obj), t)
 
     def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None:
         """``payload``: legfarm.Trajectory protobuf bytes (record/schemas.py); with a fitness, the

@@ -40,6 +40,49 @@ def _answer(feed: FeedOut, nxt: int | None, ack: int) -> dict:
     return msgpack.unpackb(feed.answer(encode_record_query(nxt, ack), "rec"), raw=False)
 
 
+def test_a_batch_item_the_recorder_cannot_write_costs_only_itself(tmp_path, caplog):
+    """The feed's JSON messages are their bytes (protocol 7): a map where the bytes belong (what a
+    coordinator of protocol 6 sent), an unknown item, an unreadable batch are each dropped and
+    counted; the good items around them are written."""
+    from farm.config import FarmConfig
+    from record.recorder import Recorder
+    from record.writer import McapOut
+
+    session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
+    try:
+        rec = Recorder(session, Keys())
+        path = tmp_path / "r.mcap"
+        rec.out = McapOut(path, FarmConfig(), {"run": {}, "config": {}})
+        good = ["j", 0, b'{"eval_id":1}', 1.0]
+        as_map = ["j", 0, {"eval_id": 2}, 2.0]
+        code = next(i for i, t in enumerate(rec_topics()) if t == "/evaluation")
+        good[1] = as_map[1] = code
+        with caplog.at_level("WARNING", logger="farm.recorder"):
+            rec._apply_batch(0, msgpack.packb([good, as_map, ["zz"], good], use_bin_type=True))
+            rec._apply_batch(1, b"\xc1 not msgpack")
+        rec.out.close(None)
+    finally:
+        session.close()
+    assert rec.evaluations == 2 and rec.bad_items == 3 and rec.batches == 2
+    # the first of a kind is named (the log says one of a kind every few seconds; the count has all)
+    assert "must be JSON bytes, not dict" in caplog.text and "record batch 1 cannot be read" in caplog.text
+    written = [json.loads(m.data) for m in _messages(path, "/evaluation")]
+    assert written == [{"eval_id": 1}, {"eval_id": 1}]
+
+
+def rec_topics() -> tuple[str, ...]:
+    from record.feed import JSON_TOPICS
+
+    return JSON_TOPICS
+
+
+def _messages(path: Path, topic: str) -> list:
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        return [m for _, ch, m in make_reader(f).iter_messages() if ch.topic == topic]
+
+
 def test_the_feed_keeps_every_batch_until_the_recorder_has_flushed_it():
     feed = _feed()
     feed.json("/evaluation", {"eval_id": 1}, 1.0)
@@ -48,7 +91,7 @@ def test_the_feed_keeps_every_batch_until_the_recorder_has_flushed_it():
     first = _answer(feed, None, 0)
     assert first["start"]["path"] == "x.mcap" and [b[0] for b in first["batches"]] == [0, 1]
     items = msgpack.unpackb(first["batches"][0][1], raw=False)
-    assert items[0][0] == "j" and items[0][2] == {"eval_id": 1} and items[-1] == ["f"]
+    assert items[0][0] == "j" and items[0][2] == b'{"eval_id":1}' and items[-1] == ["f"]
     # a recorder that died before flushing batch 1: its successor starts at the first unacknowledged
     again = _answer(feed, None, 1)
     assert [b[0] for b in again["batches"]] == [1] and feed.backlog() == 1
