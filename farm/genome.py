@@ -30,7 +30,7 @@ from farm.frozen import direct_init
 try:
     from farm._genes import first_bad_gene as _compiled_first_bad_gene
 except ImportError:  # not built (no compiler at install): the pure original runs
-    _compiled_first_bad_gene = None
+    _compiled_first_bad_gene = None  # type: ignore[assignment]
 
 DEFAULT_MAX_GENES = 10_000
 

@@ -7,6 +7,8 @@ the same bytes and the same errors."""
 from libc.math cimport copysign, fabs, isfinite
 from libc.stdint cimport int64_t, uint64_t
 from libc.stdlib cimport free, malloc
+from libc.string cimport memcpy
+from cpython.unicode cimport PyUnicode_DecodeUTF8
 
 cdef double LARGEST = 2.0 ** 53  # as record.trajectory._LARGEST: integers stay exact in float64
 cdef double SHIFT = 2.0 ** 52  # every double at or past it is an integer
@@ -135,3 +137,124 @@ def varint_count(values):
     if run:
         return -1
     return count
+
+
+cdef inline double le_double(const unsigned char[::1] b, Py_ssize_t i) noexcept nogil:
+    """The little-endian double at b[i:i+8], on any host."""
+    cdef uint64_t bits = 0
+    cdef int k
+    for k in range(8):
+        bits |= (<uint64_t> b[i + k]) << (8 * k)
+    cdef double x
+    memcpy(&x, &bits, 8)
+    return x
+
+
+cdef inline bint read_short(
+    const unsigned char[::1] b, Py_ssize_t n, Py_ssize_t* at, uint64_t* out
+) noexcept nogil:
+    """A varint of at most 9 bytes (under 2^63) at at[0], in C: True and ``at`` moved past it; False,
+    and nothing moved, for anything else (longer, or cut off): read_uvarint then reads it, or says why."""
+    cdef Py_ssize_t i = at[0]
+    cdef uint64_t result = 0
+    cdef unsigned int shift = 0
+    cdef unsigned char byte
+    while i < n and shift < 63:
+        byte = b[i]
+        i += 1
+        result |= (<uint64_t> (byte & 0x7F)) << shift
+        if not byte & 0x80:
+            at[0] = i
+            out[0] = result
+            return True
+        shift += 7
+    return False
+
+
+def layout_fields(data):
+    """The compiled twin of record.trajectory.layout_fields_python: (eval id, column names, samples,
+    differences' order, quanta, the values' bytes) of a legfarm.PackedTrajectory, its varints counted
+    and not decoded, in one pass; ValueError in the original's words, and for the original's reasons
+    in its order (a message that cannot be read at all before a field it reads wrongly)."""
+    cdef const unsigned char[::1] b = data
+    cdef Py_ssize_t n = b.shape[0], i = 0, size, k, start = 0, end = 0, count = 0, run = 0
+    cdef uint64_t short_key, short_value, number, word
+    cdef int wire
+    cdef object key, length, value
+    cdef object problem = None  # the first field read wrongly, raised once the whole message reads
+    view = memoryview(data)
+    eval_id = samples = order = 0
+    names = []
+    quanta = []
+    try:
+        while i < n:
+            if read_short(b, n, &i, &short_key):
+                number, wire = short_key >> 3, short_key & 7
+            else:  # a key past 2^63: a field number no legfarm.PackedTrajectory has
+                key = read_uvarint(b, n, &i)
+                number, wire = 7, key & 7
+            if wire == 0:
+                if read_short(b, n, &i, &short_value):
+                    value = short_value
+                else:
+                    value = read_uvarint(b, n, &i)
+                if number == 1:
+                    eval_id = value
+                elif number == 2:
+                    samples = value
+                elif number == 3:
+                    order = value
+            elif wire == 2:
+                if read_short(b, n, &i, &short_value):
+                    length = short_value
+                else:
+                    length = read_uvarint(b, n, &i)
+                if i + length > n:
+                    raise ValueError("a field is cut off")
+                size = length
+                if problem is None:
+                    if number == 4:
+                        names.append(PyUnicode_DecodeUTF8(<const char*> &b[i], size, "replace"))
+                    elif number == 5:
+                        if size % 8:
+                            problem = "quanta are not doubles"
+                        else:
+                            for k in range(0, size, 8):
+                                quanta.append(le_double(b, i + k))
+                    elif number == 6:
+                        if end > start:
+                            problem = "its values come in two pieces"
+                        else:
+                            start, end = i, i + size
+                i += size
+            elif wire == 1 or wire == 5:
+                i += 8 if wire == 1 else 4
+            else:
+                raise ValueError(f"unexpected wire type {wire}")
+        if problem is not None:
+            raise ValueError(problem)
+    except ValueError as exc:
+        raise ValueError(f"legfarm.PackedTrajectory: {exc}") from None
+    k = start
+    while k < end:  # varint_count, over the values in place: eight one-byte varints at a time
+        if run == 0 and k + 8 <= end:
+            memcpy(&word, &b[k], 8)
+            if not word & 0x8080808080808080ULL:
+                count += 8
+                k += 8
+                continue
+        run += 1
+        if b[k] < 0x80:
+            count += 1
+            run = 0
+        elif run >= 10:
+            run = -1
+            break
+        k += 1
+    if run:
+        raise ValueError("legfarm.PackedTrajectory: a value is cut off or longer than 10 bytes")
+    if count != len(names) * samples:
+        raise ValueError(
+            f"legfarm.PackedTrajectory: {count} values for {len(names)} columns of {samples} samples"
+        )
+    return eval_id, tuple(names), samples, order, tuple(quanta), view[start:end]

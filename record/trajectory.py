@@ -22,12 +22,15 @@ import numpy.typing as npt
 from google.protobuf import descriptor_pb2
 
 from farm.compiled import twin
+from farm.frozen import direct_init
 
 try:
+    from record._packing import layout_fields as _compiled_layout_fields
     from record._packing import packed_values as _compiled_packed_values
     from record._packing import protobuf_fields as _compiled_protobuf_fields
     from record._packing import varint_count as _compiled_varint_count
 except ImportError:  # not built (no compiler at install): the pure originals run
+    _compiled_layout_fields = None  # type: ignore[assignment]
     _compiled_packed_values = None  # type: ignore[assignment]
     _compiled_protobuf_fields = None  # type: ignore[assignment]
     _compiled_varint_count = None  # type: ignore[assignment]
@@ -194,6 +197,7 @@ def packed_values_numpy(rows: npt.NDArray[np.float64], quanta: npt.NDArray[np.fl
 packed_values = twin("record.trajectory.packed_values", _compiled_packed_values, packed_values_numpy)
 
 
+@direct_init
 @dataclass(frozen=True)
 class Layout:
     """What a legfarm.PackedTrajectory holds, read without decoding its values (:func:`layout`)."""
@@ -262,6 +266,14 @@ varint_count = twin("record.trajectory.varint_count", _compiled_varint_count, va
 def layout(data: bytes) -> Layout:
     """The fields of a legfarm.PackedTrajectory, its varints counted and not decoded; ValueError for
     bytes that are no such message, or whose values do not fill its columns exactly."""
+    return Layout(*layout_fields(data))
+
+
+def layout_fields_python(data: bytes) -> tuple[int, tuple[str, ...], int, int, tuple[float, ...], memoryview]:
+    """:func:`layout`'s fields: (eval id, column names, samples, differences' order, quanta, the
+    values' bytes). The pure twin of record/_packing.pyx's, which the recorder runs when it is built:
+    it reads every trajectory before it writes it, and this was the largest part of its Python
+    (tests/test_compiled.py: the same fields and the same errors)."""
     head = {1: 0, 2: 0, 3: 0}  # eval id, samples, differences' order
     names: list[str] = []
     quanta: list[float] = []
@@ -290,7 +302,10 @@ def layout(data: bytes) -> Layout:
         raise ValueError(
             f"legfarm.PackedTrajectory: {count} values for {len(names)} columns of {samples} samples"
         )
-    return Layout(eval_id, tuple(names), samples, order, tuple(quanta), values)
+    return eval_id, tuple(names), samples, order, tuple(quanta), values
+
+
+layout_fields = twin("record.trajectory.layout_fields", _compiled_layout_fields, layout_fields_python)
 
 
 def unpack(data: bytes) -> tuple[int, FloatColumns]:

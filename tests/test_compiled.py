@@ -4,6 +4,7 @@ bit, and the same errors, on the inputs a run gives them and on the edges it rar
 import json
 import os
 import shutil
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -43,6 +44,7 @@ def test_the_package_build_compiled_every_twin_and_it_runs():
         "farm.forces.spline_coefficients": "compiled",
         "farm.forces.spline_values": "compiled",
         "farm.genome.first_bad_gene": "compiled",
+        "record.trajectory.layout_fields": "compiled",
         "record.trajectory.packed_values": "compiled",
         "record.trajectory.protobuf_fields": "compiled",
         "record.trajectory.varint_count": "compiled",
@@ -224,6 +226,63 @@ def test_the_fields_of_a_message_at_a_varints_edges_are_the_originals(data):
     assert _outcome(_packing.protobuf_fields, memoryview(data)) == _outcome(
         trajectory.protobuf_fields_python, data
     )
+
+
+def _layout_outcome(f, data):
+    """What ``f`` makes of a trajectory message: its fields (quanta as their bits, NaN too) or its
+    error's words."""
+    try:
+        eval_id, names, samples, order, quanta, values = f(data)
+    except ValueError as exc:
+        return ("ValueError", str(exc))
+    return eval_id, names, samples, order, [struct.pack("<d", q) for q in quanta], bytes(values)
+
+
+def _field(number: int, payload: bytes) -> bytes:
+    return trajectory._uvarint(number << 3 | 2) + trajectory._uvarint(len(payload)) + payload
+
+
+# messages that read but are no trajectory, or read wrongly: two pieces of values (the first empty:
+# allowed), quanta that are no doubles (and NaN ones), names not UTF-8, values of 10 and 11 bytes,
+# an eval id and a key past 2^63, a field read wrongly before one that cannot be read at all
+_LAYOUT_MESSAGES = [
+    b"\x08\x07\x10\x02" + _field(4, b"t") + _field(6, b"") + _field(6, b"\x01\x02"),
+    b"\x10\x01" + _field(4, b"t") + _field(6, b"\x01") + _field(6, b"\x02"),
+    b"\x10\x01" + _field(4, b"t") + _field(5, b"\x00" * 7) + _field(6, b"\x01"),
+    b"\x10\x01"
+    + _field(4, b"t")
+    + _field(5, struct.pack("<d", float("nan")) + b"\xff" * 8)
+    + _field(6, b"\x01"),
+    b"\x10\x01" + _field(4, b"\xff\xfeq") + _field(6, b"\x01"),
+    b"\x10\x01" + _field(4, b"t") + _field(6, b"\xff" * 9 + b"\x01"),
+    b"\x10\x01" + _field(4, b"t") + _field(6, b"\xff" * 10 + b"\x01"),
+    b"\x10\x01" + _field(4, b"t") + _field(6, b"\x81" * 8 + b"\x01" + b"\x00" * 7),
+    b"\x08" + b"\xff" * 9 + b"\x01" + b"\x10\x00",
+    b"\xf8" + b"\xff" * 8 + b"\x01" + b"\x05\x10\x00",
+    b"\x10\x01" + _field(5, b"\x00" * 7) + b"\x32\x09",
+    b"\x10\x02" + _field(4, b"t") + _field(6, b"\x01" * 15 + b"\x80"),
+    b"\x12\x01a\x10\x01\x18\x03" + _field(4, b"t") + _field(6, b"\x05"),
+]
+
+
+@needs_build
+@pytest.mark.parametrize("seed", range(30))
+def test_a_trajectorys_layout_is_the_originals_broken_or_whole(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 800))
+    smooth = trajectory.pack(seed + 1, {c: _columns(rng, n, 1)[0] for c in trajectory.TRAJECTORY_FIELDS})
+    for data in [smooth, smooth[:-1], smooth + b"\x00", *_messages(seed)]:
+        assert _layout_outcome(_packing.layout_fields, data) == _layout_outcome(
+            trajectory.layout_fields_python, data
+        )
+
+
+@needs_build
+@pytest.mark.parametrize("data", _EDGE_MESSAGES + _LAYOUT_MESSAGES)
+def test_a_layout_at_the_edges_of_a_message_is_the_originals(data):
+    want = _layout_outcome(trajectory.layout_fields_python, data)
+    assert _layout_outcome(_packing.layout_fields, data) == want
+    assert _layout_outcome(_packing.layout_fields, memoryview(data)) == want
 
 
 @needs_build
