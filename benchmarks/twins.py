@@ -5,7 +5,7 @@
 Each row times the original and the twin alternately (``--rounds`` times each, the best kept): the
 spline force table of the demo's CMA-ES candidates (their time axis solved once and cached) and of
 random spline genomes (solved every time), the packing of a leg's trajectory, the recorder's check
-of one (its fields and varints, before it writes it), and a whole worker's
+of one (its fields and varints, before it writes it), a genome's bounds check, and a whole worker's
 evaluation (simulation, force table and the packed trajectory it sends) on each engine. The twins
 are swapped in place (the module attributes the evaluation calls), so both sides run in this process.
 """
@@ -25,7 +25,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 import numpy as np  # noqa: E402
 
 from coordinator.optimizer import make_optimizer  # noqa: E402
-from farm import forces  # noqa: E402
+from farm import forces, genome  # noqa: E402
 from farm.compiled import twins  # noqa: E402
 from farm.config import load_config  # noqa: E402
 from farm.genome import GenomeKind, random_genome  # noqa: E402
@@ -44,6 +44,8 @@ PURE = {
     (trajectory, "packed_values"): trajectory.packed_values_numpy,
     (trajectory, "protobuf_fields"): trajectory.protobuf_fields_python,
     (trajectory, "varint_count"): trajectory.varint_count_numpy,
+    (trajectory, "layout_fields"): trajectory.layout_fields_python,
+    (genome, "first_bad_gene"): genome.first_bad_gene_numpy,
 }
 
 
@@ -114,6 +116,12 @@ def main() -> None:
             check_trajectory(packed, 1, False)
         return 200
 
+    def validating() -> int:  # what a worker does to each genome it is sent, twice
+        for _ in range(20):
+            for g in candidates:
+                genome.validate(g, task.bounds)
+        return 20 * len(candidates)
+
     def evaluations(engine: PhysicsEngine) -> Callable[[], int]:
         t = task.with_engine(engine)
         evaluate(t, candidates[0], record=True, check=False)  # the world is built once
@@ -131,6 +139,7 @@ def main() -> None:
         ("force table, random spline genomes (time axis solved)", tables(randoms)),
         (f"packing a leg's trajectory ({len(leg)} samples, 10 columns)", packing),
         ("the recorder's check of a packed trajectory (its fields and varints)", checking),
+        ("a genome's bounds checked (validate), the demo's CMA-ES candidates", validating),
         ("an evaluation with its packed trajectory, MuJoCo", evaluations(PhysicsEngine.MUJOCO)),
         ("an evaluation with its packed trajectory, PyBullet", evaluations(PhysicsEngine.PYBULLET)),
     ]
