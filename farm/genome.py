@@ -209,7 +209,10 @@ def validate(genome: Genome, bounds: GeneBounds) -> Genome:
     if n == 0:
         return genome
     lo, hi = bounds.lower_upper(genome.kind)
-    i, c = first_bad_gene(genome.joints, genome.values, lo, hi)
+    joints, values = genome.joints, genome.values
+    if joints.dtype != np.int64 or values.dtype != np.float64:  # a genome built by hand: exact copies
+        joints, values = joints.astype(np.int64), values.astype(np.float64)
+    i, c = first_bad_gene(joints, values, lo, hi)
     if i < 0:
         return genome
     j = int(genome.joints[i])

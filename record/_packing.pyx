@@ -190,9 +190,10 @@ def layout_fields(data):
         while i < n:
             if read_short(b, n, &i, &short_key):
                 number, wire = short_key >> 3, short_key & 7
-            else:  # a key past 2^63: a field number no legfarm.PackedTrajectory has
+            else:  # a key of ten bytes: past 2^63, or a small one padded out (protobuf allows it)
                 key = read_uvarint(b, n, &i)
-                number, wire = 7, key & 7
+                number = key >> 3 if key >> 3 < 7 else 7  # 7: a number this message does not read
+                wire = key & 7
             if wire == 0:
                 if read_short(b, n, &i, &short_value):
                     value = short_value

@@ -262,6 +262,10 @@ _LAYOUT_MESSAGES = [
     b"\x10\x01" + _field(5, b"\x00" * 7) + b"\x32\x09",
     b"\x10\x02" + _field(4, b"t") + _field(6, b"\x01" * 15 + b"\x80"),
     b"\x12\x01a\x10\x01\x18\x03" + _field(4, b"t") + _field(6, b"\x05"),
+    # keys and values padded out to ten bytes (protobuf allows it): field 2, field 3's order 60
+    b"\x90" + b"\x80" * 8 + b"\x00\x01" + _field(4, b"t") + _field(6, b"\x05"),
+    b"\x10\x01" + _field(4, b"t") + _field(6, b"\x05") + b"\x98" + b"\x80" * 8 + b"\x00\x3c",
+    b"\x10\x01" + _field(4, b"t") + b"\xb2" + b"\x80" * 8 + b"\x00" + b"\x81" + b"\x80" * 8 + b"\x00\x05",
 ]
 
 
@@ -347,6 +351,29 @@ def test_a_genomes_first_bad_gene_is_the_originals(seed):
         assert _genes.first_bad_gene(joints, wide, lo, hi) == genome.first_bad_gene_numpy(
             joints, wide, lo, hi
         )
+
+
+@pytest.mark.parametrize("pure", [False, True])
+def test_a_genome_of_other_dtypes_is_validated_as_one_of_int64_and_float64(pure, monkeypatch):
+    """Genome(...) built by hand may hold int32 joints and float32 or big-endian values: validate
+    decides on them as on their exact int64 and float64 copies, compiled or not."""
+    from farm.genome import Genome, GenomeError, validate
+
+    if pure:
+        monkeypatch.setattr(genome, "first_bad_gene", genome.first_bad_gene_numpy)
+    ok = np.array([[0.5, 1.0], [1.0, -2.0]])
+    bad = np.array([[0.5, 1.0], [1.0, -9.0]])
+    for values in (ok, bad):
+        for j, v in [
+            (np.array([0, 1], dtype=np.int32), values.astype(np.float32)),
+            (np.array([0, 1], dtype=np.int64), values.astype(">f8")),
+        ]:
+            g = Genome(GenomeKind.SPLINE, j, v)
+            if values is ok:
+                assert validate(g, BOUNDS) is g
+            else:
+                with pytest.raises(GenomeError, match=r"control point 1: value = -9\.0 is outside"):
+                    validate(g, BOUNDS)
 
 
 @needs_build
