@@ -40,6 +40,10 @@ from record.writer import McapOut
 log = logging.getLogger("farm.recorder")
 MAX_WAITING = 256 << 20  # bytes of trajectory messages waiting to be read
 RUN_SILENT_LIMIT = 3.0  # s without an answer to the feed before asking whether the coordinator is there
+# s between two pulls of the feed while it keeps up: each pull is a sealed query and answer on both
+# sides, so fewer and larger batches cost the coordinator and the recorder less an evaluation (at
+# the demo's rate a pull as soon as the last one was written took 54 batches a second)
+PULL_INTERVAL = 0.2
 
 
 class RecorderError(RuntimeError):
@@ -66,6 +70,7 @@ class Recorder:
         output: Path | None = None,
         overwrite: bool = False,
         poll: float = 0.05,
+        pull_interval: float = PULL_INTERVAL,
         trajectory_wait: float = 30.0,
         find_timeout: float = 60.0,
         run_key: bytes = OPEN_KEY,
@@ -75,7 +80,9 @@ class Recorder:
         self.run_filter = run
         self.output = output
         self.overwrite = overwrite
-        self.poll = poll
+        self.poll = poll  # s to wait after a pull that brought nothing
+        self.pull_interval = pull_interval
+        self._behind = False  # the last answer left sealed batches for the next pull
         self.find_timeout = find_timeout
         self.identity = new_identity(f"recorder-{socket.gethostname().split('.')[0]}-{os.getpid()}")
         self.name = self.identity.id
@@ -93,6 +100,8 @@ class Recorder:
         self._durable = 0  # every batch below this is flushed to the file
         self._first = 0
         self.batches = 0
+        self.pulls = 0  # answers to the feed query that brought batches
+        self._first_pull: float | None = None  # when the first of them came (time.monotonic)
         self.evaluations = 0
         self.bad_items = 0
         self._ended = False
@@ -154,6 +163,7 @@ class Recorder:
         try:
             with seldom_collected():  # as the coordinator (farm/collector.py)
                 while not stop.is_set() and not self._ended:
+                    began = time.monotonic()
                     got = self._pull(run)
                     self._take_arrivals(run)
                     self.matcher.expire()
@@ -174,6 +184,8 @@ class Recorder:
                         silent_since = None
                     if not got:
                         stop.wait(self.poll)
+                    elif not self._behind:  # caught up: let the next batch grow
+                        stop.wait(max(0.0, self.pull_interval - (time.monotonic() - began)))
                 if self._ended:  # the trajectories of the last evaluations may still be on their way
                     deadline = time.monotonic() + min(5.0, self.matcher.wait)
                     while self.matcher.waiting and time.monotonic() < deadline:
@@ -238,6 +250,10 @@ class Recorder:
                 continue  # a batch already written
             self._apply_batch(seq, packed)
             taken += 1
+        self._behind = obj["last"] > self._next  # "last": the next batch to be sealed; more wait
+        if taken:
+            self.pulls += 1
+            self._first_pull = self._first_pull or time.monotonic()
         return taken
 
     def _acknowledge(self, run: str) -> None:
@@ -378,6 +394,8 @@ class Recorder:
             "evaluations": str(self.evaluations),
             "ended": str(self._ended).lower(),
             "bad_items": str(self.bad_items),
+            "pulls": str(self.pulls),  # and the seconds from the first to the close: about 1/PULL_INTERVAL
+            "pulling_seconds": f"{time.monotonic() - (self._first_pull or time.monotonic()):.3f}",
             **{f"trajectories_{k}": str(v) for k, v in ts.__dict__.items()},
         }
         self.out.writer.add_metadata("recording", recording)

@@ -24,6 +24,7 @@ from farm.bus import Keys, direct_link_config, session_config
 from farm.wire import WireError
 from record.feed import FeedOut, TrajectoryMatcher, digest, encode_record_query, encode_trajectories
 from record.reader import scan
+from record.recorder import PULL_INTERVAL
 from record.schemas import decode_trajectory, encode_trajectory
 from tests.farmkit import free_port, smoke_config_file, start_farm, wait_until
 from worker.worker import _has_subscriber
@@ -198,6 +199,9 @@ def test_a_run_recorded_by_the_local_recorder_process_has_each_evaluation_and_tr
     rec = meta["recording"]
     assert rec["ended"] == "true" and rec["trajectories_missing"] == "0" and rec["bad_items"] == "0"
     assert int(meta["summary"]["evaluations"]) == len(simulated)
+    # a recorder that keeps up pulls the feed every PULL_INTERVAL, not as soon as it has written
+    pulls, seconds = int(rec["pulls"]), float(rec["pulling_seconds"])
+    assert 1 <= pulls <= seconds / PULL_INTERVAL + 3, (pulls, seconds)
     cp, _ = last_in(out)  # the checkpoint sealed by the recorder covers what precedes it
     assert cp.engine.stats.evaluations == len(simulated)
     assert "recorded" in log.read_text()
