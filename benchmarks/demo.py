@@ -276,6 +276,18 @@ def main() -> None:
         ),
         ("the demo", f"{n} evaluations in {wall:.1f} s: {rate:.0f}/s"),
         ("**the demo against two cores**", f"**{rate / (2 * one_core):.0%}**"),
+    ]
+    # the reference is only as good as the machine was steady while it was measured
+    moved = abs(before - after) / max(before, after) > 0.15 or abs(both / (before + after) - 1) > 0.15
+    if moved:
+        rows.append(
+            (
+                "**the reference moved** (one core before and after, or two processes against twice "
+                "one core, apart by more than 15 %): the share above is no result",
+                f"against the two processes at once: {rate / both:.0%}",
+            )
+        )
+    rows += [
         (
             "verification's extra simulations",
             f"{demo['checks']} ({simulations / n - 1:.1%} of the evaluations)",
