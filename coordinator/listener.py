@@ -55,6 +55,7 @@ from record.writer import McapOut, RecordOut, run_metadata
 log = logging.getLogger("farm.recorder")
 MAX_FORGED_EVENTS = 1000  # forged results recorded one by one; the rest only counted
 PROGRESS_SECONDS = 10.0  # between two progress lines in the record's /log
+_COMPLETE = Cut.COMPLETE
 
 
 @dataclass
@@ -85,6 +86,8 @@ class RecordListener:
         out: RecordOut | None = None,
     ) -> None:
         self.cfg = cfg
+        self._penalty = cfg.task.channel.penalty  # read for every evaluation (cfg is frozen)
+        self._dt = cfg.task.sim.dt
         self.run_id = run_id
         self.flush_every = flush_every
         self.flush_seconds = flush_seconds
@@ -191,6 +194,12 @@ class RecordListener:
 
     # -- listeners -----------------------------------------------------------------------------------
     def on_engine(self, event: Event) -> None:
+        if type(event) is EngineEvaluated:  # one a result, the commonest: no clock, no other test
+            if event.cached_from is None:
+                self._order.append((ORDER_TELL, event.request.eval_id))
+            else:
+                self._cached_evaluation(event, self.clock())
+            return
         now = self.clock()
         if isinstance(event, TournamentDone):
             self._json(
@@ -324,33 +333,35 @@ class RecordListener:
         wall: float,
         now: float,
     ) -> dict[str, Any]:
-        terminated = profile.cut is not Cut.COMPLETE
+        cut = profile.cut
+        terminated = cut is not _COMPLETE
+        # finite: check_profile let only finite errors and records through
+        fitness = profile.score(profile.width, self._penalty)
         record: dict[str, Any] = {
             "eval_id": eval_id,
             "individual": d.individual,
             "attempt": attempt,
             "worker": worker,
-            # finite: check_profile let only finite errors and records through
-            "fitness": profile.score(profile.width, self.cfg.task.channel.penalty),
+            "fitness": fitness,
             "error": profile.error,
             "full_run": d.complete,  # asked to run to the end, past channel and bound
             "terminated": terminated,
-            "cut": profile.cut.value,
+            "cut": cut._value_,  # the enum's value without its descriptor (a tenth of a µs a read)
             "steps": profile.steps,
             "channel_width": d.channel_width,
             "wall_time": wall,
             "dispatched_at": d.sent,
             "received_at": now,
             "cached": False,
-            "genes": len(d.genome),
+            "genes": d.genome.joints.shape[0],
             "genome": genome_to_json(d.genome),
         }
         if math.isfinite(d.bound):
             record["bound"] = d.bound
         if terminated:
-            record["terminated_at"] = profile.steps * self.cfg.task.sim.dt
-        if record["fitness"] > 0:  # plots read it: the viewers have no log scale
-            record["log10_fitness"] = math.log10(record["fitness"])
+            record["terminated_at"] = profile.steps * self._dt
+        if fitness > 0:  # plots read it: the viewers have no log scale
+            record["log10_fitness"] = math.log10(fitness)
         # the rest of the profile, so that the result can be told to an engine again (farm rerun)
         record["records_k"] = list(profile.record_steps)
         record["records_d2"] = list(profile.record_d2)

@@ -85,11 +85,12 @@ def genome_to_json(genome: Genome) -> dict[str, Any]:
     """The readable form used in the MCAP log: {kind, joints: [...], columns: k, values: [...]}, the
     gene table flattened row by row (viewers refuse arrays of arrays); lossless, as JSON numbers are
     written with Python's shortest round-trip repr."""
+    values = genome.values  # (genes, columns): Genome checks the shape against its kind
     return {
-        "kind": genome.kind.value,
+        "kind": genome.kind._value_,  # without the enum's descriptor: once a record message
         "joints": genome.joints.tolist(),
-        "columns": len(COLUMNS[genome.kind]),
-        "values": genome.values.ravel().tolist(),
+        "columns": values.shape[1],
+        "values": values.ravel().tolist(),
     }
 
 

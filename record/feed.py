@@ -114,24 +114,23 @@ class FeedOut:
         self._holder_seen = 0.0  # when it last queried (time.monotonic)
 
     # RecordOut ------------------------------------------------------------------------------------
-    def _add(self, item: list[Any]) -> None:
-        with self._lock:
+    def _add(self, item: list[Any], evaluations: int = 0, trajectory_bytes: int = 0) -> None:
+        with self._lock:  # one lock taken an item: it is the coordinator's loop that waits for it
             self._items.append(item)
             self._backlog += 1
+            self._open_evaluations += evaluations
+            self._open_bytes += trajectory_bytes
             if len(self._items) >= SEAL_ITEMS or self._open_bytes >= SEAL_BYTES:
                 self._seal()
 
     def json(self, topic: str, obj: dict[str, Any], t: float) -> None:
         code = _TOPIC_CODE[topic]
-        if code == _EVALUATION_CODE:
-            with self._lock:
-                self._open_evaluations += 1
-        self._add(["j", code, json_message(obj), t])  # encoded here once; the recorder writes the bytes
+        # encoded here once; the recorder writes the bytes
+        self._add(["j", code, json_message(obj), t], int(code == _EVALUATION_CODE))
 
     def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None:
-        with self._lock:
-            self._open_bytes += len(payload)
-        self._add(["tb", eval_id, payload, t, replay_fitness])  # sent to the coordinator: passed on
+        # sent to the coordinator: passed on
+        self._add(["tb", eval_id, payload, t, replay_fitness], 0, len(payload))
 
     def expect_trajectory(self, eval_id: int, digest: bytes, t: float, replay_fitness: float | None) -> None:
         self._add(["td", eval_id, digest, t, replay_fitness])
