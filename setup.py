@@ -14,6 +14,7 @@ FLAGS = ["-O2", "-ffp-contract=off"]
 TWINS = [
     Extension("farm._forces", ["farm/_forces.pyx"], extra_compile_args=FLAGS, optional=True),
     Extension("farm._genes", ["farm/_genes.pyx"], extra_compile_args=FLAGS, optional=True),
+    Extension("farm._wire", ["farm/_wire.pyx"], extra_compile_args=FLAGS, optional=True),
     Extension("record._packing", ["record/_packing.pyx"], extra_compile_args=FLAGS, optional=True),
 ]
 

@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from farm.codec import genome_from_dict, genome_to_dict
+from farm.compiled import twin
 from farm.frozen import direct_init
 from farm.genome import GeneBounds, Genome, GenomeError
 from farm.task import Task, Trajectory
@@ -148,6 +149,11 @@ def pack_message(obj: dict[str, Any]) -> bytes:
 MAX_OBJECTS = 64 * MAX_BATCH  # arrays, maps and their elements in one message (a real one has a few thousand)
 
 
+# Each object is at least one byte, and the budget counts it at most twice (as an element of its
+# container and as a container itself), so a message of this many bytes or fewer cannot exceed it.
+UNCOUNTED_BYTES = MAX_OBJECTS // 2
+
+
 class _TooManyObjects(Exception):
     pass
 
@@ -178,11 +184,14 @@ def unpack_message(data: bytes, what: str, max_bytes: int = MAX_SMALL_BYTES) -> 
     map longer than a batch, at most MAX_OBJECTS arrays, maps and elements in all."""
     if len(data) > max_bytes:
         raise WireError(f"{what}: {len(data):,} bytes, more than the {max_bytes:,} it may have")
-    on_list, on_map = _object_budget(MAX_OBJECTS)
+    # the budget's hooks are Python calls per array and map; a message too short to exceed it needs none
+    hooks: dict[str, Any] = {}
+    if len(data) > UNCOUNTED_BYTES:
+        hooks["list_hook"], hooks["object_hook"] = _object_budget(MAX_OBJECTS)
     try:
         obj = msgpack.unpackb(
-            data, raw=False, strict_map_key=True, list_hook=on_list, object_hook=on_map,
-            max_array_len=MAX_BATCH, max_map_len=64, max_str_len=max_bytes, max_bin_len=max_bytes,
+            data, raw=False, strict_map_key=True, max_array_len=MAX_BATCH, max_map_len=64,
+            max_str_len=max_bytes, max_bin_len=max_bytes, **hooks,
         )  # fmt: skip
     except _TooManyObjects:
         raise WireError(f"{what}: more than {MAX_OBJECTS:,} arrays, maps and elements") from None
@@ -426,6 +435,25 @@ def result_from_list(
     )
 
 
+def decoded_result_python(
+    item: Any, n_steps: int | None, check_every: int | None, platform: str, signed: bool
+) -> WireResult | None:
+    """:func:`result_from_list`'s result, or None where it refuses ``item`` (it then says why)."""
+    try:
+        return result_from_list(item, "result", n_steps, check_every, platform, signed)
+    except WireError:
+        return None
+
+
+# Imported here, not at the top: the compiled twin reads WireResult and the sizes above from this module.
+try:
+    from farm._wire import decoded_result as _compiled_decoded_result
+except ImportError:  # not built (no compiler at install): the pure original runs
+    _compiled_decoded_result = None  # type: ignore[assignment]
+
+decoded_result = twin("farm.wire.decoded_result", _compiled_decoded_result, decoded_result_python)
+
+
 def encode_work_request(req: WorkRequest) -> bytes:
     return pack_message(
         {
@@ -451,12 +479,14 @@ def decode_work_request(
     results: list[WireResult] = []
     dropped: list[str] = []
     for i, item in enumerate(_batch(obj, "results", what, MAX_REQUEST_RESULTS)):
-        try:
-            results.append(
-                result_from_list(item, f"{what} result {i}", n_steps, check_every, platform, signed)
-            )
-        except WireError as exc:
-            dropped.append(str(exc))
+        result = decoded_result(item, n_steps, check_every, platform, signed)
+        if result is None:  # refused, or a form the compiled twin leaves to the original: it decides
+            try:
+                result = result_from_list(item, f"{what} result {i}", n_steps, check_every, platform, signed)
+            except WireError as exc:
+                dropped.append(str(exc))
+                continue
+        results.append(result)
     request = WorkRequest(
         run=_field(obj, "run", str, what),
         worker=_field(obj, "worker", str, what)[:200],

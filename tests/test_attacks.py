@@ -380,3 +380,19 @@ def test_unpack_message_refuses_the_bomb_and_deep_nesting_before_building_them()
         with pytest.raises(WireError):
             unpack_message(data, "work request")
     assert unpack_message(msgpack.packb({"v": PROTOCOL_VERSION, "x": [[]] * 1000}), "work request")["x"]
+
+
+def test_a_message_too_short_to_exceed_the_object_budget_is_decoded_without_counting():
+    """unpack_message counts objects only past UNCOUNTED_BYTES: the densest message of that many
+    bytes (empty arrays in arrays, a byte each) stays within the budget when it is counted."""
+    from farm.wire import MAX_OBJECTS, UNCOUNTED_BYTES, _object_budget
+
+    for inner in ([], {}):
+        n = 1
+        while len(msgpack.packb({"v": PROTOCOL_VERSION, "x": [[inner] * 1000] * (n + 1)})) <= UNCOUNTED_BYTES:
+            n += 1
+        data = msgpack.packb({"v": PROTOCOL_VERSION, "x": [[inner] * 1000] * n + [[inner] * 15]})
+        assert len(data) <= UNCOUNTED_BYTES
+        on_list, on_map = _object_budget(MAX_OBJECTS)
+        counted = msgpack.unpackb(data, list_hook=on_list, object_hook=on_map, max_array_len=1 << 20)
+        assert unpack_message(data, "work request") == counted

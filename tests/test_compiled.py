@@ -1,7 +1,10 @@
 """The compiled twins (farm/compiled.py) against their pure-Python originals: the same results to the
 bit, and the same errors, on the inputs a run gives them and on the edges it rarely does."""
 
+import copy
+import dataclasses
 import json
+import math
 import os
 import shutil
 import struct
@@ -9,10 +12,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 
-from farm import forces, genome
+from farm import forces, genome, termination, wire
 from farm.compiled import PURE_ENV, twins
 from farm.config import FarmConfig
 from farm.genome import COLUMNS, GeneBounds, GenomeKind, random_genome, spline_genome
@@ -24,10 +28,10 @@ BOUNDS, SIM = CFG.task.bounds, CFG.task.sim
 TIMES = forces.step_times(SIM.dt, SIM.n_steps)
 
 try:
-    from farm import _forces, _genes
+    from farm import _forces, _genes, _wire
     from record import _packing
 except ImportError:  # pragma: no cover - the build compiles them (setup.py); see the first test
-    _forces = _genes = _packing = None  # type: ignore[assignment]
+    _forces = _genes = _packing = _wire = None  # type: ignore[assignment]
 
 needs_build = pytest.mark.skipif(_forces is None, reason="the twins were not built")
 
@@ -44,6 +48,7 @@ def test_the_package_build_compiled_every_twin_and_it_runs():
         "farm.forces.spline_coefficients": "compiled",
         "farm.forces.spline_values": "compiled",
         "farm.genome.first_bad_gene": "compiled",
+        "farm.wire.decoded_result": "compiled",
         "record.trajectory.layout_fields": "compiled",
         "record.trajectory.packed_values": "compiled",
         "record.trajectory.protobuf_fields": "compiled",
@@ -387,6 +392,123 @@ def test_a_genome_that_does_not_fit_its_bounds_shape_is_refused_by_both():
             genome.first_bad_gene_numpy(joints, values, lo, hi)
         with pytest.raises(ValueError):
             _genes.first_bad_gene(joints, values, lo, hi)
+
+
+_ODD_VALUES = [
+    True, False, None, 0, 1, -1, 720, 721, 2**31, 2**63, 2**64 - 1, 0.0, -0.0, 1e6, 1.5, -1.5,
+    math.nan, math.inf, -math.inf, "complete", "channel", "bound", "x", "", b"", b"\x00" * 4,
+    b"\x00" * 7, b"\x00" * 8, b"\x00" * 16, b"\x00" * 32, [], {}, [1.0],
+]  # fmt: skip
+
+
+def _result_items(seed: int) -> list[tuple[list, int | None, int | None, bool]]:
+    """(a result's list as it comes off the wire, n_steps, check_every, signed): results of runs a
+    worker makes (complete, cut by the channel with its records, cut by the bound, a walk's signed
+    score), and the same with one to three fields or profile entries swapped for odd values."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(60):
+        n, every = int(rng.choice([720, 30])), int(rng.choice([0, 10]))
+        how = rng.choice(["complete", "channel", "bound", "walk"])
+        errors = rng.exponential(1e-4, n) * rng.uniform(0.5, 3.0, n).cumprod() ** 0.1
+        width, bound, cut, signed = math.inf, math.inf, termination.Cut.COMPLETE, how == "walk"
+        if how == "channel" and every:
+            width = float(np.sqrt(errors[every - 1 :: every]).max()) * rng.uniform(0.5, 0.99)
+            exits = np.flatnonzero(np.sqrt(errors[every - 1 :: every]) > width)
+            errors, cut = errors[: (exits[0] + 1) * every], termination.Cut.CHANNEL
+        elif how == "bound":
+            bound = float(errors.sum()) * rng.uniform(0.3, 0.9)
+            over = int(np.searchsorted(errors.cumsum(), bound, "right"))
+            errors, cut = errors[: over + 1], termination.Cut.BOUND
+        profile = termination.profile_of(errors, n, cut, width, bound, 0 if signed else every)
+        if signed:
+            profile = dataclasses.replace(profile, error=float(rng.normal()))
+        digest = bytes(rng.integers(0, 256, 32, dtype=np.uint8)) if rng.random() < 0.7 else b""
+        r = wire.WireResult(int(rng.integers(0, 2**40)), int(rng.integers(0, 4)), profile,
+                            float(rng.uniform(0, 2)), None, None, bytes(16), "", digest)  # fmt: skip
+        item = msgpack.unpackb(msgpack.packb(wire.result_to_list(r), use_bin_type=True), raw=False)
+        check = None if rng.random() < 0.2 else (0 if signed else every)
+        out.append((item, None if rng.random() < 0.1 else n, check, signed))
+        for _ in range(3):
+            broken = copy.deepcopy(item)
+            for _ in range(int(rng.integers(1, 4))):
+                at = broken[2] if isinstance(broken[2], dict) and rng.random() < 0.6 else broken
+                keys = list(at) if isinstance(at, dict) else list(range(len(at)))
+                if not keys:
+                    break
+                key = keys[int(rng.integers(0, len(keys)))]
+                odd = _ODD_VALUES[int(rng.integers(0, len(_ODD_VALUES)))]
+                if isinstance(at, dict) and rng.random() < 0.15:
+                    del at[key]
+                else:
+                    at[key] = copy.deepcopy(odd)
+            out.append((broken, None if rng.random() < 0.1 else n, check, signed))
+    return out
+
+
+@needs_build
+@pytest.mark.parametrize("seed", range(12))
+def test_a_decoded_result_is_the_originals_or_left_to_it(seed):
+    """The twin answers as the original, or answers None and leaves the case to it: it never takes
+    what the original refuses, and it takes every result a worker sends as it is (not a stub)."""
+    taken = 0
+    for item, n_steps, check_every, signed in _result_items(seed):
+        want = wire.decoded_result_python(item, n_steps, check_every, "linux", signed)
+        got = _wire.decoded_result(item, n_steps, check_every, "linux", signed)
+        if want is None:
+            assert got is None, item
+        elif got is not None:
+            assert got == want and repr(got) == repr(want), item  # repr: -0.0 against 0.0 too
+            taken += 1
+    whole = [x for x in _result_items(seed)[::4]]  # the unbroken ones
+    assert all(_wire.decoded_result(i, n, c, "linux", s) is not None for i, n, c, s in whole)
+    assert taken >= len(whole)
+
+
+def _edge_results() -> list[list]:
+    """A complete result with one field at the edge of its range, on either side."""
+    complete = termination.Cut.COMPLETE
+    profile = termination.ErrorProfile(720, 720, 0.25, complete, math.inf, math.inf, (), (), ())
+    r = wire.WireResult(7, 0, profile, 0.5, None, None, bytes(16), "", bytes(32))
+    base = msgpack.unpackb(msgpack.packb(wire.result_to_list(r), use_bin_type=True), raw=False)
+    edges = [(0, 2**63 - 1), (0, 2**63), (0, -1), (1, 1_000_000), (1, 1_000_001), (1, True)]
+    edges += [(3, 1e6), (3, math.nextafter(1e6, math.inf)), (3, -0.0), (3, -1e-300), (3, 5)]
+    edges += [(6, bytes(15)), (6, bytearray(16)), (7, bytes(31)), (7, bytes(33)), (4, "refused")]
+    out = []
+    for at, value in edges:
+        item = copy.deepcopy(base)
+        item[at] = value
+        out.append(item)
+    profile_edges = [("error", -1e-300), ("error", -0.0), ("width", 0.0), ("bound", -0.0), ("n", 2**31)]
+    profile_edges += [("steps", 0), ("cut", "COMPLETE"), ("k", b"\x00" * 4), ("e", b"\x00" * 8 * 721)]
+    for key, value in profile_edges:
+        item = copy.deepcopy(base)
+        item[2][key] = value
+        out.append(item)
+    return out
+
+
+@needs_build
+@pytest.mark.parametrize("item", _edge_results())
+@pytest.mark.parametrize("signed", [False, True])
+def test_a_result_at_the_edges_of_its_ranges_is_the_originals_or_left_to_it(item, signed):
+    want = wire.decoded_result_python(item, 720, None, "", signed)
+    got = _wire.decoded_result(item, 720, None, "", signed)
+    assert got is None if want is None else got is None or repr(got) == repr(want)
+    whole = item[2]["error"] == 0.25 and item[2]["cut"] == "complete"
+    if want is not None and type(item[3]) is float and whole:
+        assert got is not None  # a result a worker sends: taken
+
+
+@needs_build
+def test_a_work_request_decodes_to_the_same_results_and_refusals_with_the_twin_or_without(monkeypatch):
+    items = _result_items(99)
+    request = {"run": "r", "worker": "w", "want": 2, "buffered": 0, "platform": "linux"}
+    data = wire.pack_message(request | {"results": [i for i, *_ in items[:64]]})
+    with_twin = wire.decode_work_request(data, 720, 10)
+    monkeypatch.setattr(wire, "decoded_result", wire.decoded_result_python)
+    assert wire.decode_work_request(data, 720, 10) == with_twin
+    assert with_twin[0].results and with_twin[1]  # some taken, some refused with the original's words
 
 
 EVALUATE = """
