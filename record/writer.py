@@ -6,12 +6,14 @@
 from __future__ import annotations
 
 import importlib.metadata
+import itertools
 import json
 import logging
 import math
 import os
 import platform
 import socket
+import struct
 import time
 from collections import deque
 from collections.abc import Callable
@@ -22,6 +24,10 @@ import mcap.writer
 import numpy as np
 import orjson
 import zstandard
+from mcap._chunk_builder import ChunkBuilder
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from farm.bus import island_index
@@ -138,7 +144,7 @@ class McapOut:
         self.cfg = cfg
         self.clock = clock
         self._file: IO[bytes] = path.open("wb")
-        self.writer = Writer(self._file, chunk_size=1 << 20, compression=_COMPRESSION[compression])
+        self.writer = _Writer(self._file, chunk_size=1 << 20, compression=_COMPRESSION[compression])
         self.writer.start(profile=PROFILE, library="legfarm")
         self._channels: dict[str, int] = {}
         for topic, (schema, encoding) in TOPICS.items():
@@ -345,3 +351,72 @@ class _ZstdAtLevel:
 
 
 mcap.writer.zstandard = _ZstdAtLevel(ZSTD_LEVEL)  # type: ignore[assignment]
+
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log and publish time
+_MESSAGE_FIELDS = 2 + 4 + 8 + 8  # the record length counts these and the data
+
+
+class _MessageIndex(MessageIndex):
+    """mcap's message index, its (time, offset) pairs written in one call, not two each."""
+
+    def write(self, stream: RecordBuilder) -> None:
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write2(self.channel_id)
+        stream.write4(len(self.records) * 16)
+        stream.write(struct.pack(f"<{2 * len(self.records)}Q", *itertools.chain.from_iterable(self.records)))
+        stream.finish_record()
+
+
+class _ChunkBuilder(ChunkBuilder):
+    """mcap's chunk builder, a message written as one header and its data (its own takes a Message
+    record and six writes, two seeks among them)."""
+
+    def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int) -> None:
+        if self.num_messages == 0 or log_time < self.message_start_time:
+            self.message_start_time = log_time
+        if log_time > self.message_end_time:
+            self.message_end_time = log_time
+        index = self.message_indices.get(channel_id)
+        if index is None:
+            index = self.message_indices[channel_id] = _MessageIndex(channel_id=channel_id, records=[])
+        buffer = self.record_writer._buffer
+        index.records.append((log_time, buffer.tell()))
+        self.num_messages += 1
+        buffer.write(
+            _MESSAGE_HEAD.pack(
+                Opcode.MESSAGE, _MESSAGE_FIELDS + len(data), channel_id, 0, log_time, publish_time
+            )
+        )
+        buffer.write(data)
+
+
+class _Writer(Writer):
+    """mcap's Writer, whose add_message for a chunked file takes a fifth of the recorder's Python at
+    the demo's rate: the same work in fewer steps, and the same bytes (tests/test_recording.py
+    writes a file both ways). It reaches into the writer's private state, so a version of mcap that
+    changes it fails that test, not a record."""
+
+    def __init__(self, output: IO[bytes], chunk_size: int, compression: CompressionType) -> None:
+        super().__init__(output, chunk_size=chunk_size, compression=compression)
+        self._chunk_size = chunk_size
+        self._chunks = _ChunkBuilder()
+        self._Writer__chunk_builder = self._chunks  # Writer's own name for it, mangled
+        self._stats = getattr(self, "_Writer__statistics")  # noqa: B009 (mypy: a private name)
+        self._finalize_chunk = getattr(self, "_Writer__finalize_chunk")  # noqa: B009
+
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
+    ) -> None:
+        if sequence:
+            return super().add_message(channel_id, log_time, data, publish_time, sequence)
+        stats = self._stats
+        if stats.message_count == 0 or log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        stats.channel_message_counts[channel_id] += 1
+        stats.message_count += 1
+        chunks = self._chunks
+        chunks.add(channel_id, log_time, data, publish_time)
+        if chunks.record_writer._buffer.tell() > self._chunk_size:
+            self._finalize_chunk()

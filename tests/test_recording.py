@@ -573,3 +573,38 @@ def test_a_chunk_read_short_while_its_writer_writes_it_ends_the_scan_there(recor
     s = scan(path)
     assert s.problem is not None and not s.complete
     assert len(s.messages) < len(whole.messages)
+
+
+@pytest.mark.parametrize("compression", ["zstd", "none"])
+def test_the_records_mcap_writer_writes_the_bytes_mcaps_own_writer_does(compression):
+    """record/writer.py's _Writer does add_message's work in fewer steps, reaching into mcap's
+    private state: a file written through it is the library's own, byte for byte (several chunks,
+    three channels, times out of order, attachments and flushes between the messages)."""
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    from record.writer import _Writer
+
+    def written(cls: type) -> bytes:
+        rng = np.random.default_rng(5)
+        out = io.BytesIO()
+        kind = CompressionType.ZSTD if compression == "zstd" else CompressionType.NONE
+        w = cls(out, chunk_size=1 << 14, compression=kind)
+        w.start(profile="legfarm", library="legfarm")
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        channels = [w.register_channel(f"/t{i}", "json", sid) for i in range(3)]
+        w.add_metadata("run", {"a": "b"})
+        t = 10**18
+        for i in range(3000):
+            t += int(rng.integers(-1000, 10**6))
+            channel = channels[int(rng.integers(0, 3))]
+            w.add_message(channel, log_time=t, data=rng.bytes(int(rng.integers(0, 300))), publish_time=t + 5)
+            if i % 700 == 0:
+                w.add_attachment(t, t, "checkpoint", "application/octet-stream", rng.bytes(100))
+                w.flush()
+        w.finish()
+        return out.getvalue()
+
+    mine, theirs = written(_Writer), written(Writer)
+    assert len(mine) > 100_000 and mine == theirs
