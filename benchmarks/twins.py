@@ -5,7 +5,8 @@
 Each row times the original and the twin alternately (``--rounds`` times each, the best kept): the
 spline force table of the demo's CMA-ES candidates (their time axis solved once and cached) and of
 random spline genomes (solved every time), the packing of a leg's trajectory, the recorder's check
-of one (its fields and varints, before it writes it), a genome's bounds check, and a whole worker's
+of one (its fields and varints, before it writes it), a genome's bounds check, the coordinator's
+decoding and check of a work request's results, and a whole worker's
 evaluation (simulation, force table and the packed trajectory it sends) on each engine. The twins
 are swapped in place (the module attributes the evaluation calls), so both sides run in this process.
 """
@@ -25,11 +26,12 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 import numpy as np  # noqa: E402
 
 from coordinator.optimizer import make_optimizer  # noqa: E402
-from farm import forces, genome  # noqa: E402
+from farm import forces, genome, wire  # noqa: E402
 from farm.compiled import twins  # noqa: E402
 from farm.config import load_config  # noqa: E402
 from farm.genome import GenomeKind, random_genome  # noqa: E402
 from farm.task import PhysicsEngine  # noqa: E402
+from farm.termination import Cut, profile_of  # noqa: E402
 from farm.wire import WireTrajectory  # noqa: E402
 from record import trajectory  # noqa: E402
 from record.feed import check_trajectory  # noqa: E402
@@ -37,6 +39,7 @@ from record.schemas import encode_wire_trajectory  # noqa: E402
 from sim import evaluate  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
+
 PURE = {
     (forces, "solve_time"): forces._solve_time,
     (forces, "spline_coefficients"): forces.spline_coefficients_numpy,
@@ -46,6 +49,7 @@ PURE = {
     (trajectory, "varint_count"): trajectory.varint_count_numpy,
     (trajectory, "layout_fields"): trajectory.layout_fields_python,
     (genome, "first_bad_gene"): genome.first_bad_gene_numpy,
+    (wire, "decoded_result"): wire.decoded_result_python,
 }
 
 
@@ -122,6 +126,16 @@ def main() -> None:
                 genome.validate(g, task.bounds)
         return 20 * len(candidates)
 
+    # a work request of 13 results as a demo worker sends them (complete runs, trajectories by digest)
+    profile = profile_of(np.full(sim.n_steps, 1e-4), sim.n_steps, Cut.COMPLETE, np.inf, np.inf, 0)
+    results = [wire.WireResult(i, 0, profile, 0.001, None, None, bytes(16), "", bytes(32)) for i in range(13)]
+    request = wire.encode_work_request(wire.WorkRequest("run", "worker", 13, 2, tuple(results), "linux"))
+
+    def decoding() -> int:  # what the coordinator does to each work request
+        for _ in range(200):
+            wire.decode_work_request(request, sim.n_steps, 0)
+        return 200 * len(results)
+
     def evaluations(engine: PhysicsEngine) -> Callable[[], int]:
         t = task.with_engine(engine)
         evaluate(t, candidates[0], record=True, check=False)  # the world is built once
@@ -140,6 +154,7 @@ def main() -> None:
         (f"packing a leg's trajectory ({len(leg)} samples, 10 columns)", packing),
         ("the recorder's check of a packed trajectory (its fields and varints)", checking),
         ("a genome's bounds checked (validate), the demo's CMA-ES candidates", validating),
+        ("a result decoded and checked (the coordinator's), a request of 13", decoding),
         ("an evaluation with its packed trajectory, MuJoCo", evaluations(PhysicsEngine.MUJOCO)),
         ("an evaluation with its packed trajectory, PyBullet", evaluations(PhysicsEngine.PYBULLET)),
     ]
