@@ -17,8 +17,11 @@ from libc.string cimport memcpy
 import sys
 
 from farm.termination import Cut, ErrorProfile, ProfileError, check_profile
-from farm.wire import DIGEST_BYTES, TOKEN_BYTES, WireResult
 
+# farm.wire imports this module; what this one needs of it is read at the first call, so that either
+# may be imported first (farm.wire would take a half-made module for one that was not built)
+cdef object WireResult = None
+cdef Py_ssize_t DIGEST_BYTES = 0, TOKEN_BYTES = 0
 cdef dict _CUTS = {c.value: c for c in Cut}
 cdef bint _LITTLE = sys.byteorder == "little"  # the columns are little-endian on the wire
 cdef object _ID_MAX = 2**63 - 1
@@ -110,6 +113,11 @@ cdef object _profile(object obj, object n_steps, object check_every, bint signed
 def decoded_result(object item, object n_steps, object check_every, str platform, bint signed):
     """The WireResult of ``item`` (a result's list off the wire), or None: refused, or not of the
     forms taken here (the original decides those)."""
+    global WireResult, DIGEST_BYTES, TOKEN_BYTES
+    if WireResult is None:
+        from farm import wire
+
+        WireResult, DIGEST_BYTES, TOKEN_BYTES = wire.WireResult, wire.DIGEST_BYTES, wire.TOKEN_BYTES
     if not _LITTLE or type(item) is not list or len(<list>item) != 8:
         return None
     eval_id, attempt, profile, wall, error, traj, token, traj_digest = <list>item

@@ -445,10 +445,9 @@ def decoded_result_python(
         return None
 
 
-# Imported here, not at the top: the compiled twin reads WireResult and the sizes above from this module.
 try:
     from farm._wire import decoded_result as _compiled_decoded_result
-except ImportError:  # not built (no compiler at install): the pure original runs
+except ModuleNotFoundError:  # not built (no compiler at install): the pure original runs
     _compiled_decoded_result = None  # type: ignore[assignment]
 
 decoded_result = twin("farm.wire.decoded_result", _compiled_decoded_result, decoded_result_python)

@@ -511,6 +511,24 @@ def test_a_work_request_decodes_to_the_same_results_and_refusals_with_the_twin_o
     assert with_twin[0].results and with_twin[1]  # some taken, some refused with the original's words
 
 
+def test_the_decoding_twin_is_used_whichever_module_is_imported_first():
+    """farm.wire imports farm._wire, which reads farm.wire at its first call: imported first, the twin
+    must not leave farm.wire with a half-made module taken for one that was not built."""
+    if os.environ.get(PURE_ENV) or _wire is None:
+        pytest.skip("the twins are not in use here")
+    code = (
+        "import farm._wire, farm.wire, farm.compiled, msgpack, math\n"
+        "from farm.termination import Cut, ErrorProfile\n"
+        "p = ErrorProfile(720, 720, 0.25, Cut.COMPLETE, math.inf, math.inf, (), (), ())\n"
+        "r = farm.wire.WireResult(7, 0, p, 0.5, None, None, bytes(16), '', b'')\n"
+        "item = msgpack.unpackb(msgpack.packb(farm.wire.result_to_list(r)), raw=False)\n"
+        "took = farm.wire.decoded_result(item, 720, 0, '', False)\n"
+        "print(farm.compiled.twins()['farm.wire.decoded_result'], took == r)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.split() == ["compiled", "True"], out.stderr
+
+
 EVALUATE = """
 import hashlib, json, sys
 import numpy as np
