@@ -158,7 +158,8 @@ def check_profile(
     (a walk's); such a score is final, so its profile is a complete run without records, whose
     ``steps`` say how far the shortest walk went (fewer than ``n_steps``: a robot fell)."""
     if signed:
-        if p.n_steps != n_steps or not 1 <= p.steps <= n_steps or p.cut is not Cut.COMPLETE or p.record_steps:
+        records = p.record_steps or p.record_d2 or p.record_error
+        if p.n_steps != n_steps or not 1 <= p.steps <= n_steps or p.cut is not Cut.COMPLETE or records:
             raise ProfileError(
                 f"a walk's profile is a final score of at most {n_steps} steps, without records"
             )

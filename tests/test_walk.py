@@ -328,6 +328,10 @@ def test_a_negative_score_passes_only_for_a_signed_task_and_only_as_a_final_scor
     with_records = ErrorProfile(n, n, -1.0, p.cut, math.inf, math.inf, (3,), (0.1,), (0.2,))
     with pytest.raises(ProfileError, match="a final score of at most"):
         check_profile(with_records, n, 0, signed=True)
+    # any record column, even without steps (a NaN there made the profile unequal to itself)
+    for d2, e in [((math.nan,), ()), ((), (0.2,)), ((0.1,), (0.2, 0.3))]:
+        with pytest.raises(ProfileError, match="a final score of at most"):
+            check_profile(ErrorProfile(n, n, -1.0, p.cut, math.inf, math.inf, (), d2, e), n, 0, signed=True)
 
 
 def test_a_worker_refuses_a_task_whose_genome_is_for_another_robot():
