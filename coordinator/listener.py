@@ -384,7 +384,7 @@ class RecordListener:
         replay = None
         if r.eval_id in self._replay_wanted and (r.trajectory is not None or r.trajectory_digest):
             self._replay_wanted.discard(r.eval_id)
-            replay = r.fitness(self.cfg.task.channel.penalty)
+            replay = r.fitness(self._penalty)
         tr = r.trajectory
         if tr is not None:
             try:

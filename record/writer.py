@@ -390,6 +390,9 @@ class _ChunkBuilder(ChunkBuilder):
         buffer.write(data)
 
 
+_FINALIZE_CHUNK = getattr(Writer, "_Writer__finalize_chunk")  # noqa: B009 (mypy: a private name)
+
+
 class _Writer(Writer):
     """mcap's Writer, whose add_message for a chunked file takes a fifth of the recorder's Python at
     the demo's rate: the same work in fewer steps, and the same bytes (tests/test_recording.py
@@ -402,12 +405,11 @@ class _Writer(Writer):
         self._chunks = _ChunkBuilder()
         self._Writer__chunk_builder = self._chunks  # Writer's own name for it, mangled
         self._stats = getattr(self, "_Writer__statistics")  # noqa: B009 (mypy: a private name)
-        self._finalize_chunk = getattr(self, "_Writer__finalize_chunk")  # noqa: B009
 
     def add_message(
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
     ) -> None:
-        if sequence:
+        if sequence or type(data) is not bytes:  # len() is the byte count of bytes only
             return super().add_message(channel_id, log_time, data, publish_time, sequence)
         stats = self._stats
         if stats.message_count == 0 or log_time < stats.message_start_time:
@@ -419,4 +421,4 @@ class _Writer(Writer):
         chunks = self._chunks
         chunks.add(channel_id, log_time, data, publish_time)
         if chunks.record_writer._buffer.tell() > self._chunk_size:
-            self._finalize_chunk()
+            _FINALIZE_CHUNK(self)
