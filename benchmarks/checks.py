@@ -6,7 +6,8 @@ Times, with timeit on this process alone: decoding and checking a result's error
 coordinator does with every result), a request's frozen dataclass built by the generated ``__init__``
 and by farm/frozen.py's, a dispatch token one system call at a time and 256 at a time
 (coordinator/dispatch.py), the recorder's check of a 720-sample trajectory and its SHA-256, an
-evaluation's record through the feed as a map and as its JSON bytes;
+evaluation's record through the feed as a map and as its JSON bytes, an evaluation through the
+record's listener, and a message into the file by mcap's Writer and by the record's;
 with ``--record``, chunk compression of real trajectories from that file (zstd at the mcap writer's
 level and at level 1, lz4) and the chunk CRC, per trajectory.
 """
@@ -59,6 +60,72 @@ def _evaluation_record() -> dict[str, object]:
         "records_e": [], "platform": "Linux-6.8 x86_64 python 3.11.2 twins compiled", "checked": "sampled",
         "verified_by": "vm-1234",
     }  # fmt: skip
+
+
+def _listener() -> float:
+    """µs an evaluation of coordinator/listener.py's work for one result of configs/leg.toml's GP: the
+    dispatch kept, the /evaluation JSON made and queued in a FeedOut, the engine's tell in the order."""
+    from coordinator.events import Evaluated
+    from coordinator.listener import RecordListener
+    from coordinator.optimizer import make_optimizer
+    from farm.config import load_config
+    from farm.wire import WireResult
+    from record.feed import FeedOut
+
+    cfg = load_config(Path(__file__).resolve().parent.parent / "configs" / "leg.toml")
+    asked = make_optimizer(cfg).ask(200)
+    n = 20_000
+    requests = [dataclasses.replace(asked[i % len(asked)], eval_id=i) for i in range(n)]
+    profile = ErrorProfile(
+        720, 300, 0.5, Cut.CHANNEL, 0.05, math.inf, (29, 59, 299), (1e-4, 2e-4, 3e-3), (0.01, 0.02, 0.5)
+    )
+    results = [WireResult(i, 0, profile, 0.001, None, None, bytes(16), "linux", bytes(32)) for i in range(n)]
+    told = [Evaluated(r, profile, 0.5) for r in requests]
+    accepted = type("Told", (), {"value": "accepted"})
+    best = math.inf
+    for _ in range(5):
+        listener = RecordListener(None, cfg, "run", out=FeedOut("run", {}, "x.mcap", "zstd", 10**9))
+        t0 = timeit.default_timer()
+        for req, result, event in zip(requests, results, told, strict=True):
+            listener.on_farm("dispatched", ("w1", req, 0, 0.0))
+            listener.on_farm("result", ("w1", result, accepted, 0.0))
+            listener.on_engine(event)
+        best = min(best, (timeit.default_timer() - t0) / n * 1e6)
+    return best
+
+
+def _message_writes(payload: bytes) -> list[tuple[str, float]]:
+    """µs a message of ``payload`` into a chunked, zstd-compressed file (level 1, record/writer.py):
+    mcap's own Writer, and the record's _Writer, which writes the same bytes."""
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    import record.writer  # its zstd level, and its _Writer where this build has one
+
+    def per_message(cls: type) -> float:
+        def run() -> None:
+            w = cls(io.BytesIO(), chunk_size=1 << 20, compression=CompressionType.ZSTD)
+            w.start(profile="legfarm", library="legfarm")
+            channels = [
+                w.register_channel(f"/t{i}", "json", w.register_schema("s", "jsonschema", b"{}"))
+                for i in range(2)
+            ]
+            for i in range(4000):
+                w.add_message(channels[i % 2], log_time=10**18 + i, data=payload, publish_time=10**18 + i)
+            w.finish()
+
+        return per_call(run, 1) / 4000
+
+    rows = [
+        (
+            f"a {len(payload):,}-byte message into the file, mcap's Writer (zstd level 1 included)",
+            per_message(Writer),
+        )
+    ]
+    if hasattr(record.writer, "_Writer"):  # not in builds before it (run with an older tree on PYTHONPATH)
+        rows.append(("the same, the record's _Writer", per_message(record.writer._Writer)))
+    return rows
 
 
 def main() -> None:
@@ -124,6 +191,10 @@ def main() -> None:
             + per_call(lambda: msgpack.packb(as_bytes), 200) / 100,
         ),
         ("... the recorder unpacks it", per_call(lambda: msgpack.unpackb(packed_bytes), 200) / 100),
+    ]
+    rows += [
+        ("an evaluation through the record's listener: its dispatch, result and tell (GP leg)", _listener()),
+        *_message_writes(json_message(evaluation)),
     ]
     if args.record:
         import lz4.frame
