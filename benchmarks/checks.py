@@ -62,6 +62,21 @@ def _evaluation_record() -> dict[str, object]:
     }  # fmt: skip
 
 
+def _reply() -> float:
+    """µs a task of decoding a work reply of the demo's first 13 CMA-ES candidates, as a worker does."""
+    from coordinator.optimizer import make_optimizer
+    from farm.config import load_config
+    from farm.wire import WireTask, WorkReply, decode_work_reply, encode_work_reply
+
+    cfg = load_config(Path(__file__).resolve().parent.parent / "configs" / "demo.toml")
+    asked = make_optimizer(cfg).ask(13)
+    tasks = tuple(
+        WireTask(r.eval_id, 0, r.channel_width, False, r.seed, r.genome, r.bound, bytes(16)) for r in asked
+    )
+    data = encode_work_reply(WorkReply("run", "task", tasks, False, False, False, True, 13))
+    return per_call(lambda: decode_work_reply(data, cfg.task.bounds), 2000) / len(tasks)
+
+
 def _listener() -> float:
     """µs an evaluation of coordinator/listener.py's work for one result of configs/leg.toml's GP: the
     dispatch kept, the /evaluation JSON made and queued in a FeedOut, the engine's tell in the order."""
@@ -193,6 +208,7 @@ def main() -> None:
         ("... the recorder unpacks it", per_call(lambda: msgpack.unpackb(packed_bytes), 200) / 100),
     ]
     rows += [
+        ("a work reply of 13 demo tasks decoded and its genomes checked (a worker's), a task", _reply()),
         ("an evaluation through the record's listener: its dispatch, result and tell (GP leg)", _listener()),
         *_message_writes(json_message(evaluation)),
     ]
