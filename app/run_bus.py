@@ -332,5 +332,6 @@ def summary_metadata(summary: CoordinatorSummary) -> dict[str, str]:
             "sessions": fs.sessions,
             "unauthenticated": fs.unauthenticated,
             "hellos_dropped": fs.hellos_dropped,
+            "queries": fs.queries,  # work requests answered or held: results / queries is the batching
         },
     )

@@ -193,9 +193,11 @@ def record_costs(path: Path) -> dict[str, object]:
         size[t] += len(m.data)
         if t == "/evaluation":
             evaluations.append(m.log_time)
+    summary = next((m.metadata for m in s.metadata if m.name == "summary"), {})
     return {
         "bytes": path.stat().st_size,
         "evaluations": len(evaluations),
+        "queries": int(summary.get("queries", 0)),  # 0: a build whose summary did not count them
         "by_channel": dict(size),
         "last_result": max(evaluations) / 1e9 if evaluations else 0.0,
         "complete_after": path.stat().st_mtime - max(evaluations) / 1e9 if evaluations else float("nan"),
@@ -294,6 +296,9 @@ def main() -> None:
         ),
         ("a worker's CPU per simulation", f"{per_sim:.2f} ms"),
     ]
+    if rec["queries"]:
+        queries = int(rec["queries"])  # type: ignore[call-overload]
+        rows.append(("the workers' requests (results they carried, each)", f"{queries} ({n / queries:.1f})"))
     for role in ("coordinator", "recorder"):
         ms = cpu.get(role, 0.0) / n * 1e3
         rows.append(

@@ -608,3 +608,13 @@ def test_the_records_mcap_writer_writes_the_bytes_mcaps_own_writer_does(compress
 
     mine, theirs = written(_Writer), written(Writer)
     assert len(mine) > 100_000 and mine == theirs
+
+
+def test_the_records_summary_counts_the_work_requests_the_results_came_in(recorded_run):
+    """benchmarks/demo.py reads results a request from it (the batching the workers reach)."""
+    from record.reader import metadata
+
+    path, summary, _ = recorded_run
+    queries = int(metadata(path)["summary"]["queries"])
+    assert queries == summary.stats.queries
+    assert queries >= summary.evaluations / 64 > 0  # a request carries at most 64 results
