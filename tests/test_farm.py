@@ -688,7 +688,8 @@ def test_a_busy_coordinator_asks_workers_for_batches_and_queries_drop(workers):
     the same run with no limit needs about a query per evaluation."""
     counts = {}
     for rate in (1e9, 20.0):
-        cfg = small_config(300, query_rate=rate, verify_bests=False, verify_fraction=0.0)
+        # long enough that most of it runs past the first second, when the batch is first adapted
+        cfg = small_config(900, query_rate=rate, verify_bests=False, verify_fraction=0.0)
         cfg = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, population=200))
         run = RunningCoordinator(cfg).start()
         try:
@@ -701,7 +702,9 @@ def test_a_busy_coordinator_asks_workers_for_batches_and_queries_drop(workers):
     # queries per evaluation: about 1 without a limit on an idle machine (0.96 here), less under load
     # (a longer round trip makes workers prefetch: 0.74 seen while the suite ran); about a third
     # with the limit on an idle machine (0.34), up to two thirds under load (0.66 against 0.93 in a
-    # CI run); compared within the run, so that the machine's load cancels
+    # CI run); compared within the run, so that the machine's load cancels. The runs were of 300
+    # tournaments, most of them before the batch's first adaptation a second in, and a loaded CI run
+    # failed (0.63 against 0.58); of 900 they give 0.28 against 1.0 with a core kept busy beside them
     queries, evaluations, batch = counts[1e9]
     unlimited = queries / evaluations
     assert batch == 1 and unlimited > 0.5, counts
