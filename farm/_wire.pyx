@@ -42,30 +42,22 @@ cdef inline bint _real_in(object v, double lo, double hi):
     return not isnan(x) and lo <= x <= hi
 
 
-cdef object _int32s(bytes raw, Py_ssize_t count):
+cdef tuple _values(bytes raw, Py_ssize_t size):
+    """A column's little-endian values as Python numbers: int32 (``size`` 4) or float64 (8)."""
+    cdef Py_ssize_t count = PyBytes_GET_SIZE(raw) // size, i
     cdef tuple out = PyTuple_New(count)
     cdef const char* p = PyBytes_AS_STRING(raw)
-    cdef int32_t v
-    cdef Py_ssize_t i
+    cdef int32_t k
+    cdef double x
     cdef object item
     for i in range(count):
-        memcpy(&v, p + 4 * i, 4)
-        item = PyLong_FromLong(v)
-        Py_INCREF(item)
-        PyTuple_SET_ITEM(out, i, item)
-    return out
-
-
-cdef object _doubles(bytes raw, Py_ssize_t count):
-    cdef tuple out = PyTuple_New(count)
-    cdef const char* p = PyBytes_AS_STRING(raw)
-    cdef double v
-    cdef Py_ssize_t i
-    cdef object item
-    for i in range(count):
-        memcpy(&v, p + 8 * i, 8)
-        item = PyFloat_FromDouble(v)
-        Py_INCREF(item)
+        if size == 4:
+            memcpy(&k, p + 4 * i, 4)
+            item = PyLong_FromLong(k)
+        else:
+            memcpy(&x, p + 8 * i, 8)
+            item = PyFloat_FromDouble(x)
+        Py_INCREF(item)  # the tuple takes this reference
         PyTuple_SET_ITEM(out, i, item)
     return out
 
@@ -102,7 +94,7 @@ cdef object _profile(object obj, object n_steps, object check_every, bint signed
         return None
     profile = ErrorProfile(
         n, steps, error, cut, width, bound,
-        _int32s(k, PyBytes_GET_SIZE(k) // 4), _doubles(d2, PyBytes_GET_SIZE(d2) // 8), _doubles(e, PyBytes_GET_SIZE(e) // 8),
+        _values(k, 4), _values(d2, 8), _values(e, 8),
     )
     try:
         return check_profile(profile, n if n_steps is None else n_steps, check_every, signed)
