@@ -107,6 +107,14 @@ class Checks:
         self.queue.extendleft(reversed(skipped))
         return reqs
 
+    def any_for(self, worker: str) -> bool:
+        """Whether a waiting check may go to ``worker`` (requests_for would give it one)."""
+        for eval_id in self.queue:
+            check = self.held.get(eval_id)
+            if check is not None and check.waiting and not check.answered_by(worker):
+                return True
+        return False
+
     def requeue(self, d: Dispatch) -> bool:
         """A checker's dispatch given up: its check waits for another checker (it times out if none
         comes). False if ``d`` was not a checker's."""

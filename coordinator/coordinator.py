@@ -424,7 +424,7 @@ class Coordinator:
             self.tail.queried(req.worker, now, req.buffered, len(req.results), self.stats.eval_wall)
         tasks = self._take(req.worker, req.want, now)
         if tasks or req.buffered > 0 or req.want == 0:
-            self._reply(q, self._work_reply(tasks), session, seq)
+            self._reply(q, self._work_reply(tasks, req.worker), session, seq)
         else:
             until = now + self.cfg.farm.long_poll
             self._held.append(HeldQuery(q, req.worker, req.want, until, session, seq))
@@ -589,16 +589,30 @@ class Coordinator:
                 tasks = self._take(held.worker, held.want, now)
                 work_left = bool(tasks) or not may_take  # none for a worker that may take: none at all
             if tasks or held.until <= now:
-                self._reply(held.query, self._work_reply(tasks, held=True), held.session, held.seq)
+                self._reply(
+                    held.query, self._work_reply(tasks, held.worker, held=True), held.session, held.seq
+                )
             else:
                 waiting.append(held)
         self._held.extendleft(reversed(waiting))  # ahead of the rest, as they came
 
-    def _work_reply(self, tasks: tuple[WireTask, ...], held: bool = False) -> WorkReply:
+    def _work_reply(self, tasks: tuple[WireTask, ...], worker: str, held: bool = False) -> WorkReply:
         return WorkReply(
             self.run_id, self.task_hash, tasks, False, self.want_trajectories, held,
-            self.publish_trajectories, self.dispatch.batch,
+            self.publish_trajectories, self.dispatch.batch, self._gathering(worker),
         )  # fmt: skip
+
+    def _gathering(self, worker: str) -> bool:
+        """Nothing to give ``worker`` until the results out are in: a generational optimiser's
+        generation is all given out, no evaluation waits to go again and no check waits for it. It
+        then keeps its results until its buffer is simulated (WorkReply.gather): a result alone makes
+        no work, and each request costs both sides a round trip (docs/protocol.md, "A generation's
+        end")."""
+        return (
+            self.engine.generation_left == 0
+            and not self.dispatch.redispatch
+            and not self.checks.any_for(worker)
+        )
 
     def _reply(self, q: zenoh.Query, reply: WorkReply, session: Session, seq: int) -> None:
         payload = encode_work_reply(reply)

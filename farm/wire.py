@@ -138,6 +138,9 @@ class WorkReply:
     held: bool = False  # the coordinator kept the query waiting (long poll): not a round trip
     publish: bool = False  # put trajectories on the bus for the recorder; the result has their digest
     batch: int = 1  # tasks to ask for at a time: a busy coordinator wants fewer, larger requests
+    # nothing more to give until the results out are in (a CMA-ES generation's end): ask again once
+    # the buffer is simulated, with all its results, not after each task (docs/protocol.md)
+    gather: bool = False
 
 
 def pack_message(obj: dict[str, Any]) -> bytes:
@@ -508,6 +511,7 @@ def encode_work_reply(reply: WorkReply) -> bytes:
             "held": reply.held,
             "publish": reply.publish,
             "batch": reply.batch,
+            "gather": reply.gather,
             "tasks": [
                 [
                     t.eval_id,
@@ -541,6 +545,9 @@ def decode_work_reply(data: bytes, bounds: GeneBounds | None = None) -> tuple[Wo
     if not isinstance(publish, bool):
         raise WireError(f"{what}: 'publish' has type {type(publish).__name__}")
     batch = _int(obj.get("batch", 1), "batch", what, 1, MAX_BATCH_HINT)
+    gather = obj.get("gather", False)  # optional: absent (a build before it) means ask as ever
+    if not isinstance(gather, bool):
+        raise WireError(f"{what}: 'gather' has type {type(gather).__name__}")
     tasks: list[WireTask] = []
     refused: list[RefusedTask] = []
     for i, item in enumerate(_batch(obj, "tasks", what)):
@@ -561,7 +568,7 @@ def decode_work_reply(data: bytes, bounds: GeneBounds | None = None) -> tuple[Wo
             refused.append((eval_id, attempt, f"genome: {exc}", token))
             continue
         tasks.append(WireTask(eval_id, attempt, width, item[3], seed, genome, bound, token))
-    return WorkReply(run, task_hash, tuple(tasks), done, trajectories, held, publish, batch), refused
+    return WorkReply(run, task_hash, tuple(tasks), done, trajectories, held, publish, batch, gather), refused
 
 
 # -- the task description, fetched once per run by content hash ------------------------------------

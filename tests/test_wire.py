@@ -57,17 +57,24 @@ def trajectory(n, j=3):
     )
 
 
-@given(st.lists(genomes(), max_size=5), st.booleans(), st.booleans(), st.booleans(), st.integers(1, 64))
-def test_work_reply_roundtrip(gs, done, trajectories, publish, batch):
+@given(
+    st.lists(genomes(), max_size=5),
+    st.booleans(),
+    st.booleans(),
+    st.booleans(),
+    st.integers(1, 64),
+    st.booleans(),
+)
+def test_work_reply_roundtrip(gs, done, trajectories, publish, batch, gather):
     bounds = [np.inf, 0.0, 3.25]
     tasks = tuple(
         WireTask(i, i % 3, 0.05 + i, bool(i % 2), 2**62 + i, g, bounds[i % 3], bytes([i]) * TOKEN_BYTES)
         for i, g in enumerate(gs)
     )
-    reply = WorkReply("run-1", "abc", tasks, done, trajectories, publish=publish, batch=batch)
+    reply = WorkReply("run-1", "abc", tasks, done, trajectories, publish=publish, batch=batch, gather=gather)
     back, refused = decode_work_reply(encode_work_reply(reply), BOUNDS)
     assert refused == [] and back.run == "run-1" and back.done is done and back.trajectories is trajectories
-    assert back.publish is publish and back.batch == batch
+    assert back.publish is publish and back.batch == batch and back.gather is gather
     fields = [(t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, t.bound, t.token) for t in tasks]
     assert [
         (t.eval_id, t.attempt, t.channel_width, t.complete, t.seed, t.bound, t.token) for t in back.tasks
@@ -260,10 +267,18 @@ def test_a_bad_genome_refuses_only_its_task():
     assert refused[0][3] == TOKEN  # the refusal answers the task it refuses
 
 
+def test_a_reply_of_a_build_before_gather_means_ask_as_ever():
+    obj = msgpack.unpackb(encode_work_reply(WorkReply("r", "h", (), False, gather=True)))
+    assert obj["gather"] is True
+    del obj["gather"]
+    assert decode_work_reply(msgpack.packb(obj))[0].gather is False
+
+
 @pytest.mark.parametrize(("field", "value", "message"), [
     ("batch", 0, r"batch = 0 is not an integer in \[1, 64\]"),
     ("batch", 10**6, "batch = 1000000 is not an integer"),
     ("publish", "yes", "'publish' has type str"),
+    ("gather", 1, "'gather' has type int"),
 ])  # fmt: skip
 def test_a_work_reply_asking_for_too_much_is_refused(field, value, message):
     obj = msgpack.unpackb(encode_work_reply(WorkReply("r", "h", (), False)))

@@ -399,7 +399,8 @@ class Worker:
             if moving and s.pending is None and not s.buffer and not s.results and not s.to_publish:
                 self._rotation += 1
                 return
-            if s.pending is None and (len(s.buffer) <= self._low_water() if not moving else not s.buffer):
+            low_water = 0 if s.gather else self._low_water()  # gather: the buffer's results go together
+            if s.pending is None and (len(s.buffer) <= low_water if not moving else not s.buffer):
                 self._send_work_request(s, moving)
             if s.buffer and s.task is not None:
                 self._evaluate_buffered(s, s.task)
@@ -571,6 +572,7 @@ class Worker:
         s.record = work.trajectories
         s.publish = work.publish
         self._batch = work.batch
+        s.gather = work.gather
         s.buffer.extend(work.tasks)
 
     def _publish(self, run: str, payloads: list[bytes]) -> None:
@@ -738,3 +740,4 @@ class _RunSession:
     publish: bool = False  # and put on the bus for the recorder (WorkReply.publish)
     silent_since: float | None = None  # since when no work query of this run was answered
     leaving: bool = False  # its task cannot run here: its refusals go with one last query
+    gather: bool = False  # the last reply's WorkReply.gather: ask again only with the buffer simulated
