@@ -5,7 +5,6 @@ all its results in one request, instead of once a task."""
 from __future__ import annotations
 
 import dataclasses
-import threading
 
 import zenoh
 
@@ -107,7 +106,7 @@ def test_workers_told_to_gather_ask_again_only_with_their_buffer_simulated(tmp_p
     import coordinator.coordinator as coordinator_module
     from tests.farmkit import RunningCoordinator, WorkerProcess
 
-    def run(gather: bool) -> tuple[int, int, list[tuple[str, int, bool]]]:
+    def run(gather: bool) -> tuple[int, list[tuple[str, int, bool]]]:
         cfg = _demo_config(verify_fraction=0.0, verify_bests=False)
         cfg = dataclasses.replace(
             cfg, engine=dataclasses.replace(cfg.engine, max_tournaments=30, max_wall_time=120.0)
@@ -116,13 +115,11 @@ def test_workers_told_to_gather_ask_again_only_with_their_buffer_simulated(tmp_p
         c = farm.coordinator
         told: dict[str, bool] = {}  # each worker's last reply: did it say gather?
         requests: list[tuple[str, int, bool]] = []  # (worker, tasks it held, told to gather before)
-        lock = threading.Lock()
         decode, work_reply = coordinator_module.decode_work_request, c._work_reply
 
         def decode_and_note(*args, **kwargs):
             req, dropped = decode(*args, **kwargs)
-            with lock:
-                requests.append((req.worker, req.buffered, told.get(req.worker, False)))
+            requests.append((req.worker, req.buffered, told.get(req.worker, False)))  # the loop's thread
             return req, dropped
 
         def reply_and_note(tasks, worker, held=False):
@@ -146,13 +143,13 @@ def test_workers_told_to_gather_ask_again_only_with_their_buffer_simulated(tmp_p
             farm.close()
             for w in workers:
                 w.stop()
-        return summary.evaluations, c.stats.queries, requests
+        return summary.evaluations, requests
 
-    evaluations, _, requests = run(gather=True)
+    evaluations, requests = run(gather=True)
     after_gather = [(w, held) for w, held, gathered in requests if gathered]
     assert len(after_gather) >= 30, "no generation's end told its workers to gather"
     assert all(held == 0 for _, held in after_gather), [x for x in after_gather if x[1]][:5]
-    evaluations_before, _, requests_before = run(gather=False)
+    evaluations_before, requests_before = run(gather=False)
     assert evaluations == evaluations_before == 30 * _demo_config().cmaes.popsize
     assert not any(gathered for _, _, gathered in requests_before)
     assert any(held > 0 for _, held, _ in requests_before), "the workers never asked ahead"
