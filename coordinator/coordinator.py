@@ -597,19 +597,24 @@ class Coordinator:
         self._held.extendleft(reversed(waiting))  # ahead of the rest, as they came
 
     def _work_reply(self, tasks: tuple[WireTask, ...], worker: str, held: bool = False) -> WorkReply:
+        gather = self._gathering(worker)
+        if self.tail is not None:
+            self.tail.replied(worker, gather)
         return WorkReply(
             self.run_id, self.task_hash, tasks, False, self.want_trajectories, held,
-            self.publish_trajectories, self.dispatch.batch, self._gathering(worker),
+            self.publish_trajectories, self.dispatch.batch, gather,
         )  # fmt: skip
 
     def _gathering(self, worker: str) -> bool:
-        """Nothing to give ``worker`` until the results out are in: a generational optimiser's
-        generation is all given out, no evaluation waits to go again and no check waits for it. It
-        then keeps its results until its buffer is simulated (WorkReply.gather): a result alone makes
-        no work, and each request costs both sides a round trip (docs/protocol.md, "A generation's
-        end")."""
+        """Nothing more for ``worker`` until the results out are in: a generational optimiser's
+        generation is all given out, or the rest of it is the other workers' part (the tail share held
+        this one to its own), no evaluation waits to go again and no check waits for it. It then
+        keeps its results until its buffer is simulated (WorkReply.gather): a result alone makes no
+        work, and each request costs both sides a round trip (docs/protocol.md, "A generation's end")."""
+        if self.tail is None:  # the GP: every result makes room for a task
+            return False
         return (
-            self.engine.generation_left == 0
+            (self.engine.generation_left == 0 or self.tail.gave_part(worker))
             and not self.dispatch.redispatch
             and not self.checks.any_for(worker)
         )

@@ -62,6 +62,33 @@ def test_gather_once_the_generation_is_out_and_no_check_waits_for_the_worker():
         session.close()
 
 
+def test_gather_once_a_worker_has_its_part_of_the_generation():
+    """The tail share holds a worker to its part of the common finish: the rest of the generation is
+    the other's, so it gathers at once; one that asked for less than its part may come back for more."""
+    from coordinator.coordinator import Coordinator
+
+    cfg = _demo_config(verify_fraction=0.0, verify_bests=False)
+    session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
+    try:
+        c = Coordinator(cfg, session, "unit-run", run_key=TEST_RUN_KEY)
+        c.stats.workers_alive = {"a", "b"}
+        c.stats.eval_wall = MS
+        for w in "ab":
+            for _ in range(20):
+                c.quota.returned(w, 0.0)
+            c.tail.queried(w, 0.0, 0, 0, MS)
+        a = c._take("a", 40, 0.0)
+        assert len(a) == 26 and c.engine.generation_left == 26
+        assert c._work_reply(a, "a").gather  # its half: the other half is b's
+        b = c._take("b", 20, 0.0)
+        assert len(b) == 20 and not c._work_reply(b, "b").gather  # less than its part: it asks again
+        c.tail.queried("b", 15 * MS, 5, 15, MS)
+        rest = c._take("b", 20, 15 * MS)
+        assert len(rest) == 6 and c.engine.generation_left == 0 and c._work_reply(rest, "b").gather
+    finally:
+        session.close()
+
+
 def test_a_lost_candidate_to_send_again_ends_the_gathering():
     from coordinator.coordinator import Coordinator
 

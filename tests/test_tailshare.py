@@ -8,7 +8,7 @@ from collections import deque
 import pytest
 import zenoh
 
-from coordinator.tailshare import MAX_TRACKED, WATER_FILL_WORKERS, TailShare
+from coordinator.tailshare import MAX_TRACKED, PACE_WEIGHT, WATER_FILL_WORKERS, TailShare
 from farm.bus import session_config
 from farm.config import load_config
 from farm.termination import complete_profile
@@ -51,6 +51,7 @@ def test_a_slow_worker_gets_a_smaller_share():
     t = TailShare()
     for w, pace in (("fast", 1 * MS), ("slow", 4 * MS)):
         t.queried(w, 0.0, 0, 0, MS)
+        t.given(w, 11, 0.0, MS)
         t.queried(w, 10 * pace, 1, 10, MS)  # 10 results in 10 paces, one still in hand
     assert t.per_task("slow", MS) == pytest.approx(4 * t.per_task("fast", MS))
     fast = t.share("fast", 20, 20, {"fast", "slow"}, 40 * MS, MS)
@@ -62,9 +63,62 @@ def test_a_worker_that_ran_dry_is_not_measured_as_slow():
     """Between two queries a worker that ran out of tasks also waited: no pace from that interval."""
     t = TailShare()
     t.queried("a", 0.0, 0, 0, 2 * MS)
+    t.given("a", 12, 0.0, 2 * MS)
     t.queried("a", 10 * MS, 2, 10, 2 * MS)  # busy all along: 1 ms a task
     t.queried("a", 50 * MS, 0, 2, 2 * MS)  # dry: 2 results in 40 ms is no pace
     assert t.per_task("a", 2 * MS) == pytest.approx(1 * MS)
+    t.queried("a", 60 * MS, 0, 0, 2 * MS)  # dry, and its query held until there is work
+    t.given("a", 10, 90 * MS, 2 * MS)
+    t.queried("a", 100 * MS, 2, 8, 2 * MS)  # 8 in the 10 ms since the work came, not the 40 since it asked
+    assert t.per_task("a", 2 * MS) == pytest.approx(1 * MS + (1.25 * MS - 1 * MS) * PACE_WEIGHT)
+
+
+def test_a_worker_told_to_gather_is_measured_up_to_its_dry_request():
+    """Told to gather, a worker asks the moment it runs dry: that interval is all simulation. Not told
+    to, a dry request may have waited on a reply, and gives no pace."""
+    t = TailShare()
+    t.queried("a", 0.0, 0, 0, 2 * MS)
+    t.given("a", 26, 0.0, 2 * MS)
+    t.replied("a", True)
+    t.queried("a", 26 * MS, 0, 26, 2 * MS)
+    assert t.per_task("a", 2 * MS) == pytest.approx(1 * MS)
+    t.given("a", 10, 26 * MS, 2 * MS)
+    t.replied("a", False)
+    t.queried("a", 66 * MS, 0, 10, 2 * MS)  # 4 ms a task, or a wait: not measured
+    assert t.per_task("a", 2 * MS) == pytest.approx(1 * MS)
+
+
+def test_what_rounding_leaves_over_goes_with_the_last_share_while_the_others_are_busy():
+    """A leftover task that nobody could start before the finish would cost its taker a round trip
+    after its own batch: the last to ask takes it. With the others free as soon, it stays for them."""
+    t = TailShare()
+    for w in "ab":
+        t.queried(w, 0.0, 0, 0, MS)
+    t.given("a", 26, 0.0, MS)
+    assert t.share("b", 40, 27, {"a", "b"}, 0.0, MS) == 27  # 26.5 rounds to 26: the 27th too
+    assert t.share("b", 20, 27, {"a", "b"}, 0.0, MS) == 20  # never more than it asked for
+    assert TailShare().share("b", 40, 3, {"a", "b"}, 0.0, MS) == 2  # a is dry: one for a
+    slow = TailShare()
+    for w, pace in (("a", 1 * MS), ("b", 1.1 * MS)):
+        slow.queried(w, 0.0, 0, 0, MS)
+        slow.given(w, 20, 0.0, MS)
+        slow.replied(w, True)
+        slow.queried(w, 20 * pace, 0, 20, MS)
+    slow.given("a", 26, 22 * MS, MS)
+    assert slow.share("b", 40, 26, {"a", "b"}, 22 * MS, MS) == 26  # 25 by the finish alone
+    assert slow.share("b", 40, 60, {"a", "b"}, 22 * MS, MS) < 50  # not a leftover: a's share
+
+
+def test_a_worker_held_to_its_part_of_the_generation_is_told_so():
+    t = TailShare()
+    for w in "ab":
+        t.queried(w, 0.0, 0, 0, MS)
+    assert t.share("a", 40, 52, {"a", "b"}, 0.0, MS) == 26 and t.gave_part("a")
+    t.given("a", 26, 0.0, MS)
+    assert t.share("b", 20, 26, {"a", "b"}, 0.0, MS) == 20 and not t.gave_part("b")  # it may ask again
+    t.queried("a", 5 * MS, 21, 5, MS)
+    assert not t.gave_part("a")  # a new query: until its share says so
+    assert not TailShare().gave_part("stranger")
 
 
 def test_none_for_a_worker_busy_past_the_finish_one_at_least_for_a_dry_one():
