@@ -82,9 +82,12 @@ def test_a_worker_told_to_gather_is_measured_up_to_its_dry_request():
     t.replied("a", True)
     t.queried("a", 26 * MS, 0, 26, 2 * MS)
     assert t.per_task("a", 2 * MS) == pytest.approx(1 * MS)
-    t.given("a", 10, 26 * MS, 2 * MS)
+    t.given("a", 2, 26 * MS, 2 * MS)
+    t.queried("a", 32 * MS, 0, 2, 2 * MS)  # a few results: the round trip in it would count as work
+    assert t.per_task("a", 2 * MS) == pytest.approx(1 * MS)
+    t.given("a", 10, 32 * MS, 2 * MS)
     t.replied("a", False)
-    t.queried("a", 66 * MS, 0, 10, 2 * MS)  # 4 ms a task, or a wait: not measured
+    t.queried("a", 72 * MS, 0, 10, 2 * MS)  # 4 ms a task, or a wait: not measured
     assert t.per_task("a", 2 * MS) == pytest.approx(1 * MS)
 
 
