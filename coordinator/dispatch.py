@@ -160,10 +160,12 @@ class Dispatcher:
     def adapt_batch(self, now: float) -> None:
         """Every second: the batch that keeps queries near ``[farm] query_rate`` a second, at most the
         in-flight capacity's share of each live worker (a batch beyond it would idle other workers).
-        A generational optimiser's (CMA-ES) is each worker's part of a generation, whatever the rate:
-        nothing new comes before all of it is told, so a query within it would only carry results
-        early. It is kept to what a worker simulates in half a deadline, so that the last of its tasks
-        is not sent elsewhere while the worker is still on the first."""
+        A generational optimiser's (CMA-ES) is its whole generation, whatever the rate: nothing new
+        comes before all of it is told, so a query within it would only carry results early, and
+        each worker gets its part of it, by its pace, from the tail share (coordinator/tailshare.py:
+        a faster worker's part is more than an even one). It is kept to what a worker simulates in
+        half a deadline, so that the last of its tasks is not sent elsewhere while the worker is
+        still on the first."""
         t0, n0 = self._rate_mark
         if now - t0 < 1.0:
             return
@@ -175,7 +177,7 @@ class Dispatcher:
         if self.engine.generation_left is not None:
             wall = self.stats.eval_wall
             in_time = int(self.deadline() / (2 * wall)) if wall > 0 else MAX_BATCH_HINT
-            batch = max(1, min(MAX_BATCH_HINT, -(-cap // workers), in_time))
+            batch = max(1, min(MAX_BATCH_HINT, cap, in_time))
         else:
             share = max(1, cap // (2 * workers))
             batch = max(1, min(MAX_BATCH_HINT, share, math.ceil(rate / self.cfg.farm.query_rate)))

@@ -131,7 +131,7 @@ class FarmSettings:
     # queries a second a coordinator aims at: past it, workers are asked to take tasks in batches (one
     # query for several evaluations). A query costs a coordinator more than a result does, and on
     # cores it shares with its workers what it spends they lack (make demo: benchmarks/demo.py). A
-    # generational optimiser's (CMA-ES) batch is each worker's part of a generation at any rate
+    # generational optimiser's (CMA-ES) batch is its generation at any rate (each worker gets its part)
     query_rate: float = 50.0
     # verification (coordinator/verify.py): results evaluated again by another worker before use
     verify_bests: bool = True  # every result that would be a new best

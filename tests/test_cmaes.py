@@ -201,15 +201,15 @@ def test_a_cma_es_coordinator_does_not_load_matplotlib_and_a_report_still_can():
 
 @pytest.mark.parametrize(
     ("optimizer", "told", "eval_wall", "batch"),
-    [("cmaes", 5_000, 1e-3, 26), ("cmaes", 20, 1e-3, 26), ("cmaes", 20, 0.1, 10), ("gp", 5_000, 1e-3, 5)],
+    [("cmaes", 5_000, 1e-3, 52), ("cmaes", 20, 1e-3, 52), ("cmaes", 20, 0.1, 10), ("gp", 5_000, 1e-3, 5)],
 )
 def test_workers_batches_are_a_share_of_what_the_optimiser_has_in_flight(optimizer, told, eval_wall, batch):
     """The demo's config: CMA-ES has its generation of 52 out at once, the GP its population less its
     queue (100 - 80). The GP's batch is at most a quarter of that with two workers, and only past
-    [farm] query_rate results a second. CMA-ES's is each worker's half of the generation at any rate
-    (nothing new comes before it is all told), but no more than a worker simulates in half a deadline
-    (2 s / 2 / 0.1 s: 10). CMA-ES's batches were once cut to the GP's share (5 tasks): 2.6 times the
-    demo's queries, and then to a quarter of a generation: 1.5 times its queries."""
+    [farm] query_rate results a second. CMA-ES's is its generation at any rate (nothing new comes
+    before it is all told; the tail share gives each worker its part), but no more than a worker
+    simulates in half a deadline (2 s / 2 / 0.1 s: 10). CMA-ES's batches were once cut to the GP's
+    share (5 tasks): 2.6 times the demo's queries, and then to a quarter of a generation: twice them."""
     from coordinator.coordinator import Coordinator
 
     cfg = load_config(ROOT / "configs" / "demo.toml")
