@@ -229,8 +229,9 @@ def _done_line(summary: CoordinatorSummary, cpu_per_result: float, island: int |
         f"{st.cache_hits} answered from the cache; re-dispatched {fs.redispatched}, duplicates "
         f"{fs.duplicates}, lost {st.lost} (replaced), bad messages {fs.bad_messages}, "
         f"forged results {fs.forged}, impostors {fs.impostors}, unauthenticated messages "
-        f"{fs.unauthenticated}; verified {fs.verified} of {fs.checks} "
-        f"checked results, convicted {fs.convictions}, platform differences {fs.platform_differences}"
+        f"{fs.unauthenticated}; verified {fs.verified} of {fs.checks} checked results"
+        + (f" ({fs.audits} audited after use)" if fs.audits else "")
+        + f", convicted {fs.convictions}, platform differences {fs.platform_differences}"
         + (f"; migrants sent {fs.migrants_out}, taken {fs.migrants_in}" if island is not None else "")
         + f"; this process's CPU {cpu_per_result:.0f} µs per result"
     )

@@ -1,6 +1,8 @@
 """Verification in flight (coordinator/verify.py judges, this keeps the books; docs/protocol.md):
 
 - results held until another worker, with its own task and token, agrees;
+- a generational optimiser's sampled results audited after use: told at once, checked in the next
+  generation's batches, their worker convicted and its results taken back if they were false;
 - bests accepted with nobody else there to check them, checked late once a checker comes;
 - who told each result the engine still uses, so that a convicted worker's results are taken back.
 
@@ -27,6 +29,7 @@ from farm.wire import WireResult
 
 log = logging.getLogger("farm.coordinator")
 LATE = "late"  # a check's reason: a best accepted unverified, checked once another worker is there
+AUDIT = "audit"  # a check's reason: a sampled result a generational optimiser was told, checked after
 CHECK_DEADLINES = 3  # deadlines a held result waits for its checkers before it is settled without them
 TELLERS_PRUNE = 10_000  # results told between two prunings of who told what
 MAX_UNVERIFIED_BESTS = 1000  # bests accepted unverified that are remembered for a late check
@@ -84,6 +87,12 @@ class Checks:
         # what the engine uses (its cache, queue and bests) every TELLERS_PRUNE results
         self.tellers: dict[int, str] = {}
         self._tellers_pruned_at = 0
+        # a held sample holds up a generational optimiser's whole generation (CMA-ES samples the next
+        # only once all of it is told), and is known only at the generation's end, when its worker
+        # gathers: its check ran after both workers' batches, a simulation and two round trips a
+        # generation. A sample is a spot check for liars, not a filter (the unsampled results of a
+        # liar go in unchecked either way), so there it is told at once and audited after
+        self.audit_samples = engine.generation_left is not None
 
     # -- what the coordinator asks ----------------------------------------------------------------------
     def requests_for(self, worker: str, want: int) -> list[EvalRequest]:
@@ -148,6 +157,9 @@ class Checks:
                 self._remember_unverified_best(r.eval_id, Answer(worker, r.platform, r.profile, r))
             return False
         self.stats.checks += 1
+        if reason == "sample" and self.audit_samples:
+            self._open_audit(worker, r, now)
+            return False  # told now
         self.dispatch.release(d)
         self.dispatch.inflight.pop(r.eval_id, None)
         self.quota.returned(worker, now)
@@ -155,6 +167,16 @@ class Checks:
         self.held[r.eval_id] = check
         self.queue.append(r.eval_id)
         return True
+
+    def _open_audit(self, worker: str, r: WireResult, now: float) -> None:
+        """A sample to be told now and checked after, by another worker, with its own task and token."""
+        req = self.engine.request(r.eval_id)
+        assert r.profile is not None and req is not None  # outstanding: it is told just after this
+        self.stats.audits += 1
+        self.late_requests[r.eval_id] = req
+        answer = _bare(Answer(worker, r.platform, r.profile, r))
+        self.held[r.eval_id] = Check(r.eval_id, AUDIT, now, [answer], waiting=True)
+        self.queue.append(r.eval_id)
 
     def answer(self, check: Check, worker: str, r: WireResult, d: Dispatch | None, now: float) -> None:
         if d is not None and d.worker == worker and not d.expired:  # its current dispatch is answered
@@ -196,6 +218,9 @@ class Checks:
         )
         if check.reason == LATE:
             self._settle_late(check, j, answers, now)
+            return
+        if check.reason == AUDIT:
+            self._settle_audit(check, j, answers, now)
             return
         self._count_platform_differences(eval_id, j, answers)
         for a in j.convicted:
@@ -303,6 +328,30 @@ class Checks:
         for a in j.convicted:
             self.convict(a.worker, eval_id, answers, now)
 
+    # -- audits of samples told at once ----------------------------------------------------------------
+    def _settle_audit(self, check: Check, j: Judgement, answers: str, now: float) -> None:
+        """A sample told at once, checked. Agreed with, it was true. Otherwise it is taken back (what
+        the engine still uses of it: a best, or a result below one), and judged as a held sample is:
+        a worker that disagrees on the platform of two that agree is convicted, and with two that
+        disagree and nobody else to ask in time the first is, on a shared platform (verify.py). A
+        lone answer with nobody else there stands unverified."""
+        eval_id = check.eval_id
+        first = check.answers[0]
+        self._drop_late(eval_id)
+        self._count_platform_differences(eval_id, j, answers)
+        if j.outcome is Outcome.UNVERIFIED:
+            self.stats.unverified += 1
+            return
+        if j.outcome is Outcome.AGREED and j.accepted is not None and j.accepted.worker == first.worker:
+            self.stats.verified += 1
+        else:
+            self.stats.failed_checks += j.outcome is Outcome.FAILED
+            if eval_id in self.engine.sources_in_use():
+                self.engine.retract(eval_id)
+            self._emit("late_checked", (eval_id, first.worker, f"audited after use, taken back: {answers}"))
+        for a in j.convicted:
+            self.convict(a.worker, eval_id, answers, now)
+
     # -- judging and convicting -------------------------------------------------------------------------
     def can_check(self, answered: set[str], now: float) -> bool:
         """Whether a worker other than these is there to check a result: alive, and neither in
@@ -346,8 +395,8 @@ class Checks:
         for u in self.unverified.values():  # its answers to them count no more
             u.answers = [a for a in u.answers if a.worker != worker]
         for other in list(self.held.values()):  # its answers to other checks count no more
-            if other.reason == LATE and other.answers[0].worker == worker:
-                self._drop_late(other.eval_id)  # its told best was taken back with the rest
+            if other.reason in (LATE, AUDIT) and other.answers[0].worker == worker:
+                self._drop_late(other.eval_id)  # its told result was taken back with the rest
                 continue
             if other.answered_by(worker):
                 other.answers = [a for a in other.answers if a.worker != worker]

@@ -35,6 +35,7 @@ class CoordinatorStats:
     unverified: int = 0  # accepted unchecked: no other worker came in time
     failed_checks: int = 0  # no two answers agreed: evaluated afresh
     late_checks: int = 0  # of the checks, of bests accepted unverified, once a checker came
+    audits: int = 0  # of the checks, sampled results of a generational optimiser checked after use
     convictions: int = 0  # answers proved wrong on the platform of an agreeing worker
     platform_differences: int = 0  # disagreements between platforms: dropped, not punished
     lost_workers: int = 0

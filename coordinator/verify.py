@@ -3,7 +3,9 @@
 
 - **What is checked.** Every result that would be a new best (a complete run below the best so far),
   and a random sample of the others (``[farm] verify_fraction``, 2 % by default). A checked result is
-  held: the engine is told only once a second worker, with its own task and token, has agreed.
+  held: the engine is told only once a second worker, with its own task and token, has agreed. A
+  generational optimiser's samples are the exception: told at once and audited after, since a held
+  one holds up its whole generation (coordinator/checks.py, docs/protocol.md).
 - **Agreement.** The simulation is a deterministic function of (task, genome, seed) on one platform,
   so two honest answers have the same cut, the same steps and errors within ``verify_tolerance``
   (relative). Two agreeing answers from distinct workers settle it; when the first two disagree a

@@ -1,14 +1,16 @@
 """Verification's judgement (pure logic), the engine taking a result back, and a lying worker caught
 on a real farm: real Zenoh on loopback, real PyBullet workers, the record read back."""
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
-from farmkit import RunningCoordinator, ScriptedWorker, WorkerProcess, small_config, wait_until
+from farmkit import ROOT, RunningCoordinator, ScriptedWorker, WorkerProcess, small_config, wait_until
 
 from coordinator.events import Retracted
 from coordinator.verify import Answer, Check, Outcome, Verifier, agree
+from farm.config import load_config
 from farm.termination import Cut, complete_profile
 
 N = small_config().task.sim.n_steps  # steps of the task in configs/smoke.toml
@@ -342,7 +344,8 @@ class HandDriven:
     def answer(self, worker, task, error, platform=HERE, token=None):
         from farm.wire import WireResult
 
-        whole = task.complete or self.c.cfg.task.signed_fitness  # a walk has no channel and no bound
+        # a walk has no channel and no bound, and without a channel (CMA-ES) every run is complete
+        whole = task.complete or self.c.cfg.task.signed_fitness or not self.c.cfg.task.channel.enabled
         width = np.inf if whole else task.channel_width  # else a complete run inside the channel
         n = self.c.cfg.task.sim.n_steps
         profile = complete_profile(error, n, width, np.inf if whole else task.bound)
@@ -561,3 +564,109 @@ def test_the_record_marks_a_restored_best_and_inspect_leaves_the_retracted_one_o
     assert [b.get("restored", False) for b in bests] == [False, False, True] and bests[0]["source"] == 0
     run = load_run(path)
     assert run.best is not None and run.best["fitness"] == 0.5 and 2 not in {b["eval_id"] for b in run.bests}
+
+
+# -- a generational optimiser's samples: told at once, audited after (coordinator/checks.py) --------------
+def _cmaes_by_hand(**farm):
+    from test_cmaes import CMA
+
+    from farm.config import config_from_dict
+
+    cfg = config_from_dict({**CMA, "farm": {"verify_bests": False, "verify_fraction": 1.0, **farm}})
+    return HandDriven(cfg)
+
+
+def test_a_cmaes_sample_is_told_at_once_and_checked_after_by_another_worker():
+    """A held sample held up CMA-ES's whole generation; an audited one holds up nothing."""
+    h = _cmaes_by_hand()
+    h.join("a", "b")
+    task = h.take("a")[0]
+    h.answer("a", task, 3.0)
+    c = h.c
+    assert c.engine.stats.evaluations == 1 and c.engine.request(task.eval_id) is None  # told
+    assert c.checks.held[task.eval_id].reason == "audit" and c.stats.audits == 1
+    assert not c.checks.any_for("a")  # never its own worker's to check
+    check = h.take("b")[0]  # checks first
+    assert check.eval_id == task.eval_id and check.token != task.token
+    h.answer("b", check, 3.0)
+    assert task.eval_id not in c.checks.held and c.stats.verified == 1 and c.stats.convictions == 0
+    assert c.engine.stats.evaluations == 1  # told once
+
+
+def test_an_audit_outvoted_by_two_that_agree_convicts_its_worker_and_takes_its_results_back():
+    h = _cmaes_by_hand()
+    h.join("liar", "b", "c")
+    events: list[tuple[str, object]] = []
+    h.c.subscribe(lambda kind, p: events.append((kind, p)))
+    fake = h.take("liar")[0]
+    h.answer("liar", fake, 1e-6)  # a best: told, its worker remembered
+    assert h.c.engine.best_result() == fake.eval_id
+    first = h.take("b")[0]
+    h.answer("b", first, 2.0)  # the true score
+    assert h.c.stats.verified == 0 and fake.eval_id in h.c.checks.held  # one against one: a third
+    second = h.take("c")[0]
+    assert second.eval_id == fake.eval_id
+    h.answer("c", second, 2.0)
+    assert h.c.stats.convictions == 1 and h.c.engine.stats.retracted >= 1
+    assert h.c.engine.best_result() != fake.eval_id  # its best is gone
+    assert any(k == "late_checked" and "audited after use, taken back" in p[2] for k, p in events)
+
+
+def test_two_workers_that_disagree_on_an_audit_flag_the_first_once_nobody_else_comes():
+    h = _cmaes_by_hand()
+    h.join("liar", "b")
+    fake = h.take("liar")[0]
+    h.answer("liar", fake, 5.0)
+    h.answer("b", h.take("b")[0], 2.0)
+    assert h.c.stats.convictions == 0
+    h.tick(10 * h.c.dispatch.deadline())  # past its time: settled with the two answers there are
+    assert h.c.stats.convictions == 1 and h.c.stats.failed_checks == 1
+    assert fake.eval_id not in h.c.checks.held
+
+
+def test_the_gp_still_holds_a_sample_until_another_worker_agrees():
+    h = HandDriven(verify_bests=False, verify_fraction=1.0)
+    h.join("a", "b")
+    task = h.take("a")[0]
+    h.answer("a", task, 3.0)
+    assert h.c.engine.request(task.eval_id) is not None  # not told yet
+    assert h.c.checks.held[task.eval_id].reason == "sample" and h.c.stats.audits == 0
+
+
+def test_a_cmaes_liar_is_caught_by_the_audits_of_its_results_through_the_real_farm(tmp_path):
+    """Real CMA-ES over real Zenoh: two honest worker processes and a peer that answers every task with
+    a poor, made-up score; bests go unchecked, so only the sampled audits can catch it. Its results
+    are told at once and audited in later generations: it is convicted, and no made-up score stays
+    the run's best."""
+    from worker.worker import platform_description
+
+    cfg = load_config(ROOT / "configs" / "demo.toml")
+    cfg = dataclasses.replace(
+        cfg,
+        engine=dataclasses.replace(cfg.engine, max_tournaments=15, max_wall_time=120.0),
+        farm=dataclasses.replace(cfg.farm, verify_fraction=0.5, verify_bests=False),
+    )
+    n = cfg.task.sim.n_steps
+    run = RunningCoordinator(cfg)
+    run.start()
+    honest = [WorkerProcess(run.endpoint, tmp_path / f"w{i}.log") for i in range(2)]
+    alive = run.coordinator.stats.workers_alive
+    wait_until(lambda: len(alive) >= 2, what="the honest workers")
+    made_up = 1e3
+    liar = ScriptedWorker(
+        run.endpoint, run.coordinator.run_id, lambda task: complete_profile(made_up, n), "liar",
+        platform_description(),
+    ).start()  # fmt: skip
+    try:
+        summary = run.finish(timeout=240)
+        fs = summary.stats
+        assert liar.tasks > 0
+        assert fs.audits > 0 and fs.convictions >= 1, fs
+        c = run.coordinator
+        assert c.quota.standing(liar.name, c.clock()).value in ("quarantined", "probation")
+        assert summary.best_fitness < made_up
+    finally:
+        liar.close()
+        for w in honest:
+            w.stop()
+        run.close()
