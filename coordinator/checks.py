@@ -171,7 +171,9 @@ class Checks:
     def _open_audit(self, worker: str, r: WireResult, now: float) -> None:
         """A sample to be told now and checked after, by another worker, with its own task and token."""
         req = self.engine.request(r.eval_id)
-        assert r.profile is not None and req is not None  # outstanding: it is told just after this
+        assert r.profile is not None
+        if req is None:  # not outstanding: nothing is told after this either (defensive)
+            return
         self.stats.audits += 1
         self.late_requests[r.eval_id] = req
         answer = _bare(Answer(worker, r.platform, r.profile, r))
@@ -346,9 +348,11 @@ class Checks:
             self.stats.verified += 1
         else:
             self.stats.failed_checks += j.outcome is Outcome.FAILED
-            if eval_id in self.engine.sources_in_use():
+            used = eval_id in self.engine.sources_in_use()
+            if used:
                 self.engine.retract(eval_id)
-            self._emit("late_checked", (eval_id, first.worker, f"audited after use, taken back: {answers}"))
+            what = "taken back" if used else "no longer in use"
+            self._emit("late_checked", (eval_id, first.worker, f"audited after use, {what}: {answers}"))
         for a in j.convicted:
             self.convict(a.worker, eval_id, answers, now)
 
