@@ -529,6 +529,9 @@ class Coordinator:
             # never held back by the share below: only the workers that did not answer may check
             reqs = self.checks.requests_for(worker, want)
         left = self.engine.generation_left
+        if self.tail is not None:  # no more than it simulates in half a deadline, at its own pace
+            pace = self.tail.per_task(worker, self.stats.eval_wall)
+            want = min(want, max(len(reqs) + 1, int(self.dispatch.deadline() / (2 * pace))))
         if self.tail is not None and left is not None and len(reqs) < want:
             left += len(self.dispatch.redispatch)
             share = self.tail.share(

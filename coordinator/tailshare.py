@@ -31,10 +31,12 @@ from dataclasses import dataclass
 PACE_WEIGHT = 0.2  # the weight of each new measurement in a worker's running pace
 WATER_FILL_WORKERS = 64  # beyond this many workers the share is the even part of what is left
 MAX_TRACKED = 10_000  # workers kept (the oldest go first): ids cost a stranger nothing to make
-# results a gathered request must carry to measure a pace: its interval holds a reply's way there and
-# the request's way back, which a few tasks would count as simulation (3.3 ms a task for 4 where a
-# batch of 20 took 1.8 in `make demo`, and that worker's share of the next generation shrank)
+# a gathered request measures a pace when it carries this many results or its interval is this long:
+# the interval holds a reply's way there and the request's way back, which a few short tasks would
+# count as simulation (3.3 ms a task for 4 where a batch of 20 took 1.8 in `make demo`, and that
+# worker's share of the next generation shrank), while a slow worker's few long ones measure it well
 MIN_GATHERED = 8
+MIN_GATHERED_SECONDS = 0.05
 LEFTOVER_TASKS = 3  # a busy worker's extra round trip for a task left over, in tasks' time, with that task
 
 
@@ -67,7 +69,8 @@ class TailShare:
         else:
             # busy from the reply that gave it work, or all along if it held tasks at its last query
             since = p.given_at if p.given_at >= p.last_query else p.last_query if p.busy_at_query else now
-            measurable = results > 0 if buffered > 0 else p.gathering and results >= MIN_GATHERED
+            enough = results >= MIN_GATHERED or (results > 0 and now - since >= MIN_GATHERED_SECONDS)
+            measurable = results > 0 if buffered > 0 else p.gathering and enough
             if measurable and now > since:
                 measured = (now - since) / results
                 known = p.per_task

@@ -89,6 +89,12 @@ def test_a_worker_told_to_gather_is_measured_up_to_its_dry_request():
     t.replied("a", False)
     t.queried("a", 72 * MS, 0, 10, 2 * MS)  # 4 ms a task, or a wait: not measured
     assert t.per_task("a", 2 * MS) == pytest.approx(1 * MS)
+    slow = TailShare()  # a few long tasks measure it well: the round trip is little beside them
+    slow.queried("s", 0.0, 0, 0, 2 * MS)
+    slow.given("s", 3, 0.0, 2 * MS)
+    slow.replied("s", True)
+    slow.queried("s", 120 * MS, 0, 3, 2 * MS)
+    assert slow.per_task("s", 2 * MS) == pytest.approx(40 * MS)
 
 
 def test_what_rounding_leaves_over_goes_with_the_last_share_while_the_others_are_busy():
