@@ -173,16 +173,17 @@ class Dispatcher:
         rate = (told - n0) / (now - t0)
         self._rate_mark = (now, told)
         cap = self.engine.in_flight_capacity  # the optimiser's, not the GP's settings: CMA-ES has its own
-        workers = max(1, len(self.stats.workers_alive))
         if self.engine.generation_left is not None:
             wall = self.stats.eval_wall
             in_time = int(self.deadline() / (2 * wall)) if wall > 0 else MAX_BATCH_HINT
             batch = max(1, min(MAX_BATCH_HINT, cap, in_time))
+            why = f"a generation of {cap}"
         else:
-            share = max(1, cap // (2 * workers))
+            share = max(1, cap // (2 * max(1, len(self.stats.workers_alive))))
             batch = max(1, min(MAX_BATCH_HINT, share, math.ceil(rate / self.cfg.farm.query_rate)))
+            why = f"{rate:.0f} results a second"
         if batch != self.batch:
-            log.info("%.0f results a second: workers now take %d tasks at a time", rate, batch)
+            log.info("%s: workers now ask for %d tasks at a time", why, batch)
             self.batch = batch
 
     @property
