@@ -197,11 +197,19 @@ class Checks:
         if self.held:
             expired = now - CHECK_DEADLINES * self.dispatch.deadline()
             for check in [c for c in self.held.values() if c.opened < expired]:
-                self.settle(check, self._judge_late(check, now), now)
+                self._settle_in_time(check, now)
 
     def settle_all(self, now: float) -> None:
         """At the end: every held check, trusted only as a check that timed out would be."""
         for check in list(self.held.values()):
+            self._settle_in_time(check, now)
+
+    def _settle_in_time(self, check: Check, now: float) -> None:
+        if self.held.get(check.eval_id) is not check:  # dropped meanwhile: its worker was convicted
+            return
+        if check.reason == AUDIT:
+            self._expire_audit(check)
+        else:
             self.settle(check, self._judge_late(check, now), now)
 
     # -- settling -------------------------------------------------------------------------------------
@@ -295,11 +303,13 @@ class Checks:
         self.queue.append(eval_id)
 
     def _drop_late(self, eval_id: int) -> None:
-        """Forget a late check and its dispatches (its evaluation is told; nothing goes out again)."""
+        """Forget a late check or an audit and its dispatches (its evaluation is told; nothing goes out
+        again; the record's listener forgets the checker's dispatch too)."""
         self.held.pop(eval_id, None)
         self.dispatch.release(self.dispatch.inflight.pop(eval_id, None))
         self.late_requests.pop(eval_id, None)
         self.dispatch.forget(eval_id)
+        self._emit("check_dropped", eval_id)
 
     def _settle_late(self, check: Check, j: Judgement, answers: str, now: float) -> None:
         """A told best checked late. Agreed with, it stands, verified. Out-voted by two that agree, it
@@ -348,13 +358,32 @@ class Checks:
             self.stats.verified += 1
         else:
             self.stats.failed_checks += j.outcome is Outcome.FAILED
-            used = eval_id in self.engine.sources_in_use()
-            if used:
-                self.engine.retract(eval_id)
-            what = "taken back" if used else "no longer in use"
-            self._emit("late_checked", (eval_id, first.worker, f"audited after use, {what}: {answers}"))
-        for a in j.convicted:
-            self.convict(a.worker, eval_id, answers, now)
+            self._take_back_audited(check, answers)
+        if j.outcome is Outcome.AGREED:  # only two that agree convict: no first-answer rule (below)
+            for a in j.convicted:
+                self.convict(a.worker, eval_id, answers, now)
+
+    def _expire_audit(self, check: Check) -> None:
+        """An audit not settled in its time (3 deadlines) is dropped, and nobody is punished: it holds
+        nothing up, and the first-answer rule of held checks would let two colluding ids frame an
+        honest worker (one disagrees, the other takes the tie-break and lets it expire). Disputed, the
+        result is taken back where the engine still uses it; unanswered, it stands unverified."""
+        answers = ", ".join(
+            f"{a.worker}: {a.profile.error:.6g} in {a.profile.steps} steps" for a in check.answers
+        )
+        self._drop_late(check.eval_id)
+        if len(check.answers) > 1:
+            self.stats.failed_checks += 1
+            self._take_back_audited(check, f"no agreement in time: {answers}")
+        else:
+            self.stats.unverified += 1
+
+    def _take_back_audited(self, check: Check, answers: str) -> None:
+        used = check.eval_id in self.engine.sources_in_use()
+        if used:
+            self.engine.retract(check.eval_id)
+        why = f"audited after use, {'taken back' if used else 'no longer in use'}: {answers}"
+        self._emit("late_checked", (check.eval_id, check.answers[0].worker, why))
 
     # -- judging and convicting -------------------------------------------------------------------------
     def can_check(self, answered: set[str], now: float) -> bool:

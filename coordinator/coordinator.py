@@ -523,15 +523,15 @@ class Coordinator:
         want = min(want, self.quota.allowance(worker, now))
         if want <= 0:
             return ()
+        if self.tail is not None:  # no more than it simulates in half a deadline, at its own pace
+            pace = self.tail.per_task(worker, self.stats.eval_wall)
+            want = min(want, max(1, int(self.dispatch.deadline() / (2 * pace))))
         reqs: list[EvalRequest] = []
         if self.checks.queue and self.quota.standing(worker, now) is not Standing.PROBATION:
             # checks first (a held result holds up the engine), never to a worker on probation, and
             # never held back by the share below: only the workers that did not answer may check
             reqs = self.checks.requests_for(worker, want)
         left = self.engine.generation_left
-        if self.tail is not None:  # no more than it simulates in half a deadline, at its own pace
-            pace = self.tail.per_task(worker, self.stats.eval_wall)
-            want = min(want, max(len(reqs) + 1, int(self.dispatch.deadline() / (2 * pace))))
         if self.tail is not None and left is not None and len(reqs) < want:
             left += len(self.dispatch.redispatch)
             share = self.tail.share(

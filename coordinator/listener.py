@@ -297,6 +297,8 @@ class RecordListener:
         elif kind == "late_checked":  # a best accepted unverified, checked once a checker came
             eval_id, worker, why = payload
             self._event("late_check", eval_id, worker, why, now)
+        elif kind == "check_dropped":  # a late check or audit of a told result: its checker's dispatch
+            self._dispatched.pop(payload, None)
         elif kind == "worker":
             worker, joined = payload
             self._event("worker_joined" if joined else "worker_left", None, worker, "", now)

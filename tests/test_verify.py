@@ -612,16 +612,69 @@ def test_an_audit_outvoted_by_two_that_agree_convicts_its_worker_and_takes_its_r
     assert any(k == "late_checked" and "audited after use, taken back" in p[2] for k, p in events)
 
 
-def test_two_workers_that_disagree_on_an_audit_flag_the_first_once_nobody_else_comes():
+def test_an_audit_two_workers_dispute_is_dropped_in_time_and_punishes_nobody():
+    """Two answers that disagree, and no third worker: the first-answer rule of held checks would let
+    two colluding ids frame an honest worker, so an audit, which holds nothing up, convicts nobody;
+    the disputed result is taken back where it is used. Two audits of one worker expiring in one
+    sweep (a gathering worker sends them in one request) settle without tripping over each other."""
     h = _cmaes_by_hand()
-    h.join("liar", "b")
-    fake = h.take("liar")[0]
-    h.answer("liar", fake, 5.0)
-    h.answer("b", h.take("b")[0], 2.0)
+    h.join("a", "b")
+    t1, t2 = h.take("a", 2)
+    h.answer("a", t1, 5.0)
+    h.answer("a", t2, 6.0)
+    assert h.c.engine.best_result() == t1.eval_id and h.c.stats.audits == 2
+    c1, c2 = h.take("b", 2)
+    h.answer("b", c1, 2.0)
+    h.answer("b", c2, 2.0)
+    assert len(h.c.checks.held) == 2 and h.c.stats.convictions == 0  # waiting for a third
+    h.tick(10 * h.c.dispatch.deadline())  # past their time
+    assert not h.c.checks.held and not h.c.checks.late_requests
+    assert h.c.stats.convictions == 0 and h.c.stats.failed_checks == 2
+    assert h.c.engine.best_result() != t1.eval_id  # the disputed best is taken back
+    h.c.checks.settle_all(h.now)
+
+
+def test_two_colluding_ids_cannot_frame_an_honest_worker_through_its_audit():
+    """One disagrees with the honest answer, the other gives a third answer: three that disagree."""
+    h = _cmaes_by_hand()
+    h.join("honest", "l1", "l2")
+    task = h.take("honest")[0]
+    h.answer("honest", task, 3.0)
+    h.answer("l1", h.take("l1")[0], 4.0)
+    h.answer("l2", h.take("l2")[0], 5.0)
+    assert task.eval_id not in h.c.checks.held and h.c.stats.failed_checks == 1
     assert h.c.stats.convictions == 0
-    h.tick(10 * h.c.dispatch.deadline())  # past its time: settled with the two answers there are
-    assert h.c.stats.convictions == 1 and h.c.stats.failed_checks == 1
-    assert fake.eval_id not in h.c.checks.held
+    standing = h.c.quota.standing("honest", h.now).value
+    assert standing not in ("quarantined", "probation"), standing
+
+
+def test_a_settled_audit_leaves_no_books_behind_in_the_coordinator_or_the_record(tmp_path):
+    from coordinator.listener import RecordListener
+
+    h = _cmaes_by_hand()
+    listener = RecordListener(tmp_path / "run.mcap", h.c.cfg, "run-by-hand", clock=lambda: h.now)
+    h.c.subscribe(listener.on_farm)
+    h.join("a", "b")
+    for i in range(20):
+        h.now += 1.0
+        h.answer("a", h.take("a")[0], 3.0 + i)  # sampled (fraction 1.0): told, audited
+        h.answer("b", h.take("b")[0], 3.0 + i)  # the audit agrees
+    d = h.c.dispatch
+    assert h.c.stats.verified == 20 and not h.c.checks.held and not h.c.checks.late_requests
+    assert not d.inflight and not d.issued and not d.check_dispatches
+    assert not listener._dispatched and not listener._verified
+    listener.close()
+
+
+def test_a_slow_worker_takes_no_more_checks_than_half_a_deadline_holds():
+    h = _cmaes_by_hand()
+    h.join("a", "b")
+    for t in h.take("a", 7):
+        h.answer("a", t, 3.0)
+    assert len(h.c.checks.queue) >= 5
+    h.c.tail.queried("b", h.now, 0, 0, 0.001)
+    h.c.tail._workers["b"].per_task = 1.0  # measured at a second a task: the deadline is 2 s
+    assert len(h.take("b", 64)) == 1
 
 
 def test_the_gp_still_holds_a_sample_until_another_worker_agrees():
