@@ -37,6 +37,10 @@ MAX_UNVERIFIED_BESTS = 1000  # bests accepted unverified that are remembered for
 Tell = Callable[[str, WireResult, Dispatch | None, float], None]
 
 
+def _answers_text(check: Check) -> str:
+    return ", ".join(f"{a.worker}: {a.profile.error:.6g} in {a.profile.steps} steps" for a in check.answers)
+
+
 def _bare(a: Answer) -> Answer:
     """An answer without its wire result (its trajectory may be large): what a late check keeps."""
     return dataclasses.replace(a, payload=None)
@@ -223,9 +227,7 @@ class Checks:
             return
         del self.held[eval_id]
         self.dispatch.release(self.dispatch.inflight.pop(eval_id, None))
-        answers = ", ".join(
-            f"{a.worker}: {a.profile.error:.6g} in {a.profile.steps} steps" for a in check.answers
-        )
+        answers = _answers_text(check)
         if check.reason == LATE:
             self._settle_late(check, j, answers, now)
             return
@@ -368,9 +370,7 @@ class Checks:
         nothing up, and the first-answer rule of held checks would let two colluding ids frame an
         honest worker (one disagrees, the other takes the tie-break and lets it expire). Disputed, the
         result is taken back where the engine still uses it; unanswered, it stands unverified."""
-        answers = ", ".join(
-            f"{a.worker}: {a.profile.error:.6g} in {a.profile.steps} steps" for a in check.answers
-        )
+        answers = _answers_text(check)
         self._drop_late(check.eval_id)
         if len(check.answers) > 1:
             self.stats.failed_checks += 1

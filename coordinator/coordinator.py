@@ -523,7 +523,9 @@ class Coordinator:
         want = min(want, self.quota.allowance(worker, now))
         if want <= 0:
             return ()
-        if self.tail is not None:  # no more than it simulates in half a deadline, at its own pace
+        if self.tail is not None:
+            # no more than it simulates in half a deadline at its own pace, so that the last of its
+            # tasks is not sent elsewhere while it is still on the first (its batch is a generation)
             pace = self.tail.per_task(worker, self.stats.eval_wall)
             want = min(want, max(1, int(self.dispatch.deadline() / (2 * pace))))
         reqs: list[EvalRequest] = []

@@ -163,9 +163,8 @@ class Dispatcher:
         A generational optimiser's (CMA-ES) is its whole generation, whatever the rate: nothing new
         comes before all of it is told, so a query within it would only carry results early, and
         each worker gets its part of it, by its pace, from the tail share (coordinator/tailshare.py:
-        a faster worker's part is more than an even one). It is kept to what a worker simulates in
-        half a deadline, so that the last of its tasks is not sent elsewhere while the worker is
-        still on the first."""
+        a faster worker's part is more than an even one), never more than it simulates in half a
+        deadline (Coordinator._take)."""
         t0, n0 = self._rate_mark
         if now - t0 < 1.0:
             return
@@ -174,9 +173,7 @@ class Dispatcher:
         self._rate_mark = (now, told)
         cap = self.engine.in_flight_capacity  # the optimiser's, not the GP's settings: CMA-ES has its own
         if self.engine.generation_left is not None:
-            wall = self.stats.eval_wall
-            in_time = int(self.deadline() / (2 * wall)) if wall > 0 else MAX_BATCH_HINT
-            batch = max(1, min(MAX_BATCH_HINT, cap, in_time))
+            batch = max(1, min(MAX_BATCH_HINT, cap))
             why = f"a generation of {cap}"
         else:
             share = max(1, cap // (2 * max(1, len(self.stats.workers_alive))))

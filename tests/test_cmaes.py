@@ -200,15 +200,14 @@ def test_a_cma_es_coordinator_does_not_load_matplotlib_and_a_report_still_can():
 
 
 @pytest.mark.parametrize(
-    ("optimizer", "told", "eval_wall", "batch"),
-    [("cmaes", 5_000, 1e-3, 52), ("cmaes", 20, 1e-3, 52), ("cmaes", 20, 0.1, 10), ("gp", 5_000, 1e-3, 5)],
+    ("optimizer", "told", "batch"), [("cmaes", 5_000, 52), ("cmaes", 20, 52), ("gp", 5_000, 5)]
 )
-def test_workers_batches_are_a_share_of_what_the_optimiser_has_in_flight(optimizer, told, eval_wall, batch):
+def test_workers_batches_are_a_share_of_what_the_optimiser_has_in_flight(optimizer, told, batch):
     """The demo's config: CMA-ES has its generation of 52 out at once, the GP its population less its
     queue (100 - 80). The GP's batch is at most a quarter of that with two workers, and only past
     [farm] query_rate results a second. CMA-ES's is its generation at any rate (nothing new comes
-    before it is all told; the tail share gives each worker its part), but no more than a worker
-    simulates in half a deadline (2 s / 2 / 0.1 s: 10). CMA-ES's batches were once cut to the GP's
+    before it is all told; the tail share gives each worker its part, within half a deadline:
+    test_verify's slow worker). CMA-ES's batches were once cut to the GP's
     share (5 tasks): 2.6 times the demo's queries, and then to a quarter of a generation: twice them."""
     from coordinator.coordinator import Coordinator
 
@@ -216,7 +215,6 @@ def test_workers_batches_are_a_share_of_what_the_optimiser_has_in_flight(optimiz
     cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, optimizer=Optimizer(optimizer)))
     c = Coordinator(cfg, None, "run-by-hand", clock=lambda: 0.0, run_key=bytes(32))
     c.stats.workers_alive.update({"w1", "w2"})
-    c.stats.eval_wall = eval_wall
     c.engine.stats.evaluations = told  # told in the first 2 s: 5,000 is far past [farm] query_rate
     c.dispatch.adapt_batch(2.0)
     assert c.engine.in_flight_capacity == {"cmaes": 52, "gp": 20}[optimizer]
