@@ -14,7 +14,9 @@
 3. **Each process's CPU** per evaluation, read from /proc while the demo runs (coordinator, its
    recorder process, each worker), against a worker's CPU per simulation.
 4. **The record.** Bytes on disk per evaluation, each channel's share (its messages' bytes before
-   compression), and how long after the run's last result the file was complete.
+   compression), and how long after the run's last result the file was complete; and each worker's
+   time in the simulations it records (their wall times over the run's span): a share that a slower
+   minute moves less than it moves a rate, so two builds' demos compare on it better.
 
 ``--recorder-nice 0,19 [--rounds 3]`` instead runs demos with the local recorder at each nice value in
 turn (LEGFARM_RECORDER_NICE, app/local_processes.py), round after round, and prints each one's
@@ -26,6 +28,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import multiprocessing
 import os
 import re
@@ -188,17 +191,28 @@ def record_costs(path: Path) -> dict[str, object]:
     topic = {cid: ch.topic for cid, ch in s.channels.items()}
     size: Counter[str] = Counter()
     evaluations = []
+    simulating: Counter[str] = Counter()  # each worker's evaluations' wall time (its own clock)
+    span = [math.inf, 0.0]  # the first dispatch, the last result
     for m in s.messages:
         t = topic.get(m.channel_id, "?")
         size[t] += len(m.data)
         if t == "/evaluation":
             evaluations.append(m.log_time)
+            r = json.loads(m.data)
+            if not r["cached"]:
+                simulating[r["worker"]] += r["wall_time"]
+                span = [min(span[0], r["dispatched_at"]), max(span[1], r["received_at"])]
     summary = next((m.metadata for m in s.metadata if m.name == "summary"), {})
     return {
         "bytes": path.stat().st_size,
         "evaluations": len(evaluations),
         "queries": int(summary.get("queries", 0)),  # 0: a build whose summary did not count them
         "by_channel": dict(size),
+        # of the run's span, the share each worker spent in the simulations the record holds: less noisy
+        # than a rate between runs (a slower machine slows the simulations too); checks are not in it
+        "simulating": sorted((w / (span[1] - span[0]) for w in simulating.values()), reverse=True)
+        if simulating and span[1] > span[0]
+        else [],
         "last_result": max(evaluations) / 1e9 if evaluations else 0.0,
         "complete_after": path.stat().st_mtime - max(evaluations) / 1e9 if evaluations else float("nan"),
     }
@@ -296,6 +310,9 @@ def main() -> None:
         ),
         ("a worker's CPU per simulation", f"{per_sim:.2f} ms"),
     ]
+    if rec["simulating"]:
+        shares = ", ".join(f"{x:.1%}" for x in rec["simulating"])  # type: ignore[attr-defined]
+        rows.append(("the workers' time in the recorded simulations (each; checks not counted)", shares))
     if rec["queries"]:
         queries = int(rec["queries"])  # type: ignore[call-overload]
         rows.append(("the workers' requests (results they carried, each)", f"{queries} ({n / queries:.1f})"))
