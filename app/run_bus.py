@@ -160,6 +160,7 @@ class _FarmRun:
             coordinator.publish_trajectories = cfg.record.trajectories
             coordinator.dispatch_gate = self.feed.may_dispatch
             coordinator.end_gate = self.feed.has_recorder
+            coordinator.start_gate = self.feed.has_recorder
             if self.opts.recorder_mode is RecorderMode.LOCAL:
                 endpoint = local_endpoint(endpoints)
                 # the local workers' trajectories straight to it, past this process's router (plain

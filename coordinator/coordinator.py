@@ -125,8 +125,12 @@ class Coordinator:
         # the run ends only once this says so as well (a recorder process has come: a run whose budget
         # is spent at once, a resumed one near its end, would otherwise close before its record is taken)
         self.end_gate: Callable[[], bool] | None = None
+        # and its clock (the wall-time budget) starts only once this says so (a recorder process has
+        # come: a run waiting for a remote one must not spend its budget idle, then end with nothing)
+        self.start_gate: Callable[[], bool] | None = None
         self._closing = False
         self._elapsed_before = 0.0  # run time of the segments before this one (a resumed run)
+        self._started = False  # this segment's clock runs (run(), once the start gate opened)
         if resume is not None:
             self._resume(resume)
 
@@ -151,7 +155,7 @@ class Coordinator:
 
     def elapsed(self) -> float:
         """Run time so far, across every segment of a resumed run."""
-        return self.clock() - self.stats.started if self.stats.started else self._elapsed_before
+        return self.clock() - self.stats.started if self._started else self._elapsed_before
 
     def subscribe(self, listener: Callable[[str, object], None]) -> None:
         """``listener(kind, payload)`` for farm events: dispatched, result, redispatched, worker."""
@@ -242,19 +246,28 @@ class Coordinator:
                 break
 
     # -- the loop -----------------------------------------------------------------------------------
+    def _start_clock(self, quiet: bool = False) -> None:
+        """This segment's run time starts once the start gate is open (at once without one)."""
+        if self.start_gate is None or self.start_gate():
+            self.stats.started = self.clock() - self._elapsed_before
+            self._started = True
+            if not quiet:
+                log.info("the run's clock starts: its recorder has come")
+
     def run(
         self, on_tick: Callable[[Coordinator], None] | None = None, tick: float = 0.25
     ) -> CoordinatorSummary:
         """Serve workers until the engine is done; ``on_tick`` is called every ``tick`` seconds."""
         self.open()
-        start = self.stats.started = self.clock() - self._elapsed_before
-        next_tick = start
-        next_sweep = start
+        next_tick = next_sweep = self.clock()
+        self._start_clock(quiet=True)
         try:
             with seldom_collected():  # a large long-lived heap, many short-lived objects a result
-                while not (
-                    self.engine.done(self.clock() - start) and (self.end_gate is None or self.end_gate())
-                ):
+                while True:
+                    if not self._started:
+                        self._start_clock()
+                    if self.engine.done(self.elapsed()) and (self.end_gate is None or self.end_gate()):
+                        break
                     wait = min(0.05, max(0.0, next_sweep - self.clock()))
                     if self._held:
                         wait = min(wait, max(0.0, self._held[0].until - self.clock()))
@@ -285,7 +298,7 @@ class Coordinator:
             st.evaluations,
             st.tournaments,
             st.best_fitness,
-            self.clock() - start,
+            self.elapsed(),  # run time: from the start gate on (nothing if it never opened)
             self.stats,
             self.engine,
         )
@@ -302,7 +315,7 @@ class Coordinator:
         elif kind == "worker":
             self._on_worker(item)  # type: ignore[arg-type]
         elif kind == "migrants":
-            taking = not (self._closing or self.engine.done(self.clock() - self.stats.started))
+            taking = not (self._closing or self.engine.done(self.elapsed()))
             self.migration.arrive(item, taking)  # type: ignore[arg-type]
 
     def _on_worker(self, sample: zenoh.Sample) -> None:
@@ -417,7 +430,7 @@ class Coordinator:
             self.bad.warning("bad-result", "dropped a bad result from %s: %s", req.worker, reason)
         for r in req.results:
             self._on_result(req.worker, r, now)
-        if self._closing or self.engine.done(now - self.stats.started):
+        if self._closing or self.engine.done(self.elapsed()):
             self._reply(q, WorkReply(self.run_id, self.task_hash, (), True), session, seq)
             return
         if self.tail is not None:
@@ -659,4 +672,5 @@ def _resumed_stats(cp: Checkpoint) -> CoordinatorStats:
     if not isinstance(stats, CoordinatorStats):
         raise CheckpointError(f"the checkpoint's farm statistics are a {type(stats).__name__}")
     stats.workers_alive = set()
+    stats.started = 0.0  # the old process's clock: this one's starts in run()
     return stats

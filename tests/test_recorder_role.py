@@ -517,6 +517,46 @@ def test_no_recorder_no_work_and_a_killed_recorder_is_replaced_without_losing_an
     assert len({e["eval_id"] for e in ev1} | {e["eval_id"] for e in ev2}) == told
 
 
+def test_a_run_waiting_for_its_recorder_spends_none_of_its_wall_time_budget(tmp_path):
+    """--recorder remote with a wall-time budget: a recorder that comes after the budget's length
+    still gets the whole run. The clock starts when it comes (it once ran from the coordinator's
+    start: the run spent its budget idle, its workers were told it was done and left, and it ended
+    with no evaluation, "stalled")."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    budget = 3.0
+    cfg = smoke_config_file(tmp_path, 10**6)
+    cfg.write_text(
+        cfg.read_text().replace(
+            "max_tournaments = 1000000", f"max_tournaments = 1000000\nmax_wall_time = {budget}"
+        )
+    )
+    log, out = tmp_path / "coordinator.log", tmp_path / "run.mcap"
+    p = start_farm(
+        "coordinator", "-c", str(cfg), "--listen", endpoint, "--local-workers", "2", "--recorder", "remote",
+        "-o", str(out), log=log,
+    )  # fmt: skip
+    r = None
+    try:
+        wait_until(lambda: "waiting for a recorder" in log.read_text(), timeout=60, what="the coordinator")
+        time.sleep(budget + 2.0)  # longer than the whole budget, the local workers up and asking
+        came = time.time()
+        r = start_farm("recorder", "--connect", endpoint, "-o", str(out), log=tmp_path / "r.log")
+        assert p.wait(timeout=120) == 0, log.read_text()
+        assert r.wait(timeout=60) == 0, (tmp_path / "r.log").read_text()
+    finally:
+        for proc in (p, r):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+    evaluations, _, meta = _records(out)
+    assert evaluations and min(e["dispatched_at"] for e in evaluations) >= came - 0.5
+    summary = meta["summary"]
+    told = int(summary["evaluations"]) + int(summary["cache_hits"])
+    assert told == len(evaluations) and "stalled" not in summary
+    assert budget <= float(summary["wall_time"]) < budget + 2.0  # from the recorder's coming on
+    assert "the run's clock starts: its recorder has come" in log.read_text()
+
+
 def test_a_killed_coordinator_leaves_a_complete_file_written_by_its_recorder(tmp_path):
     """SIGKILL of the coordinator: its recorder process sees the run's token go, writes what came and
     closes the file with its footer, marked as a run that did not end."""
