@@ -524,7 +524,7 @@ def test_a_run_waiting_for_its_recorder_spends_none_of_its_wall_time_budget(tmp_
     with no evaluation, "stalled")."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    budget = 3.0
+    budget = 2.0
     cfg = smoke_config_file(tmp_path, 10**6)
     cfg.write_text(
         cfg.read_text().replace(
@@ -539,7 +539,7 @@ def test_a_run_waiting_for_its_recorder_spends_none_of_its_wall_time_budget(tmp_
     r = None
     try:
         wait_until(lambda: "waiting for a recorder" in log.read_text(), timeout=60, what="the coordinator")
-        time.sleep(budget + 2.0)  # longer than the whole budget, the local workers up and asking
+        time.sleep(budget + 1.5)  # longer than the whole budget, the local workers up and asking
         came = time.time()
         r = start_farm("recorder", "--connect", endpoint, "-o", str(out), log=tmp_path / "r.log")
         assert p.wait(timeout=120) == 0, log.read_text()
@@ -553,7 +553,7 @@ def test_a_run_waiting_for_its_recorder_spends_none_of_its_wall_time_budget(tmp_
     summary = meta["summary"]
     told = int(summary["evaluations"]) + int(summary["cache_hits"])
     assert told == len(evaluations) and "stalled" not in summary
-    assert budget <= float(summary["wall_time"]) < budget + 2.0  # from the recorder's coming on
+    assert budget <= float(summary["wall_time"]) < budget + 1.5  # from the recorder's coming on
     assert "the run's clock starts: its recorder has come" in log.read_text()
 
 
