@@ -79,7 +79,7 @@ def _reply() -> float:
 
 def _listener() -> float:
     """µs an evaluation of coordinator/listener.py's work for one result of configs/leg.toml's GP: the
-    dispatch kept, the /evaluation JSON made and queued in a FeedOut, the engine's tell in the order."""
+    dispatch kept, the /evaluation item made and queued in a FeedOut, the engine's tell in the order."""
     from coordinator.events import Evaluated
     from coordinator.listener import RecordListener
     from coordinator.optimizer import make_optimizer

@@ -41,6 +41,7 @@ from farm.config import FarmConfig
 from farm.genome import Genome
 from farm.termination import Cut, ErrorProfile
 from farm.wire import WireResult
+from record.messages import JOINTS_DTYPE, VALUES_DTYPE
 from record.schemas import (
     CACHE_WORKER,
     ORDER_ABANDON,
@@ -202,17 +203,9 @@ class RecordListener:
             return
         now = self.clock()
         if isinstance(event, TournamentDone):
-            self._json(
-                "/tournament",
-                {
-                    "number": event.number,
-                    "participants": list(event.participants),
-                    "parents": list(event.parents),
-                    "replaced": list(event.replaced),
-                    "offspring": list(event.offspring),
-                },
-                now,
-            )
+            tournament = [event.number, event.participants, event.parents, event.replaced, event.offspring]
+            self.out.message("/tournament", tournament, now)  # record/messages.py makes the message
+            self._unflushed += 1
         elif isinstance(event, NewBest):
             self._json(
                 "/best",
@@ -325,7 +318,7 @@ class RecordListener:
             event["eval_id"] = eval_id
         self._json("/farm/event", event, now)
 
-    def _evaluation_record(
+    def _evaluation_item(
         self,
         eval_id: int,
         d: _Dispatch,
@@ -334,54 +327,55 @@ class RecordListener:
         profile: ErrorProfile,
         wall: float,
         now: float,
-    ) -> dict[str, Any]:
+        cached_from: int | None = None,
+        platform: str = "",
+        verified: tuple[str, str] | None = None,
+    ) -> list[Any]:
+        """The /evaluation message as its compact item (record/messages.py, EVALUATION_FIELDS)."""
         cut = profile.cut
-        terminated = cut is not _COMPLETE
+        genome = d.genome
+        values = genome.values
         # finite: check_profile let only finite errors and records through
-        fitness = profile.score(profile.width, self._penalty)
-        record: dict[str, Any] = {
-            "eval_id": eval_id,
-            "individual": d.individual,
-            "attempt": attempt,
-            "worker": worker,
-            "fitness": fitness,
-            "error": profile.error,
-            "full_run": d.complete,  # asked to run to the end, past channel and bound
-            "terminated": terminated,
-            "cut": cut._value_,  # the enum's value without its descriptor (a tenth of a µs a read)
-            "steps": profile.steps,
-            "channel_width": d.channel_width,
-            "wall_time": wall,
-            "dispatched_at": d.sent,
-            "received_at": now,
-            "cached": False,
-            "genes": d.genome.joints.shape[0],
-            "genome": genome_to_json(d.genome),
-        }
-        if math.isfinite(d.bound):
-            record["bound"] = d.bound
-        if terminated:
-            record["terminated_at"] = profile.steps * self._dt
-        if fitness > 0:  # plots read it: the viewers have no log scale
-            record["log10_fitness"] = math.log10(fitness)
-        # the rest of the profile, so that the result can be told to an engine again (farm rerun)
-        record["records_k"] = list(profile.record_steps)
-        record["records_d2"] = list(profile.record_d2)
-        record["records_e"] = list(profile.record_error)
-        return record
+        return [
+            eval_id,
+            d.individual,
+            attempt,
+            worker,
+            profile.score(profile.width, self._penalty),
+            profile.error,
+            d.complete,
+            cut._value_,  # the enum's value without its descriptor (a tenth of a µs a read)
+            profile.steps,
+            d.channel_width,
+            wall,
+            d.sent,
+            now,
+            cached_from,
+            genome.kind._value_,
+            genome.joints.astype(JOINTS_DTYPE, copy=False).tobytes(),
+            values.shape[1],
+            values.astype(VALUES_DTYPE, copy=False).tobytes(),
+            d.bound if math.isfinite(d.bound) else None,
+            None if cut is _COMPLETE else profile.steps * self._dt,
+            profile.record_steps,
+            profile.record_d2,
+            profile.record_error,
+            platform,
+            None if verified is None else verified[0],
+            "" if verified is None else verified[1],
+        ]
 
     def _evaluation(self, worker: str, r: WireResult, now: float) -> None:
         d = self._dispatched.pop(r.eval_id, None)
         if d is None or r.profile is None:
             return
-        record = self._evaluation_record(r.eval_id, d, worker, r.attempt, r.profile, r.wall_time, now)
-        if r.platform:
-            record["platform"] = r.platform
+        # verified: held until other workers evaluated it again (coordinator/verify.py)
         verified = self._verified.pop(r.eval_id, None)
-        if verified is not None:  # held until other workers evaluated it again (coordinator/verify.py)
-            record["checked"] = verified[0]
-            record["verified_by"] = verified[1]  # empty: nobody else came in time, unverified
-        self._json("/evaluation", record, now)
+        item = self._evaluation_item(
+            r.eval_id, d, worker, r.attempt, r.profile, r.wall_time, now, None, r.platform, verified
+        )
+        self.out.message("/evaluation", item, now)
+        self._unflushed += 1
         self.evaluations += 1
         replay = None
         if r.eval_id in self._replay_wanted and (r.trajectory is not None or r.trajectory_digest):
@@ -405,10 +399,11 @@ class RecordListener:
         """A result the engine reused: recorded once under its own id, marked, with its source."""
         req = event.request
         d = _Dispatch(req.individual, req.genome, req.channel_width, req.complete, now, req.bound)
-        record = self._evaluation_record(req.eval_id, d, CACHE_WORKER, 0, event.profile, 0.0, now)
-        record["cached"] = True
-        record["cached_from"] = event.cached_from
-        self._json("/evaluation", record, now)
+        item = self._evaluation_item(
+            req.eval_id, d, CACHE_WORKER, 0, event.profile, 0.0, now, event.cached_from
+        )
+        self.out.message("/evaluation", item, now)
+        self._unflushed += 1
         self.evaluations += 1
         self._maybe_flush()
 

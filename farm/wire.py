@@ -23,10 +23,11 @@ from farm.genome import GeneBounds, Genome, GenomeError
 from farm.task import Task, Trajectory
 from farm.termination import Cut, ErrorProfile, ExitPenalty, ProfileError, check_profile
 
-PROTOCOL_VERSION = 7  # 3: dispatch tokens, worker keys (docs/protocol.md, "Threats"); 4: platform;
+PROTOCOL_VERSION = 8  # 3: dispatch tokens, worker keys (docs/protocol.md, "Threats"); 4: platform;
 # 5: trajectories published to a recorder, their digest in the result; 6: sessions and sealed messages
 # (farm/auth.py): no key travels, and member ids are in the keys; 7: the record feed's JSON messages
-# as their bytes (record/feed.py)
+# as their bytes (record/feed.py); 8: /evaluation and /tournament as compact items the recorder makes
+# its messages of (record/messages.py)
 MAX_BATCH = 1024  # tasks or results in one message
 MAX_REQUEST_RESULTS = 64  # results a worker sends in one work request (the rest go with the next)
 # The most a message of each kind may be, checked before it is decoded: what the protocol itself

@@ -63,6 +63,14 @@ def digest(payload: bytes) -> bytes:
     return hashlib.sha256(payload).digest()
 
 
+def _plain(value: object) -> object:
+    """What msgpack cannot pack itself: a NumPy scalar in an item (an engine's integer, say) as the
+    Python value it stands for, as the record's JSON writes it."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"a record item holds a {type(value).__name__}, which the feed cannot carry")
+
+
 # -- the coordinator's side -------------------------------------------------------------------------
 @dataclass
 class FeedStats:
@@ -128,6 +136,11 @@ class FeedOut:
         # encoded here once; the recorder writes the bytes
         self._add(["j", code, json_message(obj), t], int(code == _EVALUATION_CODE))
 
+    def message(self, topic: str, item: list[Any], t: float) -> None:
+        # the recorder makes the message (record/messages.py): a list packs in C, a map's JSON did not
+        code = _TOPIC_CODE[topic]
+        self._add(["m", code, item, t], int(code == _EVALUATION_CODE))
+
     def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None:
         # sent to the coordinator: passed on
         self._add(["tb", eval_id, payload, t, replay_fitness], 0, len(payload))
@@ -166,7 +179,7 @@ class FeedOut:
 
     def _seal(self) -> None:  # with the lock held
         if self._items:
-            packed = msgpack.packb(self._items, use_bin_type=True)
+            packed = msgpack.packb(self._items, use_bin_type=True, default=_plain)
             self._batches.append((self._next_seq, packed, len(self._items), self._open_evaluations))
             self._open_evaluations = 0
             self._open_bytes = 0

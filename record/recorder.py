@@ -35,6 +35,7 @@ from record.feed import (
     decode_trajectories,
     encode_record_query,
 )
+from record.messages import MESSAGE_OF_ITEM
 from record.writer import McapOut
 
 log = logging.getLogger("farm.recorder")
@@ -319,6 +320,13 @@ class Recorder:
             if not isinstance(data, bytes):
                 raise ValueError(f"a {topic} message must be JSON bytes, not {type(data).__name__}")
             out.write(topic, data, float(item[3]))
+            if topic == "/evaluation":
+                self.evaluations += 1
+        elif kind == "m":  # a message to make from its compact item (record/messages.py; protocol 8)
+            topic = JSON_TOPICS[item[1]]
+            if topic not in MESSAGE_OF_ITEM or not isinstance(item[2], list):
+                raise ValueError(f"a {topic} message does not come as an item")
+            out.message(topic, item[2], float(item[3]))
             if topic == "/evaluation":
                 self.evaluations += 1
         elif kind == "td":

@@ -36,6 +36,7 @@ from farm.geometry import rest_tcp, standing_height
 from farm.task import EvalTask, WalkTask
 from farm.trajectory import ideal_path
 from farm.wire import WireTrajectory, trajectory_of_columns
+from record.messages import MESSAGE_OF_ITEM
 from record.reader import Scan, scan
 from record.scene import (
     frame_transforms,
@@ -112,6 +113,7 @@ class RecordOut(Protocol):
     process (:class:`McapOut`), or the bus to a ``farm recorder`` process (record/feed.py)."""
 
     def json(self, topic: str, obj: dict[str, Any], t: float) -> None: ...
+    def message(self, topic: str, item: list[Any], t: float) -> None: ...
     def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None: ...
     def expect_trajectory(
         self, eval_id: int, digest: bytes, t: float, replay_fitness: float | None
@@ -173,6 +175,10 @@ class McapOut:
 
     def json(self, topic: str, obj: dict[str, Any], t: float) -> None:
         self.write(topic, json_message(obj), t)
+
+    def message(self, topic: str, item: list[Any], t: float) -> None:
+        """The message of ``topic`` made from its compact item (record/messages.py)."""
+        self.write(topic, json_message(MESSAGE_OF_ITEM[topic](item)), t)
 
     def trajectory(self, eval_id: int, payload: bytes, t: float, replay_fitness: float | None) -> None:
         """``payload``: legfarm.Trajectory protobuf bytes (record/schemas.py); with a fitness, the
