@@ -81,6 +81,7 @@ class FeedStats:
     recorders_alive: set[str] = field(default_factory=set)  # recorder tokens (a token alone proves nothing)
     refused_recorders: int = 0  # queries of a second recorder while one held the feed
     unauthenticated: int = 0  # record queries without a session, or that did not open
+    unpackable: int = 0  # items dropped because a value in them cannot be packed (a bug, logged)
 
 
 class FeedOut:
@@ -179,7 +180,10 @@ class FeedOut:
 
     def _seal(self) -> None:  # with the lock held
         if self._items:
-            packed = msgpack.packb(self._items, use_bin_type=True, default=_plain)
+            try:
+                packed = msgpack.packb(self._items, use_bin_type=True, default=_plain)
+            except (TypeError, ValueError, OverflowError):  # a bug's value: it, not the batch, is lost
+                packed = self._pack_each()
             self._batches.append((self._next_seq, packed, len(self._items), self._open_evaluations))
             self._open_evaluations = 0
             self._open_bytes = 0
@@ -187,6 +191,18 @@ class FeedOut:
             self.stats.items += len(self._items)
             self._next_seq += 1
             self._items = []
+
+    def _pack_each(self) -> bytes:  # with the lock held
+        """The open batch packed item by item, without those that cannot be packed (logged, counted)."""
+        good: list[bytes] = []
+        for item in self._items:
+            try:
+                good.append(msgpack.packb(item, use_bin_type=True, default=_plain))
+            except (TypeError, ValueError, OverflowError) as exc:
+                self.stats.unpackable += 1
+                log.error("a record item cannot be sent and is dropped (%s): %.200r", exc, item)
+        packer = msgpack.Packer()
+        return packer.pack_array_header(len(good)) + b"".join(good)
 
     # the bus -------------------------------------------------------------------------------------
     def open(self, session: zenoh.Session, keys: Any, sessions: Sessions) -> None:

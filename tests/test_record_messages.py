@@ -177,3 +177,20 @@ def test_the_feed_packs_an_engine_s_numpy_integer_as_the_number_it_is():
     feed.flush()
     items = msgpack.unpackb(feed._batches[0][1], raw=False)
     assert items[0][2][:2] == [3, [1, 2, 3, 4]] and type(items[0][2][0]) is int
+
+
+def test_an_item_the_feed_cannot_pack_is_dropped_alone_and_the_batch_goes_on(caplog):
+    """A value msgpack cannot carry (a bug's object, an integer past 64 bits) loses its own item, named
+    in the log and counted, not the batch of up to 2,000 items around it, nor the batches after it."""
+    feed = FeedOut("run-1", {"run": {}, "config": {}}, "x.mcap", "zstd", 100)
+    feed.message("/tournament", [1, (1, 2, 3, 4), (1, 2), (3, 4), (5, 6)], 1.0)
+    feed.message("/tournament", [2, (object(), 2, 3, 4), (1, 2), (3, 4), (5, 6)], 2.0)
+    feed.message("/tournament", [2**70, (1, 2, 3, 4), (1, 2), (3, 4), (5, 6)], 3.0)
+    feed.message("/tournament", [4, (1, 2, 3, 4), (1, 2), (3, 4), (5, 6)], 4.0)
+    with caplog.at_level("ERROR", logger="farm.recorder"):
+        feed.flush()
+    feed.message("/tournament", [5, (1, 2, 3, 4), (1, 2), (3, 4), (5, 6)], 5.0)
+    feed.flush()
+    batches = [msgpack.unpackb(b[1], raw=False) for b in feed._batches]
+    assert [[i[2][0] for i in b if i[0] == "m"] for b in batches] == [[1, 4], [5]]
+    assert feed.stats.unpackable == 2 and "cannot be sent and is dropped" in caplog.text
