@@ -38,11 +38,16 @@ def small_config(tournaments: int = 250, **farm: float) -> FarmConfig:
     )
 
 
-def smoke_config_file(tmp_path: Path, tournaments: int, extra: str = "") -> Path:
-    """configs/smoke.toml with ``tournaments`` and ``extra`` TOML, written to ``tmp_path/run.toml``."""
+def smoke_config_file(tmp_path: Path, tournaments: int, extra: str = "", seconds: float | None = None) -> Path:
+    """configs/smoke.toml with ``tournaments`` and ``extra`` TOML, written to ``tmp_path/run.toml``;
+    with ``seconds``, the run lasts that long instead (from its recorder's coming), however fast the
+    day's machine: for a test that needs a run going while it acts, not a number of tournaments."""
     cfg = tmp_path / "run.toml"
     text = (ROOT / "configs/smoke.toml").read_text()
-    cfg.write_text(text.replace("max_tournaments = 1000", f"max_tournaments = {tournaments}") + extra)
+    budget = f"max_tournaments = {tournaments}"
+    if seconds is not None:
+        budget = f"max_tournaments = 1000000000\nmax_wall_time = {seconds}"
+    cfg.write_text(text.replace("max_tournaments = 1000", budget) + extra)
     return cfg
 
 

@@ -359,7 +359,7 @@ def test_a_peer_that_only_listens_on_the_recorders_port_hears_no_trajectory(tmp_
     """Anyone on this host can link to the local recorder's trajectory port; what the workers put
     there goes to the recorder alone (Zenoh peers do not pass on what a neighbour sends), so a
     listener there hears none of it, while the record gets every one."""
-    cfg = smoke_config_file(tmp_path, 1500)
+    cfg = smoke_config_file(tmp_path, 0, seconds=4)  # most of it with the listener there
     log = tmp_path / "coordinator.log"
     out = tmp_path / "run.mcap"
     p = start_farm("coordinator", "-c", str(cfg), "--local-workers", "1", "-o", str(out), "-q", log=log)
@@ -414,7 +414,7 @@ def test_trajectories_from_a_lying_peer_never_reach_the_file(tmp_path, way):
     this host can reach): none is written, each is counted unclaimed."""
     port = free_port()
     out = tmp_path / "run.mcap"
-    cfg = smoke_config_file(tmp_path, 400 if way == "router" else 1500)  # long enough to find the port
+    cfg = smoke_config_file(tmp_path, 0, seconds=6)  # long enough to find the port and lie
     log = tmp_path / "coordinator.log"
     endpoint = f"tcp/127.0.0.1:{port}"
     p = start_farm(
