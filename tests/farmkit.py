@@ -38,7 +38,9 @@ def small_config(tournaments: int = 250, **farm: float) -> FarmConfig:
     )
 
 
-def smoke_config_file(tmp_path: Path, tournaments: int, extra: str = "", seconds: float | None = None) -> Path:
+def smoke_config_file(
+    tmp_path: Path, tournaments: int, extra: str = "", seconds: float | None = None
+) -> Path:
     """configs/smoke.toml with ``tournaments`` and ``extra`` TOML, written to ``tmp_path/run.toml``;
     with ``seconds``, the run lasts that long instead (from its recorder's coming), however fast the
     day's machine: for a test that needs a run going while it acts, not a number of tournaments."""
