@@ -12,8 +12,9 @@ Two streams reach the recorder (docs/recording.md, "The recorder role"):
   feed at a time; another is refused, counted and logged until the holder's token goes or it has
   been silent for HOLDER_SILENCE. A recorder that falls behind, or is gone, leaves the batches waiting; past
   ``[record] max_backlog`` items the coordinator hands out no new work until it catches up, so
-  evaluation records are never dropped (back-pressure). A new recorder takes over from the first
-  batch not flushed.
+  evaluation records are never dropped (back-pressure); only an item holding a value that cannot be
+  packed (a bug) is, alone, logged and counted in the end's summary (``record_items_dropped``). A
+  new recorder takes over from the first batch not flushed.
 - **Trajectories**, worker to recorder. A worker asked to publish puts each trajectory's protobuf
   bytes (legfarm.Trajectory) on ``{prefix}/runs/{run}/trajectories/{worker}`` and sends only their
   SHA-256 with its result. The coordinator's evaluation item carries that digest, and the recorder
@@ -65,7 +66,8 @@ def digest(payload: bytes) -> bytes:
 
 def _plain(value: object) -> object:
     """What msgpack cannot pack itself: a NumPy scalar in an item (an engine's integer, say) as the
-    Python value it stands for, as the record's JSON writes it."""
+    Python value it stands for. (A float32 would be widened, and written with more digits than orjson
+    gives it: the record's values are all float64 or integers.)"""
     if isinstance(value, np.generic):
         return value.item()
     raise TypeError(f"a record item holds a {type(value).__name__}, which the feed cannot carry")
@@ -173,36 +175,46 @@ class FeedOut:
 
     def close(self, summary: dict[str, str] | None) -> None:
         with self._lock:
-            self._items.append(["e", summary or {}])
+            self._seal()  # first, so that the end can count what its packing dropped
+            end = dict(summary or {})
+            if self.stats.unpackable:
+                end["record_items_dropped"] = str(self.stats.unpackable)
+            self._items.append(["e", end])
             self._backlog += 1
             self._ended = True
             self._seal()
 
     def _seal(self) -> None:  # with the lock held
         if self._items:
+            evaluations, dropped = self._open_evaluations, 0
             try:
                 packed = msgpack.packb(self._items, use_bin_type=True, default=_plain)
             except (TypeError, ValueError, OverflowError):  # a bug's value: it, not the batch, is lost
-                packed = self._pack_each()
-            self._batches.append((self._next_seq, packed, len(self._items), self._open_evaluations))
+                packed, dropped, dropped_evaluations = self._pack_each()
+                evaluations -= dropped_evaluations
+            self._batches.append((self._next_seq, packed, len(self._items), evaluations))
             self._open_evaluations = 0
             self._open_bytes = 0
             self.stats.batches += 1
-            self.stats.items += len(self._items)
+            self.stats.items += len(self._items) - dropped
             self._next_seq += 1
             self._items = []
 
-    def _pack_each(self) -> bytes:  # with the lock held
-        """The open batch packed item by item, without those that cannot be packed (logged, counted)."""
+    def _pack_each(self) -> tuple[bytes, int, int]:  # with the lock held
+        """The open batch packed item by item, without those that cannot be packed (logged, counted in
+        the end's summary): its bytes, the items dropped, and how many of them were evaluations."""
         good: list[bytes] = []
+        dropped_evaluations = 0
         for item in self._items:
             try:
                 good.append(msgpack.packb(item, use_bin_type=True, default=_plain))
             except (TypeError, ValueError, OverflowError) as exc:
                 self.stats.unpackable += 1
+                dropped_evaluations += item[0] in ("m", "j") and item[1] == _EVALUATION_CODE
                 log.error("a record item cannot be sent and is dropped (%s): %.200r", exc, item)
         packer = msgpack.Packer()
-        return packer.pack_array_header(len(good)) + b"".join(good)
+        packed = packer.pack_array_header(len(good)) + b"".join(good)
+        return packed, len(self._items) - len(good), dropped_evaluations
 
     # the bus -------------------------------------------------------------------------------------
     def open(self, session: zenoh.Session, keys: Any, sessions: Sessions) -> None:

@@ -4,9 +4,9 @@ The coordinator's listener (coordinator/listener.py) describes each evaluation a
 flat list of plain values, and the writer turns the list into the message with the functions here:
 in the coordinator's process for a file it writes itself, in ``farm recorder`` for the feed
 (record/feed.py). The feed packs a list in C (msgpack), where a message's map, its genome as JSON
-numbers and its JSON encoding took the coordinator's Python about 20 µs a result (issue 25: the
-feed's cost to the coordinator). One function makes each message either way, so the two records
-are the same bytes (tests/test_record_messages.py).
+numbers and its JSON encoding took about half of the listener's 16 to 18 µs a result, more for long
+genomes (issue 25: the feed's cost to the coordinator). One function makes each message either
+way, so the two records are the same bytes (tests/test_record_messages.py).
 """
 
 from __future__ import annotations

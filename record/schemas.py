@@ -50,7 +50,8 @@ _BOOL = {"type": "boolean"}
 def json_message(obj: dict[str, Any]) -> bytes:
     """A JSON message's bytes, as every record writes them: orjson (NumPy values too), or the standard
     library's rules for what orjson does not know. Made once, where the message is made: the feed
-    carries these bytes to the recorder, which writes them as they are (record/feed.py)."""
+    carries these bytes to the recorder, which writes them as they are (record/feed.py); /evaluation
+    and /tournament are made by the writer from their items (record/messages.py)."""
     try:
         return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
     except TypeError:

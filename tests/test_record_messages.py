@@ -191,6 +191,14 @@ def test_an_item_the_feed_cannot_pack_is_dropped_alone_and_the_batch_goes_on(cap
         feed.flush()
     feed.message("/tournament", [5, (1, 2, 3, 4), (1, 2), (3, 4), (5, 6)], 5.0)
     feed.flush()
+    bad = _item(individual=object())
+    feed.message("/evaluation", bad, 6.0)
+    feed.message("/evaluation", _item(), 7.0)
+    feed.close({"evaluations": "1"})
     batches = [msgpack.unpackb(b[1], raw=False) for b in feed._batches]
-    assert [[i[2][0] for i in b if i[0] == "m"] for b in batches] == [[1, 4], [5]]
-    assert feed.stats.unpackable == 2 and "cannot be sent and is dropped" in caplog.text
+    assert [[i[2][0] for i in b if i[0] == "m"] for b in batches] == [[1, 4], [5], [7], []]
+    assert feed.stats.unpackable == 3 and "cannot be sent and is dropped" in caplog.text
+    # the batches count what they hold: the evaluations a recorder that never came would miss
+    assert [b[3] for b in feed._batches] == [0, 0, 1, 0] and feed.missing_evaluations() == 1
+    assert feed.stats.items == sum(len(b) for b in batches)
+    assert batches[-1][-1] == ["e", {"evaluations": "1", "record_items_dropped": "3"}]
