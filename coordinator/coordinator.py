@@ -18,7 +18,7 @@ import statistics
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -428,19 +428,25 @@ class Coordinator:
         for reason in dropped:  # results that failed validation; their evaluations come back by deadline
             self.stats.bad_messages += 1
             self.bad.warning("bad-result", "dropped a bad result from %s: %s", req.worker, reason)
+        answered = self._answering(req.worker, req.results) if self.tail is not None else 0
         for r in req.results:
             self._on_result(req.worker, r, now)
         if self._closing or self.engine.done(self.elapsed()):
             self._reply(q, WorkReply(self.run_id, self.task_hash, (), True), session, seq)
             return
         if self.tail is not None:
-            self.tail.queried(req.worker, now, req.buffered, len(req.results), self.stats.eval_wall)
+            self.tail.queried(req.worker, now, req.buffered, answered, self.stats.eval_wall)
         tasks = self._take(req.worker, req.want, now)
         if tasks or req.buffered > 0 or req.want == 0:
             self._reply(q, self._work_reply(tasks, req.worker), session, seq)
         else:
             until = now + self.cfg.farm.long_poll
             self._held.append(HeldQuery(q, req.worker, req.want, until, session, seq))
+
+    def _answering(self, worker: str, results: Sequence[WireResult]) -> int:
+        """How many of ``results`` answer tasks given to ``worker``, with their tokens (asked before
+        they settle their dispatches): only they measure its pace, not a liar's made-up ones."""
+        return sum(self.dispatch.dispatched_to(worker, r) for r in results)
 
     def _on_result(self, worker: str, r: WireResult, now: float) -> None:
         outstanding = self.engine.request(r.eval_id)  # one lookup per result, used twice below

@@ -71,10 +71,19 @@ class TailShare:
             since = p.given_at if p.given_at >= p.last_query else p.last_query if p.busy_at_query else now
             enough = results >= MIN_GATHERED or (results > 0 and now - since >= MIN_GATHERED_SECONDS)
             measurable = results > 0 if buffered > 0 else p.gathering and enough
+            known = p.per_task
             if measurable and now > since:
                 measured = (now - since) / results
-                known = p.per_task
                 p.per_task = measured if known <= 0 else known + (measured - known) * PACE_WEIGHT
+            elif results > 0 and known > 0:
+                # An interval that holds all of these results' simulations and more (the reply's way,
+                # the request's, a wait) over-estimates the pace, so one below the estimate proves it
+                # too high, and is taken. Else a worker held to a task or two a generation by a first
+                # measurement that held its start-up (240 ms a task for 1.4) never shows it is faster:
+                # a worker that joined a CMA-ES farm late did 2 % of its evaluations, not half.
+                outer = p.last_query if p.busy_at_query else p.given_at
+                if p.given_at >= 0 and now > outer and (now - outer) / results < known:
+                    p.per_task = (now - outer) / results
         p.last_query = now
         p.busy_at_query = buffered > 0
         p.part_given = False  # until this query's share says so

@@ -97,6 +97,28 @@ def test_a_worker_told_to_gather_is_measured_up_to_its_dry_request():
     assert slow.per_task("s", 2 * MS) == pytest.approx(40 * MS)
 
 
+def test_a_first_pace_that_held_the_start_up_is_put_right_by_the_few_tasks_it_leaves_the_worker():
+    """A worker's first batch holds its start-up (MuJoCo builds its model): 8 tasks in 1.9 s, 240 ms
+    a task where it simulates one in 1.4 ms. Held by that pace to a task or two a generation, it never
+    gathers enough for a measurement; but an interval that holds all of a request's simulations and
+    a round trip besides is never below the true pace, so one below the estimate is taken."""
+    t = TailShare()
+    t.queried("late", 0.0, 0, 0, 2 * MS)
+    t.given("late", 8, 0.0, 2 * MS)
+    t.queried("late", 1.9, 1, 7, 2 * MS)  # still one in hand: the start-up counted as simulation
+    first = t.per_task("late", 2 * MS)
+    assert first > 200 * MS
+    now = 1.9
+    for _ in range(3):  # a generation's share each time, gathered, a round trip of 1.5 ms beside it
+        t.given("late", 2, now, 2 * MS)
+        t.replied("late", True)
+        now += 2 * 1.4 * MS + 1.5 * MS
+        t.queried("late", now, 0, 2, 2 * MS)
+    assert 1.4 * MS < t.per_task("late", 2 * MS) <= 2.2 * MS
+    # (the coordinator counts only the results that answer tasks given to the worker, with their
+    # tokens: a liar's made-up results measure nothing; test_a_liars_results_measure_no_pace below)
+
+
 def test_what_rounding_leaves_over_goes_with_the_last_share_while_the_others_are_busy():
     """A leftover task that nobody could start before the finish would cost its taker a round trip
     after its own batch: the last to ask takes it. With the others free as soon, it stays for them."""
@@ -329,3 +351,75 @@ def test_a_gp_coordinator_keeps_no_pace_books():
         assert Coordinator(cfg, session, "unit-cmaes", run_key=TEST_RUN_KEY).tail is not None
     finally:
         session.close()
+
+
+def test_a_liars_results_measure_no_pace():
+    """A worker's pace is measured by the results that answer its own tasks, with their tokens:
+    results for tasks never given to it, or with a made-up token, would make it look fast."""
+    from coordinator.coordinator import Coordinator
+
+    cfg = load_config(ROOT / "configs" / "demo.toml")
+    session = zenoh.open(session_config("peer", listen=["tcp/127.0.0.1:0"]))
+    try:
+        c = Coordinator(cfg, session, "unit-run", run_key=TEST_RUN_KEY)
+        c.stats.workers_alive = {"a", "b"}
+        a, b = c._take("a", 4, 0.0), c._take("b", 4, 0.0)
+        profile = complete_profile(1.0, cfg.task.sim.n_steps)
+
+        def result(t, token=None):
+            return WireResult(t.eval_id, t.attempt, profile, MS, token=t.token if token is None else token)
+
+        results = [result(a[0]), result(a[1]), result(a[2], token=bytes(len(a[2].token))), result(b[0])]
+        assert c._answering("a", results) == 2
+        assert c._answering("b", results) == 1
+    finally:
+        session.close()
+
+
+def test_a_worker_that_joins_a_running_cmaes_farm_gets_its_part_of_each_generation(tmp_path):
+    """Real MuJoCo workers over real Zenoh: the second joins once the first has run a while. Its first
+    batch holds its start-up (the model built), and that pace once held it to a task or two a
+    generation for the rest of the run: 164 of 11,752 evaluations in a 25-s demo. Equal machines
+    share a generation: from its first result on it does about half (at least a quarter here, with
+    pytest's other processes on the same cores)."""
+    import time
+
+    from tests.farmkit import RunningCoordinator, WorkerProcess
+
+    cfg = load_config(ROOT / "configs" / "demo.toml")
+    cfg = dataclasses.replace(
+        cfg,
+        engine=dataclasses.replace(cfg.engine, max_wall_time=8.0),  # the late one's start-up in it
+        farm=dataclasses.replace(cfg.farm, verify_fraction=0.0, verify_bests=False),
+    )
+    run = RunningCoordinator(cfg)
+    done: dict[str, int] = {}
+    joined: dict[str, float] = {}  # each worker's first result, and "at": the late one's
+    first = WorkerProcess(run.endpoint, tmp_path / "first.log")
+    late: list[WorkerProcess] = []
+
+    def on_event(kind: str, payload: object) -> None:
+        if kind != "result":
+            return
+        worker = payload[0]  # type: ignore[index]
+        joined.setdefault(worker, time.monotonic())
+        if len(joined) == 2 and "at" not in joined:  # the late one's first result: count from here on
+            joined["at"] = time.monotonic()
+            done.clear()
+        done[worker] = done.get(worker, 0) + 1
+        if len(late) == 0 and sum(done.values()) >= 200:  # its pace measured, the run under way
+            late.append(WorkerProcess(run.endpoint, tmp_path / "late.log"))
+
+    run.coordinator.subscribe(on_event)
+    run.start()
+    try:
+        run.finish(timeout=120)
+    finally:
+        run.close()
+        first.stop()
+        for w in late:
+            w.stop()
+    assert late and len(done) == 2, f"the late worker never answered: {done}"
+    assert time.monotonic() - joined["at"] > 1.0  # a second or more of both (generations of 60 ms)
+    counts = sorted(done.values())
+    assert counts[0] >= 0.25 * sum(counts), done
