@@ -12,6 +12,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -273,14 +274,28 @@ def record_farm_run(
     cfg: FarmConfig, path: Path, n_workers: int = 2, **recorder_options
 ) -> CoordinatorSummary:
     """A whole run through the farm, recorded to ``path``: coordinator, worker processes, recorder."""
-    from app.run_bus import attach, summary_metadata
     from coordinator.listener import RecordListener
 
+    def listeners(run: RunningCoordinator) -> list[RecordListener]:
+        return [RecordListener(path, cfg, run.coordinator.run_id, **recorder_options)]
+
+    return farm_run_heard_by(cfg, listeners, path.parent / path.stem, n_workers)
+
+
+def farm_run_heard_by(
+    cfg: FarmConfig, listeners: Callable[[RunningCoordinator], list[Any]], logs: Path, n_workers: int = 2
+) -> CoordinatorSummary:
+    """A whole run through the farm (coordinator, ``n_workers`` worker processes logging to
+    ``logs``-wN.log) with the record listeners ``listeners(run)`` makes attached; each is closed with
+    the run's summary."""
+    from app.run_bus import attach, summary_metadata
+
     run = RunningCoordinator(cfg)
-    recorder = RecordListener(path, cfg, run.coordinator.run_id, **recorder_options)
-    attach(recorder, run.coordinator, cfg)
+    heard = listeners(run)
+    for listener in heard:
+        attach(listener, run.coordinator, cfg)
     run.start()
-    workers = [WorkerProcess(run.endpoint, path.parent / f"{path.stem}-w{i}.log") for i in range(n_workers)]
+    workers = [WorkerProcess(run.endpoint, logs.parent / f"{logs.name}-w{i}.log") for i in range(n_workers)]
     summary = None
     try:
         summary = run.finish()
@@ -288,7 +303,8 @@ def record_farm_run(
         for w in workers:
             w.stop()
         run.close()
-        recorder.close(summary_metadata(summary) if summary is not None else None)
+        for listener in heard:
+            listener.close(summary_metadata(summary) if summary is not None else None)
     return summary
 
 

@@ -10,9 +10,8 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from farmkit import RunningCoordinator, WorkerProcess, small_config
+from farmkit import farm_run_heard_by, small_config
 
-from app.run_bus import attach
 from coordinator.listener import RecordListener
 from farm.bus import Keys, session_config
 from farm.codec import genome_from_json, genome_to_json
@@ -52,23 +51,17 @@ def test_the_feed_and_the_coordinator_write_the_same_messages_of_a_real_run(tmp_
     events: one writes the file, one feeds a recorder. /evaluation and /tournament come out as the
     same bytes at the same times; every kind of evaluation is among them."""
     cfg = small_config(60)
-    run = RunningCoordinator(cfg)
     inline_path, fed_path = tmp_path / "inline.mcap", tmp_path / "fed.mcap"
-    inline = RecordListener(inline_path, cfg, run.coordinator.run_id, clock=_counting_clock())
-    feed = FeedOut(run.coordinator.run_id, inline.metadata, "fed.mcap", "zstd", 10**9)
-    fed = RecordListener(None, cfg, run.coordinator.run_id, clock=_counting_clock(), out=feed)
-    attach(inline, run.coordinator, cfg)
-    attach(fed, run.coordinator, cfg)
-    run.start()
-    workers = [WorkerProcess(run.endpoint, tmp_path / f"w{i}.log") for i in range(2)]
-    try:
-        summary = run.finish()
-    finally:
-        for w in workers:
-            w.stop()
-        run.close()
-        inline.close()
-        fed.close()
+    feeds: list[FeedOut] = []
+
+    def listeners(run) -> list[RecordListener]:
+        run_id = run.coordinator.run_id
+        inline = RecordListener(inline_path, cfg, run_id, clock=_counting_clock())
+        feeds.append(FeedOut(run_id, inline.metadata, "fed.mcap", "zstd", 10**9))
+        return [inline, RecordListener(None, cfg, run_id, clock=_counting_clock(), out=feeds[0])]
+
+    summary = farm_run_heard_by(cfg, listeners, tmp_path / "run")
+    feed = feeds[0]
     rec = _apply_feed(feed, fed_path, cfg)
     assert rec.bad_items == 0 and rec.evaluations == summary.engine.stats.results > 0
     for topic in TOPICS:
