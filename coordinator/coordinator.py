@@ -444,9 +444,15 @@ class Coordinator:
             self._held.append(HeldQuery(q, req.worker, req.want, until, session, seq))
 
     def _answering(self, worker: str, results: Sequence[WireResult]) -> int:
-        """How many of ``results`` answer tasks given to ``worker``, with their tokens (asked before
-        they settle their dispatches): only they measure its pace, not a liar's made-up ones."""
-        return sum(self.dispatch.dispatched_to(worker, r) for r in results)
+        """How many of ``results`` are simulations of tasks given to ``worker``, with their tokens
+        (asked before they settle their dispatches), each counted once: only they measure its pace,
+        not a liar's made-up ones, copies of one, or refusals (no simulation)."""
+        answered = {
+            (r.eval_id, r.attempt)
+            for r in results
+            if r.error is None and self.dispatch.dispatched_to(worker, r)
+        }
+        return len(answered)
 
     def _on_result(self, worker: str, r: WireResult, now: float) -> None:
         outstanding = self.engine.request(r.eval_id)  # one lookup per result, used twice below

@@ -49,6 +49,7 @@ class _Pace:
     given_at: float = -1.0  # when it was last given tasks (a held query's reply comes after the query)
     part_given: bool = False  # its last share was its part of the generation: nothing more is coming
     gathering: bool = False  # its last reply told it to gather: it asks the moment it runs dry
+    given_since: int = 0  # tasks given since its last query
 
 
 class TailShare:
@@ -61,8 +62,10 @@ class TailShare:
 
     def queried(self, worker: str, now: float, buffered: int, results: int, fallback: float) -> None:
         """A query of ``worker``: it holds ``buffered`` tasks not yet simulated and returns ``results``
-        done since its last query. Its pace is measured only when it still holds tasks: then it was
-        simulating all the time in between (a worker that ran dry also waited)."""
+        done since its last query (the coordinator counts only simulations of tasks given to it). Its
+        pace is measured when it still holds tasks: then it was simulating all the time in between
+        (a worker that ran dry also waited); or, gathering, up to its dry request; and a worker dry at
+        its last query and given tasks since may lower a pace too high (below)."""
         p = self._workers.get(worker)
         if p is None:
             p = self._add(worker, now)
@@ -75,17 +78,20 @@ class TailShare:
             if measurable and now > since:
                 measured = (now - since) / results
                 p.per_task = measured if known <= 0 else known + (measured - known) * PACE_WEIGHT
-            elif results > 0 and known > 0:
-                # An interval that holds all of these results' simulations and more (the reply's way,
-                # the request's, a wait) over-estimates the pace, so one below the estimate proves it
-                # too high, and is taken. Else a worker held to a task or two a generation by a first
-                # measurement that held its start-up (240 ms a task for 1.4) never shows it is faster:
-                # a worker that joined a CMA-ES farm late did 2 % of its evaluations, not half.
-                outer = p.last_query if p.busy_at_query else p.given_at
-                if p.given_at >= 0 and now > outer and (now - outer) / results < known:
-                    p.per_task = (now - outer) / results
+            elif 0 < results <= p.given_since and not p.busy_at_query and known > 0 and now > since:
+                # Dry at its last query and given tasks since: every one of these results was simulated
+                # after that reply left, so the interval holds their simulations and a round trip
+                # besides, and over-estimates the pace. One below the estimate proves it too high: it is
+                # taken, halving the estimate at most (a task's time varies). Else a worker held to a
+                # task or two a generation by a first measurement that held its start-up (240 ms a task
+                # for 1.4) never shows it is faster: one that joined a CMA-ES farm late did 2 % of the
+                # evaluations, not half.
+                measured = (now - since) / results
+                if measured < known:
+                    p.per_task = max(measured, known / 2)
         p.last_query = now
         p.busy_at_query = buffered > 0
+        p.given_since = 0
         p.part_given = False  # until this query's share says so
         p.busy_until = now + buffered * self.per_task(worker, fallback)
 
@@ -93,6 +99,7 @@ class TailShare:
         p = self._workers.get(worker) or self._add(worker, now)
         p.busy_until = max(now, p.busy_until) + n * self.per_task(worker, fallback)
         p.given_at = now
+        p.given_since += n
 
     def replied(self, worker: str, gather: bool) -> None:
         """``worker``'s reply told it to gather, or not."""

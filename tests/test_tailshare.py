@@ -100,23 +100,44 @@ def test_a_worker_told_to_gather_is_measured_up_to_its_dry_request():
 def test_a_first_pace_that_held_the_start_up_is_put_right_by_the_few_tasks_it_leaves_the_worker():
     """A worker's first batch holds its start-up (MuJoCo builds its model): 8 tasks in 1.9 s, 240 ms
     a task where it simulates one in 1.4 ms. Held by that pace to a task or two a generation, it never
-    gathers enough for a measurement; but an interval that holds all of a request's simulations and
-    a round trip besides is never below the true pace, so one below the estimate is taken."""
+    gathers enough for a measurement; but a worker dry at its last query and given tasks since
+    simulated all it returns after that reply left, so the interval holds a round trip besides and
+    is never below the true pace: one below the estimate is taken, halving it at most."""
     t = TailShare()
     t.queried("late", 0.0, 0, 0, 2 * MS)
     t.given("late", 8, 0.0, 2 * MS)
-    t.queried("late", 1.9, 1, 7, 2 * MS)  # still one in hand: the start-up counted as simulation
-    first = t.per_task("late", 2 * MS)
-    assert first > 200 * MS
-    now = 1.9
-    for _ in range(3):  # a generation's share each time, gathered, a round trip of 1.5 ms beside it
+    t.queried("late", 1.9, 1, 7, 2 * MS)  # one still in hand: the start-up counted as simulation
+    assert t.per_task("late", 2 * MS) > 200 * MS
+    now = 1.9 + 1.4 * MS
+    t.queried("late", now, 0, 1, 2 * MS)  # dry: busy at its last query, so this interval proves nothing
+    assert t.per_task("late", 2 * MS) > 200 * MS
+    paces = []
+    for _ in range(10):  # a generation's share each time, gathered, a round trip of 1.5 ms beside it
         t.given("late", 2, now, 2 * MS)
         t.replied("late", True)
         now += 2 * 1.4 * MS + 1.5 * MS
         t.queried("late", now, 0, 2, 2 * MS)
-    assert 1.4 * MS < t.per_task("late", 2 * MS) <= 2.2 * MS
-    # (the coordinator counts only the results that answer tasks given to the worker, with their
-    # tokens: a liar's made-up results measure nothing; test_a_liars_results_measure_no_pace below)
+        paces.append(t.per_task("late", 2 * MS))
+    assert paces[0] >= paces[-1] / 2 and paces[0] >= 100 * MS  # halved at most by one request
+    assert 1.4 * MS < paces[-1] <= 2.2 * MS
+    # results carried over from before (more than it was given since) bound nothing
+    t.given("late", 1, now, 2 * MS)
+    t.queried("late", now + 0.5 * MS, 0, 3, 2 * MS)
+    assert t.per_task("late", 2 * MS) == paces[-1]
+
+
+def test_a_worker_busy_at_its_last_query_is_not_taken_for_faster_than_it_is():
+    """A worker still holding a task at its query goes on simulating while that query waits to be read:
+    its next dry request's interval from the coordinator's clock may be shorter than the simulation
+    (here 0.7 ms for a 1.4-ms task). That bounds nothing, and the pace stays."""
+    t = TailShare()
+    t.queried("a", 0.0, 0, 0, 2 * MS)
+    t.given("a", 26, 0.0, 2 * MS)
+    t.queried("a", 35.5 * MS, 1, 25, 2 * MS)  # busy all along: 1.42 ms a task
+    known = t.per_task("a", 2 * MS)
+    t.replied("a", True)  # nothing left in the generation: told to gather, given nothing
+    t.queried("a", 36.2 * MS, 0, 1, 2 * MS)
+    assert t.per_task("a", 2 * MS) == known == pytest.approx(1.42 * MS)
 
 
 def test_what_rounding_leaves_over_goes_with_the_last_share_while_the_others_are_busy():
@@ -354,8 +375,9 @@ def test_a_gp_coordinator_keeps_no_pace_books():
 
 
 def test_a_liars_results_measure_no_pace():
-    """A worker's pace is measured by the results that answer its own tasks, with their tokens:
-    results for tasks never given to it, or with a made-up token, would make it look fast."""
+    """A worker's pace is measured by the simulations that answer its own tasks, with their tokens,
+    each once: results for tasks never given to it, with a made-up token, copies of one result, or
+    refusals (no simulation) would make it look fast."""
     from coordinator.coordinator import Coordinator
 
     cfg = load_config(ROOT / "configs" / "demo.toml")
@@ -369,8 +391,12 @@ def test_a_liars_results_measure_no_pace():
         def result(t, token=None):
             return WireResult(t.eval_id, t.attempt, profile, MS, token=t.token if token is None else token)
 
-        results = [result(a[0]), result(a[1]), result(a[2], token=bytes(len(a[2].token))), result(b[0])]
-        assert c._answering("a", results) == 2
+        refusal = dataclasses.replace(result(a[3]), profile=None, error="cannot run this task")
+        results = [
+            result(a[0]), result(a[1]), result(a[2], token=bytes(len(a[2].token))), result(b[0]),
+            result(a[0]), result(a[0]), refusal,
+        ]  # fmt: skip
+        assert c._answering("a", results) == 2  # not the made-up token, the copies, the refusal
         assert c._answering("b", results) == 1
     finally:
         session.close()
