@@ -179,6 +179,11 @@ class RecordListener:
         self.out.json(topic, obj, log_time)
         self._unflushed += 1
 
+    def _message(self, topic: str, item: list[Any], log_time: float) -> None:
+        """A message the writer makes from its compact item (record/messages.py)."""
+        self.out.message(topic, item, log_time)
+        self._unflushed += 1
+
     def _maybe_flush(self) -> None:
         self._since_flush += 1
         now = self.clock()
@@ -204,8 +209,7 @@ class RecordListener:
         now = self.clock()
         if isinstance(event, TournamentDone):
             tournament = [event.number, event.participants, event.parents, event.replaced, event.offspring]
-            self.out.message("/tournament", tournament, now)  # record/messages.py makes the message
-            self._unflushed += 1
+            self._message("/tournament", tournament, now)
         elif isinstance(event, NewBest):
             self._json(
                 "/best",
@@ -374,8 +378,7 @@ class RecordListener:
         item = self._evaluation_item(
             r.eval_id, d, worker, r.attempt, r.profile, r.wall_time, now, None, r.platform, verified
         )
-        self.out.message("/evaluation", item, now)
-        self._unflushed += 1
+        self._message("/evaluation", item, now)
         self.evaluations += 1
         replay = None
         if r.eval_id in self._replay_wanted and (r.trajectory is not None or r.trajectory_digest):
@@ -402,8 +405,7 @@ class RecordListener:
         item = self._evaluation_item(
             req.eval_id, d, CACHE_WORKER, 0, event.profile, 0.0, now, event.cached_from
         )
-        self.out.message("/evaluation", item, now)
-        self._unflushed += 1
+        self._message("/evaluation", item, now)
         self.evaluations += 1
         self._maybe_flush()
 

@@ -17,9 +17,13 @@ from typing import Any
 
 import numpy as np
 
+from farm.codec import genome_to_json
+from farm.genome import Genome, GenomeError, GenomeKind
+from farm.termination import Cut
+
 JOINTS_DTYPE = np.dtype("<i8")  # a genome's joint indices in an item
 VALUES_DTYPE = np.dtype("<f8")  # its gene table, row by row: float64 keeps it lossless
-_COMPLETE = "complete"  # farm.termination.Cut.COMPLETE's value
+_COMPLETE = Cut.COMPLETE.value
 
 
 class ItemError(ValueError):
@@ -70,6 +74,14 @@ def evaluation_message(item: list[Any] | tuple[Any, ...]) -> dict[str, Any]:
     ) = item  # fmt: skip
     if not isinstance(joints, bytes) or not isinstance(values, bytes):
         raise ItemError("an evaluation item's genome must be its arrays' bytes")
+    try:  # the genome's recorded form is farm.codec's, made from the arrays the listener sent
+        genome = Genome(
+            GenomeKind(kind),
+            np.frombuffer(joints, JOINTS_DTYPE),
+            np.frombuffer(values, VALUES_DTYPE).reshape(-1, columns),
+        )
+    except (GenomeError, ValueError, TypeError) as exc:
+        raise ItemError(f"an evaluation item's genome does not fit its kind: {exc}") from None
     record: dict[str, Any] = {
         "eval_id": eval_id,
         "individual": individual,
@@ -86,13 +98,8 @@ def evaluation_message(item: list[Any] | tuple[Any, ...]) -> dict[str, Any]:
         "dispatched_at": sent,
         "received_at": received,
         "cached": cached_from is not None,
-        "genes": len(joints) // JOINTS_DTYPE.itemsize,
-        "genome": {  # farm.codec.genome_to_json's form
-            "kind": kind,
-            "joints": np.frombuffer(joints, JOINTS_DTYPE).tolist(),
-            "columns": columns,
-            "values": np.frombuffer(values, VALUES_DTYPE).tolist(),
-        },
+        "genes": len(genome),
+        "genome": genome_to_json(genome),
     }
     if bound is not None:
         record["bound"] = bound

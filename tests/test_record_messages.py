@@ -118,6 +118,8 @@ def test_an_evaluation_message_keeps_its_genome_bit_for_bit_and_its_optional_fie
     [
         (_item()[:-1], "has 26 fields, not 25"),
         (_item(genome_joints=[0, 2]), "genome must be its arrays' bytes"),
+        (_item(genome_columns=2), "genome does not fit its kind"),  # 3 rows of 2 for 2 joints
+        (_item(genome_kind="tentacles"), "genome does not fit its kind"),
     ],
 )
 def test_an_evaluation_item_that_does_not_make_its_message_is_named(item, error):
