@@ -511,6 +511,14 @@ def worker(
         procs = 1
         with _exits({SecureError: (2, ERROR)}):
             identity = worker_identity(secure)
+    elif given_identity := os.environ.get("LEGFARM_WORKER_IDENTITY"):  # a coordinator's local worker
+        from farm.auth import WORKER_IDENTITY_ENV, AuthError, parse_identity
+
+        if procs > 1 or slots > 1:
+            _fail(f"error: {WORKER_IDENTITY_ENV} is one worker's identity: run it with --procs 1")
+        procs = 1
+        with _exits({AuthError: (2, ERROR)}):
+            identity = parse_identity(given_identity, WORKER_IDENTITY_ENV)
     opts = WorkerOptions(
         connect=tuple(connect or ()),
         listen=tuple(listen or ()),

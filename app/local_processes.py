@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from coordinator.coordinator import Coordinator
+from farm.auth import WORKER_IDENTITY_ENV, identity_text, new_identity
 from farm.config import FarmConfig
 
 log = logging.getLogger("farm.coordinator")
@@ -76,13 +77,19 @@ def farm_command(*args: str, secure: Path | None = None) -> list[str]:
 class LocalProcess:
     proc: subprocess.Popen[str]
     reader: threading.Thread  # logs the process's stderr lines
+    worker_id: str | None = None  # a local worker's id, made here (its results go unchecked)
 
 
 def start_local_process(
-    cmd: list[str], name: str, stdout: int | None = subprocess.DEVNULL, nice: int = 0
+    cmd: list[str],
+    name: str,
+    stdout: int | None = subprocess.DEVNULL,
+    nice: int = 0,
+    env: dict[str, str] | None = None,
 ) -> LocalProcess:
-    """Start ``cmd`` (``nice``: that much lower in the scheduler's eyes); its stderr lines are logged
-    here as ``name``'s (``stdout``: as Popen takes it)."""
+    """Start ``cmd`` (``nice``: that much lower in the scheduler's eyes; ``env``: added to this
+    process's environment); its stderr lines are logged here as ``name``'s (``stdout``: as Popen takes
+    it)."""
     proc = subprocess.Popen(
         cmd,
         stdin=subprocess.DEVNULL,
@@ -91,6 +98,7 @@ def start_local_process(
         text=True,
         errors="replace",  # a stray byte must not end the reader and block the process on a full pipe
         preexec_fn=(lambda: os.nice(nice)) if nice else None,
+        env=None if env is None else os.environ | env,
     )
     reader = threading.Thread(target=_forward, args=(proc, name), daemon=True)
     reader.start()
@@ -107,7 +115,11 @@ def start_local_workers(
 ) -> list[LocalProcess]:
     """``n`` worker processes for ``run_id``; secured, each with a worker bundle of its own (one
     certificate is one worker: app/secure.py). ValueError if there are fewer bundles than ``n``.
-    With ``recorder_endpoint`` (the local recorder's), their trajectories go there directly."""
+    With ``recorder_endpoint`` (the local recorder's), their trajectories go there directly.
+
+    Each one's identity is made here (or is its bundle's), so the coordinator knows its id before it
+    speaks: its :attr:`LocalProcess.worker_id`. The identity goes to it in its environment, which
+    only this user's processes can read, as they can read the run key's file."""
     bundles: list[Path | None] = [None] * n
     if secure is not None:
         from app.secure import worker_bundles
@@ -119,10 +131,19 @@ def start_local_workers(
                 f"add them with `farm secure add-worker {secure}`"
             )
         bundles = list(found[:n])
+    host = socket.gethostname().split(".")[0]
+    processes = []
     # Nothing of theirs goes to the terminal directly: raw lines there tear the coordinator's live
     # panel. What they print on stderr (warnings) is logged here, above the panel and into /log.
-    return [
-        start_local_process(
+    for i, bundle in enumerate(bundles):
+        if bundle is not None:
+            from app.secure import worker_identity
+
+            identity, env = worker_identity(bundle), None
+        else:
+            identity = new_identity(host)
+            env = {WORKER_IDENTITY_ENV: identity_text(identity)}
+        process = start_local_process(
             farm_command(
                 "worker",
                 "--connect",
@@ -142,9 +163,11 @@ def start_local_workers(
             ),
             f"local worker {i}",
             nice=LOCAL_WORKER_NICE,
+            env=env,
         )
-        for i, bundle in enumerate(bundles)
-    ]
+        process.worker_id = identity.id
+        processes.append(process)
+    return processes
 
 
 def _forward(proc: subprocess.Popen[str], name: str) -> None:

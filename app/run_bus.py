@@ -135,6 +135,8 @@ class _FarmRun:
                 recorder_endpoint=self.trajectory_endpoint,
             )  # fmt: skip
             self.workers = workers
+            if not cfg.farm.verify_local_workers:  # its own: their results need no check (Checks.trusted)
+                self.coordinator.trust(w.worker_id for w in workers if w.worker_id is not None)
             ticks.append(lambda c: _stall_without_workers(c, workers))
         self.cpu_start = time.process_time()  # the run's own CPU, not the imports' and the set-up's
         self.summary = self.coordinator.run(on_tick=_each(ticks))
@@ -232,6 +234,7 @@ def _done_line(summary: CoordinatorSummary, cpu_per_result: float, island: int |
         f"forged results {fs.forged}, impostors {fs.impostors}, unauthenticated messages "
         f"{fs.unauthenticated}; verified {fs.verified} of {fs.checks} checked results"
         + (f" ({fs.audits} audited after use)" if fs.audits else "")
+        + (f", {fs.trusted} results of its own local workers not checked" if fs.trusted else "")
         + f", convicted {fs.convictions}, platform differences {fs.platform_differences}"
         + (f"; migrants sent {fs.migrants_out}, taken {fs.migrants_in}" if island is not None else "")
         + f"; this process's CPU {cpu_per_result:.0f} µs per result"
@@ -324,6 +327,7 @@ def summary_metadata(summary: CoordinatorSummary) -> dict[str, str]:
             "checks": fs.checks,
             "verified": fs.verified,
             "unverified": fs.unverified,
+            "trusted": fs.trusted,
             "failed_checks": fs.failed_checks,
             "convictions": fs.convictions,
             "platform_differences": fs.platform_differences,

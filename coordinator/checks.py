@@ -97,6 +97,10 @@ class Checks:
         # generation. A sample is a spot check for liars, not a filter (the unsampled results of a
         # liar go in unchecked either way), so there it is told at once and audited after
         self.audit_samples = engine.generation_left is not None
+        # the coordinator's own local workers (app/local_processes.py made their identities): their
+        # results are not checked, as checking them against each other, the same build on the same
+        # host, shows nothing a liar could hide. They check the others' results as any worker does
+        self.trusted: frozenset[str] = frozenset()
 
     # -- what the coordinator asks ----------------------------------------------------------------------
     def requests_for(self, worker: str, want: int) -> list[EvalRequest]:
@@ -154,6 +158,9 @@ class Checks:
         assert r.profile is not None
         reason = self.verifier.wants(r.profile, self.engine.stats.best_fitness)
         if reason is None:
+            return False
+        if worker in self.trusted:
+            self.stats.trusted += 1
             return False
         if not self.can_check({worker}, now):
             self.stats.unverified += 1  # nobody else to ask: a one-worker farm cannot check itself

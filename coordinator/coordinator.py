@@ -18,7 +18,7 @@ import statistics
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -218,6 +218,12 @@ class Coordinator:
             self._declared.append(
                 self.session.declare_subscriber(keys.migrants(source), lambda s: put(("migrants", s)))
             )
+
+    def trust(self, worker_ids: Iterable[str]) -> None:
+        """Take these workers' results unchecked: the ids of local workers whose identities this
+        process made (app/local_processes.py). An id is its key's fingerprint, so no other peer can
+        speak as one of them (farm/auth.py)."""
+        self.checks.trusted = self.checks.trusted | frozenset(worker_ids)
 
     def close(self) -> None:
         self._closing = True

@@ -33,6 +33,7 @@ class CoordinatorStats:
     checks: int = 0  # results held until another worker evaluated them again
     verified: int = 0  # of those, agreed
     unverified: int = 0  # accepted unchecked: no other worker came in time
+    trusted: int = 0  # results that would have been checked, of the coordinator's own local workers
     failed_checks: int = 0  # no two answers agreed: evaluated afresh
     late_checks: int = 0  # of the checks, of bests accepted unverified, once a checker came
     audits: int = 0  # of the checks, sampled results of a generational optimiser checked after use

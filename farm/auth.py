@@ -45,6 +45,9 @@ MAC_BYTES = 16
 OPEN_KEY = bytes(KEY_BYTES)  # the run key of an --open run: known to everyone, so it proves nothing
 RUN_KEY_ENV = "LEGFARM_RUN_KEY"  # the run key in hex, for a process started with it
 RUN_KEY_FILE_ENV = "LEGFARM_RUN_KEY_FILE"  # a file that holds it (default: default_run_key_path())
+# a local worker's identity, "id hex-private-key", as its coordinator made it: the coordinator knows
+# the id before the worker speaks, and takes that worker's results unchecked (coordinator/checks.py)
+WORKER_IDENTITY_ENV = "LEGFARM_WORKER_IDENTITY"
 ROLES = ("worker", "recorder")
 # the one answer the coordinator gives without a session (unsealed): the member must say hello first
 NO_SESSION = "no session: say hello first (docs/protocol.md, Authentication)"
@@ -144,22 +147,36 @@ def write_identity(path: Path, name: str) -> Identity:
     identity = new_identity(name)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     with os.fdopen(fd, "w") as f:
-        f.write(f"{identity.id} {identity.private.private_bytes_raw().hex()}\n")
+        f.write(identity_text(identity) + "\n")
     return identity
+
+
+def identity_text(identity: Identity) -> str:
+    """``identity`` as one line, its id and private key: what :func:`parse_identity` reads."""
+    return f"{identity.id} {identity.private.private_bytes_raw().hex()}"
+
+
+def parse_identity(text: str, source: str) -> Identity:
+    """The identity :func:`identity_text` wrote; AuthError naming ``source`` if it is not one."""
+    try:
+        member, private_hex = text.split()
+        private = X25519PrivateKey.from_private_bytes(bytes.fromhex(private_hex))
+    except ValueError:
+        raise AuthError(f"{source}: expected an id and {2 * KEY_BYTES} hex digits") from None
+    if not owns(member, private.public_key().public_bytes_raw()):
+        raise AuthError(f"{source}: id {member!r} is not the id of its key")
+    return Identity(member, private)
 
 
 def read_identity(path: Path) -> Identity:
     """The identity in ``path``; AuthError naming the file if it is not one."""
     try:
-        member, private_hex = path.read_text().split()
-        private = X25519PrivateKey.from_private_bytes(bytes.fromhex(private_hex))
+        text = path.read_text()
     except OSError as exc:
         raise AuthError(f"identity {path}: {exc.strerror or exc}") from None
-    except ValueError:
-        raise AuthError(f"identity {path}: expected an id and {2 * KEY_BYTES} hex digits") from None
-    if not owns(member, private.public_key().public_bytes_raw()):
-        raise AuthError(f"identity {path}: id {member!r} is not the id of its key")
-    return Identity(member, private)
+    except UnicodeDecodeError:
+        raise AuthError(f"identity {path}: not text") from None
+    return parse_identity(text, f"identity {path}")
 
 
 # -- sessions --------------------------------------------------------------------------------------

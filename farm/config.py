@@ -137,6 +137,10 @@ class FarmSettings:
     verify_bests: bool = True  # every result that would be a new best
     verify_fraction: float = 0.02  # and this share of the others, drawn at random
     verify_tolerance: float = 1e-9  # relative difference of two errors that still agree
+    # the results of the coordinator's own --local-workers are not checked (the same build on the same
+    # host: a check between them shows nothing, and a held best holds up a CMA-ES generation); true
+    # checks them too, as a test of the simulation's determinism on this host
+    verify_local_workers: bool = False
 
 
 @dataclass(frozen=True)

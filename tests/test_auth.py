@@ -12,9 +12,11 @@ from farm.auth import (
     Sessions,
     answer_hello,
     hello,
+    identity_text,
     island_key,
     new_identity,
     owns,
+    parse_identity,
     read_identity,
     read_run_key,
     run_key_from_environment,
@@ -158,3 +160,11 @@ def test_run_keys_and_identities_in_files_and_the_environment(tmp_path):
     (tmp_path / "stolen").write_text(f"{new_identity('w0').id} {text[1]}\n")  # another's id, this key
     with pytest.raises(AuthError, match="is not the id of its key"):
         read_identity(tmp_path / "stolen")
+    (tmp_path / "binary").write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(AuthError, match="binary: not text"):
+        read_identity(tmp_path / "binary")
+    # a local worker's identity, as its coordinator hands it over in the environment
+    assert parse_identity(identity_text(made), "LEGFARM_WORKER_IDENTITY").id == made.id
+    for bad in ("", "only-an-id", f"{made.id} {text[1][:-2]}", f"{new_identity('w0').id} {text[1]}"):
+        with pytest.raises(AuthError, match=r"^LEGFARM_WORKER_IDENTITY: "):
+            parse_identity(bad, "LEGFARM_WORKER_IDENTITY")

@@ -42,9 +42,12 @@ def test_farm_command_runs_as_a_subprocess():
 
 
 def test_coordinator_with_local_workers_runs_a_whole_evolution(tmp_path):
+    """... and, asked to (``verify_local_workers``), checks its own workers' results as a stranger's:
+    the same build on one host agrees with itself (tests/test_verify.py has the default, unchecked)."""
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(
         (ROOT / "configs/smoke.toml").read_text().replace("max_tournaments = 1000", "max_tournaments = 200")
+        + "\n[farm]\nverify_local_workers = true\n"
     )
     out = subprocess.run(
         [
@@ -66,11 +69,30 @@ def test_coordinator_with_local_workers_runs_a_whole_evolution(tmp_path):
     assert re.search(r"done: \d+ evaluations, 200 tournaments .* by 2 workers", out.stdout), out.stdout
     assert re.search(r"best fitness \d+\.\d+ \(complete evaluation; [\d.]+ mm RMS\)", out.stdout)
     assert "Traceback" not in out.stderr
+    checks = re.search(r"verified (\d+) of (\d+) checked results, convicted 0", out.stdout)
+    assert checks and int(checks[1]) > 0, out.stdout  # held, checked by the other, agreed
 
 
 def test_worker_refuses_slots_without_fake_evaluation():
     result = CliRunner().invoke(app, ["worker", "--slots", "4"])
     assert result.exit_code == 2 and "--slots needs --fake-eval-time" in result.output
+
+
+def test_a_worker_given_a_bad_identity_in_its_environment_says_so_and_exits_2():
+    """LEGFARM_WORKER_IDENTITY (a coordinator's local worker): garbage, or another's id, is refused by
+    name before the worker joins anything; one identity is one process."""
+    from farm.auth import identity_text, new_identity
+
+    other = new_identity("w")
+    stolen = f"{new_identity('w').id} {identity_text(other).split()[1]}"
+    for value, said in (("not an identity", "expected an id and 64 hex digits"), (stolen, "is not the id")):
+        result = CliRunner().invoke(app, ["worker"], env={"LEGFARM_WORKER_IDENTITY": value})
+        assert result.exit_code == 2 and "error: LEGFARM_WORKER_IDENTITY: " in result.output, result.output
+        assert said in result.output and "Traceback" not in result.output
+    result = CliRunner().invoke(
+        app, ["worker", "--procs", "2"], env={"LEGFARM_WORKER_IDENTITY": identity_text(other)}
+    )
+    assert result.exit_code == 2 and "run it with --procs 1" in result.output
 
 
 def test_a_farm_run_whose_tasks_are_all_refused_ends_with_a_clear_error(tmp_path):

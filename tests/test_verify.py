@@ -567,6 +567,45 @@ def test_the_record_marks_a_restored_best_and_inspect_leaves_the_retracted_one_o
 
 
 # -- a generational optimiser's samples: told at once, audited after (coordinator/checks.py) --------------
+def test_a_result_of_the_coordinators_own_worker_is_taken_unchecked_and_counted():
+    """A local worker (its identity made by the coordinator, Coordinator.trust) is not checked: its
+    would-be best is told at once; a stranger's best is still held until another worker agrees, and
+    the trusted worker may be the one that checks it."""
+    h = HandDriven()
+    h.join("own", "stranger")
+    h.c.trust(["own"])
+    mine = h.take("own")[0]
+    h.answer("own", mine, 5.0)  # the run's first best
+    assert h.c.engine.stats.best_fitness == 5.0 and mine.eval_id not in h.c.checks.held
+    assert h.c.stats.trusted == 1 and h.c.stats.checks == 0
+    theirs = h.take("stranger")[0]
+    h.answer("stranger", theirs, 1.0)  # a better one, from a worker the coordinator did not start
+    assert h.c.engine.stats.best_fitness == 5.0 and theirs.eval_id in h.c.checks.held
+    check = h.take("own")[0]
+    assert check.eval_id == theirs.eval_id  # checks go first, to the trusted worker as to any
+    h.answer("own", check, 1.0)
+    assert h.c.engine.stats.best_fitness == 1.0 and h.c.stats.verified == 1
+    assert h.c.stats.trusted == 1  # a check's answer is no result of its own
+
+
+def test_a_cmaes_generation_is_not_held_up_by_its_own_workers_bests():
+    """Every result a new best: a stranger's generation waits for their checks, the coordinator's own
+    workers' generation is told whole and the next one sampled."""
+    for trusted in (False, True):
+        h = _cmaes_by_hand(verify_bests=True, verify_fraction=0.0)
+        h.join("a", "b")
+        if trusted:
+            h.c.trust(["a", "b"])
+        tasks = [(w, t) for w in ("a", "b") for t in h.take(w, 1000)]  # the whole generation
+        for i, (worker, task) in enumerate(tasks):
+            h.answer(worker, task, 10.0 - i * 0.1)
+        held, told = len(h.c.checks.held), h.c.engine.stats.tournaments
+        if trusted:
+            assert held == 0 and told == 1 and h.c.stats.trusted == len(tasks) and h.c.stats.checks == 0
+        else:
+            assert held == len(tasks) and told == 0 and h.c.stats.trusted == 0
+
+
 def _cmaes_by_hand(**farm):
     from test_cmaes import CMA
 
@@ -684,6 +723,65 @@ def test_the_gp_still_holds_a_sample_until_another_worker_agrees():
     h.answer("a", task, 3.0)
     assert h.c.engine.request(task.eval_id) is not None  # not told yet
     assert h.c.checks.held[task.eval_id].reason == "sample" and h.c.stats.audits == 0
+
+
+def test_the_local_workers_go_unchecked_and_check_a_liar_that_joins_through_the_real_farm(tmp_path):
+    """`farm coordinator --local-workers 2` on the demo's CMA-ES, and a peer with the run key that
+    answers every task with a made-up score. The local workers' identities are the coordinator's own
+    (LEGFARM_WORKER_IDENTITY), so none of their results is held or checked, bests included; the
+    liar's are audited by them, and it is convicted. The record says both."""
+    import re
+    import subprocess
+    import sys
+
+    from farmkit import free_port
+
+    from record.reader import iter_messages, load_run
+    from worker.worker import platform_description
+
+    text = (ROOT / "configs" / "demo.toml").read_text()
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(
+        text.replace("max_wall_time = 60 ", "max_wall_time = 8 ") + "\n[farm]\nverify_fraction = 0.5\n"
+    )
+    n = load_config(cfg).task.sim.n_steps
+    out, endpoint = tmp_path / "run.mcap", f"tcp/127.0.0.1:{free_port()}"
+    log = tmp_path / "coordinator.log"
+    with log.open("w") as f:
+        coordinator = subprocess.Popen(
+            [sys.executable, "-m", "app", "coordinator", "-c", str(cfg), "--local-workers", "2",
+             "--listen", endpoint, "-o", str(out)],
+            stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    liar, given = None, set()  # the tasks the liar was given
+    try:
+        wait_until(lambda: re.search(r"^run (\S+):", log.read_text(), re.M), timeout=60, what="the run")
+        run_id = re.search(r"^run (\S+):", log.read_text(), re.M).group(1)
+        liar = ScriptedWorker(
+            endpoint, run_id, lambda task: (given.add(task.eval_id), complete_profile(1e3, n))[1], "liar",
+            platform_description(),
+        ).start()  # fmt: skip
+        code = coordinator.wait(timeout=120)
+    finally:
+        if coordinator.poll() is None:
+            coordinator.kill()
+        if liar is not None:
+            liar.close()
+    printed = log.read_text()
+    assert code == 0 and "Traceback" not in printed, printed
+    info = load_run(out).metadata["summary"]  # the run's counts
+    assert liar.tasks > 0 and int(info["convictions"]) >= 1, info
+    assert int(info["trusted"]) > 0 and int(info["checks"]) > 0, info
+    assert f"{info['trusted']} results of its own local workers not checked" in printed
+    # every result held for a check had the liar's hand in it (its first answer was the liar's; the
+    # accepted one may be a local worker's): none of the local workers' own was checked
+    checked, liar_results = set(), 0
+    for _, _, data in iter_messages(out, topics={"/evaluation"}):
+        m = json.loads(data)
+        liar_results += m["worker"].startswith("liar")
+        if "checked" in m:
+            checked.add(m["eval_id"])
+    assert liar_results > 0 and checked and checked <= given, (checked - given, info)
 
 
 def test_a_cmaes_liar_is_caught_by_the_audits_of_its_results_through_the_real_farm(tmp_path):
