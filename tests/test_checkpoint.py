@@ -200,6 +200,7 @@ def test_an_inprocess_run_killed_and_resumed_from_its_record_ends_as_the_run_lef
     assert run["run_id"] == run["first_run_id"] + "-r1"
 
 
+@pytest.mark.long
 def test_a_farm_whose_coordinator_is_killed_mid_run_resumes_and_completes(tmp_path):
     cfg_path = _config_file(tmp_path, 1200, 0.5)
     killed, resumed = tmp_path / "killed.mcap", tmp_path / "resumed.mcap"
@@ -271,6 +272,7 @@ def test_resuming_a_damaged_or_foreign_record_is_a_clear_error(tmp_path):
     assert not Path(str(record).replace(".mcap", "-resume1.mcap")).exists()
 
 
+@pytest.mark.long
 def test_a_demo_coordinator_killed_past_its_first_checkpoint_leaves_a_current_record_that_resumes(tmp_path):
     """make demo's path (CMA-ES, a recorder process, two local workers), its coordinator alone SIGKILLed
     as a crash would: the file on disk holds the latest checkpoint and every result more than 2 s old,

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
+import pytest
 import zenoh
 from farmkit import TEST_RUN_KEY, free_port, wait_until
 
@@ -63,6 +64,7 @@ def test_island_run_ids_name_their_run():
     )
 
 
+@pytest.mark.long
 def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(tmp_path):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -160,6 +162,7 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
     assert "Traceback" not in text
 
 
+@pytest.mark.long
 def test_an_island_that_dies_leaves_the_others_going(tmp_path):
     # 8 s of run time: a budget of tournaments was once over on a fast day before island 1 was killed
     cfg = _config(tmp_path, 10**6, 8)
@@ -194,6 +197,7 @@ def test_an_island_that_dies_leaves_the_others_going(tmp_path):
     assert scan(tmp_path / "run-i1.mcap").messages  # the dead one's recorder closed what came
 
 
+@pytest.mark.long
 def test_a_dead_island_resumed_from_its_checkpoint_rejoins_the_ring(tmp_path):
     """SIGKILL of island 1, then `farm coordinator --resume` of its file through the run's router:
     it goes on as island 1 (run id RUN-i1-r1), the run's workers serve it, it takes migrants again,

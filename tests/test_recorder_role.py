@@ -301,6 +301,7 @@ def _worker_trajectory_counts(log: Path) -> tuple[int, int]:
     return int(words[0]), int(words[words.index("recorder,") + 1])
 
 
+@pytest.mark.long
 @pytest.mark.parametrize("case", ["straight", "nobody there", "port taken"])
 def test_a_worker_publishes_to_the_recorders_own_port_and_through_the_router_while_nobody_is_there(
     tmp_path, case
@@ -355,6 +356,7 @@ def test_a_worker_publishes_to_the_recorders_own_port_and_through_the_router_whi
         assert "cannot listen on" in (tmp_path / "r.log").read_text()
 
 
+@pytest.mark.long
 def test_a_peer_that_only_listens_on_the_recorders_port_hears_no_trajectory(tmp_path):
     """Anyone on this host can link to the local recorder's trajectory port; what the workers put
     there goes to the recorder alone (Zenoh peers do not pass on what a neighbour sends), so a
@@ -407,6 +409,7 @@ def test_a_bad_nice_value_in_the_environment_is_named_and_the_default_kept(monke
     assert f"{RECORDER_NICE_ENV}={given!r} is no nice value" in caplog.text
 
 
+@pytest.mark.long
 @pytest.mark.parametrize("way", ["router", "recorder's port"])
 def test_trajectories_from_a_lying_peer_never_reach_the_file(tmp_path, way):
     """A peer publishes trajectories for the evaluation ids of the run, under its own key and under a
@@ -477,6 +480,7 @@ def test_trajectories_from_a_lying_peer_never_reach_the_file(tmp_path, way):
     assert int(meta["recording"]["trajectories_unclaimed"]) >= forged
 
 
+@pytest.mark.long
 def test_no_recorder_no_work_and_a_killed_recorder_is_replaced_without_losing_an_evaluation(tmp_path):
     """--recorder remote: nothing is dispatched until a recorder comes; SIGKILL of the recorder
     mid-run: a second one takes over from the first batch not flushed; the run completes, the first

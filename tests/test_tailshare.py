@@ -297,6 +297,7 @@ def _slow_workers_share(tmp_path, share: bool, generations: int = 20) -> tuple[f
     return done[1] / sum(done), waited
 
 
+@pytest.mark.long
 def test_a_slow_worker_takes_less_of_each_generation_through_the_real_farm(tmp_path):
     """At an eighth of the other's speed the slow worker's fair part is a ninth (11 %). Taking the
     batches it asks for, it does 15-16 % and each generation waits for it; shared out, it takes what
