@@ -206,6 +206,7 @@ def test_each_recorded_result_names_its_platform_and_who_verified_it(tmp_path):
     assert agreed and all(r["verified_by"] != r["worker"] for r in agreed)
 
 
+@pytest.mark.long
 def test_a_liar_on_another_platform_beside_one_honest_worker_cannot_hold_an_evaluation_forever(tmp_path):
     """Two workers on different platforms that disagree cannot be told apart, so their check fails and
     the evaluation goes out again, and the eager liar takes it again. Each failed check is an attempt:
@@ -725,6 +726,7 @@ def test_the_gp_still_holds_a_sample_until_another_worker_agrees():
     assert h.c.checks.held[task.eval_id].reason == "sample" and h.c.stats.audits == 0
 
 
+@pytest.mark.long
 def test_the_local_workers_go_unchecked_and_check_a_liar_that_joins_through_the_real_farm(tmp_path):
     """`farm coordinator --local-workers 2` on the demo's CMA-ES, and a peer with the run key that
     answers every task with a made-up score. The local workers' identities are the coordinator's own
