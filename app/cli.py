@@ -519,6 +519,7 @@ def worker(
         procs = 1
         with _exits({AuthError: (2, ERROR)}):
             identity = parse_identity(given_identity, WORKER_IDENTITY_ENV)
+        os.environ.pop(WORKER_IDENTITY_ENV)  # its private key: for no process this one may start
     opts = WorkerOptions(
         connect=tuple(connect or ()),
         listen=tuple(listen or ()),

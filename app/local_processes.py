@@ -117,9 +117,10 @@ def start_local_workers(
     certificate is one worker: app/secure.py). ValueError if there are fewer bundles than ``n``.
     With ``recorder_endpoint`` (the local recorder's), their trajectories go there directly.
 
-    Each one's identity is made here (or is its bundle's), so the coordinator knows its id before it
-    speaks: its :attr:`LocalProcess.worker_id`. The identity goes to it in its environment, which
-    only this user's processes can read, as they can read the run key's file."""
+    Unsecured, each one's identity is made here, so the coordinator knows its id before it speaks:
+    its :attr:`LocalProcess.worker_id`, whose results go unchecked. The identity goes to it in its
+    environment, which only this user's processes can read, as they can read the run key's file. A
+    secured one's is its bundle's, which may have been copied to other hosts too: not trusted."""
     bundles: list[Path | None] = [None] * n
     if secure is not None:
         from app.secure import worker_bundles
@@ -136,13 +137,8 @@ def start_local_workers(
     # Nothing of theirs goes to the terminal directly: raw lines there tear the coordinator's live
     # panel. What they print on stderr (warnings) is logged here, above the panel and into /log.
     for i, bundle in enumerate(bundles):
-        if bundle is not None:
-            from app.secure import worker_identity
-
-            identity, env = worker_identity(bundle), None
-        else:
-            identity = new_identity(host)
-            env = {WORKER_IDENTITY_ENV: identity_text(identity)}
+        identity = None if bundle is not None else new_identity(host)
+        env = None if identity is None else {WORKER_IDENTITY_ENV: identity_text(identity)}
         process = start_local_process(
             farm_command(
                 "worker",
@@ -165,7 +161,7 @@ def start_local_workers(
             nice=LOCAL_WORKER_NICE,
             env=env,
         )
-        process.worker_id = identity.id
+        process.worker_id = None if identity is None else identity.id
         processes.append(process)
     return processes
 

@@ -431,6 +431,9 @@ class Checks:
         why = f"its answer to evaluation {eval_id} was proved wrong ({answers})"
         log.warning("worker %s quarantined for %.0f s: %s", worker, length, why)
         self._emit("quarantined", (worker, length, why))
+        if worker in self.trusted:  # a local worker proved wrong (a broken build?) is checked from now on
+            self.trusted = self.trusted - {worker}
+            log.warning("worker %s, a local worker of this coordinator, is checked from now on", worker)
         self._take_back_from(worker)
         for u in self.unverified.values():  # its answers to them count no more
             u.answers = [a for a in u.answers if a.worker != worker]

@@ -135,8 +135,11 @@ def owns(member_id: str, public: bytes) -> bool:
     return member_id.endswith("-" + fingerprint(public))
 
 
+_NOT_IN_IDS = "/*$?#"  # Zenoh's key-expression separators and wildcards, and its reserved characters
+
+
 def new_identity(name: str) -> Identity:
-    clean = name.replace("/", "_").replace("*", "_").replace("$", "_")[:100] or "member"
+    clean = "".join("_" if c in _NOT_IN_IDS else c for c in name)[:100] or "member"
     private = X25519PrivateKey.generate()
     return Identity(f"{clean}-{fingerprint(private.public_key().public_bytes_raw())}", private)
 
@@ -165,6 +168,8 @@ def parse_identity(text: str, source: str) -> Identity:
         raise AuthError(f"{source}: expected an id and {2 * KEY_BYTES} hex digits") from None
     if not owns(member, private.public_key().public_bytes_raw()):
         raise AuthError(f"{source}: id {member!r} is not the id of its key")
+    if any(c in member for c in _NOT_IN_IDS):  # an id is part of key expressions (farm/bus.py)
+        raise AuthError(f"{source}: id {member!r} holds one of {_NOT_IN_IDS!r}")
     return Identity(member, private)
 
 

@@ -11,6 +11,7 @@ from farm.auth import (
     Session,
     Sessions,
     answer_hello,
+    fingerprint,
     hello,
     identity_text,
     island_key,
@@ -168,3 +169,7 @@ def test_run_keys_and_identities_in_files_and_the_environment(tmp_path):
     for bad in ("", "only-an-id", f"{made.id} {text[1][:-2]}", f"{new_identity('w0').id} {text[1]}"):
         with pytest.raises(AuthError, match=r"^LEGFARM_WORKER_IDENTITY: "):
             parse_identity(bad, "LEGFARM_WORKER_IDENTITY")
+    wild = f"farm/*-{fingerprint(made.public)}"  # its own key's id, but a key expression's wildcards
+    with pytest.raises(AuthError, match="holds one of"):
+        parse_identity(f"{wild} {text[1]}", "LEGFARM_WORKER_IDENTITY")
+    assert not set("/*$?#") & set(new_identity("a/b*c$d?e#f").id)

@@ -78,6 +78,35 @@ def test_worker_refuses_slots_without_fake_evaluation():
     assert result.exit_code == 2 and "--slots needs --fake-eval-time" in result.output
 
 
+def test_only_an_unsecured_runs_local_workers_get_identities_of_the_coordinators_making(monkeypatch):
+    """Unsecured, each local worker gets an identity made here, in its environment, and its id is the
+    one the coordinator trusts; a secured one keeps its bundle's, which may be on other hosts too:
+    no id to trust, nothing in its environment."""
+    from pathlib import Path
+
+    import app.local_processes as local
+    import app.secure
+    from farm.auth import parse_identity
+    from farm.config import load_config
+
+    started = []
+
+    def start(cmd, name, stdout=None, nice=0, env=None):
+        started.append((cmd, env))
+        return local.LocalProcess(None, None)  # type: ignore[arg-type]  # nothing runs
+
+    monkeypatch.setattr(local, "start_local_process", start)
+    monkeypatch.setattr(app.secure, "worker_bundles", lambda d: [Path("w0"), Path("w1")])
+    cfg = load_config(ROOT / "configs/smoke.toml")
+    plain = local.start_local_workers(cfg, 2, "tcp/127.0.0.1:1", "run")
+    ids = [parse_identity(env["LEGFARM_WORKER_IDENTITY"], "env").id for _, env in started]
+    assert [p.worker_id for p in plain] == ids and len(set(ids)) == 2
+    started.clear()
+    secured = local.start_local_workers(cfg, 2, "tls/localhost:1", "run", secure=Path("s"))
+    assert [p.worker_id for p in secured] == [None, None] and [env for _, env in started] == [None, None]
+    assert all("--secure" in cmd for cmd, _ in started)
+
+
 def test_a_worker_given_a_bad_identity_in_its_environment_says_so_and_exits_2():
     """LEGFARM_WORKER_IDENTITY (a coordinator's local worker): garbage, or another's id, is refused by
     name before the worker joins anything; one identity is one process."""

@@ -589,6 +589,22 @@ def test_a_result_of_the_coordinators_own_worker_is_taken_unchecked_and_counted(
     assert h.c.stats.trusted == 1  # a check's answer is no result of its own
 
 
+def test_a_local_worker_convicted_all_the_same_is_checked_from_then_on():
+    """Two strangers that agree outvote a trusted worker's answer to a check (a broken local build, or
+    two colluders): it is convicted like any worker, and trusted no more."""
+    h = HandDriven()
+    h.join("own", "s1", "s2")
+    h.c.trust(["own"])
+    theirs = h.take("s1")[0]
+    h.answer("s1", theirs, 1.0)  # a would-be best of a stranger's: held
+    check = h.take("own")[0]
+    assert check.eval_id == theirs.eval_id
+    h.answer("own", check, 9.0)  # disagrees: a third worker decides
+    third = h.take("s2")[0]
+    h.answer("s2", third, 1.0)
+    assert h.c.stats.convictions == 1 and "own" not in h.c.checks.trusted
+
+
 def test_a_cmaes_generation_is_not_held_up_by_its_own_workers_bests():
     """Every result a new best: a stranger's generation waits for their checks, the coordinator's own
     workers' generation is told whole and the next one sampled."""
