@@ -54,6 +54,7 @@ class BusRunOptions:
     recorder_mode: RecorderMode = RecorderMode.LOCAL
     run_key: bytes | None = None  # None: the environment's (LEGFARM_RUN_KEY), as local processes get it
     handover_seconds: float | None = None  # how long the end waits for the recorder (None: 120 s, 60 local)
+    trusted_workers: tuple[str, ...] = ()  # an island's: the ids of its run's local workers (unchecked)
 
 
 def router_session(opts: BusRunOptions, local_processes: bool) -> zenoh.Session:

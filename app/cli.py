@@ -209,6 +209,14 @@ def coordinator(
     run_base: Annotated[
         str | None, typer.Option("--run-base", help="the run id the islands share (--island)")
     ] = None,
+    trust_worker: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--trust-worker",
+            hidden=True,
+            help="islands: a local worker's id, made by the run's router; its results go unchecked",
+        ),
+    ] = None,
     run_key: RunKey = None,
     open_bus: OpenBus = False,
     quiet: Quiet = False,
@@ -238,6 +246,7 @@ def coordinator(
         recorder_mode=recorder_mode,
         handover_seconds=handover,
         run_key=None if inprocess else _run_key(run_key, open_bus, secure, make=True),
+        trusted_workers=tuple(trust_worker or ()),
     )
     if inprocess:
         _run_inprocess(cfg, opts, resumed)

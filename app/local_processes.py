@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from coordinator.coordinator import Coordinator
-from farm.auth import WORKER_IDENTITY_ENV, identity_text, new_identity
+from farm.auth import WORKER_IDENTITY_ENV, Identity, identity_text, new_identity
 from farm.config import FarmConfig
 
 log = logging.getLogger("farm.coordinator")
@@ -105,6 +105,12 @@ def start_local_process(
     return LocalProcess(proc, reader)
 
 
+def local_worker_identities(n: int, secure: Path | None) -> list[Identity | None]:
+    """The identities of ``n`` local workers, made here; none for a secured run's (their bundles')."""
+    host = socket.gethostname().split(".")[0]
+    return [None if secure is not None else new_identity(host) for _ in range(n)]
+
+
 def start_local_workers(
     cfg: FarmConfig,
     n: int,
@@ -112,13 +118,15 @@ def start_local_workers(
     run_id: str,
     secure: Path | None = None,
     recorder_endpoint: str | None = None,
+    identities: list[Identity | None] | None = None,
 ) -> list[LocalProcess]:
     """``n`` worker processes for ``run_id``; secured, each with a worker bundle of its own (one
     certificate is one worker: app/secure.py). ValueError if there are fewer bundles than ``n``.
     With ``recorder_endpoint`` (the local recorder's), their trajectories go there directly.
 
-    Unsecured, each one's identity is made here, so the coordinator knows its id before it speaks:
-    its :attr:`LocalProcess.worker_id`, whose results go unchecked. The identity goes to it in its
+    Unsecured, each one's identity is made here (or given: ``identities``, from
+    :func:`local_worker_identities`), so the coordinator knows its id before it speaks: its
+    :attr:`LocalProcess.worker_id`, whose results go unchecked. The identity goes to it in its
     environment, which only this user's processes can read, as they can read the run key's file. A
     secured one's is its bundle's, which may have been copied to other hosts too: not trusted."""
     bundles: list[Path | None] = [None] * n
@@ -132,12 +140,12 @@ def start_local_workers(
                 f"add them with `farm secure add-worker {secure}`"
             )
         bundles = list(found[:n])
-    host = socket.gethostname().split(".")[0]
+    if identities is None:
+        identities = local_worker_identities(n, secure)
     processes = []
     # Nothing of theirs goes to the terminal directly: raw lines there tear the coordinator's live
     # panel. What they print on stderr (warnings) is logged here, above the panel and into /log.
-    for i, bundle in enumerate(bundles):
-        identity = None if bundle is not None else new_identity(host)
+    for i, (bundle, identity) in enumerate(zip(bundles, identities, strict=True)):
         env = None if identity is None else {WORKER_IDENTITY_ENV: identity_text(identity)}
         process = start_local_process(
             farm_command(

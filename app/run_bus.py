@@ -128,6 +128,8 @@ class _FarmRun:
             island=island,
             run_key=run_key_of(opts),
         )
+        if not cfg.farm.verify_local_workers:  # an island's: its run's local workers (app/run_islands.py)
+            self.coordinator.trust(opts.trusted_workers)
         ticks: list[Tick] = [self.progress, *self._record_ticks(self.coordinator, endpoints)]
         if opts.local_workers:
             workers = start_local_workers(

@@ -13,6 +13,7 @@ from app.local_processes import (
     LocalProcess,
     farm_command,
     local_endpoint,
+    local_worker_identities,
     start_local_process,
     start_local_workers,
     stop_local,
@@ -42,11 +43,16 @@ def run_islands(cfg: FarmConfig, opts: BusRunOptions) -> int:
             f"{isl.migrants} every {isl.migration_interval} tournaments, {isl.topology}); "
             f"router on {endpoint}"
         )
+        # the local workers' identities are made first: every island takes their results unchecked
+        identities = local_worker_identities(opts.local_workers, opts.secure)
+        trusted = [i.id for i in identities if i is not None]
         for k in range(isl.count):  # their own lines go to the terminal: stdout is not taken
-            cmd = _island_command(cfg, opts, base, k, endpoint)
+            cmd = _island_command(cfg, opts, base, k, endpoint, trusted)
             islands.append(start_local_process(cmd, f"island {k}", stdout=None))
         if opts.local_workers:
-            workers = start_local_workers(cfg, opts.local_workers, endpoint, base, opts.secure)
+            workers = start_local_workers(
+                cfg, opts.local_workers, endpoint, base, opts.secure, identities=identities
+            )
         failed = _wait_for_islands(islands, endpoint)
         # an island resumed by hand joins through this router and these workers: keep them for it
         while _islands_alive(session, Keys(cfg.farm.prefix), base):
@@ -59,12 +65,16 @@ def run_islands(cfg: FarmConfig, opts: BusRunOptions) -> int:
     return failed
 
 
-def _island_command(cfg: FarmConfig, opts: BusRunOptions, base: str, k: int, endpoint: str) -> list[str]:
-    """Island ``k``'s coordinator: the run's configuration and options, its own seed and file."""
+def _island_command(
+    cfg: FarmConfig, opts: BusRunOptions, base: str, k: int, endpoint: str, trusted: list[str]
+) -> list[str]:
+    """Island ``k``'s coordinator: the run's configuration and options, its own seed and file, and
+    the ids of the run's local workers (``trusted``)."""
     args = [
         "coordinator", "--config", cfg.source, "--island", str(k), "--run-base", base,
         "--seed", str(cfg.run.seed + k), "--connect", endpoint, "--listen", LOOPBACK_ANY_PORT,
         "--recorder", opts.recorder_mode.value,
+        *(arg for worker in trusted for arg in ("--trust-worker", worker)),
     ]  # fmt: skip
     if opts.output is not None:
         output = opts.output

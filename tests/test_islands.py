@@ -134,6 +134,8 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
         assert max(Counter(e["eval_id"] for e in evaluations).values()) == 1
         summary = meta["summary"]
         assert int(summary["migrants_out"]) > 0 and int(summary["migrants_in"]) > 0, summary
+        # the run's local workers, whose identities its router made, go unchecked on every island
+        assert int(summary["trusted"]) > 0 and int(summary["checks"]) == 0, summary
         assert any(e["kind"] == "immigrated" for e in events) and any(
             e["kind"] == "emigrated" for e in events
         )
