@@ -155,6 +155,8 @@ class Progress:
             ("bad messages", str(fs.bad_messages)),
         ]
         rows.append(("verified", f"{fs.verified} of {fs.checks}"))
+        if fs.trusted:  # why there are so few checks: the local workers' results are not checked
+            rows.append(("own workers' unchecked", str(fs.trusted)))
         if fs.forged or fs.impostors or fs.quarantines:  # someone on the bus lies or stalls: say so
             rows.append(
                 ("forged / impostors / quarantines", f"{fs.forged} / {fs.impostors} / {fs.quarantines}")
