@@ -128,8 +128,6 @@ class _FarmRun:
             island=island,
             run_key=run_key_of(opts),
         )
-        if not cfg.farm.verify_local_workers:  # an island's: its run's local workers (app/run_islands.py)
-            self.coordinator.trust(opts.trusted_workers)
         ticks: list[Tick] = [self.progress, *self._record_ticks(self.coordinator, endpoints)]
         if opts.local_workers:
             workers = start_local_workers(
@@ -137,9 +135,10 @@ class _FarmRun:
                 recorder_endpoint=self.trajectory_endpoint,
             )  # fmt: skip
             self.workers = workers
-            if not cfg.farm.verify_local_workers:  # its own: their results need no check (Checks.trusted)
-                self.coordinator.trust(w.worker_id for w in workers if w.worker_id is not None)
             ticks.append(lambda c: _stall_without_workers(c, workers))
+        if not cfg.farm.verify_local_workers:  # its own workers, and an island's its run's: unchecked
+            own = [w.worker_id for w in self.workers if w.worker_id is not None]
+            self.coordinator.trust([*own, *opts.trusted_workers])  # (Checks.trusted)
         self.cpu_start = time.process_time()  # the run's own CPU, not the imports' and the set-up's
         self.summary = self.coordinator.run(on_tick=_each(ticks))
         return self.summary
