@@ -20,9 +20,11 @@
 5. **The optimiser's part of a turn** (``--turn-generations``): the demo's CMA-ES asking a
    generation and told its last result (cma's update), in this process; the generation bounded at
    once (coordinator/cmaes.py's IntoBounds) against cma bounding its asks itself, candidate by
-   candidate (its "bounds" option, as a checkpoint of the builds before runs), and against cma
+   candidate (its "bounds" option, as a checkpoint of the builds before runs), against cma
    keeping its archive of the candidates it handed out (as the builds before 2026-12-24's seventh
-   session did), in alternation.
+   session did), and against cma's own update in place of LeanCma's (coordinator/leancma.py; the
+   builds before 2026-12-25's fifteenth session), in alternation. The state after (a digest of the
+   distribution and the random state) is the same in every row: the same search, four costs.
 """
 
 from __future__ import annotations
@@ -209,6 +211,8 @@ def optimiser_turn(generations: int, rounds: int = 3) -> None:
     def build(way: str) -> CmaEs:
         es = make_optimizer(cfg)
         assert isinstance(es, CmaEs)
+        if way in ("archive", "cma-update"):  # cma itself, as the builds before 2026-12-25's
+            es.es = es.new_cma()
         if way == "archive":  # the builds before: cma files each candidate, finds it again when told
             import cma  # loaded by make_optimizer (coordinator/cmaes.py, without matplotlib)
 
@@ -238,7 +242,8 @@ def optimiser_turn(generations: int, rounds: int = 3) -> None:
     labels = {
         "cma": "by cma, per candidate",
         "archive": "at once (IntoBounds), cma's archive",
-        "own": "at once, without cma's archive (this build)",
+        "cma-update": "at once, without cma's archive, cma's update",
+        "own": "at once, cma's update by LeanCma (this build)",
     }
     for r in range(1, rounds + 1):
         for way, label in labels.items():

@@ -37,6 +37,7 @@ from coordinator.events import (
     budget_spent,
     retract_best,
 )
+from coordinator.leancma import LeanCma
 from farm.config import CmaesConfig, EngineConfig
 from farm.genome import GeneBounds, Genome, GenomeKind
 from farm.task import ChannelSpec
@@ -132,19 +133,10 @@ class CmaEs(EventSource):
         # bounded to [-1, 1] as cma's "bounds" option would (its step-size cap, its transformation),
         # the transformation applied here to a whole generation at once (IntoBounds)
         n = len(self._scale)
-        options: dict[str, object] = {
-            "randn": self._random.randn,
-            "maxstd": np.full(n, 2.0 * MAXSTD_BOUNDRANGE),
-            "verbose": -9,
-        }
-        if cfg.popsize:
-            options["popsize"] = cfg.popsize
-        self.es = cma.CMAEvolutionStrategy(np.zeros(n), cfg.sigma0, options)
-        # cma files every candidate it hands out under its bytes, to find its genotype when it is
-        # told: a third of its ask and tell here. We keep the genotypes ourselves and tell them back
-        # with check_points=False, which takes them as they are: what cma's lookup would have found
-        # (and, asked without bounds, its genotype is the candidate itself).
-        self.es.sent_solutions = cma.evolution_strategy.get_CMASolutionDict(False)()
+        # cma's update, without cma's bookkeeping: the same numbers in a third of the time, the turn
+        # at a generation's end where every worker waits (coordinator/leancma.py). A checkpoint of
+        # the builds before holds cma's own object, and goes on with it.
+        self.es: Any = LeanCma(self.new_cma(), self._random.randn)
         self._into_bounds: IntoBounds | None = IntoBounds(cma, n, -1.0, 1.0)
         self._listeners: list[Callable[[Event], None]] = []
         self._next_eval = 0
@@ -156,6 +148,25 @@ class CmaEs(EventSource):
         self._requests: dict[int, EvalRequest] = {}
         self._losses_in_a_row = 0
         self._last_fitness: list[float] = []
+
+    def new_cma(self) -> Any:
+        """cma itself, as this CmaEs starts it (nothing asked yet), on this CmaEs's random numbers."""
+        cma = _import_cma()
+        n = len(self._scale)
+        options: dict[str, object] = {
+            "randn": self._random.randn,
+            "maxstd": np.full(n, 2.0 * MAXSTD_BOUNDRANGE),
+            "verbose": -9,
+        }
+        if self.cfg.popsize:
+            options["popsize"] = self.cfg.popsize
+        es = cma.CMAEvolutionStrategy(np.zeros(n), self.cfg.sigma0, options)
+        # cma files every candidate it hands out under its bytes, to find its genotype when it is
+        # told: a third of its ask and tell. We keep the genotypes ourselves and tell them back
+        # with check_points=False, which takes them as they are: what cma's lookup would have found
+        # (and, asked without bounds, its genotype is the candidate itself).
+        es.sent_solutions = cma.evolution_strategy.get_CMASolutionDict(False)()
+        return es
 
     # -- the seam ------------------------------------------------------------------------------------
     def __setstate__(self, state: dict[str, object]) -> None:
@@ -339,7 +350,9 @@ class CmaEs(EventSource):
         iteration), the current generation's candidates, the random state and the best."""
         h = hashlib.sha256()
         # cma keeps the step-size path on its sigma adaptation object, not on the strategy.
-        sigma_path = getattr(self.es.adapt_sigma, "ps", None)
+        sigma_path = getattr(self.es, "ps", None)  # LeanCma's; cma's own is on its sigma adaptation
+        if sigma_path is None:
+            sigma_path = getattr(self.es.adapt_sigma, "ps", None)
         for part in (self.es.mean, self.es.C, self.es.pc, sigma_path if sigma_path is not None else []):
             h.update(np.asarray(part, dtype=float).tobytes())
         for eval_id in sorted(self._generation):

@@ -13,6 +13,7 @@ from app.cli import app
 from app.rerun import rerun
 from coordinator.cmaes import CmaEs
 from coordinator.inprocess import run_inprocess
+from coordinator.leancma import LeanCma
 from farm.config import ConfigError, Optimizer, config_from_dict, load_config
 from farm.genome import GenomeKind
 from farm.termination import complete_profile
@@ -108,15 +109,17 @@ def test_a_generation_bounded_at_once_is_cmas_own_bounding_to_the_bit():
 @pytest.mark.parametrize(("target", "sigma0"), [(0.4, None), (3.0, None), (3.0, 1.5)])
 def test_cma_es_asks_and_learns_what_cma_bounding_itself_would_to_the_bit(target, sigma0):
     """The same seed, told the same fitness: every candidate of 120 generations (and a resampled
-    lost one), the mean, the step size and the covariance are cma's own under its "bounds" option; so
-    is a CmaEs from a checkpoint of the build before, whose cma bounds its asks itself."""
+    lost one), the mean, the step size and the covariance are cma's own under its "bounds" option,
+    with cma's update made by LeanCma; so is a CmaEs from a checkpoint of the build before, whose
+    cma bounds its asks itself."""
     cfg = config_from_dict(CMA)
     if sigma0 is not None:
         cfg = dataclasses.replace(cfg, cmaes=dataclasses.replace(cfg.cmaes, sigma0=sigma0))
     es = CmaEs(cfg.cmaes, cfg.engine, cfg.task.bounds, cfg.task.channel, seed=7)
     n, popsize = len(es._scale), int(es.es.popsize)
     ref = bounded_by_cma(7, n, cfg.cmaes.sigma0, popsize)
-    assert np.array_equal(es.es.opts["maxstd"], ref.opts["maxstd"])
+    assert isinstance(es.es, LeanCma)  # cma's update without cma (coordinator/leancma.py), to the bit
+    assert np.array_equal(es.es.maxstd, ref.opts["maxstd"])
     old = as_builds_before(CmaEs(cfg.cmaes, cfg.engine, cfg.task.bounds, cfg.task.channel, seed=7))
     es.limits = old.limits = dataclasses.replace(cfg.engine, max_evaluations=10**9)
     for generation in range(120):
