@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 # cma options whose values this update assumes: anything else would be a different algorithm
-_ASSUMED = {
+_ASSUMED: dict[str, object] = {
     "CMA_active": True,
     "CMA_diagonal": 0,
     "CMA_diagonal_decoding": 0,
@@ -204,6 +204,6 @@ class LeanCma:
         # maxstd: a coordinate's standard deviation capped through the scaling
         fix = np.exp(1e-4) if self.countiter <= 2 else 1
         stds = self.sigma * (self.scaling * np.sqrt(np.diag(self.C)))
-        for i in np.nonzero(stds > self.maxstd * fix)[0]:
-            if stds[i] > 0 and np.isfinite(self.scaling[i] * self.maxstd[i]):
-                self.scaling[i] = self.scaling[i] * self.maxstd[i] / stds[i]
+        for j in np.nonzero(stds > self.maxstd * fix)[0]:
+            if stds[j] > 0 and np.isfinite(self.scaling[j] * self.maxstd[j]):
+                self.scaling[j] = self.scaling[j] * self.maxstd[j] / stds[j]
