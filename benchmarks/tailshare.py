@@ -1,6 +1,7 @@
 """A CMA-ES generation shared out so that the workers end it together (coordinator/tailshare.py).
 
     python benchmarks/tailshare.py [--rounds 2] [--generations 25] [--demo-seconds 20]
+    python benchmarks/tailshare.py --rounds 0 --demo-seconds 0 --turn-generations 0 --turn-cost-seconds 20
 
 1. **The model.** Two workers in virtual time against a real coordinator and its real CMA-ES (the
    demo's config, checks off), asking for batches at a low water of 2 tasks as farm workers do: each
@@ -25,6 +26,10 @@
    session did), and against cma's own update in place of LeanCma's (coordinator/leancma.py; the
    builds before 2026-12-25's fifteenth session), in alternation. The state after (a digest of the
    distribution and the random state) is the same in every row: the same search, four costs.
+6. **What a millisecond of the turn costs** (``--turn-cost-seconds`` > 0): the demo's config with the
+   coordinator in this process (no record) and two `farm worker` processes, a busy wait of 0 and of
+   5 ms added to the tell that completes each generation, in alternation: the evaluations a second
+   that every worker's waiting through the turn costs.
 """
 
 from __future__ import annotations
@@ -254,6 +259,53 @@ def optimiser_turn(generations: int, rounds: int = 3) -> None:
             )
 
 
+def turn_cost(seconds: float, delays_ms: tuple[float, ...] = (0.0, 5.0), rounds: int = 2) -> None:
+    """What a millisecond of the turn costs: the demo's config, its coordinator in this process (no
+    record) and two `farm worker` processes, with a busy wait of each delay added to the tell that
+    completes a generation (the turn every worker waits through), delays alternating round by round."""
+    from coordinator.cmaes import CmaEs
+    from farm.config import load_config
+    from tests.farmkit import RunningCoordinator, WorkerProcess
+
+    cfg = load_config(ROOT / "configs/demo.toml")
+    cfg = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, max_wall_time=seconds))
+    tell = CmaEs.tell
+    delay = [0.0]
+
+    def slow_tell(self: CmaEs, eval_id: int, profile: object) -> object:
+        before = self.stats.tournaments
+        told = tell(self, eval_id, profile)  # type: ignore[arg-type]
+        if self.stats.tournaments != before and delay[0] > 0:
+            t0 = time.perf_counter()
+            while time.perf_counter() - t0 < delay[0]:
+                pass
+        return told
+
+    print(f"\n6. What a millisecond of the turn costs: the demo's config, {seconds:g} s a run (no record)\n")
+    print("| round | busy wait added to a generation's last tell | evaluations/s | against none |")
+    print("|---|---|---|---|")
+    CmaEs.tell = slow_tell  # type: ignore[method-assign,assignment]
+    try:
+        for r in range(1, rounds + 1):
+            rates: dict[float, float] = {}
+            for ms in delays_ms:
+                delay[0] = ms / 1e3
+                run = RunningCoordinator(cfg).start()
+                with tempfile.TemporaryDirectory() as d:
+                    workers = [WorkerProcess(run.endpoint, Path(d) / f"w{i}.log") for i in range(2)]
+                    try:
+                        summary = run.finish(timeout=seconds + 120)
+                    finally:
+                        run.close()
+                        for w in workers:
+                            w.stop()
+                rates[ms] = summary.evaluations / seconds
+                against = f"{rates[ms] / rates[delays_ms[0]]:.3f}x" if ms != delays_ms[0] else ""
+                print(f"| {r} | {ms:g} ms | {rates[ms]:.0f} | {against} |")
+    finally:
+        CmaEs.tell = tell  # type: ignore[method-assign]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=2, help="rounds of part 2")
@@ -261,6 +313,7 @@ def main() -> None:
     ap.add_argument("--hogs", type=int, default=0, help="CPU-bound processes beside part 2 (a loaded CI)")
     ap.add_argument("--demo-seconds", type=float, default=20.0, help="part 3's run time (0: skip)")
     ap.add_argument("--turn-generations", type=int, default=300, help="generations of part 5 (0: skip)")
+    ap.add_argument("--turn-cost-seconds", type=float, default=0.0, help="part 6's run time (0: skip)")
     args = ap.parse_args()
     print("A CMA-ES generation shared out (`python benchmarks/tailshare.py`)")
     model(args.generations)
@@ -270,6 +323,8 @@ def main() -> None:
         generation_ends(args.demo_seconds)
     if args.turn_generations > 0:
         optimiser_turn(args.turn_generations)
+    if args.turn_cost_seconds > 0:
+        turn_cost(args.turn_cost_seconds)
 
 
 if __name__ == "__main__":

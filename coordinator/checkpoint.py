@@ -45,6 +45,7 @@ _ALLOWED: dict[str, frozenset[str]] = {
     "coordinator.checkpoint": frozenset({"Checkpoint"}),
     "coordinator.cmaes": frozenset({"CmaEs", "IntoBounds"}),
     "coordinator.engine": frozenset({"Engine", "Individual"}),
+    "coordinator.leancma": frozenset({"LeanCma"}),
     "coordinator.events": frozenset({"Best", "EvalRequest", "Stats"}),
     "coordinator.stats": frozenset({"CoordinatorStats"}),
     "coordinator.operators": frozenset({"Ranges"}),
