@@ -24,7 +24,7 @@
    candidate (its "bounds" option, as a checkpoint of the builds before runs), against cma
    keeping its archive of the candidates it handed out (as the builds before 2026-12-24's seventh
    session did), and against cma's own update in place of LeanCma's (coordinator/leancma.py; the
-   builds before 2026-12-25's fifteenth session), in alternation. The state after (a digest of the
+   builds before 2026-12-25's fourteenth session), in alternation. The state after (a digest of the
    distribution and the random state) is the same in every row: the same search, four costs.
 6. **What a millisecond of the turn costs** (``--turn-cost-seconds`` > 0): the demo's config with the
    coordinator in this process (no record) and two `farm worker` processes, a busy wait of 0 and of

@@ -217,13 +217,16 @@ class CmaEs(EventSource):
             self._pending.append(eval_id)
 
     def ask(self, n: int = 1) -> list[EvalRequest]:
-        if not self._generation and not self.done():
-            self._sample()
         out: list[EvalRequest] = []
-        while self._pending and len(out) < n and not self.done():
-            req = self._requests[self._pending.pop(0)]
-            self._outstanding[req.eval_id] = req
-            out.append(req)
+        if not self.done():  # once an ask: handing out candidates spends no budget
+            if not self._generation:
+                self._sample()
+            take = self._pending[:n]
+            del self._pending[:n]
+            for eval_id in take:
+                req = self._requests[eval_id]
+                self._outstanding[req.eval_id] = req
+                out.append(req)
         self._emit(Asked(n, tuple(r.eval_id for r in out)))
         return out
 
