@@ -3,14 +3,14 @@
 CMA-ES is generational: the next generation is sampled only once the last one is told, so every
 worker waits while the coordinator tells cma a generation and asks the next. cma (pycma) spends most of
 that time on what a farm does not use: per-candidate archives, checks, logs and options. In `make
-demo` the turn was 1.6-2 ms of a 45-ms generation, with both workers idle through it, and a busy
-millisecond added there cost the demo 3 % of its evaluations (docs/benchmarks.md, "The generation's
-turn").
+demo` its tell and ask were 1.9-2.3 ms of a 40-50-ms generation, with both workers idle through
+them, and a busy millisecond added there cost the demo 1-4 % of its evaluations (docs/benchmarks.md,
+"The generation's turn").
 
 :class:`LeanCma` takes its state and constants from a fresh ``cma.CMAEvolutionStrategy`` (its
 weights as cma finalizes them at its first tell, its learning rates, damping and limits) and then
 runs cma's update itself: the same numpy operations in the same order, so the same numbers to the bit
-(tests/test_leancma.py runs both side by side, generation by generation, to 1,500 generations,
+(tests/test_leancma.py runs both side by side, generation by generation, to 1,200 generations,
 through cma's coordinate rescaling of an ill-conditioned problem). Where the order of a sum decides
 the last bit it keeps cma's: a left-to-right sum, one matrix-vector product per vector.
 
