@@ -16,10 +16,11 @@ the last bit it keeps cma's: a left-to-right sum, one matrix-vector product per 
 
 It answers what :class:`~coordinator.cmaes.CmaEs` asks of cma (``ask``, ``tell``, ``popsize``,
 ``mean``, ``C``, ``pc``, ``ps``, ``sigma``, ``countiter``), so a checkpoint holding cma's own object
-goes on with it. Options beyond CmaEs's are refused (:func:`check_options`). One limit is not
-followed: where the condition number of C passes ``conditioncov_alleviate``'s second value (1e12),
-cma moves the conditioning into its genotype-phenotype map; this one counts the asks that passed it
-(``unalleviated``) and samples on from C.
+goes on with it. Options beyond CmaEs's are refused (:func:`check_options`); it is told whole
+generations only, as CmaEs tells them. One limit is not followed: where the condition number of C
+passes ``conditioncov_alleviate``'s second value (1e12), cma moves the conditioning into its
+genotype-phenotype map; this one counts the asks that passed it (``unalleviated``) and samples on
+from C.
 """
 
 from __future__ import annotations
@@ -81,7 +82,13 @@ class LeanCma:
         self.popsize = int(sp.popsize)
         self.mu = int(sp.weights.mu)
         self.mueff = float(sp.weights.mueff)
-        self.c1, self.cmu, self.cc, self.cmean = float(sp.c1), float(sp.cmu), float(sp.cc), float(sp.cmean)
+        # the learning rates as cma's tell takes them: its sampler's (summed in another order than
+        # sp.cmu, so they may differ in the last bit), by its CMA_on and CMA_rank* factors
+        rates = es.sm.parameters(mueff=sp.weights.mueff, lam=sp.weights.lambda_)
+        on = es.opts["CMA_on"]
+        self.c1 = float(on * es.opts["CMA_rankone"] * rates.get("c1", sp.c1))
+        self.cmu = float(on * es.opts["CMA_rankmu"] * rates.get("cmu", sp.cmu))
+        self.cc, self.cmean = float(sp.cc), float(sp.cmean)
         # cma finalizes its negative weights at its first tell, from these learning rates
         weights = copy.deepcopy(sp.weights)
         weights.finalize_negative_weights(self.N, self.c1, self.cmu, pos_def=True)
@@ -96,6 +103,7 @@ class LeanCma:
         self.randn = randn
         self.mean = np.array(es.mean, dtype=float)
         self.sigma = float(es.sigma)
+        self.sigma0 = float(es.sigma0)
         self.C = np.array(es.sm.C, dtype=float)
         self.B = np.array(es.sm.B, dtype=float)
         self.D = np.array(es.sm.D, dtype=float)
@@ -117,9 +125,18 @@ class LeanCma:
 
     def _decompose(self) -> None:
         self.C = (self.C + self.C.T) / 2
-        D, B = np.linalg.eigh(self.C)
-        if np.any(D <= 0):
-            raise ValueError(f"covariance matrix not positive definite, smallest eigenvalue {min(D):e}")
+        D_old = self.D
+        try:
+            D, B = np.linalg.eigh(self.C)
+            if np.any(D <= 0):
+                raise ValueError(f"covariance matrix not positive definite, smallest eigenvalue {min(D):e}")
+        except (ValueError, np.linalg.LinAlgError):  # cma's repair: the last eigenvalues' least added
+            min_di2 = min(D_old) ** 2
+            for i in range(self.N):
+                self.C[i][i] += min_di2
+            self.D = (D_old**2 + min_di2) ** 0.5
+            self._decompose()
+            return
         order = np.argsort(D)
         self.D, self.B = D[order] ** 0.5, B[:, order]
 
@@ -159,8 +176,15 @@ class LeanCma:
         """A whole generation's candidates (as asked) and their values, lower is better."""
         del check_points  # cma's: the candidates are told as they were asked
         lam = len(solutions)
+        if lam != self.popsize:  # cma would reweight; CmaEs tells whole generations only
+            raise ValueError(f"LeanCma is told generations of {self.popsize}, not {lam}")
+        values = np.asarray(function_values, dtype=float)
+        missing = np.isnan(values)
+        if missing.any():  # as cma: the median of the others in their place
+            values = values.copy()
+            values[missing] = np.median(values[~missing])
         self.countiter += 1
-        pop = np.asarray(solutions)[np.argsort(np.zeros(lam) + function_values)]
+        pop = np.asarray(solutions)[np.argsort(np.zeros(lam) + values)]
         mold = self.mean
         self.mean = np.dot(self.positive_weights, pop[: self.mu])
         if self.cmean != 1:
@@ -207,3 +231,10 @@ class LeanCma:
         for j in np.nonzero(stds > self.maxstd * fix)[0]:
             if stds[j] > 0 and np.isfinite(self.scaling[j] * self.maxstd[j]):
                 self.scaling[j] = self.scaling[j] * self.maxstd[j] / stds[j]
+        # a step size grown a billionfold goes half into C (cma's _redistribute_sigma_above)
+        if self.sigma > 1e9 * self.sigma0:
+            alpha = float(self.sigma / max(np.diag(self.C)) ** 0.5)
+            if alpha > 1:
+                self.C *= alpha
+                self.D *= alpha**0.5
+                self.sigma /= alpha**0.5
