@@ -42,6 +42,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).parent.parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
@@ -128,11 +129,26 @@ def demo_waits(seconds: float) -> None:
             print(f"\nthe run: {done.group(1)} evaluations, {done.group(2)}/s")
 
 
+def _with_two_workers(cfg: object, seconds: float) -> Any:
+    """A run of ``cfg`` with its coordinator in this process (no record) and two `farm worker`
+    processes; its summary."""
+    from tests.farmkit import RunningCoordinator, WorkerProcess
+
+    run = RunningCoordinator(cfg).start()  # type: ignore[arg-type]
+    with tempfile.TemporaryDirectory() as d:
+        workers = [WorkerProcess(run.endpoint, Path(d) / f"w{i}.log") for i in range(2)]
+        try:
+            return run.finish(timeout=seconds + 120)
+        finally:
+            run.close()
+            for w in workers:
+                w.stop()
+
+
 def generation_ends(seconds: float) -> None:
     from coordinator.coordinator import Coordinator
     from coordinator.tailshare import TailShare
     from farm.config import load_config
-    from tests.farmkit import RunningCoordinator, WorkerProcess
 
     print(f"\n4. A generation's end, the demo's config, coordinator in process (no record), {seconds:g} s\n")
     cfg = load_config(ROOT / "configs/demo.toml")
@@ -152,15 +168,7 @@ def generation_ends(seconds: float) -> None:
 
     TailShare.queried, Coordinator._take = timed_queried, timed_take  # type: ignore[method-assign]
     try:
-        run = RunningCoordinator(cfg).start()
-        with tempfile.TemporaryDirectory() as d:
-            workers = [WorkerProcess(run.endpoint, Path(d) / f"w{i}.log") for i in range(2)]
-            try:
-                summary = run.finish(timeout=seconds + 120)
-            finally:
-                run.close()
-                for w in workers:
-                    w.stop()
+        summary = _with_two_workers(cfg, seconds)
     finally:
         TailShare.queried, Coordinator._take = queried, take  # type: ignore[method-assign]
     # a generation ends at the hand-out after which one more generation is told; its tail starts at
@@ -265,7 +273,6 @@ def turn_cost(seconds: float, delays_ms: tuple[float, ...] = (0.0, 5.0), rounds:
     completes a generation (the turn every worker waits through), delays alternating round by round."""
     from coordinator.cmaes import CmaEs
     from farm.config import load_config
-    from tests.farmkit import RunningCoordinator, WorkerProcess
 
     cfg = load_config(ROOT / "configs/demo.toml")
     cfg = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, max_wall_time=seconds))
@@ -290,16 +297,7 @@ def turn_cost(seconds: float, delays_ms: tuple[float, ...] = (0.0, 5.0), rounds:
             rates: dict[float, float] = {}
             for ms in delays_ms:
                 delay[0] = ms / 1e3
-                run = RunningCoordinator(cfg).start()
-                with tempfile.TemporaryDirectory() as d:
-                    workers = [WorkerProcess(run.endpoint, Path(d) / f"w{i}.log") for i in range(2)]
-                    try:
-                        summary = run.finish(timeout=seconds + 120)
-                    finally:
-                        run.close()
-                        for w in workers:
-                            w.stop()
-                rates[ms] = summary.evaluations / seconds
+                rates[ms] = _with_two_workers(cfg, seconds).evaluations / seconds
                 against = f"{rates[ms] / rates[delays_ms[0]]:.3f}x" if ms != delays_ms[0] else ""
                 print(f"| {r} | {ms:g} ms | {rates[ms]:.0f} | {against} |")
     finally:
