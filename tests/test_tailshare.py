@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections import deque
 
 import pytest
@@ -282,11 +283,16 @@ def _slow_workers_share(tmp_path, share: bool, generations: int = 20) -> tuple[f
     run = RunningCoordinator(cfg)
     if not share:
         run.coordinator.tail.share = lambda worker, want, *rest: want  # type: ignore[method-assign]
-    run.start()
     procs = [
         WorkerProcess(run.endpoint, tmp_path / f"{name}-{share}.log", "--fake-eval-time", seconds)
         for name, seconds in (("fast", FAST_TASK), ("slow", SLOW_TASK))
     ]
+    # the run starts once both are connected: on a loaded machine one process can start seconds after
+    # the other, and the 20 generations (about 6 s) were then half over before the slow one joined
+    ready_by = time.monotonic() + 60
+    while time.monotonic() < ready_by and not all(" ready (" in p.log.read_text() for p in procs):
+        time.sleep(0.05)
+    run.start()
     try:
         run.finish(timeout=120)
     finally:
