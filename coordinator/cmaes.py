@@ -136,7 +136,7 @@ class CmaEs(EventSource):
         # cma's update, without cma's bookkeeping: the same numbers in a third of the time, the turn
         # at a generation's end where every worker waits (coordinator/leancma.py). A checkpoint of
         # the builds before holds cma's own object, and goes on with it.
-        self.es: Any = LeanCma(self.new_cma(), self._random.randn)
+        self.es: Any = LeanCma(self.new_cma())
         self._into_bounds: IntoBounds | None = IntoBounds(cma, n, -1.0, 1.0)
         self._listeners: list[Callable[[Event], None]] = []
         self._next_eval = 0

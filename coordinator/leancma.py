@@ -19,8 +19,7 @@ It answers what :class:`~coordinator.cmaes.CmaEs` asks of cma (``ask``, ``tell``
 goes on with it. Options beyond CmaEs's are refused (:func:`check_options`); it is told whole
 generations only, as CmaEs tells them. One limit is not followed: where the condition number of C
 passes ``conditioncov_alleviate``'s second value (1e12), cma moves the conditioning into its
-genotype-phenotype map; this one counts the asks that passed it (``unalleviated``) and samples on
-from C.
+genotype-phenotype map; this one samples on from C.
 """
 
 from __future__ import annotations
@@ -71,9 +70,9 @@ def check_options(es: Any) -> None:
 
 
 class LeanCma:
-    def __init__(self, es: Any, randn: Callable[[int, int], np.ndarray]) -> None:
-        """From ``es``, a fresh ``cma.CMAEvolutionStrategy`` (nothing asked yet) whose ``randn``
-        option is ``randn``: its state, constants and random numbers."""
+    def __init__(self, es: Any) -> None:
+        """From ``es``, a fresh ``cma.CMAEvolutionStrategy`` (nothing asked yet): its state, its
+        constants and its random numbers (its ``randn`` option)."""
         from cma.utilities.math import Mh
 
         check_options(es)
@@ -97,10 +96,10 @@ class LeanCma:
         self.cs, self.damps = float(a.cs), float(a.damps)
         self.dampdown_fac, self.max_delta_log_sigma = float(a.dampdown_fac), float(a.max_delta_log_sigma)
         self.chiN = float(Mh.chiN(self.N))
-        self.alleviate_coordinates, self.alleviate = (float(v) for v in es.opts["conditioncov_alleviate"])
+        self.alleviate_coordinates = float(es.opts["conditioncov_alleviate"][0])
         self.lazy_update_gap = float(es.sm.lazy_update_gap)
         self.maxstd = np.broadcast_to(np.asarray(es.opts["maxstd"], dtype=float), (self.N,)).copy()
-        self.randn = randn
+        self.randn: Callable[[int, int], np.ndarray] = es.opts["randn"]
         self.mean = np.array(es.mean, dtype=float)
         self.sigma = float(es.sigma)
         self.sigma0 = float(es.sigma0)
@@ -113,7 +112,6 @@ class LeanCma:
         self.countiter = 0
         self.count_tell = 0  # the sampler's: updates of C, and the last one decomposed
         self.last_update = 0
-        self.unalleviated = 0
 
     # -- cma's sampler ----------------------------------------------------------------------------------
     def _update_now(self, gap: float | None = None) -> None:
@@ -163,8 +161,6 @@ class LeanCma:
         dC = np.diag(self.C)
         if np.max(dC) / np.min(dC) >= self.alleviate_coordinates:
             self._to_correlation()
-        if (self.D[-1] / self.D[0]) ** 2 >= self.alleviate:
-            self.unalleviated += 1
         self._update_now()
         arz = self.randn(number, self.N)
         ary = self.scaling * np.dot(self.B, (self.D * arz).T).T

@@ -127,4 +127,4 @@ def test_it_refuses_a_cma_it_does_not_reproduce():
     asked = cma.CMAEvolutionStrategy(np.zeros(4), 0.3, {"verbose": -9})
     asked.tell(asked.ask(), [1.0] * asked.popsize)
     with pytest.raises(ValueError, match="fresh"):
-        LeanCma(asked, asked.opts["randn"])
+        LeanCma(asked)
