@@ -118,6 +118,8 @@ class Coordinator:
         )
         self._declared: list[object] = []
         self._listeners: list[Callable[[str, object], None]] = []
+        # listener calls held back while a work request is answered (_handle_work), in their order
+        self._deferred: list[tuple[Callable[..., None], tuple[Any, ...]]] | None = None
         self.want_trajectories = False  # ask workers to send trajectories back (a recorder listens)
         self.publish_trajectories = False  # ... straight to a recorder process, with a digest to us
         # new work goes out only while this says so (a recorder process that keeps up: back-pressure)
@@ -170,20 +172,47 @@ class Coordinator:
     def guard(self, listener: Callable[[Any], None]) -> Callable[[Any], None]:
         """``listener`` with its exceptions logged instead of raised (for engine subscribers)."""
 
-        def guarded(event: Any) -> None:
+        def deliver(event: Any) -> None:
             try:
                 listener(event)
             except Exception:
                 self.bad.exception("engine-listener", "an engine listener failed on %s", type(event).__name__)
 
+        def guarded(event: Any) -> None:
+            if self._deferred is not None:
+                self._deferred.append((deliver, (event,)))
+            else:
+                deliver(event)
+
         return guarded
 
     def _emit(self, kind: str, payload: object) -> None:
+        if self._deferred is not None:
+            self._deferred.append((self._deliver, (kind, payload)))
+        else:
+            self._deliver(kind, payload)
+
+    def _deliver(self, kind: str, payload: object) -> None:
         for listener in self._listeners:
             try:
                 listener(kind, payload)
             except Exception:  # a listener's failure (the recorder's disk, say) must not stop the run
                 self.bad.exception("listener", "a farm listener failed on a %s event", kind)
+
+    def _handle_work(self, q: zenoh.Query) -> None:
+        """A work request, with the listeners' part (the record, displays) after its replies: the
+        request that ends a CMA-ES generation holds every worker idle until the next generation is
+        out, and recording its results is a third of their cost (docs/benchmarks.md, "The
+        generation's turn"). The events reach the listeners in the order they were emitted."""
+        self._deferred = []
+        try:
+            self._on_work(q)
+            if self._held:  # a generation these results made goes to the workers waiting for it now
+                self._serve_held(self.clock())
+        finally:
+            deferred, self._deferred = self._deferred, None
+            for deliver, args in deferred:
+                deliver(*args)
 
     # -- Zenoh side: callbacks only enqueue -----------------------------------------------------------
     def _queue_query(self, kind: str) -> Callable[[zenoh.Query], None]:
@@ -311,7 +340,7 @@ class Coordinator:
 
     def _handle(self, kind: str, item: object) -> None:
         if kind == "work":
-            self._on_work(item)  # type: ignore[arg-type]
+            self._handle_work(item)  # type: ignore[arg-type]
         elif kind == "hello":
             self._on_hello(item)  # type: ignore[arg-type]
         elif kind == "task":

@@ -317,6 +317,65 @@ def test_a_slow_worker_takes_less_of_each_generation_through_the_real_farm(tmp_p
     assert fast_waited < 0.7 * fast_waited_unshared, (fast_waited, fast_waited_unshared)
 
 
+def test_the_workers_get_the_next_generation_before_the_listeners_hear_of_the_last_one(tmp_path):
+    """The request that ends a CMA-ES generation holds every worker idle until the next one is out:
+    its results reach the listeners (the record, displays) only after its replies, those of the
+    workers waiting included, and every event still reaches them in the order it was emitted."""
+    from tests.farmkit import RunningCoordinator, WorkerProcess
+
+    cfg = load_config(ROOT / "configs" / "demo.toml")
+    popsize = cfg.cmaes.popsize
+    cfg = dataclasses.replace(
+        cfg,
+        engine=dataclasses.replace(cfg.engine, max_tournaments=8, max_wall_time=120.0),
+        farm=dataclasses.replace(cfg.farm, verify_fraction=0.0, verify_bests=False),
+    )
+    run = RunningCoordinator(cfg)
+    c = run.coordinator
+    heard: list[tuple[str, object, object]] = []  # what the listeners heard and what went out, in order
+    c.engine.subscribe(
+        c.guard(lambda e: heard.append(("engine", type(e).__name__, getattr(e, "request", None))))
+    )
+    c.subscribe(lambda kind, p: heard.append((kind, p, None)))
+    reply = c._reply
+
+    def replying(q, r, session, seq):  # type: ignore[no-untyped-def]
+        heard.append(("reply", tuple(t.eval_id for t in r.tasks), session.member))
+        reply(q, r, session, seq)
+
+    c._reply = replying  # type: ignore[method-assign]
+    procs = [
+        WorkerProcess(run.endpoint, tmp_path / f"w{k}.log", "--fake-eval-time", FAST_TASK) for k in (0, 1)
+    ]
+    ready_by = time.monotonic() + 60
+    while time.monotonic() < ready_by and not all(" ready (" in p.log.read_text() for p in procs):
+        time.sleep(0.05)
+    run.start()
+    try:
+        run.finish(timeout=120)
+    finally:
+        run.close()
+        for p in procs:
+            p.stop()
+    results = {p[1].eval_id: k for k, (kind, p, _) in enumerate(heard) if kind == "result"}  # type: ignore[attr-defined]
+    dispatched = {}
+    for k, (kind, p, _) in enumerate(heard):
+        if kind == "dispatched":
+            dispatched.setdefault(p[1].eval_id, k)  # type: ignore[index]
+    evaluated = {r.eval_id: k for k, (kind, name, r) in enumerate(heard) if name == "Evaluated"}  # type: ignore[union-attr]
+    assert len(results) >= 7 * popsize
+    for eval_id, k in results.items():  # each evaluation's events in the order they were emitted
+        assert dispatched[eval_id] < evaluated[eval_id] < k, eval_id
+    sent = [(k, ids, member) for k, (kind, ids, member) in enumerate(heard) if kind == "reply" and ids]
+    both = 0
+    for g in range(1, 8):  # generation g is asked once generation g - 1 is told in full
+        last_told = max(results[i] for i in range(popsize * (g - 1), popsize * g))
+        before = {member for k, ids, member in sent if k < last_told and min(ids) >= popsize * g}  # type: ignore[call-overload]
+        assert before, g  # the worker whose request ended it has its new tasks first
+        both += len(before) == 2
+    assert both >= 1  # and so, in some generations at least, has the one that was waiting
+
+
 def test_cmaes_says_what_is_left_of_its_generation_and_the_gp_has_none():
     from coordinator.optimizer import make_optimizer
 
