@@ -51,6 +51,7 @@ bench: $(STAMP)  ## the benchmarks (prints tables; see docs/benchmarks.md)
 	$(BIN)/python benchmarks/engine.py
 	$(BIN)/python benchmarks/throughput.py
 	$(BIN)/python benchmarks/tailshare.py
+	$(BIN)/python benchmarks/turn.py
 	$(BIN)/python benchmarks/auth.py
 	$(BIN)/python benchmarks/checkpoint.py
 	$(BIN)/python benchmarks/islands.py
@@ -74,6 +75,7 @@ bench-smoke: $(STAMP)  ## every benchmark once, small (CI: they must keep runnin
 	$(BIN)/python benchmarks/gp.py --evaluations 300 --seeds 1 --variants pop100+self+growth,cmaes
 	$(BIN)/python benchmarks/checks.py
 	$(BIN)/python benchmarks/tailshare.py --rounds 1 --generations 3 --demo-seconds 4 --turn-generations 20
+	$(BIN)/python benchmarks/turn.py --seconds 3
 	$(BIN)/python benchmarks/sim.py --hexapod --repeats 1
 	$(BIN)/python benchmarks/walk.py --gp --evaluations 20 --seeds 1 --jobs 1 --tripod --generations 1
 	$(BIN)/python benchmarks/termination.py --config configs/smoke.toml --seeds 1 --seconds 3 --rules off,every-15th,adaptive,bound

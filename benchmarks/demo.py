@@ -91,6 +91,14 @@ def _usage(pid: int) -> tuple[float, int]:
     return (int(fields[11]) + int(fields[12])) / TICK, int(fields[7])
 
 
+def _machine_busy() -> tuple[float, float]:
+    """The whole machine's busy and idle CPU seconds so far, all cores (/proc/stat; iowait is idle)."""
+    with open("/proc/stat") as f:
+        fields = [int(x) for x in f.readline().split()[1:]]
+    idle = fields[3] + fields[4]
+    return (sum(fields[:8]) - idle) / TICK, idle / TICK
+
+
 def _children(pid: int) -> dict[int, str]:
     """Every descendant of ``pid``, with its command line."""
     parent: dict[int, int] = {}
@@ -145,6 +153,7 @@ def run_demo(
     # page faults from 5 s in (start-up's imports left out) to each process's last reading
     faults: dict[int, tuple[str, float, int, float, int]] = {}  # pid -> role, first/last time, faults
     started = time.monotonic()
+    machine = _machine_busy()
     while proc.poll() is None:
         now = time.monotonic()
         roles = {pid: _role(cmdline) for pid, cmdline in _children(proc.pid).items()}
@@ -161,6 +170,7 @@ def run_demo(
                     first = faults.get(pid, (role, now, faulted, now, faulted))
                     faults[pid] = (role, first[1], first[2], now, faulted)
         time.sleep(0.5)
+    busy, idle = (b - a for a, b in zip(machine, _machine_busy(), strict=True))
     text = proc.stdout.read() if proc.stdout else ""
     done = re.search(r"done: (\d+) evaluations.* in ([\d.]+) s .*verified (\d+) of (\d+) checked", text)
     if proc.returncode != 0 or done is None:
@@ -180,10 +190,42 @@ def run_demo(
         "cpu": dict(by_role),
         "faults": dict(fault_rate),  # minor page faults a second, each role's processes together
         "workers": sum(1 for role, _ in cpu.values() if role == "worker"),
+        "machine": {"busy": busy, "idle": idle},  # all cores, from the start to the end of the process
         "record": str(record),
         "best": re.search(r"best fitness ([\d.]+) \(complete evaluation; ([\d.]+) mm RMS", text).groups(),  # type: ignore[union-attr]
         "text": text,
     }
+
+
+def where_the_cores_went(
+    cpu: dict[str, float], machine: dict[str, float], per_sim_ms: float, one_core: float
+) -> list[tuple[str, str]]:
+    """The demo's share of two cores, and what took the rest: the coordinator's and the recorder's
+    CPU, other CPU on the machine, and idle (workers waiting at a generation's end). The ceiling is
+    the share the demo would have if its workers never waited: two cores less the coordinator's and
+    the recorder's CPU, at the workers' own CPU per simulation."""
+    total = machine["busy"] + machine["idle"]  # from the coordinator's start to its end: its set-up too
+    ours = sum(cpu.values())
+    shares = {
+        "the workers": cpu.get("worker", 0.0) / total,
+        "the coordinator": cpu.get("coordinator", 0.0) / total,
+        "the recorder": cpu.get("recorder", 0.0) / total,
+        "other processes": max(0.0, machine["busy"] - ours) / total,
+        "idle": machine["idle"] / total,
+    }
+    overhead = shares["the coordinator"] + shares["the recorder"]  # of all cores
+    ceiling = (os.cpu_count() or 2) * (1 - overhead) / (per_sim_ms / 1e3) / (2 * one_core)
+    return [
+        (
+            "the machine's CPU over the demo's process lifetime (start-up included)",
+            ", ".join(f"{what} {share:.1%}" for what, share in shares.items()),
+        ),
+        (
+            "the ceiling: the demo against two cores if its workers never waited (two cores less the "
+            "coordinator's and the recorder's CPU, at the workers' CPU per simulation)",
+            f"{ceiling:.0%}",
+        ),
+    ]
 
 
 def record_costs(path: Path) -> dict[str, object]:
@@ -321,6 +363,7 @@ def main() -> None:
         rows.append(
             (f"the {role}'s CPU per evaluation", f"{ms:.3f} ms ({ms / per_sim:.1%} of a simulation's)")
         )
+    rows += where_the_cores_went(cpu, demo["machine"], per_sim, one_core)  # type: ignore[arg-type]
     faults: dict[str, float] = demo["faults"]  # type: ignore[assignment]
     workers = max(1, int(demo["workers"]))  # type: ignore[call-overload]
     rows.append(
