@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections import deque
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -266,13 +267,33 @@ def test_a_generations_tail_is_shorter_when_shared_out(paces):
     assert mean_shared < 0.7 * sum(unshared) / len(unshared), (shared, unshared)
 
 
+def _run_with_workers(run, workers: list[tuple[Path, str]]) -> list[str]:  # type: ignore[no-untyped-def]
+    """``run`` (a RunningCoordinator) served to its end by a `farm worker` process for each (log,
+    stand-in evaluation seconds); their logs. The run starts once all are connected: on a loaded
+    machine one process can start seconds after another, and 20 generations (about 6 s) were once
+    half over before the second joined."""
+    from tests.farmkit import WorkerProcess
+
+    procs = [WorkerProcess(run.endpoint, log, "--fake-eval-time", seconds) for log, seconds in workers]
+    ready_by = time.monotonic() + 60
+    while time.monotonic() < ready_by and not all(" ready (" in p.log.read_text() for p in procs):
+        time.sleep(0.05)
+    run.start()
+    try:
+        run.finish(timeout=120)
+    finally:
+        run.close()
+        logs = [p.stop() for p in procs]
+    return logs
+
+
 def _slow_workers_share(tmp_path, share: bool, generations: int = 20) -> tuple[float, float]:
     """A real CMA-ES run over real Zenoh with two worker processes, one eight times slower than the
     other (stand-in evaluations of 5 and 40 ms): the slow one's part of the evaluations, and the
     seconds the fast one waited for work (its last log line)."""
     import re
 
-    from tests.farmkit import RunningCoordinator, WorkerProcess
+    from tests.farmkit import RunningCoordinator
 
     cfg = load_config(ROOT / "configs" / "demo.toml")
     cfg = dataclasses.replace(
@@ -283,21 +304,13 @@ def _slow_workers_share(tmp_path, share: bool, generations: int = 20) -> tuple[f
     run = RunningCoordinator(cfg)
     if not share:
         run.coordinator.tail.share = lambda worker, want, *rest: want  # type: ignore[method-assign]
-    procs = [
-        WorkerProcess(run.endpoint, tmp_path / f"{name}-{share}.log", "--fake-eval-time", seconds)
-        for name, seconds in (("fast", FAST_TASK), ("slow", SLOW_TASK))
-    ]
-    # the run starts once both are connected: on a loaded machine one process can start seconds after
-    # the other, and the 20 generations (about 6 s) were then half over before the slow one joined
-    ready_by = time.monotonic() + 60
-    while time.monotonic() < ready_by and not all(" ready (" in p.log.read_text() for p in procs):
-        time.sleep(0.05)
-    run.start()
-    try:
-        run.finish(timeout=120)
-    finally:
-        run.close()
-        logs = [p.stop() for p in procs]
+    logs = _run_with_workers(
+        run,
+        [
+            (tmp_path / f"{name}-{share}.log", seconds)
+            for name, seconds in (("fast", FAST_TASK), ("slow", SLOW_TASK))
+        ],
+    )
     done = [int(re.search(r"worker stopping: (\d+) evaluations", text).group(1)) for text in logs]
     waited = float(re.search(r"; ([\d.]+) s waited for work", logs[0]).group(1))
     return done[1] / sum(done), waited
@@ -321,7 +334,7 @@ def test_the_workers_get_the_next_generation_before_the_listeners_hear_of_the_la
     """The request that ends a CMA-ES generation holds every worker idle until the next one is out:
     its results reach the listeners (the record, displays) only after its replies, those of the
     workers waiting included, and every event still reaches them in the order it was emitted."""
-    from tests.farmkit import RunningCoordinator, WorkerProcess
+    from tests.farmkit import RunningCoordinator
 
     cfg = load_config(ROOT / "configs" / "demo.toml")
     popsize = cfg.cmaes.popsize
@@ -344,19 +357,7 @@ def test_the_workers_get_the_next_generation_before_the_listeners_hear_of_the_la
         reply(q, r, session, seq)
 
     c._reply = replying  # type: ignore[method-assign]
-    procs = [
-        WorkerProcess(run.endpoint, tmp_path / f"w{k}.log", "--fake-eval-time", FAST_TASK) for k in (0, 1)
-    ]
-    ready_by = time.monotonic() + 60
-    while time.monotonic() < ready_by and not all(" ready (" in p.log.read_text() for p in procs):
-        time.sleep(0.05)
-    run.start()
-    try:
-        run.finish(timeout=120)
-    finally:
-        run.close()
-        for p in procs:
-            p.stop()
+    _run_with_workers(run, [(tmp_path / f"w{k}.log", FAST_TASK) for k in (0, 1)])
     results = {p[1].eval_id: k for k, (kind, p, _) in enumerate(heard) if kind == "result"}  # type: ignore[attr-defined]
     dispatched = {}
     for k, (kind, p, _) in enumerate(heard):
