@@ -53,6 +53,7 @@ from app.local_processes import (  # noqa: E402
 )
 from app.run_bus import attach, open_feed  # noqa: E402
 from coordinator.coordinator import Coordinator  # noqa: E402
+from coordinator.events import Told  # noqa: E402
 from coordinator.listener import RecordListener  # noqa: E402
 from coordinator.stats import CoordinatorSummary  # noqa: E402
 from farm.bus import (  # noqa: E402
@@ -106,11 +107,15 @@ def farm_rate(
         genomes: list[Genome] = []
         coordinator = Coordinator(cfg, session, run_id, run_key=TEST_RUN_KEY)
 
+        told = [0]  # results accepted, counted as the listeners hear them: after their request's replies
+
         def on_event(kind: str, payload: object) -> None:
             if kind == "dispatched":
                 genomes.append(payload[1].genome)  # type: ignore[index]
-            elif kind == "result" and coordinator.engine.stats.evaluations == skip:
-                marks["start"] = time.perf_counter()
+            elif kind == "result" and payload[2] is Told.ACCEPTED:  # type: ignore[index]
+                told[0] += 1
+                if told[0] == skip:
+                    marks["start"] = time.perf_counter()
 
         coordinator.subscribe(on_event)
         peers: list = []
@@ -122,8 +127,8 @@ def farm_rate(
         recording = _Recording.open(cfg, coordinator, session, endpoint, run_id, record, record_mode, direct)
         local = recording.local
 
-        def on_cpu_mark(kind: str, payload: object) -> None:
-            if kind == "result" and coordinator.engine.stats.evaluations == skip:
+        def on_cpu_mark(kind: str, payload: object) -> None:  # after on_event, which counted this one
+            if kind == "result" and payload[2] is Told.ACCEPTED and told[0] == skip:  # type: ignore[index]
                 marks["cpu"] = time.process_time()
                 marks["thread_cpu"] = time.thread_time()
                 collecting.start()
