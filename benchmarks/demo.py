@@ -2,12 +2,16 @@
 
     python benchmarks/demo.py [--seconds 60] [--save runs/demo-bench.json]
 
-1. **Two cores' rate.** The demo's own evaluations (its task; the spline genomes CMA-ES samples from
-   the demo's seed; complete runs with their trajectories, as a worker simulates them) one after another
-   in this process, on one core: measured before the farm runs and after it (this machine's speed moves
-   between minutes), twice that is what two cores can do. That twice holds is measured too: the same
-   in two processes at once, on both cores (their sum is printed beside twice the one-core rate). The
-   rate without trajectories (benchmarks/sim.py's) is printed beside it.
+1. **Two cores' rate.** The demo's own evaluations (its task; complete runs with their trajectories,
+   as a worker simulates them) one after another in this process, on one core; twice that is what two
+   cores can do. A run's genomes do not all cost the same: a converged run's candidates simulate a
+   fifth to a third faster than its first ones. So the rate is measured on 128 of the genomes the demo
+   evaluated, spread over its record, right after it, and scaled to the machine's speed over the run
+   by the demo's first CMA-ES candidates, measured before the farm runs and after it (this machine's
+   speed moves between minutes; against these alone is the figure this benchmark printed before, also
+   printed). That twice one core holds is measured too: the first candidates in two processes at once,
+   on both cores (their sum is printed beside twice the one-core rate). The rate without trajectories
+   (benchmarks/sim.py's) is printed beside it.
 2. **The demo.** ``farm coordinator --config configs/demo.toml --local-workers 2`` as ``make demo`` runs
    it, for ``--seconds`` of run time: evaluations per second, against two cores' rate, and the extra
    simulations verification asked for (a check re-runs a result on another worker).
@@ -43,7 +47,9 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
 
 from coordinator.optimizer import make_optimizer  # noqa: E402
+from farm.codec import genome_from_json  # noqa: E402
 from farm.config import load_config  # noqa: E402
+from farm.genome import Genome  # noqa: E402
 from farm.wire import WireTrajectory  # noqa: E402
 from record.reader import scan  # noqa: E402
 from record.schemas import encode_wire_trajectory  # noqa: E402
@@ -54,10 +60,14 @@ DEMO = ROOT / "configs" / "demo.toml"
 TICK = os.sysconf("SC_CLK_TCK")
 
 
-def in_process_rate(seconds: float, trajectories: bool, config: Path = DEMO) -> float:
-    """Evaluations a second on one core: the demo's first CMA-ES candidates, over and over."""
+def in_process_rate(
+    seconds: float, trajectories: bool, config: Path = DEMO, genomes: list[Genome] | None = None
+) -> float:
+    """Evaluations a second on one core: ``genomes`` (by default the demo's first CMA-ES candidates)
+    over and over."""
     cfg = load_config(config)
-    genomes = [r.genome for r in make_optimizer(cfg).ask(64)]
+    if genomes is None:
+        genomes = [r.genome for r in make_optimizer(cfg).ask(64)]
     evaluate(cfg.task, genomes[0], record=trajectories, check=False)  # the world is built once
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
@@ -228,6 +238,16 @@ def where_the_cores_went(
     ]
 
 
+def record_genomes(path: Path, n: int = 128) -> list[Genome]:
+    """``n`` genomes the demo evaluated, spread evenly over its record: its own mix of work (a run
+    that converges simulates its later, calmer candidates faster than its first ones)."""
+    s = scan(path)
+    topic = {cid: ch.topic for cid, ch in s.channels.items()}
+    evaluations = [m for m in s.messages if topic[m.channel_id] == "/evaluation"]
+    step = max(1, len(evaluations) // n)
+    return [genome_from_json(json.loads(m.data)["genome"]) for m in evaluations[::step][:n]]
+
+
 def record_costs(path: Path) -> dict[str, object]:
     s = scan(path)
     topic = {cid: ch.topic for cid, ch in s.channels.items()}
@@ -315,8 +335,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         demo = run_demo(args.seconds, Path(tmp) / "demo", args.config)
         rec = record_costs(Path(str(demo["record"])))
+        mix = record_genomes(Path(str(demo["record"])))
+    own = in_process_rate(args.rate_seconds, trajectories=True, config=args.config, genomes=mix)
     after = in_process_rate(args.rate_seconds, trajectories=True, config=args.config)
-    one_core = (before + after) / 2
+    first = (before + after) / 2
+    one_core = own * first / after  # the demo's own mix, at the machine's speed over the whole run
     n, wall = int(demo["evaluations"]), float(demo["wall"])  # type: ignore[arg-type]
     rate = n / wall
     cpu: dict[str, float] = demo["cpu"]  # type: ignore[assignment]
@@ -324,7 +347,7 @@ def main() -> None:
     per_sim = cpu.get("worker", 0.0) / simulations * 1e3
     rows = [
         (
-            "one core, in process, with trajectories (before, after)",
+            "one core, in process, with trajectories, the demo's first candidates (before, after)",
             f"{before:.0f}, {after:.0f} evaluations/s",
         ),
         ("one core, in process, without trajectories", f"{bare:.0f} evaluations/s"),
@@ -332,8 +355,18 @@ def main() -> None:
             "two processes at once, in process, with trajectories",
             f"{both:.0f} evaluations/s ({both / (before + after):.2f}x twice the one-core rate)",
         ),
+        (
+            f"one core, in process, with trajectories, {len(mix)} of the demo's own evaluations spread "
+            "over its record (right after it; scaled by the first candidates' before/after mean)",
+            f"{own:.0f} evaluations/s ({one_core:.0f} scaled)",
+        ),
         ("the demo", f"{n} evaluations in {wall:.1f} s: {rate:.0f}/s"),
-        ("**the demo against two cores**", f"**{rate / (2 * one_core):.0%}**"),
+        ("**the demo against two cores** (its own evaluations' rate)", f"**{rate / (2 * one_core):.0%}**"),
+        (
+            "the demo against twice the first candidates' rate (this benchmark's figure before "
+            "2026-12-25's fifteenth session)",
+            f"{rate / (2 * first):.0%}",
+        ),
     ]
     # the reference is only as good as the machine was steady while it was measured
     moved = abs(before - after) / max(before, after) > 0.15 or abs(both / (before + after) - 1) > 0.15
@@ -391,6 +424,7 @@ def main() -> None:
         kept = {k: v for k, v in demo.items() if k != "text"}
         figures = {
             "one_core": [before, after],
+            "own_mix": own,
             "bare": bare,
             "two_processes": both,
             "demo": kept,
