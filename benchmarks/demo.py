@@ -22,9 +22,11 @@
    time in the simulations it records (their wall times over the run's span): a share that a slower
    minute moves less than it moves a rate, so two builds' demos compare on it better.
 
-``--recorder-nice 0,19 [--rounds 3]`` instead runs demos with the local recorder at each nice value in
-turn (LEGFARM_RECORDER_NICE, app/local_processes.py), round after round, and prints each one's
-evaluations a second and their ratio to the first value's in the same round.
+``--compare-mix RECORD`` instead times the demo's first candidates against the genomes of a demo's
+record, one evaluation of each in turn. ``--recorder-nice 0,19 [--rounds 3]`` instead runs demos
+with the local recorder at each nice value in turn (LEGFARM_RECORDER_NICE, app/local_processes.py),
+round after round, and prints each one's evaluations a second and their ratio to the first value's
+in the same round.
 """
 
 from __future__ import annotations
@@ -248,6 +250,36 @@ def record_genomes(path: Path, n: int = 128) -> list[Genome]:
     return [genome_from_json(json.loads(m.data)["genome"]) for m in evaluations[::step][:n]]
 
 
+def compare_mix(record: Path, seconds: float, config: Path = DEMO) -> None:
+    """The demo's first candidates against the genomes its record holds (spread over it, and its last
+    64), one evaluation of each in turn, so that the machine's speed moves all three alike."""
+    cfg = load_config(config)
+    s = scan(record)
+    topic = {cid: ch.topic for cid, ch in s.channels.items()}
+    last = [m for m in s.messages if topic[m.channel_id] == "/evaluation"][-64:]
+    sets = {
+        "the demo's first CMA-ES candidates": [r.genome for r in make_optimizer(cfg).ask(64)],
+        "128 genomes spread over the record": record_genomes(record),
+        "the record's last 64 genomes": [genome_from_json(json.loads(m.data)["genome"]) for m in last],
+    }
+    times: dict[str, list[float]] = {k: [] for k in sets}
+    evaluate(cfg.task, sets["the demo's first CMA-ES candidates"][0], record=True, check=False)
+    n, end = 0, time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        for what, genomes in sets.items():
+            t0 = time.perf_counter()
+            r = evaluate(cfg.task, genomes[n % len(genomes)], record=True, check=False)
+            assert r.trajectory is not None
+            encode_wire_trajectory(n, WireTrajectory.of(r.trajectory))
+            times[what].append(time.perf_counter() - t0)
+        n += 1
+    print(f"\nOne evaluation with its trajectory, in turn (`benchmarks/demo.py --compare-mix {record}`)\n")
+    print("| genomes | evaluations | median | mean |\n|---|---|---|---|")
+    for what, ts in times.items():
+        ts.sort()
+        print(f"| {what} | {len(ts)} | {ts[len(ts) // 2] * 1e3:.3f} ms | {sum(ts) / len(ts) * 1e3:.3f} ms |")
+
+
 def record_costs(path: Path) -> dict[str, object]:
     s = scan(path)
     topic = {cid: ch.topic for cid, ch in s.channels.items()}
@@ -325,7 +357,16 @@ def main() -> None:
         help="instead: demos with the local recorder at these nice values in turn (say 0,19), --rounds times",
     )
     ap.add_argument("--rounds", type=int, default=3, help="with --recorder-nice: rounds of them")
+    ap.add_argument(
+        "--compare-mix",
+        type=Path,
+        metavar="RECORD",
+        help="instead: the first candidates' cost against a demo record's genomes, in turn (--rate-seconds)",
+    )
     args = ap.parse_args()
+    if args.compare_mix:
+        compare_mix(args.compare_mix, args.rate_seconds, args.config)
+        return
     if args.recorder_nice:
         compare_recorder_nice([int(v) for v in args.recorder_nice.split(",")], args.seconds, args.rounds)
         return
