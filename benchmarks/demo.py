@@ -50,7 +50,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 from coordinator.optimizer import make_optimizer  # noqa: E402
 from farm.codec import genome_from_json  # noqa: E402
-from farm.config import load_config  # noqa: E402
+from farm.config import FarmConfig, load_config  # noqa: E402
 from farm.genome import Genome  # noqa: E402
 from farm.wire import WireTrajectory  # noqa: E402
 from record.reader import scan  # noqa: E402
@@ -69,16 +69,26 @@ def in_process_rate(
     over and over."""
     cfg = load_config(config)
     if genomes is None:
-        genomes = [r.genome for r in make_optimizer(cfg).ask(64)]
+        genomes = first_candidates(cfg)
     evaluate(cfg.task, genomes[0], record=trajectories, check=False)  # the world is built once
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        r = evaluate(cfg.task, genomes[n % len(genomes)], record=trajectories, check=False)
-        if trajectories:  # what a worker does with it before it goes to the recorder
-            assert r.trajectory is not None
-            encode_wire_trajectory(n, WireTrajectory.of(r.trajectory))
+        simulate(cfg, genomes[n % len(genomes)], n, trajectories)
         n += 1
     return n / (time.perf_counter() - t0)
+
+
+def first_candidates(cfg: FarmConfig) -> list[Genome]:
+    return [r.genome for r in make_optimizer(cfg).ask(64)]
+
+
+def simulate(cfg: FarmConfig, genome: Genome, n: int, trajectories: bool = True) -> None:
+    """One evaluation as a worker makes it: with ``trajectories``, the trajectory packed as it goes to
+    the recorder."""
+    r = evaluate(cfg.task, genome, record=trajectories, check=False)
+    if trajectories:
+        assert r.trajectory is not None
+        encode_wire_trajectory(n, WireTrajectory.of(r.trajectory))
 
 
 def _rate_in_child(args: tuple[float, str]) -> float:
@@ -226,7 +236,8 @@ def where_the_cores_went(
         "idle": machine["idle"] / total,
     }
     overhead = shares["the coordinator"] + shares["the recorder"]  # of all cores
-    ceiling = (os.cpu_count() or 2) * (1 - overhead) / (per_sim_ms / 1e3) / (2 * one_core)
+    cores = (os.cpu_count() or 2) * (1 - overhead)  # what the other two roles leave the workers
+    ceiling = min(2.0, cores) / (per_sim_ms / 1e3) / (2 * one_core)  # two workers: two cores at most
     return [
         (
             "the machine's CPU over the demo's process lifetime (start-up included)",
@@ -240,27 +251,25 @@ def where_the_cores_went(
     ]
 
 
-def record_genomes(path: Path, n: int = 128) -> list[Genome]:
-    """``n`` genomes the demo evaluated, spread evenly over its record: its own mix of work (a run
-    that converges simulates its later, calmer candidates faster than its first ones)."""
+def record_genomes(path: Path, n: int = 128, last: bool = False) -> list[Genome]:
+    """``n`` genomes the demo evaluated, spread evenly over its record (``last``: its last ``n``): its
+    own mix of work (a run that converges simulates its later, calmer candidates faster than its
+    first ones)."""
     s = scan(path)
     topic = {cid: ch.topic for cid, ch in s.channels.items()}
     evaluations = [m for m in s.messages if topic[m.channel_id] == "/evaluation"]
-    step = max(1, len(evaluations) // n)
-    return [genome_from_json(json.loads(m.data)["genome"]) for m in evaluations[::step][:n]]
+    chosen = evaluations[-n:] if last else evaluations[:: max(1, len(evaluations) // n)][:n]
+    return [genome_from_json(json.loads(m.data)["genome"]) for m in chosen]
 
 
 def compare_mix(record: Path, seconds: float, config: Path = DEMO) -> None:
     """The demo's first candidates against the genomes its record holds (spread over it, and its last
     64), one evaluation of each in turn, so that the machine's speed moves all three alike."""
     cfg = load_config(config)
-    s = scan(record)
-    topic = {cid: ch.topic for cid, ch in s.channels.items()}
-    last = [m for m in s.messages if topic[m.channel_id] == "/evaluation"][-64:]
     sets = {
-        "the demo's first CMA-ES candidates": [r.genome for r in make_optimizer(cfg).ask(64)],
+        "the demo's first CMA-ES candidates": first_candidates(cfg),
         "128 genomes spread over the record": record_genomes(record),
-        "the record's last 64 genomes": [genome_from_json(json.loads(m.data)["genome"]) for m in last],
+        "the record's last 64 genomes": record_genomes(record, 64, last=True),
     }
     times: dict[str, list[float]] = {k: [] for k in sets}
     evaluate(cfg.task, sets["the demo's first CMA-ES candidates"][0], record=True, check=False)
@@ -268,9 +277,7 @@ def compare_mix(record: Path, seconds: float, config: Path = DEMO) -> None:
     while time.perf_counter() < end:
         for what, genomes in sets.items():
             t0 = time.perf_counter()
-            r = evaluate(cfg.task, genomes[n % len(genomes)], record=True, check=False)
-            assert r.trajectory is not None
-            encode_wire_trajectory(n, WireTrajectory.of(r.trajectory))
+            simulate(cfg, genomes[n % len(genomes)], n)
             times[what].append(time.perf_counter() - t0)
         n += 1
     print(f"\nOne evaluation with its trajectory, in turn (`benchmarks/demo.py --compare-mix {record}`)\n")

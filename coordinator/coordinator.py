@@ -202,8 +202,8 @@ class Coordinator:
     def _handle_work(self, q: zenoh.Query) -> None:
         """A work request, with the listeners' part (the record, displays) after its replies: the
         request that ends a CMA-ES generation holds every worker idle until the next generation is
-        out, and recording its results is a third of their cost (docs/benchmarks.md, "The
-        generation's turn"). The events reach the listeners in the order they were emitted."""
+        out, and recording its results was a third of their cost (docs/benchmarks.md, "The turn, by
+        part"). The events reach the listeners in the order they were emitted."""
         self._deferred = []
         try:
             self._on_work(q)
