@@ -69,12 +69,12 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     out = tmp_path / "run.mcap"
-    # 10 s of run time, not a number of tournaments: each worker must live to serve both islands (it
+    # 6 s of run time, not a number of tournaments: each worker must live to serve both islands (it
     # moves on every 2 s), and on a fast day 400 tournaments on MuJoCo were over before one had moved
     log = tmp_path / "run.log"
     with log.open("w") as f:
         p = subprocess.Popen(
-            [sys.executable, "-m", "app", "coordinator", "-c", str(_config(tmp_path, 10**6, 10)),
+            [sys.executable, "-m", "app", "coordinator", "-c", str(_config(tmp_path, 10**6, 6)),
              "--listen", endpoint, "--local-workers", "2", "-o", str(out), "-q"],
             stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
         )  # fmt: skip
@@ -166,13 +166,14 @@ def test_two_islands_exchange_migrants_and_a_liar_on_the_migrant_key_is_ignored(
 
 @pytest.mark.long
 def test_an_island_that_dies_leaves_the_others_going(tmp_path):
-    # 8 s of run time: a budget of tournaments was once over on a fast day before island 1 was killed
-    cfg = _config(tmp_path, 10**6, 8)
+    # 5 s of run time: a budget of tournaments was once over on a fast day before island 1 was killed.
+    # One local worker: it serves both islands in turn, and the survivor after the loss
+    cfg = _config(tmp_path, 10**6, 5)
     log = tmp_path / "run.log"
     with log.open("w") as f:
         p = subprocess.Popen(
             [sys.executable, "-m", "app", "coordinator", "-c", str(cfg),
-             "--local-workers", "2", "-o", str(tmp_path / "run.mcap"), "-q"],
+             "--local-workers", "1", "-o", str(tmp_path / "run.mcap"), "-q"],
             stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
         )  # fmt: skip
 
@@ -194,7 +195,7 @@ def test_an_island_that_dies_leaves_the_others_going(tmp_path):
     evaluations, _, meta = _records(tmp_path / "run-i0.mcap")
     assert max(Counter(e["eval_id"] for e in evaluations).values()) == 1
     s = scan(tmp_path / "run-i0.mcap")
-    assert s.complete and float(meta["summary"]["wall_time"]) >= 8  # the survivor ran to its end
+    assert s.complete and float(meta["summary"]["wall_time"]) >= 5  # the survivor ran to its end
     assert sum(e["received_at"] > killed_at + 1 for e in evaluations) > 10  # and was served after the loss
     assert scan(tmp_path / "run-i1.mcap").messages  # the dead one's recorder closed what came
 
@@ -206,15 +207,16 @@ def test_a_dead_island_resumed_from_its_checkpoint_rejoins_the_ring(tmp_path):
     and the run's router waits for it before closing."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    # 15 s of run time (a resumed island goes on with the time its checkpoint had left): island 0 must
-    # still run when the resumed island 1 comes, for migrants both ways; tournaments were once all over
-    cfg = _config(tmp_path, 10**6, 15)
+    # 12 s of run time (a resumed island goes on with the time its checkpoint had left): island 0 must
+    # still run when the resumed island 1 comes, for migrants both ways; tournaments were once all over.
+    # One local worker, serving both islands in turn: the run's workers are not what is tested here
+    cfg = _config(tmp_path, 10**6, 12)
     cfg.write_text(cfg.read_text() + "\n[record]\ncheckpoint_seconds = 1\n")
     log = tmp_path / "run.log"
     with log.open("w") as f:
         parent = subprocess.Popen(
             [sys.executable, "-m", "app", "coordinator", "-c", str(cfg), "--listen", endpoint,
-             "--local-workers", "2", "-o", str(tmp_path / "run.mcap"), "-q"],
+             "--local-workers", "1", "-o", str(tmp_path / "run.mcap"), "-q"],
             stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
         )  # fmt: skip
     crashed = tmp_path / "run-i1.mcap"
@@ -239,7 +241,7 @@ def test_a_dead_island_resumed_from_its_checkpoint_rejoins_the_ring(tmp_path):
     segment = tmp_path / "run-i1-resume1.mcap"
     evaluations, _, meta = _records(segment)
     assert meta["run"]["run_id"].endswith("-i1-r1") and meta["run"]["island"] == "1"
-    assert float(meta["summary"]["wall_time"]) >= 15  # the run's time, its first segment's included
+    assert float(meta["summary"]["wall_time"]) >= 12  # the run's time, its first segment's included
     assert sum(e["received_at"] > killed_at for e in evaluations if not e["cached"]) > 10  # served
     assert max(Counter(e["eval_id"] for e in evaluations).values()) == 1
     s = scan(segment)

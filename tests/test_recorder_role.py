@@ -420,8 +420,8 @@ def test_trajectories_from_a_lying_peer_never_reach_the_file(tmp_path, way):
     cfg = smoke_config_file(tmp_path, 0, seconds=6)  # long enough to find the port and lie
     log = tmp_path / "coordinator.log"
     endpoint = f"tcp/127.0.0.1:{port}"
-    p = start_farm(
-        "coordinator", "-c", str(cfg), "--listen", endpoint, "--local-workers", "2", "-o", str(out), "-q",
+    p = start_farm(  # one real worker is enough to lie about, and a second would only burn a core
+        "coordinator", "-c", str(cfg), "--listen", endpoint, "--local-workers", "1", "-o", str(out), "-q",
         log=log,
     )  # fmt: skip
     liar = _client(endpoint)

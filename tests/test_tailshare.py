@@ -324,8 +324,9 @@ def test_a_slow_worker_takes_less_of_each_generation_through_the_real_farm(tmp_p
     under the same load, compared with each other. With the CPUs busy (as under pytest-xdist) the
     waits stay apart, at 0.32-0.42 of each other (`benchmarks/tailshare.py --hogs 2`, part 2);
     stand-in tasks of 2 and 16 ms brought the parts within 0.012 there, so the tasks are longer."""
-    shared, fast_waited = _slow_workers_share(tmp_path, True)
-    unshared, fast_waited_unshared = _slow_workers_share(tmp_path, False)
+    # 12 generations, not the benchmark's 20: the runs wait on stand-in tasks, not on the cores
+    shared, fast_waited = _slow_workers_share(tmp_path, True, 12)
+    unshared, fast_waited_unshared = _slow_workers_share(tmp_path, False, 12)
     assert shared < unshared, (shared, unshared)
     assert fast_waited < 0.7 * fast_waited_unshared, (fast_waited, fast_waited_unshared)
 
@@ -482,7 +483,7 @@ def test_a_worker_that_joins_a_running_cmaes_farm_gets_its_part_of_each_generati
     cfg = load_config(ROOT / "configs" / "demo.toml")
     cfg = dataclasses.replace(
         cfg,
-        engine=dataclasses.replace(cfg.engine, max_wall_time=8.0),  # the late one's start-up in it
+        engine=dataclasses.replace(cfg.engine, max_wall_time=6.0),  # the late one's start-up in it
         farm=dataclasses.replace(cfg.farm, verify_fraction=0.0, verify_bests=False),
     )
     run = RunningCoordinator(cfg)

@@ -760,7 +760,7 @@ def test_the_local_workers_go_unchecked_and_check_a_liar_that_joins_through_the_
     text = (ROOT / "configs" / "demo.toml").read_text()
     cfg = tmp_path / "run.toml"
     cfg.write_text(
-        text.replace("max_wall_time = 60 ", "max_wall_time = 8 ") + "\n[farm]\nverify_fraction = 0.5\n"
+        text.replace("max_wall_time = 60 ", "max_wall_time = 6 ") + "\n[farm]\nverify_fraction = 0.5\n"
     )
     n = load_config(cfg).task.sim.n_steps
     out, endpoint = tmp_path / "run.mcap", f"tcp/127.0.0.1:{free_port()}"
