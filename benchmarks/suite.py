@@ -4,7 +4,9 @@ child processes'), so that the tests worth shortening are the ones at the top of
     python benchmarks/suite.py [--top 15] [-- PYTEST ARGS]
 
 It runs the suite as `make test` does (`pytest -q -n 2`), with a plugin of its own (``-p``) that
-writes one line per test: CPU seconds in the test's xdist process and in the children it waited for.
+writes one line per test: CPU seconds in the test's xdist process and in the children it waited for,
+and its wall time. A second table lists the longest tests by wall time with the cores their CPU kept
+busy: the ones that wait (sleeps, timeouts, processes starting) rather than compute.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PLUGIN = "suite_cpu_plugin"
 PLUGIN_SOURCE = """
-import os, resource
+import os, resource, time
 import pytest
 
 def _cpu():
@@ -29,11 +31,11 @@ def _cpu():
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
-    before = _cpu()
+    before, start = _cpu(), time.perf_counter()
     yield
-    after = _cpu()
+    after, wall = _cpu(), time.perf_counter() - start
     with open(os.environ["SUITE_CPU_FILE"], "a") as f:
-        f.write(f"{after[0] - before[0]:.3f}\\t{after[1] - before[1]:.3f}\\t{item.nodeid}\\n")
+        f.write(f"{after[0] - before[0]:.3f}\\t{after[1] - before[1]:.3f}\\t{wall:.3f}\\t{item.nodeid}\\n")
 """
 
 
@@ -64,7 +66,10 @@ def main() -> None:
         left = farm_processes() - running
         rows = [line.split("\t") for line in out.read_text().splitlines()] if out.exists() else []
     tail = done.stdout.strip().splitlines()[-1] if done.stdout.strip() else done.stderr[-500:]
-    tests = sorted(((float(a) + float(b), float(a), float(b), name) for a, b, name in rows), reverse=True)
+    tests = sorted(((float(a) + float(b), float(a), float(b), name) for a, b, _, name in rows), reverse=True)
+    # a test that takes long for little CPU waits (sleeps, timeouts, processes starting): the cores
+    # it leaves idle are what a third pytest process would fill, and what shortening its waits saves
+    waits = sorted(((float(w), float(a) + float(b), name) for a, b, w, name in rows), reverse=True)
     total = sum(t[0] for t in tests)
     cpu = (after.children_user + after.children_system) - (before.children_user + before.children_system)
     print(f"\n`make test`'s suite on 2 processes (`python benchmarks/suite.py`): {tail}\n")
@@ -77,6 +82,13 @@ def main() -> None:
     print("| test | CPU s | in pytest | in its processes |\n|---|---|---|---|")
     for whole, own, children, name in tests[: args.top]:
         print(f"| {name} | {whole:.1f} | {own:.1f} | {children:.1f} |")
+    print(f"\nThe {args.top} longest tests, wall seconds, and the cores their CPU kept busy:\n")
+    print("| test | wall s | CPU s | cores busy |\n|---|---|---|---|")
+    for w, c, name in waits[: args.top]:
+        print(f"| {name} | {w:.1f} | {c:.1f} | {c / max(w, 1e-9):.2f} |")
+    idle = sum(max(0.0, w - c) for w, c, _ in waits)
+    print(f"\nWall time of the tests less their CPU, summed: {idle:.0f} s (time a test holds a pytest "
+          "process while using less than a core)")
     sys.exit(done.returncode)
 
 
