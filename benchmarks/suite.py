@@ -87,8 +87,10 @@ def main() -> None:
     for w, c, name in waits[: args.top]:
         print(f"| {name} | {w:.1f} | {c:.1f} | {c / max(w, 1e-9):.2f} |")
     idle = sum(max(0.0, w - c) for w, c, _ in waits)
-    print(f"\nWall time of the tests less their CPU, summed: {idle:.0f} s (time a test holds a pytest "
-          "process while using less than a core)")
+    print(
+        f"\nWall time of the tests less their CPU, summed: {idle:.0f} s (time a test holds a pytest "
+        "process while using less than a core)"
+    )
     sys.exit(done.returncode)
 
 
