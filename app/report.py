@@ -12,7 +12,7 @@ import numpy as np
 from farm.codec import genome_from_json
 from farm.forces import force_table
 from farm.task import EvalTask, Task, WalkTask, task_of
-from record.reader import RunLog, load_run, summary
+from record.reader import RunLog, load_run, load_trajectories, summary
 
 
 def _rolling(x: np.ndarray, window: int) -> np.ndarray:
@@ -59,15 +59,17 @@ def _write_index(out: Path, lines: list[str]) -> Path:
     return index
 
 
-def write_report(path: str | Path, out_dir: str | Path) -> list[Path]:
-    """Write a run's plots and an index.md showing them into ``out_dir``; the files, index.md last."""
+def write_report(path: str | Path, out_dir: str | Path, run: RunLog | None = None) -> list[Path]:
+    """Write a run's plots and an index.md showing them into ``out_dir``; the files, index.md last.
+    ``run``: the file's run, loaded already (an islands report loads each island once)."""
     plt = _pyplot()
-    run = load_run(path)
+    if run is None:
+        run = load_run(path)
     task_dict = run.task()
     task = task_of(task_dict) if task_dict else EvalTask()
     best = run.best
-    if best is not None:
-        run = load_run(path, trajectories=[best["eval_id"]])
+    if best is not None and best["eval_id"] not in run.trajectories:
+        run.trajectories.update(load_trajectories(path, [best["eval_id"]]))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     figures = _Figures(out, plt)
@@ -264,9 +266,9 @@ def write_islands_report(paths: list[Path], out_dir: str | Path) -> list[Path]:
     lines = [f"# Run {info['run']}: {len(paths)} islands", "", "| | |", "|---|---|"]
     lines += [f"| {key} | {value} |" for key, value in info.items()]
     lines += ["", f"![{whole.stem}]({whole.name})", ""]
-    for p in paths:
+    for p, run in zip(paths, runs, strict=True):
         sub = out / p.stem
-        written += write_report(p, sub)
+        written += write_report(p, sub, run)
         lines.append(f"- [{p.stem}]({p.stem}/index.md)")
     return [*written, _write_index(out, lines)]
 

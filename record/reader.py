@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import orjson
 from mcap.exceptions import McapError
 from mcap.reader import breakup_chunk, make_reader
 from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
@@ -24,6 +25,7 @@ from mcap.writer import CompressionType, Writer
 from zstandard import ZstdError
 
 from record.schemas import CACHE_WORKER, decode_trajectory
+from record.trajectory import FloatColumns, leading_eval_id
 
 
 @dataclass
@@ -187,6 +189,35 @@ class RunLog:
         return min(self.bests, key=lambda b: b["fitness"]) if self.bests else None
 
 
+def _json(data: bytes) -> Any:
+    """A JSON message of the record. orjson reads today's 4-6 times faster than json (a report loads
+    thousands of /evaluation messages of 9 KB, their error records); json reads what orjson refuses,
+    the Infinity and NaN that records written by json.dumps hold."""
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)
+
+
+def load_trajectories(path: str | Path, eval_ids: Iterable[int]) -> dict[int, FloatColumns]:
+    """The trajectories of ``eval_ids`` (float32 columns by eval id), without the rest of the run:
+    a report of a loaded run wants its best's alone."""
+    s = scan(path)
+    wanted = set(eval_ids)
+    out: dict[int, FloatColumns] = {}
+    for m in s.messages:
+        ch = s.channels.get(m.channel_id)
+        if ch is None or ch.topic != "/trajectory" or not wanted:
+            continue
+        peek = leading_eval_id(m.data)
+        if peek is None or peek in wanted:
+            schema = s.schemas[ch.schema_id].name if ch.schema_id in s.schemas else ""
+            eval_id, cols = decode_trajectory(m.data, schema)
+            if eval_id in wanted:
+                out[eval_id] = cols
+    return out
+
+
 def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> RunLog:
     """Load a run: evaluation records as numpy arrays; ``trajectories`` True loads every trajectory,
     an iterable of eval ids loads those (a dict of float32 columns per evaluation)."""
@@ -208,21 +239,22 @@ def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> Ru
     for m in s.messages:
         topic = topic_of.get(m.channel_id)
         if topic == "/evaluation":
-            rows.append(json.loads(m.data))
+            rows.append(_json(m.data))
         elif topic == "/trajectory":
             traj_count += 1
-            if wanted is None or wanted:
+            # only the wanted ones decoded, where the id can be read first (it is, in our writers')
+            if wanted is None or (wanted and ((peek := leading_eval_id(m.data)) is None or peek in wanted)):
                 eval_id, cols = decode_trajectory(m.data, schema_of.get(m.channel_id, ""))
                 if wanted is None or eval_id in wanted:
                     trajs[eval_id] = cols
         elif topic == "/tournament":
             tournaments += 1
         elif topic == "/population":
-            population.append(json.loads(m.data))
+            population.append(_json(m.data))
         elif topic == "/best":
-            bests.append(json.loads(m.data))
+            bests.append(_json(m.data))
         elif topic == "/farm/event":
-            event = json.loads(m.data)
+            event = _json(m.data)
             events[event["kind"]] += 1
             if event["kind"] == "retracted" and isinstance(event.get("eval_id"), int):
                 retracted.add(event["eval_id"])

@@ -126,6 +126,19 @@ def _uvarint(n: int) -> bytes:
             return bytes(out)
 
 
+def leading_eval_id(data: bytes) -> int | None:
+    """The eval id of a /trajectory message whose first field is its eval id, as :func:`pack` and
+    :func:`pack_floats` write it, read without decoding the rest; None if it does not begin so (an
+    eval id 0 is left out, and another writer's fields may come in another order): decode it whole.
+    A run's report wants one trajectory of thousands (record/reader.py, load_run)."""
+    if not data or data[0] != 0x08:
+        return None
+    try:
+        return _read_uvarint(memoryview(data), 1)[0]
+    except ValueError:
+        return None
+
+
 def _read_uvarint(view: memoryview, i: int) -> tuple[int, int]:
     shift = result = 0
     while True:

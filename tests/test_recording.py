@@ -65,6 +65,42 @@ def test_every_evaluation_is_recorded_exactly_once_with_its_trajectory(recorded_
     assert best is not None and best["fitness"] == summary.best_fitness
 
 
+def test_some_trajectories_of_a_run_are_those_of_the_whole_load_and_no_others(recorded_run):
+    """load_run(trajectories=ids) and load_trajectories read an id before decoding a message (a
+    report wants one trajectory of thousands): the same columns as a whole load, for those ids only."""
+    from record.reader import load_trajectories
+
+    path, _, _ = recorded_run
+    whole = load_run(path, trajectories=True).trajectories
+    some = sorted(whole)[::7][:5]
+    for got in (load_run(path, trajectories=some).trajectories, load_trajectories(path, [*some, 10**9])):
+        assert sorted(got) == some
+        for eval_id in some:
+            assert got[eval_id].keys() == whole[eval_id].keys()
+            assert all(np.array_equal(got[eval_id][k], whole[eval_id][k]) for k in got[eval_id])
+
+
+def test_a_trajectory_message_names_its_evaluation_in_its_first_bytes_or_is_decoded_whole():
+    from record.trajectory import leading_eval_id, pack, pack_floats, unpack, unpack_floats
+
+    columns = {"t": np.linspace(0.0, 1.0, 11), "tcp_x": np.linspace(-0.1, 0.1, 11)}
+    for eval_id in (1, 127, 128, 300_000, 2**40):
+        assert leading_eval_id(pack(eval_id, columns)) == unpack(pack(eval_id, columns))[0] == eval_id
+        floats = pack_floats(eval_id, columns)
+        assert leading_eval_id(floats) == unpack_floats(floats)[0] == eval_id
+    assert leading_eval_id(pack(0, columns)) is None  # eval id 0 is left out: decode it whole
+    assert leading_eval_id(b"") is None and leading_eval_id(b"\x08\xff") is None  # cut off
+    assert leading_eval_id(b"\x10\x05") is None  # another field first
+
+
+def test_json_messages_that_orjson_refuses_are_read_as_json_reads_them(tmp_path):
+    """Records written by json.dumps hold Infinity and NaN, which orjson refuses."""
+    from record.reader import _json
+
+    assert _json(b'{"fitness": Infinity, "e": NaN, "n": [1, 2.5]}')["fitness"] == float("inf")
+    assert _json(b'{"a": 1.0000000000000002}') == json.loads(b'{"a": 1.0000000000000002}')
+
+
 def _evaluation_rows(path):
     from record.reader import iter_messages
 
