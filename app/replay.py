@@ -14,7 +14,7 @@ from farm.codec import genome_from_json
 from farm.forces import force_table
 from farm.genome import Genome
 from farm.task import EvalResult, Task, WalkTask, task_of
-from record.reader import full_run, iter_messages, metadata
+from record.reader import full_run, iter_messages, message_json, metadata
 from record.schemas import json_number
 
 
@@ -38,12 +38,11 @@ class Replayed:
 def find_evaluation(path: str | Path, eval_id: int | None) -> dict[str, Any]:
     """The /evaluation record of ``eval_id``, or of the best complete evaluation when None. A result
     answered from the cache leads to the simulated evaluation it reused (its channel and bound)."""
-    import json
 
     best: dict[str, Any] | None = None
     by_id: dict[int, dict[str, Any]] = {}
     for _, _, data in iter_messages(path, ["/evaluation"]):
-        rec = json.loads(data)
+        rec = message_json(data)
         by_id[rec["eval_id"]] = rec
         is_complete = full_run(rec) or not rec["terminated"]
         simulated = not rec.get("cached", False)

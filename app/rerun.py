@@ -12,7 +12,6 @@ must equal the recorded one bit for bit. Any difference is reported with the cal
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +19,7 @@ from typing import Any
 
 from farm.config import ConfigError, FarmConfig, config_of
 from farm.termination import Cut, ErrorProfile
-from record.reader import full_run, iter_messages, metadata
+from record.reader import full_run, iter_messages, message_json, metadata
 from record.schemas import ORDER_ABANDON, ORDER_ASK, ORDER_HANDED_OUT, ORDER_RETRACT, ORDER_TELL
 
 
@@ -78,7 +77,7 @@ def rerun(path: str | Path, simulate: bool = False) -> RerunReport:
     order: list[tuple[int, int]] = []
     records: dict[int, dict[str, Any]] = {}
     for topic, _, data in iter_messages(path, ["/engine/order", "/evaluation"]):
-        msg = json.loads(data)
+        msg = message_json(data)
         if topic == "/engine/order":
             if msg["first"] != len(order):
                 raise RerunError(

@@ -189,7 +189,7 @@ class RunLog:
         return min(self.bests, key=lambda b: b["fitness"]) if self.bests else None
 
 
-def _json(data: bytes) -> Any:
+def message_json(data: bytes) -> Any:
     """A JSON message of the record. orjson reads today's 4-6 times faster than json (a report loads
     thousands of /evaluation messages of 9 KB, their error records); json reads what orjson refuses,
     the Infinity and NaN that records written by json.dumps hold."""
@@ -239,7 +239,7 @@ def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> Ru
     for m in s.messages:
         topic = topic_of.get(m.channel_id)
         if topic == "/evaluation":
-            rows.append(_json(m.data))
+            rows.append(message_json(m.data))
         elif topic == "/trajectory":
             traj_count += 1
             # only the wanted ones decoded, where the id can be read first (it is, in our writers')
@@ -250,11 +250,11 @@ def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> Ru
         elif topic == "/tournament":
             tournaments += 1
         elif topic == "/population":
-            population.append(_json(m.data))
+            population.append(message_json(m.data))
         elif topic == "/best":
-            bests.append(_json(m.data))
+            bests.append(message_json(m.data))
         elif topic == "/farm/event":
-            event = _json(m.data)
+            event = message_json(m.data)
             events[event["kind"]] += 1
             if event["kind"] == "retracted" and isinstance(event.get("eval_id"), int):
                 retracted.add(event["eval_id"])

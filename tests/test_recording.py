@@ -95,10 +95,10 @@ def test_a_trajectory_message_names_its_evaluation_in_its_first_bytes_or_is_deco
 
 def test_json_messages_that_orjson_refuses_are_read_as_json_reads_them(tmp_path):
     """Records written by json.dumps hold Infinity and NaN, which orjson refuses."""
-    from record.reader import _json
+    from record.reader import message_json
 
-    assert _json(b'{"fitness": Infinity, "e": NaN, "n": [1, 2.5]}')["fitness"] == float("inf")
-    assert _json(b'{"a": 1.0000000000000002}') == json.loads(b'{"a": 1.0000000000000002}')
+    assert message_json(b'{"fitness": Infinity, "e": NaN, "n": [1, 2.5]}')["fitness"] == float("inf")
+    assert message_json(b'{"a": 1.0000000000000002}') == json.loads(b'{"a": 1.0000000000000002}')
 
 
 def _evaluation_rows(path):
