@@ -201,7 +201,15 @@ class Checks:
         self.quota.returned(worker, now)
         assert r.profile is not None
         check.answers.append(Answer(worker, r.platform, r.profile, r))
-        self.settle(check, self.verifier.judge(check), now)
+        j = self.verifier.judge(check)
+        answered = {a.worker for a in check.answers} | check.declined
+        if j.outcome is Outcome.WAIT and not self.can_check(answered, now):
+            # nobody else could break the tie: settled now as its deadlines would settle it. Waiting them
+            # out held the run a second a check, each time a liar on another platform took a task back
+            # (tests/test_verify.py: 30 tournaments in 22 s with one honest worker)
+            self._settle_in_time(check, now)
+            return
+        self.settle(check, j, now)
 
     def settle_expired(self, now: float) -> None:
         """A check no second (or third) worker took in time is settled without it."""

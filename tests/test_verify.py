@@ -668,13 +668,16 @@ def test_an_audit_outvoted_by_two_that_agree_convicts_its_worker_and_takes_its_r
     assert any(k == "late_checked" and "audited after use, taken back" in p[2] for k, p in events)
 
 
-def test_an_audit_two_workers_dispute_is_dropped_in_time_and_punishes_nobody():
-    """Two answers that disagree, and no third worker: the first-answer rule of held checks would let
-    two colluding ids frame an honest worker, so an audit, which holds nothing up, convicts nobody;
-    the disputed result is taken back where it is used. Two audits of one worker expiring in one
-    sweep (a gathering worker sends them in one request) settle without tripping over each other."""
+@pytest.mark.parametrize("third", [True, False])
+def test_an_audit_two_workers_dispute_is_dropped_in_time_and_punishes_nobody(third):
+    """Two answers that disagree: the first-answer rule of held checks would let two colluding ids
+    frame an honest worker, so an audit, which holds nothing up, convicts nobody; the disputed result
+    is taken back where it is used. With a third worker there the audits wait for it until their
+    deadlines; with nobody else they settle at once, as their deadlines would settle them. Two audits
+    of one worker expiring in one sweep (a gathering worker sends them in one request) settle without
+    tripping over each other."""
     h = _cmaes_by_hand()
-    h.join("a", "b")
+    h.join("a", "b", *(["c"] if third else []))
     t1, t2 = h.take("a", 2)
     h.answer("a", t1, 5.0)
     h.answer("a", t2, 6.0)
@@ -682,7 +685,7 @@ def test_an_audit_two_workers_dispute_is_dropped_in_time_and_punishes_nobody():
     c1, c2 = h.take("b", 2)
     h.answer("b", c1, 2.0)
     h.answer("b", c2, 2.0)
-    assert len(h.c.checks.held) == 2 and h.c.stats.convictions == 0  # waiting for a third
+    assert len(h.c.checks.held) == (2 if third else 0) and h.c.stats.convictions == 0  # a third may come
     h.tick(10 * h.c.dispatch.deadline())  # past their time
     assert not h.c.checks.held and not h.c.checks.late_requests
     assert h.c.stats.convictions == 0 and h.c.stats.failed_checks == 2
@@ -760,7 +763,7 @@ def test_the_local_workers_go_unchecked_and_check_a_liar_that_joins_through_the_
     text = (ROOT / "configs" / "demo.toml").read_text()
     cfg = tmp_path / "run.toml"
     cfg.write_text(
-        text.replace("max_wall_time = 60 ", "max_wall_time = 6 ") + "\n[farm]\nverify_fraction = 0.5\n"
+        text.replace("max_wall_time = 60 ", "max_wall_time = 8 ") + "\n[farm]\nverify_fraction = 0.5\n"
     )
     n = load_config(cfg).task.sim.n_steps
     out, endpoint = tmp_path / "run.mcap", f"tcp/127.0.0.1:{free_port()}"
