@@ -252,6 +252,9 @@ def locator_problem(locator: str) -> str | None:
     return None
 
 
+DIRECT_LINK_OPEN_TIMEOUT_MS = 2000  # a link's handshake across a LAN or a host takes milliseconds
+
+
 def direct_link_config(
     listen: list[str] | tuple[str, ...], connect: list[str] | tuple[str, ...]
 ) -> zenoh.Config:
@@ -260,6 +263,10 @@ def direct_link_config(
     run's router by its peer, it would link there too, and the path would cross the coordinator."""
     cfg = session_config("peer", listen, connect)
     cfg.insert_json5("scouting/gossip/enabled", "false")
+    # a handshake with whatever holds the port, given up after this long (Zenoh's default, 10 s): a
+    # squatter that accepts TCP and never answers held the session's close, and so a worker's exit,
+    # for all of it (Zenoh's close gave up at 10 s with "close operation timed out")
+    cfg.insert_json5("transport/unicast/open_timeout", str(DIRECT_LINK_OPEN_TIMEOUT_MS))
     return cfg
 
 

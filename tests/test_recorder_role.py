@@ -10,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -299,6 +300,29 @@ def _worker_trajectory_counts(log: Path) -> tuple[int, int]:
     line = next(x for x in reversed(log.read_text().splitlines()) if "trajectories published" in x)
     words = line.split("trajectories published: ", 1)[1].split()
     return int(words[0]), int(words[words.index("recorder,") + 1])
+
+
+def test_a_direct_link_to_a_port_that_never_answers_closes_within_its_handshake_timeout():
+    """A worker's link to the recorder's port, held by something that accepts TCP and never speaks
+    Zenoh: the handshake is given up after DIRECT_LINK_OPEN_TIMEOUT_MS, so the session closes (a
+    worker's exit). On Zenoh's own 10-s handshake timeout its close gave up with an error instead."""
+    from farm.bus import DIRECT_LINK_OPEN_TIMEOUT_MS
+
+    assert DIRECT_LINK_OPEN_TIMEOUT_MS < 10_000  # under Zenoh's close timeout, with room
+    squatter = socket.socket()
+    squatter.bind(("127.0.0.1", 0))
+    squatter.listen()
+    try:
+        session = zenoh.open(direct_link_config([], [f"tcp/127.0.0.1:{squatter.getsockname()[1]}"]))
+        time.sleep(0.2)  # its handshake under way
+        closing = threading.Thread(target=session.close, daemon=True)
+        closing.start()
+        # a liveness bound, not a speed target: the handshake's 2 s against Zenoh's 10, which held
+        # the close for all of them (and sometimes ended it with "close operation timed out!")
+        closing.join(timeout=7.0)
+        assert not closing.is_alive(), "the session's close waited out Zenoh's own handshake timeout"
+    finally:
+        squatter.close()
 
 
 @pytest.mark.long
