@@ -324,9 +324,10 @@ def test_a_slow_worker_takes_less_of_each_generation_through_the_real_farm(tmp_p
     under the same load, compared with each other. With the CPUs busy (as under pytest-xdist) the
     waits stay apart, at 0.32-0.42 of each other (`benchmarks/tailshare.py --hogs 2`, part 2);
     stand-in tasks of 2 and 16 ms brought the parts within 0.012 there, so the tasks are longer."""
-    # 12 generations, not the benchmark's 20: the runs wait on stand-in tasks, not on the cores
-    shared, fast_waited = _slow_workers_share(tmp_path, True, 12)
-    unshared, fast_waited_unshared = _slow_workers_share(tmp_path, False, 12)
+    # 20 generations: with 12 (to wait less) the fast one's waits once came out 1.8 against 2.4 s
+    # under a CI run's load, the share right (the wait is the noisier measure)
+    shared, fast_waited = _slow_workers_share(tmp_path, True)
+    unshared, fast_waited_unshared = _slow_workers_share(tmp_path, False)
     assert shared < unshared, (shared, unshared)
     assert fast_waited < 0.7 * fast_waited_unshared, (fast_waited, fast_waited_unshared)
 
