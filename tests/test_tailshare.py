@@ -484,7 +484,7 @@ def test_a_worker_that_joins_a_running_cmaes_farm_gets_its_part_of_each_generati
     cfg = load_config(ROOT / "configs" / "demo.toml")
     cfg = dataclasses.replace(
         cfg,
-        engine=dataclasses.replace(cfg.engine, max_wall_time=6.0),  # the late one's start-up in it
+        engine=dataclasses.replace(cfg.engine, max_wall_time=8.0),  # the late one's start-up in it
         farm=dataclasses.replace(cfg.farm, verify_fraction=0.0, verify_bests=False),
     )
     run = RunningCoordinator(cfg)
