@@ -324,11 +324,20 @@ def test_a_slow_worker_takes_less_of_each_generation_through_the_real_farm(tmp_p
     under the same load, compared with each other. With the CPUs busy (as under pytest-xdist) the
     waits stay apart, at 0.32-0.42 of each other (`benchmarks/tailshare.py --hogs 2`, part 2);
     stand-in tasks of 2 and 16 ms brought the parts within 0.012 there, so the tasks are longer."""
-    # 20 generations: with 12 (to wait less) the fast one's waits once came out 1.8 against 2.4 s
-    # under a CI run's load, the share right (the wait is the noisier measure)
     shared, fast_waited = _slow_workers_share(tmp_path, True)
     unshared, fast_waited_unshared = _slow_workers_share(tmp_path, False)
     assert shared < unshared, (shared, unshared)
+    if fast_waited >= 0.7 * fast_waited_unshared:
+        # the wait is the noisier measure: under a loaded suite a pair once came out 1.8 against 2.4 s
+        # with the parts right (alone, or beside two CPU hogs, 0.03-0.08 of each other). A second
+        # pair, and the two together must show it; a tail share that did nothing would fail both
+        again = tmp_path / "again"
+        again.mkdir()
+        shared_again, waited_again = _slow_workers_share(again, True)
+        unshared_again, waited_unshared_again = _slow_workers_share(again, False)
+        assert shared_again < unshared_again, (shared_again, unshared_again)
+        fast_waited += waited_again
+        fast_waited_unshared += waited_unshared_again
     assert fast_waited < 0.7 * fast_waited_unshared, (fast_waited, fast_waited_unshared)
 
 
