@@ -190,13 +190,28 @@ class RunLog:
 
 
 def message_json(data: bytes) -> Any:
-    """A JSON message of the record. orjson reads today's 4-6 times faster than json (a report loads
-    thousands of /evaluation messages of 9 KB, their error records); json reads what orjson refuses,
-    the Infinity and NaN that records written by json.dumps hold."""
+    """A JSON message of the record, read by orjson (a report loads thousands of /evaluation messages
+    of 9 KB, their error records: json.loads was half of `farm report`'s time); json reads what orjson
+    refuses, the Infinity and NaN that records written by json.dumps hold."""
     try:
         return orjson.loads(data)
     except orjson.JSONDecodeError:
         return json.loads(data)
+
+
+def _take_trajectory(data: bytes, schema: str, wanted: set[int] | None, out: dict[int, FloatColumns]) -> None:
+    """Into ``out``, the /trajectory message ``data`` if its evaluation is ``wanted`` (None: all).
+    Only the wanted are decoded, where the id can be read first (it is, in our writers')."""
+    if wanted is not None and ((peek := leading_eval_id(data)) is not None and peek not in wanted):
+        return
+    eval_id, cols = decode_trajectory(data, schema)
+    if wanted is None or eval_id in wanted:
+        out[eval_id] = cols
+
+
+def _schema_names(s: Scan) -> dict[int, str]:
+    """Each channel's schema name."""
+    return {cid: s.schemas[ch.schema_id].name for cid, ch in s.channels.items() if ch.schema_id in s.schemas}
 
 
 def load_trajectories(path: str | Path, eval_ids: Iterable[int]) -> dict[int, FloatColumns]:
@@ -205,16 +220,12 @@ def load_trajectories(path: str | Path, eval_ids: Iterable[int]) -> dict[int, Fl
     s = scan(path)
     wanted = set(eval_ids)
     out: dict[int, FloatColumns] = {}
-    for m in s.messages:
-        ch = s.channels.get(m.channel_id)
-        if ch is None or ch.topic != "/trajectory" or not wanted:
-            continue
-        peek = leading_eval_id(m.data)
-        if peek is None or peek in wanted:
-            schema = s.schemas[ch.schema_id].name if ch.schema_id in s.schemas else ""
-            eval_id, cols = decode_trajectory(m.data, schema)
-            if eval_id in wanted:
-                out[eval_id] = cols
+    if wanted:
+        schema_of = _schema_names(s)
+        for m in s.messages:
+            ch = s.channels.get(m.channel_id)
+            if ch is not None and ch.topic == "/trajectory":
+                _take_trajectory(m.data, schema_of.get(m.channel_id, ""), wanted, out)
     return out
 
 
@@ -224,9 +235,7 @@ def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> Ru
     path = Path(path)
     s = scan(path)
     topic_of = {cid: ch.topic for cid, ch in s.channels.items()}
-    schema_of = {
-        cid: s.schemas[ch.schema_id].name for cid, ch in s.channels.items() if ch.schema_id in s.schemas
-    }
+    schema_of = _schema_names(s)
     wanted = None if trajectories is True else (set(trajectories) if trajectories else set())
     rows: list[dict[str, Any]] = []
     population: list[dict[str, Any]] = []
@@ -242,11 +251,8 @@ def load_run(path: str | Path, trajectories: bool | Iterable[int] = False) -> Ru
             rows.append(message_json(m.data))
         elif topic == "/trajectory":
             traj_count += 1
-            # only the wanted ones decoded, where the id can be read first (it is, in our writers')
-            if wanted is None or (wanted and ((peek := leading_eval_id(m.data)) is None or peek in wanted)):
-                eval_id, cols = decode_trajectory(m.data, schema_of.get(m.channel_id, ""))
-                if wanted is None or eval_id in wanted:
-                    trajs[eval_id] = cols
+            if wanted is None or wanted:
+                _take_trajectory(m.data, schema_of.get(m.channel_id, ""), wanted, trajs)
         elif topic == "/tournament":
             tournaments += 1
         elif topic == "/population":

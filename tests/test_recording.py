@@ -93,7 +93,7 @@ def test_a_trajectory_message_names_its_evaluation_in_its_first_bytes_or_is_deco
     assert leading_eval_id(b"\x10\x05") is None  # another field first
 
 
-def test_json_messages_that_orjson_refuses_are_read_as_json_reads_them(tmp_path):
+def test_json_messages_that_orjson_refuses_are_read_as_json_reads_them():
     """Records written by json.dumps hold Infinity and NaN, which orjson refuses."""
     from record.reader import message_json
 
